@@ -1,0 +1,1 @@
+"""Transport for car processes on Eclipse Zenoh. Never imports agents/ or formation/."""
