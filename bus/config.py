@@ -1,0 +1,227 @@
+"""Zenoh session settings for car processes, the launcher and its embedded router.
+
+`BusSettings` is the only place that turns project settings into a `zenoh.Config`. Defaults are
+chosen for one host and a real-time control loop (see /work/shared/design/zenoh-notes.md):
+
+- loopback only: peers and routers listen on ``tcp/127.0.0.1:0`` (an ephemeral port) unless told
+  otherwise; a wildcard address (0.0.0.0, [::]) is accepted only when given explicitly;
+- multicast scouting off unless explicitly enabled: every link is an explicit endpoint;
+- ``lease_ms = 1000`` and ``keep_alive = 4``: a hung peer (SIGSTOP) is noticed in about 0.9 s
+  instead of 8 s with Zenoh's default 10 s lease. The hung side's lease counts too, so every
+  process of a run must use these settings;
+- connect retry 100 ms doubling to 500 ms (Zenoh's default 1, 2, 4 s back-off makes a restarted peer
+  wait about 2 s). The retry object is inserted whole: Zenoh rejects ``connect/retry/<field>`` while
+  the parent is null;
+- ``scouting_delay_ms = 0``: a peer's ``open()`` returns at once (instead of waiting 0.5 s) and
+  connects in the background; callers wait for matching subscribers or liveliness instead.
+"""
+
+from __future__ import annotations
+
+import ipaddress
+import json
+import os
+import re
+from collections.abc import Mapping
+from typing import Any, Literal
+
+import zenoh
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+
+Mode = Literal["peer", "client", "router"]
+
+ENV_CONNECT = "FORMATION_ZENOH_CONNECT"
+ENV_MODE = "FORMATION_ZENOH_MODE"
+ENV_LISTEN = "FORMATION_ZENOH_LISTEN"
+
+LOOPBACK_EPHEMERAL = "tcp/127.0.0.1:0"
+
+_PROTOCOLS = ("tcp", "udp", "tls", "quic")
+_HOSTNAME = re.compile(r"^(?=.{1,253}$)[A-Za-z0-9]([A-Za-z0-9-]{0,61}[A-Za-z0-9])?"
+                       r"(\.[A-Za-z0-9]([A-Za-z0-9-]{0,61}[A-Za-z0-9])?)*$")
+
+
+def validate_endpoint(endpoint: str, field_name: str = "endpoint") -> str:
+    """Check one Zenoh endpoint ``<proto>/<host>:<port>`` and return it stripped.
+
+    Parameters
+    ----------
+    endpoint : str
+        For example ``tcp/127.0.0.1:7447``, ``tcp/[::1]:7447``, ``tcp/router:7447``.
+    field_name : str
+        Named in the error message (``connect``, ``listen``, an environment variable).
+
+    Raises
+    ------
+    ValueError
+        On an unknown protocol, a missing or invalid host, or a port outside 0..65535.
+    """
+    if not isinstance(endpoint, str):
+        raise ValueError(f"{field_name}: endpoint must be a string, got {endpoint!r}")
+    text = endpoint.strip()
+    proto, sep, address = text.partition("/")
+    if not sep or proto not in _PROTOCOLS:
+        raise ValueError(
+            f"{field_name}: endpoint {endpoint!r} must look like '<proto>/<host>:<port>' "
+            f"with proto in {_PROTOCOLS}"
+        )
+    host, sep, port_text = address.rpartition(":")
+    if not sep or not host:
+        raise ValueError(f"{field_name}: endpoint {endpoint!r} lacks '<host>:<port>'")
+    if not port_text.isdigit() or not 0 <= int(port_text) <= 65535:
+        raise ValueError(f"{field_name}: endpoint {endpoint!r} has an invalid port {port_text!r}")
+    if host.startswith("[") and host.endswith("]"):
+        try:
+            ipaddress.IPv6Address(host[1:-1])
+        except ValueError as exc:
+            raise ValueError(
+                f"{field_name}: endpoint {endpoint!r} has an invalid IPv6 host"
+            ) from exc
+    elif not _HOSTNAME.match(host):
+        raise ValueError(f"{field_name}: endpoint {endpoint!r} has an invalid host {host!r}")
+    return text
+
+
+def split_endpoints(text: str, field_name: str) -> list[str]:
+    """Split a comma-separated endpoint list (an environment variable) and validate each."""
+    parts = [p.strip() for p in text.split(",") if p.strip()]
+    return [validate_endpoint(p, field_name) for p in parts]
+
+
+class BusSettings(BaseModel):
+    """Settings of one Zenoh session (a car process, the launcher, the embedded router).
+
+    Attributes
+    ----------
+    mode : "peer" | "client" | "router"
+    connect : list of endpoints to connect to (``tcp/127.0.0.1:7447``).
+    listen : list of endpoints to listen on; None: ``tcp/127.0.0.1:0`` for a peer or a router (an
+        ephemeral loopback port), nothing for a client.
+    lease_ms : transport lease (ms); a silent peer is declared gone after it.
+    keep_alive : keep-alive messages per lease.
+    multicast_scouting : enable UDP multicast discovery (off unless explicitly enabled).
+    gossip : gossip scouting (peers learn about each other through a router and connect directly).
+    timestamping : stamp published samples with the session's HLC (`sample.timestamp`).
+    connect_timeout_ms : `connect/timeout_ms`; None: Zenoh's default, -1: block until connected.
+    retry_period_init_ms, retry_period_max_ms, retry_period_increase_factor : connect back-off.
+    scouting_delay_ms : how long `open()` waits for scouting (0: return at once).
+    adminspace : expose the session's admin space (read only); the embedded router uses it to report
+        the port it actually bound.
+    """
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    mode: Mode = "peer"
+    connect: list[str] = Field(default_factory=list)
+    listen: list[str] | None = None
+    lease_ms: int = Field(default=1000, ge=100, le=600_000)
+    keep_alive: int = Field(default=4, ge=1, le=100)
+    multicast_scouting: bool = False
+    gossip: bool = True
+    timestamping: bool = True
+    connect_timeout_ms: int | None = Field(default=None, ge=-1)
+    retry_period_init_ms: int = Field(default=100, ge=1)
+    retry_period_max_ms: int = Field(default=500, ge=1)
+    retry_period_increase_factor: float = Field(default=2.0, ge=1.0)
+    scouting_delay_ms: int | None = Field(default=0, ge=0)
+    adminspace: bool = False
+
+    @field_validator("connect", mode="after")
+    @classmethod
+    def _check_connect(cls, value: list[str]) -> list[str]:
+        return [validate_endpoint(e, "connect") for e in value]
+
+    @field_validator("listen", mode="after")
+    @classmethod
+    def _check_listen(cls, value: list[str] | None) -> list[str] | None:
+        if value is None:
+            return None
+        return [validate_endpoint(e, "listen") for e in value]
+
+    @model_validator(mode="after")
+    def _check_consistency(self) -> BusSettings:
+        if self.retry_period_max_ms < self.retry_period_init_ms:
+            raise ValueError(
+                "retry_period_max_ms must be >= retry_period_init_ms "
+                f"({self.retry_period_max_ms} < {self.retry_period_init_ms})"
+            )
+        if self.mode == "client" and not self.connect:
+            raise ValueError("connect: a client needs at least one router endpoint")
+        if self.mode == "client" and self.listen:
+            raise ValueError("listen: a client does not listen; leave listen empty")
+        return self
+
+    @property
+    def listen_endpoints(self) -> list[str]:
+        """The listen endpoints actually used (defaults resolved by mode)."""
+        if self.listen is not None:
+            return list(self.listen)
+        return [] if self.mode == "client" else [LOOPBACK_EPHEMERAL]
+
+    def to_json(self) -> dict[str, Any]:
+        """The Zenoh configuration as a JSON-able dict (only the keys this project sets)."""
+        connect: dict[str, Any] = {
+            "endpoints": list(self.connect),
+            "retry": {
+                "period_init_ms": self.retry_period_init_ms,
+                "period_max_ms": self.retry_period_max_ms,
+                "period_increase_factor": self.retry_period_increase_factor,
+            },
+        }
+        if self.connect_timeout_ms is not None:
+            connect["timeout_ms"] = self.connect_timeout_ms
+        scouting: dict[str, Any] = {
+            "multicast": {"enabled": self.multicast_scouting},
+            "gossip": {"enabled": self.gossip},
+        }
+        if self.scouting_delay_ms is not None:
+            scouting["delay"] = self.scouting_delay_ms
+        return {
+            "mode": self.mode,
+            "connect": connect,
+            "listen": {"endpoints": self.listen_endpoints},
+            "scouting": scouting,
+            "timestamping": {"enabled": self.timestamping},
+            "transport": {"link": {"tx": {"lease": self.lease_ms, "keep_alive": self.keep_alive}}},
+            "adminspace": {"enabled": self.adminspace},
+        }
+
+    def to_zenoh_config(self) -> zenoh.Config:
+        """Build the `zenoh.Config` (unset keys keep Zenoh's defaults)."""
+        return zenoh.Config.from_json5(json.dumps(self.to_json()))
+
+    @classmethod
+    def from_env(
+        cls, base: BusSettings | None = None, environ: Mapping[str, str] | None = None
+    ) -> BusSettings:
+        """Apply ``FORMATION_ZENOH_CONNECT``, ``FORMATION_ZENOH_MODE``, ``FORMATION_ZENOH_LISTEN``.
+
+        Parameters
+        ----------
+        base : settings to start from (default `BusSettings()`).
+        environ : the environment (default `os.environ`).
+
+        CONNECT and LISTEN are comma-separated endpoint lists; an empty LISTEN means no listener.
+        Unset variables leave `base` unchanged. Raises ValueError naming the variable on bad input.
+        """
+        env = os.environ if environ is None else environ
+        base = cls() if base is None else base
+        update: dict[str, Any] = {}
+        if ENV_CONNECT in env:
+            update["connect"] = split_endpoints(env[ENV_CONNECT], ENV_CONNECT)
+        if ENV_MODE in env:
+            mode = env[ENV_MODE].strip()
+            if mode not in ("peer", "client", "router"):
+                raise ValueError(f"{ENV_MODE}: expected peer, client or router, got {mode!r}")
+            update["mode"] = mode
+        if ENV_LISTEN in env:
+            update["listen"] = split_endpoints(env[ENV_LISTEN], ENV_LISTEN)
+        data = base.model_dump()
+        data.update(update)
+        return cls.model_validate(data)
+
+    def with_connect(self, endpoints: list[str]) -> BusSettings:
+        """A copy connecting to `endpoints` (validated)."""
+        data = self.model_dump()
+        data["connect"] = list(endpoints)
+        return type(self).model_validate(data)
