@@ -10,33 +10,28 @@ connections, serves until SIGINT or SIGTERM, closes its session and returns 0.
 from __future__ import annotations
 
 import argparse
-import json
 import logging
-import signal
 import sys
-import threading
 from collections.abc import Sequence
-from types import FrameType
 from typing import TextIO
 
-import zenoh
-
 from bus.config import BusSettings
+from bus.session import EmbeddedRouter, StopFlag, install_signal_handlers
+from bus.session import router_settings as _bus_router_settings
 
 log = logging.getLogger("formation.router")
 
 READY_PREFIX = "formation router listening on "
 """Each bound endpoint is printed as ``READY_PREFIX + endpoint`` (tests wait for this line)."""
 
-_ADMIN_TIMEOUT_S = 2.0
-
 
 def router_settings(listen: Sequence[str]) -> BusSettings:
-    """The settings of the hosted router: mode "router", `listen`, scouting off.
+    """The settings of the hosted router: mode "router", `listen`, scouting off, admin space on.
 
     Parameters
     ----------
-    listen : endpoints such as ``tcp/127.0.0.1:7447`` (port 0: an ephemeral port).
+    listen : endpoints such as ``tcp/127.0.0.1:7447`` (port 0: an ephemeral port, resolved from
+        the admin space).
 
     Raises
     ------
@@ -46,51 +41,28 @@ def router_settings(listen: Sequence[str]) -> BusSettings:
     endpoints = list(listen)
     if not endpoints:
         raise ValueError("listen: the router needs at least one endpoint (tcp/127.0.0.1:7447)")
-    return BusSettings(
-        mode="router", listen=endpoints, multicast_scouting=False, adminspace=True
-    )
+    return _bus_router_settings(listen=endpoints, multicast_scouting=False)
 
 
-def bound_endpoints(session: zenoh.Session, fallback: Sequence[str]) -> list[str]:
-    """The locators the router actually listens on, read from its admin space.
-
-    Port 0 in a listen endpoint is resolved to the port the system chose. Returns `fallback` if
-    the admin space does not answer within 2 s.
-    """
-    zid = str(session.info.zid())
-    for reply in session.get(f"@/{zid}/router", timeout=_ADMIN_TIMEOUT_S):
-        if reply.ok is None:
-            continue
-        try:
-            locators = json.loads(reply.ok.payload.to_string()).get("locators")
-        except (ValueError, AttributeError):
-            continue
-        if isinstance(locators, list) and locators:
-            return [str(loc) for loc in locators]
-    return list(fallback)
-
-
-def serve(
-    listen: Sequence[str], stop: threading.Event, out: TextIO = sys.stdout
-) -> list[str]:
+def serve(listen: Sequence[str], stop: StopFlag, out: TextIO = sys.stdout) -> list[str]:
     """Host the router until `stop` is set; return the endpoints it listened on.
 
     Parameters
     ----------
     listen : endpoints to listen on.
     stop : set it (a signal handler, another thread) to close the router.
-    out : where the ``READY_PREFIX + endpoint`` lines go (flushed at once).
+    out : where the ``READY_PREFIX + endpoint`` lines go (flushed at once, after the listeners
+        are bound).
     """
-    settings = router_settings(listen)
-    with zenoh.open(settings.to_zenoh_config()) as session:
-        endpoints = bound_endpoints(session, settings.listen_endpoints)
+    with EmbeddedRouter(router_settings(listen)) as router:
+        endpoints = router.endpoints
         for endpoint in endpoints:
             out.write(f"{READY_PREFIX}{endpoint}\n")
         out.flush()
-        log.info("router %s up on %s", session.info.zid(), ", ".join(endpoints))
+        log.info("router up on %s", ", ".join(endpoints))
         while not stop.wait(0.2):
             pass
-        log.info("router closing")
+        log.info("router closing (signal %s)", stop.signum)
     return endpoints
 
 
@@ -99,7 +71,7 @@ def cli_router(args: argparse.Namespace) -> int:
 
     Parameters
     ----------
-    args : ``listen`` (list of endpoints), ``log_level`` (optional, e.g. "info").
+    args : ``listen`` (list of endpoints, or one string), ``log_level`` (optional, e.g. "info").
 
     Returns
     -------
@@ -112,21 +84,12 @@ def cli_router(args: argparse.Namespace) -> int:
     listen = args.listen
     if isinstance(listen, str):
         listen = [listen]
-    stop = threading.Event()
-
-    def _on_signal(signum: int, _frame: FrameType | None) -> None:
-        log.info("signal %d: stopping", signum)
-        stop.set()
-
-    previous = {s: signal.signal(s, _on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    stop = install_signal_handlers()
     try:
         serve(list(listen or []), stop)
     except ValueError as exc:
         print(f"formation router: {exc}", file=sys.stderr)
         return 2
-    finally:
-        for signum, handler in previous.items():
-            signal.signal(signum, handler)
     return 0
 
 
