@@ -1,0 +1,199 @@
+"""Eq. (13)-(15): the leader's GPI controller tracking a reference p*(t).
+
+Per axis, with the clutch c = clutch(t - t0, eps) (eq. 28):
+
+    v_sm  = c (v_hat - p*') + p*'              choice 1, ``clutch="velocity_error"`` (default)
+    v_sm  = c v_hat                            ``clutch="literal"``
+    a_vec = p*'' - k1 (v_sm - p*') - k0 (y - p*)  [- c z1 with ``cancel_disturbance``]
+    u     = (a, w) = M_inv(v_g) a_vec,   v_g = guard_speed(v_sm, s_min)
+
+v_hat is the observer's velocity estimate. Two observers (``observer_on``):
+
+- ``"tracking_error"`` (default): the GPI observer runs on e = y - p* with input term
+  b = a_vec - p*'' (e'' = p'' - p*''); v_hat = e2_hat + p*'. It is the same continuous-time law
+  with a better digital realisation: on a reference the car can follow exactly the held terms are
+  zero and the steady error is at round-off.
+- ``"position"``: the paper's observer on the raw position with b = M(v_g) u = a_vec;
+  v_hat = e2_hat. Holding the feedforward over a tick leaves a steady error of about a mm at 1 kHz.
+
+Both start (choice 3) with e1 = the measured value, a zero velocity-*error* estimate
+(``e2 = 0`` on the tracking error, ``e2 = p*'(t0)`` on the position) and z = 0.
+
+Guards: ``s_min`` when |v_sm| < s_min (M is built from the raised v_g); ``reversal`` when v_sm
+points backwards along the reference (v_sm . p*' < 0), i.e. the speed the law assumes would be a
+reversal of the car; it is counted and flagged only (the plant's speed floor, ActuatorLimits
+``v_min_mps``, is what keeps the car from reversing).
+
+Per-tick ordering (the follower uses the same one; a sampled-data model must reproduce it)
+-----------------------------------------------------------------------------------------
+At tick k, time t_k, with measurement y_k (of the position at t_k):
+
+1. If a previous tick exists, advance the observer over the actual elapsed time
+   dt = t_k - t_{k-1} with (y_{k-1}, b_{k-1}) held (exact ZOH). This is the same as advancing at
+   the end of tick k-1 over that tick's actual length; doing it now means a late tick uses its
+   true elapsed time, which only becomes known at t_k. The ``dt_s`` argument of :meth:`step`
+   (the planned hold) is not used by the observer.
+2. Evaluate p*(t_k), c(t_k - t0). Read e1, e2, z1 = xi_k: estimates built from y_0..y_{k-1}
+   (y_k has not entered the observer yet).
+3. Compute u_k from xi_k and the *current* measurement y_k (the proportional term -k0 (y_k - p*)).
+4. Return u_k; the caller applies it at t_k and holds it over [t_k, t_{k+1}] (no one-tick delay).
+5. Store (y_k, b_k) (b_k from u_k as above) for step 1 of tick k+1.
+
+In discrete form: xi_{k+1} = Ad(t_{k+1} - t_k) xi_k + Bd b_k + Ld y_k, u_k = f(xi_k, y_k, t_k).
+The returned ``ControlOutput`` carries xi_k (the estimates used for u_k).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from agents.clutch import clutch
+from agents.config import CarConfig
+from agents.control_output import MODE_TRACK, ControlOutput, GuardCounters
+from agents.flatness import guard_speed
+from agents.gains import controller_gains, observer_gains
+from agents.observer import GPIObserver
+from agents.references import Reference
+
+
+class LeaderController:
+    """Eq. (13)-(15): the leader's controller (pure: no clock, no I/O).
+
+    Parameters
+    ----------
+    cfg : CarConfig
+        role "leader"; uses ``observer``, ``controller``, ``clutch_eps_s``, ``s_min_mps``,
+        ``leader`` (options).
+    reference : Reference
+        p*(t), evaluated at the run time t_s passed to :meth:`step`.
+
+    Attributes
+    ----------
+    guards : GuardCounters
+    observer : GPIObserver
+    k0, k1 : float
+    """
+
+    def __init__(self, cfg: CarConfig, reference: Reference) -> None:
+        if cfg.role != "leader":
+            raise ValueError(f"LeaderController needs role 'leader', got {cfg.role!r}")
+        opts = cfg.leader
+        if opts.clutch not in ("velocity_error", "literal"):
+            raise ValueError(f"unknown leader clutch option {opts.clutch!r}")
+        if opts.observer_on not in ("tracking_error", "position"):
+            raise ValueError(f"unknown leader observer_on option {opts.observer_on!r}")
+        if not (cfg.clutch_eps_s > 0.0 and math.isfinite(cfg.clutch_eps_s)):
+            raise ValueError(f"clutch_eps_s must be > 0, got {cfg.clutch_eps_s!r}")
+        if not (cfg.s_min_mps > 0.0 and math.isfinite(cfg.s_min_mps)):
+            raise ValueError(f"s_min_mps must be > 0, got {cfg.s_min_mps!r}")
+        self.cfg = cfg
+        self.reference = reference
+        self.k0, self.k1 = controller_gains(cfg.controller)
+        self.observer = GPIObserver(observer_gains(cfg.observer, n=2), n=2, axes=2)
+        self.guards = GuardCounters()
+        self._on_error = opts.observer_on == "tracking_error"
+        self._literal = opts.clutch == "literal"
+        self._cancel = bool(opts.cancel_disturbance)
+        self._eps = float(cfg.clutch_eps_s)
+        self._s_min = float(cfg.s_min_mps)
+        self._t0: float | None = None
+        self._t_prev: float | None = None
+        self._y_prev = np.zeros(2)
+        self._b_prev = np.zeros(2)
+
+    @property
+    def started(self) -> bool:
+        """True after :meth:`start`."""
+        return self._t0 is not None
+
+    def start(self, t_s: float, y_meas: np.ndarray) -> None:
+        """Engage at t0 = t_s: reset the observer from the measurement (choice 3).
+
+        Parameters
+        ----------
+        t_s : float
+            Engagement time t0, s (the clutch runs from here).
+        y_meas : np.ndarray, shape (2,)
+            Measured position at t0, m.
+        """
+        y = np.asarray(y_meas, dtype=np.float64)
+        if y.shape != (2,) or not np.all(np.isfinite(y)):
+            raise ValueError("LeaderController.start: y_meas must be finite, shape (2,)")
+        if not math.isfinite(t_s):
+            raise ValueError(f"LeaderController.start: t_s must be finite, got {t_s!r}")
+        ref = self.reference.evaluate(t_s)
+        if self._on_error:
+            self.observer.reset(y - ref.p, 0.0)
+        else:
+            self.observer.reset(y, ref.dp)
+        self._t0 = float(t_s)
+        self._t_prev = None
+
+    def step(self, t_s: float, dt_s: float, y_meas: np.ndarray) -> ControlOutput:
+        """One control tick (see the module docstring for the ordering).
+
+        Parameters
+        ----------
+        t_s : float
+            Tick time t_k, s (strictly increasing).
+        dt_s : float
+            Planned hold of u_k, s (> 0); the observer uses the actual t_{k+1} - t_k instead.
+        y_meas : np.ndarray, shape (2,)
+            Measured position at t_k, m.
+
+        Returns
+        -------
+        ControlOutput
+            u_k = (a m/s^2, w rad/s) and the estimates xi_k used for it.
+        """
+        if self._t0 is None:
+            raise ValueError("LeaderController.step called before start")
+        if not (dt_s > 0.0):
+            raise ValueError(f"LeaderController.step: dt_s must be > 0, got {dt_s!r}")
+        y = np.asarray(y_meas, dtype=np.float64)
+        if y.shape != (2,):
+            raise ValueError("LeaderController.step: y_meas must have shape (2,)")
+        obs = self.observer
+        # 1. Advance the observer over the interval that just ended (actual elapsed time).
+        if self._t_prev is not None:
+            elapsed = t_s - self._t_prev
+            if not elapsed > 0.0:
+                raise ValueError(f"LeaderController.step: time went from {self._t_prev} to {t_s}")
+            obs.step(elapsed, self._y_prev, self._b_prev)
+        # 2. Reference, clutch, estimates xi_k.
+        ref = self.reference.evaluate(t_s)
+        c = clutch(t_s - self._t0, self._eps)
+        e1 = obs.e_hat
+        e2 = obs.e2_hat
+        z1 = obs.z1
+        v_hat = e2 + ref.dp if self._on_error else e2
+        # 3. Law, eq. (13).
+        v_sm = c * v_hat if self._literal else c * (v_hat - ref.dp) + ref.dp
+        v_g, s_acted = guard_speed(v_sm, self._s_min)
+        reversal = float(v_sm[0] * ref.dp[0] + v_sm[1] * ref.dp[1]) < 0.0
+        a_vec = ref.ddp - self.k1 * (v_sm - ref.dp) - self.k0 * (y - ref.p)
+        if self._cancel:
+            a_vec = a_vec - c * z1
+        # u = M_inv(v_g) a_vec, written out (no matrix allocation).
+        vx, vy = float(v_g[0]), float(v_g[1])
+        s = math.hypot(vx, vy)
+        ax, ay = float(a_vec[0]), float(a_vec[1])
+        u = np.array([(vx * ax + vy * ay) / s, (vx * ay - vy * ax) / (s * s)])
+        # 5. Input term for the observer: b = M(v_g) u = a_vec (same M in law and observer).
+        if self._on_error:
+            self._b_prev[:] = a_vec - ref.ddp
+            self._y_prev[:] = y - ref.p
+        else:
+            self._b_prev[:] = a_vec
+            self._y_prev[:] = y
+        self._t_prev = float(t_s)
+        if s_acted:
+            self.guards.s_min += 1
+        if reversal:
+            self.guards.reversal += 1
+        return ControlOutput(
+            u=u, e_hat=e1, e2_hat=e2, z1=z1, ref_p=ref.p, ref_dp=ref.dp, c=c,
+            mode=MODE_TRACK, guard_s_min=s_acted, guard_reversal=reversal,
+        )
