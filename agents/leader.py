@@ -5,7 +5,7 @@ Per axis, with the clutch c = clutch(t - t0, eps) (eq. 28):
     v_sm  = c (v_hat - p*') + p*'              choice 1, ``clutch="velocity_error"`` (default)
     v_sm  = c v_hat                            ``clutch="literal"``
     a_vec = p*'' - k1 (v_sm - p*') - k0 (y - p*)  [- c z1 with ``cancel_disturbance``]
-    u     = (a, w) = M_inv(v_g) a_vec,   v_g = guard_speed(v_sm, s_min)
+    u     = (a, w) = M_inv(v_g) a_vec,   v_g = guard_speed(v_sm, s_min) (agents.flatness)
 
 v_hat is the observer's velocity estimate. Two observers (``observer_on``):
 
@@ -52,7 +52,6 @@ import numpy as np
 from agents.clutch import clutch
 from agents.config import CarConfig
 from agents.control_output import MODE_TRACK, ControlOutput, GuardCounters
-from agents.flatness import guard_speed
 from agents.gains import controller_gains, observer_gains
 from agents.observer import GPIObserver
 from agents.references import Reference
@@ -165,29 +164,51 @@ class LeaderController:
         # 2. Reference, clutch, estimates xi_k.
         ref = self.reference.evaluate(t_s)
         c = clutch(t_s - self._t0, self._eps)
-        e1 = obs.e_hat
-        e2 = obs.e2_hat
-        z1 = obs.z1
-        v_hat = e2 + ref.dp if self._on_error else e2
+        e1, e2, z1 = obs.estimates()
+        # Scalar arithmetic per axis (cheaper than numpy on shape-(2,) arrays).
+        px, py = float(ref.p[0]), float(ref.p[1])
+        dpx, dpy = float(ref.dp[0]), float(ref.dp[1])
+        ddpx, ddpy = float(ref.ddp[0]), float(ref.ddp[1])
+        yx, yy = float(y[0]), float(y[1])
+        e2x, e2y = float(e2[0]), float(e2[1])
+        if self._on_error:  # v_hat = e2_hat + p*'
+            vhx, vhy = e2x + dpx, e2y + dpy
+        else:  # v_hat = e2_hat
+            vhx, vhy = e2x, e2y
         # 3. Law, eq. (13).
-        v_sm = c * v_hat if self._literal else c * (v_hat - ref.dp) + ref.dp
-        v_g, s_acted = guard_speed(v_sm, self._s_min)
-        reversal = float(v_sm[0] * ref.dp[0] + v_sm[1] * ref.dp[1]) < 0.0
-        a_vec = ref.ddp - self.k1 * (v_sm - ref.dp) - self.k0 * (y - ref.p)
-        if self._cancel:
-            a_vec = a_vec - c * z1
-        # u = M_inv(v_g) a_vec, written out (no matrix allocation).
-        vx, vy = float(v_g[0]), float(v_g[1])
-        s = math.hypot(vx, vy)
-        ax, ay = float(a_vec[0]), float(a_vec[1])
-        u = np.array([(vx * ax + vy * ay) / s, (vx * ay - vy * ax) / (s * s)])
-        # 5. Input term for the observer: b = M(v_g) u = a_vec (same M in law and observer).
-        if self._on_error:
-            self._b_prev[:] = a_vec - ref.ddp
-            self._y_prev[:] = y - ref.p
+        if self._literal:
+            vsx, vsy = c * vhx, c * vhy
         else:
-            self._b_prev[:] = a_vec
-            self._y_prev[:] = y
+            vsx, vsy = c * (vhx - dpx) + dpx, c * (vhy - dpy) + dpy
+        s = math.hypot(vsx, vsy)
+        if not math.isfinite(s):
+            raise ValueError("LeaderController.step: non-finite velocity estimate")
+        s_acted = s < self._s_min
+        if s_acted:  # guard_speed: raise |v_sm| to s_min keeping its direction
+            if s == 0.0:
+                vgx, vgy = self._s_min, 0.0
+            else:
+                vgx, vgy = vsx * (self._s_min / s), vsy * (self._s_min / s)
+            s = math.hypot(vgx, vgy)
+        else:
+            vgx, vgy = vsx, vsy
+        reversal = vsx * dpx + vsy * dpy < 0.0
+        k0, k1 = self.k0, self.k1
+        ax = ddpx - k1 * (vsx - dpx) - k0 * (yx - px)
+        ay = ddpy - k1 * (vsy - dpy) - k0 * (yy - py)
+        if self._cancel:
+            ax -= c * float(z1[0])
+            ay -= c * float(z1[1])
+        # u = M_inv(v_g) a_vec (eq. 18, 19, second row [-y', x'] / s^2).
+        u = np.array([(vgx * ax + vgy * ay) / s, (vgx * ay - vgy * ax) / (s * s)])
+        # 5. Input term for the observer: b = M(v_g) u = a_vec (same M in law and observer).
+        yp, bp = self._y_prev, self._b_prev
+        if self._on_error:
+            bp[0], bp[1] = ax - ddpx, ay - ddpy
+            yp[0], yp[1] = yx - px, yy - py
+        else:
+            bp[0], bp[1] = ax, ay
+            yp[0], yp[1] = yx, yy
         self._t_prev = float(t_s)
         if s_acted:
             self.guards.s_min += 1

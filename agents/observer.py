@@ -121,6 +121,7 @@ class GPIObserver:
         # Work arrays: w = [xi; b; y] of shape (N + 2, axes); xi_{k+1} = Phi @ w.
         self._w = np.zeros((N + 2, self.axes))
         self._tmp = np.zeros((N, self.axes))
+        self._est_rows = np.array([0, 1, self.n]) if self.n >= 2 and self.p >= 1 else None
 
     # --- matrices -------------------------------------------------------------------------
     @property
@@ -230,6 +231,13 @@ class GPIObserver:
         w[N + 1] = y
         np.matmul(phi, w, out=self._tmp)
         w[:N] = self._tmp
+
+    def estimates(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(e_hat, e2_hat, z1), each shape (axes,), copies, in one call (cheap per tick)."""
+        if self.n < 2 or self.p < 1:
+            raise ValueError("GPIObserver.estimates needs n >= 2 and p >= 1")
+        rows = self._w[self._est_rows]
+        return rows[0], rows[1], rows[2]
 
     @property
     def xi(self) -> np.ndarray:
