@@ -1,0 +1,171 @@
+"""Liveliness: each car process holds a token; watchers see cars appear (PUT) and vanish (DELETE).
+
+A crashed process (SIGKILL) is seen within milliseconds (the kernel closes its sockets); a hung
+one (SIGSTOP) only when its transport lease expires: about 0.9 s with the project's default
+``lease_ms = 1000, keep_alive = 4`` (`bus.config`), 8 s with Zenoh's default. The watcher's
+callback only appends ``(kind, key, time)`` to a deque (no work on Zenoh's thread, exact event
+times); `LivelinessWatcher.poll()` turns them into state without blocking.
+"""
+
+from __future__ import annotations
+
+import collections
+import threading
+import time
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass
+from typing import Protocol
+
+import zenoh
+
+
+class LivelinessKeys(Protocol):
+    """The part of `bus.keys.RunKeys` this module uses."""
+
+    def liveliness(self, car_id: str) -> str: ...
+
+    def liveliness_all(self) -> str: ...
+
+
+def declare_car_token(
+    session: zenoh.Session, keys: LivelinessKeys, car_id: str
+) -> zenoh.LivelinessToken:
+    """Declare the liveliness token of `car_id`; undeclare it (or close the session) to leave."""
+    if not car_id:
+        raise ValueError("car_id must be a non-empty string")
+    return session.liveliness().declare_token(keys.liveliness(car_id))
+
+
+@dataclass(frozen=True, slots=True)
+class LivelinessEvent:
+    """A car appeared (``alive=True``) or vanished.
+
+    Attributes
+    ----------
+    car_id : the car.
+    alive : True on PUT (token present), False on DELETE (token gone: undeclared, crashed, hung).
+    t_monotonic_s : `time.monotonic()` (s) when Zenoh delivered the event to this process.
+    t_unix_s : `time.time()` (s) at the same moment.
+    """
+
+    car_id: str
+    alive: bool
+    t_monotonic_s: float
+    t_unix_s: float
+
+
+class LivelinessWatcher:
+    """Tracks which cars of a run hold a liveliness token.
+
+    Parameters
+    ----------
+    session : an open Zenoh session.
+    keys : the run's key space (`RunKeys`); the watcher subscribes to ``keys.liveliness_all()``.
+    history : also report tokens that existed before the watcher was declared.
+
+    `poll()` applies pending events and returns them; `alive` is the current set; `wait_for`
+    and `wait_gone` poll with a deadline (for launchers and tests; a control loop calls `poll()`).
+    """
+
+    def __init__(
+        self, session: zenoh.Session, keys: LivelinessKeys, history: bool = True
+    ) -> None:
+        self._keys = keys
+        self._pattern = keys.liveliness_all()
+        # "<prefix>*" or "<prefix>**": a car's id is what follows the prefix.
+        self._prefix = self._pattern.rstrip("*") if self._pattern.endswith("*") else ""
+        self._pending: collections.deque[tuple[bool, str, float, float]] = collections.deque()
+        self._alive: dict[str, float] = {}
+        self._lock = threading.Lock()
+        self.events: list[LivelinessEvent] = []
+
+        pending = self._pending
+
+        def _on_sample(sample: zenoh.Sample) -> None:
+            # No work on Zenoh's thread: record and return.
+            pending.append(
+                (sample.kind == zenoh.SampleKind.PUT, str(sample.key_expr),
+                 time.monotonic(), time.time())
+            )
+
+        self._subscriber = session.liveliness().declare_subscriber(
+            self._pattern, _on_sample, history=history
+        )
+
+    def _car_id(self, key: str) -> str:
+        if self._prefix and key.startswith(self._prefix):
+            return key[len(self._prefix):]
+        return key.rsplit("/", 1)[-1]
+
+    def poll(self) -> list[LivelinessEvent]:
+        """Apply the events received since the last call and return them (never blocks)."""
+        out: list[LivelinessEvent] = []
+        with self._lock:
+            while self._pending:
+                alive, key, t_mono, t_unix = self._pending.popleft()
+                event = LivelinessEvent(self._car_id(key), alive, t_mono, t_unix)
+                if alive:
+                    self._alive[event.car_id] = t_mono
+                else:
+                    self._alive.pop(event.car_id, None)
+                out.append(event)
+            self.events.extend(out)
+        return out
+
+    @property
+    def alive(self) -> frozenset[str]:
+        """Cars holding a token, as of the last `poll()`."""
+        return frozenset(self._alive)
+
+    def alive_since(self, car_id: str) -> float | None:
+        """`time.monotonic()` (s) of the PUT that made `car_id` alive, None if not alive."""
+        return self._alive.get(car_id)
+
+    def last_event(self, car_id: str, alive: bool | None = None) -> LivelinessEvent | None:
+        """The newest event of `car_id` polled so far (of the given kind when `alive` is set)."""
+        for event in reversed(self.events):
+            if event.car_id == car_id and (alive is None or event.alive == alive):
+                return event
+        return None
+
+    def take_events(self) -> list[LivelinessEvent]:
+        """Poll, then return and clear every event recorded so far (bounded memory)."""
+        self.poll()
+        with self._lock:
+            out, self.events = self.events, []
+        return out
+
+    def wait_for(self, cars: Iterable[str], timeout_s: float, poll_s: float = 0.002) -> bool:
+        """Wait up to `timeout_s` (s) until every car in `cars` is alive; True if they are."""
+        wanted = frozenset(cars)
+        return self._wait(lambda: wanted <= self._alive.keys(), timeout_s, poll_s)
+
+    def wait_gone(self, cars: Iterable[str], timeout_s: float, poll_s: float = 0.002) -> bool:
+        """Wait up to `timeout_s` (s) until no car in `cars` is alive; True if none is."""
+        wanted = frozenset(cars)
+        return self._wait(lambda: not (wanted & self._alive.keys()), timeout_s, poll_s)
+
+    def _wait(self, done: Callable[[], bool], timeout_s: float, poll_s: float) -> bool:
+        deadline = time.monotonic() + timeout_s
+        while True:
+            self.poll()
+            if done():
+                return True
+            if time.monotonic() >= deadline:
+                return False
+            time.sleep(poll_s)
+
+    def close(self) -> None:
+        """Undeclare the liveliness subscriber. Idempotent."""
+        sub, self._subscriber = self._subscriber, None
+        if sub is not None:
+            try:
+                sub.undeclare()
+            except Exception:  # noqa: BLE001 - the session may already be closed
+                pass
+
+    def __enter__(self) -> LivelinessWatcher:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
