@@ -1,0 +1,303 @@
+"""`formation compose`: a docker-compose file that runs a scenario's cars as containers.
+
+Layout (one compose project per scenario):
+
+- ``router``: the official ``eclipse/zenoh`` image (``zenohd``), its tag pinned to the installed
+  ``eclipse-zenoh`` binding, listening on ``tcp/0.0.0.0:7447`` *inside the compose network* (the
+  container's own interface; no port is published on the host), multicast scouting off and the
+  same lease as every process of the run (the scenario's ``[bus] lease_ms``, ``keep_alive``).
+- ``car-<id>`` (the id in lowercase), one per car: the project image built from
+  ``./Dockerfile`` (entrypoint ``formation``), running
+  ``formation car --scenario /app/scenarios/<file> --car <id> --run-id RID`` as a Zenoh client
+  of ``tcp/router:7447``. The follow wiring comes from the scenario file; it is repeated in
+  labels (``formation.follows``) and in ``FORMATION_FOLLOWS`` for the reader only.
+- ``recorder``: ``formation record ... --out /app/runs/<name>-compose`` with ``./runs`` mounted on
+  ``/app/runs``, so the run directory lands in the checkout's ``runs/``.
+
+The output is deterministic text (no timestamps; services in the scenario's car order), so the
+committed ``docker-compose.yml`` can be checked against ``formation compose scenarios/paper.toml``.
+The YAML is written by hand in a small subset: block mappings, scalars as JSON strings, and
+sequences of scalars as JSON flow lists or ``- item`` block sequences (all valid YAML).
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.metadata
+import json
+import re
+import sys
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any, Protocol
+
+ROUTER_IMAGE_REPO = "eclipse/zenoh"
+ROUTER_SERVICE = "router"
+ROUTER_PORT = 7447
+ROUTER_ENDPOINT = f"tcp/{ROUTER_SERVICE}:{ROUTER_PORT}"
+"""What the cars connect to: the router service's name resolves on the compose network."""
+ROUTER_LISTEN = f"tcp/0.0.0.0:{ROUTER_PORT}"
+RECORDER_SERVICE = "recorder"
+CAR_SERVICE_PREFIX = "car-"
+APP_DIR = "/app"
+CONTAINER_SCENARIOS = f"{APP_DIR}/scenarios"
+CONTAINER_RUNS = f"{APP_DIR}/runs"
+HOST_RUNS = "./runs"
+ENTRYPOINT = "formation"
+RUN_ID = "${RUN_ID:-compose}"
+"""Compose interpolates it: ``RUN_ID=r1 docker compose up`` names the run ``r1``."""
+LEASE_MS = 1000
+KEEP_ALIVE = 4
+"""The router's lease when the scenario has no [bus] section (the cars' default, bus.config)."""
+MAX_FLOW_LINE = 100
+"""A list whose flow form would make a longer line is written as a block sequence."""
+
+_SERVICE_NAME = re.compile(r"^[a-z0-9][a-z0-9_.-]*$")
+_PLAIN_KEY = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_.-]*$")
+
+
+class _CarLike(Protocol):
+    id: str
+    role: str
+    follows: str | None
+
+
+class _ScenarioLike(Protocol):
+    name: str
+    cars: Sequence[Any]
+
+
+def zenoh_version() -> str:
+    """The installed ``eclipse-zenoh`` version (the router image tag must match it)."""
+    return importlib.metadata.version("eclipse-zenoh")
+
+
+def router_image() -> str:
+    """``eclipse/zenoh:<installed binding version>``, e.g. ``eclipse/zenoh:1.10.2``."""
+    return f"{ROUTER_IMAGE_REPO}:{zenoh_version()}"
+
+
+def project_image() -> str:
+    """The locally built project image, ``formation:<package version>`` (never pushed)."""
+    from formation import __version__
+
+    return f"formation:{__version__}"
+
+
+def car_service(car_id: str) -> str:
+    """The compose service name of car `car_id`: ``car-<id in lowercase>`` (``F1`` -> ``car-f1``).
+
+    Service names are lowercased because they become DNS names and container names.
+
+    Raises
+    ------
+    ValueError
+        If the name is not a valid compose service name (letters, digits, ``_.-``).
+    """
+    name = f"{CAR_SERVICE_PREFIX}{car_id.lower()}"
+    if not _SERVICE_NAME.match(name):
+        raise ValueError(
+            f"car id {car_id!r}: compose service names allow lowercase letters, digits and _.- "
+            f"only (got service name {name!r})"
+        )
+    return name
+
+
+def _project_name(scenario_name: str) -> str:
+    slug = re.sub(r"[^a-z0-9_-]+", "-", scenario_name.lower()).strip("-_")
+    if not slug:
+        raise ValueError(f"scenario name {scenario_name!r} gives an empty compose project name")
+    return f"formation-{slug}"
+
+
+def _bus_environment() -> dict[str, str]:
+    # An empty LISTEN: a client has no listener, whatever the scenario's [bus] says.
+    return {
+        "FORMATION_ZENOH_MODE": "client",
+        "FORMATION_ZENOH_CONNECT": ROUTER_ENDPOINT,
+        "FORMATION_ZENOH_LISTEN": "",
+    }
+
+
+def _formation_service(command: list[str], environment: dict[str, str]) -> dict[str, Any]:
+    return {
+        "image": project_image(),
+        "build": {"context": ".", "dockerfile": "Dockerfile"},
+        "init": True,
+        "entrypoint": [ENTRYPOINT],
+        "command": command,
+        "environment": environment,
+        "depends_on": [ROUTER_SERVICE],
+    }
+
+
+def compose_model(scenario: _ScenarioLike, scenario_file: str) -> dict[str, Any]:
+    """The compose file as nested dicts and lists (the order of keys is the output order).
+
+    Parameters
+    ----------
+    scenario : a loaded scenario (`formation.scenario.Scenario`): ``name`` and ``cars``, each
+        with ``id``, ``role`` ("leader" | "follower") and ``follows`` (predecessor id or None).
+    scenario_file : the scenario's file name inside the image's ``/app/scenarios/``.
+
+    Raises
+    ------
+    ValueError
+        On a car id that cannot name a service, or a scenario without cars.
+    """
+    cars: list[_CarLike] = list(scenario.cars)
+    if not cars:
+        raise ValueError(f"scenario {scenario.name!r} has no cars")
+    if "/" in scenario_file or not scenario_file:
+        raise ValueError(f"scenario_file must be a bare file name, got {scenario_file!r}")
+    container_scenario = f"{CONTAINER_SCENARIOS}/{scenario_file}"
+    bus = getattr(scenario, "bus", None)
+    lease_ms = int(getattr(bus, "lease_ms", LEASE_MS))
+    keep_alive = int(getattr(bus, "keep_alive", KEEP_ALIVE))
+    services: dict[str, Any] = {
+        ROUTER_SERVICE: {
+            "image": router_image(),
+            "init": True,
+            "command": [
+                "--no-multicast-scouting",
+                "-l", ROUTER_LISTEN,
+                "--cfg", f"transport/link/tx/lease:{lease_ms}",
+                "--cfg", f"transport/link/tx/keep_alive:{keep_alive}",
+            ],
+        }
+    }
+    for car in cars:
+        car_id = str(car.id)
+        follows = None if car.follows is None else str(car.follows)
+        env = _bus_environment()
+        labels = {"formation.car": car_id, "formation.role": str(car.role)}
+        if follows is not None:
+            env["FORMATION_FOLLOWS"] = follows
+            labels["formation.follows"] = follows
+        service = _formation_service(
+            ["car", "--scenario", container_scenario, "--car", car_id, "--run-id", RUN_ID], env
+        )
+        service["labels"] = labels
+        name = car_service(car_id)
+        if name in services:
+            raise ValueError(f"car id {car_id!r}: service name {name!r} is already taken "
+                             "(car ids differ only in case?)")
+        services[name] = service
+    recorder = _formation_service(
+        [
+            "record", "--scenario", container_scenario, "--run-id", RUN_ID,
+            "--out", f"{CONTAINER_RUNS}/{scenario.name}-compose",
+        ],
+        _bus_environment(),
+    )
+    recorder["user"] = "${FORMATION_UID:-1000}:${FORMATION_GID:-1000}"
+    recorder["volumes"] = [f"{HOST_RUNS}:{CONTAINER_RUNS}"]
+    services[RECORDER_SERVICE] = recorder
+    return {"name": _project_name(str(scenario.name)), "services": services}
+
+
+def _header(scenario_path: str, scenario: _ScenarioLike) -> list[str]:
+    cars = ", ".join(
+        f"{c.id}" if c.follows is None else f"{c.id} <- {c.follows}" for c in scenario.cars
+    )
+    return [
+        f"# Generated by `formation compose {scenario_path}`: do not edit by hand, regenerate",
+        "# (tests/test_compose.py fails when this file differs from the generator's output).",
+        "#",
+        f"# Scenario {scenario.name!r}, cars (car <- the predecessor it follows): {cars}.",
+        f"# Every car is its own container and a Zenoh client of the `{ROUTER_SERVICE}` service",
+        f"# ({ROUTER_IMAGE_REPO}, zenohd) at {ROUTER_ENDPOINT} on the compose network. Multicast",
+        "# scouting is off: every link is explicit. No port is published on the host.",
+        "#",
+        "# Run (Docker Compose v2.20 or later; from the checkout's top directory):",
+        "#   mkdir -p runs",
+        "#   export RUN_ID=demo FORMATION_UID=$(id -u) FORMATION_GID=$(id -g)",
+        "#   docker compose up --build --detach",
+        f"#   docker compose wait {RECORDER_SERVICE}   # prints the recorder's exit code",
+        "#   docker compose logs; docker compose down",
+        f"# The run directory is written to runs/{scenario.name}-compose/ (./runs is mounted).",
+        f"# The image {project_image()} is built locally from ./Dockerfile; no image is pushed.",
+        "# Without Docker, tests/test_compose.py runs the same services as local processes.",
+    ]
+
+
+def _scalar(value: Any) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, int):
+        return str(value)
+    if isinstance(value, str):
+        return json.dumps(value)
+    if isinstance(value, list | tuple):
+        return "[" + ", ".join(_scalar(v) for v in value) + "]"
+    raise ValueError(f"cannot write {type(value).__name__} value {value!r} as a YAML scalar")
+
+
+def _key(key: str) -> str:
+    return key if _PLAIN_KEY.match(key) else json.dumps(key)
+
+
+def render_yaml(model: Mapping[str, Any], header: Sequence[str] = (), indent: int = 2) -> str:
+    """Write nested mappings as block YAML; scalars and scalar lists as JSON (valid YAML).
+
+    A list is a JSON flow sequence on its key's line, or a block sequence (``- item`` lines)
+    when that line would exceed `MAX_FLOW_LINE` characters.
+
+    Parameters
+    ----------
+    model : str keys; values are mappings (block), lists of scalars (flow), str, int or bool.
+    header : comment lines written first (each must start with ``#``).
+    """
+    lines: list[str] = []
+    for line in header:
+        if not line.startswith("#"):
+            raise ValueError(f"header lines must be comments, got {line!r}")
+        lines.append(line)
+
+    def _emit(mapping: Mapping[str, Any], depth: int) -> None:
+        pad = " " * (indent * depth)
+        for key, value in mapping.items():
+            if isinstance(value, Mapping):
+                if not value:
+                    raise ValueError(f"empty mapping under {key!r}")
+                lines.append(f"{pad}{_key(key)}:")
+                _emit(value, depth + 1)
+                continue
+            line = f"{pad}{_key(key)}: {_scalar(value)}"
+            if isinstance(value, list | tuple) and value and len(line) > MAX_FLOW_LINE:
+                lines.append(f"{pad}{_key(key)}:")
+                lines.extend(f"{pad}  - {_scalar(v)}" for v in value)
+            else:
+                lines.append(line)
+
+    _emit(model, 0)
+    return "\n".join(lines) + "\n"
+
+
+def compose_for(scenario_path: str | Path) -> str:
+    """The docker-compose YAML for the scenario file at `scenario_path`.
+
+    The file must be one of the checkout's ``scenarios/``: the image carries that directory at
+    ``/app/scenarios`` and the services refer to the file by its name there.
+    """
+    from formation.scenario import load_scenario
+
+    path = Path(scenario_path)
+    scenario = load_scenario(path)
+    model = compose_model(scenario, path.name)
+    return render_yaml(model, _header(f"scenarios/{path.name}", scenario))
+
+
+def cli_compose(args: argparse.Namespace) -> int:
+    """Entry of ``formation compose SCENARIO [-o FILE]``: write the YAML to FILE or stdout."""
+    try:
+        text = compose_for(args.scenario)
+    except (OSError, ValueError) as exc:
+        print(f"formation compose: {exc}", file=sys.stderr)
+        return 2
+    output = getattr(args, "output", None)
+    if output in (None, "-"):
+        sys.stdout.write(text)
+    else:
+        Path(output).write_text(text, encoding="utf-8")
+    return 0
