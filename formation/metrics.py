@@ -151,7 +151,7 @@ def chain_info(cars: Any) -> dict[str, ChainCar]:
     cars : mapping or iterable
         ``{car_id: info}`` or a sequence of infos, where an info is a ``CarConfig``, a
         :class:`ChainCar` or a mapping with ``role``, ``follows``, ``delay_s`` (and ``car_id``
-        when given as a sequence).
+        or ``id`` when given as a sequence: the ``cars`` list of ``scenario.resolved.json``).
 
     Raises
     ------
@@ -166,7 +166,7 @@ def chain_info(cars: Any) -> dict[str, ChainCar]:
         items = ((None, c) for c in cars)
     out: dict[str, ChainCar] = {}
     for key, info in items:
-        cid = key if key is not None else _get(info, "car_id")
+        cid = key if key is not None else (_get(info, "car_id") or _get(info, "id"))
         if not cid:
             raise ValueError(f"chain entry without a car id: {info!r}")
         role = _get(info, "role")

@@ -1,0 +1,421 @@
+"""Run directory (crash-safe CSV, atomic JSON, layout) and metrics on synthetic tables."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import time
+from datetime import datetime
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from formation import metrics as fm
+from formation import rundir as rd
+
+DT = 1e-3
+W = 0.5  # rad/s
+R = 4.0  # m
+
+
+def circle(t: np.ndarray) -> np.ndarray:
+    return np.column_stack([R * np.cos(W * t), R * np.sin(W * t)])
+
+
+def line_path(t: np.ndarray, p0=(1.0, -2.0), th=0.7, v=0.4) -> np.ndarray:
+    return np.column_stack([p0[0] + v * math.cos(th) * t, p0[1] + v * math.sin(th) * t])
+
+
+def telemetry(t: np.ndarray, p: np.ndarray, ref: np.ndarray | None = None, **extra) -> dict:
+    n = t.size
+    tab = {c: np.zeros(n) for c in rd.TELEMETRY_COLUMNS}
+    tab["t_s"] = t
+    tab["x_m"], tab["y_m"] = p[:, 0], p[:, 1]
+    if ref is not None:
+        tab["ref_x_m"], tab["ref_y_m"] = ref[:, 0], ref[:, 1]
+    tab.update(extra)
+    return tab
+
+
+def circle_car(t: np.ndarray, p: np.ndarray, **extra) -> dict:
+    """Telemetry of a car on the circle: heading, speed, inputs consistent with the path."""
+    th = np.arctan2(p[:, 1], p[:, 0]) + np.pi / 2
+    return telemetry(
+        t, p, theta_rad=th, v_mps=np.full(t.size, R * W), w_radps=np.full(t.size, W), **extra
+    )
+
+
+# ------------------------------------------------------------------------------ rundir
+def test_layout_and_open(tmp_path: Path) -> None:
+    run = rd.RunDirectory(tmp_path / "r")
+    for sub in ("cars", "links", "timing", "figures", "log"):
+        assert (tmp_path / "r" / sub).is_dir()
+    with pytest.raises(ValueError, match="cars/ holds no telemetry"):
+        rd.RunDirectory.open(tmp_path / "r")
+    with pytest.raises(ValueError, match="no such directory"):
+        rd.RunDirectory.open(tmp_path / "nope")
+    run.write_telemetry("leader", telemetry(np.arange(3) * DT, np.zeros((3, 2))))
+    assert rd.RunDirectory.open(tmp_path / "r").car_ids() == ["leader"]
+    with pytest.raises(ValueError, match="invalid car id"):
+        run.link_path("a__b", "c")
+    with pytest.raises(ValueError, match="invalid car id"):
+        run.car_path("../x")
+
+
+def test_scenario_copy_and_resolved(tmp_path: Path) -> None:
+    src = tmp_path / "s.toml"
+    src.write_text("[scenario]\nname = 'x'\n")
+    run = rd.RunDirectory(tmp_path / "r")
+    run.write_scenario(src)
+    assert run.scenario_path.read_text() == src.read_text()
+    run.write_resolved({"a": 1})
+    assert run.read_resolved() == {"a": 1}
+    with pytest.raises(ValueError):
+        run.write_scenario()
+
+
+def test_default_run_path_is_unique(tmp_path: Path) -> None:
+    now = datetime(2024, 5, 6, 7, 8, 9)
+    p1 = rd.default_run_path("paper", tmp_path, now)
+    assert p1 == tmp_path / "paper-20240506-070809"
+    p1.mkdir()
+    p2 = rd.default_run_path("paper", tmp_path, now)
+    assert p2 == tmp_path / "paper-20240506-070809-2"
+    p2.mkdir()
+    assert rd.default_run_path("paper", tmp_path, now).name.endswith("-3")
+    assert rd.default_run_path("a b/c", tmp_path, now).name == "a_b_c-20240506-070809"
+
+
+def test_round_trip_precision(tmp_path: Path) -> None:
+    rng = np.random.default_rng(1)
+    n = 2500
+    tab = {c: rng.normal(size=n) * 10.0 ** rng.integers(-6, 3) for c in rd.TELEMETRY_COLUMNS}
+    tab["t_s"] = 1.7e9 + np.arange(n) * DT  # run clock far from its epoch
+    tab["mode"] = rng.integers(0, 3, size=n).astype(float)
+    path = tmp_path / "t.csv"
+    with rd.TableWriter(path, rd.TELEMETRY_COLUMNS, flush_every=300) as w:
+        for i in range(0, n, 700):
+            w.append_columns({k: v[i : i + 700] for k, v in tab.items()})
+    back = rd.read_table(path)
+    assert list(back) == list(rd.TELEMETRY_COLUMNS)
+    np.testing.assert_array_equal(back["t_s"], tab["t_s"])  # %.17g: exact
+    np.testing.assert_array_equal(back["mode"], tab["mode"])
+    for c in rd.TELEMETRY_COLUMNS:
+        np.testing.assert_allclose(back[c], tab[c], rtol=6e-9, atol=0)
+
+
+def test_rows_mapping_nan_and_errors(tmp_path: Path) -> None:
+    path = tmp_path / "l.csv"
+    w = rd.TableWriter(path, rd.LINK_COLUMNS, flush_every=2)
+    w.append_row([0, 0.0, 0.0, 0.0, 0.001, 0, 0])
+    w.append_row(dict(seq=1, t_source_s=0.01, t_arrival_s=0.01, injected_delay_s=0.0,
+                      t_receive_s=float("nan"), dropped=1, duplicate=0))
+    with pytest.raises(ValueError, match="values"):
+        w.append_row([1, 2])
+    with pytest.raises(ValueError, match="lacks"):
+        w.append_row({"seq": 1})
+    w.close()
+    w.close()  # idempotent
+    with pytest.raises(ValueError, match="closed"):
+        w.append_row([0] * 7)
+    back = rd.read_table(path)
+    assert back["seq"].tolist() == [0.0, 1.0]
+    assert math.isnan(back["t_receive_s"][1]) and back["dropped"][1] == 1.0
+
+
+def test_flush_every_bounds_what_is_on_disk(tmp_path: Path) -> None:
+    path = tmp_path / "x.csv"
+    w = rd.TableWriter(path, ("t_s", "v"), flush_every=10)
+    for i in range(25):
+        w.append_row([i * DT, i])
+    # header + 20 flushed rows, the last 5 still in memory
+    assert rd.read_table(path)["v"].tolist() == list(map(float, range(20)))
+    w.close()
+    assert len(rd.read_table(path)["v"]) == 25
+
+
+def test_truncated_last_line_is_ignored(tmp_path: Path) -> None:
+    path = tmp_path / "x.csv"
+    rd.write_table(path, {"t_s": np.arange(5) * DT, "v": np.arange(5.0)})
+    with open(path, "ab") as fh:
+        fh.write(b"0.005,5")  # a killed writer: no newline
+    back = rd.read_table(path)
+    assert back["v"].tolist() == [0.0, 1.0, 2.0, 3.0, 4.0]
+    with open(path, "ab") as fh:
+        fh.write(b"\n0.006\n")  # completes row 5; a short complete last line is dropped
+    assert rd.read_table(path)["v"].tolist() == [0.0, 1.0, 2.0, 3.0, 4.0, 5.0]
+    (tmp_path / "e.csv").write_bytes(b"t_s,v")
+    with pytest.raises(ValueError, match="header"):
+        rd.read_table(tmp_path / "e.csv")
+    (tmp_path / "h.csv").write_bytes(b"t_s,v\n")
+    assert rd.read_table(tmp_path / "h.csv")["v"].shape == (0,)
+
+
+_WRITER = """
+import sys, numpy as np
+from formation.rundir import TableWriter
+w = TableWriter(sys.argv[1], ("t_s", "a", "b"), flush_every=7)
+i = 0
+while True:
+    w.append_row([i * 1e-3, float(i), 1.0 / (i + 1)])
+    i += 1
+"""
+
+
+def test_killed_writer_leaves_a_readable_file(tmp_path: Path) -> None:
+    path = tmp_path / "k.csv"
+    proc = subprocess.Popen(
+        [sys.executable, "-c", _WRITER, str(path)],
+        cwd=Path(__file__).resolve().parents[1],
+        start_new_session=True,
+    )
+    try:
+        deadline = time.monotonic() + 30.0
+        while time.monotonic() < deadline:
+            if path.exists() and path.stat().st_size > 200_000:
+                break
+            if proc.poll() is not None:
+                pytest.fail(f"writer exited early with {proc.returncode}")
+            time.sleep(0.01)
+        else:
+            pytest.fail("writer produced no data within 30 s")
+    finally:
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait(timeout=10)
+    back = rd.read_table(path)
+    n = len(back["a"])
+    assert n > 1000 and n % 7 == 0
+    np.testing.assert_array_equal(back["a"], np.arange(n, dtype=float))
+    np.testing.assert_allclose(back["b"], 1.0 / (np.arange(n) + 1), rtol=1e-8)
+    assert path.read_bytes().endswith(b"\n")
+
+
+def test_write_json_atomic(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    path = tmp_path / "m.json"
+    rd.write_json(path, {"x": np.float64(1.5), "n": np.int64(3), "bad": float("nan"),
+                         "arr": np.arange(3), "inf": np.inf})
+    assert json.loads(path.read_text()) == {"x": 1.5, "n": 3, "bad": None, "arr": [0, 1, 2],
+                                            "inf": None}
+
+    def boom(a: object, b: object) -> None:
+        raise OSError("disk full")
+
+    monkeypatch.setattr(os, "replace", boom)
+    with pytest.raises(OSError, match="disk full"):
+        rd.write_json(path, {"x": 2})
+    assert json.loads(path.read_text())["x"] == 1.5  # old content intact
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["m.json"]  # no temp file left
+    with pytest.raises(ValueError, match="cannot write"):
+        rd.write_json(tmp_path / "o.json", {"x": object()})
+
+
+# ------------------------------------------------------------------------------ metrics
+def _chain(*cars: tuple[str, str, str | None, float]) -> list[dict]:
+    return [dict(car_id=c, role=r, follows=f, delay_s=d) for c, r, f, d in cars]
+
+
+def test_follower_on_delayed_circle_with_offset() -> None:
+    t_l = np.arange(0.0, 30.0 + DT / 2, DT)
+    t_f = t_l + 0.4e-3  # rows not aligned across cars
+    T, d = 0.5, np.array([0.003, -0.004])  # |d| = 5 mm
+    lead = circle_car(t_l, circle(t_l), ref_x_m=circle(t_l)[:, 0], ref_y_m=circle(t_l)[:, 1])
+    fol = circle_car(t_f, circle(t_f - T) + d)
+    chain = _chain(("L", "leader", None, 0.0), ("F", "follower", "L", T))
+    m = fm.compute_metrics({"L": lead, "F": fol}, None, chain, eps_s=2.5)
+    bound = DT**2 / 8 * R * W**2  # h^2/8 max|p''| for the circle
+    car = m["cars"]["F"]
+    assert car["interp_error_bound_m"] == pytest.approx(bound, rel=1e-6)
+    for key in ("rms_error_m", "max_error_m", "rms_error_last10s_m", "max_error_blend_m",
+                "global_rms_error_m", "global_max_error_m"):
+        assert abs(car[key] - 0.005) <= bound + 1e-12, key
+    assert car["blend_window_s"] == [15.5, 20.5]
+    assert m["cars"]["L"]["rms_error_m"] == pytest.approx(0.0, abs=1e-12)
+    assert m["cars"]["L"]["global_rms_error_m"] is None
+    assert m["chain"] == ["L", "F"]
+
+
+def test_chain_local_and_global_errors() -> None:
+    t = np.arange(0.0, 12.0, DT)
+    T1, T2 = 0.5, 0.3
+    d1, d2 = np.array([0.01, 0.0]), np.array([0.0, 0.02])
+    lead = circle_car(t, circle(t))
+    f1 = circle_car(t, circle(t - T1) + d1)
+    f2 = circle_car(t, circle(t - T1 - T2) + d1 + d2)
+    chain = _chain(("L", "leader", None, 0.0), ("F1", "follower", "L", T1),
+                   ("F2", "follower", "F1", T2))
+    # eps = 1 s > T1 + T2: the synthetic paths stay on the circle before t = 0 (no pre-roll)
+    m, series = fm.compute_metrics_and_series({"L": lead, "F1": f1, "F2": f2}, None, chain, 1.0)
+    tol = DT**2 / 8 * R * W**2 + 1e-12
+    c2 = m["cars"]["F2"]
+    assert c2["cumulative_delay_s"] == pytest.approx(0.8)
+    assert abs(c2["max_error_m"] - 0.02) <= tol  # local: |d2|
+    assert abs(c2["global_max_error_m"] - math.hypot(0.01, 0.02)) <= tol  # global: |d1 + d2|
+    assert c2["peak_error_ratio"] == pytest.approx(2.0, rel=1e-4)  # 0.02 / 0.01
+    assert m["cars"]["F1"]["peak_error_ratio"] is None
+    assert c2["rms_error_last10s_m"] is not None  # 12 s run covers the last 10 s
+    assert c2["max_error_blend_m"] is None  # 12 s does not cover [15.8, 20.8]
+    s2 = series["F2"]
+    assert s2.t_s.shape == s2.error_m.shape == s2.global_error_m.shape == t.shape
+    assert np.all(np.isfinite(s2.error_m))
+    late = s2.t_s >= 1.0
+    np.testing.assert_allclose(s2.error_m[late], 0.02, atol=tol)
+
+
+def test_preroll_extrapolation_before_first_row() -> None:
+    """For t < T the follower's reference is its predecessor's straight pre-roll."""
+    t = np.arange(0.0, 3.0, DT)
+    th, v, T = 0.7, 0.4, 0.5
+    lead = telemetry(t, line_path(t, th=th, v=v), theta_rad=np.full(t.size, th),
+                     v_mps=np.full(t.size, v))
+    lead["ref_x_m"], lead["ref_y_m"] = lead["x_m"], lead["y_m"]
+    d = np.array([0.0, 0.01])
+    fol = telemetry(t, line_path(t - T, th=th, v=v) + d)
+    m, series = fm.compute_metrics_and_series(
+        {"L": lead, "F": fol}, None, _chain(("L", "leader", None, 0.0), ("F", "follower", "L", T)),
+        eps_s=0.0,
+    )
+    np.testing.assert_allclose(series["F"].error_m, 0.01, atol=1e-12)  # including t < T
+    assert m["cars"]["F"]["max_error_m"] == pytest.approx(0.01, abs=1e-12)
+    assert m["cars"]["F"]["rms_error_last10s_m"] is None  # 3 s run
+
+
+def test_predecessor_ends_early_gives_nan_not_error() -> None:
+    t = np.arange(0.0, 4.0, DT)
+    lead = circle_car(t[t < 2.0], circle(t[t < 2.0]))
+    fol = circle_car(t, circle(t - 0.5))
+    chain = _chain(("L", "leader", None, 0.0), ("F", "follower", "L", 0.5))
+    s = fm.error_series({"L": lead, "F": fol}, chain)["F"]
+    assert np.all(np.isnan(s.error_m[t - 0.5 > t[t < 2.0][-1]]))
+    assert np.all(np.isfinite(s.error_m[t - 0.5 <= 1.99]))
+
+
+def test_leader_rms_of_sinusoidal_error() -> None:
+    t = np.arange(0.0, 20 * math.pi, DT)
+    p = circle(t)
+    a = 0.01
+    ref = p + np.column_stack([a * np.sin(t), np.zeros_like(t)])
+    lead = circle_car(t, p, ref_x_m=ref[:, 0], ref_y_m=ref[:, 1])
+    m = fm.compute_metrics({"L": lead}, None, _chain(("L", "leader", None, 0.0)), eps_s=0.0)
+    assert m["cars"]["L"]["rms_error_m"] == pytest.approx(a / math.sqrt(2), rel=1e-4)
+    assert m["cars"]["L"]["max_error_m"] == pytest.approx(a, rel=1e-6)
+
+
+def test_blend_window_max() -> None:
+    t = np.arange(0.0, 40.0, DT)
+    err = 0.001 + 0.05 * np.exp(-(((t - 17.0) / 0.1) ** 2)) + 0.2 * (np.abs(t - 30) < 0.01)
+    p = circle(t)
+    lead = circle_car(t, p, ref_x_m=p[:, 0] + err, ref_y_m=p[:, 1])
+    m = fm.compute_metrics({"L": lead}, None, _chain(("L", "leader", None, 0.0)), eps_s=2.5)
+    car = m["cars"]["L"]
+    assert car["max_error_blend_m"] == pytest.approx(0.051, rel=1e-6)
+    assert car["max_error_m"] == pytest.approx(0.201, rel=1e-6)
+    assert car["max_error_last10s_m"] == pytest.approx(0.201, rel=1e-6)
+
+
+def test_link_loop_and_guard_metrics() -> None:
+    n = 101
+    t_src = np.arange(n) * 0.01
+    lat = (np.arange(n) + 1) * 1e-3  # 1..101 ms
+    rows = {
+        "seq": np.arange(n, dtype=float),
+        "t_source_s": t_src,
+        "t_arrival_s": t_src + 0.0002,
+        "injected_delay_s": lat - 0.0002,
+        "t_receive_s": t_src + lat,
+        "dropped": np.zeros(n),
+        "duplicate": np.zeros(n),
+    }
+    lost = {
+        "seq": np.arange(n, n + 9, dtype=float), "t_source_s": np.arange(n, n + 9) * 0.01,
+        "t_arrival_s": np.arange(n, n + 9) * 0.01, "injected_delay_s": np.full(9, np.nan),
+        "t_receive_s": np.full(9, np.nan), "dropped": np.ones(9), "duplicate": np.zeros(9),
+    }
+    link = {k: np.concatenate([rows[k], lost[k]]) for k in rows}
+    t = np.arange(0.0, 2.0, DT)
+    stale = np.zeros(t.size)
+    stale[500:750] = 1.0
+    lead = circle_car(t, circle(t))
+    fol = circle_car(t, circle(t - 0.5), stale=stale, mode=stale.copy(),
+                     guard_s_min=(np.arange(t.size) < 3).astype(float))
+    timing = {
+        "F": {
+            "tick": np.arange(t.size, dtype=float), "t_s": t,
+            "lateness_s": np.linspace(0.0, 1e-4, t.size),
+            "compute_s": np.full(t.size, 3e-5),
+            "sample_to_actuation_s": np.full(t.size, 4e-5),
+            "missed": (np.arange(t.size) % 500 == 0).astype(float),
+        }
+    }
+    chain = _chain(("L", "leader", None, 0.0), ("F", "follower", "L", 0.5))
+    m = fm.compute_metrics(
+        {"L": lead, "F": fol}, {("L", "F"): link}, chain, eps_s=0.0, timing=timing,
+        guards={"F": {"s_min": 3, "reversal": 0}}, rejected={("L", "F"): {"schema": 2}},
+        history_outcomes={"F": {"ACCEPTED": 101}},
+    )
+    lk = m["links"]["L->F"]
+    assert (lk["samples"], lk["delivered"], lk["lost"], lk["duplicates"]) == (110, 101, 9, 0)
+    assert lk["loss_ratio"] == pytest.approx(9 / 110)
+    assert lk["latency_p50_s"] == pytest.approx(0.051)
+    assert lk["latency_p99_s"] == pytest.approx(0.100)
+    assert lk["latency_max_s"] == pytest.approx(0.101)
+    assert lk["bus_latency_p50_s"] == pytest.approx(0.0002)
+    assert lk["rejected"] == {"schema": 2} and lk["rejected_total"] == 2
+    assert lk["stale_s"] == pytest.approx(0.25, rel=1e-9)
+    car = m["cars"]["F"]
+    assert car["guards"] == {"s_min": 3, "reversal": 0}
+    assert car["guard_ticks"] == {"s_min": 3, "reversal": 0, "saturation": 0}
+    assert car["mode_ticks"] == {"track": t.size - 250, "stale": 250, "rest": 0}
+    assert car["history_outcomes"] == {"ACCEPTED": 101}
+    loop = car["loop"]
+    assert loop["control_rate_hz"] == pytest.approx(1000.0, rel=1e-9)
+    assert loop["deadline_misses"] == 4
+    assert loop["tick_compute_p50_s"] == pytest.approx(3e-5)
+    assert loop["tick_lateness_p99_s"] == pytest.approx(0.99e-4, rel=1e-3)
+    assert m["cars"]["L"]["loop"]["deadline_misses"] is None  # no timing for L
+    # every number in the metrics is finite or null, and the whole thing is valid JSON
+    text = json.dumps(rd._jsonable(m), allow_nan=False)
+    assert "NaN" not in text
+
+
+def test_duplicates_counted_and_included_in_latency() -> None:
+    link = {
+        "seq": np.array([0.0, 1.0, 1.0]), "t_source_s": np.array([0.0, 0.01, 0.01]),
+        "t_arrival_s": np.array([0.0, 0.01, 0.01]), "injected_delay_s": np.array([0, 0, 0.05]),
+        "t_receive_s": np.array([0.001, 0.011, 0.06]), "dropped": np.zeros(3),
+        "duplicate": np.array([0.0, 0.0, 1.0]),
+    }
+    lk = fm._link_metrics(link, None, None)
+    assert (lk["samples"], lk["delivered"], lk["duplicates"]) == (2, 2, 1)
+    assert lk["latency_max_s"] == pytest.approx(0.05)
+    assert lk["stale_s"] is None
+
+
+@pytest.mark.parametrize(
+    "cars, msg",
+    [
+        (_chain(("A", "follower", "B", 0.5), ("B", "follower", "A", 0.5)), "exactly one leader"),
+        (_chain(("L", "leader", None, 0.0), ("F", "follower", "X", 0.5)), "unknown car"),
+        (_chain(("L", "leader", None, 0.0), ("F", "follower", "L", -1.0)), "delay_s"),
+        (_chain(("L", "leader", None, 0.0), ("A", "follower", "B", 0.1),
+                ("B", "follower", "A", 0.1)), "cycle"),
+        (_chain(("L", "pilot", None, 0.0)), "role"),
+    ],
+)
+def test_bad_chains(cars: list[dict], msg: str) -> None:
+    with pytest.raises(ValueError, match=msg):
+        fm.chain_info(cars)
+
+
+def test_chain_from_resolved_dict_and_missing_telemetry() -> None:
+    chain = fm.chain_info([{"id": "lead", "role": "leader"},
+                           {"id": "f", "role": "follower", "follows": "lead", "delay_s": 0.4}])
+    assert chain["f"].delay_s == 0.4 and chain["lead"].delay_s == 0.0
+    with pytest.raises(ValueError, match="no telemetry"):
+        fm.error_series({"lead": telemetry(np.arange(3.0), np.zeros((3, 2)))}, chain)
+    with pytest.raises(ValueError, match="eps_s"):
+        fm.compute_metrics({}, None, chain, eps_s=-1.0)
