@@ -1,0 +1,263 @@
+"""One whole car without a clock: plant, sensor, controller and (followers) reference history.
+
+The same object runs inside a car process (``formation/car_process.py``, which owns the clock)
+and in the one-process harness (``agents/harness.py``). Everything it needs comes in as
+arguments: the tick time, the hold interval, the received samples. It never reads a clock.
+
+Tick (``agents/leader.py`` gives the ordering; the follower uses the same one):
+
+1. If t_s is later than the time the plant has reached (a late tick), the plant is first
+   advanced with the input still held (the zero-order hold lasts until a new input is applied).
+2. Measure y_k = sensor(true position at t_k).
+3. Leader: u_k = LeaderController.step(t_k, dt, y_k). Follower: ref = history.evaluate(t_k - T),
+   u_k = FollowerController.step(t_k, dt, y_k, ref). The first tick after :meth:`Car.start` also
+   engages the controller with y_k (one measurement per tick).
+4. Apply u_k (the plant's limits act and are counted) and integrate the plant to t_k + dt.
+
+The :class:`TickRecord` carries the telemetry columns (``TELEMETRY_COLUMNS``, the order of
+docs/architecture.md) for the state at the start of the tick.
+
+Pre-roll (choice 4, flying start): before t = 0 the car drives straight at its initial speed and
+heading (``agents.plant.preroll_state``) and ends exactly at ``cfg.initial`` at t = 0.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from agents.config import CarConfig
+from agents.control_output import ControlOutput
+from agents.delayed_reference import InsertOutcome, PositionSample, ReferenceHistory
+from agents.follower import FollowerController
+from agents.leader import LeaderController
+from agents.plant import Plant, PositionSensor, preroll_state
+from agents.references import Reference
+
+TELEMETRY_COLUMNS: tuple[str, ...] = (
+    "t_s", "x_m", "y_m", "theta_rad", "v_mps", "x_meas_m", "y_meas_m",
+    "e1x_hat", "e1y_hat", "e2x_hat", "e2y_hat", "z1x", "z1y", "a_mps2", "w_radps",
+    "ref_x_m", "ref_y_m", "ref_dx_mps", "ref_dy_mps", "clutch", "mode", "stale",
+    "guard_s_min", "guard_reversal", "guard_saturation",
+)
+_TIME_TOL_S = 1e-9
+
+
+@dataclass(frozen=True, slots=True)
+class TickRecord:
+    """One control tick of one car (the telemetry row; the state at the start of the tick).
+
+    Attributes
+    ----------
+    t_s : float
+        Tick time t_k, s.
+    state : np.ndarray, shape (4,)
+        True (x m, y m, theta rad, v m/s) at t_k.
+    y_meas : np.ndarray, shape (2,)
+        Measured position at t_k, m.
+    out : ControlOutput
+        The controller's output (commanded u, estimates, reference, clutch, mode, guard flags).
+    u_applied : np.ndarray, shape (2,)
+        The input the plant applied over the tick (after its limits).
+    stale : bool
+        The reference was stale this tick (followers; always False for the leader).
+    saturated : bool
+        A plant limit acted this tick.
+    """
+
+    t_s: float
+    state: np.ndarray
+    y_meas: np.ndarray
+    out: ControlOutput
+    u_applied: np.ndarray
+    stale: bool
+    saturated: bool
+
+    def row(self) -> tuple[float, ...]:
+        """The telemetry row in ``TELEMETRY_COLUMNS`` order (a, w are the *commanded* input)."""
+        s, o = self.state, self.out
+        return (
+            self.t_s, s[0], s[1], s[2], s[3], self.y_meas[0], self.y_meas[1],
+            o.e_hat[0], o.e_hat[1], o.e2_hat[0], o.e2_hat[1], o.z1[0], o.z1[1],
+            o.u[0], o.u[1], o.ref_p[0], o.ref_p[1], o.ref_dp[0], o.ref_dp[1], o.c,
+            float(o.mode), float(self.stale), float(o.guard_s_min), float(o.guard_reversal),
+            float(self.saturated),
+        )
+
+
+class Car:
+    """A leader or a follower: plant + sensor + controller (+ reference history).
+
+    Parameters
+    ----------
+    cfg : CarConfig
+        ``cfg.initial`` must be resolved (the harness or the launcher applies the offset rule).
+    reference : Reference or None
+        p*(t) for a leader (required); ignored (may be None) for a follower.
+    rng : np.random.Generator or None
+        The sensor's noise source (required when ``cfg.sensor_noise_std_m > 0``).
+
+    Attributes
+    ----------
+    plant : Plant
+    sensor : PositionSensor
+    controller : LeaderController | FollowerController
+    history : ReferenceHistory or None
+        The predecessor's samples (followers only).
+    """
+
+    def __init__(
+        self, cfg: CarConfig, reference: Reference | None, rng: np.random.Generator | None
+    ) -> None:
+        if cfg.initial is None:
+            raise ValueError(f"Car {cfg.car_id!r}: cfg.initial must be resolved (offset rule)")
+        self.cfg = cfg
+        self.car_id = cfg.car_id
+        self.is_leader = cfg.role == "leader"
+        self.plant = Plant(cfg.initial, cfg.limits)
+        self.sensor = PositionSensor(cfg.sensor_noise_std_m, rng)
+        self.history: ReferenceHistory | None
+        self.controller: LeaderController | FollowerController
+        if self.is_leader:
+            if reference is None:
+                raise ValueError(f"Car {cfg.car_id!r}: a leader needs a reference")
+            self.controller = LeaderController(cfg, reference)
+            self.history = None
+        elif cfg.role == "follower":
+            if cfg.follows is None:
+                raise ValueError(f"Car {cfg.car_id!r}: a follower needs cfg.follows")
+            self.controller = FollowerController(cfg)
+            self.history = ReferenceHistory(cfg.reconstruction)
+        else:
+            raise ValueError(f"Car {cfg.car_id!r}: unknown role {cfg.role!r}")
+        self._delay = float(cfg.delay_s)
+        self._t: float | None = None  # time the plant state refers to (after start)
+        self._t0: float | None = None
+        self._engaged = False
+        self._t_meas = math.nan
+        self._y_meas = np.zeros(2)
+        self._u_held = np.zeros(2)
+
+    # ------------------------------------------------------------------------- pre-roll
+    def preroll_position(self, t_s: float) -> np.ndarray:
+        """True position on the straight pre-roll at t_s <= 0, m, shape (2,)."""
+        return preroll_state(self.cfg.initial, t_s)[:2]  # type: ignore[arg-type]
+
+    # ------------------------------------------------------------------------ lifecycle
+    def start(self, t0_s: float = 0.0) -> None:
+        """Engage the controller at t0_s (>= 0; the plant is at ``cfg.initial`` at t = 0).
+
+        A t0 > 0 keeps the car on the straight pre-roll line until t0 (input held at 0).
+        """
+        if not (math.isfinite(t0_s) and t0_s >= 0.0):
+            raise ValueError(f"Car.start: t0_s must be finite and >= 0, got {t0_s!r}")
+        if self._t0 is not None:
+            raise ValueError("Car.start called twice")
+        self._t0 = float(t0_s)
+        self._t = 0.0
+        if t0_s > 0.0:
+            self.plant.advance(self._u_held, t0_s, max(1, int(math.ceil(t0_s / 1e-3))))
+            self._t = float(t0_s)
+
+    @property
+    def started(self) -> bool:
+        """True after :meth:`start`."""
+        return self._t0 is not None
+
+    @property
+    def time_s(self) -> float | None:
+        """The time the plant's state refers to, s (None before :meth:`start`)."""
+        return self._t
+
+    def receive(self, sample: PositionSample) -> InsertOutcome:
+        """Insert one of the predecessor's samples into the history (followers only)."""
+        if self.history is None:
+            raise ValueError(f"Car {self.car_id!r}: a leader does not receive samples")
+        return self.history.insert(sample)
+
+    # ----------------------------------------------------------------------------- tick
+    def tick(self, t_s: float, dt_s: float, substeps: int = 1) -> TickRecord:
+        """Measure, control, apply and integrate to t_s + dt_s.
+
+        Parameters
+        ----------
+        t_s : float
+            Tick time, s (>= the time the plant has reached; a later time is caught up with
+            the previous input held).
+        dt_s : float
+            Hold interval of this tick's input, s (> 0).
+        substeps : int
+            RK4 steps over dt_s.
+
+        Returns
+        -------
+        TickRecord
+        """
+        if self._t is None:
+            raise ValueError("Car.tick called before start")
+        if not (dt_s > 0.0 and math.isfinite(dt_s)):
+            raise ValueError(f"Car.tick: dt_s must be finite and > 0, got {dt_s!r}")
+        gap = t_s - self._t
+        if gap < -_TIME_TOL_S:
+            raise ValueError(f"Car.tick: t_s = {t_s} precedes the plant time {self._t}")
+        if gap > _TIME_TOL_S:  # late tick: the previous input is still held
+            self.plant.advance(self._u_held, gap, substeps)
+        state = self.plant.state
+        y = self.sensor.measure(state[:2])
+        self._t_meas = float(t_s)
+        self._y_meas = y
+        stale = False
+        if self.is_leader:
+            ctl = self.controller
+            if not self._engaged:
+                ctl.start(t_s, y)  # type: ignore[call-arg]
+                self._engaged = True
+            out = ctl.step(t_s, dt_s, y)  # type: ignore[call-arg]
+        else:
+            ref = self.history.evaluate(t_s - self._delay)  # type: ignore[union-attr]
+            ctl = self.controller
+            if not self._engaged:
+                ctl.start(t_s, y, ref)  # type: ignore[call-arg]
+                self._engaged = True
+            out = ctl.step(t_s, dt_s, y, ref)  # type: ignore[call-arg]
+            stale = ref.stale
+        saturated = self.plant.advance(out.u, dt_s, substeps)
+        self._u_held = self.plant.last_applied
+        self._t = float(t_s) + float(dt_s)
+        return TickRecord(t_s, state, y, out, self._u_held, stale, saturated)
+
+    # ------------------------------------------------------------------------- publishing
+    def measured_position(self, t_s: float) -> np.ndarray:
+        """Measured position at t_s for publishing, m, shape (2,).
+
+        Before the controller is engaged (t_s < t0): the pre-roll position plus sensor noise.
+        At the time of the last tick: that tick's measurement (one sensor reading per tick).
+        At the plant's current time: a new measurement.
+        """
+        if self._t0 is None or t_s < self._t0 - _TIME_TOL_S:
+            if t_s > _TIME_TOL_S:
+                raise ValueError(f"measured_position: t_s = {t_s} > 0 before start")
+            return self.sensor.measure(self.preroll_position(min(t_s, 0.0)))
+        if abs(t_s - self._t_meas) <= _TIME_TOL_S:
+            return self._y_meas.copy()
+        if self._t is not None and abs(t_s - self._t) <= _TIME_TOL_S:
+            self._t_meas = float(t_s)
+            self._y_meas = self.sensor.measure(self.plant.position)
+            return self._y_meas.copy()
+        raise ValueError(
+            f"measured_position: t_s = {t_s} is neither the last tick ({self._t_meas}) nor the "
+            f"plant time ({self._t})"
+        )
+
+    # ---------------------------------------------------------------------------- counters
+    def guards(self) -> dict[str, int]:
+        """Guard counters (``GuardCounters`` as a dict; ``saturation`` from the plant)."""
+        d = self.controller.guards.as_dict()
+        d["saturation"] = int(self.plant.saturations)
+        return d
+
+    def history_outcomes(self) -> dict[str, int]:
+        """Reference-history insert outcomes (empty for the leader)."""
+        return {} if self.history is None else self.history.counters

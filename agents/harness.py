@@ -1,0 +1,329 @@
+"""The one-process simulation harness: every car a separate :class:`Car`, simulated time.
+
+Cars exchange only :class:`PositionSample` objects, through links (``Link``: anything with
+``decide(t_s) -> Sequence[float]``, the delays in s of the delivered copies, empty = dropped;
+``bus.impairment.LinkImpairment`` is one, :class:`IdealLink` returns ``[0.0]``).
+
+Schedule (control period dt = 1 / control_rate_hz, ticks t_k = k dt, k = 0..N-1,
+N = round(duration_s * control_rate_hz)):
+
+- Publishing: every car publishes its *measured* (noisy) position at the publish instants
+  t_j = j / publish_rate_hz from the first one >= -preroll_s to the end; the source time is the
+  sampling time. Before t = 0 the position is the car's straight pre-roll; from t = 0 on, a
+  publish instant is served by the first control tick at or after it (t_source = that tick's
+  time, the tick's own measurement), so on a tick grid that contains the publish grid the
+  instants are exact.
+- Delivery: each published sample goes through the link (src, dst) of every car that follows
+  the source; a copy with delay d is due at t_source + d. A follower inserts every due copy
+  (due time <= its tick time) before its tick, with t_receive_s = the due time.
+- Order within a tick: cars in chain order (a predecessor before its followers): deliver due
+  samples, tick, publish. So a zero-delay sample taken at t_k reaches a follower's history at
+  its tick t_k.
+
+Initial states: ``CarConfig.initial`` when given, else the design notes' offset rule
+(``agents.plant.offset_rule_initial``) from the predecessor's resolved initial state, with k the
+car's depth in the chain (leader 0). Several followers of the same car at the same depth get the
+same offset-rule start (give ``initial`` explicitly to separate them).
+
+Randomness: car i (its index in ``SimConfig.cars``) draws its sensor noise from
+``np.random.default_rng(np.random.SeedSequence([SimConfig.seed, CarConfig.seed, i]))``; links
+carry their own seeds. The result is deterministic from the seeds.
+
+Pre-roll: ``TimingConfig.preroll_s`` or, when None, max T + max half_window_s + 0.25 s.
+"""
+
+from __future__ import annotations
+
+import heapq
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, replace
+from typing import Protocol
+
+import numpy as np
+
+from agents.car import TELEMETRY_COLUMNS, Car
+from agents.config import CarConfig, SimConfig
+from agents.delayed_reference import PositionSample
+from agents.plant import offset_rule_initial
+from agents.references import make_reference
+
+LINK_COLUMNS: tuple[str, ...] = (
+    "seq", "t_source_s", "t_arrival_s", "injected_delay_s", "t_receive_s", "dropped",
+    "duplicate",
+)
+PREROLL_MARGIN_S = 0.25
+
+
+class Link(Protocol):
+    """One directed link: the fate of each published sample."""
+
+    def decide(self, t_s: float) -> Sequence[float]:
+        """Delays (s) of the delivered copies of a sample handed over at t_s; empty = dropped."""
+        ...
+
+
+class IdealLink:
+    """Every sample delivered once, with zero delay."""
+
+    def decide(self, t_s: float) -> Sequence[float]:
+        """Always ``[0.0]``."""
+        return [0.0]
+
+
+@dataclass(frozen=True, slots=True)
+class SimResult:
+    """Tables of one simulation (docs/architecture.md, "Data formats").
+
+    Attributes
+    ----------
+    config : SimConfig
+        The configuration with every car's initial state resolved.
+    telemetry : dict[str, dict[str, np.ndarray]]
+        Per car, the telemetry columns (``agents.car.TELEMETRY_COLUMNS``), one row per tick.
+    links : dict[tuple[str, str], dict[str, np.ndarray]]
+        Per (src, dst), one row per published sample (plus one per duplicate copy).
+    guards : dict[str, dict[str, int]]
+    history_outcomes : dict[str, dict[str, int]]
+    """
+
+    config: SimConfig
+    telemetry: dict[str, dict[str, np.ndarray]]
+    links: dict[tuple[str, str], dict[str, np.ndarray]]
+    guards: dict[str, dict[str, int]]
+    history_outcomes: dict[str, dict[str, int]]
+
+
+def chain_order(cars: Sequence[CarConfig]) -> tuple[list[int], dict[str, int]]:
+    """Indices of the cars with every predecessor before its followers, and each car's depth.
+
+    Raises
+    ------
+    ValueError
+        Duplicate ids, a follower of an unknown car, a leader with ``follows``, or a cycle.
+    """
+    ids = [c.car_id for c in cars]
+    if len(set(ids)) != len(ids):
+        raise ValueError(f"duplicate car ids in {ids}")
+    by_id = {c.car_id: i for i, c in enumerate(cars)}
+    depth: dict[str, int] = {}
+    order: list[int] = []
+    for c in cars:
+        if c.role == "leader":
+            if c.follows is not None:
+                raise ValueError(f"leader {c.car_id!r} must not follow anyone")
+            depth[c.car_id] = 0
+            order.append(by_id[c.car_id])
+        elif c.follows not in by_id:
+            raise ValueError(f"car {c.car_id!r} follows unknown car {c.follows!r}")
+    if not order:
+        raise ValueError("a formation needs at least one leader")
+    pending = [c for c in cars if c.role != "leader"]
+    while pending:
+        ready = [c for c in pending if c.follows in depth]
+        if not ready:
+            raise ValueError(f"cycle among followers {[c.car_id for c in pending]}")
+        for c in ready:
+            depth[c.car_id] = depth[c.follows] + 1  # type: ignore[index]
+            order.append(by_id[c.car_id])
+        pending = [c for c in pending if c.car_id not in depth]
+    return order, depth
+
+
+def resolve_initial_states(cfg: SimConfig) -> SimConfig:
+    """``cfg`` with every car's ``initial`` given (offset rule along the chain where None)."""
+    order, depth = chain_order(cfg.cars)
+    resolved: dict[str, CarConfig] = {}
+    for i in order:
+        c = cfg.cars[i]
+        if c.initial is None:
+            if c.role == "leader":
+                raise ValueError(f"leader {c.car_id!r} needs an initial state")
+            pred = resolved[c.follows]  # type: ignore[index]
+            init = offset_rule_initial(pred.initial, c.delay_s, depth[c.car_id])  # type: ignore[arg-type]
+            c = replace(c, initial=init)
+        resolved[c.car_id] = c
+    return replace(cfg, cars=tuple(resolved[c.car_id] for c in cfg.cars))
+
+
+def default_preroll_s(cfg: SimConfig) -> float:
+    """Pre-roll length when ``TimingConfig.preroll_s`` is None, s."""
+    t_max = max((c.delay_s for c in cfg.cars if c.role == "follower"), default=0.0)
+    w_max = max(c.reconstruction.half_window_s for c in cfg.cars)
+    return t_max + w_max + PREROLL_MARGIN_S
+
+
+class _LinkLog:
+    """Rows of one link table, filled as samples are published and delivered."""
+
+    def __init__(self) -> None:
+        self.cols: dict[str, list[float]] = {k: [] for k in LINK_COLUMNS}
+
+    def add(self, seq: int, t_src: float, delay: float, dropped: bool, dup: bool) -> int:
+        c = self.cols
+        c["seq"].append(seq)
+        c["t_source_s"].append(t_src)
+        c["t_arrival_s"].append(t_src)
+        c["injected_delay_s"].append(delay)
+        c["t_receive_s"].append(math.nan)
+        c["dropped"].append(1 if dropped else 0)
+        c["duplicate"].append(1 if dup else 0)
+        return len(c["seq"]) - 1
+
+    def received(self, row: int, t_receive: float) -> None:
+        self.cols["t_receive_s"][row] = t_receive
+
+    def table(self) -> dict[str, np.ndarray]:
+        out: dict[str, np.ndarray] = {}
+        for k, v in self.cols.items():
+            dtype = np.int64 if k in ("seq", "dropped", "duplicate") else np.float64
+            out[k] = np.asarray(v, dtype=dtype)
+        return out
+
+
+def simulate(cfg: SimConfig, links: Mapping[tuple[str, str], Link] | None = None) -> SimResult:
+    """Run a whole formation in simulated time.
+
+    Parameters
+    ----------
+    cfg : SimConfig
+        Cars, reference, timing and master seed.
+    links : mapping (src_id, dst_id) -> Link, optional
+        Link of each (predecessor, follower) pair; missing pairs get an :class:`IdealLink`.
+
+    Returns
+    -------
+    SimResult
+    """
+    tm = cfg.timing
+    for name, val in (("duration_s", tm.duration_s), ("control_rate_hz", tm.control_rate_hz),
+                      ("publish_rate_hz", tm.publish_rate_hz)):
+        if not (math.isfinite(val) and val > 0.0):
+            raise ValueError(f"TimingConfig.{name} must be finite and > 0, got {val!r}")
+    if int(tm.rk4_substeps) != tm.rk4_substeps or tm.rk4_substeps < 1:
+        raise ValueError(f"TimingConfig.rk4_substeps must be an integer >= 1, got {tm.rk4_substeps}")
+    cfg = resolve_initial_states(cfg)
+    order, _ = chain_order(cfg.cars)
+    links = dict(links or {})
+    known = {(c.follows, c.car_id) for c in cfg.cars if c.role == "follower"}
+    for key in links:
+        if key not in known:
+            raise ValueError(f"link {key} is not a (predecessor, follower) pair of the formation")
+    preroll = default_preroll_s(cfg) if tm.preroll_s is None else float(tm.preroll_s)
+    if not (math.isfinite(preroll) and preroll >= 0.0):
+        raise ValueError(f"TimingConfig.preroll_s must be finite and >= 0, got {preroll!r}")
+
+    reference = make_reference(cfg.reference)
+    cars: list[Car] = []
+    for i in order:
+        c = cfg.cars[i]
+        rng = np.random.default_rng(np.random.SeedSequence([int(cfg.seed), int(c.seed), i]))
+        cars.append(Car(c, reference if c.role == "leader" else None, rng))
+    by_id = {car.car_id: car for car in cars}
+    followers_of: dict[str, list[str]] = {car.car_id: [] for car in cars}
+    for car in cars:
+        if not car.is_leader:
+            followers_of[car.cfg.follows].append(car.car_id)  # type: ignore[index]
+    link_objs: dict[tuple[str, str], Link] = {}
+    logs: dict[tuple[str, str], _LinkLog] = {}
+    for src, dsts in followers_of.items():
+        for dst in dsts:
+            link_objs[(src, dst)] = links.get((src, dst), IdealLink())
+            logs[(src, dst)] = _LinkLog()
+    # Per destination: heap of (due time, tiebreak, sample, link key, row).
+    inbox: dict[str, list[tuple[float, int, PositionSample, tuple[str, str], int]]] = {
+        car.car_id: [] for car in cars
+    }
+    seqs = {car.car_id: 0 for car in cars}
+    counter = [0]
+
+    def publish(src: Car, t_src: float, y: np.ndarray) -> None:
+        seq = seqs[src.car_id]
+        seqs[src.car_id] = seq + 1
+        for dst in followers_of[src.car_id]:
+            key = (src.car_id, dst)
+            log = logs[key]
+            delays = list(link_objs[key].decide(t_src))
+            if not delays:
+                log.add(seq, t_src, math.nan, True, False)
+                continue
+            for n, d in enumerate(delays):
+                d = float(d)
+                if not (math.isfinite(d) and d >= 0.0):
+                    raise ValueError(f"link {key} returned an invalid delay {d!r}")
+                row = log.add(seq, t_src, d, False, n > 0)
+                due = t_src + d
+                sample = PositionSample(seq, t_src, due, float(y[0]), float(y[1]))
+                counter[0] += 1
+                heapq.heappush(inbox[dst], (due, counter[0], sample, key, row))
+
+    def deliver(car: Car, t_now: float) -> None:
+        box = inbox[car.car_id]
+        while box and box[0][0] <= t_now + 1e-12:
+            due, _, sample, key, row = heapq.heappop(box)
+            car.receive(sample)
+            logs[key].received(row, due)
+
+    f_pub = float(tm.publish_rate_hz)
+    dt = 1.0 / float(tm.control_rate_hz)
+    n_ticks = int(round(tm.duration_s * tm.control_rate_hz))
+    # Pre-roll publications (t < 0), interleaved in time across cars.
+    j0 = int(math.ceil(-preroll * f_pub - 1e-9))
+    for j in range(j0, 0):
+        t_src = j / f_pub
+        for car in cars:
+            deliver(car, t_src)
+            publish(car, t_src, car.measured_position(t_src))
+    for car in cars:
+        car.start(0.0)
+
+    ncol = len(TELEMETRY_COLUMNS)
+    rows = {car.car_id: np.empty((n_ticks, ncol)) for car in cars}
+    next_pub = 0  # index j of the next publish instant j / f_pub
+    substeps = int(tm.rk4_substeps)
+    for k in range(n_ticks):
+        t = k * dt
+        due_pub = next_pub / f_pub <= t + 1e-9
+        for car in cars:
+            deliver(car, t)
+            rec = car.tick(t, dt, substeps)
+            rows[car.car_id][k] = rec.row()
+            if due_pub:
+                publish(car, t, rec.y_meas)
+        if due_pub:
+            next_pub = int(math.floor(t * f_pub + 1e-9)) + 1
+
+    telemetry = {
+        cid: {name: arr[:, i].copy() for i, name in enumerate(TELEMETRY_COLUMNS)}
+        for cid, arr in rows.items()
+    }
+    for table in telemetry.values():
+        for name in ("mode", "stale", "guard_s_min", "guard_reversal", "guard_saturation"):
+            table[name] = table[name].astype(np.int64)
+    ordered = {c.car_id: telemetry[c.car_id] for c in cfg.cars}
+    return SimResult(
+        config=cfg,
+        telemetry=ordered,
+        links={key: log.table() for key, log in logs.items()},
+        guards={c.car_id: by_id[c.car_id].guards() for c in cfg.cars},
+        history_outcomes={c.car_id: by_id[c.car_id].history_outcomes() for c in cfg.cars},
+    )
+
+
+def default_paper_config(**timing: float) -> SimConfig:
+    """The paper's scenario (design notes): paper_blend, leader (2.3, -0.3, pi/2 - 0.3, 0.4),
+    one follower by the offset rule, T = 0.5 s, 40 s, 1 kHz control, 100 Hz publish.
+
+    Parameters
+    ----------
+    **timing
+        ``TimingConfig`` overrides (e.g. ``duration_s=20.0``).
+    """
+    from agents.config import InitialState, TimingConfig
+
+    leader = CarConfig(
+        car_id="leader", role="leader",
+        initial=InitialState(2.3, -0.3, math.pi / 2 - 0.3, 0.4),
+    )
+    follower = CarConfig(car_id="f1", role="follower", follows="leader", delay_s=0.5)
+    return SimConfig(cars=(leader, follower), timing=TimingConfig(**timing))
