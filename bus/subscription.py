@@ -1,0 +1,527 @@
+"""Pose subscription drained once per control tick, receive-side impairment, ground-truth link log.
+
+Zenoh hands samples to a FIFO channel (`zenoh.handlers.FifoChannel(N)`); no Python callback runs
+on Zenoh's thread, so a slow control tick never stalls the session and a CPU-bound loop is not
+delayed by GIL hand-offs (zenoh-notes: callbacks cost 3-5 ms p50 under a busy main thread). The
+control loop calls `PoseSubscriber.drain(now_s)` once per tick; it empties the channel with
+`try_recv()` (never blocks), decodes each payload (`decode_pose`, never raises: rejections are
+counted by reason), stamps ``t_arrival_s = now_s``, applies the link impairment
+(`LinkImpairment.decide(t_arrival_s, seq)` -> delays; `ReleaseQueue` holds each copy until
+``t_arrival_s + delay``) and returns the copies due at ``now_s``.
+
+Only this file owns the per-link ground-truth log: one row per sample taken from the channel
+(``seq, t_source_s, t_arrival_s, injected_delay_s, t_receive_s, dropped, duplicate``, the links
+table of docs/architecture.md; a duplicated sample has a second row with ``duplicate = 1``). Rows
+are written when a copy is released or dropped; `take_log()` returns them and clears the buffer so
+memory stays bounded in long runs.
+
+FIFO overflow: a full channel loses the newest samples (zenoh-notes), silently. It is detected two
+ways: sequence gaps (`PoseCounters.seq_gaps`, samples missing between consecutive sequence numbers,
+which also counts losses upstream of the channel) and drains that found the channel full
+(`PoseCounters.fifo_full_drains`). Size ``fifo_capacity`` for the longest gap between polls:
+`fifo_capacity_for(rate_hz, max_gap_s)`.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any, Generic, Protocol, TypeVar
+
+import numpy as np
+import zenoh
+from pydantic import BaseModel
+
+from bus.impairment import LinkImpairment, ReleaseQueue
+from bus.messages import PoseSample, Rejection, RejectionCounter, decode, decode_pose, encode
+
+LINK_COLUMNS: tuple[str, ...] = (
+    "seq", "t_source_s", "t_arrival_s", "injected_delay_s", "t_receive_s", "dropped", "duplicate",
+)
+
+T = TypeVar("T")
+M = TypeVar("M", bound=BaseModel)
+
+
+class Clock(Protocol):
+    """Anything with ``now() -> float`` (run-clock seconds), e.g. `bus.clock.RunClock`."""
+
+    def now(self) -> float: ...
+
+
+def fifo_capacity_for(rate_hz: float, max_gap_s: float, margin: float = 2.0) -> int:
+    """FIFO slots for a stream at `rate_hz` (Hz) polled at least every `max_gap_s` (s).
+
+    ``ceil(rate_hz * max_gap_s * margin)``, at least 16.
+    """
+    if not rate_hz > 0 or not max_gap_s > 0 or not margin >= 1:
+        raise ValueError(
+            f"rate_hz ({rate_hz}) and max_gap_s ({max_gap_s}) must be > 0, margin ({margin}) >= 1"
+        )
+    return max(16, math.ceil(rate_hz * max_gap_s * margin))
+
+
+@dataclass(frozen=True, slots=True)
+class ReceivedPose:
+    """One delivered copy of a pose sample.
+
+    Attributes
+    ----------
+    seq : publisher's sequence number.
+    t_source_s : run-clock time (s) the publisher stamped (the measurement time).
+    t_arrival_s : run-clock time (s) the control loop took it from the bus (before impairment).
+    injected_delay_s : impairment delay (s) of this copy (0 without impairment).
+    t_receive_s : run-clock time (s) it was released to the caller (>= t_arrival + delay).
+    duplicate : True for the second copy of a duplicated sample.
+    pose : the decoded message.
+    """
+
+    seq: int
+    t_source_s: float
+    t_arrival_s: float
+    injected_delay_s: float
+    t_receive_s: float
+    duplicate: bool
+    pose: PoseSample
+
+    @property
+    def x_m(self) -> float:
+        """Measured x position (m)."""
+        return float(self.pose.x_m)
+
+    @property
+    def y_m(self) -> float:
+        """Measured y position (m)."""
+        return float(self.pose.y_m)
+
+
+@dataclass(slots=True)
+class PoseCounters:
+    """Counters of one pose subscription (cumulative since creation)."""
+
+    received: int = 0  # samples taken from the channel (decoded or not)
+    accepted: int = 0  # decoded, passed to the impairment
+    rejected: dict[str, int] = field(default_factory=dict)  # by decode_pose reason
+    dropped_by_impairment: int = 0
+    duplicated_by_impairment: int = 0
+    released: int = 0  # copies returned by drain()
+    seq_gaps: int = 0  # sequence numbers skipped (lost upstream or in a full FIFO)
+    seq_backwards: int = 0  # sequence numbers <= the highest seen (reordered, repeated, restart)
+    fifo_full_drains: int = 0  # drains that found as many samples as the FIFO holds
+    max_drained: int = 0  # most samples taken in one drain
+
+    def as_dict(self) -> dict[str, Any]:
+        """JSON-friendly copy."""
+        return {
+            "received": self.received,
+            "accepted": self.accepted,
+            "rejected": dict(self.rejected),
+            "dropped_by_impairment": self.dropped_by_impairment,
+            "duplicated_by_impairment": self.duplicated_by_impairment,
+            "released": self.released,
+            "seq_gaps": self.seq_gaps,
+            "seq_backwards": self.seq_backwards,
+            "fifo_full_drains": self.fifo_full_drains,
+            "max_drained": self.max_drained,
+        }
+
+
+class _LinkLog:
+    """Column buffers of the ground-truth link table; `take()` returns and clears them."""
+
+    __slots__ = ("_cols",)
+
+    def __init__(self) -> None:
+        self._cols: dict[str, list[Any]] = {c: [] for c in LINK_COLUMNS}
+
+    def add(
+        self, seq: int, t_source_s: float, t_arrival_s: float, delay_s: float,
+        t_receive_s: float, dropped: bool, duplicate: bool,
+    ) -> None:
+        c = self._cols
+        c["seq"].append(seq)
+        c["t_source_s"].append(t_source_s)
+        c["t_arrival_s"].append(t_arrival_s)
+        c["injected_delay_s"].append(delay_s)
+        c["t_receive_s"].append(t_receive_s)
+        c["dropped"].append(dropped)
+        c["duplicate"].append(duplicate)
+
+    def __len__(self) -> int:
+        return len(self._cols["seq"])
+
+    def take(self) -> dict[str, np.ndarray]:
+        c = self._cols
+        out = {
+            "seq": np.asarray(c["seq"], dtype=np.int64),
+            "t_source_s": np.asarray(c["t_source_s"], dtype=np.float64),
+            "t_arrival_s": np.asarray(c["t_arrival_s"], dtype=np.float64),
+            "injected_delay_s": np.asarray(c["injected_delay_s"], dtype=np.float64),
+            "t_receive_s": np.asarray(c["t_receive_s"], dtype=np.float64),
+            "dropped": np.asarray(c["dropped"], dtype=np.int8),
+            "duplicate": np.asarray(c["duplicate"], dtype=np.int8),
+        }
+        self._cols = {k: [] for k in LINK_COLUMNS}
+        return out
+
+
+class PoseSubscriber:
+    """Pose samples of one car, on a FIFO channel drained once per control tick.
+
+    Parameters
+    ----------
+    session : an open Zenoh session.
+    key : the pose key of the car to follow (`RunKeys.pose(car_id)`).
+    expected_car_id : samples claiming another car are rejected (``decode_pose``).
+    clock : run clock; used by `drain()` when no time is given.
+    impairment : receive-side link impairment; None: every sample delivered once, no delay.
+    fifo_capacity : channel slots; see `fifo_capacity_for`.
+    max_age_s : samples whose source time is older than ``now - max_age_s`` are rejected
+        (inf: no limit).
+    max_future_s : samples whose source time is later than ``now + max_future_s`` are rejected.
+    log : keep the ground-truth link log (call `take_log()` regularly).
+    """
+
+    def __init__(
+        self,
+        session: zenoh.Session,
+        key: str,
+        expected_car_id: str,
+        clock: Clock | None = None,
+        impairment: LinkImpairment | None = None,
+        fifo_capacity: int = 1024,
+        max_age_s: float = math.inf,
+        max_future_s: float = 1.0,
+        log: bool = True,
+    ) -> None:
+        if not isinstance(fifo_capacity, int) or fifo_capacity < 1:
+            raise ValueError(f"fifo_capacity must be a positive int, got {fifo_capacity!r}")
+        if not max_age_s > 0 or not max_future_s >= 0:
+            raise ValueError(
+                f"max_age_s ({max_age_s}) must be > 0 and max_future_s ({max_future_s}) >= 0"
+            )
+        if not expected_car_id:
+            raise ValueError("expected_car_id must be a non-empty string")
+        self.key = str(key)
+        self.expected_car_id = expected_car_id
+        self.clock = clock
+        self.impairment = impairment
+        self.fifo_capacity = fifo_capacity
+        self.max_age_s = float(max_age_s)
+        self.max_future_s = float(max_future_s)
+        self.counters = PoseCounters()
+        self.rejections = RejectionCounter(name=self.key)  # rate-limited warning log
+        self._log_enabled = log
+        self._log = _LinkLog()
+        self._queue = ReleaseQueue()
+        self._last_seq: int | None = None
+        self._subscriber = session.declare_subscriber(
+            self.key, zenoh.handlers.FifoChannel(fifo_capacity)
+        )
+
+    # ----------------------------------------------------------------- per tick
+
+    def drain(self, now_s: float | None = None) -> list[ReceivedPose]:
+        """Take every waiting sample (non-blocking) and return the copies due at `now_s`.
+
+        Parameters
+        ----------
+        now_s : run-clock time (s) of this tick; default ``clock.now()``.
+
+        Returns
+        -------
+        list of ReceivedPose, in release order (arrival order without impairment).
+        """
+        if now_s is None:
+            if self.clock is None:
+                raise ValueError("drain() needs now_s when the subscriber has no clock")
+            now_s = self.clock.now()
+        c = self.counters
+        t_min = None if math.isinf(self.max_age_s) else now_s - self.max_age_s
+        t_max = now_s + self.max_future_s
+        taken = 0
+        out: list[ReceivedPose] = []
+        try_recv = self._subscriber.try_recv
+        while True:
+            sample = try_recv()
+            if sample is None:
+                break
+            taken += 1
+            result = decode_pose(
+                sample.payload.to_bytes(), self.expected_car_id, t_min, t_max
+            )
+            if type(result) is Rejection:
+                reason = str(result.reason)
+                c.rejected[reason] = c.rejected.get(reason, 0) + 1
+                self.rejections.add(result)
+                continue
+            self._admit(result, now_s, out)
+        c.received += taken
+        if taken > c.max_drained:
+            c.max_drained = taken
+        if taken >= self.fifo_capacity:
+            c.fifo_full_drains += 1
+        if self.impairment is not None and len(self._queue):
+            for copy in self._queue.pop_due(now_s):
+                out.append(self._release(copy, now_s))
+        return out
+
+    def _admit(self, pose: PoseSample, now_s: float, out: list[ReceivedPose]) -> None:
+        c = self.counters
+        c.accepted += 1
+        seq = int(pose.seq)
+        last = self._last_seq
+        if last is None or seq > last:
+            if last is not None and seq > last + 1:
+                c.seq_gaps += seq - last - 1
+            self._last_seq = seq
+        else:
+            c.seq_backwards += 1
+        t_source = float(pose.t_source_s)
+        if self.impairment is None:
+            copy = ReceivedPose(seq, t_source, now_s, 0.0, now_s, False, pose)
+            c.released += 1
+            if self._log_enabled:
+                self._log.add(seq, t_source, now_s, 0.0, now_s, False, False)
+            out.append(copy)
+            return
+        delays = self.impairment.decide(now_s, seq)
+        if not delays:
+            c.dropped_by_impairment += 1
+            if self._log_enabled:
+                self._log.add(seq, t_source, now_s, math.nan, math.nan, True, False)
+            return
+        if len(delays) > 1:
+            c.duplicated_by_impairment += len(delays) - 1
+        for i, delay in enumerate(delays):
+            self._queue.push(now_s + delay, (pose, now_s, float(delay), i > 0))
+
+    def _release(self, copy: tuple[PoseSample, float, float, bool], now_s: float) -> ReceivedPose:
+        pose, t_arrival, delay, duplicate = copy
+        seq = int(pose.seq)
+        t_source = float(pose.t_source_s)
+        self.counters.released += 1
+        if self._log_enabled:
+            self._log.add(seq, t_source, t_arrival, delay, now_s, False, duplicate)
+        return ReceivedPose(seq, t_source, t_arrival, delay, now_s, duplicate, pose)
+
+    # ----------------------------------------------------------------- bookkeeping
+
+    @property
+    def pending(self) -> int:
+        """Copies held by the impairment, not yet released."""
+        return len(self._queue)
+
+    def next_release_s(self) -> float | None:
+        """Run-clock time (s) the next held copy is due, None when none is held."""
+        return self._queue.next_release_s()
+
+    def take_log(self, final: bool = False) -> dict[str, np.ndarray]:
+        """Return the link-log rows written since the last call (columns `LINK_COLUMNS`), clear.
+
+        With ``final=True`` the copies still held are emptied into the log too, with
+        ``t_receive_s`` NaN (never released; not dropped by the impairment).
+        """
+        if final:
+            for pose, t_arrival, delay, duplicate in self._queue.pop_due(math.inf):
+                self._log.add(
+                    int(pose.seq), float(pose.t_source_s), t_arrival, delay, math.nan, False,
+                    duplicate,
+                )
+        return self._log.take()
+
+    def close(self) -> None:
+        """Undeclare the subscriber (the session stays open). Idempotent."""
+        sub, self._subscriber = self._subscriber, None
+        if sub is not None:
+            try:
+                sub.undeclare()
+            except Exception:  # noqa: BLE001 - the session may already be closed
+                pass
+
+    def __enter__(self) -> PoseSubscriber:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+class PosePublisher:
+    """Publishes one car's pose samples: express (no batching), congestion control DROP.
+
+    A real-time stream prefers a lost sample to a `put()` that stalls behind a slow receiver
+    (zenoh-notes: BLOCK can stall); express sends each sample at once instead of batching.
+    """
+
+    def __init__(self, session: zenoh.Session, key: str, express: bool = True) -> None:
+        self.key = str(key)
+        self._publisher = session.declare_publisher(
+            self.key,
+            congestion_control=zenoh.CongestionControl.DROP,
+            priority=zenoh.Priority.REAL_TIME,
+            express=express,
+        )
+        self.sent = 0
+
+    def put(self, sample: PoseSample) -> None:
+        """Encode (msgpack) and publish `sample`."""
+        self._publisher.put(encode(sample))
+        self.sent += 1
+
+    def put_bytes(self, payload: bytes) -> None:
+        """Publish an already encoded payload."""
+        self._publisher.put(payload)
+        self.sent += 1
+
+    def has_subscribers(self) -> bool:
+        """True when at least one matching subscriber is known."""
+        return bool(self._publisher.matching_status.matching)
+
+    def wait_for_subscribers(self, timeout_s: float, poll_s: float = 0.005) -> bool:
+        """Wait up to `timeout_s` (s) for a matching subscriber; True when one is there.
+
+        A sample published before a subscription has propagated is lost.
+        """
+        return _wait(self.has_subscribers, timeout_s, poll_s)
+
+    def close(self) -> None:
+        """Undeclare the publisher. Idempotent."""
+        pub, self._publisher = self._publisher, None
+        if pub is not None:
+            try:
+                pub.undeclare()
+            except Exception:  # noqa: BLE001 - the session may already be closed
+                pass
+
+    def __enter__(self) -> PosePublisher:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def _wait(predicate: Callable[[], bool], timeout_s: float, poll_s: float) -> bool:
+    deadline = time.monotonic() + timeout_s
+    while True:
+        if predicate():
+            return True
+        if time.monotonic() >= deadline:
+            return False
+        time.sleep(poll_s)
+
+
+# --------------------------------------------------------------------------- generic messages
+
+
+class MessagePublisher:
+    """Publishes pydantic messages (status, control, telemetry) with `encode` (msgpack).
+
+    Reliable delivery matters more than latency here: congestion control BLOCK is not used
+    (it can stall); DROP with data priority, batching allowed.
+    """
+
+    def __init__(
+        self, session: zenoh.Session, key: str, express: bool = False,
+        priority: zenoh.Priority = zenoh.Priority.DATA,
+    ) -> None:
+        self.key = str(key)
+        self._publisher = session.declare_publisher(
+            self.key, congestion_control=zenoh.CongestionControl.DROP, priority=priority,
+            express=express,
+        )
+        self.sent = 0
+
+    def put(self, message: BaseModel) -> None:
+        """Encode and publish `message`."""
+        self._publisher.put(encode(message))
+        self.sent += 1
+
+    def has_subscribers(self) -> bool:
+        """True when at least one matching subscriber is known."""
+        return bool(self._publisher.matching_status.matching)
+
+    def wait_for_subscribers(self, timeout_s: float, poll_s: float = 0.005) -> bool:
+        """Wait up to `timeout_s` (s) for a matching subscriber."""
+        return _wait(self.has_subscribers, timeout_s, poll_s)
+
+    def close(self) -> None:
+        """Undeclare the publisher. Idempotent."""
+        pub, self._publisher = self._publisher, None
+        if pub is not None:
+            try:
+                pub.undeclare()
+            except Exception:  # noqa: BLE001
+                pass
+
+
+@dataclass(frozen=True, slots=True)
+class Received(Generic[T]):
+    """A decoded message with the key it came on."""
+
+    key: str
+    message: T
+
+
+class MessageSubscriber(Generic[M]):
+    """Messages of one model on a key expression (wildcards allowed), drained without blocking.
+
+    Parameters
+    ----------
+    session : an open Zenoh session.
+    key_expr : key or pattern (``RunKeys.status_all()``, ``RunKeys.control()``, ...).
+    model : the message class (`Status`, `Telemetry`, `Control`); decoded with
+        `bus.messages.decode`, which never raises; rejections are counted (`rejections`).
+    fifo_capacity : channel slots.
+    """
+
+    def __init__(
+        self, session: zenoh.Session, key_expr: str, model: type[M], fifo_capacity: int = 256
+    ) -> None:
+        if not isinstance(fifo_capacity, int) or fifo_capacity < 1:
+            raise ValueError(f"fifo_capacity must be a positive int, got {fifo_capacity!r}")
+        self.key_expr = str(key_expr)
+        self.model = model
+        self.fifo_capacity = fifo_capacity
+        self.received = 0
+        self.rejections = RejectionCounter(name=self.key_expr)
+        self._subscriber = session.declare_subscriber(
+            self.key_expr, zenoh.handlers.FifoChannel(fifo_capacity)
+        )
+
+    def drain(self, limit: int | None = None) -> list[Received[M]]:
+        """Every waiting message (at most `limit`), oldest first; never blocks."""
+        out: list[Received[M]] = []
+        while limit is None or len(out) < limit:
+            sample = self._subscriber.try_recv()
+            if sample is None:
+                break
+            self.received += 1
+            msg = decode(sample.payload.to_bytes(), self.model)
+            if type(msg) is Rejection:
+                self.rejections.add(msg)
+                continue
+            out.append(Received(str(sample.key_expr), msg))
+        return out
+
+    def recv(self, timeout_s: float, poll_s: float = 0.002) -> Received[M] | None:
+        """Wait up to `timeout_s` (s) for one message (for launchers and tests, not loops)."""
+        deadline = time.monotonic() + timeout_s
+        while True:
+            got = self.drain(limit=1)
+            if got:
+                return got[0]
+            if time.monotonic() >= deadline:
+                return None
+            time.sleep(poll_s)
+
+    def close(self) -> None:
+        """Undeclare the subscriber. Idempotent."""
+        sub, self._subscriber = self._subscriber, None
+        if sub is not None:
+            try:
+                sub.undeclare()
+            except Exception:  # noqa: BLE001
+                pass
+
