@@ -1,0 +1,395 @@
+"""`formation compose`, the committed docker-compose.yml, and running its services locally.
+
+No Docker engine runs here, so the integration test reads docker-compose.yml and starts every
+service as a local process: the ``router`` service (the eclipse/zenoh image) is replaced by
+``formation router --listen tcp/127.0.0.1:<free port>``, every other service runs its
+entrypoint + command with its environment, ``tcp/router:7447`` mapped to that endpoint,
+``/app/scenarios`` to a directory holding a shortened copy of the scenario, and the ``./runs``
+volume to a temporary directory.
+
+PyYAML is not installed in the venv, so `read_yaml` below reads the subset the generator writes
+(block mappings, JSON scalars, JSON flow lists, ``- item`` block sequences) and refuses anything
+else, so an unexpected construct fails the test instead of being misread.
+"""
+
+from __future__ import annotations
+
+import importlib.metadata
+import json
+import os
+import re
+import signal
+import subprocess
+import sys
+import threading
+import time
+import tomllib
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from formation.compose import (
+    ROUTER_ENDPOINT,
+    compose_for,
+    compose_model,
+    render_yaml,
+)
+
+ROOT = Path(__file__).resolve().parent.parent
+SCENARIOS = ROOT / "scenarios"
+COMPOSE_FILE = ROOT / "docker-compose.yml"
+BIN = Path(sys.executable).parent
+FORMATION = str(BIN / "formation")
+
+# ---------------------------------------------------------------- a reader for the YAML subset
+
+_INT = re.compile(r"^-?[0-9]+$")
+
+
+def _scalar(text: str, where: int) -> Any:
+    if text.startswith(('"', "[")) or text in ("true", "false", "null") or _INT.match(text):
+        return json.loads(text)
+    if re.match(r"^[A-Za-z0-9_./-][A-Za-z0-9_./:-]*$", text):
+        return text
+    raise ValueError(f"line {where}: unsupported YAML scalar {text!r}")
+
+
+def read_yaml(text: str) -> dict[str, Any]:
+    """Read the YAML subset `formation.compose.render_yaml` writes (see the module docstring)."""
+    lines = [
+        (n, raw) for n, raw in enumerate(text.splitlines(), 1)
+        if raw.strip() and not raw.lstrip().startswith("#")
+    ]
+    root: dict[str, Any] = {}
+    stack: list[tuple[int, Any]] = [(-1, root)]
+    for i, (n, raw) in enumerate(lines):
+        if "\t" in raw:
+            raise ValueError(f"line {n}: tab in indentation")
+        indent = len(raw) - len(raw.lstrip(" "))
+        body = raw.strip()
+        while stack[-1][0] >= indent:
+            stack.pop()
+        parent = stack[-1][1]
+        if body.startswith("- "):
+            if not isinstance(parent, list):
+                raise ValueError(f"line {n}: sequence item outside a sequence")
+            parent.append(_scalar(body[2:].strip(), n))
+            continue
+        if not isinstance(parent, dict):
+            raise ValueError(f"line {n}: mapping entry inside a sequence")
+        if body.startswith('"'):
+            end = body.index('":') + 1
+            key, rest = json.loads(body[:end]), body[end + 1:]
+        else:
+            key, sep, rest = body.partition(":")
+            if not sep:
+                raise ValueError(f"line {n}: expected 'key: value', got {body!r}")
+        if key in parent:
+            raise ValueError(f"line {n}: duplicate key {key!r}")
+        rest = rest.strip()
+        if rest:
+            parent[key] = _scalar(rest, n)
+            continue
+        following = lines[i + 1][1] if i + 1 < len(lines) else ""
+        child: Any = [] if following.strip().startswith("- ") else {}
+        parent[key] = child
+        stack.append((indent, child))
+    return root
+
+
+def _chain5_cars() -> list[dict[str, Any]]:
+    """The cars of scenarios/chain5.toml, read from the TOML itself (not via scenario.py)."""
+    data = tomllib.loads((SCENARIOS / "chain5.toml").read_text(encoding="utf-8"))
+    return list(data["cars"])
+
+
+# ---------------------------------------------------------------------------------- unit tests
+
+
+def test_reader_refuses_what_it_does_not_know() -> None:
+    assert read_yaml('a:\n  b: [1, "x"]\n  c:\n    - "y"\n') == {"a": {"b": [1, "x"], "c": ["y"]}}
+    with pytest.raises(ValueError):
+        read_yaml("a: &anchor 1\n")
+    with pytest.raises(ValueError):
+        read_yaml("a: 1\na: 2\n")
+
+
+def test_chain5_one_service_per_car_plus_router_and_recorder() -> None:
+    cars = _chain5_cars()
+    assert len(cars) == 6  # the leader and five followers
+    doc = read_yaml(compose_for(SCENARIOS / "chain5.toml"))
+    services = doc["services"]
+    expected = {"router", "recorder"} | {f"car-{c['id'].lower()}" for c in cars}
+    assert set(services) == expected
+    assert list(services)[0] == "router" and list(services)[-1] == "recorder"
+
+    for car in cars:
+        svc = services[f"car-{car['id'].lower()}"]
+        command = svc["command"]
+        assert svc["entrypoint"] == ["formation"]
+        assert command[0] == "car"
+        assert command[command.index("--car") + 1] == car["id"]
+        assert command[command.index("--scenario") + 1] == "/app/scenarios/chain5.toml"
+        assert command[command.index("--run-id") + 1] == "${RUN_ID:-compose}"
+        env = svc["environment"]
+        assert env["FORMATION_ZENOH_MODE"] == "client"
+        assert env["FORMATION_ZENOH_CONNECT"] == ROUTER_ENDPOINT == "tcp/router:7447"
+        assert env["FORMATION_ZENOH_LISTEN"] == ""
+        assert svc["depends_on"] == ["router"]
+        assert svc["labels"]["formation.car"] == car["id"]
+        assert svc["labels"]["formation.role"] == car["role"]
+        if car["role"] == "leader":
+            assert "follows" not in car
+            assert "FORMATION_FOLLOWS" not in env
+            assert "formation.follows" not in svc["labels"]
+        else:
+            assert env["FORMATION_FOLLOWS"] == car["follows"]
+            assert svc["labels"]["formation.follows"] == car["follows"]
+
+    # The wiring is a chain: every follower follows a car of the file, one leader at the root,
+    # no car followed twice.
+    follows = {
+        s["labels"]["formation.car"]: s["environment"].get("FORMATION_FOLLOWS")
+        for name, s in services.items() if name.startswith("car-")
+    }
+    assert sorted(follows.values(), key=str).count(None) == 1
+    preds = [p for p in follows.values() if p is not None]
+    assert set(preds) <= set(follows) and len(preds) == len(set(preds)) == 5
+
+    recorder = services["recorder"]
+    cmd = recorder["command"]
+    assert cmd[0] == "record"
+    assert cmd[cmd.index("--out") + 1] == "/app/runs/chain5-compose"
+    assert recorder["volumes"] == ["./runs:/app/runs"]
+
+
+def test_router_service_is_the_pinned_official_image() -> None:
+    doc = read_yaml(compose_for(SCENARIOS / "paper.toml"))
+    router = doc["services"]["router"]
+    version = importlib.metadata.version("eclipse-zenoh")
+    assert router["image"] == f"eclipse/zenoh:{version}"
+    command = router["command"]
+    assert "--no-multicast-scouting" in command
+    assert command[command.index("-l") + 1] == "tcp/0.0.0.0:7447"
+    bus = tomllib.loads((SCENARIOS / "paper.toml").read_text(encoding="utf-8"))["bus"]
+    assert f"transport/link/tx/lease:{bus['lease_ms']}" in command
+    assert f"transport/link/tx/keep_alive:{bus['keep_alive']}" in command
+    assert "ports" not in router  # nothing is published on the host
+
+
+def test_yaml_text_reads_back_as_the_model() -> None:
+    from formation.scenario import load_scenario
+
+    path = SCENARIOS / "chain5.toml"
+    model = compose_model(load_scenario(path), path.name)
+    text = compose_for(path)
+    assert read_yaml(text) == json.loads(json.dumps(model))
+    assert compose_for(path) == text  # deterministic
+    assert max(len(line) for line in text.splitlines()) <= 100
+
+
+def test_render_yaml_rejects_bad_input() -> None:
+    with pytest.raises(ValueError):
+        render_yaml({"a": 1.5})
+    with pytest.raises(ValueError):
+        render_yaml({"a": 1}, header=["not a comment"])
+
+
+def test_committed_compose_file_is_up_to_date() -> None:
+    assert COMPOSE_FILE.read_text(encoding="utf-8") == compose_for(SCENARIOS / "paper.toml"), (
+        "docker-compose.yml is stale: run `formation compose scenarios/paper.toml "
+        "-o docker-compose.yml`"
+    )
+
+
+def test_cli_compose_writes_the_same_text(tmp_path: Path) -> None:
+    out = tmp_path / "compose.yml"
+    proc = subprocess.run(
+        [FORMATION, "compose", "scenarios/paper.toml", "-o", str(out)],
+        cwd=ROOT, capture_output=True, text=True, timeout=60,
+    )
+    assert proc.returncode == 0, proc.stderr
+    assert out.read_text(encoding="utf-8") == COMPOSE_FILE.read_text(encoding="utf-8")
+
+
+# ------------------------------------------------------------------------ process management
+
+
+class _Proc:
+    """A started process in its own process group, stdout/stderr to files, killed by PID."""
+
+    def __init__(self, name: str, argv: list[str], env: Mapping[str, str], logdir: Path,
+                 cwd: Path, stdout_pipe: bool = False) -> None:
+        self.name = name
+        self.argv = argv
+        self.err_path = logdir / f"{name}.err"
+        self.out_path = logdir / f"{name}.out"
+        self._err = self.err_path.open("wb")
+        self._out = None if stdout_pipe else self.out_path.open("wb")
+        self.popen = subprocess.Popen(
+            argv, env=dict(env), cwd=cwd, start_new_session=True,
+            stdout=subprocess.PIPE if stdout_pipe else self._out, stderr=self._err,
+        )
+
+    def kill(self) -> None:
+        if self.popen.poll() is None:
+            try:
+                os.killpg(self.popen.pid, signal.SIGKILL)
+            except ProcessLookupError:
+                pass
+            self.popen.wait(timeout=10)
+
+    def close(self) -> None:
+        self.kill()
+        if self.popen.stdout is not None:
+            self.popen.stdout.close()
+        self._err.close()
+        if self._out is not None:
+            self._out.close()
+
+    def tail(self) -> str:
+        self._err.flush()
+        text = self.err_path.read_text(errors="replace")
+        return f"--- {self.name} stderr (last lines):\n" + "\n".join(text.splitlines()[-15:])
+
+
+def _wait_line(proc: _Proc, prefix: str, timeout_s: float) -> str:
+    """Read `proc`'s stdout until a line starts with `prefix`; return the rest of it."""
+    found: list[str] = []
+    assert proc.popen.stdout is not None
+    stream = proc.popen.stdout
+
+    def _reader() -> None:
+        for raw in stream:
+            line = raw.decode(errors="replace").strip()
+            if line.startswith(prefix) and not found:
+                found.append(line[len(prefix):])
+
+    threading.Thread(target=_reader, daemon=True).start()
+    deadline = time.monotonic() + timeout_s
+    while not found and time.monotonic() < deadline and proc.popen.poll() is None:
+        time.sleep(0.02)
+    if not found:
+        raise AssertionError(f"{proc.name}: no {prefix!r} line within {timeout_s} s\n"
+                             + proc.tail())
+    return found[0]
+
+
+def _free_port() -> int:
+    from bus.session import free_tcp_port
+
+    return free_tcp_port("127.0.0.1")
+
+
+_INTERP = re.compile(r"\$\{([A-Za-z_][A-Za-z0-9_]*)(?::-([^}]*))?\}")
+
+
+def _interpolate(text: str, variables: Mapping[str, str]) -> str:
+    """Compose's ``${VAR:-default}`` interpolation."""
+    return _INTERP.sub(lambda m: variables.get(m.group(1)) or (m.group(2) or ""), text)
+
+
+# --------------------------------------------------------------------- local-process compose
+
+#: Shortened run: the clutch ends at eps = 2.5 s and the last-10-s window then covers
+#: [RUN_S - 10, RUN_S] = [4, 14] s, all after the clutch.
+RUN_S = 14.0
+#: Convergence bound on the follower's RMS local error over the last 10 s, m. The follower
+#: starts 0.424 m = |(0.3, -0.3)| off its delayed predecessor (the offset rule); the controller
+#: poles are a double pole at -2 rad/s, so an error present at eps = 2.5 s has decayed by
+#: (1 + 2 t) exp(-2 t) <= 0.05 by t = 4 s + ... and the steady ellipse-tracking error of the GPI
+#: loop is of order 1e-3 m. 0.05 m is ~12 % of the initial offset: a formation that did not
+#: converge (or a follower tracking nothing) stays near or above the offset.
+CONVERGED_RMS_M = 0.05
+
+
+@pytest.mark.integration
+@pytest.mark.timeout(120)
+def test_compose_services_run_as_local_processes(tmp_path: Path) -> None:
+    doc = read_yaml(COMPOSE_FILE.read_text(encoding="utf-8"))
+    services: dict[str, Any] = doc["services"]
+    assert "router" in services and "recorder" in services
+
+    # /app/scenarios -> a copy of scenarios/ with the run shortened to RUN_S.
+    scen_dir = tmp_path / "scenarios"
+    scen_dir.mkdir()
+    for src in SCENARIOS.glob("*.toml"):
+        text = src.read_text(encoding="utf-8")
+        short, n = re.subn(r"(?m)^duration_s\s*=\s*[0-9.]+", f"duration_s = {RUN_S}", text)
+        assert n == 1 or "duration_s" not in text, src
+        (scen_dir / src.name).write_text(short, encoding="utf-8")
+    runs_dir = tmp_path / "runs"
+    runs_dir.mkdir()
+    logdir = tmp_path / "log"
+    logdir.mkdir()
+
+    port = _free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    run_id = f"compose-test-{os.getpid()}"
+    variables = {"RUN_ID": run_id}
+    base_env = {k: v for k, v in os.environ.items() if not k.startswith("FORMATION_")}
+
+    def _map(arg: str) -> str:
+        arg = _interpolate(arg, variables)
+        arg = arg.replace("/app/scenarios", str(scen_dir)).replace("/app/runs", str(runs_dir))
+        return arg.replace(ROUTER_ENDPOINT, endpoint)
+
+    procs: list[_Proc] = []
+    try:
+        router = _Proc("router", [FORMATION, "router", "--listen", endpoint], base_env,
+                       logdir, ROOT, stdout_pipe=True)
+        procs.append(router)
+        bound = _wait_line(router, "formation router listening on ", timeout_s=20.0)
+        assert bound == endpoint
+
+        workers: list[_Proc] = []
+        for name, svc in services.items():
+            if name == "router":
+                continue
+            argv = [_map(a) for a in list(svc["entrypoint"]) + list(svc["command"])]
+            assert argv[0] == "formation"
+            argv[0] = FORMATION
+            env = dict(base_env)
+            env.update({k: _map(str(v)) for k, v in svc.get("environment", {}).items()})
+            assert env["FORMATION_ZENOH_CONNECT"] == endpoint
+            for volume in svc.get("volumes", []):
+                assert volume == "./runs:/app/runs"  # mapped to runs_dir above
+            proc = _Proc(name, argv, env, logdir, ROOT)
+            procs.append(proc)
+            workers.append(proc)
+
+        deadline = time.monotonic() + RUN_S + 60.0
+        while time.monotonic() < deadline and any(p.popen.poll() is None for p in workers):
+            failed = [p for p in workers if p.popen.poll() not in (None, 0)]
+            if failed:
+                break
+            time.sleep(0.1)
+        codes = {p.name: p.popen.poll() for p in workers}
+        assert all(c == 0 for c in codes.values()), (
+            f"exit codes {codes}\n" + "\n".join(p.tail() for p in workers)
+        )
+
+        router.popen.send_signal(signal.SIGTERM)
+        assert router.popen.wait(timeout=15) == 0, router.tail()
+
+        rec_cmd = services["recorder"]["command"]
+        out_dir = Path(_map(rec_cmd[rec_cmd.index("--out") + 1]))
+        assert out_dir.parent == runs_dir
+        metrics = json.loads((out_dir / "metrics.json").read_text(encoding="utf-8"))
+        cars = metrics["cars"]
+        car_ids = {
+            s["labels"]["formation.car"] for n, s in services.items() if n.startswith("car-")
+        }
+        assert set(cars) == car_ids
+        followers = [c for c, m in cars.items() if m["role"] == "follower"]
+        assert followers
+        for car_id in followers:
+            m = cars[car_id]
+            assert m["t_end_s"] >= RUN_S - 0.1, m["t_end_s"]
+            rms = m["rms_error_last10s_m"]
+            assert rms is not None and rms < CONVERGED_RMS_M, (car_id, rms)
+    finally:
+        for p in procs:
+            p.close()
