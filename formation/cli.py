@@ -1,0 +1,287 @@
+"""`formation`: the command-line entry point (``[project.scripts] formation = formation.cli:main``).
+
+Subcommands::
+
+    formation run [SCENARIO] [--out DIR] [--inprocess] [--duration S] [--quiet]
+    formation car --scenario FILE --car ID [--run-id ID] [--connect EP ...] [--epoch-wait-s S]
+    formation record --scenario FILE --run-id ID --out DIR [--connect EP ...]
+    formation plot RUN
+    formation compose SCENARIO [-o FILE]
+    formation router --listen EP [--listen EP ...]
+    formation scenario check FILE...
+    formation scenario schema [-o FILE]
+    formation scenario resolve FILE [-o FILE]
+
+Only this module parses the command line. ``scenario`` is implemented here; every other
+subcommand is dispatched lazily (imported when used) to ``<module>.cli_<name>(args)``, which
+takes the argparse Namespace and returns the exit code, so a module that is missing or broken
+gives a one-line error instead of a traceback, and ``formation --help`` stays fast.
+
+Exit codes: 0 success, 1 failure (including a subcommand that is not available), 2 invalid
+input (bad arguments, an invalid scenario file), 130 interrupted.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import json
+import logging
+import sys
+from collections.abc import Callable, Sequence
+from pathlib import Path
+
+from formation import __version__
+
+log = logging.getLogger("formation.cli")
+
+EXIT_OK = 0
+EXIT_FAILURE = 1
+EXIT_INVALID = 2
+EXIT_INTERRUPTED = 130
+
+LOG_LEVELS = ("debug", "info", "warning", "error", "critical")
+
+#: subcommand -> (module, function) it is dispatched to.
+DISPATCH: dict[str, tuple[str, str]] = {
+    "run": ("formation.launcher", "cli_run"),
+    "car": ("formation.car_process", "cli_car"),
+    "record": ("formation.recorder", "cli_record"),
+    "plot": ("formation.plots", "cli_plot"),
+    "compose": ("formation.compose", "cli_compose"),
+    "router": ("formation.router", "cli_router"),
+}
+
+
+def _default_scenario() -> str:
+    from formation.scenario import DEFAULT_SCENARIO
+
+    return str(DEFAULT_SCENARIO)
+
+
+# --------------------------------------------------------------------------- scenario group
+def _cmd_scenario_check(args: argparse.Namespace) -> int:
+    """``formation scenario check FILE...``: OK + a one-line summary per valid file, else errors.
+
+    Everything goes to stdout: ``OK   FILE: summary`` or ``FAIL FILE`` followed by one indented
+    ``FILE: field.path: problem`` line per problem.
+
+    Returns 0 when every file is valid, 2 otherwise (every file is checked).
+    """
+    from formation.scenario import ScenarioError, load_scenario
+
+    failed = 0
+    for name in args.files:
+        try:
+            scn = load_scenario(name)
+            scn.to_sim_config()  # resolves initial states: a failure here is a scenario error
+        except ScenarioError as exc:
+            failed += 1
+            print(f"FAIL {name}")
+            for line in str(exc).splitlines():
+                print(f"  {line}")
+            continue
+        except ValueError as exc:
+            failed += 1
+            print(f"FAIL {name}")
+            print(f"  {name}: {exc}")
+            continue
+        print(f"OK   {name}: {scn.summary()}")
+    if len(args.files) > 1:
+        print(f"{len(args.files) - failed} of {len(args.files)} scenario file(s) valid")
+    return EXIT_INVALID if failed else EXIT_OK
+
+
+def _write_json(obj: object, output: str | None) -> None:
+    text = json.dumps(obj, indent=2, sort_keys=False) + "\n"
+    if output in (None, "-"):
+        sys.stdout.write(text)
+    else:
+        Path(output).write_text(text, encoding="utf-8")
+        log.info("wrote %s", output)
+
+
+def _cmd_scenario_schema(args: argparse.Namespace) -> int:
+    """``formation scenario schema [-o FILE]``: the JSON schema of a scenario file."""
+    from formation.scenario import json_schema
+
+    try:
+        _write_json(json_schema(), args.output)
+    except OSError as exc:
+        print(f"formation scenario schema: {exc}", file=sys.stderr)
+        return EXIT_FAILURE
+    return EXIT_OK
+
+
+def _cmd_scenario_resolve(args: argparse.Namespace) -> int:
+    """``formation scenario resolve FILE [-o FILE]``: every field resolved, as JSON."""
+    from formation.scenario import ScenarioError, load_scenario
+
+    try:
+        data = load_scenario(args.file).resolved_dict()
+    except (ScenarioError, ValueError) as exc:
+        print(str(exc), file=sys.stderr)
+        return EXIT_INVALID
+    try:
+        _write_json(data, args.output)
+    except OSError as exc:
+        print(f"formation scenario resolve: {exc}", file=sys.stderr)
+        return EXIT_FAILURE
+    return EXIT_OK
+
+
+# --------------------------------------------------------------------------- lazy dispatch
+def _dispatch(command: str) -> Callable[[argparse.Namespace], int]:
+    module_name, func_name = DISPATCH[command]
+
+    def handler(args: argparse.Namespace) -> int:
+        try:
+            module = importlib.import_module(module_name)
+        except ModuleNotFoundError as exc:
+            if exc.name == module_name:
+                print(f"formation {command}: not available in this installation "
+                      f"(module {module_name} does not exist yet)", file=sys.stderr)
+            else:
+                print(f"formation {command}: cannot import {module_name}: {exc}",
+                      file=sys.stderr)
+            return EXIT_FAILURE
+        except ImportError as exc:
+            print(f"formation {command}: cannot import {module_name}: {exc}", file=sys.stderr)
+            return EXIT_FAILURE
+        func = getattr(module, func_name, None)
+        if not callable(func):
+            print(f"formation {command}: {module_name} has no {func_name}(args)",
+                  file=sys.stderr)
+            return EXIT_FAILURE
+        rc = func(args)
+        return int(rc) if rc is not None else EXIT_OK
+
+    handler.__name__ = f"dispatch_{command}"
+    return handler
+
+
+# --------------------------------------------------------------------------- the parser
+def _connect_arg(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--connect", metavar="EP", nargs="+", action="extend", default=None,
+                   help="Zenoh endpoint(s) to connect to, e.g. tcp/127.0.0.1:7447 "
+                        "(repeatable; default: the scenario's [bus] and FORMATION_ZENOH_*)")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The argument parser of `formation` (every subcommand and its options)."""
+    common = argparse.ArgumentParser(add_help=False)
+    common.add_argument("--log-level", choices=LOG_LEVELS, default=argparse.SUPPRESS,
+                        help="logging level (default: warning)")
+
+    parser = argparse.ArgumentParser(
+        prog="formation",
+        description="Distributed leader-follower formation control of non-holonomic cars "
+                    "(GPI observers), one OS process per car on Eclipse Zenoh.",
+        parents=[common],
+    )
+    parser.add_argument("--version", action="version", version=f"formation {__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+
+    p = sub.add_parser("run", parents=[common], help="run a scenario, write a run directory",
+                       description="Run a scenario (one process per car on Zenoh, or "
+                                   "--inprocess) and write its run directory.")
+    p.add_argument("scenario", nargs="?", default=None, metavar="SCENARIO",
+                   help="scenario file (default: the shipped scenarios/paper.toml)")
+    p.add_argument("--out", metavar="DIR", default=None,
+                   help="run directory (default: runs/<scenario>-<YYYYmmdd-HHMMSS>)")
+    p.add_argument("--inprocess", action="store_true",
+                   help="simulate every car in this process (the harness; simulated time)")
+    p.add_argument("--duration", metavar="S", type=float, default=None,
+                   help="override [scenario] duration_s (s)")
+    p.add_argument("--quiet", action="store_true", help="print only errors")
+    p.set_defaults(handler=_dispatch("run"))
+
+    p = sub.add_parser("car", parents=[common], help="run one car process",
+                       description="Run one car of a scenario as its own process.")
+    p.add_argument("--scenario", metavar="FILE", required=True, help="scenario file")
+    p.add_argument("--car", metavar="ID", required=True, help="the car's id in [[cars]]")
+    p.add_argument("--run-id", metavar="ID", default=None, help="run id (the bus key prefix)")
+    _connect_arg(p)
+    p.add_argument("--epoch-wait-s", metavar="S", type=float, default=None,
+                   help="how long to wait for the run's epoch (s)")
+    p.set_defaults(handler=_dispatch("car"))
+
+    p = sub.add_parser("record", parents=[common], help="record a distributed run",
+                       description="Record every car's telemetry of a run into a run directory.")
+    p.add_argument("--scenario", metavar="FILE", required=True, help="scenario file")
+    p.add_argument("--run-id", metavar="ID", required=True, help="run id (the bus key prefix)")
+    p.add_argument("--out", metavar="DIR", required=True, help="run directory to write")
+    _connect_arg(p)
+    p.set_defaults(handler=_dispatch("record"))
+
+    p = sub.add_parser("plot", parents=[common], help="draw the figures of a run directory",
+                       description="Write figures/*.png of a run directory.")
+    p.add_argument("run", metavar="RUN", help="run directory")
+    p.set_defaults(handler=_dispatch("plot"))
+
+    p = sub.add_parser("compose", parents=[common], help="docker-compose file for a scenario",
+                       description="Write a docker-compose file that runs a scenario's cars "
+                                   "as containers.")
+    p.add_argument("scenario", metavar="SCENARIO", help="scenario file (in scenarios/)")
+    p.add_argument("-o", "--output", metavar="FILE", default=None,
+                   help="output file (default: stdout)")
+    p.set_defaults(handler=_dispatch("compose"))
+
+    p = sub.add_parser("router", parents=[common], help="host a Zenoh router in this process",
+                       description="Host a Zenoh router (the local stand-in for zenohd).")
+    p.add_argument("--listen", metavar="EP", action="append", required=True,
+                   help="endpoint to listen on, e.g. tcp/127.0.0.1:7447 (repeatable)")
+    p.set_defaults(handler=_dispatch("router"))
+
+    p = sub.add_parser("scenario", parents=[common], help="check scenario files, export schema",
+                       description="Scenario files: validate them, export the JSON schema, "
+                                   "show every resolved field.")
+    ssub = p.add_subparsers(dest="scenario_command", metavar="ACTION", required=True)
+    q = ssub.add_parser("check", parents=[common], help="validate scenario files",
+                        description="Validate scenario files: prints OK and a one-line summary "
+                                    "per valid file, or every problem (file: field.path: what "
+                                    "is wrong). Exit 0 if all are valid, 2 otherwise.")
+    q.add_argument("files", metavar="FILE", nargs="+", help="scenario .toml file(s)")
+    q.set_defaults(handler=_cmd_scenario_check)
+    q = ssub.add_parser("schema", parents=[common], help="JSON schema of a scenario file")
+    q.add_argument("-o", "--output", metavar="FILE", default=None,
+                   help="output file (default: stdout)")
+    q.set_defaults(handler=_cmd_scenario_schema)
+    q = ssub.add_parser("resolve", parents=[common],
+                        help="every field resolved (scenario.resolved.json)")
+    q.add_argument("file", metavar="FILE", help="scenario .toml file")
+    q.add_argument("-o", "--output", metavar="FILE", default=None,
+                   help="output file (default: stdout)")
+    q.set_defaults(handler=_cmd_scenario_resolve)
+    return parser
+
+
+def _configure_logging(level_name: str) -> None:
+    level = getattr(logging, level_name.upper(), logging.WARNING)
+    logging.basicConfig(level=level, stream=sys.stderr,
+                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    logging.getLogger().setLevel(level)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Parse `argv` (default: ``sys.argv[1:]``), run the subcommand, return its exit code."""
+    parser = build_parser()
+    try:
+        args = parser.parse_args(None if argv is None else list(argv))
+    except SystemExit as exc:  # --help, --version (0) or a usage error (2)
+        return int(exc.code) if isinstance(exc.code, int) else EXIT_INVALID
+    if not hasattr(args, "log_level"):
+        args.log_level = "warning"
+    if getattr(args, "command", None) == "run" and args.scenario is None:
+        args.scenario = _default_scenario()
+    _configure_logging(args.log_level)
+    log.debug("formation %s: %s", __version__, vars(args))
+    try:
+        return int(args.handler(args))
+    except KeyboardInterrupt:
+        print("formation: interrupted", file=sys.stderr)
+        return EXIT_INTERRUPTED
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
