@@ -291,6 +291,47 @@ def _interpolate(text: str, variables: Mapping[str, str]) -> str:
     return _INTERP.sub(lambda m: variables.get(m.group(1)) or (m.group(2) or ""), text)
 
 
+@pytest.mark.integration
+@pytest.mark.timeout(60)
+@pytest.mark.parametrize("stop_signal", [signal.SIGINT, signal.SIGTERM])
+def test_router_routes_between_clients_and_exits_0_on_signal(
+    tmp_path: Path, stop_signal: int
+) -> None:
+    import zenoh
+
+    from bus.config import BusSettings
+    from bus.session import open_session
+
+    router = _Proc("router", [FORMATION, "router", "--listen", "tcp/127.0.0.1:0"],
+                   os.environ, tmp_path, ROOT, stdout_pipe=True)
+    try:
+        endpoint = _wait_line(router, "formation router listening on ", timeout_s=20.0)
+        assert re.fullmatch(r"tcp/127\.0\.0\.1:[0-9]+", endpoint) and not endpoint.endswith(":0")
+        client = BusSettings(mode="client", connect=[endpoint])
+        key = f"formation/test/compose/{os.getpid()}"
+        with open_session(client) as sub_s, open_session(client) as pub_s:
+            sub = sub_s.declare_subscriber(key, zenoh.handlers.FifoChannel(16))
+            pub = pub_s.declare_publisher(key)
+            got: list[bytes] = []
+            deadline = time.monotonic() + 10.0
+            n = 0
+            # Two clients share nothing but the router: a delivered sample went through it.
+            # Publish until the subscription has propagated (no fixed sleep).
+            while not got and time.monotonic() < deadline:
+                pub.put(f"hello {n}".encode())
+                n += 1
+                sample = sub.try_recv()
+                while sample is not None:
+                    got.append(sample.payload.to_bytes())
+                    sample = sub.try_recv()
+                time.sleep(0.01)
+            assert got and got[0].startswith(b"hello ")
+        router.popen.send_signal(stop_signal)
+        assert router.popen.wait(timeout=15) == 0, router.tail()
+    finally:
+        router.close()
+
+
 # --------------------------------------------------------------------- local-process compose
 
 #: Shortened run: the clutch ends at eps = 2.5 s and the last-10-s window then covers
