@@ -29,7 +29,7 @@ metrics.json fields (``null`` when not available)
 -------------------------------------------------
 Top level:
     schema_version       1
-    eps_s                clutch epsilon used for the [eps, end] window, s
+    eps_s                clutch epsilon of the [eps, end] window (the largest if per car), s
     end_s                last telemetry time over all cars, s
     chain                car ids from the leader down, in chain order (breadth first)
     cars                 per car id, below
@@ -40,6 +40,7 @@ cars.<id>:
     follows              predecessor's car id (null for the leader)
     delay_s              T_k, s (0 for the leader)
     cumulative_delay_s   D_k, the sum of the delays along the chain to the leader, s
+    eps_s                this car's clutch epsilon: its [eps, end] window starts here, s
     rows                 telemetry rows
     t_start_s, t_end_s   first and last telemetry time, s
     rms_error_m          RMS over [eps, end] of e_L (leader) or the local error e_k, m
@@ -408,11 +409,26 @@ def _link_metrics(
     }
 
 
+def _eps_per_car(eps_s: float | Mapping[str, float], chain: Mapping[str, ChainCar]
+                 ) -> dict[str, float]:
+    if isinstance(eps_s, Mapping):
+        missing = [c for c in chain if c not in eps_s]
+        if missing:
+            raise ValueError(f"eps_s has no value for cars {missing}")
+        out = {c: float(eps_s[c]) for c in chain}
+    else:
+        out = {c: float(eps_s) for c in chain}
+    for c, v in out.items():
+        if not np.isfinite(v) or v < 0:
+            raise ValueError(f"eps_s must be finite and >= 0, got {v} for car {c!r}")
+    return out
+
+
 def compute_metrics_and_series(
     telemetry: Mapping[str, Table],
     links: Mapping[tuple[str, str], Table] | None,
     cars: Any,
-    eps_s: float,
+    eps_s: float | Mapping[str, float],
     timing: Mapping[str, Table] | None = None,
     guards: Mapping[str, Mapping[str, int]] | None = None,
     rejected: Mapping[tuple[str, str], Mapping[str, int]] | None = None,
@@ -420,9 +436,8 @@ def compute_metrics_and_series(
     blend_window_s: tuple[float, float] | None = BLEND_WINDOW_S,
 ) -> tuple[dict[str, Any], dict[str, ErrorSeries]]:
     """:func:`compute_metrics` and the error series it used (for plots)."""
-    if not np.isfinite(eps_s) or eps_s < 0:
-        raise ValueError(f"eps_s must be finite and >= 0, got {eps_s}")
     chain = chain_info(cars)
+    eps_of = _eps_per_car(eps_s, chain)
     series = error_series(telemetry, chain)
     dsum = cumulative_delays(chain)
     end_all = max(
@@ -436,7 +451,8 @@ def compute_metrics_and_series(
             raise ValueError(f"car {cid!r}: empty telemetry")
         t0, t1 = float(t[0]), float(t[-1])
         half_tick = 0.5 * float(np.median(np.diff(t))) if t.size > 1 else 0.0
-        rms, mx = window_stats(t, s.error_m, eps_s, t1)
+        eps = eps_of[cid]
+        rms, mx = window_stats(t, s.error_m, eps, t1)
         has_last = t1 - LAST_WINDOW_S >= t0 - half_tick
         rms10, mx10 = window_stats(t, s.error_m, t1 - LAST_WINDOW_S, t1) if has_last else (
             None, None)
@@ -448,7 +464,7 @@ def compute_metrics_and_series(
                 mx_blend = window_stats(t, s.error_m, blend[0], blend[1])[1]
         g_rms = g_max = g_rms10 = None
         if s.global_error_m is not None:
-            g_rms, g_max = window_stats(t, s.global_error_m, eps_s, t1)
+            g_rms, g_max = window_stats(t, s.global_error_m, eps, t1)
             if has_last:
                 g_rms10 = window_stats(t, s.global_error_m, t1 - LAST_WINDOW_S, t1)[0]
         flags = {
@@ -465,6 +481,7 @@ def compute_metrics_and_series(
             "follows": info.follows,
             "delay_s": info.delay_s,
             "cumulative_delay_s": dsum[cid],
+            "eps_s": eps,
             "rows": int(t.size),
             "t_start_s": t0,
             "t_end_s": t1,
@@ -504,7 +521,7 @@ def compute_metrics_and_series(
         )
     metrics = {
         "schema_version": SCHEMA_VERSION,
-        "eps_s": float(eps_s),
+        "eps_s": max(eps_of.values()),
         "end_s": end_all,
         "chain": chain_order(chain),
         "cars": cars_out,
@@ -517,7 +534,7 @@ def compute_metrics(
     telemetry: Mapping[str, Table],
     links: Mapping[tuple[str, str], Table] | None,
     cars: Any,
-    eps_s: float,
+    eps_s: float | Mapping[str, float],
     timing: Mapping[str, Table] | None = None,
     guards: Mapping[str, Mapping[str, int]] | None = None,
     rejected: Mapping[tuple[str, str], Mapping[str, int]] | None = None,
@@ -531,7 +548,7 @@ def compute_metrics(
     telemetry : dict car_id -> telemetry table (``cars/<id>.csv`` columns).
     links : dict (src, dst) -> per-link sample log, or None.
     cars : chain information, see :func:`chain_info` (e.g. ``SimConfig.cars``).
-    eps_s : clutch epsilon, s: start of the [eps, end] window.
+    eps_s : clutch epsilon, s: start of the [eps, end] window; one value or one per car id.
     timing : dict car_id -> loop-timing table (distributed runs), or None.
     guards : dict car_id -> GuardCounters as a dict, or None.
     rejected : dict (src, dst) -> {reason: count} of decoder rejections, or None.
