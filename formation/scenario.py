@@ -69,7 +69,7 @@ DEFAULT_SCENARIO: Path = SCENARIO_DIR / "paper.toml"
 
 _ID_RE = re.compile(r"^[A-Za-z0-9_-]+$")
 _NAME_RE = re.compile(r"^[A-Za-z0-9_.-]+$")
-_SUBPATH_RE = re.compile(r"^([A-Za-z_][A-Za-z0-9_]*(?:\.[A-Za-z_][A-Za-z0-9_]*)*): (.*)$", re.S)
+_SUBPATH_RE = re.compile(r"^([a-z_][a-z0-9_]*): (.*)$", re.S)  # "field: problem" messages
 
 
 def packaged_scenario(name: str) -> Path:
@@ -839,9 +839,9 @@ def _format_loc(loc: Sequence[int | str], raw: Any) -> tuple[str, str]:
     parts: list[str] = []
     node = raw
     note = ""
-    for idx, key in enumerate(loc):
+    for key in loc:
         if isinstance(node, Mapping) and isinstance(key, str) and key not in node \
-                and node.get("kind") == key and idx < len(loc) - 1:
+                and node.get("kind") == key:
             continue  # the tag pydantic adds for a discriminated union
         if isinstance(key, int):
             parts[-1:] = [f"{parts[-1]}[{key}]"] if parts else [f"[{key}]"]
