@@ -64,6 +64,10 @@ def _save(fig: Figure, path: Path) -> Path:
     return path
 
 
+def _same(a: np.ndarray, b: np.ndarray) -> bool:
+    return bool(np.array_equal(a, b, equal_nan=True))
+
+
 def chain_of_run(run: RunDirectory, car_ids: Sequence[str]) -> dict[str, fm.ChainCar]:
     """Chain information of a run: metrics.json, else scenario.resolved.json, else one leader."""
     met = run.read_metrics()
@@ -110,7 +114,7 @@ def plot_time(
         if s is not None:
             label = f"{cid} |p - p*|" if s.global_error_m is None else f"{cid} local"
             axes[1, 0].plot(*decimate(s.t_s, s.error_m), lw=0.9, label=label)
-            if s.global_error_m is not None:
+            if s.global_error_m is not None and not _same(s.global_error_m, s.error_m):
                 axes[1, 0].plot(*decimate(s.t_s, s.global_error_m), lw=0.7, ls="--",
                                 label=f"{cid} global")
     if lead is not None and lead in telemetry:
@@ -170,7 +174,7 @@ def plot_errors_log(series: Mapping[str, fm.ErrorSeries], order: Sequence[str],
             continue
         for e, ls, name in ((s.error_m, "-", "local" if s.global_error_m is not None else
                              "|p - p*|"), (s.global_error_m, "--", "global")):
-            if e is None:
+            if e is None or (ls == "--" and _same(e, s.error_m)):  # first follower: g = e
                 continue
             v = np.where(e > 0, e, np.nan)
             if np.any(np.isfinite(v)):

@@ -1,0 +1,125 @@
+"""A whole scenario in one process (the harness, simulated time), written as a run directory.
+
+``run_inprocess(scenario, out_dir)`` builds each (predecessor, follower) link from the scenario's
+impairment configuration (``bus.impairment.LinkImpairment(config, seed)``, seeds from
+``Scenario.link_seeds()``: the same seeds the distributed run uses), runs
+``agents.harness.simulate`` and writes the same run directory as a distributed run
+(``formation/rundir.py``): ``scenario.toml``, ``scenario.resolved.json``, ``cars/``, ``links/``,
+``metrics.json`` (``formation/metrics.py``), ``figures/`` and ``log/inprocess.log``. There is no
+``timing/`` (no real-time loop) and no decoder, so no rejections. Reading the two directories
+side by side gives the cost of distribution.
+
+``metrics.json`` gets one extra top-level field here: ``run`` = {``mode``: "inprocess",
+``simulate_wall_s``, ``write_wall_s`` (tables and metrics), ``plots_wall_s``} (wall-clock
+seconds).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+from agents.config import SimConfig
+from agents.harness import SimResult, simulate
+from bus.impairment import LinkImpairment
+from formation.metrics import compute_metrics
+from formation.rundir import RunDirectory, default_run_path
+from formation.scenario import Scenario, load_scenario
+
+
+def _with_duration(cfg: SimConfig, duration_s: float | None) -> SimConfig:
+    if duration_s is None:
+        return cfg
+    d = float(duration_s)
+    if not (d > 0 and d < float("inf")):
+        raise ValueError(f"duration_s must be finite and > 0, got {duration_s!r}")
+    return dataclasses.replace(cfg, timing=dataclasses.replace(cfg.timing, duration_s=d))
+
+
+def build_links(scenario: Scenario) -> dict[tuple[str, str], LinkImpairment]:
+    """One ``LinkImpairment`` per (predecessor, follower) pair, seeded by the scenario."""
+    seeds = scenario.link_seeds()
+    return {
+        key: LinkImpairment(cfg, int(seeds[key]))
+        for key, cfg in scenario.link_impairments().items()
+    }
+
+
+def write_result(
+    run: RunDirectory,
+    result: SimResult,
+    rejected: Mapping[tuple[str, str], Mapping[str, int]] | None = None,
+) -> dict[str, Any]:
+    """Write a SimResult's tables and metrics.json into ``run``; return the metrics."""
+    for cid, table in result.telemetry.items():
+        run.write_telemetry(cid, table)
+    for (src, dst), table in result.links.items():
+        run.write_link(src, dst, table)
+    metrics = compute_metrics(
+        result.telemetry,
+        result.links,
+        result.config.cars,
+        eps_s={c.car_id: c.clutch_eps_s for c in result.config.cars},
+        guards=result.guards,
+        rejected=rejected,
+        history_outcomes=result.history_outcomes,
+    )
+    run.write_metrics(metrics)
+    return metrics
+
+
+def run_inprocess(
+    scenario: Scenario | str | Path,
+    out_dir: str | Path | None = None,
+    duration_s: float | None = None,
+    plots: bool = True,
+) -> Path:
+    """Simulate a scenario in this process and write its run directory.
+
+    Parameters
+    ----------
+    scenario : Scenario, or the path of a scenario file
+    out_dir : the run directory; None: ``runs/<name>-<YYYYmmdd-HHMMSS>`` (unique)
+    duration_s : override of ``[scenario] duration_s``, s (also in scenario.resolved.json)
+    plots : draw the figures (``formation/plots.py``)
+
+    Returns
+    -------
+    Path
+        The run directory.
+    """
+    scn = load_scenario(scenario) if isinstance(scenario, str | Path) else scenario
+    cfg = _with_duration(scn.to_sim_config(), duration_s)
+    out = Path(out_dir) if out_dir is not None else default_run_path(scn.name)
+    run = RunDirectory(out)
+    if scn.source is not None:
+        run.write_scenario(scn.source)
+    else:
+        run.write_scenario(text="# built in memory, not read from a file: see "
+                                "scenario.resolved.json\n")
+    resolved = scn.resolved_dict()
+    if duration_s is not None:
+        resolved["scenario"]["duration_s"] = cfg.timing.duration_s
+    run.write_resolved(resolved)
+
+    t0 = time.perf_counter()
+    result = simulate(cfg, build_links(scn))
+    t1 = time.perf_counter()
+    metrics = write_result(run, result)
+    t2 = time.perf_counter()
+    wall = {"mode": "inprocess", "simulate_wall_s": t1 - t0, "write_wall_s": t2 - t1}
+    metrics["run"] = wall
+    run.write_metrics(metrics)
+    if plots:
+        from formation.plots import plot_run  # matplotlib only when figures are wanted
+
+        plot_run(run.path)
+        wall["plots_wall_s"] = time.perf_counter() - t2
+        run.write_metrics(metrics)
+    lines = [f"{scn.summary()}", f"run directory {run.path}"]
+    lines += [f"{k} = {v:.3f}" for k, v in wall.items() if isinstance(v, float)]
+    (run.log_dir / "inprocess.log").write_text("\n".join(lines) + "\n", encoding="utf-8")
+    return run.path
