@@ -20,6 +20,7 @@ import numpy as np
 import pytest
 
 from bus.clock import RunClock
+from bus.impairment import BernoulliLoss, ImpairmentConfig, LinkImpairment
 from bus.keys import RunKeys
 from bus.liveliness import LivelinessWatcher
 from bus.session import EmbeddedRouter, open_session
@@ -220,7 +221,7 @@ def test_restarted_publisher_resumes(router, peers):
         assert len(before) >= 30
         first.signal(signal.SIGKILL)
         assert watcher.wait_gone([car], timeout_s=SIGKILL_DETECT_BOUND_S + 1.0)
-        sub.drain(clock.now())  # whatever was in flight
+        last_seq = max(r.seq for r in before + sub.drain(clock.now()))  # + in flight
         t0 = time.monotonic()
         start_peer(peers, router, "publish", run_id, car, epoch, "--rate-hz", "100",
                    "--start-seq", "10000", "--wait-subscriber-s", "10")
@@ -230,6 +231,7 @@ def test_restarted_publisher_resumes(router, peers):
         assert len(after) >= 50
         assert after[0].seq == 10000  # the new incarnation waited for the subscription
         assert_contiguous(after)
+        assert sub.counters.seq_gaps == 10000 - last_seq - 1  # the jump is counted as a gap
         assert watcher.wait_for([car], timeout_s=5.0)
         sub.close()
         watcher.close()
@@ -260,6 +262,73 @@ def test_two_runs_on_one_router_are_isolated(router, peers):
         assert {e.car_id for e in w1.events} == {car} and len(w1.events) == 1
         for x in (sub1, sub2, w1):
             x.close()
+
+
+def test_receive_side_impairment_delays_and_drops_with_ground_truth(router, peers):
+    run_id, car = "itest-impair", "car0"
+    keys = RunKeys(run_id)
+    epoch = time.time()
+    clock = RunClock(epoch)
+    cfg = ImpairmentConfig(delay_s=0.05, loss=BernoulliLoss(p=0.2), duplicate_p=0.1)
+    with open_session(router.peer_settings()) as s:
+        sub = PoseSubscriber(s, keys.pose(car), car, clock=clock,
+                             impairment=LinkImpairment(cfg, seed=7), fifo_capacity=256)
+        start_peer(peers, router, "publish", run_id, car, epoch, "--count", "100",
+                   "--wait-subscriber-s", "10")
+        got: list[ReceivedPose] = []
+        deadline = time.monotonic() + 10.0
+        while (sub.counters.received < 100 or sub.pending) and time.monotonic() < deadline:
+            got.extend(sub.drain(clock.now()))
+            time.sleep(0.001)
+        c = sub.counters
+        assert c.received == 100 and c.seq_gaps == 0
+        assert c.released == 100 - c.dropped_by_impairment + c.duplicated_by_impairment
+        assert len(got) == c.released and c.dropped_by_impairment > 0
+        assert c.duplicated_by_impairment > 0
+        for r in got:
+            assert r.injected_delay_s == 0.05
+            assert r.t_receive_s >= r.t_arrival_s + r.injected_delay_s
+        log = sub.take_log(final=True)
+        assert log["seq"].size == 100 + c.duplicated_by_impairment
+        assert int(log["dropped"].sum()) == c.dropped_by_impairment
+        assert int(log["duplicate"].sum()) == c.duplicated_by_impairment
+        assert np.all(np.isnan(log["t_receive_s"][log["dropped"] == 1]))
+        delivered = log["dropped"] == 0
+        assert np.all(log["t_receive_s"][delivered] - log["t_arrival_s"][delivered] >= 0.05)
+        # Decisions depend on the call order only (no outages): a replay with the same seed
+        # over seq 0..99 (the arrival order, no gaps) drops exactly the logged samples.
+        replay = LinkImpairment(cfg, seed=7)
+        expect = [q for q in range(100) if not replay.decide(0.0, q)]
+        assert sorted(log["seq"][log["dropped"] == 1].tolist()) == expect
+        sub.close()
+
+
+def test_a_full_fifo_stalls_the_session_and_is_detected(router, peers):
+    run_id, car = "itest-fifo", "car0"
+    keys = RunKeys(run_id)
+    epoch = time.time()
+    clock = RunClock(epoch)
+    with open_session(router.peer_settings()) as s:
+        sub = PoseSubscriber(s, keys.pose(car), car, clock=clock, fifo_capacity=16)
+        probe = PoseSubscriber(s, keys.pose(car), car, clock=clock, fifo_capacity=1024)
+        pub = start_peer(peers, router, "publish", run_id, car, epoch, "--rate-hz", "200",
+                         "--wait-subscriber-s", "10", "--progress-every", "60")
+        # `sub` is not drained while 60 samples are sent towards its 16 slots.
+        assert pub.read_until("PROGRESS 60", timeout_s=10.0) is not None
+        kept = sub.drain(clock.now())
+        stalled = probe.drain(clock.now())
+        print(f"\nfull 16-slot FIFO: drained {len(kept)}; the session's other subscriber "
+              f"(1024 slots, drained) had {len(stalled)} of 60 meanwhile")
+        # Zenoh 1.10 does not drop at a full channel: it holds the session's delivery, so the
+        # other subscriber of the same session is stalled too (one blocked sample in hand).
+        assert sub.counters.fifo_full_drains == 1
+        assert 16 <= len(kept) <= 17 and len(stalled) <= 17
+        more = collect(sub, clock, 60 - len(kept), timeout_s=10.0)
+        seqs = [r.seq for r in kept + more]
+        assert seqs[:60] == list(range(60))  # the backlog was held upstream, not lost
+        assert sub.counters.seq_gaps == 0
+        probe.close()
+        sub.close()
 
 
 # --------------------------------------------------------------------------- liveliness

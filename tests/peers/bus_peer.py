@@ -43,6 +43,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--start-seq", type=int, default=0)
     parser.add_argument("--x-m", type=float, default=0.0, help="x of every published sample")
     parser.add_argument("--wait-subscriber-s", type=float, default=0.0)
+    parser.add_argument("--progress-every", type=int, default=0, help="print PROGRESS <n>")
     args = parser.parse_args(argv)
 
     stop = install_signal_handlers()
@@ -66,6 +67,8 @@ def main(argv: list[str] | None = None) -> int:
                                    y_m=float(seq)))
                 seq += 1
                 sent += 1
+                if args.progress_every and sent % args.progress_every == 0:
+                    _say(f"PROGRESS {sent}")
                 next_t += period
                 stop.wait(max(0.0, next_t - time.monotonic()))
             pub.close()
