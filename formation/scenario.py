@@ -11,7 +11,8 @@ Only this module reads scenario files. A file has these sections (names carry un
     [[cars]]          id, role, follows, delay_s, clutch_eps_s, s_min_mps, sensor_noise_std_m, seed,
                       [cars.observer], [cars.controller], [cars.leader], [cars.follower],
                       [cars.reconstruction], [cars.initial], [cars.limits], [cars.clock]
-    [[links]]         from, to, [links.impairment] (bus.impairment.ImpairmentConfig)
+    [[links]]         from, to, seed, [links.impairment] (bus.impairment.ImpairmentConfig);
+                      a follower without a [[links]] entry receives its predecessor ideally
 
 Every model forbids unknown fields, so a misspelt name is an error instead of a silent default.
 `load_scenario` turns every problem (TOML syntax, types, ranges, the formation graph) into one
@@ -419,15 +420,6 @@ class CarSection(_Model):
         return self
 
 
-_CAR_TABLES: dict[str, type[_Model]] = {
-    "observer": ObserverSection,
-    "controller": ControllerSection,
-    "leader": LeaderSection,
-    "follower": FollowerSection,
-    "reconstruction": ReconstructionSection,
-    "limits": LimitsSection,
-    "clock": ClockSection,
-}
 
 
 class DefaultsSection(_Model):
@@ -571,7 +563,8 @@ class Scenario(_Model):
             if c.initial is not None:
                 initial = c.initial.to_initial()
             else:
-                assert c.follows is not None  # guaranteed by CarSection._check_role
+                if c.follows is None:  # unreachable: CarSection._check_role
+                    raise ValueError(f"cars: {c.id} needs either initial or follows")
                 initial = _offset_rule(resolved[c.follows].initial, c.delay_s, self.depth(car_id))
             resolved[car_id] = ac.CarConfig(
                 car_id=c.id,
