@@ -15,11 +15,15 @@ table of docs/architecture.md; a duplicated sample has a second row with ``dupli
 are written when a copy is released or dropped; `take_log()` returns them and clears the buffer so
 memory stays bounded in long runs.
 
-FIFO overflow: a full channel loses the newest samples (zenoh-notes), silently. It is detected two
-ways: sequence gaps (`PoseCounters.seq_gaps`, samples missing between consecutive sequence numbers,
-which also counts losses upstream of the channel) and drains that found the channel full
-(`PoseCounters.fifo_full_drains`). Size ``fifo_capacity`` for the longest gap between polls:
-`fifo_capacity_for(rate_hz, max_gap_s)`.
+FIFO overflow, measured with Zenoh 1.10.2 (tests/test_bus_integration.py): a full channel does
+not drop; it holds up the session's delivery thread, so *every* subscriber of that session stalls
+until the channel is drained, and the backlog waits upstream (a long stall ends in losses at the
+publisher's DROP congestion control). Hence: drain every subscription every tick and size
+``fifo_capacity`` for the longest gap between polls (`fifo_capacity_for(rate_hz, max_gap_s)`).
+Detection: `PoseCounters.fifo_full_drains` (drains that found the channel full) and
+`PoseCounters.seq_gaps` (sequence numbers skipped, whatever lost them; a restarted publisher's
+jump counts too). The advanced subscriber's miss listener was not used: it is an unstable API and
+the sequence numbers in the payload already give the same information.
 """
 
 from __future__ import annotations
