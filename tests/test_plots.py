@@ -63,9 +63,14 @@ def _synthetic_run(path: Path, with_metrics: bool = True) -> rd.RunDirectory:
     return run
 
 
-def test_plot_run_writes_every_figure(tmp_path: Path) -> None:
-    run = _synthetic_run(tmp_path / "run")
-    paths = plots.plot_run(run.path)
+@pytest.fixture(scope="module")
+def plotted(tmp_path_factory: pytest.TempPathFactory) -> tuple[rd.RunDirectory, list[Path]]:
+    run = _synthetic_run(tmp_path_factory.mktemp("plots") / "run")
+    return run, plots.plot_run(run.path)
+
+
+def test_plot_run_writes_every_figure(plotted: tuple[rd.RunDirectory, list[Path]]) -> None:
+    run, paths = plotted
     names = sorted(p.name for p in paths)
     assert names == ["errors_log.png", "latency_f1__f2.png", "latency_lead__f1.png", "time.png",
                      "xy.png"]
@@ -77,8 +82,10 @@ def test_plot_run_writes_every_figure(tmp_path: Path) -> None:
 def test_plot_run_from_resolved_only(tmp_path: Path) -> None:
     run = _synthetic_run(tmp_path / "run", with_metrics=False)
     chain = plots.chain_of_run(run, run.car_ids())
-    assert chain["f2"].follows == "f1"
-    assert len(plots.plot_run(run.path)) == 5
+    assert chain["f2"].follows == "f1" and chain["lead"].role == "leader"
+    (run.resolved_path).unlink()
+    with pytest.raises(ValueError, match="cannot tell who follows whom"):
+        plots.chain_of_run(run, run.car_ids())
 
 
 def test_cli_plot_on_a_non_run_directory(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
