@@ -167,6 +167,13 @@ def _connect_arg(p: argparse.ArgumentParser) -> None:
                         "(repeatable; default: the scenario's [bus] and FORMATION_ZENOH_*)")
 
 
+def _run_process_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--duration", metavar="S", type=float, default=None,
+                   help="override [scenario] duration_s (s; also FORMATION_DURATION_S)")
+    p.add_argument("--supervised", action="store_true",
+                   help="stop when the launcher's liveliness token disappears")
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of `formation` (every subcommand and its options)."""
     common = argparse.ArgumentParser(add_help=False)
@@ -203,7 +210,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--run-id", metavar="ID", default=None, help="run id (the bus key prefix)")
     _connect_arg(p)
     p.add_argument("--epoch-wait-s", metavar="S", type=float, default=None,
-                   help="how long to wait for the run's epoch (s)")
+                   help="how long to wait for the run's epoch (s, default 60)")
+    _run_process_args(p)
     p.set_defaults(handler=_dispatch("car"))
 
     p = sub.add_parser("record", parents=[common], help="record a distributed run",
@@ -212,6 +220,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--run-id", metavar="ID", required=True, help="run id (the bus key prefix)")
     p.add_argument("--out", metavar="DIR", required=True, help="run directory to write")
     _connect_arg(p)
+    p.add_argument("--alive-timeout-s", metavar="S", type=float, default=None,
+                   help="how long to wait for every car to be alive and waiting (s, default 60)")
+    _run_process_args(p)
     p.set_defaults(handler=_dispatch("record"))
 
     p = sub.add_parser("plot", parents=[common], help="draw the figures of a run directory",

@@ -1,0 +1,487 @@
+"""One car as an OS process: the real-time I/O shell around `agents.car.Car`.
+
+``formation car --scenario FILE --car ID --run-id RUN`` (or ``python -m agents ...``) runs one car
+of a scenario on the run clock. Only this module reads a clock for a car; the car itself
+(`agents.car.Car`: plant, sensor, controller, reference history) is pure.
+
+Lifecycle
+---------
+1. *waiting*: open the Zenoh session, declare the liveliness token, subscribe to the control key
+   and (followers) to the pose key of the car followed, and report ``waiting`` on the status key
+   every 0.2 s until a ``start`` control message brings the run's epoch (UNIX s of run-clock 0).
+2. *preroll*, t in [-preroll_s, 0): the car drives straight at its initial speed and heading
+   (design notes, choice 4) and publishes its measured position at the publish rate, so that a
+   follower holds p_{k-1}(t - T) from its first control tick on.
+3. *running*, t in [0, duration_s): a fixed-rate loop on absolute deadlines t_k = k / rate on the
+   run clock. Each tick: sleep until t_k, read the clock (t, the sampling time), drain the pose
+   subscription into the history, ``Car.tick(t, t_{k+1} - t)`` (measure, control, apply), publish
+   the measured position when a publish instant is due (source time t), record the row.
+   A late tick uses its true time (the plant is advanced with the held input to the time the tick
+   actually ran, the observer over the actual elapsed time).
+4. *stopped*: flush every table, send the final report, close the session. A ``stop`` control
+   message, SIGINT or SIGTERM ends the loop early the same way (exit code 0); a supervised car
+   (``--supervised``) also stops when the launcher's liveliness token disappears.
+
+Recorded data never goes to a local file: rows are batched (`formation.telemetry`) every
+``CHUNK_S`` and published reliably on the car's telemetry key for the recorder, so a car on another
+machine is recorded like a local one. Loop timing per tick: ``lateness_s`` (sampling time minus
+deadline), ``compute_s`` (CPU wall time of the tick's work), ``sample_to_actuation_s`` (from the
+sampling time to the input being applied), ``missed`` (the tick began after the next deadline).
+
+Limitation, stated: the simulated plant applies u_k at the sampling time; the measured
+sample-to-actuation time (tens of microseconds) is recorded, not fed back into the plant.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import math
+import os
+import sys
+import time
+from dataclasses import dataclass, replace
+
+import numpy as np
+import zenoh
+
+from agents.car import TELEMETRY_COLUMNS, Car
+from agents.delayed_reference import PositionSample
+from agents.harness import chain_order, default_preroll_s
+from agents.references import make_reference
+from bus.clock import RunClock
+from bus.config import BusSettings, split_endpoints
+from bus.impairment import LinkImpairment
+from bus.keys import RunKeys
+from bus.liveliness import LivelinessWatcher, declare_car_token
+from bus.messages import Control, PoseSample
+from bus.session import StopFlag, install_signal_handlers, open_session
+from bus.subscription import (
+    LINK_COLUMNS,
+    MessageSubscriber,
+    PosePublisher,
+    PoseSubscriber,
+    fifo_capacity_for,
+)
+from formation.scenario import Scenario, ScenarioError, load_scenario
+from formation.telemetry import CarReport, encode_chunk, encode_report
+
+log = logging.getLogger("formation.car")
+
+LAUNCHER_ID = "__launcher__"  # liveliness id of the launcher that supervises a run
+TIMING_COLUMNS: tuple[str, ...] = (
+    "tick", "t_s", "lateness_s", "compute_s", "sample_to_actuation_s", "missed",
+)
+CHUNK_S = 0.1  # telemetry batching period, s
+REPORT_S = 0.5  # progress report period, s
+WAITING_REPORT_S = 0.2
+START_MARGIN_S = 1e-9
+ENV_RUN_ID = "FORMATION_RUN_ID"
+ENV_DURATION = "FORMATION_DURATION_S"
+EXIT_OK, EXIT_USAGE, EXIT_NO_START, EXIT_LATE, EXIT_FAILED = 0, 2, 3, 4, 1
+
+
+def bus_settings_for(scenario: Scenario, connect: list[str] | None) -> BusSettings:
+    """The scenario's [bus] settings, then the environment, then ``--connect``."""
+    settings = BusSettings.from_env(scenario.bus)
+    if connect:
+        endpoints = [e for c in connect for e in split_endpoints(c, "--connect")]
+        settings = settings.model_copy(update={"connect": endpoints})
+        settings = BusSettings.model_validate(settings.model_dump())
+    return settings
+
+
+def duration_override(value: float | None) -> float | None:
+    """``--duration`` or ``FORMATION_DURATION_S`` (s), if given."""
+    if value is not None:
+        return float(value)
+    text = os.environ.get(ENV_DURATION)
+    if text:
+        try:
+            d = float(text)
+        except ValueError as exc:
+            raise ValueError(f"{ENV_DURATION}={text!r} is not a number of seconds") from exc
+        if not (math.isfinite(d) and d > 0):
+            raise ValueError(f"{ENV_DURATION}={text!r} must be > 0 s")
+        return d
+    return None
+
+
+@dataclass
+class _Tables:
+    """Row buffers of one car, flushed as telemetry chunks."""
+
+    cars: list[tuple[float, ...]]
+    timing: list[tuple[float, ...]]
+    seq: dict[str, int]
+
+
+class CarProcess:
+    """The real-time runner of one car (see the module docstring).
+
+    Parameters
+    ----------
+    scenario : the validated scenario.
+    car_id : which of its cars this process runs.
+    run_id : the run's id (keys of the run).
+    session : an open Zenoh session.
+    stop : set by signals (and by a ``stop`` message or a lost launcher).
+    supervised : stop when the launcher's liveliness token disappears.
+    duration_s : overrides the scenario's duration when given.
+    epoch_wait_s : how long to wait for the start message, s.
+    """
+
+    def __init__(
+        self,
+        scenario: Scenario,
+        car_id: str,
+        run_id: str,
+        session: zenoh.Session,
+        stop: StopFlag,
+        supervised: bool = False,
+        duration_s: float | None = None,
+        epoch_wait_s: float = 60.0,
+    ) -> None:
+        self.scenario = scenario
+        self.car_id = car_id
+        self.run_id = run_id
+        self.session = session
+        self.stop = stop
+        self.supervised = supervised
+        self.epoch_wait_s = float(epoch_wait_s)
+        sim = scenario.to_sim_config()
+        timing = sim.timing if duration_s is None else replace(sim.timing, duration_s=duration_s)
+        self.sim = replace(sim, timing=timing)
+        self.cfg = next(c for c in self.sim.cars if c.car_id == car_id)
+        order, _ = chain_order(self.sim.cars)
+        index = [self.sim.cars[i].car_id for i in order].index(car_id)
+        rng = np.random.default_rng(
+            np.random.SeedSequence([int(self.sim.seed), int(self.cfg.seed), index])
+        )
+        reference = make_reference(self.sim.reference) if self.cfg.role == "leader" else None
+        self.car = Car(self.cfg, reference, rng)
+        self.preroll_s = (
+            default_preroll_s(self.sim) if timing.preroll_s is None else float(timing.preroll_s)
+        )
+        clock_cfg = scenario.car(car_id).clock
+        self.clock_offset_s = float(clock_cfg.offset_s)
+        self.clock_drift_ppm = float(clock_cfg.drift_ppm)
+        self.keys = RunKeys(run_id)
+        self.tables = _Tables(cars=[], timing=[], seq={"cars": 0, "links": 0, "timing": 0})
+        self.state = "waiting"
+        self.deadline_misses = 0
+        self.stale_ticks = 0
+        self._latencies: list[float] = []
+        self._last_error = math.nan
+        self._t_last = math.nan
+        self._mode = 0
+        self._pose_seq = 0
+
+    # ------------------------------------------------------------------ bus objects
+    def _declare(self) -> None:
+        s, k = self.session, self.keys
+        self.token = declare_car_token(s, k, self.car_id)
+        self.control = MessageSubscriber(s, k.control(), Control, fifo_capacity=64)
+        self.status_pub = s.declare_publisher(
+            k.status(self.car_id), congestion_control=zenoh.CongestionControl.DROP
+        )
+        self.telemetry_pub = s.declare_publisher(
+            k.telemetry(self.car_id),
+            congestion_control=zenoh.CongestionControl.BLOCK,
+            reliability=zenoh.Reliability.RELIABLE,
+        )
+        self.pose_pub = PosePublisher(s, k.pose(self.car_id))
+        self.pose_sub: PoseSubscriber | None = None
+        if self.cfg.role == "follower":
+            pred = str(self.cfg.follows)
+            imp_cfg = self.scenario.link_impairments()[(pred, self.car_id)]
+            seed = self.scenario.link_seeds()[(pred, self.car_id)]
+            impairment = None if imp_cfg.is_ideal else LinkImpairment(imp_cfg, seed)
+            self.pose_sub = PoseSubscriber(
+                s, k.pose(pred), pred, impairment=impairment,
+                fifo_capacity=fifo_capacity_for(self.sim.timing.publish_rate_hz, 2.0),
+            )
+        self.watcher = LivelinessWatcher(s, k) if self.supervised else None
+
+    def _undeclare(self) -> None:
+        for obj in (self.pose_sub, self.control, self.watcher):
+            if obj is not None:
+                obj.close()
+        self.pose_pub.close()
+        for pub in (self.status_pub, self.telemetry_pub):
+            try:
+                pub.undeclare()
+            except Exception:  # noqa: BLE001 - the session may be closing
+                pass
+        try:
+            self.token.undeclare()
+        except Exception:  # noqa: BLE001
+            pass
+
+    # ------------------------------------------------------------------ reporting
+    def _report(self, state: str, final: bool = False, message: str = "") -> None:
+        sub = self.pose_sub
+        counters = sub.counters if sub is not None else None
+        lat = self._latencies
+        report = CarReport(
+            car=self.car_id,
+            state=state,  # type: ignore[arg-type]
+            t_s=self._t_last if math.isfinite(self._t_last) else math.nan,
+            error_m=self._last_error,
+            mode=self._mode,
+            samples=counters.released if counters else 0,
+            lost=(counters.dropped_by_impairment + counters.seq_gaps) if counters else 0,
+            rejected=dict(counters.rejected) if counters else {},
+            latency_p50_s=float(np.median(lat)) if lat else math.nan,
+            stale_s=self.stale_ticks / self.sim.timing.control_rate_hz,
+            deadline_misses=self.deadline_misses,
+            guards=self.car.guards() if final else {},
+            history_outcomes=self.car.history_outcomes() if final else {},
+            chunks=dict(self.tables.seq) if final else {},
+            message=message,
+        )
+        self._latencies = []
+        try:
+            self.status_pub.put(encode_report(report))
+        except Exception as exc:  # noqa: BLE001 - a report must never stop the car
+            log.warning("status put failed: %s", exc)
+
+    def _flush(self, final: bool = False) -> None:
+        t = self.tables
+        if t.cars:
+            self._put_chunk("cars", TELEMETRY_COLUMNS, t.cars)
+            t.cars = []
+        if t.timing:
+            self._put_chunk("timing", TIMING_COLUMNS, t.timing)
+            t.timing = []
+        if self.pose_sub is not None:
+            link = self.pose_sub.take_log(final=final)
+            if len(link["seq"]):
+                rows = np.column_stack([np.asarray(link[c], dtype=float) for c in LINK_COLUMNS])
+                self._put_chunk("links", LINK_COLUMNS, rows)
+
+    def _put_chunk(self, table: str, cols: tuple[str, ...], rows: object) -> None:
+        payload = encode_chunk(
+            self.car_id, table, self.tables.seq[table], list(cols),  # type: ignore[arg-type]
+            np.asarray(rows, dtype=float),
+        )
+        self.telemetry_pub.put(payload)
+        self.tables.seq[table] += 1
+
+    # ------------------------------------------------------------------ phases
+    def _wait_for_start(self) -> RunClock | None:
+        deadline = time.monotonic() + self.epoch_wait_s
+        next_report = 0.0
+        while not self.stop.is_set():
+            for msg in self.control.drain():
+                c = msg.message
+                if c.run_id != self.run_id:
+                    continue
+                if c.kind == "stop":
+                    return None
+                if c.kind == "start" and c.epoch_unix_s is not None:
+                    return RunClock(c.epoch_unix_s, self.clock_offset_s, self.clock_drift_ppm)
+            now = time.monotonic()
+            if now >= deadline:
+                raise TimeoutError(
+                    f"car {self.car_id}: no start message within {self.epoch_wait_s:g} s"
+                )
+            if now >= next_report:
+                self._report("waiting")
+                next_report = now + WAITING_REPORT_S
+            self._check_supervisor()
+            time.sleep(0.005)
+        return None
+
+    def _check_supervisor(self) -> None:
+        w = self.watcher
+        if w is None:
+            return
+        w.poll()
+        if w.last_event(LAUNCHER_ID, alive=False) is not None and LAUNCHER_ID not in w.alive:
+            log.warning("car %s: the launcher is gone; stopping", self.car_id)
+            self.stop.set()
+
+    def _check_control(self) -> None:
+        for msg in self.control.drain():
+            if msg.message.run_id == self.run_id and msg.message.kind == "stop":
+                log.info("car %s: stop requested", self.car_id)
+                self.stop.set()
+
+    def _receive(self, t: float) -> None:
+        sub = self.pose_sub
+        if sub is None:
+            return
+        for r in sub.drain(t):
+            self.car.receive(PositionSample(r.seq, r.t_source_s, r.t_receive_s, r.x_m, r.y_m))
+            self._latencies.append(r.t_receive_s - r.t_source_s)
+
+    def _publish(self, t: float, y: np.ndarray) -> None:
+        self.pose_pub.put(PoseSample(
+            car_id=self.car_id, seq=self._pose_seq, t_source_s=t, x_m=float(y[0]),
+            y_m=float(y[1]),
+        ))
+        self._pose_seq += 1
+
+    def _preroll(self, clock: RunClock) -> bool:
+        """Publish the straight pre-roll until t = 0; False when stopped early."""
+        f_pub = self.sim.timing.publish_rate_hz
+        j = math.ceil(max(-self.preroll_s, clock.now()) * f_pub - 1e-9)
+        next_report = -math.inf
+        while j < 0:
+            t_pub = j / f_pub
+            _sleep_until(clock, t_pub)
+            if self.stop.is_set():
+                return False
+            t = clock.now()
+            if t >= 0.0:
+                break
+            self._receive(t)
+            self._publish(t, self.car.measured_position(t))
+            self._t_last = t
+            if t >= next_report:
+                self._report("preroll")
+                self._check_control()
+                self._check_supervisor()
+                next_report = t + REPORT_S
+            j = math.ceil(t * f_pub + 1e-9) if math.ceil(t * f_pub + 1e-9) > j else j + 1
+        return True
+
+    def _run(self, clock: RunClock) -> None:
+        tm = self.sim.timing
+        f_ctrl, f_pub = tm.control_rate_hz, tm.publish_rate_hz
+        dt = 1.0 / f_ctrl
+        n_ticks = int(round(tm.duration_s * f_ctrl))
+        substeps = int(tm.rk4_substeps)
+        ticks_per_chunk = max(1, int(round(CHUNK_S * f_ctrl)))
+        ticks_per_report = max(1, int(round(REPORT_S * f_ctrl)))
+        self.car.start(0.0)
+        self.state = "running"
+        next_pub = 0
+        cars_rows, timing_rows = self.tables.cars, self.tables.timing
+        perf = time.perf_counter
+        k = 0
+        while k < n_ticks:
+            t_deadline = k * dt
+            _sleep_until(clock, t_deadline)
+            t = clock.now()
+            if t >= t_deadline + dt:  # overran one or more periods: skip the missed deadlines
+                skipped = min(int((t - t_deadline) / dt), n_ticks - 1 - k)
+                self.deadline_misses += skipped
+                k += skipped
+                t_deadline = k * dt
+            c0 = perf()
+            t_plant = self.car.time_s or 0.0
+            t = max(t, t_plant, t_deadline)
+            self._receive(t)
+            hold = max((k + 1) * dt - t, 1e-6)
+            rec = self.car.tick(t, hold, substeps)
+            t_applied = clock.now()
+            if next_pub / f_pub <= t_deadline + 1e-9:
+                self._publish(t, rec.y_meas)
+                next_pub = math.floor(t_deadline * f_pub + 1e-9) + 1
+            compute = perf() - c0
+            lateness = t - t_deadline
+            missed = lateness > dt
+            self.stale_ticks += rec.stale
+            cars_rows.append(rec.row())
+            timing_rows.append((k, t_deadline, lateness, compute, t_applied - t, float(missed)))
+            if (k + 1) % ticks_per_chunk == 0:
+                self._flush()
+                cars_rows, timing_rows = self.tables.cars, self.tables.timing
+            if (k + 1) % ticks_per_report == 0:
+                self._t_last = t
+                self._mode = int(rec.out.mode)
+                self._last_error = float(np.hypot(*(rec.y_meas - rec.out.ref_p)))
+                self._report("running")
+                self._check_control()
+                self._check_supervisor()
+            if self.stop.is_set():
+                break
+            self._t_last = t
+            k += 1
+
+    def run(self) -> int:
+        """Run the whole lifecycle; the exit code of the process."""
+        self._declare()
+        try:
+            clock = self._wait_for_start()
+            if clock is None:
+                self._report("stopped", final=True, message="stopped before start")
+                return EXIT_OK
+            if clock.now() >= 0.0:
+                msg = f"car {self.car_id}: joined at t = {clock.now():.3f} s, after t = 0"
+                log.error(msg)
+                self._report("failed", final=True, message=msg)
+                return EXIT_LATE
+            self.state = "preroll"
+            if self._preroll(clock) and not self.stop.is_set():
+                self._run(clock)
+            self._flush(final=True)
+            self._report("stopped", final=True)
+            time.sleep(0.2)  # let the reliable telemetry queue drain before closing
+            return EXIT_OK
+        except Exception as exc:
+            log.exception("car %s failed", self.car_id)
+            try:
+                self._flush(final=True)
+                self._report("failed", final=True, message=f"{type(exc).__name__}: {exc}")
+            except Exception:  # noqa: BLE001 - already failing
+                pass
+            raise
+        finally:
+            self._undeclare()
+
+
+def _sleep_until(clock: RunClock, t_run_s: float) -> None:
+    """Sleep until the run clock reads ``t_run_s`` (absolute deadline, no drift accumulation)."""
+    delay = clock.seconds_until(t_run_s)
+    if delay > 0:
+        time.sleep(delay)
+
+
+def cli_car(args: argparse.Namespace) -> int:
+    """``formation car``: run one car process. Exit 0 on a normal end or a requested stop."""
+    try:
+        scenario = load_scenario(args.scenario)
+    except ScenarioError as exc:
+        print(exc)
+        return EXIT_USAGE
+    car_id = args.car
+    if car_id not in scenario.car_ids:
+        print(f"{args.scenario}: no car {car_id!r}; cars: {', '.join(scenario.car_ids)}")
+        return EXIT_USAGE
+    run_id = getattr(args, "run_id", None) or os.environ.get(ENV_RUN_ID) or "default"
+    try:
+        settings = bus_settings_for(scenario, getattr(args, "connect", None))
+        duration = duration_override(getattr(args, "duration", None))
+        RunKeys(run_id)
+    except ValueError as exc:
+        print(f"formation car: {exc}")
+        return EXIT_USAGE
+    stop = StopFlag()
+    install_signal_handlers(stop)
+    with open_session(settings) as session:
+        proc = CarProcess(
+            scenario, car_id, run_id, session, stop,
+            supervised=bool(getattr(args, "supervised", False)),
+            duration_s=duration,
+            epoch_wait_s=float(getattr(args, "epoch_wait_s", 60.0) or 60.0),
+        )
+        try:
+            return proc.run()
+        except TimeoutError as exc:
+            print(exc)
+            return EXIT_NO_START
+        except Exception:  # noqa: BLE001 - logged in run(); exit code says it
+            return EXIT_FAILED
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m agents``: the same as ``formation car``."""
+    from formation.cli import main as cli_main
+
+    return cli_main(["car", *(argv if argv is not None else sys.argv[1:])])
+
+
+__all__ = ["CarProcess", "cli_car", "main", "LAUNCHER_ID", "TIMING_COLUMNS"]

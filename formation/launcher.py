@@ -1,0 +1,339 @@
+"""``formation run``: one process per car on the embedded bus, a recorder, progress, a summary.
+
+The launcher owns its children
+------------------------------
+It hosts the Zenoh router of the run in its own process (`bus.session.EmbeddedRouter`, loopback
+ephemeral port) unless the scenario or ``FORMATION_ZENOH_CONNECT`` names external routers, starts
+the recorder and one ``formation car`` process per car (each in its own session and process group,
+output in ``<run>/log/``), declares its own liveliness token, shows progress, and at the end
+prints a summary table from ``metrics.json``.
+
+- Normal end: the cars stop at ``duration_s``; the recorder writes metrics and figures and exits.
+- A car crashes (non-zero exit): a ``stop`` message goes to every car, the others are ended
+  (SIGTERM, then SIGKILL after a deadline), the recorder keeps and finalises what it has.
+- Ctrl-C or SIGTERM to the launcher: the same orderly stop; exit code 130 or 143.
+- The launcher is killed (SIGKILL): its liveliness token vanishes; cars and the recorder are
+  started ``--supervised``, notice within milliseconds, stop and finalise on their own.
+Only processes the launcher started are ended, by PID (their own process groups).
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import math
+import os
+import signal
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import IO, Any
+
+import zenoh
+
+from bus.config import ENV_CONNECT, ENV_MODE, BusSettings
+from bus.keys import RunKeys, new_run_id
+from bus.liveliness import declare_car_token
+from bus.session import EmbeddedRouter, StopFlag, install_signal_handlers, open_session
+from formation.car_process import ENV_RUN_ID, LAUNCHER_ID
+from formation.rundir import RunDirectory, default_run_path, read_json
+from formation.scenario import Scenario, ScenarioError, load_scenario, packaged_scenario
+from formation.telemetry import CarReport, decode_report
+
+log = logging.getLogger("formation.launcher")
+
+TERM_GRACE_S = 5.0  # SIGTERM -> SIGKILL for cars, s
+RECORDER_GRACE_S = 60.0  # time the recorder gets to write metrics and figures after a stop, s
+PROGRESS_S = 1.0
+EXIT_INTERRUPTED = {signal.SIGINT: 130, signal.SIGTERM: 143}
+
+
+@dataclass
+class Child:
+    """A process the launcher started."""
+
+    name: str
+    proc: subprocess.Popen[bytes]
+    log_file: IO[bytes]
+
+    @property
+    def pid(self) -> int:
+        return self.proc.pid
+
+
+def _python_cmd(*args: str) -> list[str]:
+    return [sys.executable, "-m", "formation", *args]
+
+
+class Launcher:
+    """Runs a scenario as separate processes (see the module docstring)."""
+
+    def __init__(
+        self, scenario: Scenario, scenario_path: Path, out: Path,
+        duration_s: float | None = None, quiet: bool = False,
+    ) -> None:
+        self.scenario = scenario
+        self.scenario_path = scenario_path
+        self.rundir = RunDirectory(out)
+        self.duration_s = duration_s
+        self.quiet = quiet
+        self.run_id = new_run_id()
+        self.keys = RunKeys(self.run_id)
+        self.children: list[Child] = []
+        self.reports: dict[str, CarReport] = {}
+
+    # ------------------------------------------------------------------ children
+    def _spawn(self, name: str, args: list[str], env: dict[str, str]) -> Child:
+        log_file = open(self.rundir.log_dir / f"{name}.log", "wb")  # noqa: SIM115
+        proc = subprocess.Popen(
+            _python_cmd(*args), stdin=subprocess.DEVNULL, stdout=log_file,
+            stderr=subprocess.STDOUT, env=env, start_new_session=True,
+        )
+        child = Child(name, proc, log_file)
+        self.children.append(child)
+        return child
+
+    def _start_children(self, connect: list[str], mode: str) -> None:
+        env = dict(os.environ)
+        env[ENV_CONNECT] = ",".join(connect)
+        env[ENV_MODE] = mode
+        env[ENV_RUN_ID] = self.run_id
+        env.setdefault("PYTHONUNBUFFERED", "1")
+        common = ["--scenario", str(self.scenario_path), "--run-id", self.run_id, "--supervised"]
+        if self.duration_s is not None:
+            common += ["--duration", repr(float(self.duration_s))]
+        self._spawn("recorder", ["record", *common, "--out", str(self.rundir.path)], env)
+        for car in self.scenario.chain_order():
+            self._spawn(f"car-{car}", ["car", *common, "--car", car], env)
+
+    def _stop_children(self, session: zenoh.Session | None) -> None:
+        """Orderly stop: stop message, SIGTERM to cars, then the recorder finalises."""
+        if session is not None:
+            try:
+                from bus.messages import Control, encode
+
+                session.put(self.keys.control(), encode(Control(kind="stop", run_id=self.run_id)))
+            except Exception:  # noqa: BLE001 - best effort; signals follow
+                pass
+        cars = [c for c in self.children if c.name != "recorder"]
+        for c in cars:
+            _signal(c, signal.SIGTERM)
+        _wait_all(cars, TERM_GRACE_S)
+        for c in cars:
+            _signal(c, signal.SIGKILL)
+        rec = [c for c in self.children if c.name == "recorder"]
+        for c in rec:
+            _signal(c, signal.SIGTERM)
+        _wait_all(rec, RECORDER_GRACE_S)
+
+    def _reap(self) -> None:
+        """Last resort on every path: no child of ours keeps running."""
+        for c in self.children:
+            if c.proc.poll() is None:
+                _signal(c, signal.SIGKILL)
+        _wait_all(self.children, 5.0)
+        for c in self.children:
+            c.log_file.close()
+
+    # ------------------------------------------------------------------ progress
+    def _drain_reports(self, sub: Any) -> None:
+        while (sample := sub.try_recv()) is not None:
+            r = decode_report(sample.payload.to_bytes())
+            if isinstance(r, CarReport) and r.car in self.scenario.car_ids:
+                self.reports[r.car] = r
+
+    def _progress_line(self) -> str:
+        parts = []
+        t = max((r.t_s for r in self.reports.values() if math.isfinite(r.t_s)), default=math.nan)
+        for car in self.scenario.chain_order():
+            r = self.reports.get(car)
+            if r is None:
+                parts.append(f"{car}: -")
+                continue
+            text = f"{car}: {r.state}"
+            if math.isfinite(r.error_m):
+                text += f" |e| {r.error_m:.4f} m"
+            if self.scenario.car(car).follows is not None and r.state != "waiting":
+                lat = f"{1e3 * r.latency_p50_s:.2f} ms" if math.isfinite(r.latency_p50_s) else "-"
+                text += f" rx {r.samples} lost {r.lost} lat {lat} stale {r.stale_s:.2f} s"
+            parts.append(text)
+        return f"t = {t:7.2f} s | " + " | ".join(parts)
+
+    # ------------------------------------------------------------------ run
+    def run(self) -> int:
+        """Run the scenario; the exit code."""
+        self.rundir.write_scenario(source=self.scenario_path)
+        self.rundir.write_resolved(self.scenario.resolved_dict())
+        stop = StopFlag()
+        install_signal_handlers(stop)
+        external = BusSettings.from_env(self.scenario.bus).connect
+        router: EmbeddedRouter | None = None
+        session_cm = None
+        session: zenoh.Session | None = None
+        code = 1
+        try:
+            if external:
+                settings = BusSettings.from_env(self.scenario.bus)
+                session_cm = open_session(settings)
+                session = session_cm.__enter__()
+                connect, mode = list(settings.connect), settings.mode
+            else:
+                router = EmbeddedRouter().start()
+                session = router.session
+                connect, mode = [router.endpoint], "peer"
+            token = declare_car_token(session, self.keys, LAUNCHER_ID)
+            status = session.declare_subscriber(
+                self.keys.status_all(), zenoh.handlers.FifoChannel(4096)
+            )
+            self._say(f"run {self.run_id}: {self.scenario.summary()}")
+            self._say(f"bus: {'external ' if external else 'embedded router '}{connect[0]}; "
+                      f"run directory {self.rundir.path}")
+            self._start_children(connect, mode)
+            code = self._monitor(stop, status, session)
+            status.undeclare()
+            token.undeclare()
+        except Exception as exc:  # noqa: BLE001 - reported, children still cleaned up
+            log.exception("launcher failed")
+            print(f"formation run: {type(exc).__name__}: {exc}", file=sys.stderr)
+            self._stop_children(session)
+            code = 1
+        finally:
+            self._reap()
+            if session_cm is not None:
+                session_cm.__exit__(None, None, None)
+            if router is not None:
+                router.close()
+        self._summary()
+        return code
+
+    def _monitor(self, stop: StopFlag, status: Any, session: zenoh.Session) -> int:
+        next_progress = time.monotonic() + PROGRESS_S
+        recorder = next(c for c in self.children if c.name == "recorder")
+        while True:
+            self._drain_reports(status)
+            if stop.is_set():
+                signum = stop.signum if stop.signum is not None else signal.SIGINT
+                self._say(f"stopping on signal {signal.Signals(signum).name}; keeping the data")
+                self._stop_children(session)
+                return EXIT_INTERRUPTED.get(signal.Signals(signum), 130)
+            crashed = [
+                c for c in self.children
+                if c is not recorder and c.proc.poll() not in (None, 0)
+            ]
+            if crashed:
+                c = crashed[0]
+                self._say(f"{c.name} exited with code {c.proc.returncode} "
+                          f"(see {self.rundir.log_dir / (c.name + '.log')}); stopping the run")
+                self._stop_children(session)
+                return 1
+            rc = recorder.proc.poll()
+            if rc is not None:
+                cars = [c for c in self.children if c is not recorder]
+                _wait_all(cars, TERM_GRACE_S)
+                bad = [c for c in cars if c.proc.poll() != 0]
+                if rc != 0 or bad:
+                    self._say(f"recorder exited with {rc}; cars not ended cleanly: "
+                              f"{[c.name for c in bad]}")
+                    self._stop_children(session)
+                    return 1
+                return 0
+            now = time.monotonic()
+            if now >= next_progress:
+                self._say(self._progress_line())
+                next_progress = now + PROGRESS_S
+            time.sleep(0.05)
+
+    # ------------------------------------------------------------------ output
+    def _say(self, text: str) -> None:
+        if not self.quiet:
+            print(text, flush=True)
+
+    def _summary(self) -> None:
+        metrics = read_json(self.rundir.metrics_path) if self.rundir.metrics_path.exists() else None
+        if metrics is None:
+            print(f"no metrics.json in {self.rundir.path} (tables kept)")
+            return
+        print(summary_table(metrics))
+        print(f"run directory: {self.rundir.path}")
+
+
+def summary_table(metrics: dict[str, Any]) -> str:
+    """A plain-text table of the per-car, per-link and loop metrics."""
+
+    def f(v: Any, scale: float = 1.0, fmt: str = "{:.3g}") -> str:
+        return "-" if v is None else fmt.format(v * scale)
+
+    lines = [
+        f"{'car':<8}{'role':<9}{'follows':<8}{'rms [mm]':>10}{'max [mm]':>10}"
+        f"{'last10 [mm]':>12}{'global [mm]':>12}{'blend max':>10}"
+        f"{'rate [Hz]':>10}{'late p99 [ms]':>14}{'misses':>7}",
+    ]
+    for cid in metrics.get("chain", []):
+        c = metrics["cars"][cid]
+        loop = c.get("loop") or {}
+        lines.append(
+            f"{cid:<8}{c['role']:<9}{(c['follows'] or '-'):<8}"
+            f"{f(c['rms_error_m'], 1e3):>10}{f(c['max_error_m'], 1e3):>10}"
+            f"{f(c['rms_error_last10s_m'], 1e3):>12}{f(c['global_rms_error_m'], 1e3):>12}"
+            f"{f(c['max_error_blend_m'], 1e3):>10}"
+            f"{f(loop.get('control_rate_hz'), 1, '{:.1f}'):>10}"
+            f"{f(loop.get('tick_lateness_p99_s'), 1e3):>14}"
+            f"{f(loop.get('deadline_misses'), 1, '{:.0f}'):>7}"
+        )
+    links = metrics.get("links") or {}
+    if links:
+        lines.append(
+            f"{'link':<14}{'samples':>8}{'lost':>6}{'rejected':>9}{'lat p50 [ms]':>13}"
+            f"{'p99 [ms]':>9}{'max [ms]':>9}{'stale [s]':>10}"
+        )
+        for name, lk in links.items():
+            lines.append(
+                f"{name:<14}{lk['samples']:>8}{lk['lost']:>6}{lk.get('rejected_total', 0):>9}"
+                f"{f(lk['latency_p50_s'], 1e3):>13}{f(lk['latency_p99_s'], 1e3):>9}"
+                f"{f(lk['latency_max_s'], 1e3):>9}{f(lk['stale_s']):>10}"
+            )
+    return "\n".join(lines)
+
+
+def _signal(child: Child, sig: int) -> None:
+    """Signal one child's process group (it was started in its own session), by PID."""
+    if child.proc.poll() is not None:
+        return
+    try:
+        os.killpg(child.pid, sig)
+    except ProcessLookupError:
+        pass
+    except PermissionError:
+        child.proc.send_signal(sig)
+
+
+def _wait_all(children: list[Child], timeout_s: float) -> None:
+    deadline = time.monotonic() + timeout_s
+    for c in children:
+        remaining = max(0.0, deadline - time.monotonic())
+        try:
+            c.proc.wait(timeout=remaining)
+        except subprocess.TimeoutExpired:
+            pass
+
+
+def cli_run(args: argparse.Namespace) -> int:
+    """``formation run [SCENARIO]``: the product's main job."""
+    path = Path(args.scenario) if args.scenario else packaged_scenario("paper")
+    try:
+        scenario = load_scenario(path)
+    except ScenarioError as exc:
+        print(exc, file=sys.stderr)
+        return 2
+    out = Path(args.out) if args.out else default_run_path(scenario.name)
+    if args.inprocess:
+        from formation.inprocess import run_inprocess
+
+        run_dir = run_inprocess(scenario, out, duration_s=args.duration)
+        metrics = read_json(Path(run_dir) / "metrics.json")
+        print(summary_table(metrics))
+        print(f"run directory: {run_dir}")
+        return 0
+    return Launcher(scenario, path, out, args.duration, bool(args.quiet)).run()

@@ -1,0 +1,384 @@
+"""The recorder: conductor of a distributed run and the only writer of its run directory.
+
+``formation record --scenario FILE --run-id RUN --out DIR`` (started by ``formation run``, or as
+the ``recorder`` service of a compose file):
+
+1. waits until every car of the scenario is alive (liveliness token) and reports ``waiting``;
+2. sends the start message with the shared epoch: run-clock t = 0 at
+   ``epoch = now + START_LEAD_S + preroll_s`` (UNIX s), repeated every 0.2 s until every car has
+   left ``waiting`` (a sample published before a subscription has propagated is lost);
+3. writes every telemetry chunk (`formation.telemetry.TableChunk`) to the run directory as it
+   arrives (``cars/``, ``links/``, ``timing/``; whole lines, flushed every chunk);
+4. ends when every car has sent its final report and every chunk it announced has arrived
+   (or a grace period after a car's liveliness token disappears: a crashed car), or on
+   SIGINT/SIGTERM/loss of the supervising launcher; then writes ``metrics.json`` and the figures
+   from what it has. Data received is never discarded: on any end, the tables on disk are valid.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import os
+import time
+from pathlib import Path
+from typing import Any
+
+import zenoh
+
+from agents.harness import default_preroll_s
+from bus.config import BusSettings
+from bus.keys import RunKeys
+from bus.liveliness import LivelinessWatcher, declare_car_token
+from bus.messages import Control, encode
+from bus.session import StopFlag, install_signal_handlers, open_session
+from formation.car_process import (
+    ENV_RUN_ID,
+    LAUNCHER_ID,
+    bus_settings_for,
+    duration_override,
+)
+from formation.rundir import RunDirectory, TableWriter
+from formation.scenario import Scenario, ScenarioError, load_scenario
+from formation.telemetry import CarReport, TableChunk, decode_chunk, decode_report
+
+log = logging.getLogger("formation.recorder")
+
+RECORDER_ID = "__recorder__"
+START_LEAD_S = 1.0  # from sending the start message to the first pre-roll instant, s
+START_REPEAT_S = 0.2
+CRASH_GRACE_S = 1.0  # after a car's token disappears without a final report, s
+FINAL_GRACE_S = 3.0  # after a final report, for chunks still in flight, s
+
+
+class Recorder:
+    """Conducts one run and records it (see the module docstring)."""
+
+    def __init__(
+        self,
+        scenario: Scenario,
+        run_id: str,
+        out: Path,
+        session: zenoh.Session,
+        stop: StopFlag,
+        supervised: bool = False,
+        duration_s: float | None = None,
+        alive_timeout_s: float = 60.0,
+    ) -> None:
+        self.scenario = scenario
+        self.run_id = run_id
+        self.session = session
+        self.stop = stop
+        self.supervised = supervised
+        self.alive_timeout_s = alive_timeout_s
+        self.keys = RunKeys(run_id)
+        self.cars = list(scenario.car_ids)
+        sim = scenario.to_sim_config()
+        tm = sim.timing
+        self.duration_s = tm.duration_s if duration_s is None else duration_s
+        self.preroll_s = default_preroll_s(sim) if tm.preroll_s is None else float(tm.preroll_s)
+        self.rundir = RunDirectory(out)
+        self.writers: dict[tuple[str, str], TableWriter] = {}
+        self.chunks_seen: dict[tuple[str, str], set[int]] = {}
+        self.reports: dict[str, CarReport] = {}
+        self.final: dict[str, CarReport] = {}
+        self.final_at: dict[str, float] = {}
+        self.gone_at: dict[str, float] = {}
+        self.rejected_chunks = 0
+        self.epoch_unix_s: float | None = None
+
+    # ------------------------------------------------------------------ bus
+    def _declare(self) -> None:
+        s, k = self.session, self.keys
+        self.token = declare_car_token(s, k, RECORDER_ID)
+        self.telemetry_sub = s.declare_subscriber(
+            k.telemetry_all(), zenoh.handlers.FifoChannel(65536)
+        )
+        self.status_sub = s.declare_subscriber(k.status_all(), zenoh.handlers.FifoChannel(4096))
+        self.control_pub = s.declare_publisher(k.control())
+        self.watcher = LivelinessWatcher(s, k)
+
+    def _undeclare(self) -> None:
+        for obj in (self.telemetry_sub, self.status_sub, self.control_pub, self.token):
+            try:
+                obj.undeclare()
+            except Exception:  # noqa: BLE001 - the session may be closing
+                pass
+        self.watcher.close()
+
+    # ------------------------------------------------------------------ draining
+    def _drain_status(self) -> None:
+        while (sample := self.status_sub.try_recv()) is not None:
+            report = decode_report(sample.payload.to_bytes())
+            if isinstance(report, str):
+                log.warning("rejected a status message (%s) on %s", report, sample.key_expr)
+                continue
+            if report.car not in self.cars or self.keys.car_of(str(sample.key_expr)) != report.car:
+                log.warning("status for an unknown or mismatched car %r", report.car)
+                continue
+            self.reports[report.car] = report
+            if report.state in ("stopped", "failed") and report.car not in self.final:
+                self.final[report.car] = report
+                self.final_at[report.car] = time.monotonic()
+
+    def _drain_telemetry(self) -> int:
+        n = 0
+        while (sample := self.telemetry_sub.try_recv()) is not None:
+            chunk = decode_chunk(sample.payload.to_bytes())
+            if isinstance(chunk, str):
+                self.rejected_chunks += 1
+                log.warning("rejected a telemetry chunk (%s) on %s", chunk, sample.key_expr)
+                continue
+            if chunk.car not in self.cars or self.keys.car_of(str(sample.key_expr)) != chunk.car:
+                self.rejected_chunks += 1
+                log.warning("telemetry chunk for an unknown or mismatched car %r", chunk.car)
+                continue
+            self._write_chunk(chunk)
+            n += 1
+        return n
+
+    def _writer(self, chunk: TableChunk) -> TableWriter | None:
+        key = (chunk.car, chunk.table)
+        w = self.writers.get(key)
+        if w is None:
+            if chunk.table == "cars":
+                w = self.rundir.car_writer(chunk.car, flush_every=1)
+            elif chunk.table == "timing":
+                w = self.rundir.timing_writer(chunk.car, flush_every=1)
+            else:
+                pred = self.scenario.car(chunk.car).follows
+                if pred is None:
+                    log.warning("link table from leader %r ignored", chunk.car)
+                    return None
+                w = self.rundir.link_writer(pred, chunk.car, flush_every=1)
+            if tuple(chunk.cols) != w.columns:
+                log.error("chunk columns of %s/%s differ from the table's", *key)
+                w.close()
+                return None
+            self.writers[key] = w
+            self.chunks_seen[key] = set()
+        return w
+
+    def _write_chunk(self, chunk: TableChunk) -> None:
+        w = self._writer(chunk)
+        if w is None:
+            self.rejected_chunks += 1
+            return
+        if tuple(chunk.cols) != w.columns:
+            self.rejected_chunks += 1
+            return
+        seen = self.chunks_seen[(chunk.car, chunk.table)]
+        if chunk.seq in seen:
+            return
+        seen.add(chunk.seq)
+        w.append_rows(chunk.to_array())
+        w.flush()
+
+    # ------------------------------------------------------------------ phases
+    def _check_supervisor(self) -> None:
+        if not self.supervised:
+            return
+        w = self.watcher
+        if w.last_event(LAUNCHER_ID, alive=False) is not None and LAUNCHER_ID not in w.alive:
+            log.warning("recorder: the launcher is gone; finishing with what was recorded")
+            self.stop.set()
+
+    def _wait_ready(self) -> bool:
+        deadline = time.monotonic() + self.alive_timeout_s
+        while not self.stop.is_set():
+            self.watcher.poll()
+            self._drain_status()
+            self._drain_telemetry()
+            self._check_supervisor()
+            alive = self.watcher.alive
+            waiting = {c for c, r in self.reports.items() if r.state == "waiting"}
+            if all(c in alive and c in waiting for c in self.cars):
+                return True
+            if time.monotonic() > deadline:
+                missing = [c for c in self.cars if c not in alive or c not in waiting]
+                raise TimeoutError(
+                    f"recorder: cars not ready within {self.alive_timeout_s:g} s: {missing}"
+                )
+            time.sleep(0.01)
+        return False
+
+    def _start(self) -> None:
+        epoch = time.time() + START_LEAD_S + self.preroll_s
+        self.epoch_unix_s = epoch
+        msg = encode(Control(kind="start", run_id=self.run_id, epoch_unix_s=epoch))
+        t_zero = time.monotonic() + START_LEAD_S + self.preroll_s
+        next_send = 0.0
+        while not self.stop.is_set():
+            now = time.monotonic()
+            self._drain_status()
+            self._drain_telemetry()
+            self.watcher.poll()
+            started = all(
+                c in self.reports and self.reports[c].state != "waiting" for c in self.cars
+            )
+            if started or now > t_zero:
+                return
+            if now >= next_send:
+                self.control_pub.put(msg)
+                next_send = now + START_REPEAT_S
+            time.sleep(0.005)
+
+    def _done(self) -> bool:
+        now = time.monotonic()
+        for car in self.cars:
+            if car in self.final:
+                if not self._complete(car) and now - self.final_at[car] < FINAL_GRACE_S:
+                    return False
+                continue
+            if car not in self.watcher.alive:
+                t_gone = self.gone_at.setdefault(car, now)
+                if now - t_gone < CRASH_GRACE_S:
+                    return False
+                continue
+            self.gone_at.pop(car, None)
+            return False
+        return True
+
+    def _complete(self, car: str) -> bool:
+        announced = self.final[car].chunks
+        for table, n in announced.items():
+            if len(self.chunks_seen.get((car, table), ())) < n:
+                return False
+        return True
+
+    def _record(self) -> None:
+        while not self.stop.is_set():
+            self.watcher.poll()
+            self._drain_status()
+            got = self._drain_telemetry()
+            self._check_supervisor()
+            if self._done():
+                return
+            if not got:
+                time.sleep(0.01)
+
+    def run(self) -> int:
+        """The whole conduct-and-record cycle; the process's exit code."""
+        self._declare()
+        try:
+            if self._wait_ready():
+                self._start()
+                self._record()
+            # Drain what is still in flight (also after a stop request).
+            t_end = time.monotonic() + 0.3
+            while time.monotonic() < t_end:
+                self._drain_status()
+                if not self._drain_telemetry():
+                    time.sleep(0.02)
+            if self.stop.is_set():
+                stop = encode(Control(kind="stop", run_id=self.run_id))
+                self.control_pub.put(stop)
+        finally:
+            for w in self.writers.values():
+                w.close()
+            self._undeclare()
+        self._finalize()
+        failed = [c for c, r in self.final.items() if r.state == "failed"]
+        missing = [c for c in self.cars if c not in self.final]
+        if failed or missing:
+            log.error("recorder: failed cars %s, cars without a final report %s", failed, missing)
+            return 1
+        return 0
+
+    # ------------------------------------------------------------------ results
+    def _finalize(self) -> None:
+        incomplete = {c: self._chunk_gaps(c) for c in self.cars if self._chunk_gaps(c)}
+        extra = {
+            "run_id": self.run_id,
+            "epoch_unix_s": self.epoch_unix_s,
+            "mode": "distributed",
+            "rejected_telemetry_chunks": self.rejected_chunks,
+            "missing_chunks": incomplete,
+            "final_reports": {c: r.model_dump() for c, r in self.final.items()},
+        }
+        try:
+            finalize_run(self.rundir, self.scenario, self.final, extra)
+        except Exception:  # noqa: BLE001 - the tables on disk stay valid whatever happens here
+            log.exception("recorder: metrics or figures failed; the tables are kept")
+
+    def _chunk_gaps(self, car: str) -> dict[str, int]:
+        gaps: dict[str, int] = {}
+        report = self.final.get(car)
+        for table in ("cars", "timing", "links"):
+            seen = self.chunks_seen.get((car, table), set())
+            expected = report.chunks.get(table, 0) if report else (max(seen) + 1 if seen else 0)
+            if len(seen) < expected:
+                gaps[table] = expected - len(seen)
+        return gaps
+
+
+def finalize_run(
+    run: RunDirectory,
+    scenario: Scenario,
+    reports: dict[str, CarReport],
+    extra: dict[str, Any] | None = None,
+) -> dict[str, Any] | None:
+    """Compute ``metrics.json`` and the figures from the tables on disk; return the metrics."""
+    from formation.metrics import compute_metrics
+    from formation.plots import plot_run
+
+    telemetry = {c: t for c, t in run.read_telemetry().items() if len(t.get("t_s", ())) > 0}
+    if not telemetry:
+        log.error("no telemetry recorded in %s", run.path)
+        return None
+    sim = scenario.to_sim_config()
+    cars = [c for c in sim.cars if c.car_id in telemetry]
+    eps = {c.car_id: c.clutch_eps_s for c in cars}
+    links = run.read_links()
+    guards = {c: r.guards for c, r in reports.items() if r.guards}
+    history = {c: r.history_outcomes for c, r in reports.items() if r.history_outcomes}
+    rejected: dict[tuple[str, str], dict[str, int]] = {}
+    for c, r in reports.items():
+        pred = scenario.car(c).follows
+        if pred is not None:
+            rejected[(pred, c)] = dict(r.rejected)
+    metrics = compute_metrics(
+        telemetry, links, cars, eps, run.read_timing(), guards, rejected, history,
+    )
+    if extra:
+        metrics.update(extra)
+    run.write_metrics(metrics)
+    plot_run(run.path)
+    return metrics
+
+
+def cli_record(args: argparse.Namespace) -> int:
+    """``formation record``: conduct and record one run; exit 0 when every car finished."""
+    try:
+        scenario = load_scenario(args.scenario)
+    except ScenarioError as exc:
+        print(exc)
+        return 2
+    run_id = getattr(args, "run_id", None) or os.environ.get(ENV_RUN_ID) or "default"
+    try:
+        settings: BusSettings = bus_settings_for(scenario, getattr(args, "connect", None))
+        duration = duration_override(getattr(args, "duration", None))
+        RunKeys(run_id)
+    except ValueError as exc:
+        print(f"formation record: {exc}")
+        return 2
+    out = Path(args.out)
+    stop = StopFlag()
+    install_signal_handlers(stop)
+    with open_session(settings) as session:
+        rec = Recorder(
+            scenario, run_id, out, session, stop,
+            supervised=bool(getattr(args, "supervised", False)), duration_s=duration,
+            alive_timeout_s=float(getattr(args, "alive_timeout_s", 60.0) or 60.0),
+        )
+        if not (out / "scenario.toml").exists() and scenario.source is not None:
+            rec.rundir.write_scenario(source=scenario.source)
+            rec.rundir.write_resolved(scenario.resolved_dict())
+        try:
+            return rec.run()
+        except TimeoutError as exc:
+            print(exc)
+            return 3
+
+
+__all__ = ["Recorder", "cli_record", "finalize_run", "RECORDER_ID"]

@@ -1,0 +1,117 @@
+"""Telemetry that car processes send to the recorder, and the progress reports of each car.
+
+Only this module owns the wire format of recorded data. A car never writes the run directory
+itself: it batches the rows of its tables and publishes them on its telemetry key, so a car in
+another container or on another machine is recorded exactly like a local one.
+
+Wire format (msgpack map, short keys, schema version 1)::
+
+    TableChunk  {"v": 1, "car": str, "table": "cars" | "links" | "timing", "seq": int,
+                 "cols": [str, ...], "n": int, "data": bytes}   # float64, row-major, n x len(cols)
+    CarReport   {"v": 1, "car": str, "state": str, "t_s": float, ...}   # see the model
+
+``seq`` counts the chunks of one (car, table) from 0, so the recorder detects a missing chunk.
+Telemetry is published reliably with blocking congestion control: losing recorded data is worse
+than slowing a publisher by a few microseconds.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Literal
+
+import msgpack
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
+SCHEMA_VERSION = 1
+TableName = Literal["cars", "links", "timing"]
+MAX_CHUNK_BYTES = 8 * 1024 * 1024
+
+
+class TableChunk(BaseModel):
+    """A batch of rows of one table of one car (float64, row-major)."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    v: Literal[1] = SCHEMA_VERSION
+    car: str = Field(min_length=1, max_length=64)
+    table: TableName
+    seq: int = Field(ge=0)
+    cols: list[str] = Field(min_length=1, max_length=256)
+    n: int = Field(ge=0)
+    data: bytes
+
+    def to_array(self) -> np.ndarray:
+        """Rows as an array of shape (n, len(cols))."""
+        return np.frombuffer(self.data, dtype=np.float64).reshape(self.n, len(self.cols))
+
+
+class CarReport(BaseModel):
+    """A car's state and health, sent at a low rate (progress) and once at the end (summary).
+
+    ``error_m`` is the error the car's own controller sees (measured position against its
+    reference), for the progress display only; the run's metrics use true positions.
+    """
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    v: Literal[1] = SCHEMA_VERSION
+    car: str = Field(min_length=1, max_length=64)
+    state: Literal["waiting", "preroll", "running", "stopped", "failed"]
+    t_s: float = math.nan
+    error_m: float = math.nan
+    mode: int = 0
+    samples: int = 0  # pose samples taken into the reference history
+    lost: int = 0  # impairment drops plus sequence gaps
+    rejected: dict[str, int] = Field(default_factory=dict)
+    latency_p50_s: float = math.nan  # over the last report interval
+    stale_s: float = 0.0
+    deadline_misses: int = 0
+    guards: dict[str, int] = Field(default_factory=dict)
+    history_outcomes: dict[str, int] = Field(default_factory=dict)
+    chunks: dict[str, int] = Field(default_factory=dict)  # chunks sent per table (final report)
+    message: str = ""
+
+
+def encode_chunk(car: str, table: TableName, seq: int, cols: list[str], rows: np.ndarray) -> bytes:
+    """Pack rows (n, len(cols)) into a TableChunk payload."""
+    arr = np.ascontiguousarray(rows, dtype=np.float64)
+    if arr.ndim != 2 or arr.shape[1] != len(cols):
+        raise ValueError(f"rows must have shape (n, {len(cols)}), got {arr.shape}")
+    return msgpack.packb(
+        {"v": SCHEMA_VERSION, "car": car, "table": table, "seq": seq, "cols": cols,
+         "n": int(arr.shape[0]), "data": arr.tobytes()},
+        use_bin_type=True,
+    )
+
+
+def decode_chunk(payload: bytes) -> TableChunk | str:
+    """The chunk, or the reason it was rejected (never raises)."""
+    if len(payload) > MAX_CHUNK_BYTES:
+        return "too_large"
+    try:
+        raw = msgpack.unpackb(payload, raw=False, max_bin_len=MAX_CHUNK_BYTES)
+        chunk = TableChunk.model_validate(raw)
+    except (ValueError, TypeError, msgpack.ExtraData, msgpack.FormatError,
+            msgpack.StackError, ValidationError):
+        return "malformed"
+    if len(chunk.data) != 8 * chunk.n * len(chunk.cols):
+        return "size_mismatch"
+    return chunk
+
+
+def encode_report(report: CarReport) -> bytes:
+    """Pack a CarReport."""
+    return msgpack.packb(report.model_dump(), use_bin_type=True)
+
+
+def decode_report(payload: bytes) -> CarReport | str:
+    """The report, or the reason it was rejected (never raises)."""
+    if len(payload) > 64 * 1024:
+        return "too_large"
+    try:
+        return CarReport.model_validate(msgpack.unpackb(payload, raw=False))
+    except (ValueError, TypeError, msgpack.ExtraData, msgpack.FormatError,
+            msgpack.StackError, ValidationError):
+        return "malformed"
