@@ -26,7 +26,9 @@ Recorded data never goes to a local file: rows are batched (`formation.telemetry
 ``CHUNK_S`` and published reliably on the car's telemetry key for the recorder, so a car on another
 machine is recorded like a local one. Loop timing per tick: ``lateness_s`` (sampling time minus
 deadline), ``compute_s`` (CPU wall time of the tick's work), ``sample_to_actuation_s`` (from the
-sampling time to the input being applied), ``missed`` (the tick began after the next deadline).
+sampling time to the input being applied), ``missed`` (deadlines skipped just before this tick:
+a tick that wakes a whole period late runs at the current period and does not replay the missed
+ones, so the run stays on the clock).
 
 Limitation, stated: the simulated plant applies u_k at the sampling time; the measured
 sample-to-actuation time (tens of microseconds) is recorded, not fed back into the plant.
@@ -365,6 +367,7 @@ class CarProcess:
             t_deadline = k * dt
             _sleep_until(clock, t_deadline)
             t = clock.now()
+            skipped = 0
             if t >= t_deadline + dt:  # overran one or more periods: skip the missed deadlines
                 skipped = min(int((t - t_deadline) / dt), n_ticks - 1 - k)
                 self.deadline_misses += skipped
@@ -382,10 +385,9 @@ class CarProcess:
                 next_pub = math.floor(t_deadline * f_pub + 1e-9) + 1
             compute = perf() - c0
             lateness = t - t_deadline
-            missed = lateness > dt
             self.stale_ticks += rec.stale
             cars_rows.append(rec.row())
-            timing_rows.append((k, t_deadline, lateness, compute, t_applied - t, float(missed)))
+            timing_rows.append((k, t_deadline, lateness, compute, t_applied - t, float(skipped)))
             if (k + 1) % ticks_per_chunk == 0:
                 self._flush()
                 cars_rows, timing_rows = self.tables.cars, self.tables.timing

@@ -6,7 +6,8 @@ It hosts the Zenoh router of the run in its own process (`bus.session.EmbeddedRo
 ephemeral port) unless the scenario or ``FORMATION_ZENOH_CONNECT`` names external routers, starts
 the recorder and one ``formation car`` process per car (each in its own session and process group,
 output in ``<run>/log/``), declares its own liveliness token, shows progress, and at the end
-prints a summary table from ``metrics.json``.
+prints a summary table from ``metrics.json``. ``<run>/log/processes.json`` names the PID of the
+launcher and of every child, for whoever needs to check that nothing keeps running.
 
 - Normal end: the cars stop at ``duration_s``; the recorder writes metrics and figures and exits.
 - A car crashes (non-zero exit): a ``stop`` message goes to every car, the others are ended
@@ -38,7 +39,7 @@ from bus.keys import RunKeys, new_run_id
 from bus.liveliness import declare_car_token
 from bus.session import EmbeddedRouter, StopFlag, install_signal_handlers, open_session
 from formation.car_process import ENV_RUN_ID, LAUNCHER_ID
-from formation.rundir import RunDirectory, default_run_path, read_json
+from formation.rundir import RunDirectory, default_run_path, read_json, write_json
 from formation.scenario import Scenario, ScenarioError, load_scenario, packaged_scenario
 from formation.telemetry import CarReport, decode_report
 
@@ -93,6 +94,8 @@ class Launcher:
         )
         child = Child(name, proc, log_file)
         self.children.append(child)
+        write_json(self.rundir.log_dir / "processes.json",
+                   {"launcher": os.getpid(), **{c.name: c.pid for c in self.children}})
         return child
 
     def _start_children(self, connect: list[str], mode: str) -> None:
