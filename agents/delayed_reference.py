@@ -150,11 +150,52 @@ class InsertOutcome(Enum):
 _Fit = tuple[float, float, list[float], list[float], float, float]  # c, inv_s, ax, ay, x0, y0
 
 
+def _cholesky_solve_4(S: list[float], bx: list[float], by: list[float]):
+    """:func:`_cholesky_solve` for degree 3 (4 x 4), unrolled on scalars (the default, hot path)."""
+    s0, s1, s2, s3, s4, s5, s6 = S
+    tol = _RANK_TOL
+    if s0 <= 0.0:
+        return None
+    l00 = math.sqrt(s0)
+    l10 = s1 / l00
+    l20 = s2 / l00
+    l30 = s3 / l00
+    d = s2 - l10 * l10
+    if d <= tol * s2:
+        return None
+    l11 = math.sqrt(d)
+    l21 = (s3 - l20 * l10) / l11
+    l31 = (s4 - l30 * l10) / l11
+    d = s4 - l20 * l20 - l21 * l21
+    if d <= tol * s4:
+        return None
+    l22 = math.sqrt(d)
+    l32 = (s5 - l30 * l20 - l31 * l21) / l22
+    d = s6 - l30 * l30 - l31 * l31 - l32 * l32
+    if d <= tol * s6:
+        return None
+    l33 = math.sqrt(d)
+    out = []
+    for b0, b1, b2, b3 in (bx, by):
+        z0 = b0 / l00
+        z1 = (b1 - l10 * z0) / l11
+        z2 = (b2 - l20 * z0 - l21 * z1) / l22
+        z3 = (b3 - l30 * z0 - l31 * z1 - l32 * z2) / l33
+        a3 = z3 / l33
+        a2 = (z2 - l32 * a3) / l22
+        a1 = (z1 - l21 * a2 - l31 * a3) / l11
+        a0 = (z0 - l10 * a1 - l20 * a2 - l30 * a3) / l00
+        out.append([a0, a1, a2, a3])
+    return out[0], out[1]
+
+
 def _cholesky_solve(S: list[float], bx: list[float], by: list[float], deg: int):
     """Solve the Hankel normal equations G a = b (G[i][j] = S[i + j]) for two right-hand sides.
 
     Returns (ax, ay) or None when G is numerically rank deficient.
     """
+    if deg == 3:
+        return _cholesky_solve_4(S, bx, by)
     m = deg + 1
     L = [[0.0] * m for _ in range(m)]
     for i in range(m):
@@ -258,6 +299,12 @@ def _poly_eval(fit: _Fit, t: float) -> tuple[float, float, float, float]:
     """(x, y, dx, dy) of a fit at time t (s): m and m/s."""
     c, inv_s, ax, ay, x0, y0 = fit
     u = (t - c) * inv_s
+    if len(ax) == 4:  # the default cubic, unrolled
+        a0, a1, a2, a3 = ax
+        b0, b1, b2, b3 = ay
+        return (x0 + a0 + u * (a1 + u * (a2 + u * a3)), y0 + b0 + u * (b1 + u * (b2 + u * b3)),
+                (a1 + u * (2.0 * a2 + u * 3.0 * a3)) * inv_s,
+                (b1 + u * (2.0 * b2 + u * 3.0 * b3)) * inv_s)
     px = ax[-1]
     py = ay[-1]
     dx = 0.0
