@@ -156,7 +156,7 @@ def extrapolation_error() -> None:
         x, y, _, _ = circle(t)
         h.insert(PositionSample(i, t, t, x, y))
     t_new = 299 * DT
-    print(f"  {'stale_for_s':>11} {'|dp| err mm':>12} {'|dp| err mm/s':>14}")
+    print(f"  {'stale_for_s':>11} {'|p| err mm':>12} {'|dp| err mm/s':>14}")
     for s in (0.01, 0.05, 0.1, 0.2):
         r = h.evaluate(t_new + s)
         x, y, dx, dy = circle(t_new + s)
