@@ -77,13 +77,12 @@ class TickRecord:
 
     def row(self) -> tuple[float, ...]:
         """The telemetry row in ``TELEMETRY_COLUMNS`` order (a, w are the *commanded* input)."""
-        s, o = self.state, self.out
+        o = self.out
         return (
-            self.t_s, s[0], s[1], s[2], s[3], self.y_meas[0], self.y_meas[1],
-            o.e_hat[0], o.e_hat[1], o.e2_hat[0], o.e2_hat[1], o.z1[0], o.z1[1],
-            o.u[0], o.u[1], o.ref_p[0], o.ref_p[1], o.ref_dp[0], o.ref_dp[1], o.c,
-            float(o.mode), float(self.stale), float(o.guard_s_min), float(o.guard_reversal),
-            float(self.saturated),
+            self.t_s, *self.state.tolist(), *self.y_meas.tolist(), *o.e_hat.tolist(),
+            *o.e2_hat.tolist(), *o.z1.tolist(), *o.u.tolist(), *o.ref_p.tolist(),
+            *o.ref_dp.tolist(), o.c, float(o.mode), float(self.stale), float(o.guard_s_min),
+            float(o.guard_reversal), float(self.saturated),
         )
 
 

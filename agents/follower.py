@@ -209,7 +209,7 @@ class FollowerController:
             raise ValueError("FollowerController.step called before start")
         if not (dt_s > 0.0):
             raise ValueError(f"FollowerController.step: dt_s must be > 0, got {dt_s!r}")
-        y = np.asarray(y_meas, dtype=np.float64)
+        y = y_meas if type(y_meas) is np.ndarray else np.asarray(y_meas, dtype=np.float64)
         if y.shape != (2,):
             raise ValueError("FollowerController.step: y_meas must have shape (2,)")
         obs = self.observer
@@ -225,7 +225,7 @@ class FollowerController:
         # 2. Mode.
         g = self.guards
         held = ref.stale and ref.stale_for_s > ref.extrapolated_s
-        rdx, rdy = (0.0, 0.0) if held else (float(ref.dp[0]), float(ref.dp[1]))
+        rdx, rdy = (0.0, 0.0) if held else ref.dp.tolist()
         timed_out = (not ref.valid) or (ref.stale and ref.stale_for_s > self._timeout)
         xi = obs.xi
         if self.mode == MODE_REST:
@@ -246,18 +246,19 @@ class FollowerController:
             g.stale_ticks += 1
         # 3. Law, eq. (22), (23).
         c = clutch(t_s - self._tc, self._eps)
-        e1 = xi[0]
-        e2 = xi[1]
-        z1 = xi[2] if self._use_z else self._zero2
-        ex = float(y[0]) - float(ref.p[0])
-        ey = float(y[1]) - float(ref.p[1])
-        e2x, e2y = float(e2[0]), float(e2[1])
+        xl = xi.tolist()
+        e2x, e2y = xl[1]
+        z1x, z1y = xl[2] if self._use_z else (0.0, 0.0)
+        yx, yy = y.tolist()
+        rpx, rpy = ref.p.tolist()
+        ex = yx - rpx
+        ey = yy - rpy
         if self._unclutched:
             vx, vy = e2x + rdx, e2y + rdy
         else:
             vx, vy = c * e2x + rdx, c * e2y + rdy
-        ax = -c * float(z1[0]) - self.k1 * c * e2x - self.k0 * ex
-        ay = -c * float(z1[1]) - self.k1 * c * e2y - self.k0 * ey
+        ax = -c * z1x - self.k1 * c * e2x - self.k0 * ex
+        ay = -c * z1y - self.k1 * c * e2y - self.k0 * ey
         # Guards.
         s = math.hypot(vx, vy)
         if not math.isfinite(s):
@@ -271,7 +272,8 @@ class FollowerController:
                 vx, vy = self._dir[0] * self._s_min, self._dir[1] * self._s_min
             s = self._s_min
             g.s_min += 1
-        reversal = (vx * float(ref.dp[0]) + vy * float(ref.dp[1])) < 0.0
+        rdpx, rdpy = ref.dp.tolist()
+        reversal = (vx * rdpx + vy * rdpy) < 0.0
         if reversal:
             g.reversal += 1
         self._dir = (vx / s, vy / s)
@@ -282,8 +284,9 @@ class FollowerController:
         self._b_prev[0] = ax
         self._b_prev[1] = ay
         return ControlOutput(
-            u=u, e_hat=e1, e2_hat=e2, z1=np.array(z1), ref_p=ref.p, ref_dp=ref.dp, c=c,
-            mode=self.mode, guard_s_min=s_acted, guard_reversal=reversal,
+            u=u, e_hat=xi[0], e2_hat=xi[1], z1=xi[2] if self._use_z else self._zero2.copy(),
+            ref_p=ref.p, ref_dp=ref.dp, c=c, mode=self.mode, guard_s_min=s_acted,
+            guard_reversal=reversal,
         )
 
     def _resume(self, t_s: float, y: np.ndarray, ref: DelayedReference, xi: np.ndarray) -> None:
