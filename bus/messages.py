@@ -71,7 +71,7 @@ POS_LIMIT_M = 1e6  # |x_m|, |y_m| bound
 TIME_LIMIT_S = 1e9  # |t| bound on any run-clock time in a message (about 31 years)
 SEQ_LIMIT = 2**63  # seq < 2^63
 
-_ID = ID_PATTERN.pattern
+_ID = f"^{ID_PATTERN.pattern}$"  # pydantic patterns search; anchor them
 _CONFIG = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
 CarState = Literal[
@@ -108,7 +108,9 @@ class Status(BaseModel):
     car_id: str = Field(pattern=_ID, max_length=64, description="reporting car")
     state: CarState = Field(description="lifecycle state")
     t_s: float = Field(ge=-TIME_LIMIT_S, le=TIME_LIMIT_S, description="run-clock time (s)")
-    message: str = Field("", max_length=256, description="human-readable detail")
+    message: str = Field(
+        "", max_length=200, description="human-readable detail (the payload stays < 1 KiB)"
+    )
 
 
 class Telemetry(BaseModel):
@@ -328,7 +330,7 @@ def _valid_id(s: str) -> bool:
 
 
 _POSE_FIELDS = WIRE_FIELDS[PoseSample]
-_ALL_POSE_FIELDS = frozenset(PoseSample.model_fields)
+_WIRE_POSE_FIELDS = frozenset(WIRE_FIELDS[PoseSample])  # fields_set as if validated
 _new = object.__new__
 _set = object.__setattr__
 
@@ -341,7 +343,7 @@ def _pose_unchecked(car_id: str, seq: int, t: float, x: float, y: float) -> Pose
         "schema_version": SCHEMA_VERSION, "car_id": car_id, "seq": seq, "t_source_s": t,
         "x_m": x, "y_m": y,
     })
-    _set(obj, "__pydantic_fields_set__", set(_ALL_POSE_FIELDS))
+    _set(obj, "__pydantic_fields_set__", set(_WIRE_POSE_FIELDS))
     _set(obj, "__pydantic_extra__", None)
     _set(obj, "__pydantic_private__", None)
     return obj
