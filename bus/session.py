@@ -13,7 +13,13 @@ with every car given every other car's endpoint, because:
   reports the port it got, read back from its admin space: no port-picking race);
 - a restarted car gets a new ephemeral port and is found again through the router; in (b) its
   port would have to be fixed in advance and known by all others;
-- the latency: measured by ``bench/bench_bus.py --topology`` (figures: MEASUREMENT PENDING).
+- the latency is the same. Measured by ``bench/bench_bus.py --only topology`` on this 2-vCPU
+  host (two processes each publishing 100 Hz to the other, bare put/callback path, 5 runs of 3 s,
+  median of per-run p50 one-way latency):
+  a) peers via embedded router: A->B 0.177 ms, B->A 0.208 ms;
+  b) pure peers, B given A's endpoint: A->B 0.181 ms, B->A 0.174 ms;
+  the differences are within the run-to-run range (0.04-0.06 ms): after gossip the data path is
+  the direct peer link in both cases.
 Docker or multi-host deployments point ``FORMATION_ZENOH_CONNECT`` at a ``zenohd`` router instead;
 a protected deployment (access control) uses clients behind the router.
 
