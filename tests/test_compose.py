@@ -334,16 +334,18 @@ def test_router_routes_between_clients_and_exits_0_on_signal(
 
 # --------------------------------------------------------------------- local-process compose
 
-#: Shortened run: the clutch ends at eps = 2.5 s and the last-10-s window then covers
-#: [RUN_S - 10, RUN_S] = [4, 14] s, all after the clutch.
+#: Shortened run (s): the clutch ends at eps = 2.5 s and the last-10-s window of metrics.json is
+#: then [RUN_S - 10, RUN_S] = [4, 14] s, past the clutch transient.
 RUN_S = 14.0
-#: Convergence bound on the follower's RMS local error over the last 10 s, m. The follower
-#: starts 0.424 m = |(0.3, -0.3)| off its delayed predecessor (the offset rule); the controller
-#: poles are a double pole at -2 rad/s, so an error present at eps = 2.5 s has decayed by
-#: (1 + 2 t) exp(-2 t) <= 0.05 by t = 4 s + ... and the steady ellipse-tracking error of the GPI
-#: loop is of order 1e-3 m. 0.05 m is ~12 % of the initial offset: a formation that did not
-#: converge (or a follower tracking nothing) stays near or above the offset.
-CONVERGED_RMS_M = 0.05
+#: Convergence bound on every car's RMS error over the last 10 s (leader: |p_L - p*|, follower:
+#: the local error |p_F1(t) - p_L(t - T)|), m. Measured on this machine: the in-process harness
+#: (`formation run --inprocess --duration 14`, ideal links, simulated time) gives 3.1e-3 m for
+#: F1 and 2.9e-3 m for L; this distributed run gave 3.4e-3 m and 3.2e-3 m. The follower starts
+#: 0.424 m = |(0.3, -0.3)| off its delayed predecessor, and a follower tracking the wrong delay is
+#: off by about |v| T ~ 0.5 m. 0.02 m leaves 6x the ideal figure for real-time jitter on a busy
+#: machine and is still 20x below the initial offset; a run whose window still holds the clutch
+#: transient already fails it (harness, 13 s run, window [3, 13]: 1.3e-2 m is close, 12 s: 3.3e-2).
+CONVERGED_RMS_M = 0.02
 
 
 @pytest.mark.integration
@@ -424,10 +426,8 @@ def test_compose_services_run_as_local_processes(tmp_path: Path) -> None:
             s["labels"]["formation.car"] for n, s in services.items() if n.startswith("car-")
         }
         assert set(cars) == car_ids
-        followers = [c for c, m in cars.items() if m["role"] == "follower"]
-        assert followers
-        for car_id in followers:
-            m = cars[car_id]
+        assert sorted(m["role"] for m in cars.values()).count("leader") == 1
+        for car_id, m in cars.items():
             assert m["t_end_s"] >= RUN_S - 0.1, m["t_end_s"]
             rms = m["rms_error_last10s_m"]
             assert rms is not None and rms < CONVERGED_RMS_M, (car_id, rms)
