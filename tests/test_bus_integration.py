@@ -315,14 +315,14 @@ def test_a_full_fifo_stalls_the_session_and_is_detected(router, peers):
                          "--wait-subscriber-s", "10", "--progress-every", "60")
         # `sub` is not drained while 60 samples are sent towards its 16 slots.
         assert pub.read_until("PROGRESS 60", timeout_s=10.0) is not None
-        kept = sub.drain(clock.now())
-        stalled = probe.drain(clock.now())
+        stalled = probe.drain(clock.now())  # before `sub` is drained
+        kept = sub.drain(clock.now())  # the held-up backlog may flow in during this drain
         print(f"\nfull 16-slot FIFO: drained {len(kept)}; the session's other subscriber "
               f"(1024 slots, drained) had {len(stalled)} of 60 meanwhile")
         # Zenoh 1.10 does not drop at a full channel: it holds the session's delivery, so the
         # other subscriber of the same session is stalled too (one blocked sample in hand).
         assert sub.counters.fifo_full_drains == 1
-        assert 16 <= len(kept) <= 17 and len(stalled) <= 17
+        assert len(stalled) <= 17 and len(kept) >= 16
         more = collect(sub, clock, 60 - len(kept), timeout_s=10.0)
         seqs = [r.seq for r in kept + more]
         assert seqs[:60] == list(range(60))  # the backlog was held upstream, not lost
