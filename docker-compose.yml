@@ -9,10 +9,14 @@
 # Run (Docker Compose v2.20 or later; from the checkout's top directory):
 #   mkdir -p runs
 #   export RUN_ID=demo FORMATION_UID=$(id -u) FORMATION_GID=$(id -g)
-#   docker compose up --build --detach
+#   docker compose build
+#   docker compose up --detach router   # first: a client car that finds no
+#                                       # router at start exits with an error
+#   docker compose up --detach
 #   docker compose wait recorder   # prints the recorder's exit code
 #   docker compose logs; docker compose down
-# The run directory is written to runs/paper-compose/ (./runs is mounted).
+# The run directory is runs/paper-compose/ (./runs is mounted); the next run
+# overwrites it.
 # The image formation:0.1.0 is built locally from ./Dockerfile; no image is pushed.
 # Without Docker, tests/test_compose.py runs the same services as local processes.
 name: "formation-paper"
