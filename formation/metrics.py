@@ -35,14 +35,15 @@ Top level:
     cars                 per car id, below
     links                per link "src->dst", below
 
-cars.<id>:
+cars.<id>:  (a car without telemetry rows gets rows = 0 and null everywhere else)
     role                 "leader" or "follower"
     follows              predecessor's car id (null for the leader)
     delay_s              T_k, s (0 for the leader)
     cumulative_delay_s   D_k, the sum of the delays along the chain to the leader, s
     eps_s                this car's clutch epsilon: its [eps, end] window starts here, s
     rows                 telemetry rows
-    t_start_s, t_end_s   first and last telemetry time, s
+    t_start_s            first telemetry time, s
+    t_end_s              last telemetry time, s
     rms_error_m          RMS over [eps, end] of e_L (leader) or the local error e_k, m
     max_error_m          max over [eps, end] of the same, m
     rms_error_last10s_m  RMS over [end - 10, end] (null if the run is shorter than 10 s), m
@@ -70,7 +71,8 @@ cars.<id>:
         deadline_misses         sum of timing ``missed`` (distributed only)
         tick_compute_p50_s      median of timing ``compute_s`` (distributed only), s
         tick_compute_p99_s      99th percentile of the same, s
-        sample_to_actuation_p50_s, sample_to_actuation_p99_s  timing ``sample_to_actuation_s``, s
+        sample_to_actuation_p50_s  median of timing ``sample_to_actuation_s``, s
+        sample_to_actuation_p99_s  99th percentile of the same, s
 
 links."<src>-><dst>":
     samples              samples the source published (rows with duplicate = 0)
@@ -278,16 +280,21 @@ def interpolation_bound(table: Table) -> float | None:
 
 
 def error_series(telemetry: Mapping[str, Table], cars: Any) -> dict[str, ErrorSeries]:
-    """Leader tracking error and follower local/global errors, per car (see module docstring)."""
+    """Leader tracking error and follower local/global errors, per car (see module docstring).
+
+    A car without telemetry rows (a car process that died before its first tick) has no entry;
+    the errors that need its path (its followers' local errors, everyone's global errors if it
+    is the leader) are NaN.
+    """
     chain = chain_info(cars)
-    missing = [c for c in chain if c not in telemetry]
-    if missing:
-        raise ValueError(f"no telemetry for cars {missing}")
+    have = {c for c in chain if c in telemetry and len(telemetry[c].get("t_s", ())) > 0}
     lead = leader_id(chain)
     dsum = cumulative_delays(chain)
-    bounds = {cid: interpolation_bound(telemetry[cid]) for cid in chain}
+    bounds = {cid: interpolation_bound(telemetry[cid]) for cid in have}
     out: dict[str, ErrorSeries] = {}
     for cid, info in chain.items():
+        if cid not in have:
+            continue
         tab = telemetry[cid]
         t = _col(tab, "t_s")
         p = np.column_stack([_col(tab, "x_m"), _col(tab, "y_m")])
@@ -296,9 +303,10 @@ def error_series(telemetry: Mapping[str, Table], cars: Any) -> dict[str, ErrorSe
             out[cid] = ErrorSeries(t, np.linalg.norm(p - ref, axis=1), None, 0.0)
             continue
         pred = str(info.follows)
-        p_pred = true_position_at(telemetry[pred], t - info.delay_s)
-        p_lead = true_position_at(telemetry[lead], t - dsum[cid])
-        bs = [bounds[pred], bounds[lead]]
+        nan = np.full((t.size, 2), np.nan)
+        p_pred = true_position_at(telemetry[pred], t - info.delay_s) if pred in have else nan
+        p_lead = true_position_at(telemetry[lead], t - dsum[cid]) if lead in have else nan
+        bs = [bounds.get(pred), bounds.get(lead)]
         bound = None if any(b is None for b in bs) else max(b for b in bs if b is not None)
         out[cid] = ErrorSeries(
             t,
@@ -409,6 +417,22 @@ def _link_metrics(
     }
 
 
+_CAR_FIELDS: tuple[str, ...] = (
+    "role", "follows", "delay_s", "cumulative_delay_s", "eps_s", "rows", "t_start_s", "t_end_s",
+    "rms_error_m", "max_error_m", "rms_error_last10s_m", "max_error_last10s_m", "blend_window_s",
+    "max_error_blend_m", "global_rms_error_m", "global_max_error_m",
+    "global_rms_error_last10s_m", "peak_error_ratio", "interp_error_bound_m", "guards",
+    "guard_ticks", "mode_ticks", "history_outcomes", "loop",
+)  # fmt: skip
+
+
+def _null_car(info: ChainCar, d_s: float, eps: float) -> dict[str, Any]:
+    out: dict[str, Any] = dict.fromkeys(_CAR_FIELDS)
+    out.update(role=info.role, follows=info.follows, delay_s=info.delay_s,
+               cumulative_delay_s=d_s, eps_s=eps, rows=0)
+    return out
+
+
 def _eps_per_car(eps_s: float | Mapping[str, float], chain: Mapping[str, ChainCar]
                  ) -> dict[str, float]:
     if isinstance(eps_s, Mapping):
@@ -440,15 +464,15 @@ def compute_metrics_and_series(
     eps_of = _eps_per_car(eps_s, chain)
     series = error_series(telemetry, chain)
     dsum = cumulative_delays(chain)
-    end_all = max(
-        (float(telemetry[c]["t_s"][-1]) for c in chain if len(telemetry[c]["t_s"])), default=0.0
-    )
+    end_all = max((float(series[c].t_s[-1]) for c in series), default=0.0)
     cars_out: dict[str, Any] = {}
     for cid in chain_order(chain):
-        info, s, tel = chain[cid], series[cid], telemetry[cid]
+        info = chain[cid]
+        if cid not in series:  # no telemetry at all: the car's fields stay null
+            cars_out[cid] = _null_car(info, dsum[cid], eps_of[cid])
+            continue
+        s, tel = series[cid], telemetry[cid]
         t = s.t_s
-        if t.size == 0:
-            raise ValueError(f"car {cid!r}: empty telemetry")
         t0, t1 = float(t[0]), float(t[-1])
         half_tick = 0.5 * float(np.median(np.diff(t))) if t.size > 1 else 0.0
         eps = eps_of[cid]
@@ -513,10 +537,10 @@ def compute_metrics_and_series(
                 cars_out[cid]["peak_error_ratio"] = mine / theirs
     links_out: dict[str, Any] = {}
     for (src, dst), table in sorted((links or {}).items()):
-        follows = dst in chain and chain[dst].follows == src
+        follows = dst in chain and chain[dst].follows == src and dst in series
         links_out[f"{src}->{dst}"] = _link_metrics(
             table,
-            telemetry.get(dst) if follows else None,
+            telemetry[dst] if follows else None,
             (rejected or {}).get((src, dst)),
         )
     metrics = {

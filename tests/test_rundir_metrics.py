@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -415,7 +416,44 @@ def test_chain_from_resolved_dict_and_missing_telemetry() -> None:
     chain = fm.chain_info([{"id": "lead", "role": "leader"},
                            {"id": "f", "role": "follower", "follows": "lead", "delay_s": 0.4}])
     assert chain["f"].delay_s == 0.4 and chain["lead"].delay_s == 0.0
-    with pytest.raises(ValueError, match="no telemetry"):
-        fm.error_series({"lead": telemetry(np.arange(3.0), np.zeros((3, 2)))}, chain)
     with pytest.raises(ValueError, match="eps_s"):
         fm.compute_metrics({}, None, chain, eps_s=-1.0)
+    with pytest.raises(ValueError, match="no value for cars"):
+        fm.compute_metrics({}, None, chain, eps_s={"lead": 1.0})
+
+
+def test_car_without_telemetry_gives_nulls_not_an_error() -> None:
+    """A distributed run where one car process died before its first tick."""
+    t = np.arange(0.0, 3.0, DT)
+    chain = _chain(("L", "leader", None, 0.0), ("F1", "follower", "L", 0.5),
+                   ("F2", "follower", "F1", 0.5))
+    tel = {"L": circle_car(t, circle(t)), "F2": circle_car(t, circle(t - 1.0))}
+    link = {"seq": np.arange(3.0), "t_source_s": np.arange(3) * 0.01,
+            "t_arrival_s": np.arange(3) * 0.01, "injected_delay_s": np.zeros(3),
+            "t_receive_s": np.arange(3) * 0.01, "dropped": np.zeros(3), "duplicate": np.zeros(3)}
+    m = fm.compute_metrics(tel, {("L", "F1"): link}, chain, eps_s=1.5)  # after D = 1 s
+    f1, f2 = m["cars"]["F1"], m["cars"]["F2"]
+    assert f1["rows"] == 0 and f1["rms_error_m"] is None and f1["follows"] == "L"
+    assert set(f1) == set(f2)  # same fields, null where unknown
+    assert f2["rms_error_m"] is None  # its predecessor F1 has no path
+    tol = DT**2 / 8 * R * W**2 + 1e-12
+    assert f2["global_max_error_m"] == pytest.approx(0.0, abs=tol)  # leader is known
+    assert m["links"]["L->F1"]["stale_s"] is None and m["links"]["L->F1"]["samples"] == 3
+
+
+def _doc_fields() -> set[str]:
+    return set(re.findall(r"^\s{4,8}([a-z0-9_]+)", fm.__doc__ or "", flags=re.M))
+
+
+def test_every_metrics_field_is_documented() -> None:
+    t = np.arange(0.0, 3.0, DT)
+    tel = {"L": circle_car(t, circle(t)), "F": circle_car(t, circle(t - 0.5))}
+    link = {c: np.zeros(3) for c in rd.LINK_COLUMNS}
+    timing = {"F": {c: np.arange(3.0) for c in rd.TIMING_COLUMNS}}
+    m = fm.compute_metrics(tel, {("L", "F"): link}, _chain(("L", "leader", None, 0.0),
+                           ("F", "follower", "L", 0.5)), 0.0, timing=timing)
+    documented = _doc_fields()
+    keys = set(m) | set(m["cars"]["F"]) | set(m["cars"]["F"]["loop"]) | set(m["links"]["L->F"])
+    keys -= {"cars", "links"}
+    assert keys - documented == set()
+    assert set(m["cars"]["F"]) == set(fm._CAR_FIELDS)
