@@ -1,0 +1,338 @@
+"""End to end: ``formation run`` starts real processes on the embedded Zenoh router and does its
+job: the cars converge as in the one-process harness, the run directory is complete, and every
+way a run can end (normal, Ctrl-C, SIGTERM, a crashed car, a killed launcher, a bad scenario)
+leaves no process behind and a readable run directory.
+
+Bounds against the harness (``agents.harness.simulate`` on the same scenario and duration, run
+inside the test; same maths, simulated time, ideal 1 kHz loop):
+
+- ``RMS_REL_TOL``: the RMS error over [eps, end] is dominated by the deterministic transient
+  right after the clutch closes (identical initial states and laws), so the distributed value
+  must equal the harness value within 25 %. Measured on a loaded 2-core machine: 0.3 % (F1) and
+  7 % (L) apart, with the loop at ~500 Hz effective rate (skipped deadlines) and stalls up to
+  ~85 ms; 25 % leaves room for a worse loop without hiding a wrong law (a missing disturbance
+  estimate or a wrong delay changes these numbers by factors, not percent).
+- ``LATE_MARGIN_M``: over the last ``LATE_S`` seconds the harness has converged to ~0.1 mm; the
+  real loop converges more slowly (skipped ticks hold the input longer; the sampled-data steady
+  error grows with the square of the period, equations.md "Sampled data"), measured ~1 mm. The
+  distributed late max must stay below the harness late max + 5 mm (5x the measured excess).
+- ``SHRINK``: convergence, not merely boundedness: the late max must be below 10 % of the
+  same run's max over [eps, eps + 1 s] (the harness shrinks it by more than 100x).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import shutil
+import signal
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from formation.rundir import read_json, read_table
+from tests.e2e_util import (
+    SCENARIOS,
+    CarErrors,
+    LaunchedRun,
+    alive_children,
+    fmt_mm,
+    harness_errors,
+    launch,
+    pid_gone,
+    proc_state,
+    read_pids,
+    run_errors,
+    stop_all,
+    wait_exit,
+    wait_for,
+    wait_running,
+)
+
+pytestmark = pytest.mark.integration
+
+DURATION_S = 10.0  # shortened runs (the scenarios run 40 s)
+LATE_S = 2.0  # the "converged" window [end - LATE_S, end], s
+RMS_REL_TOL = 0.25
+LATE_MARGIN_M = 5e-3
+SHRINK = 0.1
+LONG_S = 60.0  # duration of the runs that are interrupted (they never end on their own)
+START_TIMEOUT_S = 60.0  # startup (router, processes, Zenoh sessions) + pre-roll, busy machine
+END_TIMEOUT_S = 90.0  # a normal run's end: duration + the recorder's metrics and figures
+STOP_TIMEOUT_S = 60.0  # signal -> launcher exit: cars 5 s grace + the recorder's finalisation
+ORPHAN_TIMEOUT_S = 15.0  # launcher SIGKILLed -> its cars gone on their own
+RECORDER_ORPHAN_TIMEOUT_S = 45.0  # ... and the recorder, which still draws the figures
+
+
+# ---------------------------------------------------------------------------- checks
+def _assert_all_gone(run: LaunchedRun) -> dict[str, int]:
+    pids = run.pids()
+    assert pids is not None, f"no readable {run.out}/log/processes.json"
+    assert pids["launcher"] == run.pid
+    left = alive_children(pids)
+    assert not left, f"still running after the launcher exited: " \
+        f"{ {n: (p, proc_state(p)) for n, p in left.items()} }"
+    return pids
+
+
+def _assert_readable(out: Path, cars: list[str], need_metrics: bool = True) -> dict:
+    for cid in cars:
+        table = read_table(out / "cars" / f"{cid}.csv")
+        assert table["t_s"].size > 0, f"{cid}: no telemetry rows"
+        assert np.all(np.diff(table["t_s"]) > 0), f"{cid}: t_s not increasing"
+        assert np.all(np.isfinite(table["x_m"])) and np.all(np.isfinite(table["y_m"]))
+    metrics_path = out / "metrics.json"
+    if need_metrics:
+        assert metrics_path.exists(), f"no metrics.json in {out}"
+        metrics = read_json(metrics_path)
+        assert set(metrics["cars"]) == set(cars)
+        return metrics
+    return {}
+
+
+def _assert_complete(out: Path, cars: list[str], links: list[tuple[str, str]]) -> None:
+    for name in ("scenario.toml", "scenario.resolved.json", "metrics.json"):
+        assert (out / name).is_file(), name
+    for cid in cars:
+        assert (out / "cars" / f"{cid}.csv").is_file(), cid
+        assert (out / "timing" / f"{cid}.csv").is_file(), cid
+        timing = read_table(out / "timing" / f"{cid}.csv")
+        assert timing["lateness_s"].size > 0
+    for src, dst in links:
+        assert (out / "links" / f"{src}__{dst}.csv").is_file(), (src, dst)
+    pngs = sorted((out / "figures").glob("*.png"))
+    assert pngs, "no figures"
+    for p in pngs:
+        assert p.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n", p
+
+
+def _print_comparison(
+    name: str, dist: dict[str, CarErrors], harness: dict[str, CarErrors], metrics: dict,
+) -> None:
+    print(f"\n[{name}] errors in mm: distributed vs harness")
+    print(f"{'car':<5}{'rms[eps,end]':>22}{'max[eps,end]':>22}{'max post-clutch':>22}"
+          f"{'max last ' + str(LATE_S) + ' s':>22}")
+    for cid in dist:
+        d, h = dist[cid], harness[cid]
+        print(f"{cid:<5}"
+              + "".join(f"{fmt_mm(a) + ' / ' + fmt_mm(b):>22}" for a, b in (
+                  (d.rms_eps_m, h.rms_eps_m), (d.max_eps_m, h.max_eps_m),
+                  (d.max_post_clutch_m, h.max_post_clutch_m), (d.max_late_m, h.max_late_m))))
+    for cid in metrics["chain"]:
+        loop = metrics["cars"][cid]["loop"] or {}
+        print(f"{cid}: loop {loop.get('control_rate_hz', math.nan):.1f} Hz, "
+              f"lateness p99 {1e3 * (loop.get('tick_lateness_p99_s') or math.nan):.3f} ms, "
+              f"deadline misses {loop.get('deadline_misses')}, "
+              f"tick period max {1e3 * (loop.get('tick_period_max_s') or math.nan):.1f} ms")
+    for lname, lk in (metrics.get("links") or {}).items():
+        print(f"{lname}: samples {lk['samples']} lost {lk['lost']} "
+              f"latency p50 {1e3 * lk['latency_p50_s']:.2f} ms p99 "
+              f"{1e3 * lk['latency_p99_s']:.2f} ms max {1e3 * lk['latency_max_s']:.2f} ms, "
+              f"bus p50 {1e3 * lk['bus_latency_p50_s']:.2f} ms, "
+              f"injected p50 {1e3 * lk['injected_delay_p50_s']:.2f} ms")
+
+
+def _assert_converges(cid: str, d: CarErrors, h: CarErrors) -> None:
+    assert all(math.isfinite(v) for v in (d.rms_eps_m, d.max_late_m, d.max_post_clutch_m)), d
+    assert abs(d.rms_eps_m - h.rms_eps_m) <= RMS_REL_TOL * h.rms_eps_m, (
+        f"{cid}: rms over [eps, end] {d.rms_eps_m:.4g} m vs harness {h.rms_eps_m:.4g} m")
+    assert d.max_late_m <= h.max_late_m + LATE_MARGIN_M, (
+        f"{cid}: max over the last {LATE_S} s {d.max_late_m:.4g} m vs harness "
+        f"{h.max_late_m:.4g} m + {LATE_MARGIN_M} m")
+    assert d.max_late_m <= SHRINK * d.max_post_clutch_m, (
+        f"{cid}: error did not shrink: late max {d.max_late_m:.4g} m, post-clutch max "
+        f"{d.max_post_clutch_m:.4g} m")
+
+
+def _run_to_end(tmp_path: Path, scenario: str) -> tuple[LaunchedRun, dict, float]:
+    out = tmp_path / "run"
+    run = launch(SCENARIOS / f"{scenario}.toml", out, "--duration", str(DURATION_S))
+    t0 = time.monotonic()
+    try:
+        rc = wait_exit(run, END_TIMEOUT_S)
+        wall = time.monotonic() - t0
+        assert rc == 0, f"exit code {rc}\n{run.stdout()[-4000:]}\n{run.stderr()[-4000:]}"
+        _assert_all_gone(run)
+        metrics = read_json(out / "metrics.json")
+    finally:
+        stop_all(run)
+    assert metrics["mode"] == "distributed"
+    for cid in metrics["chain"]:
+        c = metrics["cars"][cid]
+        # the run reached its (shortened) end: rows up to duration - one tick
+        assert c["t_end_s"] >= DURATION_S - 0.05, (cid, c["t_end_s"])
+        assert c["t_end_s"] < DURATION_S, (cid, c["t_end_s"])
+    assert "run directory:" in run.stdout()
+    return run, metrics, wall
+
+
+def _compare_with_harness(name: str, out: Path, metrics: dict) -> tuple[dict, dict]:
+    end = min(metrics["cars"][c]["t_end_s"] for c in metrics["chain"])
+    harness, harness_links = harness_errors(SCENARIOS / f"{name}.toml", DURATION_S, LATE_S)
+    dist = run_errors(out, end, LATE_S)
+    _print_comparison(name, dist, harness, metrics)
+    assert set(dist) == set(harness) == set(metrics["chain"])
+    for cid in metrics["chain"]:
+        _assert_converges(cid, dist[cid], harness[cid])
+    return dist, harness_links
+
+
+def _assert_links_sane(metrics: dict) -> None:
+    for lname, lk in metrics["links"].items():
+        assert lk["samples"] > 0.8 * DURATION_S * 100, (lname, lk["samples"])  # 100 Hz publish
+        # The follower fits p(t - T) from samples around t - T = t - 0.5 s: they must arrive
+        # well within T (latency includes any injected delay).
+        assert lk["latency_p50_s"] < 0.1, (lname, lk["latency_p50_s"])
+        assert lk["stale_s"] == 0.0, (lname, lk["stale_s"])
+
+
+# ---------------------------------------------------------------------------- normal runs
+def test_paper_scenario_converges_like_the_harness(tmp_path: Path) -> None:
+    run, metrics, wall = _run_to_end(tmp_path, "paper")
+    print(f"\n[paper] launcher wall time {wall:.1f} s for a {DURATION_S:g} s run")
+    _assert_complete(run.out, ["L", "F1"], [("L", "F1")])
+    for needle in ("L", "F1", "rms [mm]", "L->F1"):
+        assert needle in run.stdout()
+    _compare_with_harness("paper", run.out, metrics)
+    _assert_links_sane(metrics)
+    assert metrics["links"]["L->F1"]["lost"] == 0  # an ideal link
+
+
+def test_chain3_every_follower_converges(tmp_path: Path) -> None:
+    run, metrics, wall = _run_to_end(tmp_path, "chain3")
+    print(f"\n[chain3] launcher wall time {wall:.1f} s")
+    cars = ["L", "F1", "F2", "F3"]
+    assert metrics["chain"] == cars
+    _assert_complete(run.out, cars, [("L", "F1"), ("F1", "F2"), ("F2", "F3")])
+    _compare_with_harness("chain3", run.out, metrics)
+    _assert_links_sane(metrics)
+
+
+def test_jitter_loss_link_is_impaired_and_follower_converges(tmp_path: Path) -> None:
+    run, metrics, wall = _run_to_end(tmp_path, "jitter_loss")
+    print(f"\n[jitter_loss] launcher wall time {wall:.1f} s")
+    _assert_complete(run.out, ["L", "F1"], [("L", "F1")])
+    _, harness_links = _compare_with_harness("jitter_loss", run.out, metrics)
+    _assert_links_sane(metrics)
+    lk, hk = metrics["links"]["L->F1"], harness_links["L->F1"]
+    print(f"harness L->F1: samples {hk['samples']} lost {hk['lost']} "
+          f"injected p50 {1e3 * hk['injected_delay_p50_s']:.2f} ms")
+    assert lk["lost"] > 0
+    # Bernoulli p = 0.05 over n samples: within 4 binomial standard deviations.
+    n, p = lk["samples"], 0.05
+    assert abs(lk["lost"] / n - p) <= 4 * math.sqrt(p * (1 - p) / n), (lk["lost"], n)
+    # Uniform jitter on [0, 40 ms]: median 20 ms; 1000 samples put it within a few ms.
+    assert 0.015 <= lk["injected_delay_p50_s"] <= 0.025, lk["injected_delay_p50_s"]
+    assert lk["latency_p50_s"] >= lk["injected_delay_p50_s"]
+
+
+# ---------------------------------------------------------------------------- interruptions
+def _start_long(tmp_path: Path, scenario: str = "paper") -> LaunchedRun:
+    run = launch(SCENARIOS / f"{scenario}.toml", tmp_path / "run", "--duration", str(LONG_S),
+                 "--quiet")
+    wait_running(run, ["L", "F1"], 1.0, START_TIMEOUT_S)
+    pids = wait_for(lambda: (p := run.pids()) and {"recorder", "car-L", "car-F1"} <= set(p) and p,
+                    10.0, "processes.json naming every child")
+    assert all(not pid_gone(p) for p in pids.values()), pids
+    return run
+
+
+@pytest.mark.parametrize(("sig", "code"), [(signal.SIGINT, 130), (signal.SIGTERM, 143)],
+                         ids=["sigint", "sigterm"])
+def test_signal_to_the_launcher_stops_everything_and_keeps_the_data(
+    tmp_path: Path, sig: signal.Signals, code: int,
+) -> None:
+    run = _start_long(tmp_path)
+    try:
+        t0 = time.monotonic()
+        os.kill(run.pid, sig)  # the launcher only, as a terminal's Ctrl-C to the foreground job
+        rc = wait_exit(run, STOP_TIMEOUT_S)
+        print(f"\n[{sig.name}] exit {rc} after {time.monotonic() - t0:.1f} s")
+        assert rc == code, f"{rc}\n{run.stdout()[-3000:]}\n{run.stderr()[-3000:]}"
+        _assert_all_gone(run)
+        metrics = _assert_readable(run.out, ["L", "F1"])
+        assert metrics["cars"]["F1"]["t_end_s"] < LONG_S - 1.0  # really stopped early
+    finally:
+        stop_all(run)
+
+
+def test_crashed_car_ends_the_run_with_exit_1(tmp_path: Path) -> None:
+    run = _start_long(tmp_path)
+    try:
+        pids = run.pids()
+        assert pids is not None
+        t0 = time.monotonic()
+        os.kill(pids["car-F1"], signal.SIGKILL)
+        rc = wait_exit(run, STOP_TIMEOUT_S)
+        print(f"\n[crash] exit {rc} after {time.monotonic() - t0:.1f} s")
+        assert rc == 1, f"{rc}\n{run.stdout()[-3000:]}\n{run.stderr()[-3000:]}"
+        assert "car-F1" in run.stdout()
+        _assert_all_gone(run)
+        _assert_readable(run.out, ["L", "F1"])
+    finally:
+        stop_all(run)
+
+
+def test_killed_launcher_children_stop_on_their_own(tmp_path: Path) -> None:
+    run = _start_long(tmp_path)
+    try:
+        pids = run.pids()
+        assert pids is not None
+        t0 = time.monotonic()
+        os.kill(run.pid, signal.SIGKILL)
+        assert run.proc.wait(timeout=10) == -signal.SIGKILL
+        cars = {n: p for n, p in pids.items() if n.startswith("car-")}
+        wait_for(lambda: all(pid_gone(p) for p in cars.values()), ORPHAN_TIMEOUT_S,
+                 f"cars {cars} to stop after the launcher was killed")
+        t_cars = time.monotonic() - t0
+        wait_for(lambda: pid_gone(pids["recorder"]), RECORDER_ORPHAN_TIMEOUT_S,
+                 "the recorder to finish after the launcher was killed")
+        print(f"\n[launcher SIGKILL] cars gone after {t_cars:.1f} s, recorder after "
+              f"{time.monotonic() - t0:.1f} s")
+        assert not alive_children(pids)
+        _assert_readable(run.out, ["L", "F1"])
+    finally:
+        stop_all(run)
+
+
+# ---------------------------------------------------------------------------- bad scenario
+@pytest.mark.parametrize(
+    ("edit", "field_path"),
+    [
+        (("use_disturbance = true", "use_disturbance = true\nbogus_field = 1"),
+         "cars[1] (F1).follower.bogus_field"),
+        (("duration_s = 40.0 ", 'duration_s = "long" '), "scenario.duration_s"),
+    ],
+    ids=["unknown_field", "wrong_type"],
+)
+def test_bad_scenario_exits_2_and_starts_nothing(
+    tmp_path: Path, edit: tuple[str, str], field_path: str,
+) -> None:
+    bad = tmp_path / "bad_paper.toml"
+    shutil.copyfile(SCENARIOS / "paper.toml", bad)
+    text = bad.read_text()
+    assert text.count(edit[0]) == 1
+    bad.write_text(text.replace(edit[0], edit[1]))
+    out = tmp_path / "run"
+    run = launch(bad, out)
+    try:
+        rc = wait_exit(run, 30.0)
+    finally:
+        stop_all(run)
+    output = run.stdout() + run.stderr()
+    assert rc == 2, output
+    assert str(bad) in output
+    assert field_path in output, output
+    assert not out.exists()
+    assert read_pids(out) is None
+    started = [d for d in Path("/proc").iterdir() if d.name.isdigit() and _cmdline_has(d, bad)]
+    assert not started, started
+
+
+def _cmdline_has(proc_dir: Path, path: Path) -> bool:
+    try:
+        return str(path).encode() in (proc_dir / "cmdline").read_bytes()
+    except OSError:
+        return False
