@@ -198,7 +198,10 @@ class CarProcess:
             pred = str(self.cfg.follows)
             imp_cfg = self.scenario.link_impairments()[(pred, self.car_id)]
             seed = self.scenario.link_seeds()[(pred, self.car_id)]
-            impairment = None if imp_cfg.is_ideal else LinkImpairment(imp_cfg, seed)
+            # The subscriber keeps the bounded ground-truth log; the impairment need not.
+            impairment = (
+                None if imp_cfg.is_ideal else LinkImpairment(imp_cfg, seed, record=False)
+            )
             self.pose_sub = PoseSubscriber(
                 s, k.pose(pred), pred, impairment=impairment,
                 fifo_capacity=fifo_capacity_for(self.sim.timing.publish_rate_hz, 2.0),
