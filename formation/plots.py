@@ -227,10 +227,7 @@ def plot_run(run_dir: str | Path) -> list[Path]:
     run.figures_dir.mkdir(exist_ok=True)
     telemetry = run.read_telemetry()
     chain = chain_of_run(run, list(telemetry))
-    known = {c: telemetry[c] for c in chain if c in telemetry}
-    series: dict[str, fm.ErrorSeries] = {}
-    if len(known) == len(chain):
-        series = fm.error_series(known, chain)
+    series = fm.error_series(telemetry, chain)  # cars without telemetry are left out
     lead = fm.leader_id(chain)
     order = _ordered(chain, telemetry)
     out = [

@@ -88,6 +88,14 @@ def test_plot_run_from_resolved_only(tmp_path: Path) -> None:
         plots.chain_of_run(run, run.car_ids())
 
 
+def test_plot_run_with_a_car_that_never_ticked(tmp_path: Path) -> None:
+    run = _synthetic_run(tmp_path / "run")
+    run.car_path("f1").write_text(",".join(rd.TELEMETRY_COLUMNS) + "\n")  # header only
+    names = sorted(p.name for p in plots.plot_run(run.path))
+    assert "time.png" in names and "errors_log.png" in names
+    _png_ok(run.figures_dir / "errors_log.png", min_bytes=4000)
+
+
 def test_cli_plot_on_a_non_run_directory(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
     (tmp_path / "empty").mkdir()
     assert plots.cli_plot(argparse.Namespace(run=str(tmp_path / "empty"))) == 2
