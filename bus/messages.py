@@ -22,9 +22,9 @@ before it looks at the fields, so a later version may change them freely.
 Decoding
 --------
 ``decode_pose`` runs for every received sample (up to 1 kHz per link): it checks the unpacked
-array by hand (about 3 times faster than ``PoseSample.model_validate``) and is tested to agree
-with ``decode_pose_validated``, the same decision made through the pydantic model, which stays
-the documented schema. Both return a ``PoseSample`` or a ``Rejection``; neither raises. When
+array by hand (about twice as fast as ``PoseSample.model_validate``) and is tested to agree with
+``decode_pose_validated``, the same decision made through the pydantic model, which stays the
+documented schema. Both return a ``PoseSample`` or a ``Rejection``; neither raises. When
 several checks fail the reason is the first of: ``too_large``, ``not_msgpack`` / ``truncated`` /
 ``too_deep``, ``wrong_type`` / ``wrong_message`` / ``schema_version`` (header, in that order),
 ``wrong_type`` (any field), ``car_id``, ``non_finite``, ``out_of_range``, ``invalid``.
@@ -455,17 +455,14 @@ def _classify(
     return _rej(RejectReason.INVALID, "invalid")
 
 
-def _validated(obj: list[Any], cls: type[M]) -> M | ValidationError:
+def _validated(obj: list[Any], cls: type[M]) -> M | ValidationError | Rejection:
     data = dict(zip(WIRE_FIELDS[cls], obj[2:], strict=True))
     try:
         return cls.model_validate(data, strict=True)
     except ValidationError as exc:
         return exc
     except Exception as exc:  # noqa: BLE001 - never raise on hostile input
-        return ValidationError.from_exception_data(
-            cls.__name__, [{"type": "value_error", "loc": (), "input": None,
-                            "ctx": {"error": f"validation failed ({type(exc).__name__})"}}],
-        )
+        return _rej(RejectReason.INVALID, f"validation failed ({type(exc).__name__})")
 
 
 def decode_pose_validated(
@@ -476,7 +473,7 @@ def decode_pose_validated(
 ) -> PoseSample | Rejection:
     """``decode_pose`` through ``PoseSample.model_validate`` (strict): the reference decision.
 
-    Same arguments, result and reasons as ``decode_pose`` (tested); about 3 times slower.
+    Same arguments, result and reasons as ``decode_pose`` (tested); about twice as slow.
     """
     obj = _unpack(payload, MAX_PAYLOAD_BYTES)
     if type(obj) is Rejection:
@@ -485,6 +482,8 @@ def decode_pose_validated(
     if bad is not None:
         return bad
     res = _validated(obj, PoseSample)
+    if type(res) is Rejection:
+        return res
     if isinstance(res, ValidationError):
         car = obj[2]
         mismatch = f"car_id {car[:64]!r}, expected {expected_car_id!r}" if (
@@ -518,6 +517,8 @@ def decode(payload: bytes, model: type[M], max_bytes: int = MAX_PAYLOAD_BYTES) -
     if bad is not None:
         return bad
     res = _validated(obj, model)
+    if type(res) is Rejection:
+        return res
     if isinstance(res, ValidationError):
         return _classify(res, car_field=False)
     return res
