@@ -33,6 +33,9 @@ Mode = Literal["peer", "client", "router"]
 ENV_CONNECT = "FORMATION_ZENOH_CONNECT"
 ENV_MODE = "FORMATION_ZENOH_MODE"
 ENV_LISTEN = "FORMATION_ZENOH_LISTEN"
+ENV_CONNECT_TIMEOUT = "FORMATION_ZENOH_CONNECT_TIMEOUT_MS"
+CLIENT_CONNECT_TIMEOUT_MS = 30_000  # a client waits this long for its router (containers start
+# in any order); Zenoh's own default makes a client fail at once when no router is up yet
 
 LOOPBACK_EPHEMERAL = "tcp/127.0.0.1:0"
 
@@ -102,7 +105,8 @@ class BusSettings(BaseModel):
     multicast_scouting : enable UDP multicast discovery (off unless explicitly enabled).
     gossip : gossip scouting (peers learn about each other through a router and connect directly).
     timestamping : stamp published samples with the session's HLC (`sample.timestamp`).
-    connect_timeout_ms : `connect/timeout_ms`; None: Zenoh's default, -1: block until connected.
+    connect_timeout_ms : `connect/timeout_ms`; None: 30 s for a client (so a container may start
+        before its router), Zenoh's default otherwise; -1: block until connected.
     retry_period_init_ms, retry_period_max_ms, retry_period_increase_factor : connect back-off.
     scouting_delay_ms : how long `open()` waits for scouting (0: return at once).
     adminspace : expose the session's admin space (read only); the embedded router uses it to report
@@ -168,8 +172,11 @@ class BusSettings(BaseModel):
                 "period_increase_factor": self.retry_period_increase_factor,
             },
         }
-        if self.connect_timeout_ms is not None:
-            connect["timeout_ms"] = self.connect_timeout_ms
+        timeout = self.connect_timeout_ms
+        if timeout is None and self.mode == "client":
+            timeout = CLIENT_CONNECT_TIMEOUT_MS
+        if timeout is not None:
+            connect["timeout_ms"] = timeout
         scouting: dict[str, Any] = {
             "multicast": {"enabled": self.multicast_scouting},
             "gossip": {"enabled": self.gossip},
@@ -194,7 +201,7 @@ class BusSettings(BaseModel):
     def from_env(
         cls, base: BusSettings | None = None, environ: Mapping[str, str] | None = None
     ) -> BusSettings:
-        """Apply ``FORMATION_ZENOH_CONNECT``, ``FORMATION_ZENOH_MODE``, ``FORMATION_ZENOH_LISTEN``.
+        """Apply ``FORMATION_ZENOH_CONNECT``, ``_MODE``, ``_LISTEN`` and ``_CONNECT_TIMEOUT_MS``.
 
         Parameters
         ----------
@@ -216,6 +223,12 @@ class BusSettings(BaseModel):
             update["mode"] = mode
         if ENV_LISTEN in env:
             update["listen"] = split_endpoints(env[ENV_LISTEN], ENV_LISTEN)
+        if env.get(ENV_CONNECT_TIMEOUT, "").strip():
+            text = env[ENV_CONNECT_TIMEOUT].strip()
+            if not text.lstrip("-").isdigit() or int(text) < -1:
+                raise ValueError(f"{ENV_CONNECT_TIMEOUT}: expected an integer >= -1 (ms), got "
+                                 f"{text!r}")
+            update["connect_timeout_ms"] = int(text)
         data = base.model_dump()
         data.update(update)
         return cls.model_validate(data)
