@@ -448,3 +448,18 @@ def test_rejection_counter_counts_and_rate_limits(caplog):
 def test_rejection_counter_rejects_bad_interval():
     with pytest.raises(ValueError, match="log_interval_s"):
         RejectionCounter(log_interval_s=-1.0)
+
+
+def test_fast_decoded_sample_behaves_like_a_validated_model():
+    b = _pack(*GOOD)
+    fast = decode_pose(b, "car1")
+    ref = decode_pose_validated(b, "car1")
+    assert isinstance(fast, PoseSample) and fast == ref
+    assert hash(fast) == hash(ref)
+    assert repr(fast) == repr(ref)
+    assert fast.model_dump() == ref.model_dump()
+    with pytest.raises(ValidationError):
+        fast.x_m = 0.0  # type: ignore[misc]
+    moved = fast.model_copy(update={"x_m": 9.0})
+    assert moved.x_m == 9.0 and fast.x_m == 2.0
+    assert encode(fast) == b
