@@ -150,7 +150,7 @@ def plot_xy(telemetry: Mapping[str, Table], order: Sequence[str], lead: str | No
         step = max(1, len(tab["x_m"]) // _MAX_POINTS)
         xs, ys = np.append(tab["x_m"][::step], tab["x_m"][-1:]), np.append(
             tab["y_m"][::step], tab["y_m"][-1:])
-        (line,) = ax.plot(xs, ys, lw=1.0, label=cid)
+        (line,) = ax.plot(xs, ys, lw=2.0 if cid == lead else 1.0, label=cid)  # visible under
         if len(tab["x_m"]):
             ax.plot(tab["x_m"][0], tab["y_m"][0], "o", color=line.get_color(), ms=4)
     ax.set_aspect("equal", adjustable="datalim")

@@ -21,7 +21,8 @@ Crash safety: a :class:`TableWriter` writes only whole lines, in one ``write`` c
 an unbuffered file, so a process killed at any moment leaves a file whose complete lines are all
 valid rows; it loses at most the rows not yet flushed (``flush_every`` rows). :func:`read_table`
 ignores a truncated last line (one without its ``\\n``), so a file written by a killed process
-(or one still being written) is always readable.
+(or one still being written) is always readable. Files are not fsync'ed (a killed process loses
+nothing the kernel has; a power cut may); JSON files are (:func:`write_json`).
 """
 
 from __future__ import annotations
