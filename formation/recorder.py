@@ -327,7 +327,7 @@ def finalize_run(
         log.error("no telemetry recorded in %s", run.path)
         return None
     sim = scenario.to_sim_config()
-    cars = [c for c in sim.cars if c.car_id in telemetry]
+    cars = list(sim.cars)  # a car without telemetry (died early) gets null metrics
     eps = {c.car_id: c.clutch_eps_s for c in cars}
     links = run.read_links()
     guards = {c: r.guards for c, r in reports.items() if r.guards}

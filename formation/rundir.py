@@ -14,7 +14,7 @@ write through it, and ``formation/metrics.py`` and ``formation/plots.py`` read t
     <run>/log/                     launcher and per-car logs
 
 CSV format: one header line of column names, then one line per row, comma separated, numbers as
-``%.9g`` (``%.17g`` for time stamps, whose names start with ``t_``, so run-clock stamps far from
+``%.15g`` (``%.17g`` for time stamps, whose names start with ``t_``, so run-clock stamps far from
 the epoch keep sub-microsecond resolution), ``nan`` for a missing value, ``\\n`` line ends.
 
 Crash safety: a :class:`TableWriter` writes only whole lines, in one ``write`` call per chunk on
@@ -63,12 +63,16 @@ METRICS_FILE = "metrics.json"
 SUBDIRS: tuple[str, ...] = ("cars", "links", "timing", "figures", "log")
 
 _NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]*$")
-_DEFAULT_FMT = "%.9g"
+_DEFAULT_FMT = "%.15g"
 _TIME_FMT = "%.17g"
 
 
 def column_format(name: str) -> str:
-    """printf format of a column: ``%.17g`` for time stamps (``t_*``), ``%.9g`` otherwise."""
+    """printf format of a column: ``%.17g`` for time stamps (``t_*``), ``%.15g`` otherwise.
+
+    15 significant digits keep round-off-level errors readable (a leader 4 m from the origin
+    tracks its reference to ~1e-13 m: ``%.9g`` would round that to 1e-8 m).
+    """
     return _TIME_FMT if name.startswith("t_") else _DEFAULT_FMT
 
 

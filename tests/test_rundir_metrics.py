@@ -457,3 +457,16 @@ def test_every_metrics_field_is_documented() -> None:
     keys -= {"cars", "links"}
     assert keys - documented == set()
     assert set(m["cars"]["F"]) == set(fm._CAR_FIELDS)
+
+
+def test_csv_keeps_round_off_level_differences(tmp_path: Path) -> None:
+    """A leader at 4 m tracking p* to 1e-13 m must not read back as 0 or 1e-8 m of error."""
+    from formation.rundir import read_table, write_table
+
+    x = np.array([4.0, 4.0 + 1.3e-13, -3.999999999999871])
+    ref = np.array([4.0, 4.0, -4.0])
+    write_table(tmp_path / "t.csv", {"t_s": np.arange(3.0), "x_m": x, "ref_x_m": ref},
+                ("t_s", "x_m", "ref_x_m"))
+    back = read_table(tmp_path / "t.csv")
+    err = back["x_m"] - back["ref_x_m"]
+    np.testing.assert_allclose(err, x - ref, rtol=0.05, atol=1e-15)
