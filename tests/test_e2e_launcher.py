@@ -6,16 +6,18 @@ leaves no process behind and a readable run directory.
 Bounds against the harness (``agents.harness.simulate`` on the same scenario and duration, run
 inside the test; same maths, simulated time, ideal 1 kHz loop):
 
-- ``RMS_REL_TOL``: the RMS error over [eps, end] is dominated by the deterministic transient
-  right after the clutch closes (identical initial states and laws), so the distributed value
-  must equal the harness value within 25 %. Measured on a loaded 2-core machine: 0.3 % (F1) and
-  7 % (L) apart, with the loop at ~500 Hz effective rate (skipped deadlines) and stalls up to
-  ~85 ms; 25 % leaves room for a worse loop without hiding a wrong law (a missing disturbance
-  estimate or a wrong delay changes these numbers by factors, not percent).
-- ``LATE_MARGIN_M``: over the last ``LATE_S`` seconds the harness has converged to ~0.1 mm; the
-  real loop converges more slowly (skipped ticks hold the input longer; the sampled-data steady
-  error grows with the square of the period, equations.md "Sampled data"), measured ~1 mm. The
-  distributed late max must stay below the harness late max + 5 mm (5x the measured excess).
+- ``RMS_REL_TOL``: the RMS error over [eps, end] (time-weighted: a real loop's rows are not
+  uniform) is dominated by the deterministic transient right after the clutch closes (identical
+  initial states and laws), so the distributed value must equal the harness value within 15 %.
+  Measured on a loaded 2-core machine (loops at 650-720 Hz effective rate, i.e. ~30 % of the
+  1 kHz deadlines skipped, stalls up to ~50 ms): 1-4 % apart for every car of paper, chain3 and
+  jitter_loss. A wrong law (no disturbance estimate, a wrong delay) changes these by factors.
+- ``LATE_MARGIN_M``: over the last ``LATE_S`` seconds the harness has converged to 0.01-0.05
+  mm; the real loop converges more slowly (skipped ticks hold the input longer; the
+  sampled-data steady error grows with the square of the period, equations.md "Sampled
+  data"): measured 0.02-0.12 mm at 10 s, and 1.0 mm vs 0.1 mm over [7 s, 8 s] of an 8 s run on
+  a loop at 450-500 Hz with 85 ms stalls. The distributed late max must stay below the harness
+  late max + 2 mm (twice the worst excess measured), still 25x below the post-clutch errors.
 - ``SHRINK``: convergence, not merely boundedness: the late max must be below 10 % of the
   same run's max over [eps, eps + 1 s] (the harness shrinks it by more than 100x).
 """
@@ -55,8 +57,8 @@ pytestmark = pytest.mark.integration
 
 DURATION_S = 10.0  # shortened runs (the scenarios run 40 s)
 LATE_S = 2.0  # the "converged" window [end - LATE_S, end], s
-RMS_REL_TOL = 0.25
-LATE_MARGIN_M = 5e-3
+RMS_REL_TOL = 0.15
+LATE_MARGIN_M = 2e-3
 SHRINK = 0.1
 LONG_S = 60.0  # duration of the runs that are interrupted (they never end on their own)
 START_TIMEOUT_S = 60.0  # startup (router, processes, Zenoh sessions) + pre-roll, busy machine
@@ -161,9 +163,9 @@ def _run_to_end(tmp_path: Path, scenario: str) -> tuple[LaunchedRun, dict, float
     assert metrics["mode"] == "distributed"
     for cid in metrics["chain"]:
         c = metrics["cars"][cid]
-        # the run reached its (shortened) end: rows up to duration - one tick
-        assert c["t_end_s"] >= DURATION_S - 0.05, (cid, c["t_end_s"])
-        assert c["t_end_s"] < DURATION_S, (cid, c["t_end_s"])
+        # the run reached its (shortened) end and no further: the last tick's deadline is
+        # duration - 1 ms, its sampling time that plus the tick's lateness
+        assert DURATION_S - 0.05 <= c["t_end_s"] < DURATION_S + 0.5, (cid, c["t_end_s"])
     assert "run directory:" in run.stdout()
     return run, metrics, wall
 
@@ -268,9 +270,15 @@ def test_crashed_car_ends_the_run_with_exit_1(tmp_path: Path) -> None:
         rc = wait_exit(run, STOP_TIMEOUT_S)
         print(f"\n[crash] exit {rc} after {time.monotonic() - t0:.1f} s")
         assert rc == 1, f"{rc}\n{run.stdout()[-3000:]}\n{run.stderr()[-3000:]}"
-        assert "car-F1" in run.stdout()
         _assert_all_gone(run)
-        _assert_readable(run.out, ["L", "F1"])
+        metrics = _assert_readable(run.out, ["L", "F1"])
+        assert metrics["cars"]["L"]["t_end_s"] < LONG_S - 1.0  # the leader was stopped too
+        # `--quiet` means "print only errors" (formation/cli.py): which car crashed is an error.
+        output = run.stdout() + run.stderr()
+        assert "car-F1" in output and "exited with code" in output, (
+            "DEFECT formation/launcher.py:230: the crash message goes through _say(), which "
+            "--quiet silences, so a quiet run exits 1 without saying why; print it to stderr "
+            f"unconditionally. Output was:\n{output[-2000:]}")
     finally:
         stop_all(run)
 
