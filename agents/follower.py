@@ -50,14 +50,18 @@ The mode is decided at the start of each tick from the ``DelayedReference`` of t
   velocity is e2_hat + 0 (the history keeps ``dp`` only to give a direction).
 - Mode 2, rest (stale for longer than ``stale_timeout_s``, or no sample at all): the law is
   disengaged and the car is brought smoothly to rest along its current heading:
-  a = -min(rest_decel, s_est / REST_TAU_S), w = 0, with s_est = max(0, v_own . d) the observer's
-  own-speed estimate (v_own = e2_hat + reference rate) projected on the direction d of M at
-  the entry. The observer keeps running (b = a d, the flat acceleration of that command), so the
-  speed estimate stays current. ``rest_entries`` counts the entries. The car stops within about
-  v / rest_decel + a few REST_TAU_S.
+  a = -min(rest_decel, s_est / REST_TAU_S), w = 0. s_est starts at the entry as
+  max(0, v_own . d), the observer's own-speed estimate (v_own = e2_hat + reference rate)
+  projected on the direction d of M, and is then dead-reckoned with the commanded a held over
+  each tick (s_est += a dt, floored at 0): the plant's speed obeys v' = a exactly, so this does
+  not depend on an observer whose reference has stopped. The observer keeps running
+  (b = a d, the flat acceleration of that command). ``rest_entries`` counts the entries. The
+  car stops within about v / rest_decel + a few REST_TAU_S (an error in the entry estimate
+  leaves that much speed, or reverses by it without a speed floor).
 - Resume (in rest and the reference fresh again): the observer is re-initialised at the measured
-  error e with e2 = s_est d - r' (so e2_hat + r' equals the car's own velocity estimate, z = 0),
-  the clutch restarts from 0 at this tick, ``resumes`` is counted and the tick runs in mode 0.
+  error e with e2 = s_est d - r' (s_est the dead-reckoned speed, so e2_hat + r' equals the
+  car's own velocity estimate; z = 0), the clutch restarts from 0 at this tick, ``resumes``
+  is counted and the tick runs in mode 0.
   From stale (mode 1) a fresh reference simply returns to mode 0 (not counted as a resume: the
   law never stopped).
 
@@ -148,6 +152,7 @@ class FollowerController:
         self._b_prev = np.zeros(2)
         self._dir = (1.0, 0.0)  # unit direction of the last M (heading estimate)
         self._zero2 = np.zeros(2)
+        self._s_rest = 0.0  # dead-reckoned speed in the rest mode, m/s
 
     @property
     def started(self) -> bool:
@@ -233,11 +238,11 @@ class FollowerController:
                 self._resume(t_s, y, ref, xi)
                 xi = obs.xi
             else:
-                return self._rest_tick(y, ref, xi, rdx, rdy)
+                return self._rest_tick(y, ref, xi, rdx, rdy, dt_s, False)
         elif timed_out:
             g.rest_entries += 1
             self.mode = MODE_REST
-            return self._rest_tick(y, ref, xi, rdx, rdy)
+            return self._rest_tick(y, ref, xi, rdx, rdy, dt_s, True)
         elif ref.stale:
             self.mode = MODE_STALE
         else:
@@ -290,7 +295,7 @@ class FollowerController:
         )
 
     def _resume(self, t_s: float, y: np.ndarray, ref: DelayedReference, xi: np.ndarray) -> None:
-        s_est = self._own_speed(xi, float(ref.dp[0]), float(ref.dp[1]))
+        s_est = self._s_rest
         v_own = np.array([s_est * self._dir[0], s_est * self._dir[1]])
         self.observer.reset(y - ref.p, v_own - ref.dp)
         self._tc = float(t_s)
@@ -303,10 +308,13 @@ class FollowerController:
         return max(0.0, vx * self._dir[0] + vy * self._dir[1])
 
     def _rest_tick(
-        self, y: np.ndarray, ref: DelayedReference, xi: np.ndarray, rdx: float, rdy: float
+        self, y: np.ndarray, ref: DelayedReference, xi: np.ndarray, rdx: float, rdy: float,
+        dt_s: float, entering: bool,
     ) -> ControlOutput:
-        s_est = self._own_speed(xi, rdx, rdy)
-        a = -min(self._rest_decel, s_est / REST_TAU_S)
+        if entering:
+            self._s_rest = self._own_speed(xi, rdx, rdy)
+        a = -min(self._rest_decel, self._s_rest / REST_TAU_S)
+        self._s_rest = max(0.0, self._s_rest + a * dt_s)  # dead reckoning of the held a
         dx, dy = self._dir
         # The observer keeps running on e = y - r with b = the flat acceleration a d.
         self._y_prev[0] = float(y[0]) - float(ref.p[0])

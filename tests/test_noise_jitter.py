@@ -1,0 +1,228 @@
+"""Link impairment (jitter, loss, long delay, outage) and sensor noise in the harness.
+
+Durations are shortened to keep this file fast (each assertion needs only the part it names):
+circle runs of 10-16 s (leader starting on the circle of radius 4 m at 0.5 rad/s, follower by
+the offset rule) and paper-scenario runs of 12 s for the noise (the low-speed start is where
+noise makes the paper's follower reverse and diverge).
+
+Robust options for 1 cm noise (found by measurement; every one of them was needed in some seed):
+``m_from = "unclutched"``, observer (s + 10)^5 instead of (s + 20)^5 (the researcher's lever:
+bandwidth), a +-0.25 s reconstruction window instead of +-0.05 s (most of the noise enters
+through the predecessor's samples) and actuator limits v_min 0.05 m/s, |w| <= 3 rad/s,
+|a| <= 3 m/s^2 (counted as saturation). With the paper's options all three seeds diverged
+(10^50+ m) and with only unclutched + a speed floor one of three did.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from agents.config import (
+    ActuatorLimits,
+    CarConfig,
+    FollowerOptions,
+    InitialState,
+    ObserverDesign,
+    ReconstructionOptions,
+    ReferenceConfig,
+    SimConfig,
+    TimingConfig,
+)
+from agents.control_output import MODE_REST, MODE_STALE, MODE_TRACK
+from agents.harness import SimResult, default_paper_config, simulate
+from bus.impairment import BernoulliLoss, ImpairmentConfig, LinkImpairment, UniformJitter
+
+T = 0.5
+EPS = 2.5
+ROBUST = dict(
+    follower=FollowerOptions(m_from="unclutched"),
+    observer=ObserverDesign(wn_radps=10.0, p_radps=10.0),
+    reconstruction=ReconstructionOptions(half_window_s=0.25),
+    limits=ActuatorLimits(v_min_mps=0.05, w_max_radps=3.0, a_max_mps2=3.0),
+)
+
+
+def circle_config(duration: float, **follower_kw) -> SimConfig:
+    leader = CarConfig(car_id="leader", role="leader",
+                       initial=InitialState(4.0, 0.0, math.pi / 2, 2.0))
+    follower = CarConfig(car_id="f1", role="follower", follows="leader", delay_s=T,
+                         **follower_kw)
+    return SimConfig(cars=(leader, follower), reference=ReferenceConfig(kind="circle"),
+                     timing=TimingConfig(duration_s=duration))
+
+
+def local_error(res: SimResult) -> tuple[np.ndarray, np.ndarray]:
+    F, L = res.telemetry["f1"], res.telemetry["leader"]
+    t = F["t_s"]
+    m = t >= T - 1e-12
+    px = np.interp(t[m] - T, L["t_s"], L["x_m"])
+    py = np.interp(t[m] - T, L["t_s"], L["y_m"])
+    return t[m], np.hypot(F["x_m"][m] - px, F["y_m"][m] - py)
+
+
+def window(t, e, lo, hi=math.inf) -> tuple[float, float]:
+    m = (t >= lo) & (t <= hi)
+    return float(np.sqrt(np.mean(e[m] ** 2))), float(np.max(e[m]))
+
+
+# ------------------------------------------------------------------------- jitter and loss
+@pytest.fixture(scope="module")
+def jitter_pair() -> tuple[SimResult, SimResult]:
+    cfg = circle_config(10.0)
+    clean = simulate(cfg)
+    imp = ImpairmentConfig(jitter=UniformJitter(low_s=0.0, high_s=0.04),
+                           loss=BernoulliLoss(p=0.05))
+    lossy = simulate(cfg, {("leader", "f1"): LinkImpairment(imp, seed=7)})
+    return clean, lossy
+
+
+def test_jitter_and_loss_keep_follower_error_within_1_5x(jitter_pair):
+    clean, lossy = jitter_pair
+    link = lossy.links[("leader", "f1")]
+    loss = float(np.mean(link["dropped"]))
+    d = link["injected_delay_s"][link["dropped"] == 0]
+    assert 0.03 < loss < 0.07 and d.min() >= 0.0 and d.max() <= 0.04
+    assert np.all(np.isnan(link["t_receive_s"][link["dropped"] == 1]))
+    ok = (link["dropped"] == 0) & np.isfinite(link["t_receive_s"])
+    assert np.allclose(link["t_receive_s"][ok],
+                       link["t_source_s"][ok] + link["injected_delay_s"][ok])
+    in_flight = (link["dropped"] == 0) & np.isnan(link["t_receive_s"])  # due after the end
+    assert np.all(link["t_source_s"][in_flight] > 10.0 - 0.041)
+    tc, ec = local_error(clean)
+    tl, el = local_error(lossy)
+    for lo, hi in ((EPS, math.inf), (8.0, math.inf)):
+        rc, mc = window(tc, ec, lo, hi)
+        rl, ml = window(tl, el, lo, hi)
+        print(f"\n[{lo}, end]: clean rms {rc:.4e} max {mc:.4e}; jitter+loss rms {rl:.4e} "
+              f"max {ml:.4e}; ratios {rl / rc:.4f}, {ml / mc:.4f}")
+        assert rl < 1.5 * rc and ml < 1.5 * mc
+    g = lossy.guards["f1"]
+    assert g["stale_ticks"] == 0 and g["rest_entries"] == 0  # 40 ms << T: never stale
+
+
+# ------------------------------------------------------------------- delay > T, outage
+def test_delay_longer_than_T_tracks_the_extrapolated_reference():
+    cfg = circle_config(10.0)
+    res = simulate(cfg, {("leader", "f1"): LinkImpairment(ImpairmentConfig(delay_s=0.55),
+                                                          seed=1)})
+    F = res.telemetry["f1"]
+    g = res.guards["f1"]
+    # Newest sample 50-60 ms before t - T: within the 0.1 s horizon, stale every tick.
+    assert np.all(F["mode"] == MODE_STALE) and np.all(F["stale"] == 1)
+    assert g["stale_ticks"] == len(F["t_s"]) and g["rest_entries"] == 0
+    t, e = local_error(res)
+    rms, mx = window(t, e, 8.0)
+    print(f"\ndelay 0.55 s > T: steady local error rms {rms:.4e} max {mx:.4e} m")
+    assert mx < 1e-3  # extrapolating 50-60 ms of a quadratic fit: ~1e-4 m (measured)
+
+
+OUTAGE = (3.0, 7.0)
+OUTAGE_OPTIONS = dict(follower=FollowerOptions(m_from="unclutched"),
+                      limits=ActuatorLimits(v_min_mps=0.0))
+
+
+@pytest.fixture(scope="module")
+def outage() -> SimResult:
+    # A slower circle (0.1 rad/s, 0.4 m/s) so the car can come to rest within the outage and
+    # the gap it has to close after the resume stays ~1.4 m. Robust options (unclutched M, a
+    # speed floor at 0): with the paper's options the car reverses at the rest entry and, at
+    # 0.5 rad/s and unclutched M without the floor, it diverged after the resume (measured).
+    leader = CarConfig(car_id="leader", role="leader",
+                       initial=InitialState(4.0, 0.0, math.pi / 2, 0.4))
+    # The follower starts on its reference (the leader's pre-roll line at -T), so it is
+    # tracking at full speed when the outage begins.
+    follower = CarConfig(car_id="f1", role="follower", follows="leader", delay_s=T,
+                         initial=InitialState(4.0, -0.2, math.pi / 2, 0.4), **OUTAGE_OPTIONS)
+    cfg = SimConfig(cars=(leader, follower),
+                    reference=ReferenceConfig(kind="circle", params=(("omega_radps", 0.1),)),
+                    timing=TimingConfig(duration_s=15.0))
+    link = LinkImpairment(ImpairmentConfig(outages=(OUTAGE,)), seed=1)
+    return simulate(cfg, {("leader", "f1"): link})
+
+
+def test_outage_stale_then_rest_then_resume(outage):
+    F = outage.telemetry["f1"]
+    t, mode = F["t_s"], F["mode"]
+    g = outage.guards["f1"]
+    t0, t1 = OUTAGE
+    print(f"\noutage [{t0}, {t1}) s: guards {g}")
+    # Newest sample 2.99 s: stale once t - T > 2.99, rest after stale_timeout 0.5 s more,
+    # resume when the first sample after the outage arrives (t = 7.0, fresh since 7.0 > t - T).
+    stale_t = t[mode == MODE_STALE]
+    rest_t = t[mode == MODE_REST]
+    assert abs(stale_t.min() - (t0 - 0.01 + T)) < 2e-3
+    assert abs(stale_t.max() - (t0 - 0.01 + T + 0.5)) < 2e-3
+    assert abs(rest_t.min() - (t0 - 0.01 + T + 0.5)) < 3e-3 and abs(rest_t.max() - t1) < 2e-3
+    assert np.all(mode[t >= t1 + 0.002] == MODE_TRACK)
+    assert np.all(mode[t < t0 - 0.01 + T] == MODE_TRACK)
+    assert g["rest_entries"] == 1 and g["resumes"] == 1
+    assert g["stale_ticks"] == int(np.sum(mode == MODE_STALE))
+    # In rest: w = 0, decelerating at most rest_decel, and (nearly) at rest before the link
+    # returns (measured 0.011 m/s left: the error of the entry speed estimate).
+    rest = mode == MODE_REST
+    assert np.all(F["w_radps"][rest] == 0.0) and np.all(F["a_mps2"][rest] >= -0.5 - 1e-12)
+    assert np.all(F["a_mps2"][rest] <= 0.0)
+    v_entry = F["v_mps"][rest][0]
+    v_end = F["v_mps"][(t > t1 - 0.1) & (t < t1)]
+    print(f"speed at the rest entry {v_entry:.3f} m/s, just before the link returns "
+          f"{v_end.max():.2e} m/s")
+    assert np.all(v_end < 0.02) and v_end.max() < 0.05 * v_entry
+    # The clutch restarts at the resume.
+    c = F["clutch"]
+    assert c[np.searchsorted(t, t1)] < 1e-6 and np.all(c[t >= t1 + 2.6] == 1.0)
+
+
+def test_outage_resumed_follower_converges_again(outage):
+    t, e = local_error(outage)
+    gap = window(t, e, 6.0, 7.0)[1]
+    end = window(t, e, 14.0)[1]
+    print(f"\nlocal error at rest {gap:.3f} m, in the last second {end:.4e} m")
+    assert gap > 1.0  # the leader drove on (measured 1.37 m)
+    assert end < 1e-3  # measured 1.5e-4 m, still converging at the controller's rate
+    assert np.all(outage.telemetry["f1"]["v_mps"] >= 0.0)
+
+
+# ------------------------------------------------------------------------------- noise
+def noisy_paper(noise_m: float, seed: int, robust: bool) -> SimConfig:
+    base = default_paper_config(duration_s=12.0)
+    leader, follower = base.cars
+    fol_kw = ROBUST if robust else {}
+    return replace(base, seed=seed, cars=(
+        replace(leader, sensor_noise_std_m=noise_m),
+        replace(follower, sensor_noise_std_m=noise_m, **fol_kw),
+    ))
+
+
+@pytest.mark.parametrize("seed", [1, 2, 3])
+def test_1cm_noise_robust_options_no_reversal_no_divergence(seed):
+    res = simulate(noisy_paper(0.01, seed, robust=True))
+    t, e = local_error(res)
+    F = res.telemetry["f1"]
+    g = res.guards["f1"]
+    rms, mx = window(t, e, EPS)
+    rms_end, mx_end = window(t, e, 9.0)
+    print(f"\n1 cm, seed {seed}: local rms {rms:.4f} max {mx:.4f} m after eps; last 3 s rms "
+          f"{rms_end:.4f} max {mx_end:.4f} m; min v {F['v_mps'].min():.3f}; guards {g}")
+    assert F["v_mps"].min() >= 0.05 - 1e-12  # the speed floor: never reverses
+    assert mx < 0.1 and mx_end < 0.03  # measured (20 s runs) max ~0.05, last 5 s ~0.015
+    # Guards that act are counted: the flags in the telemetry add up to the counters.
+    assert int(F["guard_saturation"].sum()) == g["saturation"] > 0
+    assert int(F["guard_s_min"].sum()) == g["s_min"]
+    assert int(F["guard_reversal"].sum()) == g["reversal"]
+    L = res.telemetry["leader"]
+    assert L["v_mps"].min() > 0.0 and np.all(np.isfinite(L["x_m"]))
+
+
+def test_1mm_noise_paper_options_stays_within_a_few_mm():
+    res = simulate(noisy_paper(0.001, 1, robust=False))
+    t, e = local_error(res)
+    rms, mx = window(t, e, 9.0)
+    F = res.telemetry["f1"]
+    print(f"\n1 mm, paper options: last 3 s local rms {rms:.4e} max {mx:.4e} m; "
+          f"min v {F['v_mps'].min():.3f}; guards {res.guards['f1']}")
+    assert F["v_mps"].min() > 0.0
+    assert mx < 5e-3
