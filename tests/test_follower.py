@@ -1,0 +1,168 @@
+"""Unit tests of FollowerController (eq. 22-25, 28-29) and its stale/rest/resume policy."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from agents.config import CarConfig, FollowerOptions, InitialState
+from agents.control_output import MODE_REST, MODE_STALE, MODE_TRACK
+from agents.delayed_reference import DelayedReference
+from agents.flatness import M
+from agents.follower import FollowerController
+
+DT = 1e-3
+
+
+def cfg(**kw) -> CarConfig:
+    return CarConfig(car_id="f1", role="follower", follows="leader", **kw)
+
+
+def ref(p=(0.0, 0.0), dp=(1.0, 0.0), stale=False, stale_for=0.0, ext=0.0, valid=True):
+    return DelayedReference(0.0, np.array(p, float), np.array(dp, float), stale, stale_for, ext,
+                            11, valid)
+
+
+def test_validation():
+    with pytest.raises(ValueError):
+        FollowerController(CarConfig(car_id="L", role="leader"))
+    with pytest.raises(ValueError):
+        FollowerController(cfg(s_min_mps=0.0))
+    f = FollowerController(cfg())
+    with pytest.raises(ValueError):
+        f.step(0.0, DT, np.zeros(2), ref())
+    with pytest.raises(ValueError):
+        f.start(0.0, np.zeros(2), ref(valid=False))
+
+
+def test_law_and_observer_input_are_consistent():
+    # b = M(v_g) u equals the flat acceleration a of eq. (22) (the same M in law and observer).
+    f = FollowerController(cfg(follower=FollowerOptions(m_from="unclutched")))
+    f.start(0.0, np.array([0.3, -0.2]), ref())
+    rng = np.random.default_rng(1)
+    for k in range(3000):
+        t = k * DT
+        y = np.array([t + 0.3, -0.2]) + 1e-3 * rng.standard_normal(2)
+        out = f.step(t, DT, y, ref(p=(t, 0.0)))
+        e = y - np.array([t, 0.0])
+        a_vec = -out.c * out.z1 - f.k1 * out.c * out.e2_hat - f.k0 * e
+        v = out.e2_hat + np.array([1.0, 0.0])
+        if np.hypot(*v) >= f.cfg.s_min_mps:
+            assert np.allclose(M(v) @ out.u, a_vec, rtol=1e-12, atol=1e-12)
+    assert out.c == 1.0 and out.mode == MODE_TRACK
+
+
+def test_clutch_zero_at_start_gives_pure_proportional_law():
+    f = FollowerController(cfg())
+    y = np.array([0.5, 0.25])
+    f.start(0.0, y, ref())
+    out = f.step(0.0, DT, y, ref())
+    # c = 0: a_vec = -k0 e, v_hat = p_L'(t - T) = (1, 0): u = M_inv((1, 0)) a_vec.
+    assert out.c == 0.0
+    assert np.allclose(out.u, [-4.0 * 0.5, -4.0 * 0.25])
+
+
+def test_use_disturbance_false_means_observer_order_two_and_z_zero():
+    f = FollowerController(cfg(follower=FollowerOptions(use_disturbance=False)))
+    assert f.observer.N == 2 and f.observer.p == 0
+    assert np.allclose(f.observer.l, [400.0, 40.0])  # (s + 20)^2
+    f.start(0.0, np.array([0.1, 0.0]), ref())
+    for k in range(100):
+        out = f.step(k * DT, DT, np.array([0.1 + k * DT, 0.0]), ref(p=(k * DT, 0.0)))
+    assert np.all(out.z1 == 0.0)
+
+
+def test_singularity_guard_keeps_last_direction():
+    f = FollowerController(cfg())
+    f.start(0.0, np.zeros(2), ref(dp=(0.0, 1.0)))
+    out = f.step(0.0, DT, np.zeros(2), ref(dp=(0.0, 0.0)))
+    assert out.guard_s_min and f.guards.s_min == 1
+    # The velocity used for M is s_min along +y (the last direction), so a pure +y flat
+    # acceleration maps to a = |a_vec|, w = 0.
+    out = f.step(DT, DT, np.array([0.0, -0.1]), ref(dp=(0.0, 0.0)))
+    assert out.guard_s_min and math.isclose(out.u[1], 0.0, abs_tol=1e-9) and out.u[0] > 0.0
+
+
+def test_reversal_flag_counts():
+    f = FollowerController(cfg(follower=FollowerOptions(m_from="unclutched")))
+    f.start(0.0, np.zeros(2), ref())
+    f.observer.reset(np.zeros(2), np.array([-3.0, 0.0]))  # e2_hat + r' = (-2, 0): backwards
+    out = f.step(0.0, DT, np.zeros(2), ref())
+    assert out.guard_reversal and f.guards.reversal == 1
+
+
+def test_stale_rest_resume_policy():
+    c = cfg()
+    f = FollowerController(c)
+    timeout = c.reconstruction.stale_timeout_s
+    f.start(0.0, np.zeros(2), ref())
+    t = 0.0
+    for _ in range(100):  # track at 1 m/s along x
+        out = f.step(t, DT, np.array([t, 0.0]), ref(p=(t, 0.0)))
+        t += DT
+    assert out.mode == MODE_TRACK
+    out = f.step(t, DT, np.array([t, 0.0]),
+                 ref(p=(t, 0.0), stale=True, stale_for=0.05, ext=0.05))
+    assert out.mode == MODE_STALE and f.guards.stale_ticks == 1
+    # Held reference (past the 0.1 s horizon) while the car still moves at 1 m/s: still stale,
+    # and the observer learns the car's own speed relative to the held point.
+    p_hold = (t, 0.0)
+    n_held = int(round((timeout - 0.05) / DT))
+    for i in range(n_held):
+        t += DT
+        out = f.step(t, DT, np.array([t, 0.0]),
+                     ref(p=p_hold, stale=True, stale_for=0.05 + (i + 1) * DT, ext=0.1))
+        assert out.mode == MODE_STALE
+    assert f.guards.stale_ticks == 1 + n_held and f.guards.rest_entries == 0
+    t += DT
+    out = f.step(t, DT, np.array([t, 0.0]),
+                 ref(p=p_hold, stale=True, stale_for=timeout + 0.01, ext=0.1))
+    assert out.mode == MODE_REST and f.guards.rest_entries == 1
+    assert out.u[1] == 0.0 and out.u[0] == -0.5 and out.c == 0.0  # s_est ~ 1 m/s: full decel
+    # Staying in rest: no second entry; deceleration fades as the dead-reckoned speed falls.
+    a_prev = out.u[0]
+    for _ in range(6000):
+        t += DT
+        out = f.step(t, DT, np.array([t, 0.0]), ref(p=p_hold, stale=True, stale_for=1.0,
+                                                     ext=0.1))
+        assert out.mode == MODE_REST and out.u[0] >= a_prev - 1e-12
+        a_prev = out.u[0]
+    assert f.guards.rest_entries == 1 and abs(out.u[0]) < 1e-3
+    # Fresh again: resume, clutch restarts at 0, counted once.
+    t += DT
+    out = f.step(t, DT, np.array([t, 0.0]), ref(p=(t, 0.0)))
+    assert out.mode == MODE_TRACK and out.c == 0.0 and f.guards.resumes == 1
+    t += DT
+    out = f.step(t, DT, np.array([t, 0.0]), ref(p=(t, 0.0)))
+    assert out.mode == MODE_TRACK and f.guards.resumes == 1 and 0.0 < out.c < 1e-6
+
+
+def test_no_sample_at_all_means_rest():
+    f = FollowerController(cfg())
+    f.start(0.0, np.zeros(2), ref())
+    out = f.step(0.0, DT, np.zeros(2), ref(valid=False, stale=True, stale_for=math.inf))
+    assert out.mode == MODE_REST and f.guards.rest_entries == 1
+
+
+def test_car_wraps_follower(tmp_path):
+    from agents.car import TELEMETRY_COLUMNS, Car
+    from agents.delayed_reference import PositionSample
+
+    c = cfg(initial=InitialState(0.0, 0.0, 0.0, 1.0))
+    car = Car(c, None, np.random.default_rng(0))
+    for j in range(-100, 1):
+        tt = j / 100.0
+        car.receive(PositionSample(j + 100, tt, tt, tt + 0.5, 0.0))  # leader 0.5 m ahead
+    p = car.measured_position(-0.3)
+    assert np.allclose(p, [-0.3, 0.0])
+    car.start(0.0)
+    rec = car.tick(0.0, DT, 1)
+    row = rec.row()
+    assert len(row) == len(TELEMETRY_COLUMNS)
+    assert np.allclose(car.measured_position(0.0), rec.y_meas)
+    assert car.time_s == pytest.approx(DT)
+    assert car.guards()["saturation"] == 0 and car.history_outcomes()["accepted"] == 101
+    with pytest.raises(ValueError):
+        car.tick(0.0, DT, 1)  # time went backwards
