@@ -60,6 +60,7 @@ LATE_S = 2.0  # the "converged" window [end - LATE_S, end], s
 RMS_REL_TOL = 0.15
 LATE_MARGIN_M = 2e-3
 SHRINK = 0.1
+INTERRUPT_AT_S = 3.0  # run time at which the interruption tests act, s
 LONG_S = 60.0  # duration of the runs that are interrupted (they never end on their own)
 START_TIMEOUT_S = 60.0  # startup (router, processes, Zenoh sessions) + pre-roll, busy machine
 END_TIMEOUT_S = 90.0  # a normal run's end: duration + the recorder's metrics and figures
@@ -79,19 +80,21 @@ def _assert_all_gone(run: LaunchedRun) -> dict[str, int]:
     return pids
 
 
-def _assert_readable(out: Path, cars: list[str], need_metrics: bool = True) -> dict:
+def _assert_readable(out: Path, cars: list[str]) -> dict:
     for cid in cars:
         table = read_table(out / "cars" / f"{cid}.csv")
         assert table["t_s"].size > 0, f"{cid}: no telemetry rows"
         assert np.all(np.diff(table["t_s"]) > 0), f"{cid}: t_s not increasing"
         assert np.all(np.isfinite(table["x_m"])) and np.all(np.isfinite(table["y_m"]))
     metrics_path = out / "metrics.json"
-    if need_metrics:
-        assert metrics_path.exists(), f"no metrics.json in {out}"
-        metrics = read_json(metrics_path)
-        assert set(metrics["cars"]) == set(cars)
-        return metrics
-    return {}
+    assert metrics_path.exists(), f"no metrics.json in {out}"
+    metrics = read_json(metrics_path)
+    assert set(metrics["cars"]) == set(cars)
+    for cid in cars:  # the data up to the interruption made it into the metrics
+        c = metrics["cars"][cid]
+        assert c["t_end_s"] >= INTERRUPT_AT_S, (cid, c["t_end_s"])
+        assert c["rms_error_m"] is not None and c["rms_error_m"] > 0, (cid, c)
+    return metrics
 
 
 def _assert_complete(out: Path, cars: list[str], links: list[tuple[str, str]]) -> None:
@@ -234,7 +237,8 @@ def test_jitter_loss_link_is_impaired_and_follower_converges(tmp_path: Path) -> 
 def _start_long(tmp_path: Path, scenario: str = "paper") -> LaunchedRun:
     run = launch(SCENARIOS / f"{scenario}.toml", tmp_path / "run", "--duration", str(LONG_S),
                  "--quiet")
-    wait_running(run, ["L", "F1"], 1.0, START_TIMEOUT_S)
+    # past the clutch (eps = 2.5 s), so the recorder's metrics have an [eps, end] window
+    wait_running(run, ["L", "F1"], INTERRUPT_AT_S, START_TIMEOUT_S)
     pids = wait_for(lambda: (p := run.pids()) and {"recorder", "car-L", "car-F1"} <= set(p) and p,
                     10.0, "processes.json naming every child")
     assert all(not pid_gone(p) for p in pids.values()), pids
