@@ -227,8 +227,8 @@ class Launcher:
             ]
             if crashed:
                 c = crashed[0]
-                self._say(f"{c.name} exited with code {c.proc.returncode} "
-                          f"(see {self.rundir.log_dir / (c.name + '.log')}); stopping the run")
+                self._error(f"{c.name} exited with code {c.proc.returncode} "
+                            f"(see {self.rundir.log_dir / (c.name + '.log')}); stopping the run")
                 self._stop_children(session)
                 return 1
             rc = recorder.proc.poll()
@@ -237,8 +237,8 @@ class Launcher:
                 _wait_all(cars, TERM_GRACE_S)
                 bad = [c for c in cars if c.proc.poll() != 0]
                 if rc != 0 or bad:
-                    self._say(f"recorder exited with {rc}; cars not ended cleanly: "
-                              f"{[c.name for c in bad]}")
+                    self._error(f"recorder exited with {rc}; cars not ended cleanly: "
+                                f"{[c.name for c in bad]}")
                     self._stop_children(session)
                     return 1
                 return 0
@@ -252,6 +252,9 @@ class Launcher:
     def _say(self, text: str) -> None:
         if not self.quiet:
             print(text, flush=True)
+
+    def _error(self, text: str) -> None:
+        print(f"formation run: {text}", file=sys.stderr, flush=True)
 
     def _summary(self) -> None:
         metrics = read_json(self.rundir.metrics_path) if self.rundir.metrics_path.exists() else None
