@@ -70,9 +70,9 @@ INTERRUPT_AT_S = 3.0  # run time at which the interruption tests act, s
 LONG_S = 60.0  # duration of the runs that are interrupted (they never end on their own)
 START_TIMEOUT_S = 60.0  # startup (router, processes, Zenoh sessions) + pre-roll, busy machine
 END_TIMEOUT_S = 90.0  # a normal run's end: duration + the recorder's metrics and figures
-STOP_TIMEOUT_S = 60.0  # signal -> launcher exit: cars 5 s grace + the recorder's finalisation
+STOP_TIMEOUT_S = 30.0  # signal -> exit: cars (5 s grace) + metrics and figures (measured 2-4 s)
 ORPHAN_TIMEOUT_S = 15.0  # launcher SIGKILLed -> its cars gone on their own
-RECORDER_ORPHAN_TIMEOUT_S = 45.0  # ... and the recorder, which still draws the figures
+RECORDER_ORPHAN_TIMEOUT_S = 30.0  # ... the recorder, which still draws figures (measured 2-4 s)
 
 
 # ---------------------------------------------------------------------------- checks
@@ -269,6 +269,29 @@ def test_signal_to_the_launcher_stops_everything_and_keeps_the_data(
         _assert_all_gone(run)
         metrics = _assert_readable(run.out, ["L", "F1"])
         assert metrics["cars"]["F1"]["t_end_s"] < LONG_S - 1.0  # really stopped early
+    finally:
+        stop_all(run)
+
+
+def test_second_ctrl_c_still_leaves_nothing_running(tmp_path: Path) -> None:
+    """An impatient user: a second SIGINT while the launcher stops (bus.session: the second
+    signal raises KeyboardInterrupt). Every child must still be gone and the tables readable;
+    metrics.json is not required (the recorder is cut short by design)."""
+    run = _start_long(tmp_path)
+    try:
+        pids = run.pids()
+        assert pids is not None
+        os.kill(run.pid, signal.SIGINT)
+        # the first one was handled once the cars are stopping: then hurry the recorder
+        wait_for(lambda: pid_gone(pids["car-L"]), STOP_TIMEOUT_S, "the cars to stop")
+        os.kill(run.pid, signal.SIGINT)
+        rc = wait_exit(run, STOP_TIMEOUT_S)
+        print(f"\n[SIGINT x2] exit {rc}")
+        assert rc in (130, -signal.SIGINT), f"{rc}\n{run.stdout()[-3000:]}\n{run.stderr()[-3000:]}"
+        _assert_all_gone(run)
+        for cid in ("L", "F1"):
+            table = read_table(run.out / "cars" / f"{cid}.csv")
+            assert table["t_s"].size > 0 and table["t_s"][-1] >= INTERRUPT_AT_S, cid
     finally:
         stop_all(run)
 
