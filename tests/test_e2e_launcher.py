@@ -312,9 +312,8 @@ def test_crashed_car_ends_the_run_with_exit_1(tmp_path: Path) -> None:
         # `--quiet` means "print only errors" (formation/cli.py): which car crashed is an error.
         output = run.stdout() + run.stderr()
         assert "car-F1" in output and "exited with code" in output, (
-            "DEFECT formation/launcher.py:230: the crash message goes through _say(), which "
-            "--quiet silences, so a quiet run exits 1 without saying why; print it to stderr "
-            f"unconditionally. Output was:\n{output[-2000:]}")
+            "a quiet run must still say which car crashed (found missing at first: the message "
+            f"went through the --quiet-silenced progress output). Output was:\n{output[-2000:]}")
     finally:
         stop_all(run)
 
