@@ -21,9 +21,10 @@ from the columns ``a_mps2, v_mps, w_radps``. At 1 kHz on the paper's circle (|p'
 this is ~1.3e-7 m; ``interp_error_bound_m`` reports the bound computed from the data (the
 largest tick gap and the largest |p''| of the car(s) interpolated).
 
-Statistics over a window [t_a, t_b] use the car's rows with t_a <= t <= t_b (inclusive), as plain
-sample means (ticks are nominally uniform): RMS = sqrt(mean(e^2)), max = max(e). A window with no
-finite sample gives ``null``.
+Statistics over a window [t_a, t_b] use the car's rows with t_a <= t <= t_b (inclusive), each
+weighted by the time to the next row (a distributed loop may skip deadlines): RMS =
+sqrt(sum(w e^2) / sum(w)), max = max(e). On a uniform grid this is the plain sample mean.
+A window with no finite sample gives ``null``.
 
 metrics.json fields (``null`` when not available)
 -------------------------------------------------
@@ -75,9 +76,11 @@ cars.<id>:  (a car without telemetry rows gets rows = 0 and null everywhere else
         sample_to_actuation_p99_s  99th percentile of the same, s
 
 links."<src>-><dst>":
-    samples              samples the source published (rows with duplicate = 0)
+    samples              samples the source published between the first and the last one the
+                         receiver saw (sequence-number span)
     delivered            of those, delivered (dropped = 0)
-    lost                 of those, dropped by the link
+    lost                 of those, dropped by the injected impairment or lost in transport
+    lost_in_transport    sequence numbers that never reached the receiver (no row in the log)
     loss_ratio           lost / samples
     duplicates           extra copies delivered (rows with duplicate = 1)
     rejected             samples rejected by the receiver's decoder, by reason (dict)
@@ -320,12 +323,22 @@ def error_series(telemetry: Mapping[str, Table], cars: Any) -> dict[str, ErrorSe
 def window_stats(
     t_s: np.ndarray, e: np.ndarray, t_a: float, t_b: float
 ) -> tuple[float | None, float | None]:
-    """(RMS, max) of the finite e over t_a <= t <= t_b, or (None, None) if there is none."""
+    """(RMS, max) of the finite e over t_a <= t <= t_b, or (None, None) if there is none.
+
+    The RMS is time-weighted: each row stands for the time until the next row (the last row for
+    the median gap), so rows a distributed loop skipped do not bias it. On a uniform grid this
+    is the plain sample mean.
+    """
     sel = (t_s >= t_a) & (t_s <= t_b) & np.isfinite(e)
     if not np.any(sel):
         return None, None
+    gaps = np.diff(t_s)
+    last = float(np.median(gaps)) if gaps.size else 1.0
+    w = np.append(gaps, last)[sel]
     v = e[sel]
-    return float(np.sqrt(np.mean(v * v))), float(np.max(v))
+    total = float(np.sum(w))
+    ms = float(np.sum(w * v * v)) / total if total > 0 else float(np.mean(v * v))
+    return float(np.sqrt(ms)), float(np.max(v))
 
 
 def _pct(v: np.ndarray, q: float) -> float | None:
@@ -392,8 +405,12 @@ def _link_metrics(
     dup = col("duplicate") != 0
     dropped = col("dropped") != 0
     first = ~dup
-    samples = int(np.sum(first))
-    lost = int(np.sum(first & dropped))
+    seq = col("seq")[first]
+    # Samples that never reached the receiver (the bus's DROP congestion control, a restart)
+    # leave no row: they are the sequence numbers missing between the first and the last.
+    transport_lost = int(seq.max() - seq.min() + 1 - np.unique(seq).size) if seq.size else 0
+    samples = int(np.sum(first)) + transport_lost
+    lost = int(np.sum(first & dropped)) + transport_lost
     t_src, t_rcv = col("t_source_s"), col("t_receive_s")
     delivered = ~dropped & np.isfinite(t_rcv)
     lat = (t_rcv - t_src)[delivered]
@@ -403,6 +420,7 @@ def _link_metrics(
         "samples": samples,
         "delivered": int(np.sum(first & ~dropped)),
         "lost": lost,
+        "lost_in_transport": transport_lost,
         "loss_ratio": lost / samples if samples else None,
         "duplicates": int(np.sum(dup)),
         "rejected": rej,

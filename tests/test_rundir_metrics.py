@@ -470,3 +470,31 @@ def test_csv_keeps_round_off_level_differences(tmp_path: Path) -> None:
     back = read_table(tmp_path / "t.csv")
     err = back["x_m"] - back["ref_x_m"]
     np.testing.assert_allclose(err, x - ref, rtol=0.05, atol=1e-15)
+
+
+def test_samples_lost_in_transport_are_counted_from_sequence_gaps() -> None:
+    """Sequence numbers that never arrived leave no row; they are lost all the same."""
+    seq = np.array([3.0, 4.0, 7.0, 8.0, 9.0])  # 5 and 6 never reached the receiver
+    t = seq * 0.01
+    link = {
+        "seq": seq, "t_source_s": t, "t_arrival_s": t + 1e-3, "injected_delay_s": np.zeros(5),
+        "t_receive_s": t + 1e-3, "dropped": np.array([0.0, 0.0, 0.0, 1.0, 0.0]),
+        "duplicate": np.zeros(5),
+    }
+    lk = fm._link_metrics(link, None, None)
+    assert lk["lost_in_transport"] == 2
+    assert (lk["samples"], lk["delivered"], lk["lost"]) == (7, 4, 3)
+    assert lk["loss_ratio"] == pytest.approx(3 / 7)
+
+
+def test_rms_is_time_weighted_when_rows_are_not_uniform() -> None:
+    """A loop that skipped deadlines has fewer rows there; each row stands for its own time."""
+    t = np.array([0.0, 0.001, 0.002, 0.010, 0.011])  # 8 ms skipped after the third row
+    e = np.array([1.0, 1.0, 3.0, 1.0, 1.0])
+    rms, mx = fm.window_stats(t, e, 0.0, 0.011)
+    w = np.array([0.001, 0.001, 0.008, 0.001, 0.001])
+    assert rms == pytest.approx(float(np.sqrt(np.sum(w * e**2) / np.sum(w))))
+    assert rms > float(np.sqrt(np.mean(e**2)))  # the plain mean would understate it
+    assert mx == 3.0
+    u = np.arange(5) * 0.001  # uniform rows: the plain mean
+    assert fm.window_stats(u, e, 0.0, 1.0)[0] == pytest.approx(float(np.sqrt(np.mean(e**2))))
