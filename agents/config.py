@@ -68,6 +68,7 @@ class LeaderOptions:
     clutch: Literal["velocity_error", "literal"] = "velocity_error"  # choice 1
     observer_on: Literal["tracking_error", "position"] = "tracking_error"  # "digital controller"
     cancel_disturbance: bool = False  # the "+ z1" variant of eq. (13)
+    m_from: Literal["v_sm", "e2_hat"] = "v_sm"  # M from v_sm; "e2_hat": unsmoothed, (13)/(14)
 
 
 @dataclass(frozen=True, slots=True)

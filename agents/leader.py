@@ -5,7 +5,20 @@ Per axis, with the clutch c = clutch(t - t0, eps) (eq. 28):
     v_sm  = c (v_hat - p*') + p*'              choice 1, ``clutch="velocity_error"`` (default)
     v_sm  = c v_hat                            ``clutch="literal"``
     a_vec = p*'' - k1 (v_sm - p*') - k0 (y - p*)  [- c z1 with ``cancel_disturbance``]
-    u     = (a, w) = M_inv(v_g) a_vec,   v_g = guard_speed(v_sm, s_min) (agents.flatness)
+    u     = (a, w) = M_inv(v_g) a_vec,   v_g = guard_speed(v_M, s_min) (agents.flatness)
+
+v_M is the velocity M is built from (``m_from``):
+
+- ``"v_sm"`` (default, equations.md): v_M = v_sm, the clutched ("smoothed") estimate, in the law
+  and in the observer's b = M(v_g) u.
+- ``"e2_hat"``: v_M = v_hat, the unsmoothed velocity estimate (x_hat_2L of the paper). This is
+  the literal reading of eq. (13), (14): only the k1 term uses the smoothed x_hat_{L,sm}; M, in
+  the law and in the observer, uses x_hat_2L. The two differ only during the clutch (t < eps).
+
+Deviation: the default builds M from v_sm (the design notes' [v'; w] = M(v_sm)^-1 a), not from
+x_hat_2L as (13)/(14) read. Measured on the paper scenario (1 kHz, tracking-error observer):
+max error after the clutch 0.171 m ("v_sm") vs 0.152 m ("e2_hat"), RMS 1.63e-2 vs 1.36e-2 m;
+both reach round-off on the circle.
 
 v_hat is the observer's velocity estimate. Two observers (``observer_on``):
 
@@ -19,8 +32,8 @@ v_hat is the observer's velocity estimate. Two observers (``observer_on``):
 Both start (choice 3) with e1 = the measured value, a zero velocity-*error* estimate
 (``e2 = 0`` on the tracking error, ``e2 = p*'(t0)`` on the position) and z = 0.
 
-Guards: ``s_min`` when |v_sm| < s_min (M is built from the raised v_g); ``reversal`` when v_sm
-points backwards along the reference (v_sm . p*' < 0), i.e. the speed the law assumes would be a
+Guards: ``s_min`` when |v_M| < s_min (M is built from the raised v_g); ``reversal`` when v_M
+points backwards along the reference (v_M . p*' < 0), i.e. the speed the law assumes would be a
 reversal of the car; it is counted and flagged only (the plant's speed floor, ActuatorLimits
 ``v_min_mps``, is what keeps the car from reversing).
 
@@ -83,6 +96,8 @@ class LeaderController:
             raise ValueError(f"unknown leader clutch option {opts.clutch!r}")
         if opts.observer_on not in ("tracking_error", "position"):
             raise ValueError(f"unknown leader observer_on option {opts.observer_on!r}")
+        if opts.m_from not in ("v_sm", "e2_hat"):
+            raise ValueError(f"unknown leader m_from option {opts.m_from!r}")
         if not (cfg.clutch_eps_s > 0.0 and math.isfinite(cfg.clutch_eps_s)):
             raise ValueError(f"clutch_eps_s must be > 0, got {cfg.clutch_eps_s!r}")
         if not (cfg.s_min_mps > 0.0 and math.isfinite(cfg.s_min_mps)):
@@ -95,6 +110,7 @@ class LeaderController:
         self._on_error = opts.observer_on == "tracking_error"
         self._literal = opts.clutch == "literal"
         self._cancel = bool(opts.cancel_disturbance)
+        self._m_from_v_hat = opts.m_from == "e2_hat"
         self._eps = float(cfg.clutch_eps_s)
         self._s_min = float(cfg.s_min_mps)
         self._t0: float | None = None
@@ -180,19 +196,20 @@ class LeaderController:
             vsx, vsy = c * vhx, c * vhy
         else:
             vsx, vsy = c * (vhx - dpx) + dpx, c * (vhy - dpy) + dpy
-        s = math.hypot(vsx, vsy)
-        if not math.isfinite(s):
+        vmx, vmy = (vhx, vhy) if self._m_from_v_hat else (vsx, vsy)  # v_M
+        s = math.hypot(vmx, vmy)
+        if not (math.isfinite(s) and math.isfinite(vsx) and math.isfinite(vsy)):
             raise ValueError("LeaderController.step: non-finite velocity estimate")
         s_acted = s < self._s_min
-        if s_acted:  # guard_speed: raise |v_sm| to s_min keeping its direction
+        if s_acted:  # guard_speed: raise |v_M| to s_min keeping its direction
             if s == 0.0:
                 vgx, vgy = self._s_min, 0.0
             else:
-                vgx, vgy = vsx * (self._s_min / s), vsy * (self._s_min / s)
+                vgx, vgy = vmx * (self._s_min / s), vmy * (self._s_min / s)
             s = math.hypot(vgx, vgy)
         else:
-            vgx, vgy = vsx, vsy
-        reversal = vsx * dpx + vsy * dpy < 0.0
+            vgx, vgy = vmx, vmy
+        reversal = vmx * dpx + vmy * dpy < 0.0
         k0, k1 = self.k0, self.k1
         ax = ddpx - k1 * (vsx - dpx) - k0 * (yx - px)
         ay = ddpy - k1 * (vsy - dpy) - k0 * (yy - py)

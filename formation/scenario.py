@@ -288,6 +288,7 @@ class LeaderSection(_Model):
     clutch: Literal["velocity_error", "literal"] = _default(ac.LeaderOptions, "clutch")
     observer_on: Literal["tracking_error", "position"] = _default(ac.LeaderOptions, "observer_on")
     cancel_disturbance: bool = _default(ac.LeaderOptions, "cancel_disturbance")
+    m_from: Literal["v_sm", "e2_hat"] = _default(ac.LeaderOptions, "m_from")
 
 
 class FollowerSection(_Model):
