@@ -11,8 +11,10 @@ the ``recorder`` service of a compose file):
    arrives (``cars/``, ``links/``, ``timing/``; whole lines, flushed every chunk);
 4. ends when every car has sent its final report and every chunk it announced has arrived
    (or a grace period after a car's liveliness token disappears: a crashed car), or on
-   SIGINT/SIGTERM/loss of the supervising launcher; then writes ``metrics.json`` and the figures
-   from what it has. Data received is never discarded: on any end, the tables on disk are valid.
+   SIGINT/SIGTERM; then writes ``metrics.json`` and the figures from what it has. If the
+   supervising launcher disappears, its cars stop on their own: the recorder keeps recording
+   until they have (at most ``ORPHAN_GRACE_S``), so their last chunks and reports are kept.
+   Data received is never discarded: on any end, the tables on disk are valid.
 """
 
 from __future__ import annotations
@@ -49,6 +51,7 @@ START_LEAD_S = 1.0  # from sending the start message to the first pre-roll insta
 START_REPEAT_S = 0.2
 CRASH_GRACE_S = 1.0  # after a car's token disappears without a final report, s
 FINAL_GRACE_S = 3.0  # after a final report, for chunks still in flight, s
+ORPHAN_GRACE_S = 5.0  # after the supervising launcher disappeared, s
 
 
 class Recorder:
@@ -86,6 +89,7 @@ class Recorder:
         self.gone_at: dict[str, float] = {}
         self.rejected_chunks = 0
         self.epoch_unix_s: float | None = None
+        self.orphaned_at: float | None = None
 
     # ------------------------------------------------------------------ bus
     def _declare(self) -> None:
@@ -176,11 +180,22 @@ class Recorder:
 
     # ------------------------------------------------------------------ phases
     def _check_supervisor(self) -> None:
+        """The launcher gone: its cars stop on their own; record them until they have, then end.
+
+        Stopping at once would lose the cars' last chunks and final reports; waiting is bounded
+        by ORPHAN_GRACE_S.
+        """
         if not self.supervised:
             return
         w = self.watcher
-        if w.last_event(LAUNCHER_ID, alive=False) is not None and LAUNCHER_ID not in w.alive:
-            log.warning("recorder: the launcher is gone; finishing with what was recorded")
+        now = time.monotonic()
+        if self.orphaned_at is None:
+            if w.last_event(LAUNCHER_ID, alive=False) is not None and LAUNCHER_ID not in w.alive:
+                log.warning("recorder: the launcher is gone; recording the cars until they stop")
+                self.orphaned_at = now
+        elif now - self.orphaned_at > ORPHAN_GRACE_S:
+            log.warning("recorder: cars still not done %.0f s after the launcher went; ending",
+                        ORPHAN_GRACE_S)
             self.stop.set()
 
     def _wait_ready(self) -> bool:
@@ -190,6 +205,8 @@ class Recorder:
             self._drain_status()
             self._drain_telemetry()
             self._check_supervisor()
+            if self.orphaned_at is not None:
+                return False  # the launcher died before the start: nothing will start
             alive = self.watcher.alive
             waiting = {c for c, r in self.reports.items() if r.state == "waiting"}
             if all(c in alive and c in waiting for c in self.cars):

@@ -29,6 +29,7 @@ inside the test; same maths, simulated time, ideal 1 kHz loop):
 
 from __future__ import annotations
 
+import json
 import math
 import os
 import shutil
@@ -336,6 +337,11 @@ def test_killed_launcher_children_stop_on_their_own(tmp_path: Path) -> None:
               f"{time.monotonic() - t0:.1f} s")
         assert not alive_children(pids)
         _assert_readable(run.out, ["L", "F1"])
+        # The recorder kept recording the orphaned cars until they stopped: their final
+        # reports (guards, chunk counts) reached it over the peers' direct links.
+        metrics = json.loads((run.out / "metrics.json").read_text())
+        assert set(metrics["final_reports"]) == {"L", "F1"}, metrics["final_reports"].keys()
+        assert metrics["missing_chunks"] == {}
     finally:
         stop_all(run)
 
