@@ -197,6 +197,10 @@ class Launcher:
             code = self._monitor(stop, status, session)
             status.undeclare()
             token.undeclare()
+        except KeyboardInterrupt:  # the second Ctrl-C: no more waiting
+            self._error("interrupted again: ending every process now; the tables are kept, "
+                        "metrics.json may be missing (formation plot RUN redraws the figures)")
+            code = 130
         except Exception as exc:  # noqa: BLE001 - reported, children still cleaned up
             log.exception("launcher failed")
             print(f"formation run: {type(exc).__name__}: {exc}", file=sys.stderr)
