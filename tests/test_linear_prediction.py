@@ -94,8 +94,8 @@ def test_steady_circle_error_matches_sampled_data_prediction(runs, key, rate):
           f"predicted {pred:.6e} m, rel diff {e.mean() / pred - 1:+.2e}")
     # Steady: constant magnitude on the circle.
     assert (e.max() - e.min()) < 2e-3 * pred
-    # About three digits.
-    assert abs(e.mean() / pred - 1.0) < 2e-3
+    # Measured +7.0e-6 (1 kHz), -7.4e-6 (200 Hz); 1e-4 is a margin of 13x (was 2e-3).
+    assert abs(e.mean() / pred - 1.0) < 1e-4
 
 
 def test_rate_changes_error_as_predicted(runs):
@@ -103,7 +103,7 @@ def test_rate_changes_error_as_predicted(runs):
     meas = steady(runs["200"]).mean() / steady(runs["1k"]).mean()
     pred = _pred(200.0, True) / _pred(1000.0, True)
     print(f"\nerror ratio 200 Hz / 1 kHz: measured {meas:.4f}, predicted {pred:.4f}")
-    assert abs(meas / pred - 1.0) < 3e-3
+    assert abs(meas / pred - 1.0) < 2e-4  # measured -1.4e-5 (was 3e-3)
     assert meas > 5.0
 
 
@@ -115,7 +115,7 @@ def test_without_disturbance_estimation_error_is_thousands_of_times_larger(runs,
     ratio = e0.mean() / e.mean()
     print(f"\n{key}: z = 0 error {e0.mean():.6e} m (predicted {pred0:.6e}), "
           f"GPI error {e.mean():.6e} m, ratio {ratio:.0f}")
-    assert abs(e0.mean() / pred0 - 1.0) < 1e-2
+    assert abs(e0.mean() / pred0 - 1.0) < 2e-3  # measured +6.2e-4, +5.3e-4 (was 1e-2)
     assert ratio > (10000.0 if rate == 1000.0 else 1000.0)
 
 
