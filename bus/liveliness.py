@@ -18,6 +18,8 @@ from typing import Protocol
 
 import zenoh
 
+from bus.session import undeclare_quietly
+
 
 class LivelinessKeys(Protocol):
     """The part of `bus.keys.RunKeys` this module uses."""
@@ -158,11 +160,7 @@ class LivelinessWatcher:
     def close(self) -> None:
         """Undeclare the liveliness subscriber. Idempotent."""
         sub, self._subscriber = self._subscriber, None
-        if sub is not None:
-            try:
-                sub.undeclare()
-            except Exception:  # noqa: BLE001 - the session may already be closed
-                pass
+        undeclare_quietly(sub)
 
     def __enter__(self) -> LivelinessWatcher:
         return self

@@ -268,6 +268,20 @@ class EmbeddedRouter:
         self.close()
 
 
+def undeclare_quietly(*entities: Any) -> None:
+    """Undeclare Zenoh entities (publishers, subscribers, tokens); None is skipped; never raises.
+
+    For shutdown paths, where the session may already be closing.
+    """
+    for entity in entities:
+        if entity is None:
+            continue
+        try:
+            entity.undeclare()
+        except Exception:  # noqa: BLE001 - shutdown must go on
+            pass
+
+
 def wait_until(
     predicate: Callable[[], bool], timeout_s: float, poll_s: float = 0.005
 ) -> bool:

@@ -30,7 +30,6 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any, Generic, Protocol, TypeVar
 
@@ -40,6 +39,7 @@ from pydantic import BaseModel
 
 from bus.impairment import LinkImpairment, ReleaseQueue
 from bus.messages import PoseSample, Rejection, RejectionCounter, decode, decode_pose, encode
+from bus.session import undeclare_quietly, wait_until
 
 LINK_COLUMNS: tuple[str, ...] = (
     "seq", "t_source_s", "t_arrival_s", "injected_delay_s", "t_receive_s", "dropped", "duplicate",
@@ -339,11 +339,7 @@ class PoseSubscriber:
     def close(self) -> None:
         """Undeclare the subscriber (the session stays open). Idempotent."""
         sub, self._subscriber = self._subscriber, None
-        if sub is not None:
-            try:
-                sub.undeclare()
-            except Exception:  # noqa: BLE001 - the session may already be closed
-                pass
+        undeclare_quietly(sub)
 
     def __enter__(self) -> PoseSubscriber:
         return self
@@ -388,32 +384,18 @@ class PosePublisher:
 
         A sample published before a subscription has propagated is lost.
         """
-        return _wait(self.has_subscribers, timeout_s, poll_s)
+        return wait_until(self.has_subscribers, timeout_s, poll_s)
 
     def close(self) -> None:
         """Undeclare the publisher. Idempotent."""
         pub, self._publisher = self._publisher, None
-        if pub is not None:
-            try:
-                pub.undeclare()
-            except Exception:  # noqa: BLE001 - the session may already be closed
-                pass
+        undeclare_quietly(pub)
 
     def __enter__(self) -> PosePublisher:
         return self
 
     def __exit__(self, *exc: object) -> None:
         self.close()
-
-
-def _wait(predicate: Callable[[], bool], timeout_s: float, poll_s: float) -> bool:
-    deadline = time.monotonic() + timeout_s
-    while True:
-        if predicate():
-            return True
-        if time.monotonic() >= deadline:
-            return False
-        time.sleep(poll_s)
 
 
 # --------------------------------------------------------------------------- generic messages
@@ -448,16 +430,12 @@ class MessagePublisher:
 
     def wait_for_subscribers(self, timeout_s: float, poll_s: float = 0.005) -> bool:
         """Wait up to `timeout_s` (s) for a matching subscriber."""
-        return _wait(self.has_subscribers, timeout_s, poll_s)
+        return wait_until(self.has_subscribers, timeout_s, poll_s)
 
     def close(self) -> None:
         """Undeclare the publisher. Idempotent."""
         pub, self._publisher = self._publisher, None
-        if pub is not None:
-            try:
-                pub.undeclare()
-            except Exception:  # noqa: BLE001
-                pass
+        undeclare_quietly(pub)
 
 
 @dataclass(frozen=True, slots=True)
@@ -523,9 +501,5 @@ class MessageSubscriber(Generic[M]):
     def close(self) -> None:
         """Undeclare the subscriber. Idempotent."""
         sub, self._subscriber = self._subscriber, None
-        if sub is not None:
-            try:
-                sub.undeclare()
-            except Exception:  # noqa: BLE001
-                pass
+        undeclare_quietly(sub)
 

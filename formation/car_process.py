@@ -57,7 +57,7 @@ from bus.impairment import LinkImpairment
 from bus.keys import RunKeys
 from bus.liveliness import LivelinessWatcher, declare_car_token
 from bus.messages import Control, PoseSample
-from bus.session import StopFlag, install_signal_handlers, open_session
+from bus.session import StopFlag, install_signal_handlers, open_session, undeclare_quietly
 from bus.subscription import (
     LINK_COLUMNS,
     MessageSubscriber,
@@ -213,15 +213,7 @@ class CarProcess:
             if obj is not None:
                 obj.close()
         self.pose_pub.close()
-        for pub in (self.status_pub, self.telemetry_pub):
-            try:
-                pub.undeclare()
-            except Exception:  # noqa: BLE001 - the session may be closing
-                pass
-        try:
-            self.token.undeclare()
-        except Exception:  # noqa: BLE001
-            pass
+        undeclare_quietly(self.status_pub, self.telemetry_pub, self.token)
 
     # ------------------------------------------------------------------ reporting
     def _report(self, state: str, final: bool = False, message: str = "") -> None:

@@ -37,7 +37,13 @@ import zenoh
 from bus.config import ENV_CONNECT, ENV_MODE, BusSettings
 from bus.keys import RunKeys, new_run_id
 from bus.liveliness import declare_car_token
-from bus.session import EmbeddedRouter, StopFlag, install_signal_handlers, open_session
+from bus.session import (
+    EmbeddedRouter,
+    StopFlag,
+    install_signal_handlers,
+    open_session,
+    undeclare_quietly,
+)
 from formation.car_process import ENV_RUN_ID, LAUNCHER_ID
 from formation.rundir import RunDirectory, default_run_path, read_json, write_json
 from formation.scenario import Scenario, ScenarioError, load_scenario, packaged_scenario
@@ -194,9 +200,10 @@ class Launcher:
             self._say(f"bus: {'external ' if external else 'embedded router '}{connect[0]}; "
                       f"run directory {self.rundir.path}")
             self._start_children(connect, mode)
-            code = self._monitor(stop, status, session)
-            status.undeclare()
-            token.undeclare()
+            try:
+                code = self._monitor(stop, status, session)
+            finally:
+                undeclare_quietly(status, token)
         except KeyboardInterrupt:  # the second Ctrl-C: no more waiting
             self._error("interrupted again: ending every process now; the tables are kept, "
                         "metrics.json may be missing (formation plot RUN redraws the figures)")

@@ -33,7 +33,7 @@ from bus.config import BusSettings
 from bus.keys import RunKeys
 from bus.liveliness import LivelinessWatcher, declare_car_token
 from bus.messages import Control, encode
-from bus.session import StopFlag, install_signal_handlers, open_session
+from bus.session import StopFlag, install_signal_handlers, open_session, undeclare_quietly
 from formation.car_process import (
     ENV_RUN_ID,
     LAUNCHER_ID,
@@ -103,11 +103,7 @@ class Recorder:
         self.watcher = LivelinessWatcher(s, k)
 
     def _undeclare(self) -> None:
-        for obj in (self.telemetry_sub, self.status_sub, self.control_pub, self.token):
-            try:
-                obj.undeclare()
-            except Exception:  # noqa: BLE001 - the session may be closing
-                pass
+        undeclare_quietly(self.telemetry_sub, self.status_sub, self.control_pub, self.token)
         self.watcher.close()
 
     # ------------------------------------------------------------------ draining
