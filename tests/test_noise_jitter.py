@@ -1,5 +1,9 @@
 """Link impairment (jitter, loss, long delay, outage) and sensor noise in the harness.
 
+Jitter below T - half_window_s cannot change the fit around t - T (every sample it needs has
+arrived); a second case delays samples past that (stale ticks, bounded degradation) and a third
+shows that a history stamping samples with their receive times would be three decades worse.
+
 Durations are shortened to keep this file fast (each assertion needs only the part it names):
 circle runs of 10-16 s (leader starting on the circle of radius 4 m at 0.5 rad/s, follower by
 the offset rule) and paper-scenario runs of 12 s for the noise (the low-speed start is where
@@ -21,6 +25,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
+import agents.harness as harness
 from agents.config import (
     ActuatorLimits,
     CarConfig,
@@ -33,6 +38,7 @@ from agents.config import (
     TimingConfig,
 )
 from agents.control_output import MODE_REST, MODE_STALE, MODE_TRACK
+from agents.delayed_reference import PositionSample
 from agents.harness import SimResult, default_paper_config, simulate
 from bus.impairment import BernoulliLoss, ImpairmentConfig, LinkImpairment, UniformJitter
 
@@ -98,10 +104,91 @@ def test_jitter_and_loss_keep_follower_error_within_1_5x(jitter_pair):
         rc, mc = window(tc, ec, lo, hi)
         rl, ml = window(tl, el, lo, hi)
         print(f"\n[{lo}, end]: clean rms {rc:.4e} max {mc:.4e}; jitter+loss rms {rl:.4e} "
-              f"max {ml:.4e}; ratios {rl / rc:.4f}, {ml / mc:.4f}")
+              f"max {ml:.4e}; ratios {rl / rc:.6f}, {ml / mc:.6f}")
         assert rl < 1.5 * rc and ml < 1.5 * mc
+        # The mechanism: the fit around t - T needs samples up to t - T + half_window, sent at
+        # least T - half_window = 0.45 s before the tick; 40 ms of jitter cannot delay them past
+        # it, so only the 5 % loss changes the fit set, and on a noise-free circle removing one
+        # of ~11 points changes nothing measurable (measured |ratio - 1| <= 6e-6).
+        assert abs(rl / rc - 1.0) < 1e-4 and abs(ml / mc - 1.0) < 1e-4
     g = lossy.guards["f1"]
     assert g["stale_ticks"] == 0 and g["rest_entries"] == 0  # 40 ms << T: never stale
+    assert lossy.history_outcomes["f1"]["reordered"] > 0  # the jitter did reorder samples
+
+
+def reference_error(res: SimResult) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(t, |p_L(t - T) reconstructed - true|, stale flag) for t >= 1 s (leader noise-free)."""
+    F, L = res.telemetry["f1"], res.telemetry["leader"]
+    t = F["t_s"]
+    m = t >= 1.0
+    px = np.interp(t[m] - T, L["t_s"], L["x_m"])
+    py = np.interp(t[m] - T, L["t_s"], L["y_m"])
+    return t[m], np.hypot(F["ref_x_m"][m] - px, F["ref_y_m"][m] - py), F["stale"][m]
+
+
+def test_late_samples_past_T_minus_half_window_degrade_the_error_boundedly(jitter_pair):
+    # Fixed 0.47 s + uniform [0, 0.06] s: every sample arrives later than T - half_window =
+    # 0.45 s after it was sent, about half later than T itself. The two-sided fit never has its
+    # right half, and whenever no sample newer than t - T has arrived the history extrapolates
+    # (quadratic, up to ~30 ms here): stale ticks.
+    clean, _ = jitter_pair
+    imp = ImpairmentConfig(delay_s=0.47, jitter=UniformJitter(low_s=0.0, high_s=0.06),
+                           loss=BernoulliLoss(p=0.05))
+    late = simulate(circle_config(10.0), {("leader", "f1"): LinkImpairment(imp, seed=7)})
+    link = late.links[("leader", "f1")]
+    d = link["injected_delay_s"][link["dropped"] == 0]
+    assert d.min() > T - 0.05 and d.max() > T
+    F = late.telemetry["f1"]
+    g = late.guards["f1"]
+    n_stale = int(np.sum(F["mode"] == MODE_STALE))
+    print(f"\nlate samples: {n_stale} stale ticks of {len(F['t_s'])}, guards {g}")
+    # Measured 4523 of 10000 stale ticks, never long enough to rest.
+    assert g["stale_ticks"] == n_stale > 1000 and g["rest_entries"] == 0
+    assert np.all(F["mode"] != MODE_REST)
+    # The reconstruction itself: extrapolated (stale) ticks are far worse than the clean fit
+    # (measured max 5.1e-5 m vs 7.5e-9 m clean), fresh ticks on the incomplete, reordered set
+    # stay close to it (measured 2.7e-8 m).
+    _, rc_err, _ = reference_error(clean)
+    _, r_err, stale = reference_error(late)
+    r_stale, r_fresh = float(r_err[stale == 1].max()), float(r_err[stale == 0].max())
+    print(f"reference error: clean max {rc_err.max():.3e} m, stale max {r_stale:.3e} m, "
+          f"fresh max {r_fresh:.3e} m")
+    assert r_stale > 1000.0 * float(rc_err.max()) and r_stale < 1e-4
+    assert r_fresh < 1e-7
+    # The follower filters it: the steady error grows by 20 % (measured rms ratio 1.201 over
+    # [8, end], max ratio 0.986); asserted: larger by > 10 %, bounded by 1.5x.
+    tc, ec = local_error(clean)
+    tl, el = local_error(late)
+    rc, mc = window(tc, ec, 8.0)
+    rl, ml = window(tl, el, 8.0)
+    print(f"[8, end]: clean rms {rc:.4e} max {mc:.4e}; late rms {rl:.4e} max {ml:.4e}; "
+          f"ratios {rl / rc:.3f}, {ml / mc:.3f}")
+    assert 1.1 * rc < rl < 1.5 * rc and ml < 1.5 * mc
+
+
+def test_reconstruction_uses_source_times(jitter_pair, monkeypatch):
+    # The same link (jitter [0, 40 ms], 5 % loss, same seed), but every sample stamped with its
+    # receive time as its source time, as a history that ignored t_source would see it. The
+    # 1.5x bound of the jitter test is then broken by three decades: it is meaningful.
+    clean, lossy = jitter_pair
+    monkeypatch.setattr(harness, "PositionSample",
+                        lambda seq, t_src, t_rcv, x, y: PositionSample(seq, t_rcv, t_rcv, x, y))
+    imp = ImpairmentConfig(jitter=UniformJitter(low_s=0.0, high_s=0.04),
+                           loss=BernoulliLoss(p=0.05))
+    wrong = harness.simulate(circle_config(10.0), {("leader", "f1"): LinkImpairment(imp, seed=7)})
+    # The patch took effect: in receive order nothing is out of order any more.
+    assert wrong.history_outcomes["f1"]["reordered"] == 0
+    assert lossy.history_outcomes["f1"]["reordered"] > 0
+    tc, ec = local_error(clean)
+    tl, el = local_error(lossy)
+    tw, ew = local_error(wrong)
+    rc, _ = window(tc, ec, 8.0)
+    rl, _ = window(tl, el, 8.0)
+    rw, mw = window(tw, ew, 8.0)
+    print(f"\n[8, end] rms: clean {rc:.4e}, source times {rl:.4e}, receive times {rw:.4e} m "
+          f"({rw / rc:.0f}x; max {mw:.4e} m)")
+    # Measured 2553x (4.4e-2 m: the mean 20 ms of jitter at 2 m/s, plus its spread).
+    assert rl < 1.5 * rc and rw > 1000.0 * rc
 
 
 # ------------------------------------------------------------------- delay > T, outage
