@@ -54,6 +54,64 @@ def test_law_and_observer_input_are_consistent():
     assert out.c == 1.0 and out.mode == MODE_TRACK
 
 
+def test_tick_ordering_late_ticks_and_default_v_hat():
+    """Ported from the leader: xi_k = Ad(t_k - t_{k-1}) xi_{k-1} + Bd b_{k-1} + Ld e_{k-1} with
+    b_{k-1} = a_vec_{k-1} of eq. (22) and e_{k-1} = y_{k-1} - r_{k-1}; u_k uses xi_k and e_k; and
+    M(v_hat) u = a_vec with v_hat = c e2_hat + r' of eq. (23) (default m_from="v_hat") while the
+    clutch is strictly between 0 and 1."""
+    from agents.plant import Plant
+    from agents.references import Circle
+
+    circle, T = Circle(4.0, 0.5), 0.5
+    f = FollowerController(cfg(delay_s=T, clutch_eps_s=0.4))  # short clutch: c sweeps (0, 1)
+    assert f.cfg.follower.m_from == "v_hat"
+
+    def delayed(t: float) -> DelayedReference:
+        q = circle.evaluate(t - T)
+        return DelayedReference(t - T, q.p, q.dp, False, 0.0, 0.0, 11, True)
+
+    r0 = delayed(0.0)
+    plant = Plant(InitialState(float(r0.p[0]) + 0.3, float(r0.p[1]) - 0.3,
+                               math.atan2(r0.dp[1], r0.dp[0]) - 0.3, 1.5))
+    rng = np.random.default_rng(7)
+    t = 0.0
+    f.start(t, plant.position, r0)
+    prev = None
+    cs, v_alt_gap = [], 0.0
+    for _ in range(400):
+        dt = 1e-3 + float(rng.uniform(0.0, 3e-4))  # late ticks: the elapsed time is not DT
+        y = plant.position
+        r = delayed(t)
+        xi_before = f.observer.xi
+        out = f.step(t, DT, y, r)
+        if prev is None:
+            np.testing.assert_array_equal(f.observer.xi, xi_before)  # nothing to advance yet
+        else:
+            xi_prev, e_prev, b_prev, dt_prev = prev
+            Ad, Bd, Ld = f.observer.discrete_matrices(dt_prev)
+            expected = Ad @ xi_prev + np.outer(Bd, b_prev) + np.outer(Ld, e_prev)
+            np.testing.assert_allclose(f.observer.xi, expected, rtol=1e-12, atol=1e-12)
+        np.testing.assert_array_equal(out.e_hat, f.observer.xi[0])  # u_k from xi_k
+        np.testing.assert_array_equal(out.e2_hat, f.observer.xi[1])
+        np.testing.assert_array_equal(out.z1, f.observer.xi[2])
+        # Eq. (22) written independently, with the current measurement e_k.
+        e = y - r.p
+        c = out.c
+        a_vec = -c * out.z1 - f.k1 * c * out.e2_hat - f.k0 * e
+        v_hat = c * out.e2_hat + r.dp  # eq. (23)
+        assert not out.guard_s_min
+        np.testing.assert_allclose(M(v_hat) @ out.u, a_vec, rtol=1e-12, atol=1e-12)
+        # The unclutched M (e2_hat + r') would be a different law while 0 < c < 1.
+        v_alt_gap = max(v_alt_gap, float(np.max(np.abs(M(out.e2_hat + r.dp) @ out.u - a_vec))))
+        cs.append(c)
+        prev = (f.observer.xi, e, a_vec, dt)
+        plant.advance(out.u, dt)
+        t += dt
+    cs = np.array(cs)
+    assert cs[0] == 0.0 and np.sum((cs > 0.1) & (cs < 0.9)) > 100 and cs[-1] == 1.0
+    assert v_alt_gap > 1e-3
+
+
 def test_clutch_zero_at_start_gives_pure_proportional_law():
     f = FollowerController(cfg())
     y = np.array([0.5, 0.25])
