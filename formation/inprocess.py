@@ -25,7 +25,7 @@ from typing import Any
 from agents.config import SimConfig
 from agents.harness import SimResult, simulate
 from bus.impairment import LinkImpairment
-from formation.metrics import compute_metrics
+from formation.metrics import compute_metrics_and_series, with_error_columns
 from formation.rundir import RunDirectory, default_run_path
 from formation.scenario import Scenario, load_scenario
 
@@ -53,12 +53,8 @@ def write_result(
     result: SimResult,
     rejected: Mapping[tuple[str, str], Mapping[str, int]] | None = None,
 ) -> dict[str, Any]:
-    """Write a SimResult's tables and metrics.json into ``run``; return the metrics."""
-    for cid, table in result.telemetry.items():
-        run.write_telemetry(cid, table)
-    for (src, dst), table in result.links.items():
-        run.write_link(src, dst, table)
-    metrics = compute_metrics(
+    """Write a SimResult's tables (with the error columns) and metrics.json; return the metrics."""
+    metrics, series = compute_metrics_and_series(
         result.telemetry,
         result.links,
         result.config.cars,
@@ -67,6 +63,10 @@ def write_result(
         rejected=rejected,
         history_outcomes=result.history_outcomes,
     )
+    for cid, table in result.telemetry.items():
+        run.write_telemetry(cid, with_error_columns(table, series[cid]))
+    for (src, dst), table in result.links.items():
+        run.write_link(src, dst, table)
     run.write_metrics(metrics)
     return metrics
 

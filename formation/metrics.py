@@ -320,6 +320,17 @@ def error_series(telemetry: Mapping[str, Table], cars: Any) -> dict[str, ErrorSe
     return out
 
 
+def with_error_columns(table: Table, series: ErrorSeries) -> dict[str, np.ndarray]:
+    """``table`` plus ``err_local_m`` and ``err_global_m`` (NaN for the leader), same rows."""
+    out = dict(table)
+    out["err_local_m"] = np.asarray(series.error_m, dtype=np.float64)
+    g = series.global_error_m
+    out["err_global_m"] = (
+        np.full(series.t_s.shape, np.nan) if g is None else np.asarray(g, dtype=np.float64)
+    )
+    return out
+
+
 def window_stats(
     t_s: np.ndarray, e: np.ndarray, t_a: float, t_b: float
 ) -> tuple[float | None, float | None]:

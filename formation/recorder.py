@@ -332,7 +332,7 @@ def finalize_run(
     extra: dict[str, Any] | None = None,
 ) -> dict[str, Any] | None:
     """Compute ``metrics.json`` and the figures from the tables on disk; return the metrics."""
-    from formation.metrics import compute_metrics
+    from formation.metrics import compute_metrics_and_series, with_error_columns
     from formation.plots import plot_run
 
     telemetry = {c: t for c, t in run.read_telemetry().items() if len(t.get("t_s", ())) > 0}
@@ -350,12 +350,14 @@ def finalize_run(
         pred = scenario.car(c).follows
         if pred is not None:
             rejected[(pred, c)] = dict(r.rejected)
-    metrics = compute_metrics(
+    metrics, series = compute_metrics_and_series(
         telemetry, links, cars, eps, run.read_timing(), guards, rejected, history,
     )
     if extra:
         metrics.update(extra)
     run.write_metrics(metrics)
+    for car_id, table in telemetry.items():
+        run.write_telemetry(car_id, with_error_columns(table, series[car_id]))
     plot_run(run.path)
     return metrics
 

@@ -53,6 +53,10 @@ TELEMETRY_COLUMNS: tuple[str, ...] = (
 LINK_COLUMNS: tuple[str, ...] = (
     "seq", "t_source_s", "t_arrival_s", "injected_delay_s", "t_receive_s", "dropped", "duplicate",
 )  # fmt: skip
+ERROR_COLUMNS: tuple[str, ...] = ("err_local_m", "err_global_m")
+"""Appended to ``cars/<id>.csv`` when a run is finalised (errors need every car's true path):
+leader: |p_L - p*| and NaN; follower: local |p_k(t) - p_{k-1}(t - T)| and global
+|p_k(t) - p_L(t - D_k)| (``formation/metrics.py``), m."""
 TIMING_COLUMNS: tuple[str, ...] = (
     "tick", "t_s", "lateness_s", "compute_s", "sample_to_actuation_s", "missed",
 )  # fmt: skip
@@ -460,8 +464,13 @@ class RunDirectory:
         return TableWriter(self.timing_path(car_id), TIMING_COLUMNS, flush_every)
 
     def write_telemetry(self, car_id: str, table: Mapping[str, np.ndarray]) -> None:
-        """Write a whole telemetry table (TELEMETRY_COLUMNS, extra columns ignored)."""
-        write_table(self.car_path(car_id), table, TELEMETRY_COLUMNS)
+        """Write a whole telemetry table (TELEMETRY_COLUMNS, then ERROR_COLUMNS if present;
+        other columns ignored). Atomic: a reader sees the old file or the new one."""
+        cols = TELEMETRY_COLUMNS + tuple(c for c in ERROR_COLUMNS if c in table)
+        path = self.car_path(car_id)
+        tmp = path.with_suffix(".csv.tmp")
+        write_table(tmp, table, cols)
+        os.replace(tmp, path)
 
     def write_link(self, src: str, dst: str, table: Mapping[str, np.ndarray]) -> None:
         """Write a whole per-link sample log (LINK_COLUMNS)."""
