@@ -14,6 +14,9 @@ from agents.plant import Plant
 from agents.references import Circle, PaperBlend, Reference
 
 PAPER_LEADER = InitialState(2.3, -0.3, math.pi / 2 - 0.3, 0.4)
+# Linear sampled-data steady error of the position-observer leader on the 4 m, 0.5 rad/s circle
+# at 1 kHz (computed independently in tests/test_linear_independent.py).
+LEADER_POSITION_PRED_M = 8.32e-4
 
 
 def _run(ref: Reference, init: InitialState, duration_s: float,
@@ -64,11 +67,13 @@ def test_circle_steady_error_both_observer_variants() -> None:
     _, err_p, _ = _run(circle, start, 15.0, LeaderOptions(observer_on="position"))
     steady = t >= 10.0
     e_err, e_pos = float(np.max(err_e[steady])), float(np.max(err_p[steady]))
-    # Measured: 1.1e-13 m (tracking error: round-off) and 7.9e-4 m (position: the held
-    # feedforward seen by the observer). Bounds: a margin of 1e4 on round-off; "of the order of a
-    # millimetre" for the paper's observer.
+    # Measured: 1.1e-13 m (tracking error: round-off) and 7.90e-4 m (position: the held
+    # feedforward seen by the observer). Bounds: a margin of 1e4 on round-off; for the paper's
+    # observer the linear sampled-data prediction 8.32e-4 m (test_linear_independent.py; 5 % off
+    # because the car's acceleration rotates within a tick) x [0.8, 1.2] (was 1e-4..5e-3).
     assert e_err < 1e-9
     assert 1e-4 < e_pos < 5e-3
+    assert 0.8 * LEADER_POSITION_PRED_M < e_pos < 1.2 * LEADER_POSITION_PRED_M
     # Steady: the position variant's error is constant in the last 5 s (not still converging).
     assert float(np.ptp(err_p[steady])) < 1e-3 * e_pos
 
@@ -86,15 +91,19 @@ def test_literal_clutch_needs_the_speed_guard(paper_run) -> None:
     assert float(np.max(err[window])) > float(np.max(err_d[window_d]))
 
 
-def test_tick_ordering_and_late_ticks() -> None:
-    """xi_{k+1} = Ad(t_{k+1} - t_k) xi_k + Bd b_k + Ld y_k; u_k uses xi_k and y_k."""
+@pytest.mark.parametrize("m_from", ["v_sm", "e2_hat"])
+def test_tick_ordering_and_late_ticks(m_from: str) -> None:
+    """xi_{k+1} = Ad(t_{k+1} - t_k) xi_k + Bd b_k + Ld y_k; u_k uses xi_k and y_k;
+    M(v_M) u = a_vec of eq. (13) with v_M = v_sm (default) or v_hat (``m_from="e2_hat"``)."""
     ref = PaperBlend()
-    ctl = LeaderController(CarConfig(car_id="L", role="leader"), ref)
+    ctl = LeaderController(CarConfig(car_id="L", role="leader",
+                                     leader=LeaderOptions(m_from=m_from)), ref)
     plant = Plant(PAPER_LEADER)
     rng = np.random.default_rng(7)
     t = 0.0
     ctl.start(t, plant.position)
     prev = None
+    n_distinct = 0
     for _ in range(300):
         dt = 1e-3 + float(rng.uniform(0.0, 3e-4))  # late ticks
         y = plant.position
@@ -110,10 +119,50 @@ def test_tick_ordering_and_late_ticks() -> None:
             np.testing.assert_array_equal(ctl.observer.xi, xi_before)
         r = ref.evaluate(t)
         v_sm = out.c * out.e2_hat + r.dp  # velocity_error clutch, tracking-error observer
-        a_vec = M(v_sm) @ out.u
+        v_hat = out.e2_hat + r.dp
+        # Eq. (13) written out: a_vec = p*'' - k1 (v_sm - p*') - k0 (y - p*).
+        a_vec = r.ddp - ctl.k1 * (v_sm - r.dp) - ctl.k0 * (y - r.p)
+        v_m = v_sm if m_from == "v_sm" else v_hat
+        np.testing.assert_allclose(M(v_m) @ out.u, a_vec, rtol=1e-12, atol=1e-12)
+        if out.c < 0.5 and np.hypot(*out.e2_hat) > 1e-2:  # the other M: a different law
+            v_other = v_hat if m_from == "v_sm" else v_sm
+            assert np.max(np.abs(M(v_other) @ out.u - a_vec)) > 1e-6
+            n_distinct += 1
         prev = (ctl.observer.xi, y - r.p, a_vec - r.ddp, dt)
         plant.advance(out.u, dt)
         t += dt
+    assert n_distinct > 200
+
+
+def test_m_from_e2_hat_paper_reading_converges_and_starts_better(paper_run) -> None:
+    # Paper eq. (13)/(14) read literally: M from the unsmoothed estimate (x_hat_2L), only the k1
+    # term smoothed. Same law once c = 1, so both converge alike; during the clutch it is the
+    # better one on the paper scenario.
+    t, err, ctl = _run(PaperBlend(), PAPER_LEADER, 25.0, LeaderOptions(m_from="e2_hat"))
+    t_d, err_d, _ = paper_run
+    after, after_d = t >= 2.5, (t_d >= 2.5) & (t_d <= 25.0)
+    mx, mx_d = float(np.max(err[after])), float(np.max(err_d[after_d]))
+    rms = float(np.sqrt(np.mean(err[after] ** 2)))
+    rms_d = float(np.sqrt(np.mean(err_d[after_d] ** 2)))
+    print(f"\nleader after clutch [2.5, 25] s: m_from='v_sm' max {mx_d:.4f} rms {rms_d:.4e} m; "
+          f"m_from='e2_hat' max {mx:.4f} rms {rms:.4e} m; at 25 s {err[-1]:.2e} vs "
+          f"{err_d[len(err) - 1]:.2e} m")
+    assert ctl.guards.s_min == 0 and ctl.guards.reversal == 0
+    # Converges like the default (measured 2.84e-8 m at 25 s for both; the default reaches
+    # 4e-13 m RMS over [30, 40] s, test_leader_converges_on_the_paper_reference).
+    assert float(err[-1]) < 1e-6
+    assert abs(float(err[-1]) / float(err_d[len(err) - 1]) - 1.0) < 1e-3
+    # Measured max after the clutch 0.1519 ("e2_hat") vs 0.1714 m ("v_sm"), RMS 1.75e-2 vs
+    # 2.10e-2 m over [2.5, 25] s.
+    assert mx < 0.95 * mx_d and rms < 0.95 * rms_d
+    assert 0.14 < mx < 0.16 and 0.16 < mx_d < 0.18
+
+
+def test_invalid_m_from() -> None:
+    with pytest.raises(ValueError, match="m_from"):
+        LeaderController(CarConfig(car_id="L", role="leader",
+                                   leader=LeaderOptions(m_from="v_hat")),  # type: ignore[arg-type]
+                         PaperBlend())
 
 
 def test_current_measurement_enters_the_law_directly() -> None:
