@@ -154,10 +154,15 @@ def test_observer_tracks_a_cubic_disturbance_exactly() -> None:
         obs.step(dt, q, np.array([1.0, -1.0]))
         t += dt
     q = t**4 / 12 + 0.5 * t**2
+    th = t - dt / 2
+    q_half = th**4 / 12 + 0.5 * th**2
     e1, e2, z1 = obs.estimates()
     # The held y lags the true y within each step: tolerance is set by dt, not by round-off.
     np.testing.assert_allclose(e1, [q, -q], rtol=1e-3)
-    np.testing.assert_allclose(e2, [t**3 / 3 + t, -(t**3 / 3 + t)], rtol=1e-2)
+    # Measured relative errors at t = 3 s: 5.4e-4 (e1), 7.5e-4 (e2), 9.2e-3 (z1); e1 is the
+    # half-tick lag of the held y (q' dt / 2 / q = 5.3e-4: against q(t - dt/2) it is 8.9e-6).
+    np.testing.assert_allclose(e2, [t**3 / 3 + t, -(t**3 / 3 + t)], rtol=2e-3)  # was 1e-2
+    np.testing.assert_allclose(e1, [q_half, -q_half], rtol=1e-4)
     np.testing.assert_allclose(z1, [t**2, -(t**2)], rtol=2e-2)
 
 

@@ -152,3 +152,7 @@ def test_leader_steady_error_observer_on_tracking_error_vs_position():
     print(f"\nleader steady circle error: tracking_error {e_err:.3e} m, position {e_pos:.3e} m")
     assert e_err < 1e-10  # round-off
     assert 1e-4 < e_pos < 1e-2  # "of the order of a millimetre" at 1 kHz
+    # Tighter: the linear sampled-data prediction 8.32e-4 m (tests/test_linear_independent.py)
+    # x [0.8, 1.2]; measured 7.90e-4 m (ratio 0.950, the within-tick rotation of the car's
+    # acceleration that this law, without z1, cannot absorb).
+    assert 0.8 * 8.32e-4 < e_pos < 1.2 * 8.32e-4
