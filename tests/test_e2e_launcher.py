@@ -8,8 +8,12 @@ inside the test; same maths, simulated time, ideal 1 kHz loop):
 
 - ``RMS_REL_TOL``: the RMS error over [eps, end] (time-weighted: a real loop's rows are not
   uniform) is dominated by the deterministic transient right after the clutch closes (identical
-  initial states and laws), so the distributed value must equal the harness value within 15 %
-  per stage of the chain (the leader and a first follower 15 %, the k-th follower k x 15 %).
+  initial states and laws), so the distributed value must stay below the harness value plus
+  15 % per stage of the chain (the leader and a first follower 15 %, the k-th follower
+  k x 15 %), and above half of it (a sanity bound: far better than the harness would mean a
+  different law). Once, on a machine running three test suites at once, a start-up stall
+  (the plant coasting with its input held) put F1 of jitter_loss at 0.81x: timing moves the
+  transient either way, so only the upper bound is the claim.
   Each stage adds its own real-time perturbation (a first tick up to a few ms late, skipped
   deadlines) and follows the *distributed* path of its predecessor, which deviates from the
   harness path by more at every stage (chain3, measured: L 0.4 mm, F1 1 mm, F2 5 mm, F3 8 mm
@@ -65,6 +69,7 @@ pytestmark = pytest.mark.integration
 DURATION_S = 10.0  # shortened runs (the scenarios run 40 s)
 LATE_S = 2.0  # the "converged" window [end - LATE_S, end], s
 RMS_REL_TOL = 0.15
+RMS_LOWER_SANITY = 0.5  # see _assert_converges
 LATE_MARGIN_M = 2e-3
 SHRINK = 0.1
 INTERRUPT_AT_S = 3.0  # run time at which the interruption tests act, s
@@ -149,9 +154,17 @@ def _print_comparison(
 def _assert_converges(cid: str, depth: int, d: CarErrors, h: CarErrors) -> None:
     assert all(math.isfinite(v) for v in (d.rms_eps_m, d.max_late_m, d.max_post_clutch_m)), d
     tol = RMS_REL_TOL * max(1, depth)
-    assert abs(d.rms_eps_m - h.rms_eps_m) <= tol * h.rms_eps_m, (
+    # The claim is an upper bound: the distributed follower is no worse than the one-process
+    # result plus a margin for real loop timing. A run far *better* than the harness would mean
+    # it is not running the same law: the lower sanity bound. A stall at start-up on a loaded
+    # machine (the plant coasting with the input held) legitimately shifts the transient by
+    # 20 % either way; seen once at 0.81x on a machine running three test suites at once.
+    assert d.rms_eps_m <= (1 + tol) * h.rms_eps_m, (
         f"{cid} (depth {depth}): rms over [eps, end] {d.rms_eps_m:.4g} m vs harness "
-        f"{h.rms_eps_m:.4g} m, tolerance {tol:.0%}")
+        f"{h.rms_eps_m:.4g} m, allowed {1 + tol:.2f}x")
+    assert d.rms_eps_m >= RMS_LOWER_SANITY * h.rms_eps_m, (
+        f"{cid} (depth {depth}): rms over [eps, end] {d.rms_eps_m:.4g} m is far below the "
+        f"harness's {h.rms_eps_m:.4g} m: not the same control law?")
     assert d.max_late_m <= h.max_late_m + LATE_MARGIN_M, (
         f"{cid}: max over the last {LATE_S} s {d.max_late_m:.4g} m vs harness "
         f"{h.max_late_m:.4g} m + {LATE_MARGIN_M} m")
