@@ -174,7 +174,10 @@ class Launcher:
     def run(self) -> int:
         """Run the scenario; the exit code."""
         self.rundir.write_scenario(source=self.scenario_path)
-        self.rundir.write_resolved(self.scenario.resolved_dict())
+        resolved = self.scenario.resolved_dict()
+        if self.duration_s is not None:  # what the cars actually ran
+            resolved["scenario"]["duration_s"] = float(self.duration_s)
+        self.rundir.write_resolved(resolved)
         stop = StopFlag()
         install_signal_handlers(stop)
         external = BusSettings.from_env(self.scenario.bus).connect

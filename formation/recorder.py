@@ -388,7 +388,10 @@ def cli_record(args: argparse.Namespace) -> int:
         )
         if not (out / "scenario.toml").exists() and scenario.source is not None:
             rec.rundir.write_scenario(source=scenario.source)
-            rec.rundir.write_resolved(scenario.resolved_dict())
+            resolved = scenario.resolved_dict()
+            if duration is not None:  # what the cars actually ran
+                resolved["scenario"]["duration_s"] = float(duration)
+            rec.rundir.write_resolved(resolved)
         try:
             return rec.run()
         except TimeoutError as exc:
