@@ -30,6 +30,11 @@ sampling time to the input being applied), ``missed`` (deadlines skipped just be
 a tick that wakes a whole period late runs at the current period and does not replay the missed
 ones, so the run stays on the clock).
 
+Unsynchronised clocks (``[cars.clock] offset_s, drift_ppm``): the car runs and stamps its pose
+samples on its own clock, t_car = (1 + drift_ppm 1e-6) t + offset_s, as a real car would; its
+telemetry rows are written with the true run-clock time t (the ground truth every error in
+``metrics.json`` needs), its timing rows with its own clock's deadlines.
+
 Limitation, stated: the simulated plant applies u_k at the sampling time; the measured
 sample-to-actuation time (tens of microseconds) is recorded, not fed back into the plant.
 """
@@ -354,6 +359,8 @@ class CarProcess:
         ticks_per_report = max(1, int(round(REPORT_S * f_ctrl)))
         self.car.start(0.0)
         self.state = "running"
+        skewed = self.clock_offset_s != 0.0 or self.clock_drift_ppm != 0.0
+        rate = 1.0 + self.clock_drift_ppm * 1e-6  # car clock seconds per run-clock second
         next_pub = 0
         cars_rows, timing_rows = self.tables.cars, self.tables.timing
         perf = time.perf_counter
@@ -381,7 +388,10 @@ class CarProcess:
             compute = perf() - c0
             lateness = t - t_deadline
             self.stale_ticks += rec.stale
-            cars_rows.append(rec.row())
+            row = rec.row()
+            if skewed:  # the table's time is the true run clock (ground truth for analysis)
+                row = ((row[0] - self.clock_offset_s) / rate, *row[1:])
+            cars_rows.append(row)
             timing_rows.append((k, t_deadline, lateness, compute, t_applied - t, float(skipped)))
             if (k + 1) % ticks_per_chunk == 0:
                 self._flush()
