@@ -346,7 +346,7 @@ class CarProcess:
                 self._check_control()
                 self._check_supervisor()
                 next_report = t + REPORT_S
-            j = math.ceil(t * f_pub + 1e-9) if math.ceil(t * f_pub + 1e-9) > j else j + 1
+            j = max(j + 1, math.ceil(t * f_pub + 1e-9))  # the next instant not yet passed
         return True
 
     def _run(self, clock: RunClock) -> None:
