@@ -11,7 +11,9 @@ Tick (``agents/leader.py`` gives the ordering; the follower uses the same one):
 2. Measure y_k = sensor(true position at t_k).
 3. Leader: u_k = LeaderController.step(t_k, dt, y_k). Follower: ref = history.evaluate(t_k - T),
    u_k = FollowerController.step(t_k, dt, y_k, ref). The first tick after :meth:`Car.start` also
-   engages the controller with y_k (one measurement per tick).
+   engages the controller with y_k (one measurement per tick). A follower that has no sample
+   of its predecessor yet keeps driving its pre-roll line (u = 0, mode stale, counted in
+   ``stale_ticks``) and engages at the first tick that has one.
 4. Apply u_k (the plant's limits act and are counted) and integrate the plant to t_k + dt.
 
 The :class:`TickRecord` carries the telemetry columns (``TELEMETRY_COLUMNS``, the order of
@@ -29,8 +31,13 @@ from dataclasses import dataclass
 import numpy as np
 
 from agents.config import CarConfig
-from agents.control_output import ControlOutput
-from agents.delayed_reference import InsertOutcome, PositionSample, ReferenceHistory
+from agents.control_output import MODE_STALE, ControlOutput
+from agents.delayed_reference import (
+    DelayedReference,
+    InsertOutcome,
+    PositionSample,
+    ReferenceHistory,
+)
 from agents.follower import FollowerController
 from agents.leader import LeaderController
 from agents.plant import Plant, PositionSensor, preroll_state
@@ -217,6 +224,16 @@ class Car:
         else:
             ref = self.history.evaluate(t_s - self._delay)  # type: ignore[union-attr]
             ctl = self.controller
+            if not self._engaged and not ref.valid:
+                # No sample of the predecessor yet (a link slower than the pre-roll, a late
+                # predecessor): keep driving the pre-roll line, input held at zero, flagged
+                # stale and counted, and engage at the first tick that has a reference.
+                ctl.guards.stale_ticks += 1  # type: ignore[union-attr]
+                out = self._coast_output(ref)
+                saturated = self.plant.advance(out.u, dt_s, substeps)
+                self._u_held = self.plant.last_applied
+                self._t = float(t_s) + float(dt_s)
+                return TickRecord(t_s, state, y, out, self._u_held, True, saturated)
             if not self._engaged:
                 ctl.start(t_s, y, ref)  # type: ignore[call-arg]
                 self._engaged = True
@@ -226,6 +243,15 @@ class Car:
         self._u_held = self.plant.last_applied
         self._t = float(t_s) + float(dt_s)
         return TickRecord(t_s, state, y, out, self._u_held, stale, saturated)
+
+    @staticmethod
+    def _coast_output(ref: DelayedReference) -> ControlOutput:
+        """Zero input while no reference exists (mode stale; estimates and reference zero)."""
+        z = np.zeros(2)
+        return ControlOutput(
+            u=z, e_hat=z, e2_hat=z, z1=z, ref_p=ref.p, ref_dp=ref.dp, c=0.0, mode=MODE_STALE,
+            guard_s_min=False, guard_reversal=False, guard_saturation=False,
+        )
 
     # ------------------------------------------------------------------------- publishing
     def measured_position(self, t_s: float) -> np.ndarray:

@@ -82,7 +82,10 @@ TIMING_COLUMNS: tuple[str, ...] = (
 CHUNK_S = 0.1  # telemetry batching period, s
 REPORT_S = 0.5  # progress report period, s
 WAITING_REPORT_S = 0.2
-START_MARGIN_S = 1e-9
+LONG_SLEEP_S = 0.05  # sleeps longer than this wait on the stop flag (interruptible), s
+MAX_START_LEAD_S = 60.0  # a start epoch further ahead than pre-roll + this is refused, s
+SUPERVISOR_SEEN_S = 10.0  # a supervised process that never sees its launcher stops, s
+FINAL_REPORT_REPEATS = 3  # the final report goes out on a lossy key: send it more than once
 ENV_RUN_ID = "FORMATION_RUN_ID"
 ENV_DURATION = "FORMATION_DURATION_S"
 EXIT_OK, EXIT_USAGE, EXIT_NO_START, EXIT_LATE, EXIT_FAILED = 0, 2, 3, 4, 1
@@ -183,6 +186,8 @@ class CarProcess:
         self._t_last = math.nan
         self._mode = 0
         self._pose_seq = 0
+        self.ignored_starts = 0
+        self._t_created = time.monotonic()
 
     # ------------------------------------------------------------------ bus objects
     def _declare(self) -> None:
@@ -214,11 +219,13 @@ class CarProcess:
         self.watcher = LivelinessWatcher(s, k) if self.supervised else None
 
     def _undeclare(self) -> None:
-        for obj in (self.pose_sub, self.control, self.watcher):
+        """Undeclare whatever `_declare` got to (it may have failed half way)."""
+        for name in ("pose_sub", "control", "watcher", "pose_pub"):
+            obj = getattr(self, name, None)
             if obj is not None:
                 obj.close()
-        self.pose_pub.close()
-        undeclare_quietly(self.status_pub, self.telemetry_pub, self.token)
+        undeclare_quietly(*(getattr(self, n, None) for n in ("status_pub", "telemetry_pub",
+                                                             "token")))
 
     # ------------------------------------------------------------------ reporting
     def _report(self, state: str, final: bool = False, message: str = "") -> None:
@@ -271,6 +278,30 @@ class CarProcess:
         self.tables.seq[table] += 1
 
     # ------------------------------------------------------------------ phases
+    def _sleep_until(self, clock: RunClock, t_run_s: float) -> None:
+        """Sleep until the run clock reads ``t_run_s`` (absolute deadline, no drift).
+
+        Short sleeps (a control period) use time.sleep, the more precise here; long ones wait
+        on the stop flag, so SIGINT/SIGTERM end them at once (time.sleep resumes after a signal
+        whose handler does not raise).
+        """
+        delay = clock.seconds_until(t_run_s)
+        if delay > LONG_SLEEP_S:
+            self.stop.wait(delay)
+        elif delay > 0:
+            time.sleep(delay)
+
+    def _start_clock(self, c: Control) -> RunClock | None:
+        """The run clock of a start message, or None (logged) if its epoch is implausible."""
+        epoch = float(c.epoch_unix_s)  # type: ignore[arg-type]
+        ahead = epoch - time.time()
+        if ahead > self.preroll_s + MAX_START_LEAD_S:
+            log.warning("car %s: ignored a start whose epoch is %.1f s ahead (at most %.1f s "
+                        "expected)", self.car_id, ahead, self.preroll_s + MAX_START_LEAD_S)
+            self.ignored_starts += 1
+            return None
+        return RunClock(epoch, self.clock_offset_s, self.clock_drift_ppm)
+
     def _wait_for_start(self) -> RunClock | None:
         deadline = time.monotonic() + self.epoch_wait_s
         next_report = 0.0
@@ -282,7 +313,9 @@ class CarProcess:
                 if c.kind == "stop":
                     return None
                 if c.kind == "start" and c.epoch_unix_s is not None:
-                    return RunClock(c.epoch_unix_s, self.clock_offset_s, self.clock_drift_ppm)
+                    clock = self._start_clock(c)
+                    if clock is not None:
+                        return clock
             now = time.monotonic()
             if now >= deadline:
                 raise TimeoutError(
@@ -300,8 +333,14 @@ class CarProcess:
         if w is None:
             return
         w.poll()
-        if w.last_event(LAUNCHER_ID, alive=False) is not None and LAUNCHER_ID not in w.alive:
+        if LAUNCHER_ID in w.alive:
+            return
+        if w.last_event(LAUNCHER_ID, alive=False) is not None:
             log.warning("car %s: the launcher is gone; stopping", self.car_id)
+            self.stop.set()
+        elif time.monotonic() - self._t_created > SUPERVISOR_SEEN_S:
+            log.warning("car %s: supervised, but no launcher seen in %.0f s; stopping",
+                        self.car_id, SUPERVISOR_SEEN_S)
             self.stop.set()
 
     def _check_control(self) -> None:
@@ -332,7 +371,7 @@ class CarProcess:
         next_report = -math.inf
         while j < 0:
             t_pub = j / f_pub
-            _sleep_until(clock, t_pub)
+            self._sleep_until(clock, t_pub)
             if self.stop.is_set():
                 return False
             t = clock.now()
@@ -362,12 +401,14 @@ class CarProcess:
         skewed = self.clock_offset_s != 0.0 or self.clock_drift_ppm != 0.0
         rate = 1.0 + self.clock_drift_ppm * 1e-6  # car clock seconds per run-clock second
         next_pub = 0
+        # Due ticks, not `k % N == 0`: a skipped deadline must not skip a flush or a report.
+        next_flush, next_report = ticks_per_chunk - 1, ticks_per_report - 1
         cars_rows, timing_rows = self.tables.cars, self.tables.timing
         perf = time.perf_counter
         k = 0
         while k < n_ticks:
             t_deadline = k * dt
-            _sleep_until(clock, t_deadline)
+            self._sleep_until(clock, t_deadline)
             t = clock.now()
             skipped = 0
             if t >= t_deadline + dt:  # overran one or more periods: skip the missed deadlines
@@ -393,10 +434,12 @@ class CarProcess:
                 row = ((row[0] - self.clock_offset_s) / rate, *row[1:])
             cars_rows.append(row)
             timing_rows.append((k, t_deadline, lateness, compute, t_applied - t, float(skipped)))
-            if (k + 1) % ticks_per_chunk == 0:
+            if k >= next_flush:
+                next_flush = k + ticks_per_chunk
                 self._flush()
                 cars_rows, timing_rows = self.tables.cars, self.tables.timing
-            if (k + 1) % ticks_per_report == 0:
+            if k >= next_report:
+                next_report = k + ticks_per_report
                 self._t_last = t
                 self._mode = int(rec.out.mode)
                 self._last_error = float(np.hypot(*(rec.y_meas - rec.out.ref_p)))
@@ -410,7 +453,12 @@ class CarProcess:
 
     def run(self) -> int:
         """Run the whole lifecycle; the exit code of the process."""
-        self._declare()
+        try:
+            self._declare()
+        except Exception:
+            log.exception("car %s: could not declare its bus entities", self.car_id)
+            self._undeclare()
+            raise
         try:
             clock = self._wait_for_start()
             if clock is None:
@@ -425,8 +473,9 @@ class CarProcess:
             if self._preroll(clock) and not self.stop.is_set():
                 self._run(clock)
             self._flush(final=True)
-            self._report("stopped", final=True)
-            time.sleep(0.2)  # let the reliable telemetry queue drain before closing
+            for _ in range(FINAL_REPORT_REPEATS):  # the recorder keeps the first it gets
+                self._report("stopped", final=True)
+                time.sleep(0.07)  # also lets the reliable telemetry queue drain before closing
             return EXIT_OK
         except Exception as exc:
             log.exception("car %s failed", self.car_id)
@@ -438,13 +487,6 @@ class CarProcess:
             raise
         finally:
             self._undeclare()
-
-
-def _sleep_until(clock: RunClock, t_run_s: float) -> None:
-    """Sleep until the run clock reads ``t_run_s`` (absolute deadline, no drift accumulation)."""
-    delay = clock.seconds_until(t_run_s)
-    if delay > 0:
-        time.sleep(delay)
 
 
 def cli_car(args: argparse.Namespace) -> int:

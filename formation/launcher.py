@@ -45,6 +45,7 @@ from bus.session import (
     undeclare_quietly,
 )
 from formation.car_process import ENV_RUN_ID, LAUNCHER_ID
+from formation.recorder import EXIT_INCOMPLETE
 from formation.rundir import RunDirectory, default_run_path, read_json, write_json
 from formation.scenario import Scenario, ScenarioError, load_scenario, packaged_scenario
 from formation.telemetry import CarReport, decode_report
@@ -251,8 +252,10 @@ class Launcher:
                 _wait_all(cars, TERM_GRACE_S)
                 bad = [c for c in cars if c.proc.poll() != 0]
                 if rc != 0 or bad:
-                    self._error(f"recorder exited with {rc}; cars not ended cleanly: "
-                                f"{[c.name for c in bad]}")
+                    why = ("some telemetry never arrived (metrics.json: missing_chunks)"
+                           if rc == EXIT_INCOMPLETE else f"recorder exited with {rc}")
+                    self._error(f"{why}; cars not ended cleanly: {[c.name for c in bad]} "
+                                f"(logs in {self.rundir.log_dir})")
                     self._stop_children(session)
                     return 1
                 return 0

@@ -37,6 +37,7 @@ from bus.session import StopFlag, install_signal_handlers, open_session, undecla
 from formation.car_process import (
     ENV_RUN_ID,
     LAUNCHER_ID,
+    SUPERVISOR_SEEN_S,
     bus_settings_for,
     duration_override,
 )
@@ -52,6 +53,7 @@ START_REPEAT_S = 0.2
 CRASH_GRACE_S = 1.0  # after a car's token disappears without a final report, s
 FINAL_GRACE_S = 3.0  # after a final report, for chunks still in flight, s
 ORPHAN_GRACE_S = 5.0  # after the supervising launcher disappeared, s
+EXIT_INCOMPLETE = 4  # every car finished, but some announced telemetry never arrived
 
 
 class Recorder:
@@ -90,6 +92,7 @@ class Recorder:
         self.rejected_chunks = 0
         self.epoch_unix_s: float | None = None
         self.orphaned_at: float | None = None
+        self._t_created = time.monotonic()
 
     # ------------------------------------------------------------------ bus
     def _declare(self) -> None:
@@ -186,8 +189,12 @@ class Recorder:
         w = self.watcher
         now = time.monotonic()
         if self.orphaned_at is None:
-            if w.last_event(LAUNCHER_ID, alive=False) is not None and LAUNCHER_ID not in w.alive:
-                log.warning("recorder: the launcher is gone; recording the cars until they stop")
+            if LAUNCHER_ID in w.alive:
+                return
+            gone = w.last_event(LAUNCHER_ID, alive=False) is not None
+            if gone or now - self._t_created > SUPERVISOR_SEEN_S:
+                log.warning("recorder: the launcher is %s; recording the cars until they stop",
+                            "gone" if gone else "not to be seen")
                 self.orphaned_at = now
         elif now - self.orphaned_at > ORPHAN_GRACE_S:
             log.warning("recorder: cars still not done %.0f s after the launcher went; ending",
@@ -296,6 +303,11 @@ class Recorder:
         if failed or missing:
             log.error("recorder: failed cars %s, cars without a final report %s", failed, missing)
             return 1
+        gaps = {c: g for c in self.cars if (g := self._chunk_gaps(c))}
+        if gaps:
+            log.error("recorder: chunks announced but never received (tables incomplete): %s",
+                      gaps)
+            return EXIT_INCOMPLETE
         return 0
 
     # ------------------------------------------------------------------ results

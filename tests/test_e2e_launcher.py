@@ -186,6 +186,15 @@ def _run_to_end(tmp_path: Path, scenario: str) -> tuple[LaunchedRun, dict, float
     finally:
         stop_all(run)
     assert metrics["mode"] == "distributed"
+    # No data lost between the cars and the recorder: every announced chunk arrived, every
+    # control tick has its telemetry row and its timing row.
+    assert metrics["missing_chunks"] == {}, metrics["missing_chunks"]
+    assert set(metrics["final_reports"]) == set(metrics["chain"])
+    for cid in metrics["chain"]:
+        tel = read_table(out / "cars" / f"{cid}.csv")
+        timing = read_table(out / "timing" / f"{cid}.csv")
+        assert tel["t_s"].size == timing["tick"].size == metrics["cars"][cid]["rows"], cid
+        assert np.all(np.diff(timing["tick"]) >= 1), cid  # one row per tick, in order
     for cid in metrics["chain"]:
         c = metrics["cars"][cid]
         # the run reached its (shortened) end and no further: the last tick's deadline is
