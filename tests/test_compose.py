@@ -2,10 +2,10 @@
 
 No Docker engine runs here, so the integration test reads docker-compose.yml and starts every
 service as a local process: the ``router`` service (the eclipse/zenoh image) is replaced by
-``formation router --listen tcp/127.0.0.1:<free port>``, every other service runs its
-entrypoint + command with its environment, ``tcp/router:7447`` mapped to that endpoint,
-``/app/scenarios`` to a directory holding a shortened copy of the scenario, and the ``./runs``
-volume to a temporary directory.
+``formation router --listen tcp/127.0.0.1:0`` (it prints the port it bound), every other
+service runs its entrypoint + command with its environment, ``tcp/router:7447`` mapped to
+that endpoint, ``/app/scenarios`` to a directory holding a shortened copy of the scenario, and
+the ``./runs`` volume to a temporary directory.
 
 PyYAML is not installed in the venv, so `read_yaml` below reads the subset the generator writes
 (block mappings, JSON scalars, JSON flow lists, ``- item`` block sequences) and refuses anything
@@ -277,12 +277,6 @@ def _wait_line(proc: _Proc, prefix: str, timeout_s: float) -> str:
     return found[0]
 
 
-def _free_port() -> int:
-    from bus.session import free_tcp_port
-
-    return free_tcp_port("127.0.0.1")
-
-
 _INTERP = re.compile(r"\$\{([A-Za-z_][A-Za-z0-9_]*)(?::-([^}]*))?\}")
 
 
@@ -368,8 +362,7 @@ def test_compose_services_run_as_local_processes(tmp_path: Path) -> None:
     logdir = tmp_path / "log"
     logdir.mkdir()
 
-    port = _free_port()
-    endpoint = f"tcp/127.0.0.1:{port}"
+    endpoint = "tcp/127.0.0.1:0"  # the router binds an ephemeral port and prints it: no race
     run_id = f"compose-test-{os.getpid()}"
     variables = {"RUN_ID": run_id}
     base_env = {k: v for k, v in os.environ.items() if not k.startswith("FORMATION_")}
@@ -384,8 +377,8 @@ def test_compose_services_run_as_local_processes(tmp_path: Path) -> None:
         router = _Proc("router", [FORMATION, "router", "--listen", endpoint], base_env,
                        logdir, ROOT, stdout_pipe=True)
         procs.append(router)
-        bound = _wait_line(router, "formation router listening on ", timeout_s=20.0)
-        assert bound == endpoint
+        endpoint = _wait_line(router, "formation router listening on ", timeout_s=20.0)
+        assert endpoint.startswith("tcp/127.0.0.1:") and not endpoint.endswith(":0"), endpoint
 
         workers: list[_Proc] = []
         for name, svc in services.items():
