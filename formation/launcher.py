@@ -34,6 +34,7 @@ from typing import IO, Any
 
 import zenoh
 
+from agents.harness import default_preroll_s
 from bus.config import ENV_CONNECT, ENV_MODE, BusSettings
 from bus.keys import RunKeys, new_run_id
 from bus.liveliness import declare_car_token
@@ -55,6 +56,8 @@ log = logging.getLogger("formation.launcher")
 TERM_GRACE_S = 5.0  # SIGTERM -> SIGKILL for cars, s
 RECORDER_GRACE_S = 60.0  # time the recorder gets to write metrics and figures after a stop, s
 PROGRESS_S = 1.0
+STARTUP_ALLOWANCE_S = 90.0  # process start-up, waiting for every car, the start handshake, s
+FINISH_ALLOWANCE_S = 90.0  # final chunks, metrics and figures, s
 EXIT_INTERRUPTED = {signal.SIGINT: 130, signal.SIGTERM: 143}
 
 
@@ -226,11 +229,25 @@ class Launcher:
         self._summary()
         return code
 
+    def _overdue_after_s(self) -> float:
+        """How long a healthy run can take, from the children's start to the recorder's end, s."""
+        sim = self.scenario.to_sim_config()
+        tm = sim.timing
+        preroll = default_preroll_s(sim) if tm.preroll_s is None else float(tm.preroll_s)
+        duration = tm.duration_s if self.duration_s is None else float(self.duration_s)
+        return STARTUP_ALLOWANCE_S + preroll + duration + FINISH_ALLOWANCE_S
+
     def _monitor(self, stop: StopFlag, status: Any, session: zenoh.Session) -> int:
         next_progress = time.monotonic() + PROGRESS_S
+        overdue_at = time.monotonic() + self._overdue_after_s()
         recorder = next(c for c in self.children if c.name == "recorder")
         while True:
             self._drain_reports(status)
+            if time.monotonic() > overdue_at:
+                self._error(f"the run is overdue ({self._overdue_after_s():.0f} s since its "
+                            f"processes started); stopping it (logs in {self.rundir.log_dir})")
+                self._stop_children(session)
+                return 1
             if stop.is_set():
                 signum = stop.signum if stop.signum is not None else signal.SIGINT
                 self._say(f"stopping on signal {signal.Signals(signum).name}; keeping the data")
@@ -359,4 +376,7 @@ def cli_run(args: argparse.Namespace) -> int:
         print(summary_table(metrics))
         print(f"run directory: {run_dir}")
         return 0
-    return Launcher(scenario, path, out, args.duration, bool(args.quiet)).run()
+    try:
+        return Launcher(scenario, path, out, args.duration, bool(args.quiet)).run()
+    except KeyboardInterrupt:  # a further Ctrl-C after the children were reaped (summary)
+        return 130

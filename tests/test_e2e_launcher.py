@@ -310,7 +310,9 @@ def test_second_ctrl_c_still_leaves_nothing_running(tmp_path: Path) -> None:
         os.kill(run.pid, signal.SIGINT)
         rc = wait_exit(run, STOP_TIMEOUT_S)
         print(f"\n[SIGINT x2] exit {rc}")
-        assert rc in (130, -signal.SIGINT), f"{rc}\n{run.stdout()[-3000:]}\n{run.stderr()[-3000:]}"
+        # 130 whichever step the second signal interrupts (never an uncaught KeyboardInterrupt)
+        assert rc == 130, f"{rc}\n{run.stdout()[-3000:]}\n{run.stderr()[-3000:]}"
+        assert "Traceback" not in run.stderr(), run.stderr()[-3000:]
         _assert_all_gone(run)
         for cid in ("L", "F1"):
             table = read_table(run.out / "cars" / f"{cid}.csv")
