@@ -70,15 +70,13 @@ from bus.subscription import (
     PoseSubscriber,
     fifo_capacity_for,
 )
+from formation.rundir import TIMING_COLUMNS
 from formation.scenario import Scenario, ScenarioError, load_scenario
 from formation.telemetry import CarReport, encode_chunk, encode_report
 
 log = logging.getLogger("formation.car")
 
 LAUNCHER_ID = "__launcher__"  # liveliness id of the launcher that supervises a run
-TIMING_COLUMNS: tuple[str, ...] = (
-    "tick", "t_s", "lateness_s", "compute_s", "sample_to_actuation_s", "missed",
-)
 CHUNK_S = 0.1  # telemetry batching period, s
 REPORT_S = 0.5  # progress report period, s
 WAITING_REPORT_S = 0.2

@@ -42,17 +42,13 @@ from typing import Any
 
 import numpy as np
 
+from agents.car import TELEMETRY_COLUMNS
+from agents.harness import LINK_COLUMNS
+
 Table = dict[str, np.ndarray]
 
-TELEMETRY_COLUMNS: tuple[str, ...] = (
-    "t_s", "x_m", "y_m", "theta_rad", "v_mps", "x_meas_m", "y_meas_m",
-    "e1x_hat", "e1y_hat", "e2x_hat", "e2y_hat", "z1x", "z1y", "a_mps2", "w_radps",
-    "ref_x_m", "ref_y_m", "ref_dx_mps", "ref_dy_mps", "clutch", "mode", "stale",
-    "guard_s_min", "guard_reversal", "guard_saturation",
-)  # fmt: skip
-LINK_COLUMNS: tuple[str, ...] = (
-    "seq", "t_source_s", "t_arrival_s", "injected_delay_s", "t_receive_s", "dropped", "duplicate",
-)  # fmt: skip
+# The tables' columns are owned by their writers: the car (agents/car.py) and the harness's and
+# the bus's link logs (agents/harness.py, bus/subscription.py: equal, checked by a test).
 ERROR_COLUMNS: tuple[str, ...] = ("err_local_m", "err_global_m")
 """Appended to ``cars/<id>.csv`` when a run is finalised (errors need every car's true path):
 leader: |p_L - p*| and NaN; follower: local |p_k(t) - p_{k-1}(t - T)| and global
