@@ -49,6 +49,17 @@ def _positive(name: str, value: float) -> float:
     return v
 
 
+def _rate_center_phase(
+    omega_radps: float, center: tuple[float, float], phase_rad: float
+) -> tuple[float, np.ndarray, float]:
+    """Validated (omega rad/s, non-zero; center (2,) m; phase rad) of a periodic reference."""
+    omega = _finite("omega_radps", omega_radps)
+    if omega == 0.0:
+        raise ValueError("omega_radps must be non-zero")
+    c = np.array([_finite("center_x_m", center[0]), _finite("center_y_m", center[1])])
+    return omega, c, _finite("phase_rad", phase_rad)
+
+
 def blend_phi(tau: float) -> tuple[float, float, float]:
     """phi(tau) = 35 tau^4 - 84 tau^5 + 70 tau^6 - 20 tau^7 and its two derivatives.
 
@@ -142,12 +153,7 @@ class Circle:
         phase_rad: float = 0.0,
     ) -> None:
         self.radius = _positive("radius_m", radius_m)
-        self.omega = _finite("omega_radps", omega_radps)
-        if self.omega == 0.0:
-            raise ValueError("omega_radps must be non-zero")
-        self.center = np.array([_finite("center_x_m", center[0]),
-                                _finite("center_y_m", center[1])])
-        self.phase = _finite("phase_rad", phase_rad)
+        self.omega, self.center, self.phase = _rate_center_phase(omega_radps, center, phase_rad)
 
     def evaluate(self, t_s: float) -> RefPoint:
         """p*(t), p*'(t), p*''(t)."""
@@ -186,12 +192,7 @@ class FigureEight:
     ) -> None:
         self.ax = _positive("amplitude_x_m", amplitude_x_m)
         self.ay = _positive("amplitude_y_m", amplitude_y_m)
-        self.omega = _finite("omega_radps", omega_radps)
-        if self.omega == 0.0:
-            raise ValueError("omega_radps must be non-zero")
-        self.center = np.array([_finite("center_x_m", center[0]),
-                                _finite("center_y_m", center[1])])
-        self.phase = _finite("phase_rad", phase_rad)
+        self.omega, self.center, self.phase = _rate_center_phase(omega_radps, center, phase_rad)
 
     def evaluate(self, t_s: float) -> RefPoint:
         """p*(t), p*'(t), p*''(t)."""
