@@ -5,19 +5,146 @@ This module is the contract between the scenario files (validated by pydantic in
 file into these dataclasses, and everything in ``agents/`` reads only these. Units are SI
 and are carried in the field names (``_s``, ``_m``, ``_rad``, ``_mps``, ``_radps``, ``_hz``).
 
+Only this module owns a car option: every option is declared once, with :func:`option`, giving
+its default, its range, its unit and its documentation. The dataclasses check their values
+against that declaration when they are built (so a car rejects an out-of-range value with a
+message naming the field), and the scenario models of ``formation.scenario_models`` are derived
+from the same declaration (see :func:`options_of`), so ``formation scenario check`` accepts
+exactly what a car accepts.
+
 The first value of every ``Literal`` option is the default documented in
 ``shared/design/equations.md`` ("Interpretation choices").
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
-from typing import Literal
+import math
+import typing
+from dataclasses import MISSING, dataclass, field, fields
+from functools import cache
+from typing import Any, Literal
 
 Role = Literal["leader", "follower"]
 
+#: Highest degree of the delayed-reference fit: the normal equations on tau in [-1, 1] stay
+#: well conditioned up to here (``agents.delayed_reference``).
+MAX_FIT_DEGREE = 5
+
 
 @dataclass(frozen=True, slots=True)
+class OptionSpec:
+    """The declaration of one option: type, default, closed/open bounds, unit and doc.
+
+    ``annotation`` is the resolved type (``float``, ``int``, ``bool``, a ``Literal``, or one of
+    these ``| None``); ``default`` is ``dataclasses.MISSING`` for a required option. Floats are
+    always finite.
+    """
+
+    name: str
+    annotation: Any
+    default: Any
+    doc: str
+    unit: str = ""
+    ge: float | None = None
+    gt: float | None = None
+    le: float | None = None
+    lt: float | None = None
+
+    @property
+    def optional(self) -> bool:
+        """True when None is a valid value (``X | None``)."""
+        return type(None) in typing.get_args(self.annotation)
+
+    @property
+    def base(self) -> Any:
+        """The annotation without ``| None``."""
+        if not self.optional:
+            return self.annotation
+        args = [a for a in typing.get_args(self.annotation) if a is not type(None)]
+        return args[0] if len(args) == 1 else typing.Union[tuple(args)]  # noqa: UP007
+
+    @property
+    def bounds(self) -> dict[str, float]:
+        """The bounds that are set, as keyword arguments (``ge``, ``gt``, ``le``, ``lt``)."""
+        out = {"ge": self.ge, "gt": self.gt, "le": self.le, "lt": self.lt}
+        return {k: v for k, v in out.items() if v is not None}
+
+    @property
+    def description(self) -> str:
+        """The doc with the unit, as the scenario schema shows it."""
+        return f"{self.doc} ({self.unit})" if self.unit else self.doc
+
+    def problem(self, value: Any) -> str | None:
+        """Why ``value`` is not a valid value of this option (None when it is)."""
+        if value is None:
+            return None if self.optional else "must not be None"
+        base = self.base
+        if typing.get_origin(base) is Literal:
+            choices = typing.get_args(base)
+            return None if value in choices else f"must be one of {list(choices)}, got {value!r}"
+        if base is bool:
+            return None if isinstance(value, bool) else f"must be a bool, got {value!r}"
+        if base is int and (isinstance(value, bool) or not isinstance(value, int)):
+            return f"must be an int, got {value!r}"
+        if base is float:
+            if isinstance(value, bool) or not isinstance(value, int | float):
+                return f"must be a number, got {value!r}"
+            if not math.isfinite(value):
+                return f"must be finite, got {value!r}"
+        for op, bound in self.bounds.items():
+            ok = {"ge": value >= bound, "gt": value > bound, "le": value <= bound,
+                  "lt": value < bound}[op]
+            if not ok:
+                sym = {"ge": ">=", "gt": ">", "le": "<=", "lt": "<"}[op]
+                return f"must be {sym} {bound:g}, got {value!r}"
+        return None
+
+
+def option(
+    default: Any = MISSING,
+    doc: str = "",
+    *,
+    unit: str = "",
+    ge: float | None = None,
+    gt: float | None = None,
+    le: float | None = None,
+    lt: float | None = None,
+) -> Any:
+    """Declare a dataclass field as an option (its one declaration; see :class:`OptionSpec`)."""
+    meta = {"option": {"doc": doc, "unit": unit, "ge": ge, "gt": gt, "le": le, "lt": lt}}
+    return field(default=default, metadata=meta)
+
+
+@cache
+def options_of(cls: type) -> dict[str, OptionSpec]:
+    """The declared options of a dataclass, by field name, in declared order."""
+    hints = typing.get_type_hints(cls)
+    out: dict[str, OptionSpec] = {}
+    for f in fields(cls):
+        meta = f.metadata.get("option")
+        if meta is not None:
+            out[f.name] = OptionSpec(f.name, hints[f.name], f.default, **meta)
+    return out
+
+
+def check_options(obj: Any) -> None:
+    """Raise ValueError naming the field when an option of ``obj`` is out of its declared range."""
+    name = type(obj).__name__
+    for spec in options_of(type(obj)).values():
+        why = spec.problem(getattr(obj, spec.name))
+        if why is not None:
+            raise ValueError(f"{name}.{spec.name} {why}")
+
+
+def _checked(cls: type) -> type:
+    """Class decorator: check the declared options after ``__init__`` (frozen dataclasses)."""
+    if "__post_init__" not in cls.__dict__:
+        cls.__post_init__ = check_options  # type: ignore[attr-defined]
+    return cls
+
+
+@dataclass(frozen=True, slots=True)
+@_checked
 class ObserverDesign:
     """GPI observer gains, eq. (7), (27).
 
@@ -26,90 +153,126 @@ class ObserverDesign:
     (s^2 + 2 zeta wn s + wn^2)^2 (s + p). Defaults give (s + 20)^5.
     """
 
-    zeta: float = 1.0
-    wn_radps: float = 20.0
-    p_radps: float = 20.0
-    poles: tuple[complex, ...] | None = None
-    disturbance_order: int = 3  # p in eq. (7): number of z states
+    zeta: float = option(1.0, "damping of the observer's quadratic factors", gt=0.0)
+    wn_radps: float = option(20.0, "natural frequency of the quadratic factors", unit="rad/s",
+                             gt=0.0)
+    p_radps: float = option(20.0, "real pole of the observer", unit="rad/s", gt=0.0)
+    poles: tuple[complex, ...] | None = None  # checked by agents.gains.observer_poles
+    disturbance_order: int = option(3, "p in eq. (7): number of z states", ge=0, le=10)
 
 
 @dataclass(frozen=True, slots=True)
+@_checked
 class ControllerDesign:
     """Feedback gains from s^2 + 2 zeta_c wn_c s + wn_c^2: k1 = 2 zeta_c wn_c, k0 = wn_c^2."""
 
-    zeta_c: float = 1.0
-    wn_c_radps: float = 2.0
+    zeta_c: float = option(1.0, "damping of the tracking-error dynamics", gt=0.0)
+    wn_c_radps: float = option(2.0, "natural frequency of the tracking-error dynamics",
+                               unit="rad/s", gt=0.0)
 
 
 @dataclass(frozen=True, slots=True)
+@_checked
 class ActuatorLimits:
     """Optional saturation of the car's inputs and speed (None = unlimited)."""
 
-    v_min_mps: float | None = None  # speed floor (0.0 forbids reversing)
-    v_max_mps: float | None = None
-    w_max_radps: float | None = None
-    a_max_mps2: float | None = None  # |v'|
+    v_min_mps: float | None = option(None, "speed floor (0.0 forbids reversing)", unit="m/s")
+    v_max_mps: float | None = option(None, "speed ceiling", unit="m/s", gt=0.0)
+    w_max_radps: float | None = option(None, "turn-rate limit |w|", unit="rad/s", gt=0.0)
+    a_max_mps2: float | None = option(None, "acceleration limit |v'|", unit="m/s^2", gt=0.0)
+
+    def __post_init__(self) -> None:
+        check_options(self)
+        lo, hi = self.v_min_mps, self.v_max_mps
+        if lo is not None and hi is not None and lo >= hi:
+            raise ValueError(f"ActuatorLimits.v_min_mps must be < v_max_mps ({hi:g}), got {lo!r}")
 
 
 @dataclass(frozen=True, slots=True)
+@_checked
 class InitialState:
     """State (x, y, theta, v) of the car at t = 0, the end of its straight pre-roll."""
 
-    x_m: float
-    y_m: float
-    theta_rad: float
-    v_mps: float
+    x_m: float = option(doc="x at t = 0", unit="m")
+    y_m: float = option(doc="y at t = 0", unit="m")
+    theta_rad: float = option(doc="heading at t = 0", unit="rad")
+    v_mps: float = option(doc="speed at t = 0", unit="m/s")
 
 
 @dataclass(frozen=True, slots=True)
+@_checked
 class LeaderOptions:
     """Interpretation choices for the leader, eq. (13)-(15)."""
 
-    clutch: Literal["velocity_error", "literal"] = "velocity_error"  # choice 1
-    observer_on: Literal["tracking_error", "position"] = "tracking_error"  # "digital controller"
-    cancel_disturbance: bool = False  # the "+ z1" variant of eq. (13)
-    m_from: Literal["v_sm", "e2_hat"] = "v_sm"  # M from v_sm; "e2_hat": unsmoothed, (13)/(14)
+    clutch: Literal["velocity_error", "literal"] = option(
+        "velocity_error", "interpretation choice 1: what the clutch multiplies")
+    observer_on: Literal["tracking_error", "position"] = option(
+        "tracking_error", "the observer's input (the paper's \"digital controller\")")
+    cancel_disturbance: bool = option(False, "the \"+ z1\" variant of eq. (13)")
+    m_from: Literal["v_sm", "e2_hat"] = option(
+        "v_sm", "M built from v_sm, or from the unsmoothed e2_hat of eq. (13)/(14)")
 
 
 @dataclass(frozen=True, slots=True)
+@_checked
 class FollowerOptions:
     """Interpretation choices for the follower, eq. (22)-(25), (28)-(29)."""
 
-    m_from: Literal["v_hat", "unclutched"] = "v_hat"  # choice 2
-    use_disturbance: bool = True  # False: z = 0 (what the GPI observer buys)
-    rest_decel_mps2: float = 0.5  # deceleration when the reference has timed out
+    m_from: Literal["v_hat", "unclutched"] = option(
+        "v_hat", "interpretation choice 2: the velocity M is built from")
+    use_disturbance: bool = option(True, "False: z = 0 (what the GPI observer buys)")
+    rest_decel_mps2: float = option(0.5, "deceleration when the reference has timed out",
+                                    unit="m/s^2", gt=0.0)
 
 
 @dataclass(frozen=True, slots=True)
+@_checked
 class ReconstructionOptions:
     """Delayed-reference reconstruction from the predecessor's timestamped samples."""
 
-    half_window_s: float = 0.05  # two-sided least-squares window around t - T
-    degree: int = 3  # polynomial degree of the local fit
-    capacity: int = 4096  # samples kept (bounded history)
-    max_extrapolation_s: float = 0.1  # horizon past the newest sample before holding
-    stale_timeout_s: float = 0.5  # stale longer than this: the follower comes to rest
+    half_window_s: float = option(0.05, "two-sided least-squares window around t - T",
+                                  unit="s", gt=0.0)
+    degree: int = option(3, "polynomial degree of the local fit", ge=1, le=MAX_FIT_DEGREE)
+    capacity: int = option(4096, "samples kept (bounded history)", ge=16, le=10_000_000)
+    max_extrapolation_s: float = option(0.1, "horizon past the newest sample before holding",
+                                        unit="s", ge=0.0)
+    stale_timeout_s: float = option(0.5, "stale longer than this: the follower comes to rest",
+                                    unit="s", gt=0.0)
 
 
 @dataclass(frozen=True, slots=True)
+@_checked
 class CarConfig:
     """Everything one car process needs to know about itself."""
 
     car_id: str
     role: Role
     follows: str | None = None  # predecessor's car_id (followers only)
-    delay_s: float = 0.5  # T
+    delay_s: float = option(0.5, "T: the delay behind the predecessor", unit="s", gt=0.0)
     observer: ObserverDesign = field(default_factory=ObserverDesign)
     controller: ControllerDesign = field(default_factory=ControllerDesign)
-    clutch_eps_s: float = 2.5  # epsilon of eq. (28), (29)
-    s_min_mps: float = 0.1  # speed floor used to build M (singularity guard)
+    clutch_eps_s: float = option(2.5, "epsilon of eq. (28), (29)", unit="s", gt=0.0)
+    s_min_mps: float = option(0.1, "speed floor used to build M (singularity guard)",
+                              unit="m/s", gt=0.0)
     leader: LeaderOptions = field(default_factory=LeaderOptions)
     follower: FollowerOptions = field(default_factory=FollowerOptions)
     reconstruction: ReconstructionOptions = field(default_factory=ReconstructionOptions)
     initial: InitialState | None = None  # None: the design notes' offset rule
-    sensor_noise_std_m: float = 0.0  # Gaussian, per axis, on every measured position
+    sensor_noise_std_m: float = option(0.0, "Gaussian, per axis, on every measured position",
+                                       unit="m", ge=0.0)
     limits: ActuatorLimits = field(default_factory=ActuatorLimits)
     seed: int = 0
+
+
+#: The sub-tables of a car: CarConfig field -> its dataclass (the scenario's [cars.<name>]).
+CAR_TABLES: dict[str, type] = {
+    "observer": ObserverDesign,
+    "controller": ControllerDesign,
+    "leader": LeaderOptions,
+    "follower": FollowerOptions,
+    "reconstruction": ReconstructionOptions,
+    "limits": ActuatorLimits,
+}
 
 
 @dataclass(frozen=True, slots=True)
@@ -121,14 +284,18 @@ class ReferenceConfig:
 
 
 @dataclass(frozen=True, slots=True)
+@_checked
 class TimingConfig:
     """Rates and integration of a run (one process or distributed)."""
 
-    duration_s: float = 40.0
-    control_rate_hz: float = 1000.0
-    publish_rate_hz: float = 100.0
-    rk4_substeps: int = 1  # plant RK4 steps per control tick
-    preroll_s: float | None = None  # None: T_max + reconstruction window + margin
+    duration_s: float = option(40.0, "run length after t = 0", unit="s", gt=0.0)
+    control_rate_hz: float = option(1000.0, "control ticks per second of every car", unit="Hz",
+                                    gt=0.0)
+    publish_rate_hz: float = option(100.0, "pose samples per second of every car", unit="Hz",
+                                    gt=0.0)
+    rk4_substeps: int = option(1, "plant RK4 steps per control tick", ge=1, le=1000)
+    preroll_s: float | None = option(
+        None, "straight drive before t = 0 (default: T_max + window + margin)", unit="s", ge=0.0)
 
 
 @dataclass(frozen=True, slots=True)

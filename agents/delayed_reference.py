@@ -59,10 +59,10 @@ from enum import Enum
 
 import numpy as np
 
-from agents.config import ReconstructionOptions
+from agents.config import MAX_FIT_DEGREE, ReconstructionOptions
 
 EXTRAPOLATION_MAX_DEGREE = 2  # degree cap of the fit used past the newest (or oldest) sample
-MAX_DEGREE = 5  # normal equations on tau in [-1, 1] stay well conditioned up to here
+MAX_DEGREE = MAX_FIT_DEGREE  # declared in agents.config (conditioning of the fit)
 _RANK_TOL = 1e-12  # Cholesky pivot below this fraction of the diagonal: rank deficient
 
 

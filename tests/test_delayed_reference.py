@@ -289,9 +289,9 @@ def test_options_are_validated(bad):
 @settings(max_examples=120, deadline=None, derandomize=True)
 @given(
     st.data(),
-    st.integers(min_value=1, max_value=60),  # number of distinct samples
-    st.integers(min_value=1, max_value=80),  # capacity
-    st.integers(min_value=0, max_value=3),  # degree
+    st.integers(min_value=1, max_value=120),  # number of distinct samples
+    st.integers(min_value=16, max_value=80),  # capacity (the declared range starts at 16)
+    st.integers(min_value=1, max_value=3),  # degree (the declared range starts at 1)
 )
 def test_any_arrival_order_with_duplicates_gives_the_sorted_result(data, n, cap, degree):
     ticks = data.draw(st.lists(st.integers(0, 400), min_size=n, max_size=n, unique=True))

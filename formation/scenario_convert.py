@@ -1,0 +1,120 @@
+"""Conversion of a validated scenario into `agents.config` dataclasses and back to a dict.
+
+The car tables are converted generically (each derived section builds its own dataclass, see
+`formation.scenario_models`); what is resolved here is what a file may leave out: a follower's
+initial state (the design notes' offset rule, in chain order) and a car's noise seed.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from collections.abc import Mapping
+from typing import TYPE_CHECKING, Any
+
+from pydantic import BaseModel
+
+from agents import config as ac
+from formation.scenario_models import CarSection
+
+if TYPE_CHECKING:
+    from formation.scenario import Scenario
+
+
+def merge(base: Mapping[str, Any], over: Mapping[str, Any]) -> dict[str, Any]:
+    """Deep merge: tables merge key by key; any other value in `over` replaces `base`'s."""
+    out = dict(base)
+    for k, v in over.items():
+        if isinstance(v, Mapping) and isinstance(out.get(k), Mapping):
+            out[k] = merge(out[k], v)
+        else:
+            out[k] = v
+    return out
+
+
+def offset_rule(pred: ac.InitialState | None, delay_s: float, k: int) -> ac.InitialState:
+    """Design notes: p_{k-1}(-T) + s_k (0.3, -0.3), heading theta_{k-1}(0) - 0.3 s_k, 0.32 m/s."""
+    if pred is None:
+        raise ValueError("offset rule: the predecessor has no initial state")
+    from agents.plant import offset_rule_initial
+
+    return offset_rule_initial(pred, delay_s, k)
+
+
+def car_config(c: CarSection, initial: ac.InitialState, seed: int) -> ac.CarConfig:
+    """The `agents.config.CarConfig` of one car section, with its resolved initial state."""
+    options = {name: getattr(c, name) for name in ac.options_of(ac.CarConfig)}
+    tables = {name: getattr(c, name).to_config() for name in ac.CAR_TABLES}
+    return ac.CarConfig(car_id=c.id, role=c.role, follows=c.follows, initial=initial, seed=seed,
+                        **options, **tables)
+
+
+def car_configs(scn: Scenario) -> dict[str, ac.CarConfig]:
+    """CarConfig per car id (file order), initial states resolved (offset rule) in chain order."""
+    resolved: dict[str, ac.CarConfig] = {}
+    for car_id in scn.chain_order():
+        c = scn.car(car_id)
+        if c.initial is not None:
+            initial = c.initial.to_config()
+        else:
+            if c.follows is None:  # unreachable: CarSection._check_role
+                raise ValueError(f"cars: {c.id} needs either initial or follows")
+            initial = offset_rule(resolved[c.follows].initial, c.delay_s, scn.depth(car_id))
+        resolved[car_id] = car_config(c, initial, scn.car_seed(car_id))
+    return {i: resolved[i] for i in scn.car_ids}
+
+
+def sim_config(scn: Scenario) -> ac.SimConfig:
+    """The whole formation as `agents.config.SimConfig` (cars in file order)."""
+    return ac.SimConfig(
+        cars=tuple(car_configs(scn).values()),
+        reference=ac.ReferenceConfig(kind=scn.reference.kind, params=scn.reference.params()),
+        timing=scn.scenario.to_config(),
+        seed=scn.scenario.seed,
+    )
+
+
+def _dump(model: Any) -> Any:
+    if isinstance(model, BaseModel):
+        return model.model_dump(mode="json", by_alias=True)
+    if dataclasses.is_dataclass(model) and not isinstance(model, type):
+        return dataclasses.asdict(model)
+    return model
+
+
+def resolved_dict(scn: Scenario) -> dict[str, Any]:
+    """Every field resolved (defaults applied, initial states and seeds filled), JSON-able.
+
+    The result is itself a valid scenario (``parse_scenario(resolved_dict())`` gives the same
+    `to_sim_config()`); it is what the run directory's ``scenario.resolved.json`` holds.
+    """
+    cfgs = car_configs(scn)
+    cars = []
+    for c in scn.cars:
+        d = c.model_dump(mode="python", by_alias=True)
+        cfg = cfgs[c.id]
+        d["initial"] = dataclasses.asdict(cfg.initial) if cfg.initial is not None else None
+        d["seed"] = cfg.seed
+        if c.observer.poles is not None:
+            d["observer"] = {
+                "poles": [[q.real, q.imag] for q in c.observer.poles or ()],
+                "disturbance_order": c.observer.disturbance_order,
+            }
+        else:
+            d["observer"].pop("poles", None)
+        if c.follows is None:
+            d.pop("follows")
+        cars.append(d)
+    seeds = scn.link_seeds()
+    out = {
+        "scenario": scn.scenario.model_dump(mode="json"),
+        "bus": scn.bus.model_dump(mode="json"),
+        "reference": scn.reference.model_dump(mode="json"),
+        "cars": cars,
+        "links": [
+            {"from": src, "to": dst, "impairment": _dump(imp), "seed": seeds[(src, dst)]}
+            for (src, dst), imp in scn.link_impairments().items()
+        ],
+    }
+    return json.loads(json.dumps(out, allow_nan=False))
+
