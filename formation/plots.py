@@ -72,12 +72,12 @@ def chain_of_run(run: RunDirectory, car_ids: Sequence[str]) -> dict[str, fm.Chai
     """Chain information of a run: metrics.json, else scenario.resolved.json, else one leader."""
     met = run.read_metrics()
     if met and isinstance(met.get("cars"), Mapping):
-        return fm.chain_info(met["cars"])
+        return fm.chain_from_json(met["cars"])
     res = run.read_resolved()
     if res and isinstance(res.get("cars"), list):
-        return fm.chain_info(res["cars"])
+        return fm.chain_from_json(res["cars"])
     if len(car_ids) == 1:
-        return fm.chain_info([{"car_id": car_ids[0], "role": "leader"}])
+        return fm.chain_info([fm.ChainCar(car_ids[0], "leader", None, 0.0)])
     raise ValueError(
         f"{run.path}: cannot tell who follows whom (no metrics.json or scenario.resolved.json)"
     )

@@ -58,7 +58,8 @@ def _synthetic_run(path: Path, with_metrics: bool = True) -> rd.RunDirectory:
              dict(id="f2", role="follower", follows="f1", delay_s=0.5)]
     run.write_resolved({"cars": chain})
     if with_metrics:
-        m = fm.compute_metrics(run.read_telemetry(), run.read_links(), chain, eps_s=2.5)
+        m = fm.compute_metrics(run.read_telemetry(), run.read_links(), fm.chain_from_json(chain),
+                               eps_s=2.5)
         run.write_metrics(m)
     return run
 

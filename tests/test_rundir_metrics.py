@@ -216,8 +216,8 @@ def test_write_json_atomic(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> N
 
 
 # ------------------------------------------------------------------------------ metrics
-def _chain(*cars: tuple[str, str, str | None, float]) -> list[dict]:
-    return [dict(car_id=c, role=r, follows=f, delay_s=d) for c, r, f, d in cars]
+def _chain(*cars: tuple[str, str, str | None, float]) -> list[fm.ChainCar]:
+    return [fm.ChainCar(c, r, f, d) for c, r, f, d in cars]  # type: ignore[arg-type]
 
 
 def test_follower_on_delayed_circle_with_offset() -> None:
@@ -407,14 +407,14 @@ def test_duplicates_counted_and_included_in_latency() -> None:
         (_chain(("L", "pilot", None, 0.0)), "role"),
     ],
 )
-def test_bad_chains(cars: list[dict], msg: str) -> None:
+def test_bad_chains(cars: list[fm.ChainCar], msg: str) -> None:
     with pytest.raises(ValueError, match=msg):
         fm.chain_info(cars)
 
 
 def test_chain_from_resolved_dict_and_missing_telemetry() -> None:
-    chain = fm.chain_info([{"id": "lead", "role": "leader"},
-                           {"id": "f", "role": "follower", "follows": "lead", "delay_s": 0.4}])
+    chain = fm.chain_from_json([{"id": "lead", "role": "leader", "delay_s": 0.5},
+                                {"id": "f", "role": "follower", "follows": "lead", "delay_s": 0.4}])
     assert chain["f"].delay_s == 0.4 and chain["lead"].delay_s == 0.0
     with pytest.raises(ValueError, match="eps_s"):
         fm.compute_metrics({}, None, chain, eps_s=-1.0)
@@ -498,3 +498,22 @@ def test_rms_is_time_weighted_when_rows_are_not_uniform() -> None:
     assert mx == 3.0
     u = np.arange(5) * 0.001  # uniform rows: the plain mean
     assert fm.window_stats(u, e, 0.0, 1.0)[0] == pytest.approx(float(np.sqrt(np.mean(e**2))))
+
+
+@pytest.mark.parametrize(
+    "records, msg",
+    [
+        ([{"id": "L", "role": "leader"}, {"id": "F", "role": "follower", "follows": "L"}],
+         "'F': a follower needs 'delay_s'"),
+        ([{"id": "L", "role": "leader"}, {"id": "F", "role": "follower", "delay_s": 0.5}],
+         "'F': a follower needs 'follows'"),
+        ([{"id": "L", "role": "leader"}, {"role": "follower", "follows": "L", "delay_s": 0.5}],
+         r"cars\[1\]: no car id"),
+        ({"L": {"role": "leader"}, "F": {"role": "follower", "follows": "L", "delay_s": True}},
+         "'F': a follower needs 'delay_s'"),
+    ],
+)
+def test_chain_from_json_defaults_nothing(records, msg: str) -> None:
+    """A follower's delay or predecessor missing from run JSON is an error, never 0 or None."""
+    with pytest.raises(ValueError, match=msg):
+        fm.chain_from_json(records)
