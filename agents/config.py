@@ -158,7 +158,8 @@ class ObserverDesign:
                              gt=0.0)
     p_radps: float = option(20.0, "real pole of the observer", unit="rad/s", gt=0.0)
     poles: tuple[complex, ...] | None = None  # checked by agents.gains.observer_poles
-    disturbance_order: int = option(3, "p in eq. (7): number of z states", ge=0, le=10)
+    disturbance_order: int = option(3, "p in eq. (7): number of z states (>= 1 where z1 is used)",
+                                    ge=0, le=10)
 
 
 @dataclass(frozen=True, slots=True)
@@ -262,6 +263,26 @@ class CarConfig:
                                        unit="m", ge=0.0)
     limits: ActuatorLimits = field(default_factory=ActuatorLimits)
     seed: int = 0
+
+    def __post_init__(self) -> None:
+        check_options(self)
+        check_role_options(self.role, self.observer, self.follower)
+
+
+def check_role_options(role: str, observer: ObserverDesign, follower: FollowerOptions) -> None:
+    """Raise ValueError for an option a car of this role cannot run with (cross-field rules).
+
+    The laws read the disturbance estimate z1 (eq. (13), (22)), so the observer needs p >= 1,
+    except for a follower with ``use_disturbance = False``, which builds its observer with
+    p = 0 whatever ``disturbance_order`` says.
+    """
+    uses_z = role == "leader" or follower.use_disturbance
+    if uses_z and observer.disturbance_order < 1:
+        raise ValueError(
+            f"observer.disturbance_order: a {role} that uses the disturbance estimate z1 needs "
+            f">= 1, got {observer.disturbance_order}"
+            + (" (or set follower.use_disturbance = false)" if role == "follower" else "")
+        )
 
 
 #: The sub-tables of a car: CarConfig field -> its dataclass (the scenario's [cars.<name>]).

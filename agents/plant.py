@@ -84,16 +84,16 @@ def _initial_vector(initial: InitialState) -> np.ndarray:
     return vec
 
 
-def _check_limits(limits: ActuatorLimits) -> None:
-    for name in ("v_max_mps", "w_max_radps", "a_max_mps2"):
-        val = getattr(limits, name)
-        if val is not None and not (val > 0.0 and math.isfinite(val)):
-            raise ValueError(f"ActuatorLimits.{name} must be finite and > 0, got {val!r}")
-    vmin, vmax = limits.v_min_mps, limits.v_max_mps
-    if vmin is not None and not math.isfinite(vmin):
-        raise ValueError(f"ActuatorLimits.v_min_mps must be finite, got {vmin!r}")
-    if vmin is not None and vmax is not None and vmin > vmax:
-        raise ValueError(f"ActuatorLimits: v_min_mps {vmin} > v_max_mps {vmax}")
+def check_initial_speed(initial: InitialState, limits: ActuatorLimits) -> None:
+    """Raise ValueError unless the initial speed lies within [v_min_mps, v_max_mps].
+
+    The limits themselves are checked by `ActuatorLimits` when it is built (their declaration).
+    """
+    v = initial.v_mps
+    if limits.v_min_mps is not None and v < limits.v_min_mps:
+        raise ValueError(f"initial speed {v} below v_min_mps {limits.v_min_mps}")
+    if limits.v_max_mps is not None and v > limits.v_max_mps:
+        raise ValueError(f"initial speed {v} above v_max_mps {limits.v_max_mps}")
 
 
 class Plant:
@@ -118,13 +118,8 @@ class Plant:
 
     def __init__(self, initial: InitialState, limits: ActuatorLimits | None = None) -> None:
         self.limits = limits if limits is not None else ActuatorLimits()
-        _check_limits(self.limits)
         self._state = _initial_vector(initial)
-        v = self._state[3]
-        if self.limits.v_min_mps is not None and v < self.limits.v_min_mps:
-            raise ValueError(f"initial speed {v} below v_min_mps {self.limits.v_min_mps}")
-        if self.limits.v_max_mps is not None and v > self.limits.v_max_mps:
-            raise ValueError(f"initial speed {v} above v_max_mps {self.limits.v_max_mps}")
+        check_initial_speed(initial, self.limits)
         self.saturations = 0
         self.last_applied = np.zeros(2)
 

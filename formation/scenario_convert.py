@@ -15,6 +15,7 @@ from typing import TYPE_CHECKING, Any
 from pydantic import BaseModel
 
 from agents import config as ac
+from agents.plant import check_initial_speed
 from formation.scenario_models import CarSection
 
 if TYPE_CHECKING:
@@ -60,6 +61,10 @@ def car_configs(scn: Scenario) -> dict[str, ac.CarConfig]:
             if c.follows is None:  # unreachable: CarSection._check_role
                 raise ValueError(f"cars: {c.id} needs either initial or follows")
             initial = offset_rule(resolved[c.follows].initial, c.delay_s, scn.depth(car_id))
+            try:
+                check_initial_speed(initial, c.limits.to_config())
+            except ValueError as exc:
+                raise ValueError(f"cars: {c.id}: offset-rule {exc}") from None
         resolved[car_id] = car_config(c, initial, scn.car_seed(car_id))
     return {i: resolved[i] for i in scn.car_ids}
 

@@ -15,7 +15,7 @@ from typing import Any
 
 from pydantic import BaseModel, ValidationError
 
-_SUBPATH_RE = re.compile(r"^([a-z_][a-z0-9_]*): (.*)$", re.S)  # "field: problem" messages
+_SUBPATH_RE = re.compile(r"^([a-z_][a-z0-9_.]*): (.*)$", re.S)  # "field.path: problem" messages
 
 
 class ScenarioError(ValueError):

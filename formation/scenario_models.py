@@ -340,6 +340,14 @@ class CarSection(create_model(  # type: ignore[misc]
                                  "v_mps); only followers default to the offset rule")
         elif self.follows is None:
             raise ValueError("follows: a follower needs the id of the car it follows")
+        ac.check_role_options(self.role, self.observer.to_config(), self.follower.to_config())
+        if self.initial is not None:
+            from agents.plant import check_initial_speed  # the check the car's plant applies
+
+            try:
+                check_initial_speed(self.initial.to_config(), self.limits.to_config())
+            except ValueError as exc:
+                raise ValueError(f"initial: {exc}") from None
         return self
 
 

@@ -205,9 +205,10 @@ def error_stats(
     telemetry: dict[str, Any], cars: Any, eps_s: dict[str, float], end_s: float, late_s: float,
 ) -> dict[str, CarErrors]:
     """Per car error statistics (leader e_L, follower local e_k) with formation.metrics."""
-    from formation.metrics import chain_info, error_series, window_stats
+    from formation.metrics import chain_from_json, chain_info, error_series, window_stats
 
-    series = error_series(telemetry, chain_info(cars))
+    chain = chain_info(cars) if isinstance(cars, tuple) else chain_from_json(cars)
+    series = error_series(telemetry, chain)
     out: dict[str, CarErrors] = {}
     for cid, s in series.items():
         eps = eps_s[cid]
