@@ -327,3 +327,20 @@ class SimConfig:
     reference: ReferenceConfig = field(default_factory=ReferenceConfig)
     timing: TimingConfig = field(default_factory=TimingConfig)
     seed: int = 0
+
+
+#: Margin added to the default pre-roll, s (see :func:`preroll_s`).
+PREROLL_MARGIN_S = 0.25
+
+
+def preroll_s(cfg: SimConfig) -> float:
+    """The straight pre-roll before t = 0, s: the one definition every runner uses.
+
+    ``TimingConfig.preroll_s`` when given, else max T (followers) + max half_window_s +
+    :data:`PREROLL_MARGIN_S`, so every follower's first reconstruction window lies in the pre-roll.
+    """
+    if cfg.timing.preroll_s is not None:
+        return float(cfg.timing.preroll_s)
+    t_max = max((c.delay_s for c in cfg.cars if c.role == "follower"), default=0.0)
+    w_max = max(c.reconstruction.half_window_s for c in cfg.cars)
+    return t_max + w_max + PREROLL_MARGIN_S

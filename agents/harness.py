@@ -25,8 +25,8 @@ Initial states: ``CarConfig.initial`` when given, else the design notes' offset 
 car's depth in the chain (leader 0). Several followers of the same car at the same depth get the
 same offset-rule start (give ``initial`` explicitly to separate them).
 
-Randomness: car i (its index in ``SimConfig.cars``) draws its sensor noise from
-``np.random.default_rng(np.random.SeedSequence([SimConfig.seed, CarConfig.seed, i]))``; links
+Randomness: each car draws its sensor noise from `agents.plant.sensor_rng` (seeded by the master
+seed, the car's seed and its index in ``SimConfig.cars``; the car process uses the same); links
 carry their own seeds. The result is deterministic from the seeds.
 
 Pre-roll: ``TimingConfig.preroll_s`` or, when None, max T + max half_window_s + 0.25 s.
@@ -43,16 +43,15 @@ from typing import Protocol
 import numpy as np
 
 from agents.car import TELEMETRY_COLUMNS, Car
-from agents.config import CarConfig, SimConfig
+from agents.config import CarConfig, SimConfig, preroll_s
 from agents.delayed_reference import PositionSample
-from agents.plant import offset_rule_initial
+from agents.plant import offset_rule_initial, sensor_rng
 from agents.references import make_reference
 
 LINK_COLUMNS: tuple[str, ...] = (
     "seq", "t_source_s", "t_arrival_s", "injected_delay_s", "t_receive_s", "dropped",
     "duplicate",
 )
-PREROLL_MARGIN_S = 0.25
 
 
 class Link(Protocol):
@@ -147,10 +146,8 @@ def resolve_initial_states(cfg: SimConfig) -> SimConfig:
 
 
 def default_preroll_s(cfg: SimConfig) -> float:
-    """Pre-roll length when ``TimingConfig.preroll_s`` is None, s."""
-    t_max = max((c.delay_s for c in cfg.cars if c.role == "follower"), default=0.0)
-    w_max = max(c.reconstruction.half_window_s for c in cfg.cars)
-    return t_max + w_max + PREROLL_MARGIN_S
+    """Pre-roll length, s (`agents.config.preroll_s`, which owns the rule)."""
+    return preroll_s(cfg)
 
 
 class _LinkLog:
@@ -211,7 +208,7 @@ def simulate(cfg: SimConfig, links: Mapping[tuple[str, str], Link] | None = None
     for key in links:
         if key not in known:
             raise ValueError(f"link {key} is not a (predecessor, follower) pair of the formation")
-    preroll = default_preroll_s(cfg) if tm.preroll_s is None else float(tm.preroll_s)
+    preroll = preroll_s(cfg)
     if not (math.isfinite(preroll) and preroll >= 0.0):
         raise ValueError(f"TimingConfig.preroll_s must be finite and >= 0, got {preroll!r}")
 
@@ -219,8 +216,7 @@ def simulate(cfg: SimConfig, links: Mapping[tuple[str, str], Link] | None = None
     cars: list[Car] = []
     for i in order:
         c = cfg.cars[i]
-        rng = np.random.default_rng(np.random.SeedSequence([int(cfg.seed), int(c.seed), i]))
-        cars.append(Car(c, reference if c.role == "leader" else None, rng))
+        cars.append(Car(c, reference if c.role == "leader" else None, sensor_rng(cfg, c.car_id)))
     by_id = {car.car_id: car for car in cars}
     followers_of: dict[str, list[str]] = {car.car_id: [] for car in cars}
     for car in cars:

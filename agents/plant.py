@@ -13,7 +13,7 @@ import math
 
 import numpy as np
 
-from agents.config import ActuatorLimits, InitialState
+from agents.config import ActuatorLimits, InitialState, SimConfig
 
 OFFSET_M = (0.3, -0.3)  # design notes: follower offset from p_{k-1}(-T), times s_k
 HEADING_OFFSET_RAD = 0.3  # design notes: heading theta_{k-1}(0) - 0.3 s_k
@@ -207,6 +207,20 @@ def preroll_state(initial: InitialState, t_s: float) -> np.ndarray:
         raise ValueError(f"preroll_state: t_s must be finite and <= 0, got {t_s!r}")
     x0, y0, th0, v0 = _initial_vector(initial)
     return np.array([x0 + v0 * math.cos(th0) * t_s, y0 + v0 * math.sin(th0) * t_s, th0, v0])
+
+
+def sensor_rng(sim: SimConfig, car_id: str) -> np.random.Generator:
+    """The sensor-noise generator of car ``car_id``: the one definition every runner uses.
+
+    ``default_rng(SeedSequence([SimConfig.seed, CarConfig.seed, i]))`` with i the car's index in
+    ``SimConfig.cars`` (the order of ``[[cars]]`` in the file, not the chain order), so a car
+    draws the same noise in the one-process harness and in its own process.
+    """
+    ids = [c.car_id for c in sim.cars]
+    if car_id not in ids:
+        raise ValueError(f"sensor_rng: no car {car_id!r} in {ids}")
+    i = ids.index(car_id)
+    return np.random.default_rng(np.random.SeedSequence([int(sim.seed), int(sim.cars[i].seed), i]))
 
 
 class PositionSensor:

@@ -53,8 +53,9 @@ import numpy as np
 import zenoh
 
 from agents.car import TELEMETRY_COLUMNS, Car
+from agents.config import preroll_s
 from agents.delayed_reference import PositionSample
-from agents.harness import chain_order, default_preroll_s
+from agents.plant import sensor_rng
 from agents.references import make_reference
 from bus.clock import RunClock
 from bus.config import BusSettings, split_endpoints
@@ -161,16 +162,9 @@ class CarProcess:
         timing = sim.timing if duration_s is None else replace(sim.timing, duration_s=duration_s)
         self.sim = replace(sim, timing=timing)
         self.cfg = next(c for c in self.sim.cars if c.car_id == car_id)
-        order, _ = chain_order(self.sim.cars)
-        index = [self.sim.cars[i].car_id for i in order].index(car_id)
-        rng = np.random.default_rng(
-            np.random.SeedSequence([int(self.sim.seed), int(self.cfg.seed), index])
-        )
         reference = make_reference(self.sim.reference) if self.cfg.role == "leader" else None
-        self.car = Car(self.cfg, reference, rng)
-        self.preroll_s = (
-            default_preroll_s(self.sim) if timing.preroll_s is None else float(timing.preroll_s)
-        )
+        self.car = Car(self.cfg, reference, sensor_rng(self.sim, car_id))  # as the harness does
+        self.preroll_s = preroll_s(self.sim)
         clock_cfg = scenario.car(car_id).clock
         self.clock_offset_s = float(clock_cfg.offset_s)
         self.clock_drift_ppm = float(clock_cfg.drift_ppm)

@@ -34,7 +34,7 @@ from typing import IO, Any
 
 import zenoh
 
-from agents.harness import default_preroll_s
+from agents.config import preroll_s
 from bus.config import ENV_CONNECT, ENV_MODE, BusSettings
 from bus.keys import RunKeys, new_run_id
 from bus.liveliness import declare_car_token
@@ -233,7 +233,7 @@ class Launcher:
         """How long a healthy run can take, from the children's start to the recorder's end, s."""
         sim = self.scenario.to_sim_config()
         tm = sim.timing
-        preroll = default_preroll_s(sim) if tm.preroll_s is None else float(tm.preroll_s)
+        preroll = preroll_s(sim)
         duration = tm.duration_s if self.duration_s is None else float(self.duration_s)
         return STARTUP_ALLOWANCE_S + preroll + duration + FINISH_ALLOWANCE_S
 

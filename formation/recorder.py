@@ -28,7 +28,7 @@ from typing import Any
 
 import zenoh
 
-from agents.harness import default_preroll_s
+from agents.config import preroll_s
 from bus.config import BusSettings
 from bus.keys import RunKeys
 from bus.liveliness import LivelinessWatcher, declare_car_token
@@ -81,7 +81,7 @@ class Recorder:
         sim = scenario.to_sim_config()
         tm = sim.timing
         self.duration_s = tm.duration_s if duration_s is None else duration_s
-        self.preroll_s = default_preroll_s(sim) if tm.preroll_s is None else float(tm.preroll_s)
+        self.preroll_s = preroll_s(sim)
         self.rundir = RunDirectory(out)
         self.writers: dict[tuple[str, str], TableWriter] = {}
         self.chunks_seen: dict[tuple[str, str], set[int]] = {}
