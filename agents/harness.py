@@ -47,11 +47,7 @@ from agents.config import CarConfig, SimConfig, preroll_s
 from agents.delayed_reference import PositionSample
 from agents.plant import offset_rule_initial, sensor_rng
 from agents.references import make_reference
-
-LINK_COLUMNS: tuple[str, ...] = (
-    "seq", "t_source_s", "t_arrival_s", "injected_delay_s", "t_receive_s", "dropped",
-    "duplicate",
-)
+from linklog import LinkLog
 
 
 class Link(Protocol):
@@ -150,34 +146,6 @@ def default_preroll_s(cfg: SimConfig) -> float:
     return preroll_s(cfg)
 
 
-class _LinkLog:
-    """Rows of one link table, filled as samples are published and delivered."""
-
-    def __init__(self) -> None:
-        self.cols: dict[str, list[float]] = {k: [] for k in LINK_COLUMNS}
-
-    def add(self, seq: int, t_src: float, delay: float, dropped: bool, dup: bool) -> int:
-        c = self.cols
-        c["seq"].append(seq)
-        c["t_source_s"].append(t_src)
-        c["t_arrival_s"].append(t_src)
-        c["injected_delay_s"].append(delay)
-        c["t_receive_s"].append(math.nan)
-        c["dropped"].append(1 if dropped else 0)
-        c["duplicate"].append(1 if dup else 0)
-        return len(c["seq"]) - 1
-
-    def received(self, row: int, t_receive: float) -> None:
-        self.cols["t_receive_s"][row] = t_receive
-
-    def table(self) -> dict[str, np.ndarray]:
-        out: dict[str, np.ndarray] = {}
-        for k, v in self.cols.items():
-            dtype = np.int64 if k in ("seq", "dropped", "duplicate") else np.float64
-            out[k] = np.asarray(v, dtype=dtype)
-        return out
-
-
 def simulate(cfg: SimConfig, links: Mapping[tuple[str, str], Link] | None = None) -> SimResult:
     """Run a whole formation in simulated time.
 
@@ -223,11 +191,11 @@ def simulate(cfg: SimConfig, links: Mapping[tuple[str, str], Link] | None = None
         if not car.is_leader:
             followers_of[car.cfg.follows].append(car.car_id)  # type: ignore[index]
     link_objs: dict[tuple[str, str], Link] = {}
-    logs: dict[tuple[str, str], _LinkLog] = {}
+    logs: dict[tuple[str, str], LinkLog] = {}
     for src, dsts in followers_of.items():
         for dst in dsts:
             link_objs[(src, dst)] = links.get((src, dst), IdealLink())
-            logs[(src, dst)] = _LinkLog()
+            logs[(src, dst)] = LinkLog()
     # Per destination: heap of (due time, tiebreak, sample, link key, row).
     inbox: dict[str, list[tuple[float, int, PositionSample, tuple[str, str], int]]] = {
         car.car_id: [] for car in cars
@@ -243,13 +211,13 @@ def simulate(cfg: SimConfig, links: Mapping[tuple[str, str], Link] | None = None
             log = logs[key]
             delays = list(link_objs[key].decide(t_src))
             if not delays:
-                log.add(seq, t_src, math.nan, True, False)
+                log.add(seq, t_src, t_src, math.nan, dropped=True)
                 continue
             for n, d in enumerate(delays):
                 d = float(d)
                 if not (math.isfinite(d) and d >= 0.0):
                     raise ValueError(f"link {key} returned an invalid delay {d!r}")
-                row = log.add(seq, t_src, d, False, n > 0)
+                row = log.add(seq, t_src, t_src, d, duplicate=n > 0)
                 due = t_src + d
                 sample = PositionSample(seq, t_src, due, float(y[0]), float(y[1]))
                 counter[0] += 1

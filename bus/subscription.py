@@ -40,10 +40,7 @@ from pydantic import BaseModel
 from bus.impairment import LinkImpairment, ReleaseQueue
 from bus.messages import PoseSample, Rejection, RejectionCounter, decode, decode_pose, encode
 from bus.session import undeclare_quietly, wait_until
-
-LINK_COLUMNS: tuple[str, ...] = (
-    "seq", "t_source_s", "t_arrival_s", "injected_delay_s", "t_receive_s", "dropped", "duplicate",
-)
+from linklog import LinkLog
 
 T = TypeVar("T")
 M = TypeVar("M", bound=BaseModel)
@@ -132,45 +129,6 @@ class PoseCounters:
         }
 
 
-class _LinkLog:
-    """Column buffers of the ground-truth link table; `take()` returns and clears them."""
-
-    __slots__ = ("_cols",)
-
-    def __init__(self) -> None:
-        self._cols: dict[str, list[Any]] = {c: [] for c in LINK_COLUMNS}
-
-    def add(
-        self, seq: int, t_source_s: float, t_arrival_s: float, delay_s: float,
-        t_receive_s: float, dropped: bool, duplicate: bool,
-    ) -> None:
-        c = self._cols
-        c["seq"].append(seq)
-        c["t_source_s"].append(t_source_s)
-        c["t_arrival_s"].append(t_arrival_s)
-        c["injected_delay_s"].append(delay_s)
-        c["t_receive_s"].append(t_receive_s)
-        c["dropped"].append(dropped)
-        c["duplicate"].append(duplicate)
-
-    def __len__(self) -> int:
-        return len(self._cols["seq"])
-
-    def take(self) -> dict[str, np.ndarray]:
-        c = self._cols
-        out = {
-            "seq": np.asarray(c["seq"], dtype=np.int64),
-            "t_source_s": np.asarray(c["t_source_s"], dtype=np.float64),
-            "t_arrival_s": np.asarray(c["t_arrival_s"], dtype=np.float64),
-            "injected_delay_s": np.asarray(c["injected_delay_s"], dtype=np.float64),
-            "t_receive_s": np.asarray(c["t_receive_s"], dtype=np.float64),
-            "dropped": np.asarray(c["dropped"], dtype=np.int8),
-            "duplicate": np.asarray(c["duplicate"], dtype=np.int8),
-        }
-        self._cols = {k: [] for k in LINK_COLUMNS}
-        return out
-
-
 class PoseSubscriber:
     """Pose samples of one car, on a FIFO channel drained once per control tick.
 
@@ -218,7 +176,7 @@ class PoseSubscriber:
         self.counters = PoseCounters()
         self.rejections = RejectionCounter(name=self.key)  # rate-limited warning log
         self._log_enabled = log
-        self._log = _LinkLog()
+        self._log = LinkLog()
         self._queue = ReleaseQueue()
         self._last_seq: int | None = None
         self._subscriber = session.declare_subscriber(

@@ -65,7 +65,6 @@ from bus.liveliness import LivelinessWatcher, declare_car_token
 from bus.messages import Control, PoseSample
 from bus.session import StopFlag, install_signal_handlers, open_session, undeclare_quietly
 from bus.subscription import (
-    LINK_COLUMNS,
     MessageSubscriber,
     PosePublisher,
     PoseSubscriber,
@@ -74,6 +73,7 @@ from bus.subscription import (
 from formation.rundir import TIMING_COLUMNS
 from formation.scenario import Scenario, ScenarioError, load_scenario
 from formation.telemetry import CarReport, encode_chunk, encode_report
+from linklog import LINK_COLUMNS
 
 log = logging.getLogger("formation.car")
 

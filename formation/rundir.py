@@ -43,7 +43,7 @@ from typing import Any
 import numpy as np
 
 from agents.car import TELEMETRY_COLUMNS
-from agents.harness import LINK_COLUMNS
+from linklog import LINK_COLUMNS
 
 Table = dict[str, np.ndarray]
 

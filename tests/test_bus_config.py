@@ -65,12 +65,3 @@ def test_a_client_needs_a_router_and_does_not_listen() -> None:
         BusSettings(lease_ms=10)  # below 100 ms
     with pytest.raises(pydantic.ValidationError):
         BusSettings(unknown_field=1)  # type: ignore[call-arg]
-
-
-def test_the_bus_and_the_harness_write_the_same_link_table() -> None:
-    """bus/ and agents/ may not import each other: their link-log columns are kept equal here."""
-    from agents.harness import LINK_COLUMNS as harness_cols
-    from bus.subscription import LINK_COLUMNS as bus_cols
-    from formation.rundir import LINK_COLUMNS as rundir_cols
-
-    assert bus_cols == harness_cols == rundir_cols

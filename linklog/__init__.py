@@ -1,0 +1,73 @@
+"""The per-link sample log: its one table schema and its one implementation.
+
+A leaf package (standard library and numpy only) so that both the one-process harness
+(``agents/``) and the receiving side of the bus (``bus/``) write the same table, which the run
+directory stores as ``links/<src>__<dst>`` (``formation.rundir``). One row per copy of a
+sample that reached the receiver's impairment stage:
+
+    seq               the sample's sequence number
+    t_source_s        when the source took the sample (its run clock), s
+    t_arrival_s       when the copy reached the receiver, before the injected impairment, s
+    injected_delay_s  the delay the impairment added (NaN if dropped), s
+    t_receive_s       when the copy was handed to the follower (NaN if dropped or not yet), s
+    dropped           1 if the impairment dropped it
+    duplicate         1 for the extra copies of a duplicated sample
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+#: Columns of a link table, in order.
+LINK_COLUMNS: tuple[str, ...] = (
+    "seq", "t_source_s", "t_arrival_s", "injected_delay_s", "t_receive_s", "dropped", "duplicate",
+)
+_INT_COLUMNS = frozenset({"seq", "dropped", "duplicate"})
+
+__all__ = ["LINK_COLUMNS", "LinkLog"]
+
+
+class LinkLog:
+    """Column buffers of one link table; rows are added as copies arrive."""
+
+    __slots__ = ("_cols",)
+
+    def __init__(self) -> None:
+        self._cols: dict[str, list[float]] = {c: [] for c in LINK_COLUMNS}
+
+    def add(
+        self, seq: int, t_source_s: float, t_arrival_s: float, injected_delay_s: float,
+        t_receive_s: float = math.nan, dropped: bool = False, duplicate: bool = False,
+    ) -> int:
+        """Append one row; return its index (for :meth:`received`)."""
+        c = self._cols
+        c["seq"].append(seq)
+        c["t_source_s"].append(t_source_s)
+        c["t_arrival_s"].append(t_arrival_s)
+        c["injected_delay_s"].append(injected_delay_s)
+        c["t_receive_s"].append(t_receive_s)
+        c["dropped"].append(1 if dropped else 0)
+        c["duplicate"].append(1 if duplicate else 0)
+        return len(c["seq"]) - 1
+
+    def received(self, row: int, t_receive_s: float) -> None:
+        """Set the time row ``row`` was handed to the follower, s."""
+        self._cols["t_receive_s"][row] = t_receive_s
+
+    def __len__(self) -> int:
+        return len(self._cols["seq"])
+
+    def table(self) -> dict[str, np.ndarray]:
+        """The rows so far as arrays (int64 for seq and the flags, float64 otherwise)."""
+        return {
+            k: np.asarray(v, dtype=np.int64 if k in _INT_COLUMNS else np.float64)
+            for k, v in self._cols.items()
+        }
+
+    def take(self) -> dict[str, np.ndarray]:
+        """:meth:`table`, then clear the buffers."""
+        out = self.table()
+        self._cols = {c: [] for c in LINK_COLUMNS}
+        return out
