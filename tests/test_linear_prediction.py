@@ -34,10 +34,11 @@ DURATION = 16.0
 WINDOW = (12.5, 16.0)  # "the last seconds": the loop's slowest poles are -2 (double)
 
 
-def circle_config(rate_hz: float, use_disturbance: bool = True, substeps: int = 1) -> SimConfig:
+def circle_config(rate_hz: float, use_disturbance: bool = True, substeps: int = 1,
+                  delay_s: float = T) -> SimConfig:
     leader = CarConfig(car_id="leader", role="leader",
                        initial=InitialState(R, 0.0, math.pi / 2, R * W))
-    follower = CarConfig(car_id="f1", role="follower", follows="leader", delay_s=T,
+    follower = CarConfig(car_id="f1", role="follower", follows="leader", delay_s=delay_s,
                          follower=FollowerOptions(use_disturbance=use_disturbance))
     return SimConfig(
         cars=(leader, follower),
@@ -48,11 +49,12 @@ def circle_config(rate_hz: float, use_disturbance: bool = True, substeps: int = 
 
 
 def local_error(res: SimResult, follower: str = "f1", pred: str = "leader") -> tuple:
-    """(t, |p_F(t) - p_pred(t - T)|) from the true positions, for t >= T."""
+    """(t, |p_F(t) - p_pred(t - T)|) from the true positions, for t >= T (the follower's T)."""
     F, P = res.telemetry[follower], res.telemetry[pred]
+    delay = next(c.delay_s for c in res.config.cars if c.car_id == follower)
     t = F["t_s"]
-    m = t >= T - 1e-12
-    tq = t[m] - T
+    m = t >= delay - 1e-12
+    tq = t[m] - delay
     px = np.interp(tq, P["t_s"], P["x_m"])
     py = np.interp(tq, P["t_s"], P["y_m"])
     return t[m], np.hypot(F["x_m"][m] - px, F["y_m"][m] - py)
@@ -71,6 +73,7 @@ def runs() -> dict[str, SimResult]:
         "200": simulate(circle_config(200.0)),
         "1k_z0": simulate(circle_config(1000.0, use_disturbance=False)),
         "200_z0": simulate(circle_config(200.0, use_disturbance=False)),
+        "200_T1.3": simulate(circle_config(200.0, delay_s=1.3)),
     }
 
 
@@ -143,7 +146,14 @@ def test_continuous_prediction_and_loop_properties():
     mags = np.array([abs(H_continuous(g, x)) for x in w])
     assert mags.max() > 1.0
     assert 12.0 < w[np.argmax(mags)] < 20.0
-    # The delay does not enter the local error.
-    assert predicted_circle_error(R, W, 1.3, g, 1e-3) == predicted_circle_error(R, W, 0.5, g, 1e-3)
     with pytest.raises(ValueError):
         predicted_circle_error(-1.0, W, T, g)
+
+
+def test_the_delay_does_not_enter_the_steady_local_error(runs):
+    """The follower tracks the delayed path, so T only shifts its reference in time: at T = 1.3 s
+    the harness's steady local error is the same prediction as at T = 0.5 s."""
+    e13, e05 = steady(runs["200_T1.3"]), steady(runs["200"])
+    pred = _pred(200.0, True)
+    assert abs(e13.mean() / pred - 1.0) < 1e-4  # the bound of the T = 0.5 s test above
+    assert abs(e13.mean() / e05.mean() - 1.0) < 2e-4
