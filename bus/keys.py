@@ -8,6 +8,7 @@ matches another's keys::
     <prefix>/<run_id>/car/<car_id>/pose        PoseSample, at the publish rate
     <prefix>/<run_id>/car/<car_id>/status      Status (lifecycle)
     <prefix>/<run_id>/car/<car_id>/telemetry   progress and recorded tables
+    <prefix>/<run_id>/car/<car_id>/horizon     virtual clock: how far the car has published
     <prefix>/<run_id>/alive/<car_id>           liveliness token of a car process
 
 Ids (run ids, car ids, prefix segments) are non-empty strings of ``[A-Za-z0-9_-]`` (at most 64
@@ -106,6 +107,10 @@ class RunKeys:
     def telemetry(self, car_id: str) -> str:
         """Telemetry of ``car_id``."""
         return self._car(car_id, "telemetry")
+
+    def horizon(self, car_id: str) -> str:
+        """Virtual-clock horizon (null messages) of ``car_id`` (formation/virtual_clock.py)."""
+        return self._car(car_id, "horizon")
 
     def control(self) -> str:
         """Control messages of the run (start, stop)."""

@@ -52,7 +52,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 import zenoh
 
-from agents.car import TELEMETRY_COLUMNS, Car
+from agents.car import TELEMETRY_COLUMNS, Car, TickRecord
 from agents.delayed_reference import PositionSample
 from agents.harness import chain_order, default_preroll_s
 from agents.references import make_reference
@@ -73,6 +73,12 @@ from bus.subscription import (
 from formation.rundir import TIMING_COLUMNS
 from formation.scenario import Scenario, ScenarioError, load_scenario
 from formation.telemetry import CarReport, encode_chunk, encode_report
+from formation.virtual_clock import (
+    ClockMode,
+    VirtualInbox,
+    VirtualPublisher,
+    run_virtual,
+)
 
 log = logging.getLogger("formation.car")
 
@@ -149,8 +155,10 @@ class CarProcess:
         supervised: bool = False,
         duration_s: float | None = None,
         epoch_wait_s: float = 60.0,
+        clock_mode: ClockMode = "real",
     ) -> None:
         self.scenario = scenario
+        self.clock_mode = clock_mode
         self.car_id = car_id
         self.run_id = run_id
         self.session = session
@@ -161,8 +169,8 @@ class CarProcess:
         timing = sim.timing if duration_s is None else replace(sim.timing, duration_s=duration_s)
         self.sim = replace(sim, timing=timing)
         self.cfg = next(c for c in self.sim.cars if c.car_id == car_id)
-        order, _ = chain_order(self.sim.cars)
-        index = [self.sim.cars[i].car_id for i in order].index(car_id)
+        chain_order(self.sim.cars)  # validates the formation
+        index = [c.car_id for c in self.sim.cars].index(car_id)  # the harness's noise index
         rng = np.random.default_rng(
             np.random.SeedSequence([int(self.sim.seed), int(self.cfg.seed), index])
         )
@@ -181,7 +189,10 @@ class CarProcess:
         self.stale_ticks = 0
         self._latencies: list[float] = []
         self._last_error = math.nan
-        self._t_last = math.nan
+        self.t_last = math.nan
+        self.chunk_s, self.report_s = CHUNK_S, REPORT_S
+        self.inbox: VirtualInbox | None = None
+        self._next_wait_report = 0.0
         self._mode = 0
         self._pose_seq = 0
         self.ignored_starts = 0
@@ -200,8 +211,12 @@ class CarProcess:
             congestion_control=zenoh.CongestionControl.BLOCK,
             reliability=zenoh.Reliability.RELIABLE,
         )
-        self.pose_pub = PosePublisher(s, k.pose(self.car_id))
         self.pose_sub: PoseSubscriber | None = None
+        self.watcher = LivelinessWatcher(s, k) if self.supervised else None
+        if self.clock_mode == "virtual":
+            self._declare_virtual()
+            return
+        self.pose_pub = PosePublisher(s, k.pose(self.car_id))
         if self.cfg.role == "follower":
             pred = str(self.cfg.follows)
             imp_cfg = self.scenario.link_impairments()[(pred, self.car_id)]
@@ -214,11 +229,32 @@ class CarProcess:
                 s, k.pose(pred), pred, impairment=impairment,
                 fifo_capacity=fifo_capacity_for(self.sim.timing.publish_rate_hz, 2.0),
             )
-        self.watcher = LivelinessWatcher(s, k) if self.supervised else None
+
+    def _declare_virtual(self) -> None:
+        s, k = self.session, self.keys
+        self.vpub = VirtualPublisher(s, k.pose(self.car_id), k.horizon(self.car_id))
+        if self.cfg.role == "follower":
+            pred = str(self.cfg.follows)
+            imp_cfg = self.scenario.link_impairments()[(pred, self.car_id)]
+            seed = int(self.scenario.link_seeds()[(pred, self.car_id)])
+            self.inbox = VirtualInbox(
+                s, k.horizon(pred), pred, LinkImpairment(imp_cfg, seed, record=False),
+                float(imp_cfg.delay_s), alive=self._alive,
+            )
+
+    def _alive(self) -> bool:
+        """While a virtual car waits: keep reporting, honour stop messages and the supervisor."""
+        now = time.monotonic()
+        if now >= self._next_wait_report:
+            self._next_wait_report = now + REPORT_S
+            self._report(self.state)
+            self._check_control()
+            self._check_supervisor()
+        return not self.stop.is_set()
 
     def _undeclare(self) -> None:
         """Undeclare whatever `_declare` got to (it may have failed half way)."""
-        for name in ("pose_sub", "control", "watcher", "pose_pub"):
+        for name in ("pose_sub", "inbox", "vpub", "control", "watcher", "pose_pub"):
             obj = getattr(self, name, None)
             if obj is not None:
                 obj.close()
@@ -230,15 +266,22 @@ class CarProcess:
         sub = self.pose_sub
         counters = sub.counters if sub is not None else None
         lat = self._latencies
+        samples, lost, rejected = 0, 0, {}
+        if counters is not None:
+            samples, lost = counters.released, counters.dropped_by_impairment + counters.seq_gaps
+            rejected = dict(counters.rejected)
+        elif self.inbox is not None:
+            samples, lost, rejected = self.inbox.released, self.inbox.dropped, self.inbox.rejected
+            lat = self.inbox.take_latencies()
         report = CarReport(
             car=self.car_id,
             state=state,  # type: ignore[arg-type]
-            t_s=self._t_last if math.isfinite(self._t_last) else math.nan,
+            t_s=self.t_last if math.isfinite(self.t_last) else math.nan,
             error_m=self._last_error,
             mode=self._mode,
-            samples=counters.released if counters else 0,
-            lost=(counters.dropped_by_impairment + counters.seq_gaps) if counters else 0,
-            rejected=dict(counters.rejected) if counters else {},
+            samples=samples,
+            lost=lost,
+            rejected=dict(rejected),
             latency_p50_s=float(np.median(lat)) if lat else math.nan,
             stale_s=self.stale_ticks / self.sim.timing.control_rate_hz,
             deadline_misses=self.deadline_misses,
@@ -266,6 +309,25 @@ class CarProcess:
             if len(link["seq"]):
                 rows = np.column_stack([np.asarray(link[c], dtype=float) for c in LINK_COLUMNS])
                 self._put_chunk("links", LINK_COLUMNS, rows)
+        if self.inbox is not None:
+            vrows = self.inbox.take_log(final=final)
+            if len(vrows):
+                self._put_chunk("links", LINK_COLUMNS, vrows)
+
+    def flush_tables(self) -> None:
+        """Send the buffered rows as telemetry chunks (virtual clock)."""
+        self._flush()
+
+    def periodic(self, state: str, rec: TickRecord | None) -> None:
+        """Virtual clock: report progress, check control messages and the supervisor."""
+        self.state = state
+        if rec is not None:
+            self._mode = int(rec.out.mode)
+            self._last_error = float(np.hypot(*(rec.y_meas - rec.out.ref_p)))
+        self._report(state)
+        self._check_control()
+        self._check_supervisor()
+        self._next_wait_report = time.monotonic() + REPORT_S
 
     def _put_chunk(self, table: str, cols: tuple[str, ...], rows: object) -> None:
         payload = encode_chunk(
@@ -377,7 +439,7 @@ class CarProcess:
                 break
             self._receive(t)
             self._publish(t, self.car.measured_position(t))
-            self._t_last = t
+            self.t_last = t
             if t >= next_report:
                 self._report("preroll")
                 self._check_control()
@@ -438,7 +500,7 @@ class CarProcess:
                 cars_rows, timing_rows = self.tables.cars, self.tables.timing
             if k >= next_report:
                 next_report = k + ticks_per_report
-                self._t_last = t
+                self.t_last = t
                 self._mode = int(rec.out.mode)
                 self._last_error = float(np.hypot(*(rec.y_meas - rec.out.ref_p)))
                 self._report("running")
@@ -446,7 +508,7 @@ class CarProcess:
                 self._check_supervisor()
             if self.stop.is_set():
                 break
-            self._t_last = t
+            self.t_last = t
             k += 1
 
     def run(self) -> int:
@@ -462,14 +524,21 @@ class CarProcess:
             if clock is None:
                 self._report("stopped", final=True, message="stopped before start")
                 return EXIT_OK
-            if clock.now() >= 0.0:
+            if self.clock_mode == "virtual":
+                # Start together, START_LEAD_S after the start message (subscriptions propagate).
+                self._sleep_until(clock, -self.preroll_s)
+                self.state = "preroll"
+                if not self.stop.is_set():
+                    run_virtual(self)
+            elif clock.now() >= 0.0:
                 msg = f"car {self.car_id}: joined at t = {clock.now():.3f} s, after t = 0"
                 log.error(msg)
                 self._report("failed", final=True, message=msg)
                 return EXIT_LATE
-            self.state = "preroll"
-            if self._preroll(clock) and not self.stop.is_set():
-                self._run(clock)
+            else:
+                self.state = "preroll"
+                if self._preroll(clock) and not self.stop.is_set():
+                    self._run(clock)
             self._flush(final=True)
             for _ in range(FINAL_REPORT_REPEATS):  # the recorder keeps the first it gets
                 self._report("stopped", final=True)
@@ -514,6 +583,7 @@ def cli_car(args: argparse.Namespace) -> int:
             supervised=bool(getattr(args, "supervised", False)),
             duration_s=duration,
             epoch_wait_s=float(getattr(args, "epoch_wait_s", 60.0) or 60.0),
+            clock_mode=getattr(args, "clock", None) or scenario.scenario.clock,
         )
         try:
             return proc.run()

@@ -3,6 +3,7 @@
 Subcommands::
 
     formation run [SCENARIO] [--out DIR] [--inprocess] [--duration S] [--quiet]
+                  [--clock real|virtual] [--strict-realtime]
     formation car --scenario FILE --car ID [--run-id ID] [--connect EP ...] [--epoch-wait-s S]
     formation record --scenario FILE --run-id ID --out DIR [--connect EP ...]
     formation plot RUN
@@ -172,6 +173,13 @@ def _run_process_args(p: argparse.ArgumentParser) -> None:
                    help="override [scenario] duration_s (s; also FORMATION_DURATION_S)")
     p.add_argument("--supervised", action="store_true",
                    help="stop when the launcher's liveliness token disappears")
+    _clock_arg(p)
+
+
+def _clock_arg(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--clock", choices=("real", "virtual"), default=None,
+                   help="run clock: real time, or virtual (simulated time, deterministic, "
+                        "equal to --inprocess); default: [scenario] clock, else real")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -201,6 +209,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--duration", metavar="S", type=float, default=None,
                    help="override [scenario] duration_s (s)")
     p.add_argument("--quiet", action="store_true", help="print only errors")
+    _clock_arg(p)
+    p.add_argument("--strict-realtime", action="store_true",
+                   help="exit with 3 when a car did not hold real time (metrics.json: realtime)")
     p.set_defaults(handler=_dispatch("run"))
 
     p = sub.add_parser("car", parents=[common], help="run one car process",

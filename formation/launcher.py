@@ -46,10 +46,12 @@ from bus.session import (
     undeclare_quietly,
 )
 from formation.car_process import ENV_RUN_ID, LAUNCHER_ID
+from formation.realtime import check_realtime
 from formation.recorder import EXIT_INCOMPLETE
 from formation.rundir import RunDirectory, default_run_path, read_json, write_json
 from formation.scenario import Scenario, ScenarioError, load_scenario, packaged_scenario
 from formation.telemetry import CarReport, decode_report
+from formation.virtual_clock import VIRTUAL_SLOWDOWN_ALLOWANCE, virtual_progress
 
 log = logging.getLogger("formation.launcher")
 
@@ -84,8 +86,12 @@ class Launcher:
     def __init__(
         self, scenario: Scenario, scenario_path: Path, out: Path,
         duration_s: float | None = None, quiet: bool = False,
+        clock_mode: str | None = None, strict_realtime: bool = False,
     ) -> None:
         self.scenario = scenario
+        self.clock_mode = clock_mode or scenario.scenario.clock
+        self.strict_realtime = strict_realtime
+        self._t_wall_start = self._t_sim_start = math.nan  # first progress line (virtual)
         self.scenario_path = scenario_path
         self.rundir = RunDirectory(out)
         self.duration_s = duration_s
@@ -111,10 +117,11 @@ class Launcher:
     def _start_children(self, connect: list[str], mode: str) -> None:
         env = dict(os.environ)
         env[ENV_CONNECT] = ",".join(connect)
-        env[ENV_MODE] = mode
+        env[ENV_MODE] = "client" if self.clock_mode == "virtual" and mode == "peer" else mode
         env[ENV_RUN_ID] = self.run_id
         env.setdefault("PYTHONUNBUFFERED", "1")
-        common = ["--scenario", str(self.scenario_path), "--run-id", self.run_id, "--supervised"]
+        common = ["--scenario", str(self.scenario_path), "--run-id", self.run_id, "--supervised",
+                  "--clock", self.clock_mode]
         if self.duration_s is not None:
             common += ["--duration", repr(float(self.duration_s))]
         self._spawn("recorder", ["record", *common, "--out", str(self.rundir.path)], env)
@@ -156,6 +163,8 @@ class Launcher:
             r = decode_report(sample.payload.to_bytes())
             if isinstance(r, CarReport) and r.car in self.scenario.car_ids:
                 self.reports[r.car] = r
+                if r.state != "waiting" and not math.isfinite(self._t_wall_start):
+                    self._t_wall_start, self._t_sim_start = time.monotonic(), r.t_s
 
     def _progress_line(self) -> str:
         parts = []
@@ -172,6 +181,11 @@ class Launcher:
                 lat = f"{1e3 * r.latency_p50_s:.2f} ms" if math.isfinite(r.latency_p50_s) else "-"
                 text += f" rx {r.samples} lost {r.lost} lat {lat} stale {r.stale_s:.2f} s"
             parts.append(text)
+        if self.clock_mode == "virtual":  # the slowest car sets the pace
+            t = min((r.t_s for r in self.reports.values() if math.isfinite(r.t_s)),
+                    default=math.nan)
+            wall = time.monotonic() - self._t_wall_start
+            return virtual_progress(t, t - self._t_sim_start, wall) + " | " + " | ".join(parts)
         return f"t = {t:7.2f} s | " + " | ".join(parts)
 
     # ------------------------------------------------------------------ run
@@ -226,7 +240,9 @@ class Launcher:
                 session_cm.__exit__(None, None, None)
             if router is not None:
                 router.close()
-        self._summary()
+        metrics = self._summary()
+        if code == 0 and self.clock_mode == "real":
+            code = check_realtime(metrics, self.strict_realtime, self._error)
         return code
 
     def _overdue_after_s(self) -> float:
@@ -235,6 +251,8 @@ class Launcher:
         tm = sim.timing
         preroll = default_preroll_s(sim) if tm.preroll_s is None else float(tm.preroll_s)
         duration = tm.duration_s if self.duration_s is None else float(self.duration_s)
+        if self.clock_mode == "virtual":  # a stalled car fails on its own (HORIZON_WAIT_S)
+            duration *= VIRTUAL_SLOWDOWN_ALLOWANCE * len(self.scenario.car_ids)
         return STARTUP_ALLOWANCE_S + preroll + duration + FINISH_ALLOWANCE_S
 
     def _monitor(self, stop: StopFlag, status: Any, session: zenoh.Session) -> int:
@@ -290,13 +308,14 @@ class Launcher:
     def _error(self, text: str) -> None:
         print(f"formation run: {text}", file=sys.stderr, flush=True)
 
-    def _summary(self) -> None:
+    def _summary(self) -> dict[str, Any] | None:
         metrics = read_json(self.rundir.metrics_path) if self.rundir.metrics_path.exists() else None
         if metrics is None:
             print(f"no metrics.json in {self.rundir.path} (tables kept)")
-            return
+            return None
         print(summary_table(metrics))
         print(f"run directory: {self.rundir.path}")
+        return metrics
 
 
 def summary_table(metrics: dict[str, Any]) -> str:
@@ -377,6 +396,10 @@ def cli_run(args: argparse.Namespace) -> int:
         print(f"run directory: {run_dir}")
         return 0
     try:
-        return Launcher(scenario, path, out, args.duration, bool(args.quiet)).run()
+        return Launcher(
+            scenario, path, out, args.duration, bool(args.quiet),
+            clock_mode=getattr(args, "clock", None),
+            strict_realtime=bool(getattr(args, "strict_realtime", False)),
+        ).run()
     except KeyboardInterrupt:  # a further Ctrl-C after the children were reaped (summary)
         return 130

@@ -69,8 +69,10 @@ class Recorder:
         supervised: bool = False,
         duration_s: float | None = None,
         alive_timeout_s: float = 60.0,
+        clock_mode: str = "real",
     ) -> None:
         self.scenario = scenario
+        self.clock_mode = clock_mode
         self.run_id = run_id
         self.session = session
         self.stop = stop
@@ -317,6 +319,7 @@ class Recorder:
             "run_id": self.run_id,
             "epoch_unix_s": self.epoch_unix_s,
             "mode": "distributed",
+            "clock": self.clock_mode,
             "rejected_telemetry_chunks": self.rejected_chunks,
             "missing_chunks": incomplete,
             "final_reports": {c: r.model_dump() for c, r in self.final.items()},
@@ -367,6 +370,11 @@ def finalize_run(
     )
     if extra:
         metrics.update(extra)
+    if (extra or {}).get("clock", "real") == "real":
+        from formation.realtime import realtime_metrics
+
+        rates = {c.car_id: sim.timing.control_rate_hz for c in cars}
+        metrics["realtime"] = realtime_metrics(run.read_timing(), rates)
     run.write_metrics(metrics)
     for car_id, table in telemetry.items():
         run.write_telemetry(car_id, with_error_columns(table, series[car_id]))
@@ -397,6 +405,7 @@ def cli_record(args: argparse.Namespace) -> int:
             scenario, run_id, out, session, stop,
             supervised=bool(getattr(args, "supervised", False)), duration_s=duration,
             alive_timeout_s=float(getattr(args, "alive_timeout_s", 60.0) or 60.0),
+            clock_mode=getattr(args, "clock", None) or scenario.scenario.clock,
         )
         if not (out / "scenario.toml").exists() and scenario.source is not None:
             rec.rundir.write_scenario(source=scenario.source)

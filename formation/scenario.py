@@ -120,6 +120,9 @@ class ScenarioSection(_Model):
     preroll_s: NonNegFloat | None = Field(
         default=None, description="straight drive before t = 0 (default: T_max + window + margin)"
     )
+    clock: Literal["real", "virtual"] = Field(
+        default="real", description="run clock of a distributed run (formation/virtual_clock.py)"
+    )
 
     @field_validator("name")
     @classmethod

@@ -1,0 +1,97 @@
+"""Real-time verdict of a distributed run: did every car hold real time? (never silent)
+
+A car process ticks on the nominal grid t_k = k / f and catches up when late
+(``formation/car_process.py``); its timing table has, per tick, ``lateness_s`` = the time the
+tick actually ran minus t_k. A tick is *late* when it ran a whole control period or more after its
+deadline (its input reached the emulated plant after the next tick's deadline); a deadline a
+loop skipped (``missed``) counts as a late tick too. A car held real
+time when
+
+- at most ``LATE_FRACTION_MAX`` of its ticks were late, and
+- its largest lag (max ``lateness_s``) stayed at or below ``LAG_BOUND_S``.
+
+``realtime_metrics(timing, rates)`` gives ``{"ok": bool, "late_fraction_max": ...,
+"lag_bound_s": ..., "cars": {car: {...}}}`` for ``metrics.json["realtime"]``;
+``check_realtime`` prints the launcher's warning (naming the cars, with the words "real time")
+and turns the run's exit code into ``EXIT_NOT_REALTIME`` under ``--strict-realtime``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Mapping
+from typing import Any
+
+import numpy as np
+
+LATE_FRACTION_MAX = 0.01  # of the ticks, per car
+LAG_BOUND_S = 0.05  # largest tolerated lag behind the nominal grid, s
+EXIT_NOT_REALTIME = 3
+
+
+def car_realtime(timing: Mapping[str, np.ndarray], rate_hz: float) -> dict[str, Any]:
+    """Per-car figures from one timing table (``formation.rundir.TIMING_COLUMNS``)."""
+    lateness = np.asarray(timing.get("lateness_s", np.zeros(0)), dtype=np.float64)
+    t = np.asarray(timing.get("t_s", np.zeros(0)), dtype=np.float64)
+    missed = np.asarray(timing.get("missed", np.zeros(0)), dtype=np.float64)
+    skipped = int(np.nansum(missed)) if missed.size else 0  # deadlines a loop skipped
+    n = int(lateness.size) + skipped
+    dt = 1.0 / float(rate_hz)
+    late = int(np.count_nonzero(lateness >= dt)) + skipped if n else 0
+    actual = t + lateness  # when each tick actually ran (run clock), s
+    period_max = float(np.max(np.diff(actual))) if n > 1 else None
+    frac = late / n if n else None
+    lag_max = float(np.max(lateness)) if lateness.size else None
+    ok = frac is not None and lag_max is not None and frac <= LATE_FRACTION_MAX and (
+        lag_max <= LAG_BOUND_S
+    )
+    return {
+        "ok": bool(ok), "ticks": n, "late_ticks": late, "late_fraction": frac,
+        "skipped_ticks": skipped, "lag_max_s": lag_max,
+        "lag_p99_s": float(np.percentile(lateness, 99)) if lateness.size else None,
+        "tick_period_max_s": period_max,
+    }
+
+
+def realtime_metrics(
+    timing: Mapping[str, Mapping[str, np.ndarray]], rates_hz: Mapping[str, float]
+) -> dict[str, Any]:
+    """``metrics.json["realtime"]`` from every car's timing table (a car without one fails)."""
+    cars = {
+        cid: (car_realtime(timing[cid], rate) if cid in timing
+              else {"ok": False, "ticks": 0, "late_ticks": 0, "late_fraction": None,
+                    "lag_max_s": None, "lag_p99_s": None, "tick_period_max_s": None})
+        for cid, rate in rates_hz.items()
+    }
+    return {
+        "ok": all(c["ok"] for c in cars.values()),
+        "late_fraction_max": LATE_FRACTION_MAX,
+        "lag_bound_s": LAG_BOUND_S,
+        "cars": cars,
+    }
+
+
+def check_realtime(
+    metrics: Mapping[str, Any] | None, strict: bool, warn: Callable[[str], None]
+) -> int:
+    """Warn when a car did not hold real time; the exit code (0, or 3 when ``strict``)."""
+    rt = (metrics or {}).get("realtime")
+    if rt is None:
+        warn("WARNING: no real time verdict (metrics.json has no 'realtime'); "
+             "the loop timing could not be checked")
+        return EXIT_NOT_REALTIME if strict else 0
+    if rt.get("ok", False):
+        return 0
+    bad = [c for c, v in rt.get("cars", {}).items() if not v.get("ok", False)]
+    details = []
+    for c in bad:
+        v = rt["cars"][c]
+        frac = v.get("late_fraction")
+        lag = v.get("lag_max_s")
+        details.append(
+            f"{c} ({'-' if frac is None else f'{100 * frac:.2f} %'} late ticks, max lag "
+            f"{'-' if lag is None else f'{1e3 * lag:.1f} ms'})"
+        )
+    warn(f"WARNING: cars did not hold real time: {', '.join(details)}; bound "
+         f"{100 * LATE_FRACTION_MAX:g} % late ticks and {1e3 * LAG_BOUND_S:g} ms lag; their "
+         "figures include the machine's scheduling noise (try --clock virtual)")
+    return EXIT_NOT_REALTIME if strict else 0
