@@ -77,6 +77,7 @@ from formation.virtual_clock import (
     ClockMode,
     VirtualInbox,
     VirtualPublisher,
+    horizon_wait_s,
     run_virtual,
 )
 
@@ -239,7 +240,7 @@ class CarProcess:
             seed = int(self.scenario.link_seeds()[(pred, self.car_id)])
             self.inbox = VirtualInbox(
                 s, k.horizon(pred), pred, LinkImpairment(imp_cfg, seed, record=False),
-                float(imp_cfg.delay_s), alive=self._alive,
+                float(imp_cfg.delay_s), alive=self._alive, wait_s=horizon_wait_s(os.environ),
             )
 
     def _alive(self) -> bool:

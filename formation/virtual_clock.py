@@ -52,7 +52,7 @@ import struct
 import threading
 import time
 from collections import deque
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from typing import Any, Literal, Protocol
 
 import numpy as np
@@ -72,6 +72,21 @@ DUE_TOL_S = 1e-12  # the harness's delivery tolerance (agents/harness.py, delive
 PUB_TOL_S = 1e-9  # the harness's publish-instant tolerance, s
 HORIZON_MARGIN_S = 2e-9  # h = next publish instant - this: a lower bound of its tick time, s
 HORIZON_WAIT_S = 30.0  # wall time without progress from the predecessor before failing, s
+ENV_WAIT = "FORMATION_VIRTUAL_WAIT_S"  # overrides HORIZON_WAIT_S (s), e.g. for tests
+
+
+def horizon_wait_s(env: Mapping[str, str]) -> float:
+    """HORIZON_WAIT_S, or ``FORMATION_VIRTUAL_WAIT_S`` when set (s, > 0)."""
+    text = env.get(ENV_WAIT)
+    if not text:
+        return HORIZON_WAIT_S
+    try:
+        v = float(text)
+    except ValueError as exc:
+        raise ValueError(f"{ENV_WAIT}={text!r} is not a number of seconds") from exc
+    if not (math.isfinite(v) and v > 0):
+        raise ValueError(f"{ENV_WAIT}={text!r} must be > 0 s")
+    return v
 _ALIVE_S = 0.2  # a waiting car reports and checks for stop messages this often, s
 log = logging.getLogger("formation.virtual_clock")
 _HORIZON = struct.Struct("<4sqdqddd")
@@ -399,7 +414,7 @@ def virtual_progress(t_sim_s: float, advanced_s: float, wall_s: float) -> str:
 
 
 __all__ = [
-    "CLOCK_MODES", "ClockMode", "HORIZON_WAIT_S", "VirtualClockError", "VirtualInbox",
-    "VirtualPublisher", "decode_horizon", "encode_horizon", "next_publish_lower_bound",
-    "run_virtual", "virtual_progress", "VIRTUAL_SLOWDOWN_ALLOWANCE",
+    "CLOCK_MODES", "ClockMode", "ENV_WAIT", "HORIZON_WAIT_S", "VIRTUAL_SLOWDOWN_ALLOWANCE",
+    "VirtualClockError", "VirtualInbox", "VirtualPublisher", "decode_horizon", "encode_horizon",
+    "horizon_wait_s", "next_publish_lower_bound", "run_virtual", "virtual_progress",
 ]

@@ -1,0 +1,202 @@
+"""The virtual clock (formation/virtual_clock.py): real car processes on a real Zenoh bus, in
+simulated time, must give exactly the one-process harness's result, and never deadlock.
+
+Equality is checked on what each side recorded: every telemetry column of ``cars/<id>.csv``
+(except the error columns, which the distributed recorder computes from the CSV's 15-digit
+values) and every link table must be identical, and every car's error figures in metrics.json
+must agree to 1e-9 relative. The failure tests kill or freeze a car and require a clear error
+and no process left.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import signal
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from formation.inprocess import run_inprocess
+from formation.rundir import ERROR_COLUMNS, read_table
+from formation.virtual_clock import (
+    ENV_WAIT,
+    decode_horizon,
+    encode_horizon,
+    horizon_wait_s,
+    next_publish_lower_bound,
+)
+from tests.e2e_util import SCENARIOS, alive_children, launch, stop_all, wait_exit, wait_for
+
+REL_TOL = 1e-9
+ERROR_FIGURES = (
+    "rms_error_m", "max_error_m", "rms_error_last10s_m", "global_rms_error_m",
+    "global_max_error_m",
+)
+
+
+# --------------------------------------------------------------------------- pure logic
+def test_horizon_message_round_trip() -> None:
+    payload = encode_horizon(5, 0.05 - 2e-9, 4, 0.04, 1.25, -3.5)
+    assert decode_horizon(payload) == (5, 0.05 - 2e-9, 4, 0.04, 1.25, -3.5)
+    end = decode_horizon(encode_horizon(7, math.inf))
+    assert not isinstance(end, str) and end[:3] == (7, math.inf, -1)
+
+
+@pytest.mark.parametrize(
+    "payload",
+    [
+        b"",
+        b"\x00" * 52,
+        encode_horizon(5, 0.05)[:-1],
+        encode_horizon(5, 0.05).replace(b"HZN2", b"HZN9"),
+        encode_horizon(5, math.nan, 4, 0.04, 1.0, 1.0),
+        encode_horizon(5, 0.05, 3, 0.04, 1.0, 1.0),  # seq must be n - 1
+        encode_horizon(5, 0.05, 4, 0.04, math.nan, 1.0),
+        encode_horizon(5, 0.03, 4, 0.04, 1.0, 1.0),  # next before this one
+        encode_horizon(-1, 0.05),
+    ],
+)
+def test_hostile_horizon_payloads_are_rejected(payload: bytes) -> None:
+    assert isinstance(decode_horizon(payload), str)
+
+
+def test_horizon_is_a_lower_bound_of_the_harness_publish_tick() -> None:
+    # The harness publishes at the first tick k dt with next_pub / f_pub <= k dt + 1e-9.
+    for f_ctrl, f_pub in ((1000.0, 100.0), (1000.0, 30.0), (250.0, 100.0), (997.0, 61.0)):
+        dt = 1.0 / f_ctrl
+        next_pub = 0
+        for k in range(3000):
+            t = k * dt
+            if next_pub / f_pub <= t + 1e-9:
+                assert next_publish_lower_bound(next_pub, f_pub) <= t
+                # and tight: no earlier tick lies between the bound and the publish tick
+                assert (k - 1) * dt < next_publish_lower_bound(next_pub, f_pub) or k == 0
+                next_pub = int(math.floor(t * f_pub + 1e-9)) + 1
+
+
+def test_wait_override_is_validated() -> None:
+    assert horizon_wait_s({}) == 30.0
+    assert horizon_wait_s({ENV_WAIT: "2.5"}) == 2.5
+    for bad in ("x", "0", "-1", "nan"):
+        with pytest.raises(ValueError, match=ENV_WAIT):
+            horizon_wait_s({ENV_WAIT: bad})
+
+
+# --------------------------------------------------------------------------- system
+def _assert_equal_runs(virtual: Path, inproc: Path, cars: list[str]) -> None:
+    for cid in cars:
+        a = read_table(virtual / "cars" / f"{cid}.csv")
+        b = read_table(inproc / "cars" / f"{cid}.csv")
+        assert set(a) == set(b)
+        for col in a:
+            if col in ERROR_COLUMNS:
+                continue
+            assert np.array_equal(a[col], b[col], equal_nan=True), f"{cid}.{col} differs"
+    links_v = sorted(p.name for p in (virtual / "links").iterdir())
+    assert links_v == sorted(p.name for p in (inproc / "links").iterdir())
+    for name in links_v:
+        a, b = read_table(virtual / "links" / name), read_table(inproc / "links" / name)
+        for col in a:
+            assert np.array_equal(a[col], b[col], equal_nan=True), f"links/{name}.{col} differs"
+    mv = json.loads((virtual / "metrics.json").read_text())
+    mi = json.loads((inproc / "metrics.json").read_text())
+    assert mv["clock"] == "virtual" and "realtime" not in mv
+    for cid in cars:
+        for key in ERROR_FIGURES:
+            x, y = mv["cars"][cid][key], mi["cars"][cid][key]
+            if y is None:
+                assert x is None, (cid, key)
+                continue
+            assert math.isfinite(y)
+            assert abs(x - y) <= REL_TOL * abs(y), (cid, key, x, y)
+
+
+@pytest.mark.integration
+def test_virtual_jitter_loss_equals_inprocess(tmp_path: Path) -> None:
+    scenario = SCENARIOS / "jitter_loss.toml"
+    run = launch(scenario, tmp_path / "virtual", "--clock", "virtual", "--duration", "4")
+    rc = wait_exit(run, 120)
+    assert rc == 0, f"{run.stdout()[-2000:]}\n{run.stderr()[-2000:]}"
+    assert "x real time" in run.stdout()
+    inproc = run_inprocess(scenario, tmp_path / "inproc", duration_s=4.0, plots=False)
+    _assert_equal_runs(tmp_path / "virtual", inproc, ["L", "F1"])
+    links = read_table(tmp_path / "virtual" / "links" / "L__F1.csv")
+    assert 0 < links["dropped"].sum() < len(links["dropped"])  # the impairment really acted
+
+
+def _generated_chain(tmp_path: Path, n: int) -> Path:
+    """chain5.toml with n followers (until scenarios/chain20.toml exists)."""
+    text = (SCENARIOS / "chain5.toml").read_text()
+    head = text.split('[[cars]]\nid = "F1"')[0].replace('name = "chain5"', f'name = "chain{n}g"')
+    ids = ["L"] + [f"F{i}" for i in range(1, n + 1)]
+    cars = "".join(
+        f'[[cars]]\nid = "{ids[i]}"\nrole = "follower"\nfollows = "{ids[i - 1]}"\n\n'
+        for i in range(1, n + 1)
+    )
+    path = tmp_path / f"chain{n}g.toml"
+    path.write_text(head + cars)
+    return path
+
+
+@pytest.mark.slow
+@pytest.mark.integration
+def test_virtual_chain20_equals_inprocess(tmp_path: Path) -> None:
+    shipped = SCENARIOS / "chain20.toml"
+    scenario = shipped if shipped.exists() else _generated_chain(tmp_path, 20)
+    run = launch(scenario, tmp_path / "virtual", "--clock", "virtual", "--duration", "2")
+    rc = wait_exit(run, 300)
+    assert rc == 0, f"{run.stdout()[-2000:]}\n{run.stderr()[-2000:]}"
+    inproc = run_inprocess(scenario, tmp_path / "inproc", duration_s=2.0, plots=False)
+    cars = json.loads((tmp_path / "virtual" / "metrics.json").read_text())["chain"]
+    assert len(cars) == 21
+    _assert_equal_runs(tmp_path / "virtual", inproc, cars)
+
+
+@pytest.mark.integration
+def test_virtual_run_stops_when_a_car_dies(tmp_path: Path) -> None:
+    run = launch(SCENARIOS / "chain3.toml", tmp_path / "run", "--clock", "virtual",
+                 "--duration", "3000")
+    try:
+        pids = wait_for(lambda: (p := run.pids()) and "car-F2" in p and p, 60, "processes")
+        wait_for(lambda: (tmp_path / "run" / "cars" / "F2.csv").exists(), 60, "F2 running")
+        t0 = time.monotonic()
+        os.kill(pids["car-F1"], signal.SIGKILL)
+        rc = wait_exit(run, 60)
+        assert rc == 1, f"{rc}\n{run.stderr()[-2000:]}"
+        assert "car-F1" in run.stderr() and "exited" in run.stderr()
+        assert time.monotonic() - t0 < 30
+        assert not alive_children(pids)
+    finally:
+        stop_all(run)
+
+
+@pytest.mark.integration
+def test_virtual_run_stops_when_a_car_hangs(tmp_path: Path) -> None:
+    os.environ[ENV_WAIT] = "2"  # inherited by the launcher and its cars
+    try:
+        run = launch(SCENARIOS / "paper.toml", tmp_path / "run", "--clock", "virtual",
+                     "--duration", "3000")
+    finally:
+        del os.environ[ENV_WAIT]
+    try:
+        pids = wait_for(lambda: (p := run.pids()) and "car-F1" in p and p, 60, "processes")
+        wait_for(lambda: (tmp_path / "run" / "cars" / "F1.csv").exists(), 60, "F1 running")
+        os.kill(pids["car-L"], signal.SIGSTOP)  # frozen, not dead: only F1 can tell
+        try:
+            rc = wait_exit(run, 60)
+        finally:
+            try:
+                os.kill(pids["car-L"], signal.SIGCONT)
+            except ProcessLookupError:
+                pass
+        assert rc == 1, f"{rc}\n{run.stderr()[-2000:]}"
+        assert "car-F1" in run.stderr()
+        log = (tmp_path / "run" / "log" / "car-F1.log").read_text()
+        assert "no progress from L" in log and "hung or died" in log
+        wait_for(lambda: not alive_children(pids), 20, "every process gone")
+    finally:
+        stop_all(run)
