@@ -85,6 +85,9 @@ class ScenarioSection(section_model(ac.TimingConfig)):  # type: ignore[misc]
     name: str = Field(description="run name, [A-Za-z0-9_.-]+ (used in the run directory name)")
     description: str = ""
     seed: Annotated[int, Field(ge=0)] = 0
+    clock: Literal["real", "virtual"] = Field(
+        default="real", description="run clock of a distributed run (formation/virtual_clock.py)"
+    )
 
     @field_validator("name")
     @classmethod
