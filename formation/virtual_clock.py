@@ -64,7 +64,7 @@ from agents.delayed_reference import PositionSample
 from bus.impairment import LinkImpairment
 from bus.messages import PoseSample, encode
 from bus.session import StopFlag, undeclare_quietly
-from bus.subscription import LINK_COLUMNS
+from linklog import LINK_COLUMNS
 
 ClockMode = Literal["real", "virtual"]
 CLOCK_MODES: tuple[str, ...] = ("real", "virtual")
