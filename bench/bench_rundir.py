@@ -77,7 +77,7 @@ def main() -> None:
             t4 = time.perf_counter()
             for k, v in zip(res, (t1 - t0, t2 - t1, t3 - t2, t4 - t3), strict=True):
                 res[k].append(v)
-            with rd.TableWriter(Path(tmp) / f"inc{r}.csv", rd.TELEMETRY_COLUMNS, 1000) as w:
+            with rd.TableWriter(Path(tmp) / f"inc{r}.parquet", rd.TELEMETRY_COLUMNS, 1000) as w:
                 tab = tables["f1"]
                 for i in range(0, len(tab["t_s"]), 1000):
                     chunk = {c: v[i : i + 1000] for c, v in tab.items()}

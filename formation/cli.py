@@ -6,6 +6,7 @@ Subcommands::
     formation car --scenario FILE --car ID [--run-id ID] [--connect EP ...] [--epoch-wait-s S]
     formation record --scenario FILE --run-id ID --out DIR [--connect EP ...]
     formation plot RUN
+    formation export RUN --csv [--out DIR]
     formation compose SCENARIO [-o FILE]
     formation router --listen EP [--listen EP ...]
     formation scenario check FILE...
@@ -50,6 +51,7 @@ DISPATCH: dict[str, tuple[str, str]] = {
     "plot": ("formation.plots", "cli_plot"),
     "compose": ("formation.compose", "cli_compose"),
     "router": ("formation.router", "cli_router"),
+    "export": ("formation.export", "cli_export"),
 }
 
 
@@ -229,6 +231,13 @@ def build_parser() -> argparse.ArgumentParser:
                        description="Write figures/*.png of a run directory.")
     p.add_argument("run", metavar="RUN", help="run directory")
     p.set_defaults(handler=_dispatch("plot"))
+
+    p = sub.add_parser("export", parents=[common], help="export a run directory's tables",
+                       description="Write CSV copies of a run directory's Parquet tables.")
+    p.add_argument("run", metavar="RUN", help="run directory")
+    p.add_argument("--csv", action="store_true", help="write CSV (the only format so far)")
+    p.add_argument("--out", metavar="DIR", default=None, help="output directory (default RUN/csv)")
+    p.set_defaults(handler=_dispatch("export"))
 
     p = sub.add_parser("compose", parents=[common], help="docker-compose file for a scenario",
                        description="Write a docker-compose file that runs a scenario's cars "

@@ -598,7 +598,7 @@ def compute_metrics(
 
     Parameters
     ----------
-    telemetry : dict car_id -> telemetry table (``cars/<id>.csv`` columns).
+    telemetry : dict car_id -> telemetry table (``cars/<id>.parquet`` columns).
     links : dict (src, dst) -> per-link sample log, or None.
     cars : chain information, see :func:`chain_info` (e.g. ``SimConfig.cars``).
     eps_s : clutch epsilon, s: start of the [eps, end] window; one value or one per car id.

@@ -8,7 +8,8 @@ the ``recorder`` service of a compose file):
    ``epoch = now + START_LEAD_S + preroll_s`` (UNIX s), repeated every 0.2 s until every car has
    left ``waiting`` (a sample published before a subscription has propagated is lost);
 3. writes every telemetry chunk (`formation.telemetry.TableChunk`) to the run directory as it
-   arrives (``cars/``, ``links/``, ``timing/``; whole lines, flushed every chunk);
+   arrives (``cars/``, ``links/``, ``timing/``: complete Parquet part files at least every
+   ``FLUSH_AFTER_S``, merged into one table per car and kind at the end, ``formation/rundir.py``);
 4. ends when every car has sent its final report and every chunk it announced has arrived
    (or a grace period after a car's liveliness token disappears: a crashed car), or on
    SIGINT/SIGTERM; then writes ``metrics.json`` and the figures from what it has. If the
@@ -54,6 +55,8 @@ CRASH_GRACE_S = 1.0  # after a car's token disappears without a final report, s
 FINAL_GRACE_S = 3.0  # after a final report, for chunks still in flight, s
 ORPHAN_GRACE_S = 5.0  # after the supervising launcher disappeared, s
 EXIT_INCOMPLETE = 4  # every car finished, but some announced telemetry never arrived
+FLUSH_AFTER_S = 1.0  # longest time received rows wait in memory before a part file, s
+FLUSH_ROWS = 20_000  # or this many rows of one table
 
 
 class Recorder:
@@ -145,15 +148,15 @@ class Recorder:
         w = self.writers.get(key)
         if w is None:
             if chunk.table == "cars":
-                w = self.rundir.car_writer(chunk.car, flush_every=1)
+                w = self.rundir.car_writer(chunk.car, FLUSH_ROWS, FLUSH_AFTER_S)
             elif chunk.table == "timing":
-                w = self.rundir.timing_writer(chunk.car, flush_every=1)
+                w = self.rundir.timing_writer(chunk.car, FLUSH_ROWS, FLUSH_AFTER_S)
             else:
                 pred = self.scenario.car(chunk.car).follows
                 if pred is None:
                     log.warning("link table from leader %r ignored", chunk.car)
                     return None
-                w = self.rundir.link_writer(pred, chunk.car, flush_every=1)
+                w = self.rundir.link_writer(pred, chunk.car, FLUSH_ROWS, FLUSH_AFTER_S)
             if tuple(chunk.cols) != w.columns:
                 log.error("chunk columns of %s/%s differ from the table's", *key)
                 w.close()
@@ -175,7 +178,6 @@ class Recorder:
             return
         seen.add(chunk.seq)
         w.append_rows(chunk.to_array())
-        w.flush()
 
     # ------------------------------------------------------------------ phases
     def _check_supervisor(self) -> None:
@@ -275,6 +277,8 @@ class Recorder:
             if self._done():
                 return
             if not got:
+                for w in self.writers.values():
+                    w.flush_if_due()
                 time.sleep(0.01)
 
     def run(self) -> int:
@@ -294,8 +298,11 @@ class Recorder:
                 stop = encode(Control(kind="stop", run_id=self.run_id))
                 self.control_pub.put(stop)
         finally:
-            for w in self.writers.values():
-                w.close()
+            for key, w in self.writers.items():
+                try:
+                    w.close()  # merges the table's parts
+                except Exception:  # noqa: BLE001 - the parts stay readable; close the others
+                    log.exception("recorder: could not merge the table %s/%s", *key)
             self._undeclare()
         self._finalize()
         failed = [c for c, r in self.final.items() if r.state == "failed"]
@@ -347,6 +354,7 @@ def finalize_run(
     from formation.metrics import compute_metrics_and_series, with_error_columns
     from formation.plots import plot_run
 
+    run.consolidate()  # parts left by an interrupted recording
     telemetry = {c: t for c, t in run.read_telemetry().items() if len(t.get("t_s", ())) > 0}
     if not telemetry:
         log.error("no telemetry recorded in %s", run.path)

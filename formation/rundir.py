@@ -1,46 +1,58 @@
-"""The run directory: layout, incremental CSV tables and atomic JSON.
+"""The run directory: layout, Parquet tables written as they arrive, and atomic JSON.
 
 Only this module owns the on-disk layout of a run (``docs/architecture.md``, "Run directory"); the
 one-process harness (``formation/inprocess.py``) and the distributed run (launcher, recorder) both
-write through it, and ``formation/metrics.py`` and ``formation/plots.py`` read through it::
+write through it, and every reader (``formation/metrics.py``, ``formation/plots.py``, the Python
+API ``formation/api.py``, sweeps, tests, benchmarks) reads through it::
 
-    <run>/scenario.toml            the scenario file as given
-    <run>/scenario.resolved.json   every field resolved
-    <run>/cars/<car_id>.csv        telemetry, one row per control tick (TELEMETRY_COLUMNS)
-    <run>/links/<src>__<dst>.csv   per-link sample log (LINK_COLUMNS)
-    <run>/timing/<car_id>.csv      loop timing, distributed runs only (TIMING_COLUMNS)
-    <run>/metrics.json             see formation/metrics.py
-    <run>/figures/                 see formation/plots.py
-    <run>/log/                     launcher and per-car logs
+    <run>/scenario.toml              the scenario file as given
+    <run>/scenario.resolved.json     every field resolved
+    <run>/cars/<car_id>.parquet      telemetry, one row per control tick (TELEMETRY_COLUMNS)
+    <run>/links/<src>__<dst>.parquet per-link sample log (LINK_COLUMNS)
+    <run>/timing/<car_id>.parquet    loop timing, distributed runs only (TIMING_COLUMNS)
+    <run>/metrics.json               see formation/metrics.py
+    <run>/recording.mcap             see formation/recording.py
+    <run>/figures/                   see formation/plots.py
+    <run>/log/                       launcher and per-car logs
 
-CSV format: one header line of column names, then one line per row, comma separated, numbers as
-``%.15g`` (``%.17g`` for time stamps, whose names start with ``t_``, so run-clock stamps far from
-the epoch keep sub-microsecond resolution), ``nan`` for a missing value, ``\\n`` line ends.
+Table format: Apache Parquet, every column float64 (integer-valued columns such as ``seq``,
+``mode`` and flags hold integral values), zstd level ``ZSTD_LEVEL``; integral-valued columns
+dictionary-encoded, the others BYTE_STREAM_SPLIT (which lets zstd see the slowly changing
+sign/exponent bytes of smooth signals apart from the noisy low mantissa bytes). float64 is
+kept: a leader tracks its reference to ~1e-13 m, float32 would round that away.
+``formation export RUN --csv`` writes CSV copies (``formation/export.py``).
 
-Crash safety: a :class:`TableWriter` writes only whole lines, in one ``write`` call per chunk on
-an unbuffered file, so a process killed at any moment leaves a file whose complete lines are all
-valid rows; it loses at most the rows not yet flushed (``flush_every`` rows). :func:`read_table`
-ignores a truncated last line (one without its ``\\n``), so a file written by a killed process
-(or one still being written) is always readable. Files are not fsync'ed (a killed process loses
-nothing the kernel has; a power cut may); JSON files are (:func:`write_json`).
+Crash safety (choice: per-chunk part files merged at the end). A :class:`TableWriter` writes what
+it has buffered (at most ``flush_every`` rows or ``flush_after_s`` seconds of arrivals) as a
+complete Parquet file ``<table>.parts/<NNNNNN>.parquet`` (written to a ``.tmp`` name, then
+renamed), and :meth:`TableWriter.close` merges the parts into ``<table>.parquet`` (atomically)
+and removes them. A process killed at any moment therefore leaves only complete part files (it
+loses what was not yet flushed); :func:`read_table` reads the merged file if it exists, else the
+parts in order, so an interrupted or running recording is always readable, and
+:meth:`RunDirectory.consolidate` merges leftover parts later. A single Parquet file per table
+written with one row group per chunk would be unreadable after a SIGKILL (no footer). Files are
+not fsync'ed (a killed process loses nothing the kernel has; a power cut may); JSON files are
+(:func:`write_json`).
 """
 
 from __future__ import annotations
 
-import io
 import json
 import math
 import os
 import re
 import shutil
 import tempfile
-from collections.abc import Iterable, Mapping, Sequence
+import time
+from collections.abc import Mapping, Sequence
 from datetime import datetime
 from pathlib import Path
 from types import TracebackType
 from typing import Any
 
 import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
 
 from agents.car import TELEMETRY_COLUMNS
 from agents.harness import LINK_COLUMNS
@@ -50,7 +62,7 @@ Table = dict[str, np.ndarray]
 # The tables' columns are owned by their writers: the car (agents/car.py) and the harness's and
 # the bus's link logs (agents/harness.py, bus/subscription.py: equal, checked by a test).
 ERROR_COLUMNS: tuple[str, ...] = ("err_local_m", "err_global_m")
-"""Appended to ``cars/<id>.csv`` when a run is finalised (errors need every car's true path):
+"""Appended to ``cars/<id>.parquet`` when a run is finalised (errors need every car's true path):
 leader: |p_L - p*| and NaN; follower: local |p_k(t) - p_{k-1}(t - T)| and global
 |p_k(t) - p_L(t - D_k)| (``formation/metrics.py``), m."""
 TIMING_COLUMNS: tuple[str, ...] = (
@@ -60,27 +72,20 @@ TIMING_COLUMNS: tuple[str, ...] = (
 SCENARIO_FILE = "scenario.toml"
 RESOLVED_FILE = "scenario.resolved.json"
 METRICS_FILE = "metrics.json"
+RECORDING_FILE = "recording.mcap"
 SUBDIRS: tuple[str, ...] = ("cars", "links", "timing", "figures", "log")
+TABLE_SUFFIX = ".parquet"
+PARTS_SUFFIX = ".parts"  # directory of the part files of a table still being recorded
+ZSTD_LEVEL = 12  # measured: 0.1 s per 40 000 x 27 table, within 2 % of level 19's size
 
 _NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]*$")
-_DEFAULT_FMT = "%.15g"
-_TIME_FMT = "%.17g"
-
-
-def column_format(name: str) -> str:
-    """printf format of a column: ``%.17g`` for time stamps (``t_*``), ``%.15g`` otherwise.
-
-    15 significant digits keep round-off-level errors readable (a leader 4 m from the origin
-    tracks its reference to ~1e-13 m: ``%.9g`` would round that to 1e-8 m).
-    """
-    return _TIME_FMT if name.startswith("t_") else _DEFAULT_FMT
 
 
 def validate_id(car_id: str) -> str:
     """Return ``car_id`` if it is a safe file-name component, else raise ValueError.
 
     Allowed: letters, digits, ``_ . -``, not starting with a punctuation mark, and no ``__``
-    (the separator of link file names ``<src>__<dst>.csv``).
+    (the separator of link file names ``<src>__<dst>.parquet``).
     """
     if not isinstance(car_id, str) or not _NAME_RE.match(car_id) or "__" in car_id:
         raise ValueError(
@@ -89,59 +94,168 @@ def validate_id(car_id: str) -> str:
     return car_id
 
 
-def format_rows(data: np.ndarray, fmts: Sequence[str]) -> str:
-    """Format a 2-D array (rows, columns) as CSV lines, each ending in ``\\n``."""
-    if data.ndim != 2 or data.shape[1] != len(fmts):
-        raise ValueError(f"expected a (rows, {len(fmts)}) array, got shape {data.shape}")
-    if data.shape[0] == 0:
-        return ""
-    line = ",".join(fmts) + "\n"
-    # One C-level printf per row over Python floats: as fast as np.savetxt, without its checks.
-    return "".join([line % row for row in map(tuple, data.tolist())])
+# ------------------------------------------------------------------------------ Parquet I/O
+def _check_columns(columns: Sequence[str]) -> tuple[str, ...]:
+    cols = tuple(columns)
+    if not cols:
+        raise ValueError("a table needs at least one column")
+    if len(set(cols)) != len(cols):
+        raise ValueError(f"duplicate column names in {cols}")
+    for c in cols:
+        if not isinstance(c, str) or not c or any(ch in c for ch in ",\n\r\""):
+            raise ValueError(f"invalid column name {c!r}")
+    return cols
+
+
+def to_arrow(table: Mapping[str, np.ndarray], columns: Sequence[str] | None = None) -> pa.Table:
+    """An Arrow table of float64 columns (``columns`` order, default: the mapping's order)."""
+    cols = _check_columns(tuple(table.keys()) if columns is None else columns)
+    missing = [c for c in cols if c not in table]
+    if missing:
+        raise ValueError(f"table lacks columns {missing}")
+    arrays = [np.asarray(table[c], dtype=np.float64).reshape(-1) for c in cols]
+    if len({a.size for a in arrays}) > 1:
+        raise ValueError(f"columns of unequal lengths {sorted({a.size for a in arrays})}")
+    return pa.table([pa.array(a, type=pa.float64()) for a in arrays], names=list(cols))
+
+
+def _integral(col: pa.ChunkedArray) -> bool:
+    a = col.to_numpy()
+    a = a[np.isfinite(a)]
+    return bool(np.all(a == np.round(a)))
+
+
+def _write_parquet(path: Path, table: pa.Table, level: int = ZSTD_LEVEL) -> None:
+    """Write ``table`` to ``path`` atomically (a ``.tmp`` file in the same directory, renamed)."""
+    dictionary = [n for n in table.column_names if _integral(table[n])]
+    split = [n for n in table.column_names if n not in dictionary]
+    tmp = path.with_name(path.name + ".tmp")
+    try:
+        pq.write_table(
+            table, tmp, compression="zstd", compression_level=level,
+            use_dictionary=dictionary or False, use_byte_stream_split=split or False,
+        )
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+
+
+def parts_dir(path: str | Path) -> Path:
+    """The directory of the part files of the table ``path`` (``x.parquet`` -> ``x.parts``)."""
+    p = Path(path)
+    return p.with_name(p.name.removesuffix(TABLE_SUFFIX) + PARTS_SUFFIX)
+
+
+def _part_files(path: Path) -> list[Path]:
+    d = parts_dir(path)
+    return sorted(d.glob(f"*{TABLE_SUFFIX}")) if d.is_dir() else []
+
+
+def write_table(
+    path: str | Path, table: Mapping[str, np.ndarray], columns: Sequence[str] | None = None
+) -> None:
+    """Write a whole table (``columns`` order, default: the table's own order), atomically.
+
+    A whole table supersedes any part files of the same table (they are removed).
+    """
+    p = Path(path)
+    _write_parquet(p, to_arrow(table, columns))
+    shutil.rmtree(parts_dir(p), ignore_errors=True)
+
+
+def read_arrow(path: str | Path) -> pa.Table:
+    """A table as Arrow: the merged file if it exists, else its part files in order.
+
+    Raises FileNotFoundError if neither exists, ValueError if a file is not a readable table.
+    """
+    p = Path(path)
+    try:
+        if p.is_file():
+            return pq.read_table(p)
+        parts = _part_files(p)
+        if not parts:
+            if parts_dir(p).is_dir():
+                raise ValueError(f"{p}: recording started, no rows written yet")
+            raise FileNotFoundError(f"{p}: no such table")
+        return pa.concat_tables([pq.read_table(f) for f in parts])
+    except (pa.ArrowInvalid, OSError) as exc:
+        if isinstance(exc, FileNotFoundError):
+            raise
+        raise ValueError(f"{p}: not a readable Parquet table: {exc}") from exc
+
+
+def read_table(path: str | Path) -> Table:
+    """A table as float64 numpy columns (file order); see :func:`read_arrow`.
+
+    Integer columns (``seq``, ``mode``, flags) come back as float64 with integral values.
+    """
+    t = read_arrow(path)
+    return {
+        n: np.ascontiguousarray(t[n].to_numpy(), dtype=np.float64) for n in t.column_names
+    }
+
+
+def consolidate(path: str | Path, columns: Sequence[str] | None = None) -> bool:
+    """Merge the part files of ``path`` into it and remove them; True if anything was merged.
+
+    A merged file that already exists wins (the parts are leftovers of an interrupted merge);
+    with no parts and no file, an empty table of ``columns`` is written if they are given.
+    """
+    p = Path(path)
+    parts = _part_files(p)
+    if not p.is_file():
+        if parts:
+            _write_parquet(p, pa.concat_tables([pq.read_table(f) for f in parts]))
+        elif columns is not None:
+            _write_parquet(p, to_arrow({c: np.empty(0) for c in columns}, columns))
+    existed = parts_dir(p).is_dir()
+    shutil.rmtree(parts_dir(p), ignore_errors=True)
+    return existed
 
 
 class TableWriter:
-    """Incremental CSV writer of one table: header once, then rows or column chunks.
+    """Incremental, crash-safe writer of one table (see the module docstring).
 
     Parameters
     ----------
     path : str or Path
-        File to create (truncated if it exists). Its parent directory must exist.
+        The table (``<name>.parquet``); its parent directory must exist. An existing table and
+        its parts are replaced.
     columns : sequence of str
         Column names, in file order.
     flush_every : int
-        Rows buffered in memory before they are written (>= 1). A crash loses at most this many
-        rows; every line on disk is always complete.
+        Rows buffered in memory before a part file is written (>= 1).
+    flush_after_s : float or None
+        Also write a part when rows have been buffered this long (s, by ``time.monotonic``,
+        checked on every append and by :meth:`flush_if_due`). A crash loses at most the rows
+        buffered.
 
-    Notes
-    -----
-    Each flush formats the buffered rows in one pass (printf-style, as ``np.savetxt``) and writes
-    them with a single ``write`` call on an unbuffered file: the operating system never sees half a
-    line from this writer. Use as a context manager, or call :meth:`close`.
+    Use as a context manager, or call :meth:`close` (which merges the parts).
     """
 
     def __init__(
-        self, path: str | Path, columns: Sequence[str], flush_every: int = 1000
+        self,
+        path: str | Path,
+        columns: Sequence[str],
+        flush_every: int = 1000,
+        flush_after_s: float | None = None,
     ) -> None:
-        cols = tuple(columns)
-        if not cols:
-            raise ValueError("a table needs at least one column")
-        if len(set(cols)) != len(cols):
-            raise ValueError(f"duplicate column names in {cols}")
-        for c in cols:
-            if not c or any(ch in c for ch in ",\n\r\""):
-                raise ValueError(f"invalid column name {c!r}")
+        self.columns = _check_columns(columns)
         if int(flush_every) < 1:
             raise ValueError(f"flush_every must be >= 1, got {flush_every}")
         self.path = Path(path)
-        self.columns = cols
         self.flush_every = int(flush_every)
-        self._fmts = [column_format(c) for c in cols]
+        self.flush_after_s = flush_after_s
         self._pending: list[np.ndarray] = []  # each (rows, ncols)
         self._n_pending = 0
+        self._t_first_pending = 0.0
+        self._parts = 0
+        self._closed = False
         self.rows_written = 0
-        self._fh = open(self.path, "wb", buffering=0)  # noqa: SIM115 (closed in close())
-        self._write((",".join(cols) + "\n").encode("ascii"))
+        self.path.unlink(missing_ok=True)
+        shutil.rmtree(parts_dir(self.path), ignore_errors=True)
+        parts_dir(self.path).mkdir()
 
     # -- writing -------------------------------------------------------------------------
     def append_row(self, row: Sequence[float] | Mapping[str, float]) -> None:
@@ -176,31 +290,40 @@ class TableWriter:
         self._add(np.column_stack(cols) if cols[0].size else np.empty((0, len(cols))))
 
     def flush(self) -> None:
-        """Write every buffered row (whole lines, one write call)."""
-        if self._fh is None:
+        """Write every buffered row as one complete part file."""
+        if self._closed:
             raise ValueError(f"{self.path}: writer is closed")
         if not self._pending:
             return
         data = self._pending[0] if len(self._pending) == 1 else np.vstack(self._pending)
         self._pending.clear()
         self._n_pending = 0
-        self._write(format_rows(data, self._fmts).encode("ascii"))
+        table = pa.table([pa.array(data[:, i]) for i in range(data.shape[1])],
+                         names=list(self.columns))
+        _write_parquet(parts_dir(self.path) / f"{self._parts:06d}{TABLE_SUFFIX}", table, 1)
+        self._parts += 1
         self.rows_written += data.shape[0]
 
+    def flush_if_due(self) -> None:
+        """Flush if rows have waited ``flush_after_s`` (call it when nothing is appended)."""
+        if (self._pending and self.flush_after_s is not None
+                and time.monotonic() - self._t_first_pending >= self.flush_after_s):
+            self.flush()
+
     def close(self) -> None:
-        """Flush and close (idempotent)."""
-        if self._fh is None:
+        """Flush, merge the parts into the table and remove them (idempotent)."""
+        if self._closed:
             return
         try:
             self.flush()
         finally:
-            self._fh.close()
-            self._fh = None
+            self._closed = True
+            consolidate(self.path, self.columns)
 
     @property
     def closed(self) -> bool:
         """True once :meth:`close` has run."""
-        return self._fh is None
+        return self._closed
 
     def __enter__(self) -> TableWriter:
         return self
@@ -215,80 +338,21 @@ class TableWriter:
 
     # -- internals -----------------------------------------------------------------------
     def _add(self, arr: np.ndarray) -> None:
-        if self._fh is None:
+        if self._closed:
             raise ValueError(f"{self.path}: writer is closed")
         if arr.shape[0] == 0:
             return
+        if not self._pending:
+            self._t_first_pending = time.monotonic()
         self._pending.append(arr)
         self._n_pending += arr.shape[0]
         if self._n_pending >= self.flush_every:
             self.flush()
-
-    def _write(self, data: bytes) -> None:
-        if self._fh is None:
-            raise ValueError(f"{self.path}: writer is closed")
-        view = memoryview(data)
-        while view:  # a regular file takes it all at once; loop for the general contract
-            n = self._fh.write(view)
-            if n is None:
-                continue
-            view = view[n:]
+        else:
+            self.flush_if_due()
 
 
-def write_table(
-    path: str | Path, table: Mapping[str, np.ndarray], columns: Sequence[str] | None = None
-) -> None:
-    """Write a whole table (``columns`` order, default: the table's own order)."""
-    cols = tuple(table.keys()) if columns is None else tuple(columns)
-    with TableWriter(path, cols, flush_every=1 << 30) as w:
-        w.append_columns(table)
-
-
-def read_table(path: str | Path) -> Table:
-    """Read a CSV table written by :class:`TableWriter` into float64 columns.
-
-    A truncated last line (no ``\\n``: the writer was killed or is still writing) is ignored, as
-    is a final line with the wrong number of fields. Integer columns (``seq``, ``mode``, flags)
-    come back as float64 with integral values.
-
-    Returns
-    -------
-    dict[str, np.ndarray]
-        One float64 array of shape (rows,) per column, in file order.
-
-    Raises
-    ------
-    ValueError
-        If the file has no complete header line or a complete line that is not a valid row.
-    """
-    p = Path(path)
-    raw = p.read_bytes()
-    end = raw.rfind(b"\n")
-    if end < 0:
-        raise ValueError(f"{p}: no complete header line (empty or truncated file)")
-    text = raw[: end + 1].decode("ascii")
-    header, _, body = text.partition("\n")
-    columns = [c.strip() for c in header.split(",")]
-    if not all(columns) or len(set(columns)) != len(columns):
-        raise ValueError(f"{p}: bad header {header!r}")
-    lines = body.splitlines()
-    # The last complete line may still be short if a foreign writer split lines; drop only it.
-    if lines and lines[-1].count(",") != len(columns) - 1:
-        lines.pop()
-    if lines:
-        try:
-            data = np.loadtxt(
-                io.StringIO("\n".join(lines)), delimiter=",", dtype=np.float64, ndmin=2
-            )
-        except ValueError as exc:
-            raise ValueError(f"{p}: malformed row: {exc}") from exc
-        if data.shape[1] != len(columns):
-            raise ValueError(f"{p}: rows have {data.shape[1]} fields, header {len(columns)}")
-    else:
-        data = np.empty((0, len(columns)))
-    return {c: np.ascontiguousarray(data[:, i]) for i, c in enumerate(columns)}
-
-
+# ------------------------------------------------------------------------------ JSON
 def _jsonable(obj: Any) -> Any:
     """Plain JSON types; numpy scalars and arrays converted; NaN and inf become null."""
     if isinstance(obj, Mapping):
@@ -388,8 +452,11 @@ class RunDirectory:
             return "no such directory"
         if not (p / "cars").is_dir():
             return "it has no cars/ subdirectory"
-        if not any((p / "cars").glob("*.csv")):
-            return "cars/ holds no telemetry (*.csv)"
+        if not _table_names(p / "cars"):
+            if any((p / "cars").glob("*.csv")):
+                return ("cars/ holds CSV tables of an older version; this one reads Parquet "
+                        "(*.parquet)")
+            return f"cars/ holds no telemetry (*{TABLE_SUFFIX})"
         return None
 
     @classmethod
@@ -411,6 +478,10 @@ class RunDirectory:
         return self.path / METRICS_FILE
 
     @property
+    def recording_path(self) -> Path:
+        return self.path / RECORDING_FILE
+
+    @property
     def figures_dir(self) -> Path:
         return self.path / "figures"
 
@@ -419,13 +490,18 @@ class RunDirectory:
         return self.path / "log"
 
     def car_path(self, car_id: str) -> Path:
-        return self.path / "cars" / f"{validate_id(car_id)}.csv"
+        return self.path / "cars" / f"{validate_id(car_id)}{TABLE_SUFFIX}"
 
     def link_path(self, src: str, dst: str) -> Path:
-        return self.path / "links" / f"{validate_id(src)}__{validate_id(dst)}.csv"
+        return self.path / "links" / f"{validate_id(src)}__{validate_id(dst)}{TABLE_SUFFIX}"
 
     def timing_path(self, car_id: str) -> Path:
-        return self.path / "timing" / f"{validate_id(car_id)}.csv"
+        return self.path / "timing" / f"{validate_id(car_id)}{TABLE_SUFFIX}"
+
+    def table_paths(self) -> list[Path]:
+        """Every table of the run (merged or still in parts), as ``<name>.parquet`` paths."""
+        return [self.path / sub / f"{name}{TABLE_SUFFIX}"
+                for sub in ("cars", "links", "timing") for name in _table_names(self.path / sub)]
 
     # -- writing -------------------------------------------------------------------------
     def write_scenario(self, source: str | Path | None = None, text: str | None = None) -> None:
@@ -447,57 +523,56 @@ class RunDirectory:
         """Write ``metrics.json`` (atomically)."""
         write_json(self.metrics_path, metrics)
 
-    def car_writer(self, car_id: str, flush_every: int = 1000) -> TableWriter:
-        """Incremental writer of ``cars/<car_id>.csv`` (TELEMETRY_COLUMNS)."""
-        return TableWriter(self.car_path(car_id), TELEMETRY_COLUMNS, flush_every)
+    def car_writer(self, car_id: str, flush_every: int = 1000,
+                   flush_after_s: float | None = None) -> TableWriter:
+        """Incremental writer of ``cars/<car_id>.parquet`` (TELEMETRY_COLUMNS)."""
+        return TableWriter(self.car_path(car_id), TELEMETRY_COLUMNS, flush_every, flush_after_s)
 
-    def link_writer(self, src: str, dst: str, flush_every: int = 1000) -> TableWriter:
-        """Incremental writer of ``links/<src>__<dst>.csv`` (LINK_COLUMNS)."""
-        return TableWriter(self.link_path(src, dst), LINK_COLUMNS, flush_every)
+    def link_writer(self, src: str, dst: str, flush_every: int = 1000,
+                    flush_after_s: float | None = None) -> TableWriter:
+        """Incremental writer of ``links/<src>__<dst>.parquet`` (LINK_COLUMNS)."""
+        return TableWriter(self.link_path(src, dst), LINK_COLUMNS, flush_every, flush_after_s)
 
-    def timing_writer(self, car_id: str, flush_every: int = 1000) -> TableWriter:
-        """Incremental writer of ``timing/<car_id>.csv`` (TIMING_COLUMNS)."""
-        return TableWriter(self.timing_path(car_id), TIMING_COLUMNS, flush_every)
+    def timing_writer(self, car_id: str, flush_every: int = 1000,
+                      flush_after_s: float | None = None) -> TableWriter:
+        """Incremental writer of ``timing/<car_id>.parquet`` (TIMING_COLUMNS)."""
+        return TableWriter(self.timing_path(car_id), TIMING_COLUMNS, flush_every, flush_after_s)
 
     def write_telemetry(self, car_id: str, table: Mapping[str, np.ndarray]) -> None:
         """Write a whole telemetry table (TELEMETRY_COLUMNS, then ERROR_COLUMNS if present;
-        other columns ignored). Atomic: a reader sees the old file or the new one."""
+        other columns ignored). Atomic: a reader sees the old table or the new one."""
         cols = TELEMETRY_COLUMNS + tuple(c for c in ERROR_COLUMNS if c in table)
-        path = self.car_path(car_id)
-        tmp = path.with_suffix(".csv.tmp")
-        write_table(tmp, table, cols)
-        os.replace(tmp, path)
+        write_table(self.car_path(car_id), table, cols)
 
     def write_link(self, src: str, dst: str, table: Mapping[str, np.ndarray]) -> None:
         """Write a whole per-link sample log (LINK_COLUMNS)."""
         write_table(self.link_path(src, dst), table, LINK_COLUMNS)
 
-    def write_timing(self, car_id: str, table: Mapping[str, np.ndarray]) -> None:
-        """Write a whole loop-timing table (TIMING_COLUMNS)."""
-        write_table(self.timing_path(car_id), table, TIMING_COLUMNS)
+    def consolidate(self) -> int:
+        """Merge the part files left by an interrupted recording; the number of tables merged."""
+        return sum(consolidate(p) for p in self.table_paths())
 
     # -- reading -------------------------------------------------------------------------
     def car_ids(self) -> list[str]:
-        """Car ids with a telemetry file, sorted."""
-        return sorted(p.stem for p in (self.path / "cars").glob("*.csv"))
+        """Car ids with a telemetry table, sorted."""
+        return _table_names(self.path / "cars")
 
     def read_telemetry(self) -> dict[str, Table]:
-        """Every ``cars/<id>.csv``, keyed by car id."""
+        """Every ``cars/<id>.parquet``, keyed by car id."""
         return {cid: read_table(self.car_path(cid)) for cid in self.car_ids()}
 
     def read_links(self) -> dict[tuple[str, str], Table]:
-        """Every ``links/<src>__<dst>.csv``, keyed by (src, dst)."""
+        """Every ``links/<src>__<dst>.parquet``, keyed by (src, dst)."""
         out: dict[tuple[str, str], Table] = {}
-        for p in sorted((self.path / "links").glob("*.csv")):
-            src, sep, dst = p.stem.partition("__")
+        for name in _table_names(self.path / "links"):
+            src, sep, dst = name.partition("__")
             if sep and src and dst:
-                out[(src, dst)] = read_table(p)
+                out[(src, dst)] = read_table(self.link_path(src, dst))
         return out
 
     def read_timing(self) -> dict[str, Table]:
-        """Every ``timing/<id>.csv``, keyed by car id (empty for a one-process run)."""
-        d = self.path / "timing"
-        return {p.stem: read_table(p) for p in sorted(d.glob("*.csv"))} if d.is_dir() else {}
+        """Every ``timing/<id>.parquet``, keyed by car id (empty for a one-process run)."""
+        return {c: read_table(self.timing_path(c)) for c in _table_names(self.path / "timing")}
 
     def read_resolved(self) -> dict[str, Any] | None:
         """``scenario.resolved.json``, or None if absent."""
@@ -508,16 +583,11 @@ class RunDirectory:
         return read_json(self.metrics_path) if self.metrics_path.exists() else None
 
 
-def tables_equal_length(table: Mapping[str, np.ndarray]) -> int:
-    """Number of rows of a table; ValueError if its columns differ in length."""
-    lengths = {len(np.asarray(v)) for v in table.values()}
-    if len(lengths) > 1:
-        raise ValueError(f"table columns have unequal lengths {sorted(lengths)}")
-    return lengths.pop() if lengths else 0
-
-
-def iter_chunks(table: Mapping[str, np.ndarray], size: int) -> Iterable[dict[str, np.ndarray]]:
-    """Split a table into consecutive chunks of at most ``size`` rows."""
-    n = tables_equal_length(table)
-    for i in range(0, n, size):
-        yield {k: np.asarray(v)[i : i + size] for k, v in table.items()}
+def _table_names(directory: Path) -> list[str]:
+    """Names of the tables in ``directory``: merged files and tables with parts, sorted."""
+    if not directory.is_dir():
+        return []
+    names = {p.name.removesuffix(TABLE_SUFFIX) for p in directory.glob(f"*{TABLE_SUFFIX}")}
+    names |= {p.name.removesuffix(PARTS_SUFFIX) for p in directory.glob(f"*{PARTS_SUFFIX}")
+              if p.is_dir() and any(p.glob(f"*{TABLE_SUFFIX}"))}
+    return sorted(names)

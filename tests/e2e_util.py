@@ -132,35 +132,26 @@ def stop_all(run: LaunchedRun) -> None:
         pass
 
 
-def last_time_s(csv: Path) -> float:
-    """t_s (first column) of the last complete row of a growing CSV table, NaN if none."""
+def last_time_s(table: Path) -> float:
+    """t_s of the last row recorded so far of a growing table (its part files), NaN if none."""
+    from formation.rundir import read_table
+
     try:
-        with open(csv, "rb") as f:
-            f.seek(0, os.SEEK_END)
-            size = f.tell()
-            f.seek(max(0, size - 4096))
-            tail = f.read()
-    except OSError:
+        t = read_table(table)["t_s"]
+    except (OSError, ValueError, KeyError):
         return float("nan")
-    lines = tail.split(b"\n")[:-1]  # drop the (possibly partial) text after the last newline
-    for line in reversed(lines):
-        first = line.split(b",", 1)[0]
-        try:
-            return float(first)
-        except ValueError:
-            continue
-    return float("nan")
+    return float(t[-1]) if t.size else float("nan")
 
 
 def wait_running(run: LaunchedRun, cars: list[str], t_min_s: float, timeout_s: float) -> None:
-    """Wait until every car's ``cars/<id>.csv`` holds rows past run time ``t_min_s``."""
+    """Wait until every car's ``cars/<id>.parquet`` holds rows past run time ``t_min_s``."""
 
     def ready() -> bool:
         if run.proc.poll() is not None:
             raise AssertionError(
                 f"launcher exited early ({run.proc.returncode}):\n{run.stdout()}\n{run.stderr()}"
             )
-        return all(last_time_s(run.out / "cars" / f"{c}.csv") >= t_min_s for c in cars)
+        return all(last_time_s(run.out / "cars" / f"{c}.parquet") >= t_min_s for c in cars)
 
     wait_for(ready, timeout_s, f"cars {cars} running past t = {t_min_s} s")
 

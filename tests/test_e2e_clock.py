@@ -72,8 +72,8 @@ def test_a_clock_offset_shows_up_as_an_along_track_error_of_v_d(tmp_path: Path) 
         assert rc == 0, f"exit {rc}\n{run.stdout()[-3000:]}\n{run.stderr()[-3000:]}"
     finally:
         stop_all(run)
-    fol = read_table(out / "cars" / "F1.csv")
-    lead = read_table(out / "cars" / "L.csv")
+    fol = read_table(out / "cars" / "F1.parquet")
+    lead = read_table(out / "cars" / "L.parquet")
     late = fol["t_s"] > DURATION_S - 2.0
     err = fol["err_local_m"][late]
     expected = 2 * RADIUS_M * math.sin(OMEGA_RADPS * OFFSET_S / 2)

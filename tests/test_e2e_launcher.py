@@ -94,7 +94,7 @@ def _assert_all_gone(run: LaunchedRun) -> dict[str, int]:
 
 def _assert_readable(out: Path, cars: list[str]) -> dict:
     for cid in cars:
-        table = read_table(out / "cars" / f"{cid}.csv")
+        table = read_table(out / "cars" / f"{cid}.parquet")
         assert table["t_s"].size > 0, f"{cid}: no telemetry rows"
         assert np.all(np.diff(table["t_s"]) > 0), f"{cid}: t_s not increasing"
         assert np.all(np.isfinite(table["x_m"])) and np.all(np.isfinite(table["y_m"]))
@@ -113,12 +113,12 @@ def _assert_complete(out: Path, cars: list[str], links: list[tuple[str, str]]) -
     for name in ("scenario.toml", "scenario.resolved.json", "metrics.json"):
         assert (out / name).is_file(), name
     for cid in cars:
-        assert (out / "cars" / f"{cid}.csv").is_file(), cid
-        assert (out / "timing" / f"{cid}.csv").is_file(), cid
-        timing = read_table(out / "timing" / f"{cid}.csv")
+        assert (out / "cars" / f"{cid}.parquet").is_file(), cid
+        assert (out / "timing" / f"{cid}.parquet").is_file(), cid
+        timing = read_table(out / "timing" / f"{cid}.parquet")
         assert timing["lateness_s"].size > 0
     for src, dst in links:
-        assert (out / "links" / f"{src}__{dst}.csv").is_file(), (src, dst)
+        assert (out / "links" / f"{src}__{dst}.parquet").is_file(), (src, dst)
     pngs = sorted((out / "figures").glob("*.png"))
     assert pngs, "no figures"
     for p in pngs:
@@ -191,8 +191,8 @@ def _run_to_end(tmp_path: Path, scenario: str) -> tuple[LaunchedRun, dict, float
     assert metrics["missing_chunks"] == {}, metrics["missing_chunks"]
     assert set(metrics["final_reports"]) == set(metrics["chain"])
     for cid in metrics["chain"]:
-        tel = read_table(out / "cars" / f"{cid}.csv")
-        timing = read_table(out / "timing" / f"{cid}.csv")
+        tel = read_table(out / "cars" / f"{cid}.parquet")
+        timing = read_table(out / "timing" / f"{cid}.parquet")
         assert tel["t_s"].size == timing["tick"].size == metrics["cars"][cid]["rows"], cid
         assert np.all(np.diff(timing["tick"]) >= 1), cid  # one row per tick, in order
     for cid in metrics["chain"]:
@@ -315,7 +315,7 @@ def test_second_ctrl_c_still_leaves_nothing_running(tmp_path: Path) -> None:
         assert "Traceback" not in run.stderr(), run.stderr()[-3000:]
         _assert_all_gone(run)
         for cid in ("L", "F1"):
-            table = read_table(run.out / "cars" / f"{cid}.csv")
+            table = read_table(run.out / "cars" / f"{cid}.parquet")
             assert table["t_s"].size > 0 and table["t_s"][-1] >= INTERRUPT_AT_S, cid
     finally:
         stop_all(run)

@@ -20,13 +20,13 @@ def chain_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 def test_error_columns_follow_the_telemetry_columns(chain_run: Path) -> None:
     for car in ("L", "F1", "F2", "F3"):
-        table = read_table(chain_run / "cars" / f"{car}.csv")
+        table = read_table(chain_run / "cars" / f"{car}.parquet")
         assert tuple(table) == TELEMETRY_COLUMNS + ERROR_COLUMNS
 
 
 def test_error_columns_agree_with_metrics_and_with_the_true_paths(chain_run: Path) -> None:
     m = read_json(chain_run / "metrics.json")
-    tel = {c: read_table(chain_run / "cars" / f"{c}.csv") for c in ("L", "F1", "F2", "F3")}
+    tel = {c: read_table(chain_run / "cars" / f"{c}.parquet") for c in ("L", "F1", "F2", "F3")}
     lead = tel["L"]
     # Leader: |p - p*| from its own columns; no global error.
     e_lead = np.hypot(lead["x_m"] - lead["ref_x_m"], lead["y_m"] - lead["ref_y_m"])

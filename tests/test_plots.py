@@ -90,7 +90,7 @@ def test_plot_run_from_resolved_only(tmp_path: Path) -> None:
 
 def test_plot_run_with_a_car_that_never_ticked(tmp_path: Path) -> None:
     run = _synthetic_run(tmp_path / "run")
-    run.car_path("f1").write_text(",".join(rd.TELEMETRY_COLUMNS) + "\n")  # header only
+    rd.write_table(run.car_path("f1"), {c: np.empty(0) for c in rd.TELEMETRY_COLUMNS})  # no rows
     names = sorted(p.name for p in plots.plot_run(run.path))
     assert "time.png" in names and "errors_log.png" in names
     _png_ok(run.figures_dir / "errors_log.png", min_bytes=4000)

@@ -1,4 +1,4 @@
-"""Run directory (crash-safe CSV, atomic JSON, layout) and metrics on synthetic tables."""
+"""Run directory (crash-safe Parquet, CSV export, atomic JSON, layout); metrics, synthetic."""
 
 from __future__ import annotations
 
@@ -92,26 +92,26 @@ def test_default_run_path_is_unique(tmp_path: Path) -> None:
     assert rd.default_run_path("a b/c", tmp_path, now).name == "a_b_c-20240506-070809"
 
 
-def test_round_trip_precision(tmp_path: Path) -> None:
+def test_round_trip_is_exact(tmp_path: Path) -> None:
     rng = np.random.default_rng(1)
     n = 2500
     tab = {c: rng.normal(size=n) * 10.0 ** rng.integers(-6, 3) for c in rd.TELEMETRY_COLUMNS}
     tab["t_s"] = 1.7e9 + np.arange(n) * DT  # run clock far from its epoch
     tab["mode"] = rng.integers(0, 3, size=n).astype(float)
-    path = tmp_path / "t.csv"
+    tab["x_m"][5] = np.nan
+    path = tmp_path / "t.parquet"
     with rd.TableWriter(path, rd.TELEMETRY_COLUMNS, flush_every=300) as w:
         for i in range(0, n, 700):
             w.append_columns({k: v[i : i + 700] for k, v in tab.items()})
+    assert not rd.parts_dir(path).exists()  # merged on close
     back = rd.read_table(path)
     assert list(back) == list(rd.TELEMETRY_COLUMNS)
-    np.testing.assert_array_equal(back["t_s"], tab["t_s"])  # %.17g: exact
-    np.testing.assert_array_equal(back["mode"], tab["mode"])
-    for c in rd.TELEMETRY_COLUMNS:
-        np.testing.assert_allclose(back[c], tab[c], rtol=6e-9, atol=0)
+    for c in rd.TELEMETRY_COLUMNS:  # float64 end to end: bit for bit (NaN where it was)
+        np.testing.assert_array_equal(back[c], tab[c])
 
 
 def test_rows_mapping_nan_and_errors(tmp_path: Path) -> None:
-    path = tmp_path / "l.csv"
+    path = tmp_path / "l.parquet"
     w = rd.TableWriter(path, rd.LINK_COLUMNS, flush_every=2)
     w.append_row([0, 0.0, 0.0, 0.0, 0.001, 0, 0])
     w.append_row(dict(seq=1, t_source_s=0.01, t_arrival_s=0.01, injected_delay_s=0.0,
@@ -130,31 +130,47 @@ def test_rows_mapping_nan_and_errors(tmp_path: Path) -> None:
 
 
 def test_flush_every_bounds_what_is_on_disk(tmp_path: Path) -> None:
-    path = tmp_path / "x.csv"
+    path = tmp_path / "x.parquet"
     w = rd.TableWriter(path, ("t_s", "v"), flush_every=10)
     for i in range(25):
         w.append_row([i * DT, i])
-    # header + 20 flushed rows, the last 5 still in memory
+    # 2 complete parts of 10 rows readable while writing, the last 5 still in memory
+    assert len(list(rd.parts_dir(path).glob("*.parquet"))) == 2
     assert rd.read_table(path)["v"].tolist() == list(map(float, range(20)))
     w.close()
-    assert len(rd.read_table(path)["v"]) == 25
+    assert rd.read_table(path)["v"].tolist() == list(map(float, range(25)))
 
 
-def test_truncated_last_line_is_ignored(tmp_path: Path) -> None:
-    path = tmp_path / "x.csv"
-    rd.write_table(path, {"t_s": np.arange(5) * DT, "v": np.arange(5.0)})
-    with open(path, "ab") as fh:
-        fh.write(b"0.005,5")  # a killed writer: no newline
-    back = rd.read_table(path)
-    assert back["v"].tolist() == [0.0, 1.0, 2.0, 3.0, 4.0]
-    with open(path, "ab") as fh:
-        fh.write(b"\n0.006\n")  # completes row 5; a short complete last line is dropped
-    assert rd.read_table(path)["v"].tolist() == [0.0, 1.0, 2.0, 3.0, 4.0, 5.0]
-    (tmp_path / "e.csv").write_bytes(b"t_s,v")
-    with pytest.raises(ValueError, match="header"):
-        rd.read_table(tmp_path / "e.csv")
-    (tmp_path / "h.csv").write_bytes(b"t_s,v\n")
-    assert rd.read_table(tmp_path / "h.csv")["v"].shape == (0,)
+def test_flush_after_s_writes_rows_that_wait_too_long(tmp_path: Path) -> None:
+    path = tmp_path / "x.parquet"
+    w = rd.TableWriter(path, ("t_s", "v"), flush_every=10**6, flush_after_s=0.05)
+    w.append_row([0.0, 1.0])
+    w.flush_if_due()
+    with pytest.raises(ValueError, match="no rows written yet"):
+        rd.read_table(path)  # nothing flushed before the deadline
+    time.sleep(0.06)
+    w.flush_if_due()
+    assert rd.read_table(path)["v"].tolist() == [1.0]
+    w.close()
+
+
+def test_empty_table_and_leftover_parts(tmp_path: Path) -> None:
+    path = tmp_path / "e.parquet"
+    rd.TableWriter(path, ("t_s", "v")).close()
+    assert rd.read_table(path)["v"].shape == (0,)
+    with pytest.raises(FileNotFoundError):
+        rd.read_table(tmp_path / "none.parquet")
+    (tmp_path / "bad.parquet").write_bytes(b"PAR1 not really")
+    with pytest.raises(ValueError, match="not a readable Parquet"):
+        rd.read_table(tmp_path / "bad.parquet")
+    # an interrupted merge: the merged file wins, the parts are removed by consolidate
+    w = rd.TableWriter(tmp_path / "m.parquet", ("t_s", "v"), flush_every=1)
+    w.append_row([0.0, 7.0])
+    rd.write_table(tmp_path / "other.parquet", {"t_s": np.zeros(1), "v": np.ones(1)})
+    os.replace(tmp_path / "other.parquet", tmp_path / "m.parquet")
+    assert rd.read_table(tmp_path / "m.parquet")["v"].tolist() == [1.0]
+    assert rd.consolidate(tmp_path / "m.parquet")
+    assert not rd.parts_dir(tmp_path / "m.parquet").exists()
 
 
 _WRITER = """
@@ -168,32 +184,57 @@ while True:
 """
 
 
-def test_killed_writer_leaves_a_readable_file(tmp_path: Path) -> None:
-    path = tmp_path / "k.csv"
+def test_killed_writer_leaves_a_readable_table(tmp_path: Path) -> None:
+    run = rd.RunDirectory(tmp_path / "run")
+    path = run.car_path("k")
     proc = subprocess.Popen(
         [sys.executable, "-c", _WRITER, str(path)],
         cwd=Path(__file__).resolve().parents[1],
         start_new_session=True,
     )
     try:
-        deadline = time.monotonic() + 30.0
+        deadline = time.monotonic() + 60.0
         while time.monotonic() < deadline:
-            if path.exists() and path.stat().st_size > 200_000:
+            d = rd.parts_dir(path)
+            if d.is_dir() and len(list(d.glob("*.parquet"))) > 100:
                 break
             if proc.poll() is not None:
                 pytest.fail(f"writer exited early with {proc.returncode}")
             time.sleep(0.01)
         else:
-            pytest.fail("writer produced no data within 30 s")
+            pytest.fail("writer produced no data within 60 s")
     finally:
         os.kill(proc.pid, signal.SIGKILL)
         proc.wait(timeout=10)
+    assert run.car_ids() == ["k"]  # a table still in parts is a table
     back = rd.read_table(path)
     n = len(back["a"])
-    assert n > 1000 and n % 7 == 0
+    assert n >= 700 and n % 7 == 0
     np.testing.assert_array_equal(back["a"], np.arange(n, dtype=float))
-    np.testing.assert_allclose(back["b"], 1.0 / (np.arange(n) + 1), rtol=1e-8)
-    assert path.read_bytes().endswith(b"\n")
+    np.testing.assert_array_equal(back["b"], 1.0 / (np.arange(n) + 1))
+    assert run.consolidate() == 1
+    assert not rd.parts_dir(path).exists() and path.is_file()
+    np.testing.assert_array_equal(rd.read_table(path)["a"], np.arange(n, dtype=float))
+
+
+def test_export_csv(tmp_path: Path) -> None:
+    from formation.cli import main
+    from formation.export import export_csv
+
+    run = rd.RunDirectory(tmp_path / "r")
+    x = np.array([4.0, 4.0 + 1.3e-13, np.nan])
+    run.write_telemetry("L", telemetry(1.7e9 + np.arange(3) * DT, np.column_stack([x, x])))
+    files = export_csv(run.path)
+    assert [f.relative_to(run.path).as_posix() for f in files] == ["csv/cars/L.csv"]
+    lines = files[0].read_text().splitlines()
+    assert lines[0].split(",") == list(rd.TELEMETRY_COLUMNS)
+    row1 = dict(zip(lines[0].split(","), lines[2].split(","), strict=True))
+    assert float(row1["t_s"]) == 1.7e9 + DT  # %.17g: the stamp exactly
+    assert float(row1["x_m"]) - 4.0 == pytest.approx(1.3e-13, rel=0.05)  # round-off readable
+    assert lines[3].split(",")[1] == "nan"
+    assert main(["export", str(run.path), "--csv", "--out", str(tmp_path / "o")]) == 0
+    assert (tmp_path / "o" / "cars" / "L.csv").read_text() == files[0].read_text()
+    assert main(["export", str(tmp_path / "nope"), "--csv"]) == 2
 
 
 def test_write_json_atomic(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
@@ -459,17 +500,17 @@ def test_every_metrics_field_is_documented() -> None:
     assert set(m["cars"]["F"]) == set(fm._CAR_FIELDS)
 
 
-def test_csv_keeps_round_off_level_differences(tmp_path: Path) -> None:
+def test_tables_keep_round_off_level_differences(tmp_path: Path) -> None:
     """A leader at 4 m tracking p* to 1e-13 m must not read back as 0 or 1e-8 m of error."""
     from formation.rundir import read_table, write_table
 
     x = np.array([4.0, 4.0 + 1.3e-13, -3.999999999999871])
     ref = np.array([4.0, 4.0, -4.0])
-    write_table(tmp_path / "t.csv", {"t_s": np.arange(3.0), "x_m": x, "ref_x_m": ref},
+    write_table(tmp_path / "t.parquet", {"t_s": np.arange(3.0), "x_m": x, "ref_x_m": ref},
                 ("t_s", "x_m", "ref_x_m"))
-    back = read_table(tmp_path / "t.csv")
+    back = read_table(tmp_path / "t.parquet")
     err = back["x_m"] - back["ref_x_m"]
-    np.testing.assert_allclose(err, x - ref, rtol=0.05, atol=1e-15)
+    np.testing.assert_allclose(err, x - ref, rtol=1e-9, atol=1e-16)
 
 
 def test_samples_lost_in_transport_are_counted_from_sequence_gaps() -> None:
