@@ -152,6 +152,11 @@ def _part_files(path: Path) -> list[Path]:
     return sorted(d.glob(f"*{TABLE_SUFFIX}")) if d.is_dir() else []
 
 
+def table_exists(path: str | Path) -> bool:
+    """True if the table ``path`` has rows on disk: the merged file, or at least one part."""
+    return Path(path).is_file() or bool(_part_files(Path(path)))
+
+
 def write_table(
     path: str | Path, table: Mapping[str, np.ndarray], columns: Sequence[str] | None = None
 ) -> None:

@@ -1,7 +1,7 @@
 """The virtual clock (formation/virtual_clock.py): real car processes on a real Zenoh bus, in
 simulated time, must give exactly the one-process harness's result, and never deadlock.
 
-Equality is checked on what each side recorded: every telemetry column of ``cars/<id>.csv``
+Equality is checked on what each side recorded: every telemetry column of ``cars/<id>.parquet``
 (except the error columns, which the distributed recorder computes from the CSV's 15-digit
 values) and every link table must be identical, and every car's error figures in metrics.json
 must agree to 1e-9 relative. The failure tests kill or freeze a car and require a clear error
@@ -21,7 +21,7 @@ import numpy as np
 import pytest
 
 from formation.inprocess import run_inprocess
-from formation.rundir import ERROR_COLUMNS, read_table
+from formation.rundir import ERROR_COLUMNS, read_table, table_exists
 from formation.virtual_clock import (
     ENV_WAIT,
     decode_horizon,
@@ -89,8 +89,8 @@ def test_wait_override_is_validated() -> None:
 # --------------------------------------------------------------------------- system
 def _assert_equal_runs(virtual: Path, inproc: Path, cars: list[str]) -> None:
     for cid in cars:
-        a = read_table(virtual / "cars" / f"{cid}.csv")
-        b = read_table(inproc / "cars" / f"{cid}.csv")
+        a = read_table(virtual / "cars" / f"{cid}.parquet")
+        b = read_table(inproc / "cars" / f"{cid}.parquet")
         assert set(a) == set(b)
         for col in a:
             if col in ERROR_COLUMNS:
@@ -124,7 +124,7 @@ def test_virtual_jitter_loss_equals_inprocess(tmp_path: Path) -> None:
     assert "x real time" in run.stdout()
     inproc = run_inprocess(scenario, tmp_path / "inproc", duration_s=4.0, plots=False)
     _assert_equal_runs(tmp_path / "virtual", inproc, ["L", "F1"])
-    links = read_table(tmp_path / "virtual" / "links" / "L__F1.csv")
+    links = read_table(tmp_path / "virtual" / "links" / "L__F1.parquet")
     assert 0 < links["dropped"].sum() < len(links["dropped"])  # the impairment really acted
 
 
@@ -162,7 +162,8 @@ def test_virtual_run_stops_when_a_car_dies(tmp_path: Path) -> None:
                  "--duration", "3000")
     try:
         pids = wait_for(lambda: (p := run.pids()) and "car-F2" in p and p, 60, "processes")
-        wait_for(lambda: (tmp_path / "run" / "cars" / "F2.csv").exists(), 60, "F2 running")
+        wait_for(lambda: table_exists(tmp_path / "run" / "cars" / "F2.parquet"), 60,
+                 "F2 running")
         t0 = time.monotonic()
         os.kill(pids["car-F1"], signal.SIGKILL)
         rc = wait_exit(run, 60)
@@ -184,7 +185,8 @@ def test_virtual_run_stops_when_a_car_hangs(tmp_path: Path) -> None:
         del os.environ[ENV_WAIT]
     try:
         pids = wait_for(lambda: (p := run.pids()) and "car-F1" in p and p, 60, "processes")
-        wait_for(lambda: (tmp_path / "run" / "cars" / "F1.csv").exists(), 60, "F1 running")
+        wait_for(lambda: table_exists(tmp_path / "run" / "cars" / "F1.parquet"), 60,
+                 "F1 running")
         os.kill(pids["car-L"], signal.SIGSTOP)  # frozen, not dead: only F1 can tell
         try:
             rc = wait_exit(run, 60)
