@@ -101,13 +101,20 @@ def test_seconds_until_future_and_past():
 
 
 def test_real_clocks():
-    epoch = time.time()
+    """On the real clocks, now() lies between the wall-clock readings around it (a run that
+    started 100 s ago), and to_mono inverts now() between the monotonic readings around it."""
+    epoch = time.time() - 100.0
+    w_before = time.time()
     clock = RunClock(epoch)
     t0 = clock.now()
-    assert -1.0 < t0 < 5.0
+    w_after = time.time()
+    tol = 1e-3  # wall vs monotonic rate (NTP slews at most 500 ppm) and the anchor's midpoint
+    assert w_before - epoch - tol <= t0 <= w_after - epoch + tol
+    m_before = time.monotonic()
     t1 = clock.now()
+    m_after = time.monotonic()
     assert t1 >= t0
-    assert clock.to_mono(t1) == pytest.approx(time.monotonic(), abs=5.0)
+    assert m_before - 1e-6 <= clock.to_mono(t1) <= m_after + 1e-6
 
 
 @pytest.mark.parametrize(

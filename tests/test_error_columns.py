@@ -35,13 +35,19 @@ def test_error_columns_agree_with_metrics_and_with_the_true_paths(chain_run: Pat
     for car, pred, depth in (("F1", "L", 1), ("F2", "F1", 2), ("F3", "F2", 3)):
         t = tel[car]
         eps = m["cars"][car]["eps_s"]
-        sel = t["t_s"] >= eps
-        rms = float(np.sqrt(np.mean(t["err_local_m"][sel] ** 2)))
-        assert rms == pytest.approx(m["cars"][car]["rms_error_m"], rel=1e-9)
-        g = float(np.sqrt(np.mean(t["err_global_m"][sel] ** 2)))
-        assert g == pytest.approx(m["cars"][car]["global_rms_error_m"], rel=1e-9)
-        # Independent check at rows where t - T lands on the predecessor's grid (T = 0.5 s).
+        # The metrics' RMS from the raw positions alone: at 1 kHz with T = 0.5 s, p_{k-1}(t - T)
+        # and p_L(t - D_k) are rows of the predecessor's and the leader's own tables.
         k = int(round(0.5 / 1e-3))
+        assert np.allclose(np.diff(t["t_s"]), 1e-3) and eps > depth * 0.5
+        sel = np.flatnonzero(t["t_s"] >= eps)
+        p_all = np.column_stack([t["x_m"][sel], t["y_m"][sel]])
+        q_all = np.column_stack([tel[pred]["x_m"][sel - k], tel[pred]["y_m"][sel - k]])
+        l_all = np.column_stack([lead["x_m"][sel - depth * k], lead["y_m"][sel - depth * k]])
+        rms = float(np.sqrt(np.mean(np.sum((p_all - q_all) ** 2, axis=1))))
+        assert rms == pytest.approx(m["cars"][car]["rms_error_m"], rel=1e-9)
+        g = float(np.sqrt(np.mean(np.sum((p_all - l_all) ** 2, axis=1))))
+        assert g == pytest.approx(m["cars"][car]["global_rms_error_m"], rel=1e-9)
+        # The columns, row by row, at rows where t - T lands on the predecessor's grid.
         rows = np.arange(k + 1000, t["t_s"].size, 500)
         p = np.column_stack([t["x_m"][rows], t["y_m"][rows]])
         q = np.column_stack([tel[pred]["x_m"][rows - k], tel[pred]["y_m"][rows - k]])

@@ -3,12 +3,12 @@
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import math
 from pathlib import Path
 
 import numpy as np
 import pytest
+from matplotlib.figure import Figure
 
 from formation import metrics as fm
 from formation import plots
@@ -17,12 +17,6 @@ from formation import rundir as rd
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 ROOT = Path(__file__).resolve().parents[1]
 DT = 1e-3
-
-
-def _png_ok(path: Path, min_bytes: int = 8000) -> None:
-    data = path.read_bytes()
-    assert data[:8] == PNG_SIGNATURE, path
-    assert len(data) > min_bytes, (path, len(data))
 
 
 def _synthetic_run(path: Path, with_metrics: bool = True) -> rd.RunDirectory:
@@ -64,20 +58,123 @@ def _synthetic_run(path: Path, with_metrics: bool = True) -> rd.RunDirectory:
     return run
 
 
-@pytest.fixture(scope="module")
-def plotted(tmp_path_factory: pytest.TempPathFactory) -> tuple[rd.RunDirectory, list[Path]]:
-    run = _synthetic_run(tmp_path_factory.mktemp("plots") / "run")
-    return run, plots.plot_run(run.path)
+def _capture(monkeypatch: pytest.MonkeyPatch) -> dict[str, Figure]:
+    """Keep every figure plot_run draws, by file name (they are still written)."""
+    figs: dict[str, Figure] = {}
+    save = plots._save
+
+    def keep(fig: Figure, path: Path) -> Path:
+        figs[path.name] = fig
+        return save(fig, path)
+
+    monkeypatch.setattr(plots, "_save", keep)
+    return figs
 
 
-def test_plot_run_writes_every_figure(plotted: tuple[rd.RunDirectory, list[Path]]) -> None:
-    run, paths = plotted
+@pytest.fixture()
+def plotted(tmp_path: Path, monkeypatch: pytest.MonkeyPatch):
+    run = _synthetic_run(tmp_path / "run")
+    figs = _capture(monkeypatch)
+    return run, plots.plot_run(run.path), figs
+
+
+def _lines(ax) -> dict[str, np.ndarray]:
+    """The (n, 2) data of every labelled line of an axes, by label."""
+    return {ln.get_label(): np.asarray(ln.get_xydata()) for ln in ax.get_lines()
+            if not ln.get_label().startswith("_")}
+
+
+# The synthetic run's errors, from its construction: p_f1(t) = c(t - 0.5) + 0.01 e^-t (1, 1),
+# p_f2(t) = c(t - 1) + 0.02 e^-t (1, 1), the leader on c(t) with p* = c(t) + (1e-3 sin t, 0).
+def _expected_error(label: str, t: np.ndarray) -> np.ndarray:
+    r2 = math.sqrt(2.0)
+    return {
+        "lead |p - p*|": 1e-3 * np.abs(np.sin(t)),
+        "f1 local": r2 * 0.01 * np.exp(-t),
+        "f2 local": r2 * abs(0.02 - 0.01 * math.exp(0.5)) * np.exp(-t),
+        "f2 global": r2 * 0.02 * np.exp(-t),
+    }[label]
+
+
+def test_plot_run_writes_every_figure(plotted) -> None:
+    run, paths, figs = plotted
     names = sorted(p.name for p in paths)
     assert names == ["errors_log.png", "latency_f1__f2.png", "latency_lead__f1.png", "time.png",
                      "xy.png"]
+    assert sorted(figs) == names
     for p in paths:
         assert p.parent == run.figures_dir
-        _png_ok(p)
+        assert p.read_bytes()[:8] == PNG_SIGNATURE, p
+
+
+def test_xy_figure_draws_each_path_and_the_reference(plotted) -> None:
+    run, _, figs = plotted
+    tel = run.read_telemetry()
+    (ax,) = figs["xy.png"].axes
+    lines = _lines(ax)
+    assert set(lines) == {"lead", "f1", "f2", "p* (reference)"}
+    for cid in ("lead", "f1", "f2"):
+        xy = lines[cid]
+        path = np.column_stack([tel[cid]["x_m"], tel[cid]["y_m"]])
+        np.testing.assert_array_equal(xy[0], path[0])  # starts and ends where the car did
+        np.testing.assert_array_equal(xy[-1], path[-1])
+        # every plotted point is a row of the car's path (a decimation, nothing invented)
+        rows = {tuple(r) for r in path}
+        assert xy.shape[0] >= 100 and all(tuple(r) in rows for r in xy)
+    ref = lines["p* (reference)"]
+    ref_rows = {tuple(r) for r in np.column_stack([tel["lead"]["ref_x_m"], tel["lead"]["ref_y_m"]])}
+    assert all(tuple(r) in ref_rows for r in ref)
+    assert ax.get_xlabel() == "x (m)" and ax.get_ylabel() == "y (m)"
+
+
+def test_time_figure_panels_hold_the_columns_and_the_errors(plotted) -> None:
+    run, _, figs = plotted
+    tel = run.read_telemetry()
+    axes = np.array(figs["time.png"].axes).reshape(4, 2)
+    x_lines = _lines(axes[0, 0])
+    for cid in ("lead", "f1", "f2"):
+        t, x = x_lines[cid][:, 0], x_lines[cid][:, 1]
+        np.testing.assert_allclose(x, np.interp(t, tel[cid]["t_s"], tel[cid]["x_m"]), atol=1e-12)
+    np.testing.assert_allclose(_lines(axes[1, 1])["f2"][:, 1], 2.0)  # v column
+    z1 = _lines(axes[3, 0])["lead"]
+    np.testing.assert_allclose(z1[:, 1], np.sin(3 * z1[:, 0]), atol=1e-12)
+    err = _lines(axes[1, 0])
+    assert set(err) == {"lead |p - p*|", "f1 local", "f2 local", "f2 global"}  # f1: g = e
+    for label, xy in err.items():
+        t, e = xy[:, 0], xy[:, 1]
+        sel = t >= 1.0  # the followers' predecessors have rows at t - T
+        np.testing.assert_allclose(e[sel], _expected_error(label, t[sel]), rtol=1e-6, atol=1e-12)
+    assert axes[1, 0].get_ylabel() == "error (m)" and axes[3, 1].get_xlabel() == "t (s)"
+
+
+def test_errors_log_figure_is_log_scale_with_the_errors(plotted) -> None:
+    _, _, figs = plotted
+    (ax,) = figs["errors_log.png"].axes
+    assert ax.get_yscale() == "log"
+    lines = _lines(ax)
+    assert set(lines) == {"lead |p - p*|", "f1 local", "f2 local", "f2 global"}
+    for label, xy in lines.items():
+        t, e = xy[:, 0], xy[:, 1]
+        sel = (t >= 1.0) & np.isfinite(e)
+        assert np.count_nonzero(sel) > 100
+        np.testing.assert_allclose(e[sel], _expected_error(label, t[sel]), rtol=1e-6, atol=1e-12)
+
+
+def test_latency_figure_counts_the_delivered_copies(plotted) -> None:
+    run, _, figs = plotted
+    link = run.read_links()[("lead", "f1")]
+    t_rcv = np.asarray(link["t_receive_s"], dtype=float)
+    delivered = (np.asarray(link["dropped"]) == 0) & np.isfinite(t_rcv)
+    lat_ms = (t_rcv - np.asarray(link["t_source_s"], dtype=float))[delivered] * 1e3
+    (ax,) = figs["latency_lead__f1.png"].axes
+    heights = np.array([p.get_height() for p in ax.patches])
+    assert heights.sum() == delivered.sum()  # every delivered copy is in one bin
+    lost = int(np.sum(np.asarray(link["dropped"]) != 0))
+    assert lost > 0 and ax.get_title() == f"lead -> f1: {len(link['seq'])} samples, {lost} lost"
+    lo = min(p.get_x() for p in ax.patches)
+    hi = max(p.get_x() + p.get_width() for p in ax.patches)
+    assert lo <= lat_ms.min() and hi >= lat_ms.max()
+    assert f"p50 {np.percentile(lat_ms, 50):.3f} ms" in _lines(ax)
 
 
 def test_plot_run_from_resolved_only(tmp_path: Path) -> None:
@@ -89,12 +186,21 @@ def test_plot_run_from_resolved_only(tmp_path: Path) -> None:
         plots.chain_of_run(run, run.car_ids())
 
 
-def test_plot_run_with_a_car_that_never_ticked(tmp_path: Path) -> None:
+def test_plot_run_with_a_car_that_never_ticked(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """f1 has no rows: it is left out, and so is f2's local error (it needs f1's path)."""
     run = _synthetic_run(tmp_path / "run")
     rd.write_table(run.car_path("f1"), {c: np.empty(0) for c in rd.TELEMETRY_COLUMNS})  # no rows
+    figs = _capture(monkeypatch)
     names = sorted(p.name for p in plots.plot_run(run.path))
     assert "time.png" in names and "errors_log.png" in names
-    _png_ok(run.figures_dir / "errors_log.png", min_bytes=4000)
+    (ax,) = figs["errors_log.png"].axes
+    lines = _lines(ax)
+    assert set(lines) == {"lead |p - p*|", "f2 global"}
+    t, e = lines["f2 global"][:, 0], lines["f2 global"][:, 1]
+    sel = t >= 1.0
+    np.testing.assert_allclose(e[sel], _expected_error("f2 global", t[sel]), rtol=1e-6)
 
 
 def test_cli_plot_on_a_non_run_directory(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
@@ -129,50 +235,51 @@ def test_decimate_keeps_extrema() -> None:
 
 
 # ------------------------------------------------------------------ end to end (harness)
-def test_run_inprocess_paper_8s(tmp_path: Path) -> None:
-    from agents.harness import simulate
-    from formation.inprocess import build_links, run_inprocess
+def test_run_inprocess_paper_8s(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """The one-process run directory: its tables have the run's grid and the reference, its
+    metrics agree with errors recomputed here from those tables, its figures draw them."""
+    from agents.references import make_reference
+    from formation.inprocess import run_inprocess
     from formation.scenario import load_scenario
 
     src = ROOT / "scenarios" / "paper.toml"
+    figs = _capture(monkeypatch)
     out = run_inprocess(src, tmp_path / "run", duration_s=8.0)
     run = rd.RunDirectory.open(out)
     assert run.scenario_path.read_bytes() == src.read_bytes()
     resolved = run.read_resolved()
     assert resolved["scenario"]["duration_s"] == 8.0
-    for name in ("time.png", "xy.png", "errors_log.png"):
-        _png_ok(run.figures_dir / name)
     assert (run.log_dir / "inprocess.log").read_text().strip()
+    cfg = load_scenario(src).to_sim_config()
+    rate = cfg.timing.control_rate_hz
 
-    # The same simulation again (deterministic from the seeds): the files hold its tables.
-    scn = load_scenario(src)
-    cfg = scn.to_sim_config()
-    cfg = dataclasses.replace(cfg, timing=dataclasses.replace(cfg.timing, duration_s=8.0))
-    res = simulate(cfg, build_links(scn))
+    # The tables: one row per control tick on the grid k / rate, the leader's reference p*(t).
     tel = run.read_telemetry()
-    assert sorted(tel) == sorted(res.telemetry)
-    for cid, table in res.telemetry.items():
-        assert len(tel[cid]["t_s"]) == len(table["t_s"]) == 8000
-        for col in rd.TELEMETRY_COLUMNS:
-            np.testing.assert_allclose(tel[cid][col], np.asarray(table[col], float),
-                                       rtol=1e-8, atol=1e-300, err_msg=f"{cid}.{col}")
-    links = run.read_links()
-    assert sorted(links) == sorted(res.links)
+    assert sorted(tel) == sorted(c.car_id for c in cfg.cars)
+    for table in tel.values():
+        np.testing.assert_allclose(table["t_s"], np.arange(8000) / rate, atol=1e-9)
+    lead = next(c for c in cfg.cars if c.role == "leader")
+    ref = make_reference(cfg.reference)
+    t_l = tel[lead.car_id]["t_s"]
+    p_star = np.array([ref.evaluate(float(t)).p for t in t_l[::500]])
+    np.testing.assert_allclose(tel[lead.car_id]["ref_x_m"][::500], p_star[:, 0], atol=1e-12)
+    np.testing.assert_allclose(tel[lead.car_id]["ref_y_m"][::500], p_star[:, 1], atol=1e-12)
+    assert (tel[lead.car_id]["x_m"][0], tel[lead.car_id]["y_m"][0]) == pytest.approx(
+        (lead.initial.x_m, lead.initial.y_m), abs=1e-12)
 
-    # Metrics against numbers computed here directly from the harness's tables: all cars tick
-    # on one grid, so p_{k-1}(t - T) is a row shift (no interpolation at all).
+    # Metrics against numbers computed here from the tables on disk: all cars tick on one
+    # grid, so p_{k-1}(t - T) is a row shift (no interpolation at all).
     m = run.read_metrics()
     assert m["run"]["mode"] == "inprocess"
-    lead = next(c for c in res.config.cars if c.role == "leader")
-    for c in res.config.cars:
-        tab = res.telemetry[c.car_id]
+    for c in cfg.cars:
+        tab = tel[c.car_id]
         t = tab["t_s"]
         p = np.column_stack([tab["x_m"], tab["y_m"]])
         if c.role == "leader":
             e = np.hypot(p[:, 0] - tab["ref_x_m"], p[:, 1] - tab["ref_y_m"])
         else:
-            shift = round(c.delay_s * cfg.timing.control_rate_hz)
-            pred = res.telemetry[c.follows]
+            shift = round(c.delay_s * rate)
+            pred = tel[str(c.follows)]
             q = np.column_stack([pred["x_m"], pred["y_m"]])
             e = np.full(t.size, np.nan)
             e[shift:] = np.linalg.norm(p[shift:] - q[:-shift], axis=1)
@@ -180,17 +287,24 @@ def test_run_inprocess_paper_8s(tmp_path: Path) -> None:
         mc = m["cars"][c.car_id]
         assert mc["rms_error_m"] == pytest.approx(math.sqrt(np.mean(e[sel] ** 2)), rel=1e-9)
         assert mc["max_error_m"] == pytest.approx(np.max(e[sel]), rel=1e-9)
-        assert mc["guards"] == res.guards[c.car_id]
-        assert mc["history_outcomes"] == res.history_outcomes[c.car_id]
-        assert mc["loop"]["control_rate_hz"] == pytest.approx(cfg.timing.control_rate_hz)
+        assert mc["guards"]["s_min"] == int(np.sum(tab["guard_s_min"] != 0))
+        assert mc["loop"]["control_rate_hz"] == pytest.approx(rate)
         assert mc["rms_error_last10s_m"] is None and mc["max_error_blend_m"] is None  # 8 s run
-        for key in ("rms_error_m", "max_error_m", "interp_error_bound_m"):
-            assert math.isfinite(mc[key])
-    for (src_id, dst_id), table in res.links.items():
+        assert math.isfinite(mc["interp_error_bound_m"])
+        # the error panel of time.png draws this error
+        err = _lines(np.array(figs["time.png"].axes).reshape(4, 2)[1, 0])
+        label = f"{c.car_id} |p - p*|" if c.role == "leader" else f"{c.car_id} local"
+        te, ee = err[label][:, 0], err[label][:, 1]
+        mine = np.interp(te, t, e)  # NaN before t = T, where the figure extrapolates the pre-roll
+        ok = np.isfinite(mine)
+        assert np.count_nonzero(ok) > 1000
+        np.testing.assert_allclose(ee[ok], mine[ok], rtol=1e-9, atol=1e-12)
+    for (src_id, dst_id), table in run.read_links().items():
         lk = m["links"][f"{src_id}->{dst_id}"]
-        assert lk["samples"] == int(np.sum(np.asarray(table["duplicate"]) == 0))
-        assert lk["lost"] == int(np.sum((np.asarray(table["duplicate"]) == 0)
-                                        & (np.asarray(table["dropped"]) != 0)))
+        first = np.asarray(table["duplicate"]) == 0
+        assert lk["samples"] == int(np.sum(first)) > 700  # 100 Hz over 8 s (and the pre-roll)
+        assert lk["lost"] == int(np.sum(first & (np.asarray(table["dropped"]) != 0)))
         assert math.isfinite(lk["latency_p50_s"]) and lk["stale_s"] is not None
-        _png_ok(run.figures_dir / f"latency_{src_id}__{dst_id}.png", min_bytes=4000)
+        (ax,) = figs[f"latency_{src_id}__{dst_id}.png"].axes
+        assert sum(p.get_height() for p in ax.patches) == lk["delivered"] + lk["duplicates"]
     assert m["chain"][0] == lead.car_id
