@@ -26,14 +26,14 @@ def ref(p=(0.0, 0.0), dp=(1.0, 0.0), stale=False, stale_for=0.0, ext=0.0, valid=
 
 
 def test_validation():
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match="needs role 'follower', got 'leader'"):
         FollowerController(CarConfig(car_id="L", role="leader"))
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match=r"CarConfig.s_min_mps must be > 0, got 0.0"):
         FollowerController(cfg(s_min_mps=0.0))
     f = FollowerController(cfg())
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match="step called before start"):
         f.step(0.0, DT, np.zeros(2), ref())
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match=r"no reference sample yet \(ref.valid False\)"):
         f.start(0.0, np.zeros(2), ref(valid=False))
 
 

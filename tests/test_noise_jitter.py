@@ -294,12 +294,24 @@ def test_1cm_noise_robust_options_no_reversal_no_divergence(seed):
     rms_end, mx_end = window(t, e, 9.0)
     print(f"\n1 cm, seed {seed}: local rms {rms:.4f} max {mx:.4f} m after eps; last 3 s rms "
           f"{rms_end:.4f} max {mx_end:.4f} m; min v {F['v_mps'].min():.3f}; guards {g}")
-    assert F["v_mps"].min() >= 0.05 - 1e-12  # the speed floor: never reverses
+    # Never reverses: the true path advances along the heading at every tick (from positions).
+    step = (np.diff(F["x_m"]) * np.cos(F["theta_rad"][:-1])
+            + np.diff(F["y_m"]) * np.sin(F["theta_rad"][:-1]))
+    assert np.all(step > 0.0)
     assert mx < 0.1 and mx_end < 0.03  # measured (20 s runs) max ~0.05, last 5 s ~0.015
-    # Guards that act are counted: the flags in the telemetry add up to the counters.
-    assert int(F["guard_saturation"].sum()) == g["saturation"] > 0
-    assert int(F["guard_s_min"].sum()) == g["s_min"]
-    assert int(F["guard_reversal"].sum()) == g["reversal"]
+    # The guards, recomputed here from the logged inputs and estimates, act exactly where the
+    # car flagged them, and the car's counters count them. ROBUST: m_from = "unclutched"
+    # (M from v = e2_hat + r'), s_min 0.1 m/s, |w| <= 3 rad/s, |a| <= 3 m/s^2, v >= 0.05 m/s.
+    a, w, v = F["a_mps2"], F["w_radps"], F["v_mps"]
+    dt = 1.0 / res.config.timing.control_rate_hz
+    sat = (np.abs(w) > 3.0) | (np.abs(a) > 3.0) | (np.clip(a, -3.0, 3.0) < (0.05 - v) / dt)
+    vx, vy = F["e2x_hat"] + F["ref_dx_mps"], F["e2y_hat"] + F["ref_dy_mps"]
+    s_min = np.hypot(vx, vy) < 0.1
+    reversal = vx * F["ref_dx_mps"] + vy * F["ref_dy_mps"] < 0.0
+    for name, mine in (("saturation", sat), ("s_min", s_min), ("reversal", reversal)):
+        np.testing.assert_array_equal(F[f"guard_{name}"] != 0, mine, err_msg=name)
+        assert g[name] == int(np.sum(mine)), name
+    assert g["saturation"] > 0  # the limits do act under 1 cm noise
     L = res.telemetry["leader"]
     assert L["v_mps"].min() > 0.0 and np.all(np.isfinite(L["x_m"]))
 
