@@ -250,7 +250,7 @@ class Car:
         z = np.zeros(2)
         return ControlOutput(
             u=z, e_hat=z, e2_hat=z, z1=z, ref_p=ref.p, ref_dp=ref.dp, c=0.0, mode=MODE_STALE,
-            guard_s_min=False, guard_reversal=False, guard_saturation=False,
+            guard_s_min=False, guard_reversal=False,
         )
 
     # ------------------------------------------------------------------------- publishing

@@ -47,8 +47,8 @@ class ControlOutput:
         The speed used to build M was raised to s_min this tick.
     guard_reversal : bool
         The commanded motion would have reversed the car this tick.
-    guard_saturation : bool
-        An actuator or speed limit acted this tick (set by whoever applies the limits).
+
+    Whether a plant limit acted is the plant's to say (`agents.car.TickRecord.saturated`).
     """
 
     u: np.ndarray
@@ -61,7 +61,6 @@ class ControlOutput:
     mode: int = MODE_TRACK
     guard_s_min: bool = False
     guard_reversal: bool = False
-    guard_saturation: bool = False
 
     @property
     def a(self) -> float:
@@ -72,11 +71,6 @@ class ControlOutput:
     def w(self) -> float:
         """Commanded turn rate, rad/s."""
         return float(self.u[1])
-
-    @property
-    def mode_name(self) -> str:
-        """``"track"``, ``"stale"`` or ``"rest"``."""
-        return MODE_NAMES[self.mode]
 
 
 @dataclass(slots=True)

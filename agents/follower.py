@@ -235,7 +235,7 @@ class FollowerController:
         xi = obs.xi
         if self.mode == MODE_REST:
             if ref.valid and not ref.stale:
-                self._resume(t_s, y, ref, xi)
+                self._resume(t_s, y, ref)
                 xi = obs.xi
             else:
                 return self._rest_tick(y, ref, xi, rdx, rdy, dt_s, False)
@@ -294,7 +294,7 @@ class FollowerController:
             guard_reversal=reversal,
         )
 
-    def _resume(self, t_s: float, y: np.ndarray, ref: DelayedReference, xi: np.ndarray) -> None:
+    def _resume(self, t_s: float, y: np.ndarray, ref: DelayedReference) -> None:
         s_est = self._s_rest
         v_own = np.array([s_est * self._dir[0], s_est * self._dir[1]])
         self.observer.reset(y - ref.p, v_own - ref.dp)

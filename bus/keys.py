@@ -6,8 +6,8 @@ matches another's keys::
 
     <prefix>/<run_id>/control                  Control messages (launcher -> cars)
     <prefix>/<run_id>/car/<car_id>/pose        PoseSample, at the publish rate
-    <prefix>/<run_id>/car/<car_id>/status      Status (lifecycle)
-    <prefix>/<run_id>/car/<car_id>/telemetry   progress and recorded tables
+    <prefix>/<run_id>/car/<car_id>/status      formation.telemetry.CarReport (progress, summary)
+    <prefix>/<run_id>/car/<car_id>/telemetry   formation.telemetry.TableChunk (recorded tables)
     <prefix>/<run_id>/car/<car_id>/horizon     virtual clock: how far the car has published
     <prefix>/<run_id>/alive/<car_id>           liveliness token of a car process
 
@@ -101,11 +101,11 @@ class RunKeys:
         return self._car(car_id, "pose")
 
     def status(self, car_id: str) -> str:
-        """Status messages of ``car_id``."""
+        """Progress and summary reports of ``car_id`` (``formation.telemetry.CarReport``)."""
         return self._car(car_id, "status")
 
     def telemetry(self, car_id: str) -> str:
-        """Telemetry of ``car_id``."""
+        """Recorded table chunks of ``car_id`` (``formation.telemetry.TableChunk``)."""
         return self._car(car_id, "telemetry")
 
     def horizon(self, car_id: str) -> str:

@@ -1,6 +1,8 @@
 """Bus messages (pydantic schemas), their msgpack wire format, and decoders that never raise.
 
-Only this file owns the wire format of pose, status, telemetry and control messages.
+Only this file owns the wire format of the bus's own messages: pose samples and control. What a
+car reports on its status and telemetry keys (progress reports, recorded table chunks) is
+owned by `formation.telemetry`, which shares this file's ``SCHEMA_VERSION``.
 
 Wire format (schema version 1)
 ------------------------------
@@ -8,9 +10,6 @@ Every message is one msgpack array: a one-letter tag, the schema version, then t
 fields in declaration order (``WIRE_FIELDS``); floats are float64, ``None`` is nil::
 
     PoseSample  ["P", 1, car_id: str, seq: int, t_source_s: float, x_m: float, y_m: float]
-    Status      ["S", 1, car_id: str, state: str, t_s: float, message: str]
-    Telemetry   ["T", 1, car_id: str, t_s: float, error_m: float | nil, mode: str,
-                 tick_rate_hz: float, rx_rate_hz: float]
     Control     ["C", 1, kind: str, run_id: str, epoch_unix_s: float | nil,
                  t_start_s: float | nil]
 
@@ -23,8 +22,8 @@ Decoding
 --------
 ``decode_pose`` runs for every received sample (up to 1 kHz per link): it checks the unpacked
 array by hand (about twice as fast as ``PoseSample.model_validate``) and is tested to agree with
-``decode_pose_validated``, the same decision made through the pydantic model, which stays the
-documented schema. Both return a ``PoseSample`` or a ``Rejection``; neither raises. When
+the same decision made through the pydantic model (tests/test_messages.py), which stays the
+documented schema. It returns a ``PoseSample`` or a ``Rejection`` and never raises. When
 several checks fail the reason is the first of: ``too_large``, ``not_msgpack`` / ``truncated`` /
 ``too_deep``, ``wrong_type`` / ``wrong_message`` / ``schema_version`` (header, in that order),
 ``wrong_type`` (any field), ``car_id``, ``non_finite``, ``out_of_range``, ``invalid``.
@@ -51,17 +50,13 @@ __all__ = [
     "SCHEMA_VERSION",
     "TAGS",
     "WIRE_FIELDS",
-    "CarState",
     "Control",
     "PoseSample",
     "RejectReason",
     "Rejection",
     "RejectionCounter",
-    "Status",
-    "Telemetry",
     "decode",
     "decode_pose",
-    "decode_pose_validated",
     "encode",
 ]
 
@@ -73,11 +68,6 @@ SEQ_LIMIT = 2**63  # seq < 2^63
 
 _ID = f"^{ID_PATTERN.pattern}$"  # pydantic patterns search; anchor them
 _CONFIG = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
-
-CarState = Literal[
-    "starting", "ready", "running", "stale", "resting", "stopping", "stopped", "failed"
-]
-
 
 # --------------------------------------------------------------------------- schemas
 
@@ -98,34 +88,6 @@ class PoseSample(BaseModel):
     )
     x_m: float = Field(ge=-POS_LIMIT_M, le=POS_LIMIT_M, description="measured x (m)")
     y_m: float = Field(ge=-POS_LIMIT_M, le=POS_LIMIT_M, description="measured y (m)")
-
-
-class Status(BaseModel):
-    """Lifecycle state of a car process."""
-
-    model_config = _CONFIG
-    schema_version: Literal[1] = SCHEMA_VERSION
-    car_id: str = Field(pattern=_ID, max_length=64, description="reporting car")
-    state: CarState = Field(description="lifecycle state")
-    t_s: float = Field(ge=-TIME_LIMIT_S, le=TIME_LIMIT_S, description="run-clock time (s)")
-    message: str = Field(
-        "", max_length=200, description="human-readable detail (the payload stays < 1 KiB)"
-    )
-
-
-class Telemetry(BaseModel):
-    """Small progress report of a car (for a live display; recorded data goes elsewhere)."""
-
-    model_config = _CONFIG
-    schema_version: Literal[1] = SCHEMA_VERSION
-    car_id: str = Field(pattern=_ID, max_length=64, description="reporting car")
-    t_s: float = Field(ge=-TIME_LIMIT_S, le=TIME_LIMIT_S, description="run-clock time (s)")
-    error_m: float | None = Field(
-        None, ge=0.0, le=POS_LIMIT_M, description="current tracking error norm (m), if known"
-    )
-    mode: Literal["track", "stale", "rest", "idle"] = Field("idle", description="control mode")
-    tick_rate_hz: float = Field(0.0, ge=0.0, le=1e6, description="control ticks per second")
-    rx_rate_hz: float = Field(0.0, ge=0.0, le=1e6, description="samples received per second")
 
 
 class Control(BaseModel):
@@ -153,10 +115,10 @@ class Control(BaseModel):
         return self
 
 
-Message = PoseSample | Status | Telemetry | Control
+Message = PoseSample | Control
 M = TypeVar("M", bound=BaseModel)
 
-TAGS: dict[type[BaseModel], str] = {PoseSample: "P", Status: "S", Telemetry: "T", Control: "C"}
+TAGS: dict[type[BaseModel], str] = {PoseSample: "P", Control: "C"}  # "S", "T": retired
 WIRE_FIELDS: dict[type[BaseModel], tuple[str, ...]] = {
     cls: tuple(f for f in cls.model_fields if f != "schema_version") for cls in TAGS
 }
@@ -465,36 +427,6 @@ def _validated(obj: list[Any], cls: type[M]) -> M | ValidationError | Rejection:
         return _rej(RejectReason.INVALID, f"validation failed ({type(exc).__name__})")
 
 
-def decode_pose_validated(
-    payload: bytes,
-    expected_car_id: str,
-    t_min_s: float | None = None,
-    t_max_s: float | None = None,
-) -> PoseSample | Rejection:
-    """``decode_pose`` through ``PoseSample.model_validate`` (strict): the reference decision.
-
-    Same arguments, result and reasons as ``decode_pose`` (tested); about twice as slow.
-    """
-    obj = _unpack(payload, MAX_PAYLOAD_BYTES)
-    if type(obj) is Rejection:
-        return obj
-    bad = _header(obj, "P", len(_POSE_FIELDS))
-    if bad is not None:
-        return bad
-    res = _validated(obj, PoseSample)
-    if type(res) is Rejection:
-        return res
-    if isinstance(res, ValidationError):
-        car = obj[2]
-        mismatch = f"car_id {car[:64]!r}, expected {expected_car_id!r}" if (
-            type(car) is str and car != expected_car_id) else None
-        return _classify(res, car_field=True, car_mismatch=mismatch)
-    if res.car_id != expected_car_id:
-        return _rej(RejectReason.CAR_ID, f"car_id {res.car_id!r}, expected {expected_car_id!r}")
-    bad = _window(res.t_source_s, t_min_s, t_max_s)
-    return res if bad is None else bad
-
-
 def decode(payload: bytes, model: type[M], max_bytes: int = MAX_PAYLOAD_BYTES) -> M | Rejection:
     """Decode a payload as ``model`` (one of ``TAGS``), through pydantic (strict); never raises.
 
@@ -503,7 +435,7 @@ def decode(payload: bytes, model: type[M], max_bytes: int = MAX_PAYLOAD_BYTES) -
     payload
         The received bytes.
     model
-        ``PoseSample``, ``Status``, ``Telemetry`` or ``Control``.
+        ``PoseSample`` or ``Control``.
     max_bytes
         Size limit; larger payloads are rejected unparsed (``too_large``).
     """

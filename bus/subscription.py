@@ -411,7 +411,7 @@ class MessageSubscriber(Generic[M]):
     ----------
     session : an open Zenoh session.
     key_expr : key or pattern (``RunKeys.status_all()``, ``RunKeys.control()``, ...).
-    model : the message class (`Status`, `Telemetry`, `Control`); decoded with
+    model : the message class (`Control`); decoded with
         `bus.messages.decode`, which never raises; rejections are counted (`rejections`).
     fifo_capacity : channel slots.
     """

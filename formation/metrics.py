@@ -83,6 +83,7 @@ from typing import Any
 
 import numpy as np
 
+from agents.control_output import MODE_NAMES
 from formation.error_series import (
     Cars,
     ChainCar,
@@ -289,7 +290,7 @@ def compute_metrics_and_series(
         mode = np.asarray(tel["mode"]) if "mode" in tel else None
         modes = {
             name: int(np.sum(mode == code)) if mode is not None else None
-            for code, name in ((0, "track"), (1, "stale"), (2, "rest"))
+            for code, name in MODE_NAMES.items()
         }
         cars_out[cid] = {
             "role": info.role,

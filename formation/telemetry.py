@@ -1,6 +1,8 @@
 """Telemetry that car processes send to the recorder, and the progress reports of each car.
 
-Only this module owns the wire format of recorded data. A car never writes the run directory
+Only this module owns the wire format of what a car sends on its status and telemetry keys
+(`bus.keys.RunKeys.status`, `.telemetry`); the bus's own messages (pose, control) are
+`bus.messages`, whose ``SCHEMA_VERSION`` this module shares. A car never writes the run directory
 itself: it batches the rows of its tables and publishes them on its telemetry key, so a car in
 another container or on another machine is recorded exactly like a local one.
 
@@ -24,7 +26,8 @@ import msgpack
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
-SCHEMA_VERSION = 1
+from bus.messages import SCHEMA_VERSION  # one schema version for everything on the bus
+
 TableName = Literal["cars", "links", "timing"]
 MAX_CHUNK_BYTES = 8 * 1024 * 1024
 

@@ -20,11 +20,8 @@ from bus.messages import (
     Rejection,
     RejectionCounter,
     RejectReason,
-    Status,
-    Telemetry,
     decode,
     decode_pose,
-    decode_pose_validated,
     encode,
 )
 
@@ -49,10 +46,34 @@ def _pack(*fields, tag="P", version=1) -> bytes:
 GOOD = ("car1", 7, 1.5, 2.0, -3.0)
 
 
+def _pose_validated(payload, car, t_min=None, t_max=None):
+    """The reference decision: decode_pose's checks made through PoseSample.model_validate."""
+    from bus import messages as bm
+
+    obj = bm._unpack(payload, MAX_PAYLOAD_BYTES)
+    if type(obj) is Rejection:
+        return obj
+    bad = bm._header(obj, "P", len(WIRE_FIELDS[PoseSample]))
+    if bad is not None:
+        return bad
+    res = bm._validated(obj, PoseSample)
+    if type(res) is Rejection:
+        return res
+    if isinstance(res, ValidationError):
+        got = obj[2]
+        mismatch = f"car_id {got[:64]!r}, expected {car!r}" if (
+            type(got) is str and got != car) else None
+        return bm._classify(res, car_field=True, car_mismatch=mismatch)
+    if res.car_id != car:
+        return Rejection(RejectReason.CAR_ID, "car_id")
+    bad = bm._window(res.t_source_s, t_min, t_max)
+    return res if bad is None else bad
+
+
 def _pose(payload, car="car1", t_min=None, t_max=None):
     """decode_pose, checked to agree with the pydantic reference on every call."""
     fast = decode_pose(payload, car, t_min, t_max)
-    ref = decode_pose_validated(payload, car, t_min, t_max)
+    ref = _pose_validated(payload, car, t_min, t_max)
     assert type(fast) is type(ref)
     if isinstance(fast, Rejection):
         assert fast.reason == ref.reason, (fast, ref)
@@ -92,10 +113,10 @@ def test_control_start_requires_epoch():
     assert Control(kind="stop", run_id="r1").epoch_unix_s is None
 
 
-def test_largest_status_fits_the_size_limit():
-    s = Status(car_id="c" * 64, state="stopping", t_s=-1e9, message="\U0001f697" * 200)
-    assert len(encode(s)) <= MAX_PAYLOAD_BYTES
-    assert decode(encode(s), Status) == s
+def test_largest_pose_fits_the_size_limit():
+    p = PoseSample(car_id="c" * 64, seq=2**63 - 1, t_source_s=-1e9, x_m=-1e6, y_m=1e6)
+    assert len(encode(p)) <= MAX_PAYLOAD_BYTES
+    assert decode(encode(p), PoseSample) == p
 
 
 # ----------------------------------------------------------------------------- round trips
@@ -115,13 +136,6 @@ def test_pose_round_trip(p):
 @settings(SETTINGS, max_examples=300)
 @given(
     st.one_of(
-        st.builds(Status, car_id=ids, state=st.sampled_from(
-            ["starting", "ready", "running", "stale", "resting", "stopping", "stopped",
-             "failed"]), t_s=times, message=st.text(max_size=200)),
-        st.builds(Telemetry, car_id=ids, t_s=times,
-                  error_m=st.none() | st.floats(0, 1e6), mode=st.sampled_from(
-                      ["track", "stale", "rest", "idle"]), tick_rate_hz=st.floats(0, 1e6),
-                  rx_rate_hz=st.floats(0, 1e6)),
         st.builds(Control, kind=st.just("start"), run_id=ids,
                   epoch_unix_s=st.floats(1.0, 1e11), t_start_s=st.none() | times),
         st.builds(Control, kind=st.just("stop"), run_id=ids),
@@ -129,7 +143,7 @@ def test_pose_round_trip(p):
 )
 def test_other_messages_round_trip(m):
     assert decode(encode(m), type(m)) == m
-    other = PoseSample if not isinstance(m, PoseSample) else Status
+    other = PoseSample if not isinstance(m, PoseSample) else Control
     assert _reason(decode(encode(m), other)) is RejectReason.WRONG_MESSAGE
 
 
@@ -155,7 +169,7 @@ def test_random_bytes_never_raise(b):
     r = _pose(b)
     if len(b) > MAX_PAYLOAD_BYTES:
         assert _reason(r) is RejectReason.TOO_LARGE
-    for model in (Status, Telemetry, Control, PoseSample):
+    for model in (Control, PoseSample):
         assert isinstance(decode(b, model), model | Rejection)
 
 
@@ -258,7 +272,7 @@ def test_seq_out_of_range(seq):
 def test_huge_payloads_rejected_unparsed(n):
     b = _pack("car1", 0, 0.0, 0.0, 0.0, "x" * n)  # would be valid msgpack
     assert _reason(_pose(b)) is RejectReason.TOO_LARGE
-    assert _reason(decode(b, Status)) is RejectReason.TOO_LARGE
+    assert _reason(decode(b, Control)) is RejectReason.TOO_LARGE
 
 
 @SETTINGS
@@ -275,7 +289,7 @@ def test_deeply_nested_structures(depth, index):
 
 def test_nesting_beyond_msgpack_stack_is_too_deep():
     b = b"\x91" * 1500 + b"\x01"
-    assert _reason(decode(b, Status, max_bytes=4096)) is RejectReason.TOO_DEEP
+    assert _reason(decode(b, Control, max_bytes=4096)) is RejectReason.TOO_DEEP
     assert _reason(_pose(b)) is RejectReason.TOO_LARGE
 
 
@@ -307,7 +321,7 @@ def test_wrong_field_types(index, value):
         (["P"], RejectReason.WRONG_TYPE),
         (["X", 1, *GOOD], RejectReason.WRONG_TYPE),  # unknown tag
         ([1, 1, *GOOD], RejectReason.WRONG_TYPE),
-        (["S", 1, *GOOD], RejectReason.WRONG_MESSAGE),
+        (["C", 1, *GOOD], RejectReason.WRONG_MESSAGE),
         (["C", 1, *GOOD], RejectReason.WRONG_MESSAGE),
         (["P", 1, *GOOD[:-1]], RejectReason.WRONG_TYPE),  # too few fields
         (["P", 1, *GOOD, 0.0], RejectReason.WRONG_TYPE),  # too many
@@ -321,7 +335,7 @@ def test_wrong_structure(obj, reason):
 @pytest.mark.parametrize("payload", [None, "P", 1, object()])
 def test_non_bytes_payload_never_raises(payload):
     assert _reason(decode_pose(payload, "car1")) is RejectReason.NOT_MSGPACK  # type: ignore
-    assert _reason(decode(payload, Status)) is RejectReason.NOT_MSGPACK  # type: ignore
+    assert _reason(decode(payload, Control)) is RejectReason.NOT_MSGPACK  # type: ignore
 
 
 def test_invalid_utf8_is_not_msgpack():
@@ -388,21 +402,21 @@ def test_agreement_on_mutated_valid_payloads(noise, data):
 @pytest.mark.parametrize(
     ("model", "fields", "reason"),
     [
-        (Status, ["c1", "flying", 0.0, ""], RejectReason.INVALID),
-        (Status, ["c1", "ready", 0.0, "x" * 201], RejectReason.OUT_OF_RANGE),
-        (Status, ["c1", "ready", math.nan, ""], RejectReason.NON_FINITE),
-        (Status, ["c1", 3, 0.0, ""], RejectReason.INVALID),  # not one of the states
-        (Status, ["c1", "ready", 0.0, 3], RejectReason.WRONG_TYPE),
-        (Status, ["c/1", "ready", 0.0, ""], RejectReason.INVALID),
-        (Telemetry, ["c1", 0.0, -1.0, "track", 0.0, 0.0], RejectReason.OUT_OF_RANGE),
-        (Telemetry, ["c1", 0.0, None, "track", True, 0.0], RejectReason.WRONG_TYPE),
+        (Control, ["start", "r/1", 1.7e9, None], RejectReason.INVALID),  # not an id
+        (Control, ["start", "r" * 65, 1.7e9, None], RejectReason.OUT_OF_RANGE),
+        (Control, ["start", "r1", -5.0, None], RejectReason.OUT_OF_RANGE),
+        (Control, ["stop", "r1", None, 2e9], RejectReason.OUT_OF_RANGE),
+        (Control, ["start", "r1", 1.7e9, math.nan], RejectReason.NON_FINITE),
+        (Control, ["start", 3, 1.7e9, None], RejectReason.WRONG_TYPE),
+        (Control, ["start", "r1", 1.7e9, True], RejectReason.WRONG_TYPE),
+        (Control, [3, "r1", 1.7e9, None], RejectReason.INVALID),  # not one of the kinds
         (Control, ["start", "r1", None, None], RejectReason.INVALID),
         (Control, ["launch", "r1", 1.7e9, None], RejectReason.INVALID),
         (Control, ["start", "r1", math.inf, None], RejectReason.NON_FINITE),
     ],
 )
 def test_generic_decode_rejections(model, fields, reason):
-    tag = {Status: "S", Telemetry: "T", Control: "C"}[model]
+    tag = {Control: "C"}[model]
     assert _reason(decode(_pack(*fields, tag=tag), model)) is reason
 
 
@@ -453,7 +467,7 @@ def test_rejection_counter_rejects_bad_interval():
 def test_fast_decoded_sample_behaves_like_a_validated_model():
     b = _pack(*GOOD)
     fast = decode_pose(b, "car1")
-    ref = decode_pose_validated(b, "car1")
+    ref = _pose_validated(b, "car1")
     assert isinstance(fast, PoseSample) and fast == ref
     assert hash(fast) == hash(ref)
     assert repr(fast) == repr(ref)
