@@ -276,10 +276,6 @@ class PoseSubscriber:
         """Copies held by the impairment, not yet released."""
         return len(self._queue)
 
-    def next_release_s(self) -> float | None:
-        """Run-clock time (s) the next held copy is due, None when none is held."""
-        return self._queue.next_release_s()
-
     def take_log(self, final: bool = False) -> dict[str, np.ndarray]:
         """Return the link-log rows written since the last call (columns `LINK_COLUMNS`), clear.
 
@@ -328,11 +324,6 @@ class PosePublisher:
         self._publisher.put(encode(sample))
         self.sent += 1
 
-    def put_bytes(self, payload: bytes) -> None:
-        """Publish an already encoded payload."""
-        self._publisher.put(payload)
-        self.sent += 1
-
     def has_subscribers(self) -> bool:
         """True when at least one matching subscriber is known."""
         return bool(self._publisher.matching_status.matching)
@@ -357,43 +348,6 @@ class PosePublisher:
 
 
 # --------------------------------------------------------------------------- generic messages
-
-
-class MessagePublisher:
-    """Publishes pydantic messages (status, control, telemetry) with `encode` (msgpack).
-
-    Reliable delivery matters more than latency here: congestion control BLOCK is not used
-    (it can stall); DROP with data priority, batching allowed.
-    """
-
-    def __init__(
-        self, session: zenoh.Session, key: str, express: bool = False,
-        priority: zenoh.Priority = zenoh.Priority.DATA,
-    ) -> None:
-        self.key = str(key)
-        self._publisher = session.declare_publisher(
-            self.key, congestion_control=zenoh.CongestionControl.DROP, priority=priority,
-            express=express,
-        )
-        self.sent = 0
-
-    def put(self, message: BaseModel) -> None:
-        """Encode and publish `message`."""
-        self._publisher.put(encode(message))
-        self.sent += 1
-
-    def has_subscribers(self) -> bool:
-        """True when at least one matching subscriber is known."""
-        return bool(self._publisher.matching_status.matching)
-
-    def wait_for_subscribers(self, timeout_s: float, poll_s: float = 0.005) -> bool:
-        """Wait up to `timeout_s` (s) for a matching subscriber."""
-        return wait_until(self.has_subscribers, timeout_s, poll_s)
-
-    def close(self) -> None:
-        """Undeclare the publisher. Idempotent."""
-        pub, self._publisher = self._publisher, None
-        undeclare_quietly(pub)
 
 
 @dataclass(frozen=True, slots=True)
