@@ -78,6 +78,25 @@ def blend_phi(tau: float) -> tuple[float, float, float]:
     return phi, dphi, ddphi
 
 
+#: The parameters of each reference kind with their defaults (SI units): their one declaration
+#: (the classes' defaults and the scenario's [reference] models are read from here).
+_DEFAULTS: dict[str, dict[str, float]] = {
+    "paper_blend": {
+        "omega_radps": 0.5, "a_start_m": 2.0, "b_start_m": 1.0, "a_end_m": 4.0,
+        "b_end_m": 4.0, "blend_start_s": 15.0, "blend_end_s": 20.0,
+    },
+    "circle": {
+        "radius_m": 4.0, "omega_radps": 0.5, "center_x_m": 0.0, "center_y_m": 0.0,
+        "phase_rad": 0.0,
+    },
+    "figure_eight": {
+        "amplitude_x_m": 4.0, "amplitude_y_m": 4.0, "omega_radps": 0.25, "center_x_m": 0.0,
+        "center_y_m": 0.0, "phase_rad": 0.0,
+    },
+    "line": {"x0_m": 0.0, "y0_m": 0.0, "vx_mps": 0.5, "vy_mps": 0.0},
+}
+
+
 class PaperBlend:
     """Paper section IV: x* = a(t) cos(w t), y* = b(t) sin(w t), ellipse blending to a circle.
 
@@ -95,13 +114,13 @@ class PaperBlend:
 
     def __init__(
         self,
-        omega_radps: float = 0.5,
-        a_start_m: float = 2.0,
-        b_start_m: float = 1.0,
-        a_end_m: float = 4.0,
-        b_end_m: float = 4.0,
-        blend_start_s: float = 15.0,
-        blend_end_s: float = 20.0,
+        omega_radps: float = _DEFAULTS["paper_blend"]["omega_radps"],
+        a_start_m: float = _DEFAULTS["paper_blend"]["a_start_m"],
+        b_start_m: float = _DEFAULTS["paper_blend"]["b_start_m"],
+        a_end_m: float = _DEFAULTS["paper_blend"]["a_end_m"],
+        b_end_m: float = _DEFAULTS["paper_blend"]["b_end_m"],
+        blend_start_s: float = _DEFAULTS["paper_blend"]["blend_start_s"],
+        blend_end_s: float = _DEFAULTS["paper_blend"]["blend_end_s"],
     ) -> None:
         self.omega = _finite("omega_radps", omega_radps)
         self.a0 = _positive("a_start_m", a_start_m)
@@ -147,10 +166,11 @@ class Circle:
 
     def __init__(
         self,
-        radius_m: float = 4.0,
-        omega_radps: float = 0.5,
-        center: tuple[float, float] = (0.0, 0.0),
-        phase_rad: float = 0.0,
+        radius_m: float = _DEFAULTS["circle"]["radius_m"],
+        omega_radps: float = _DEFAULTS["circle"]["omega_radps"],
+        center: tuple[float, float] = (_DEFAULTS["circle"]["center_x_m"],
+                                       _DEFAULTS["circle"]["center_y_m"]),
+        phase_rad: float = _DEFAULTS["circle"]["phase_rad"],
     ) -> None:
         self.radius = _positive("radius_m", radius_m)
         self.omega, self.center, self.phase = _rate_center_phase(omega_radps, center, phase_rad)
@@ -184,11 +204,12 @@ class FigureEight:
 
     def __init__(
         self,
-        amplitude_x_m: float = 4.0,
-        amplitude_y_m: float = 4.0,
-        omega_radps: float = 0.25,
-        center: tuple[float, float] = (0.0, 0.0),
-        phase_rad: float = 0.0,
+        amplitude_x_m: float = _DEFAULTS["figure_eight"]["amplitude_x_m"],
+        amplitude_y_m: float = _DEFAULTS["figure_eight"]["amplitude_y_m"],
+        omega_radps: float = _DEFAULTS["figure_eight"]["omega_radps"],
+        center: tuple[float, float] = (_DEFAULTS["figure_eight"]["center_x_m"],
+                                       _DEFAULTS["figure_eight"]["center_y_m"]),
+        phase_rad: float = _DEFAULTS["figure_eight"]["phase_rad"],
     ) -> None:
         self.ax = _positive("amplitude_x_m", amplitude_x_m)
         self.ay = _positive("amplitude_y_m", amplitude_y_m)
@@ -219,7 +240,9 @@ class StraightLine:
     """
 
     def __init__(
-        self, p0: tuple[float, float] = (0.0, 0.0), velocity: tuple[float, float] = (0.5, 0.0)
+        self,
+        p0: tuple[float, float] = (_DEFAULTS["line"]["x0_m"], _DEFAULTS["line"]["y0_m"]),
+        velocity: tuple[float, float] = (_DEFAULTS["line"]["vx_mps"], _DEFAULTS["line"]["vy_mps"]),
     ) -> None:
         self.p0 = np.array([_finite("x0_m", p0[0]), _finite("y0_m", p0[1])])
         self.velocity = np.array([_finite("vx_mps", velocity[0]),
@@ -230,23 +253,6 @@ class StraightLine:
     def evaluate(self, t_s: float) -> RefPoint:
         """p*(t), p*'(t), p*''(t)."""
         return RefPoint(self.p0 + self.velocity * float(t_s), self.velocity.copy(), np.zeros(2))
-
-
-_DEFAULTS: dict[str, dict[str, float]] = {
-    "paper_blend": {
-        "omega_radps": 0.5, "a_start_m": 2.0, "b_start_m": 1.0, "a_end_m": 4.0,
-        "b_end_m": 4.0, "blend_start_s": 15.0, "blend_end_s": 20.0,
-    },
-    "circle": {
-        "radius_m": 4.0, "omega_radps": 0.5, "center_x_m": 0.0, "center_y_m": 0.0,
-        "phase_rad": 0.0,
-    },
-    "figure_eight": {
-        "amplitude_x_m": 4.0, "amplitude_y_m": 4.0, "omega_radps": 0.25, "center_x_m": 0.0,
-        "center_y_m": 0.0, "phase_rad": 0.0,
-    },
-    "line": {"x0_m": 0.0, "y0_m": 0.0, "vx_mps": 0.5, "vy_mps": 0.0},
-}
 
 
 def reference_parameters(kind: str) -> dict[str, float]:

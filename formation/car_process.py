@@ -89,6 +89,7 @@ CHUNK_S = 0.1  # telemetry batching period, s
 REPORT_S = 0.5  # progress report period, s
 WAITING_REPORT_S = 0.2
 LONG_SLEEP_S = 0.05  # sleeps longer than this wait on the stop flag (interruptible), s
+EPOCH_WAIT_S = 60.0  # how long a car waits for the run's start message (--epoch-wait-s), s
 MAX_START_LEAD_S = 60.0  # a start epoch further ahead than pre-roll + this is refused, s
 SUPERVISOR_SEEN_S = 10.0  # a supervised process that never sees its launcher stops, s
 FINAL_REPORT_REPEATS = 3  # the final report goes out on a lossy key: send it more than once
@@ -156,7 +157,7 @@ class CarProcess:
         stop: StopFlag,
         supervised: bool = False,
         duration_s: float | None = None,
-        epoch_wait_s: float = 60.0,
+        epoch_wait_s: float = EPOCH_WAIT_S,
         clock_mode: ClockMode = "real",
     ) -> None:
         self.scenario = scenario
@@ -577,7 +578,8 @@ def cli_car(args: argparse.Namespace) -> int:
             scenario, car_id, run_id, session, stop,
             supervised=bool(getattr(args, "supervised", False)),
             duration_s=duration,
-            epoch_wait_s=float(getattr(args, "epoch_wait_s", 60.0) or 60.0),
+            epoch_wait_s=(EPOCH_WAIT_S if getattr(args, "epoch_wait_s", None) is None
+                          else float(args.epoch_wait_s)),
             clock_mode=getattr(args, "clock", None) or scenario.scenario.clock,
         )
         try:

@@ -223,7 +223,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--run-id", metavar="ID", default=None, help="run id (the bus key prefix)")
     _connect_arg(p)
     p.add_argument("--epoch-wait-s", metavar="S", type=float, default=None,
-                   help="how long to wait for the run's epoch (s, default 60)")
+                   help="how long to wait for the run's epoch (s; default "
+                   "formation.car_process.EPOCH_WAIT_S)")
     _run_process_args(p)
     p.set_defaults(handler=_dispatch("car"))
 
