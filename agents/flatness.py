@@ -86,10 +86,31 @@ def guard_speed(v: np.ndarray, s_min: float) -> tuple[np.ndarray, bool]:
         raise ValueError(f"guard_speed: v must be finite, got {[vx, vy]}")
     if s >= s_min:
         return np.array([vx, vy]), False
-    if s == 0.0:
-        return np.array([s_min, 0.0]), True
-    k = s_min / s
-    return np.array([vx * k, vy * k]), True
+    return np.array(guard_speed_xy(vx, vy, s, s_min)), True
+
+
+def guard_speed_xy(
+    vx: float, vy: float, s: float, s_min: float,
+    fallback: tuple[float, float] = (1.0, 0.0), tiny: float = 0.0,
+) -> tuple[float, float]:
+    """The singularity guard on scalars (the control laws' hot path): v scaled to |v| = s_min.
+
+    Call only when ``s = |v| < s_min``. A v with no usable direction (``s <= tiny``) becomes
+    ``s_min fallback``. :func:`guard_speed` is this with ``fallback = (1, 0)``, ``tiny = 0``.
+    """
+    if s > tiny:
+        k = s_min / s
+        return vx * k, vy * k
+    return fallback[0] * s_min, fallback[1] * s_min
+
+
+def u_from_flat(vx: float, vy: float, s: float, ax: float, ay: float) -> np.ndarray:
+    """Eq. (18), (19) written out: u = (a, w) = M_inv(v) (ax, ay), with s = |v| given, m/s.
+
+    ``((vx ax + vy ay) / s, (vx ay - vy ax) / s^2)``: the same values as ``M_inv(v) @ a`` up to
+    round-off, in the arithmetic the leader and the follower have always used.
+    """
+    return np.array([(vx * ax + vy * ay) / s, (vx * ay - vy * ax) / (s * s)])
 
 
 def flat_to_state(

@@ -89,6 +89,7 @@ from agents.control_output import (
     GuardCounters,
 )
 from agents.delayed_reference import DelayedReference
+from agents.flatness import guard_speed_xy, u_from_flat
 from agents.gains import controller_gains, observer_gains
 from agents.observer import GPIObserver
 
@@ -269,12 +270,8 @@ class FollowerController:
         if not math.isfinite(s):
             raise ValueError(f"FollowerController.step: non-finite velocity estimate {[vx, vy]}")
         s_acted = s < self._s_min
-        if s_acted:
-            if s > _TINY_SPEED:
-                k = self._s_min / s
-                vx, vy = vx * k, vy * k
-            else:
-                vx, vy = self._dir[0] * self._s_min, self._dir[1] * self._s_min
+        if s_acted:  # the guard, with the last heading for a velocity of no direction
+            vx, vy = guard_speed_xy(vx, vy, s, self._s_min, self._dir, _TINY_SPEED)
             s = self._s_min
             g.s_min += 1
         rdpx, rdpy = ref.dp.tolist()
@@ -282,8 +279,7 @@ class FollowerController:
         if reversal:
             g.reversal += 1
         self._dir = (vx / s, vy / s)
-        # u = M_inv(v_g) a_vec, written out; b = M(v_g) u = a_vec.
-        u = np.array([(vx * ax + vy * ay) / s, (vx * ay - vy * ax) / (s * s)])
+        u = u_from_flat(vx, vy, s, ax, ay)  # M_inv(v_g) a_vec, eq. (18), (19); M(v_g) u = a_vec
         self._y_prev[0] = ex
         self._y_prev[1] = ey
         self._b_prev[0] = ax

@@ -65,6 +65,7 @@ import numpy as np
 from agents.clutch import clutch
 from agents.config import CarConfig
 from agents.control_output import MODE_TRACK, ControlOutput, GuardCounters
+from agents.flatness import guard_speed_xy, u_from_flat
 from agents.gains import controller_gains, observer_gains
 from agents.observer import GPIObserver
 from agents.references import Reference
@@ -202,10 +203,7 @@ class LeaderController:
             raise ValueError("LeaderController.step: non-finite velocity estimate")
         s_acted = s < self._s_min
         if s_acted:  # guard_speed: raise |v_M| to s_min keeping its direction
-            if s == 0.0:
-                vgx, vgy = self._s_min, 0.0
-            else:
-                vgx, vgy = vmx * (self._s_min / s), vmy * (self._s_min / s)
+            vgx, vgy = guard_speed_xy(vmx, vmy, s, self._s_min)
             s = math.hypot(vgx, vgy)
         else:
             vgx, vgy = vmx, vmy
@@ -216,8 +214,7 @@ class LeaderController:
         if self._cancel:
             ax -= c * float(z1[0])
             ay -= c * float(z1[1])
-        # u = M_inv(v_g) a_vec (eq. 18, 19, second row [-y', x'] / s^2).
-        u = np.array([(vgx * ax + vgy * ay) / s, (vgx * ay - vgy * ax) / (s * s)])
+        u = u_from_flat(vgx, vgy, s, ax, ay)  # M_inv(v_g) a_vec, eq. (18), (19)
         # 5. Input term for the observer: b = M(v_g) u = a_vec (same M in law and observer).
         yp, bp = self._y_prev, self._b_prev
         if self._on_error:

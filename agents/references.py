@@ -95,6 +95,10 @@ _DEFAULTS: dict[str, dict[str, float]] = {
     },
     "line": {"x0_m": 0.0, "y0_m": 0.0, "vx_mps": 0.5, "vy_mps": 0.0},
 }
+#: The parameters that must be > 0 (the others need only be finite).
+POSITIVE_PARAMETERS = frozenset(
+    {"a_start_m", "b_start_m", "a_end_m", "b_end_m", "radius_m", "amplitude_x_m", "amplitude_y_m"}
+)
 
 
 class PaperBlend:

@@ -25,7 +25,7 @@ from typing import Any
 from agents.config import SimConfig
 from agents.harness import SimResult, simulate
 from bus.impairment import LinkImpairment
-from formation.metrics import compute_metrics_and_series, with_error_columns
+from formation.metrics import compute_metrics, error_series, with_error_columns
 from formation.rundir import RunDirectory, default_run_path
 from formation.scenario import Scenario, load_scenario
 
@@ -54,7 +54,8 @@ def write_result(
     rejected: Mapping[tuple[str, str], Mapping[str, int]] | None = None,
 ) -> dict[str, Any]:
     """Write a SimResult's tables (with the error columns) and metrics.json; return the metrics."""
-    metrics, series = compute_metrics_and_series(
+    series = error_series(result.telemetry, result.config.cars)
+    metrics = compute_metrics(
         result.telemetry,
         result.links,
         result.config.cars,
@@ -62,6 +63,7 @@ def write_result(
         guards=result.guards,
         rejected=rejected,
         history_outcomes=result.history_outcomes,
+        series=series,
     )
     for cid, table in result.telemetry.items():
         run.write_telemetry(cid, with_error_columns(table, series[cid]))

@@ -104,7 +104,7 @@ from formation.error_series import (
 __all__ = [
     "BLEND_WINDOW_S", "LAST_WINDOW_S", "SCHEMA_VERSION", "Cars", "ChainCar", "ErrorSeries", "Table",
     "chain_from_json", "chain_info", "chain_order", "compute_metrics",
-    "compute_metrics_and_series", "cumulative_delays", "error_series", "interpolation_bound",
+    "cumulative_delays", "error_series", "interpolation_bound",
     "leader_id", "stale_time", "true_position_at", "window_stats", "with_error_columns",
 ]
 
@@ -240,7 +240,7 @@ def _eps_per_car(eps_s: float | Mapping[str, float], chain: Mapping[str, ChainCa
     return out
 
 
-def compute_metrics_and_series(
+def compute_metrics(
     telemetry: Mapping[str, Table],
     links: Mapping[tuple[str, str], Table] | None,
     cars: Cars,
@@ -250,11 +250,33 @@ def compute_metrics_and_series(
     rejected: Mapping[tuple[str, str], Mapping[str, int]] | None = None,
     history_outcomes: Mapping[str, Mapping[str, int]] | None = None,
     blend_window_s: tuple[float, float] | None = BLEND_WINDOW_S,
-) -> tuple[dict[str, Any], dict[str, ErrorSeries]]:
-    """:func:`compute_metrics` and the error series it used (for plots)."""
+    series: Mapping[str, ErrorSeries] | None = None,
+) -> dict[str, Any]:
+    """The metrics of a run (the content of ``metrics.json``; fields in the module docstring).
+
+    Parameters
+    ----------
+    telemetry : dict car_id -> telemetry table (``cars/<id>.parquet`` columns).
+    links : dict (src, dst) -> per-link sample log, or None.
+    cars : chain information, see :func:`chain_info` (e.g. ``SimConfig.cars``).
+    eps_s : clutch epsilon, s: start of the [eps, end] window; one value or one per car id.
+    timing : dict car_id -> loop-timing table (distributed runs), or None.
+    guards : dict car_id -> GuardCounters as a dict, or None.
+    rejected : dict (src, dst) -> {reason: count} of decoder rejections, or None.
+    history_outcomes : dict car_id -> {outcome: count}, or None.
+    blend_window_s : (start, end) of the reference blend, s, shifted by D_k per car; None to skip.
+    series : the cars' `error_series`, when the caller has computed them already (to write the
+        error columns as well); computed here otherwise.
+
+    Returns
+    -------
+    dict
+        JSON-ready (NaN only where a value is undefined; ``write_json`` writes it as null).
+    """
     chain = chain_info(cars)
     eps_of = _eps_per_car(eps_s, chain)
-    series = error_series(telemetry, chain)
+    if series is None:
+        series = error_series(telemetry, chain)
     dsum = cumulative_delays(chain)
     end_all = max((float(series[c].t_s[-1]) for c in series), default=0.0)
     cars_out: dict[str, Any] = {}
@@ -343,39 +365,4 @@ def compute_metrics_and_series(
         "cars": cars_out,
         "links": links_out,
     }
-    return metrics, series
-
-
-def compute_metrics(
-    telemetry: Mapping[str, Table],
-    links: Mapping[tuple[str, str], Table] | None,
-    cars: Cars,
-    eps_s: float | Mapping[str, float],
-    timing: Mapping[str, Table] | None = None,
-    guards: Mapping[str, Mapping[str, int]] | None = None,
-    rejected: Mapping[tuple[str, str], Mapping[str, int]] | None = None,
-    history_outcomes: Mapping[str, Mapping[str, int]] | None = None,
-    blend_window_s: tuple[float, float] | None = BLEND_WINDOW_S,
-) -> dict[str, Any]:
-    """The metrics of a run (the content of ``metrics.json``; fields in the module docstring).
-
-    Parameters
-    ----------
-    telemetry : dict car_id -> telemetry table (``cars/<id>.parquet`` columns).
-    links : dict (src, dst) -> per-link sample log, or None.
-    cars : chain information, see :func:`chain_info` (e.g. ``SimConfig.cars``).
-    eps_s : clutch epsilon, s: start of the [eps, end] window; one value or one per car id.
-    timing : dict car_id -> loop-timing table (distributed runs), or None.
-    guards : dict car_id -> GuardCounters as a dict, or None.
-    rejected : dict (src, dst) -> {reason: count} of decoder rejections, or None.
-    history_outcomes : dict car_id -> {outcome: count}, or None.
-    blend_window_s : (start, end) of the reference blend, s, shifted by D_k per car; None to skip.
-
-    Returns
-    -------
-    dict
-        JSON-ready (NaN only where a value is undefined; ``write_json`` writes it as null).
-    """
-    return compute_metrics_and_series(
-        telemetry, links, cars, eps_s, timing, guards, rejected, history_outcomes, blend_window_s
-    )[0]
+    return metrics

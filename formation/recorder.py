@@ -354,7 +354,7 @@ def finalize_run(
     extra: dict[str, Any] | None = None,
 ) -> dict[str, Any] | None:
     """Compute ``metrics.json`` and the figures from the tables on disk; return the metrics."""
-    from formation.metrics import compute_metrics_and_series, with_error_columns
+    from formation.metrics import compute_metrics, error_series, with_error_columns
     from formation.plots import plot_run
 
     run.consolidate()  # parts left by an interrupted recording
@@ -373,8 +373,9 @@ def finalize_run(
         pred = scenario.car(c).follows
         if pred is not None:
             rejected[(pred, c)] = dict(r.rejected)
-    metrics, series = compute_metrics_and_series(
-        telemetry, links, cars, eps, run.read_timing(), guards, rejected, history,
+    series = error_series(telemetry, cars)
+    metrics = compute_metrics(
+        telemetry, links, cars, eps, run.read_timing(), guards, rejected, history, series=series,
     )
     if extra:
         metrics.update(extra)

@@ -115,12 +115,6 @@ class _RefBase(_Model):
         )
 
 
-def _ref_default(kind: str, name: str) -> float:
-    from agents.references import reference_parameters
-
-    return reference_parameters(kind)[name]
-
-
 class _CheckedRef(_RefBase):
     @model_validator(mode="after")
     def _check_buildable(self) -> _CheckedRef:
@@ -130,51 +124,31 @@ class _CheckedRef(_RefBase):
         return self
 
 
-class PaperBlendRef(_CheckedRef):
+def _ref_model(kind: str) -> type[_CheckedRef]:
+    """The fields of a [reference] kind, from `agents.references` (its one declaration)."""
+    from agents.references import POSITIVE_PARAMETERS, reference_parameters
+
+    fields: dict[str, Any] = {"kind": (Literal[kind], ...)}
+    for name, default in reference_parameters(kind).items():
+        fields[name] = (PosFloat if name in POSITIVE_PARAMETERS else FiniteFloat, default)
+    return create_model(f"_{kind}Fields", __base__=_CheckedRef, **fields)  # type: ignore
+
+
+class PaperBlendRef(_ref_model("paper_blend")):  # type: ignore[misc]
     """The paper's section IV: x* = a(t) cos(w t), y* = b(t) sin(w t); a, b blend from
     (a_start_m, b_start_m) to (a_end_m, b_end_m) over [blend_start_s, blend_end_s]."""
 
-    kind: Literal["paper_blend"]
-    omega_radps: FiniteFloat = _ref_default("paper_blend", "omega_radps")
-    a_start_m: PosFloat = _ref_default("paper_blend", "a_start_m")
-    b_start_m: PosFloat = _ref_default("paper_blend", "b_start_m")
-    a_end_m: PosFloat = _ref_default("paper_blend", "a_end_m")
-    b_end_m: PosFloat = _ref_default("paper_blend", "b_end_m")
-    blend_start_s: FiniteFloat = _ref_default("paper_blend", "blend_start_s")
-    blend_end_s: FiniteFloat = _ref_default("paper_blend", "blend_end_s")
 
-
-class CircleRef(_CheckedRef):
+class CircleRef(_ref_model("circle")):  # type: ignore[misc]
     """p*(t) = center + radius (cos(w t + phase), sin(w t + phase)); w > 0 counter-clockwise."""
 
-    kind: Literal["circle"]
-    radius_m: PosFloat = _ref_default("circle", "radius_m")
-    omega_radps: FiniteFloat = _ref_default("circle", "omega_radps")
-    center_x_m: FiniteFloat = _ref_default("circle", "center_x_m")
-    center_y_m: FiniteFloat = _ref_default("circle", "center_y_m")
-    phase_rad: FiniteFloat = _ref_default("circle", "phase_rad")
 
-
-class FigureEightRef(_CheckedRef):
+class FigureEightRef(_ref_model("figure_eight")):  # type: ignore[misc]
     """Lemniscate of Gerono: p*(t) = center + (A sin q, (B / 2) sin 2q), q = w t + phase."""
 
-    kind: Literal["figure_eight"]
-    amplitude_x_m: PosFloat = _ref_default("figure_eight", "amplitude_x_m")
-    amplitude_y_m: PosFloat = _ref_default("figure_eight", "amplitude_y_m")
-    omega_radps: FiniteFloat = _ref_default("figure_eight", "omega_radps")
-    center_x_m: FiniteFloat = _ref_default("figure_eight", "center_x_m")
-    center_y_m: FiniteFloat = _ref_default("figure_eight", "center_y_m")
-    phase_rad: FiniteFloat = _ref_default("figure_eight", "phase_rad")
 
-
-class LineRef(_CheckedRef):
+class LineRef(_ref_model("line")):  # type: ignore[misc]
     """Straight line at constant velocity: p*(t) = (x0, y0) + (vx, vy) t."""
-
-    kind: Literal["line"]
-    x0_m: FiniteFloat = _ref_default("line", "x0_m")
-    y0_m: FiniteFloat = _ref_default("line", "y0_m")
-    vx_mps: FiniteFloat = _ref_default("line", "vx_mps")
-    vy_mps: FiniteFloat = _ref_default("line", "vy_mps")
 
 
 ReferenceSection = Annotated[

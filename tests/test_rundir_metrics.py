@@ -291,7 +291,8 @@ def test_chain_local_and_global_errors() -> None:
     chain = _chain(("L", "leader", None, 0.0), ("F1", "follower", "L", T1),
                    ("F2", "follower", "F1", T2))
     # eps = 1 s > T1 + T2: the synthetic paths stay on the circle before t = 0 (no pre-roll)
-    m, series = fm.compute_metrics_and_series({"L": lead, "F1": f1, "F2": f2}, None, chain, 1.0)
+    m = fm.compute_metrics({"L": lead, "F1": f1, "F2": f2}, None, chain, 1.0)
+    series = fm.error_series({"L": lead, "F1": f1, "F2": f2}, chain)
     tol = DT**2 / 8 * R * W**2 + 1e-12
     c2 = m["cars"]["F2"]
     assert c2["cumulative_delay_s"] == pytest.approx(0.8)
@@ -317,10 +318,9 @@ def test_preroll_extrapolation_before_first_row() -> None:
     lead["ref_x_m"], lead["ref_y_m"] = lead["x_m"], lead["y_m"]
     d = np.array([0.0, 0.01])
     fol = telemetry(t, line_path(t - T, th=th, v=v) + d)
-    m, series = fm.compute_metrics_and_series(
-        {"L": lead, "F": fol}, None, _chain(("L", "leader", None, 0.0), ("F", "follower", "L", T)),
-        eps_s=0.0,
-    )
+    chain = _chain(("L", "leader", None, 0.0), ("F", "follower", "L", T))
+    m = fm.compute_metrics({"L": lead, "F": fol}, None, chain, eps_s=0.0)
+    series = fm.error_series({"L": lead, "F": fol}, chain)
     np.testing.assert_allclose(series["F"].error_m, 0.01, atol=1e-12)  # including t < T
     assert m["cars"]["F"]["max_error_m"] == pytest.approx(0.01, abs=1e-12)
     assert m["cars"]["F"]["rms_error_last10s_m"] is None  # 3 s run
