@@ -103,3 +103,26 @@ class GuardCounters:
     def as_dict(self) -> dict[str, int]:
         """The counters as a plain ``dict[str, int]`` (``SimResult.guards`` format)."""
         return {k: int(v) for k, v in asdict(self).items()}
+
+
+def step_input(owner: str, started: bool, dt_s: float, y_meas: np.ndarray) -> np.ndarray:
+    """The checks every controller's ``step`` makes; the measured position y as float64 (2,).
+
+    Raises ValueError, naming ``owner``: called before start, dt_s not > 0, y not of shape (2,).
+    """
+    if not started:
+        raise ValueError(f"{owner}.step called before start")
+    if not (dt_s > 0.0):
+        raise ValueError(f"{owner}.step: dt_s must be > 0, got {dt_s!r}")
+    y = y_meas if type(y_meas) is np.ndarray else np.asarray(y_meas, dtype=np.float64)
+    if y.shape != (2,):
+        raise ValueError(f"{owner}.step: y_meas must have shape (2,)")
+    return y
+
+
+def elapsed_s(owner: str, t_prev: float, t_s: float) -> float:
+    """t_s - t_prev, s; ValueError naming ``owner`` unless time went forward."""
+    elapsed = t_s - t_prev
+    if not elapsed > 0.0:
+        raise ValueError(f"{owner}.step: time went from {t_prev} to {t_s}")
+    return elapsed

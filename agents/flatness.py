@@ -24,39 +24,23 @@ def _speed(v: np.ndarray) -> float:
     return s
 
 
+def _components(v: np.ndarray) -> tuple[float, float, float]:
+    """(x', y', s = |v|) of a velocity, m/s, checked finite and non-zero."""
+    return float(v[0]), float(v[1]), _speed(v)
+
+
 def M(v: np.ndarray) -> np.ndarray:
-    """Eq. (12): p'' = M(v) (a, w).
-
-    Parameters
-    ----------
-    v : np.ndarray, shape (2,)
-        Velocity (x', y'), m/s; |v| > 0.
-
-    Returns
-    -------
-    np.ndarray, shape (2, 2)
-    """
-    s = _speed(v)
-    vx, vy = float(v[0]), float(v[1])
+    """Eq. (12): p'' = M(v) (a, w); v = (x', y') in m/s, |v| > 0; shape (2, 2)."""
+    vx, vy, s = _components(v)
     return np.array([[vx / s, -vy], [vy / s, vx]])
 
 
 def M_inv(v: np.ndarray) -> np.ndarray:
-    """Eq. (18), (19): (a, w) = M_inv(v) p''.
+    """Eq. (18), (19): (a, w) = M_inv(v) p''; v in m/s, |v| > 0; shape (2, 2).
 
     Deviation: second row [-y', x'] / s^2 (the text has -x').
-
-    Parameters
-    ----------
-    v : np.ndarray, shape (2,)
-        Velocity (x', y'), m/s; |v| > 0.
-
-    Returns
-    -------
-    np.ndarray, shape (2, 2)
     """
-    s = _speed(v)
-    vx, vy = float(v[0]), float(v[1])
+    vx, vy, s = _components(v)
     s2 = s * s
     return np.array([[vx / s, vy / s], [-vy / s2, vx / s2]])
 

@@ -87,6 +87,8 @@ from agents.control_output import (
     MODE_TRACK,
     ControlOutput,
     GuardCounters,
+    elapsed_s,
+    step_input,
 )
 from agents.delayed_reference import DelayedReference
 from agents.flatness import guard_speed_xy, u_from_flat
@@ -211,21 +213,11 @@ class FollowerController:
         ControlOutput
             u_k = (a m/s^2, w rad/s), the estimates xi_k used for it, the mode and guard flags.
         """
-        if self._tc is None:
-            raise ValueError("FollowerController.step called before start")
-        if not (dt_s > 0.0):
-            raise ValueError(f"FollowerController.step: dt_s must be > 0, got {dt_s!r}")
-        y = y_meas if type(y_meas) is np.ndarray else np.asarray(y_meas, dtype=np.float64)
-        if y.shape != (2,):
-            raise ValueError("FollowerController.step: y_meas must have shape (2,)")
+        y = step_input("FollowerController", self._tc is not None, dt_s, y_meas)
         obs = self.observer
         # 1. Advance the observer over the interval that just ended (actual elapsed time).
         if self._t_prev is not None:
-            elapsed = t_s - self._t_prev
-            if not elapsed > 0.0:
-                raise ValueError(
-                    f"FollowerController.step: time went from {self._t_prev} to {t_s}"
-                )
+            elapsed = elapsed_s("FollowerController", self._t_prev, t_s)
             obs.step(elapsed, self._y_prev, self._b_prev)
         self._t_prev = float(t_s)
         # 2. Mode.

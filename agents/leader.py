@@ -64,7 +64,13 @@ import numpy as np
 
 from agents.clutch import clutch
 from agents.config import CarConfig
-from agents.control_output import MODE_TRACK, ControlOutput, GuardCounters
+from agents.control_output import (
+    MODE_TRACK,
+    ControlOutput,
+    GuardCounters,
+    elapsed_s,
+    step_input,
+)
 from agents.flatness import guard_speed_xy, u_from_flat
 from agents.gains import controller_gains, observer_gains
 from agents.observer import GPIObserver
@@ -164,20 +170,11 @@ class LeaderController:
         ControlOutput
             u_k = (a m/s^2, w rad/s) and the estimates xi_k used for it.
         """
-        if self._t0 is None:
-            raise ValueError("LeaderController.step called before start")
-        if not (dt_s > 0.0):
-            raise ValueError(f"LeaderController.step: dt_s must be > 0, got {dt_s!r}")
-        y = np.asarray(y_meas, dtype=np.float64)
-        if y.shape != (2,):
-            raise ValueError("LeaderController.step: y_meas must have shape (2,)")
+        y = step_input("LeaderController", self._t0 is not None, dt_s, y_meas)
         obs = self.observer
         # 1. Advance the observer over the interval that just ended (actual elapsed time).
         if self._t_prev is not None:
-            elapsed = t_s - self._t_prev
-            if not elapsed > 0.0:
-                raise ValueError(f"LeaderController.step: time went from {self._t_prev} to {t_s}")
-            obs.step(elapsed, self._y_prev, self._b_prev)
+            obs.step(elapsed_s("LeaderController", self._t_prev, t_s), self._y_prev, self._b_prev)
         # 2. Reference, clutch, estimates xi_k.
         ref = self.reference.evaluate(t_s)
         c = clutch(t_s - self._t0, self._eps)

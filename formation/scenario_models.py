@@ -21,6 +21,13 @@ from bus.impairment import ImpairmentConfig
 _ID_RE = re.compile(r"^[A-Za-z0-9_-]+$")
 _NAME_RE = re.compile(r"^[A-Za-z0-9_.-]+$")
 
+
+def _matching(v: str, what: str, pattern: re.Pattern[str]) -> str:
+    """``v`` when it matches ``pattern`` (anchored), else ValueError naming ``what``."""
+    if not pattern.match(v):
+        raise ValueError(f"{what} {v!r} must match {pattern.pattern[1:-1]}")
+    return v
+
 PosFloat = Annotated[float, Field(gt=0.0, allow_inf_nan=False)]
 FiniteFloat = Annotated[float, Field(allow_inf_nan=False)]
 
@@ -89,12 +96,7 @@ class ScenarioSection(section_model(ac.TimingConfig)):  # type: ignore[misc]
         default="real", description="run clock of a distributed run (formation/virtual_clock.py)"
     )
 
-    @field_validator("name")
-    @classmethod
-    def _check_name(cls, v: str) -> str:
-        if not _NAME_RE.match(v):
-            raise ValueError(f"name {v!r} must match [A-Za-z0-9_.-]+")
-        return v
+    _check_name = field_validator("name")(lambda v: _matching(v, "name", _NAME_RE))
 
     @model_validator(mode="after")
     def _check_rates(self) -> ScenarioSection:
@@ -299,12 +301,7 @@ class CarSection(create_model(  # type: ignore[misc]
 )):
     """One [[cars]] entry (after [defaults.car] has been merged in)."""
 
-    @field_validator("id")
-    @classmethod
-    def _check_id(cls, v: str) -> str:
-        if not _ID_RE.match(v):
-            raise ValueError(f"id {v!r} must match [A-Za-z0-9_-]+")
-        return v
+    _check_id = field_validator("id")(lambda v: _matching(v, "id", _ID_RE))
 
     @model_validator(mode="after")
     def _check_role(self) -> CarSection:
