@@ -121,20 +121,7 @@ class FollowerController:
     def __init__(self, cfg: CarConfig) -> None:
         if cfg.role != "follower":
             raise ValueError(f"FollowerController needs role 'follower', got {cfg.role!r}")
-        opts = cfg.follower
-        if opts.m_from not in ("v_hat", "unclutched"):
-            raise ValueError(f"unknown follower m_from option {opts.m_from!r}")
-        if not (cfg.clutch_eps_s > 0.0 and math.isfinite(cfg.clutch_eps_s)):
-            raise ValueError(f"clutch_eps_s must be > 0, got {cfg.clutch_eps_s!r}")
-        if not (cfg.s_min_mps > 0.0 and math.isfinite(cfg.s_min_mps)):
-            raise ValueError(f"s_min_mps must be > 0, got {cfg.s_min_mps!r}")
-        if not (opts.rest_decel_mps2 > 0.0 and math.isfinite(opts.rest_decel_mps2)):
-            raise ValueError(f"rest_decel_mps2 must be > 0, got {opts.rest_decel_mps2!r}")
-        timeout = cfg.reconstruction.stale_timeout_s
-        if not (timeout >= 0.0 and math.isfinite(timeout)):
-            raise ValueError(f"stale_timeout_s must be finite and >= 0, got {timeout!r}")
-        if not (cfg.delay_s >= 0.0 and math.isfinite(cfg.delay_s)):
-            raise ValueError(f"delay_s must be finite and >= 0, got {cfg.delay_s!r}")
+        opts = cfg.follower  # options and ranges: checked by agents.config when cfg was built
         self.cfg = cfg
         self.k0, self.k1 = controller_gains(cfg.controller)
         self._use_z = bool(opts.use_disturbance)
@@ -147,7 +134,7 @@ class FollowerController:
         self._unclutched = opts.m_from == "unclutched"
         self._eps = float(cfg.clutch_eps_s)
         self._s_min = float(cfg.s_min_mps)
-        self._timeout = float(timeout)
+        self._timeout = float(cfg.reconstruction.stale_timeout_s)
         self._rest_decel = float(opts.rest_decel_mps2)
         self._tc: float | None = None  # clutch origin (start or last resume), s
         self._t_prev: float | None = None

@@ -98,17 +98,7 @@ class LeaderController:
     def __init__(self, cfg: CarConfig, reference: Reference) -> None:
         if cfg.role != "leader":
             raise ValueError(f"LeaderController needs role 'leader', got {cfg.role!r}")
-        opts = cfg.leader
-        if opts.clutch not in ("velocity_error", "literal"):
-            raise ValueError(f"unknown leader clutch option {opts.clutch!r}")
-        if opts.observer_on not in ("tracking_error", "position"):
-            raise ValueError(f"unknown leader observer_on option {opts.observer_on!r}")
-        if opts.m_from not in ("v_sm", "e2_hat"):
-            raise ValueError(f"unknown leader m_from option {opts.m_from!r}")
-        if not (cfg.clutch_eps_s > 0.0 and math.isfinite(cfg.clutch_eps_s)):
-            raise ValueError(f"clutch_eps_s must be > 0, got {cfg.clutch_eps_s!r}")
-        if not (cfg.s_min_mps > 0.0 and math.isfinite(cfg.s_min_mps)):
-            raise ValueError(f"s_min_mps must be > 0, got {cfg.s_min_mps!r}")
+        opts = cfg.leader  # options and ranges: checked by agents.config when cfg was built
         self.cfg = cfg
         self.reference = reference
         self.k0, self.k1 = controller_gains(cfg.controller)
