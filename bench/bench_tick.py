@@ -1,9 +1,9 @@
 """Cost of one follower control tick: reconstruction + observer + law + plant step.
 
 Runs a follower ``Car`` on a circle reference fed with exact 100 Hz samples (as the harness
-would deliver them), times ``Car.tick`` (history evaluate, FollowerController.step, plant RK4; the telemetry row,
-``TickRecord.row``, is not timed) and, separately, its parts. Prints median and p99 in microseconds over
-several runs, then the top of a cProfile of the tick.
+would deliver them), times ``Car.tick`` (history evaluate, FollowerController.step, plant
+RK4; the telemetry row, ``TickRecord.row``, is not timed) and, separately, its parts. Prints
+median and p99 in microseconds over several runs, then the top of a cProfile of the tick.
 
     .venv/bin/python bench/bench_tick.py [--ticks 20000] [--runs 5]
 """

@@ -5,8 +5,9 @@ T = 0.5 s, 40 s, 1 kHz control, 100 Hz publish. Errors from the true positions:
 leader |p_L(t) - p*(t)|, follower |p_F(t) - p_L(t - T)| (local = global for k = 1), in the
 windows after the clutch [eps, end], the last 10 s and the blend [15 + kT, 20 + kT].
 
-Bounds: the measured values (printed by ``pytest -s``) times a margin of about 1.5, rounded up;
-the steady values are checked against the linear prediction and round-off instead.
+Bounds: after the clutch, the designed decay rate of the error dynamics and the start offset;
+the steady values against the linear prediction and round-off. The blend windows still use the
+measured values (printed by ``pytest -s``) times about 1.5.
 """
 
 from __future__ import annotations
@@ -94,9 +95,22 @@ def test_config_is_the_paper_scenario(paper):
     assert paper.history_outcomes["f1"]["accepted"] == len(link["seq"])
 
 
-def test_leader_converges_to_its_reference(table):
-    rms, mx = table["leader after clutch"]
-    assert rms < 0.025 and mx < 0.26  # measured 0.0163, 0.171
+WN_C = 2.0  # rad/s: the designed error dynamics (s + 2)^2 (k1 = 4, k0 = 4), once c = 1
+
+
+def _converges_at_the_design_rate(t: np.ndarray, e: np.ndarray) -> None:
+    """After the clutch the error never exceeds the start offset, and it decays at least as the
+    designed loop does: a critically damped pair at -wn_c shrinks an error by
+    (1 + wn_c d) exp(-wn_c d) in d seconds (a factor 2 left for the observer's own transient)."""
+    assert float(np.max(e[t >= EPS])) < float(e[0])
+    d = 5.0
+    peak = float(np.max(e[(t >= EPS) & (t < EPS + 1.0)]))
+    later = float(np.max(e[(t >= EPS + 1.0 + d) & (t < 15.0)]))  # before the blend starts
+    assert later < 2.0 * (1.0 + WN_C * d) * math.exp(-WN_C * d) * peak
+
+
+def test_leader_converges_to_its_reference(paper, table):
+    _converges_at_the_design_rate(*leader_error(paper))
     rms, mx = table["leader blend"]
     assert rms < 1.1e-4 and mx < 1.9e-4  # measured 7.27e-5, 1.25e-4
     rms, mx = table["leader last 10 s"]
@@ -104,8 +118,7 @@ def test_leader_converges_to_its_reference(table):
 
 
 def test_follower_tracks_the_leaders_path_half_a_second_late(paper, table):
-    rms, mx = table["follower after clutch"]
-    assert rms < 0.018 and mx < 0.15  # measured 0.0116, 0.094
+    _converges_at_the_design_rate(*follower_error(paper))
     rms, mx = table["follower blend"]
     assert rms < 1.03e-3 and mx < 1.4e-3  # measured 6.84e-4, 9.27e-4
     rms, mx = table["follower last 10 s"]
