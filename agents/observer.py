@@ -18,7 +18,10 @@ expm([[A - L C, B, L], [0, 0, 0]] dt). The matrix exponential is computed here i
 (:func:`expm`: scaling and squaring with a [13/13] Pade approximant, Higham 2005) on a diagonally
 balanced matrix (state j scaled by r^j, r = l_0^(1/N) ~ the pole magnitude), so it is accurate
 from 50 Hz to 2 kHz although the gains span six decades. Matrices are cached per dt quantised to
-1 ns in a bounded LRU, so late ticks use their actual elapsed time and repeated dts cost nothing.
+1 ns in a bounded LRU (64 entries): every caller in this tool steps by the constant nominal period
+(the harness, the virtual clock, and the real-time loop, which ticks on the nominal grid and
+catches up when late: formation/rt_loop.py), so Phi is computed once per run and every later
+step is a cache hit; a caller stepping by measured elapsed times would miss on nearly every step.
 """
 
 from __future__ import annotations
@@ -218,7 +221,7 @@ class GPIObserver:
         Parameters
         ----------
         dt_s : float
-            Elapsed time, s (actual, not nominal, when ticks are late).
+            Elapsed time, s (the nominal control period in this tool: a cache hit).
         y : np.ndarray, shape (axes,)
             Output held over the step (m).
         b : np.ndarray, shape (axes,)

@@ -227,12 +227,18 @@ class PoseSubscriber:
 
     # ----------------------------------------------------------------- per tick
 
-    def drain(self, now_s: float | None = None) -> list[ReceivedPose]:
+    def drain(
+        self, now_s: float | None = None, arrival_s: float | None = None
+    ) -> list[ReceivedPose]:
         """Take every waiting sample (non-blocking) and return the copies due at `now_s`.
 
         Parameters
         ----------
         now_s : run-clock time (s) of this tick; default ``clock.now()``.
+        arrival_s : the arrival stamp (s) of the samples taken now (default `now_s`). A control
+            loop that runs a tick late passes its tick time as `now_s` and the actual time as
+            `arrival_s`: a sample that arrived after the tick's own time waits for a later tick
+            (each copy is released once ``max(arrival, now) + delay <= now_s`` of a tick).
 
         Returns
         -------
@@ -242,6 +248,7 @@ class PoseSubscriber:
             if self.clock is None:
                 raise ValueError("drain() needs now_s when the subscriber has no clock")
             now_s = self.clock.now()
+        t_arr = now_s if arrival_s is None else float(arrival_s)
         c = self.counters
         t_min = None if math.isinf(self.max_age_s) else now_s - self.max_age_s
         t_max = now_s + self.max_future_s
@@ -261,18 +268,20 @@ class PoseSubscriber:
                 c.rejected[reason] = c.rejected.get(reason, 0) + 1
                 self.rejections.add(result)
                 continue
-            self._admit(result, now_s, out)
+            self._admit(result, t_arr, out, now_s)
         c.received += taken
         if taken > c.max_drained:
             c.max_drained = taken
         if taken >= self.fifo_capacity:
             c.fifo_full_drains += 1
-        if self.impairment is not None and len(self._queue):
+        if len(self._queue):
             for copy in self._queue.pop_due(now_s):
                 out.append(self._release(copy, now_s))
         return out
 
-    def _admit(self, pose: PoseSample, now_s: float, out: list[ReceivedPose]) -> None:
+    def _admit(
+        self, pose: PoseSample, now_s: float, out: list[ReceivedPose], tick_s: float
+    ) -> None:
         c = self.counters
         c.accepted += 1
         seq = int(pose.seq)
@@ -284,11 +293,14 @@ class PoseSubscriber:
         else:
             c.seq_backwards += 1
         t_source = float(pose.t_source_s)
+        if self.impairment is None and now_s > tick_s:  # arrived after this tick's time
+            self._queue.push(now_s, (pose, now_s, 0.0, False))
+            return
         if self.impairment is None:
-            copy = ReceivedPose(seq, t_source, now_s, 0.0, now_s, False, pose)
+            copy = ReceivedPose(seq, t_source, now_s, 0.0, tick_s, False, pose)
             c.released += 1
             if self._log_enabled:
-                self._log.add(seq, t_source, now_s, 0.0, now_s, False, False)
+                self._log.add(seq, t_source, now_s, 0.0, tick_s, False, False)
             out.append(copy)
             return
         delays = self.impairment.decide(now_s, seq)

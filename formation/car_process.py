@@ -12,12 +12,13 @@ Lifecycle
 2. *preroll*, t in [-preroll_s, 0): the car drives straight at its initial speed and heading
    (design notes, choice 4) and publishes its measured position at the publish rate, so that a
    follower holds p_{k-1}(t - T) from its first control tick on.
-3. *running*, t in [0, duration_s): a fixed-rate loop on absolute deadlines t_k = k / rate on the
-   run clock. Each tick: sleep until t_k, read the clock (t, the sampling time), drain the pose
-   subscription into the history, ``Car.tick(t, t_{k+1} - t)`` (measure, control, apply), publish
-   the measured position when a publish instant is due (source time t), record the row.
-   A late tick uses its true time (the plant is advanced with the held input to the time the tick
-   actually ran, the observer over the actual elapsed time).
+3. *running*, t in [0, duration_s): the loop of ``formation/rt_loop.py`` on the nominal grid
+   t_k = k / rate: sleep until t_k, drain the pose subscription (arrivals stamped), the copies
+   due at t_k into the history, ``Car.tick(t_k, 1 / rate)`` (measure, control, apply), publish the
+   measured position when a publish instant is due (source time t_k), record the row. A late
+   tick runs at once with its own t_k (catch-up, never skipped): the plant advances exactly one
+   period per tick, so the physics stays the exact sampled-data system. ``--clock virtual``
+   replaces steps 2-3 by ``formation/virtual_clock.py`` (simulated time, the harness's schedule).
 4. *stopped*: flush every table, send the final report, close the session. A ``stop`` control
    message, SIGINT or SIGTERM ends the loop early the same way (exit code 0); a supervised car
    (``--supervised``) also stops when the launcher's liveliness token disappears.
@@ -26,9 +27,9 @@ Recorded data never goes to a local file: rows are batched (`formation.telemetry
 ``CHUNK_S`` and published reliably on the car's telemetry key for the recorder, so a car on another
 machine is recorded like a local one. Loop timing per tick: ``lateness_s`` (sampling time minus
 deadline), ``compute_s`` (CPU wall time of the tick's work), ``sample_to_actuation_s`` (from the
-sampling time to the input being applied), ``missed`` (deadlines skipped just before this tick:
-a tick that wakes a whole period late runs at the current period and does not replay the missed
-ones, so the run stays on the clock).
+sampling time to the input being applied), ``missed`` (always 0 now: late ticks are caught up,
+not skipped; kept for old run directories). ``formation/realtime.py`` judges from these columns
+whether the car held real time.
 
 Unsynchronised clocks (``[cars.clock] offset_s, drift_ppm``): the car runs and stamps its pose
 samples on its own clock, t_car = (1 + drift_ppm 1e-6) t + offset_s, as a real car would; its
@@ -70,6 +71,7 @@ from bus.subscription import (
     PoseSubscriber,
     fifo_capacity_for,
 )
+from formation.rt_loop import apply_rt_options, preroll_realtime, run_realtime, sleep_until
 from formation.rundir import TIMING_COLUMNS
 from formation.scenario import Scenario, ScenarioError, load_scenario
 from formation.telemetry import CarReport, encode_chunk, encode_report
@@ -87,7 +89,6 @@ LAUNCHER_ID = "__launcher__"  # liveliness id of the launcher that supervises a 
 CHUNK_S = 0.1  # telemetry batching period, s
 REPORT_S = 0.5  # progress report period, s
 WAITING_REPORT_S = 0.2
-LONG_SLEEP_S = 0.05  # sleeps longer than this wait on the stop flag (interruptible), s
 MAX_START_LEAD_S = 60.0  # a start epoch further ahead than pre-roll + this is refused, s
 SUPERVISOR_SEEN_S = 10.0  # a supervised process that never sees its launcher stops, s
 FINAL_REPORT_REPEATS = 3  # the final report goes out on a lossy key: send it more than once
@@ -339,19 +340,6 @@ class CarProcess:
         self.tables.seq[table] += 1
 
     # ------------------------------------------------------------------ phases
-    def _sleep_until(self, clock: RunClock, t_run_s: float) -> None:
-        """Sleep until the run clock reads ``t_run_s`` (absolute deadline, no drift).
-
-        Short sleeps (a control period) use time.sleep, the more precise here; long ones wait
-        on the stop flag, so SIGINT/SIGTERM end them at once (time.sleep resumes after a signal
-        whose handler does not raise).
-        """
-        delay = clock.seconds_until(t_run_s)
-        if delay > LONG_SLEEP_S:
-            self.stop.wait(delay)
-        elif delay > 0:
-            time.sleep(delay)
-
     def _start_clock(self, c: Control) -> RunClock | None:
         """The run clock of a start message, or None (logged) if its epoch is implausible."""
         epoch = float(c.epoch_unix_s)  # type: ignore[arg-type]
@@ -410,107 +398,22 @@ class CarProcess:
                 log.info("car %s: stop requested", self.car_id)
                 self.stop.set()
 
-    def _receive(self, t: float) -> None:
+    def receive(self, t_tick_s: float, t_arrival_s: float) -> None:
+        """Take the bus's samples (stamped t_arrival_s); insert the copies due at t_tick_s."""
         sub = self.pose_sub
         if sub is None:
             return
-        for r in sub.drain(t):
+        for r in sub.drain(t_tick_s, t_arrival_s):
             self.car.receive(PositionSample(r.seq, r.t_source_s, r.t_receive_s, r.x_m, r.y_m))
             self._latencies.append(r.t_receive_s - r.t_source_s)
 
-    def _publish(self, t: float, y: np.ndarray) -> None:
+    def publish_pose(self, t: float, y: np.ndarray) -> None:
+        """Publish the measured position y (m) with source time t (s)."""
         self.pose_pub.put(PoseSample(
             car_id=self.car_id, seq=self._pose_seq, t_source_s=t, x_m=float(y[0]),
             y_m=float(y[1]),
         ))
         self._pose_seq += 1
-
-    def _preroll(self, clock: RunClock) -> bool:
-        """Publish the straight pre-roll until t = 0; False when stopped early."""
-        f_pub = self.sim.timing.publish_rate_hz
-        j = math.ceil(max(-self.preroll_s, clock.now()) * f_pub - 1e-9)
-        next_report = -math.inf
-        while j < 0:
-            t_pub = j / f_pub
-            self._sleep_until(clock, t_pub)
-            if self.stop.is_set():
-                return False
-            t = clock.now()
-            if t >= 0.0:
-                break
-            self._receive(t)
-            self._publish(t, self.car.measured_position(t))
-            self.t_last = t
-            if t >= next_report:
-                self._report("preroll")
-                self._check_control()
-                self._check_supervisor()
-                next_report = t + REPORT_S
-            j = max(j + 1, math.ceil(t * f_pub + 1e-9))  # the next instant not yet passed
-        return True
-
-    def _run(self, clock: RunClock) -> None:
-        tm = self.sim.timing
-        f_ctrl, f_pub = tm.control_rate_hz, tm.publish_rate_hz
-        dt = 1.0 / f_ctrl
-        n_ticks = int(round(tm.duration_s * f_ctrl))
-        substeps = int(tm.rk4_substeps)
-        ticks_per_chunk = max(1, int(round(CHUNK_S * f_ctrl)))
-        ticks_per_report = max(1, int(round(REPORT_S * f_ctrl)))
-        self.car.start(0.0)
-        self.state = "running"
-        skewed = self.clock_offset_s != 0.0 or self.clock_drift_ppm != 0.0
-        rate = 1.0 + self.clock_drift_ppm * 1e-6  # car clock seconds per run-clock second
-        next_pub = 0
-        # Due ticks, not `k % N == 0`: a skipped deadline must not skip a flush or a report.
-        next_flush, next_report = ticks_per_chunk - 1, ticks_per_report - 1
-        cars_rows, timing_rows = self.tables.cars, self.tables.timing
-        perf = time.perf_counter
-        k = 0
-        while k < n_ticks:
-            t_deadline = k * dt
-            self._sleep_until(clock, t_deadline)
-            t = clock.now()
-            skipped = 0
-            if t >= t_deadline + dt:  # overran one or more periods: skip the missed deadlines
-                skipped = min(int((t - t_deadline) / dt), n_ticks - 1 - k)
-                self.deadline_misses += skipped
-                k += skipped
-                t_deadline = k * dt
-            c0 = perf()
-            t_plant = self.car.time_s or 0.0
-            t = max(t, t_plant, t_deadline)
-            self._receive(t)
-            hold = max((k + 1) * dt - t, 1e-6)
-            rec = self.car.tick(t, hold, substeps)
-            t_applied = clock.now()
-            if next_pub / f_pub <= t_deadline + 1e-9:
-                self._publish(t, rec.y_meas)
-                next_pub = math.floor(t_deadline * f_pub + 1e-9) + 1
-            compute = perf() - c0
-            lateness = t - t_deadline
-            self.stale_ticks += rec.stale
-            row = rec.row()
-            if skewed:  # the table's time is the true run clock (ground truth for analysis)
-                row = ((row[0] - self.clock_offset_s) / rate, *row[1:])
-            cars_rows.append(row)
-            timing_rows.append((k, t_deadline, lateness, compute, t_applied - t, float(skipped)))
-            if k >= next_flush:
-                next_flush = k + ticks_per_chunk
-                self._flush()
-                cars_rows, timing_rows = self.tables.cars, self.tables.timing
-            if k >= next_report:
-                next_report = k + ticks_per_report
-                self.t_last = t
-                self._mode = int(rec.out.mode)
-                self._last_error = float(np.hypot(*(rec.y_meas - rec.out.ref_p)))
-                self._report("running")
-                self._check_control()
-                self._check_supervisor()
-            if self.stop.is_set():
-                break
-            self.t_last = t
-            k += 1
 
     def run(self) -> int:
         """Run the whole lifecycle; the exit code of the process."""
@@ -527,7 +430,7 @@ class CarProcess:
                 return EXIT_OK
             if self.clock_mode == "virtual":
                 # Start together, START_LEAD_S after the start message (subscriptions propagate).
-                self._sleep_until(clock, -self.preroll_s)
+                sleep_until(clock, self.stop, -self.preroll_s)
                 self.state = "preroll"
                 if not self.stop.is_set():
                     run_virtual(self)
@@ -538,8 +441,11 @@ class CarProcess:
                 return EXIT_LATE
             else:
                 self.state = "preroll"
-                if self._preroll(clock) and not self.stop.is_set():
-                    self._run(clock)
+                applied = apply_rt_options(os.environ)
+                if applied:
+                    log.info("car %s: %s", self.car_id, ", ".join(applied))
+                if preroll_realtime(self, clock) and not self.stop.is_set():
+                    run_realtime(self, clock)
             self._flush(final=True)
             for _ in range(FINAL_REPORT_REPEATS):  # the recorder keeps the first it gets
                 self._report("stopped", final=True)

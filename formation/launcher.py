@@ -91,7 +91,8 @@ class Launcher:
         self.scenario = scenario
         self.clock_mode = clock_mode or scenario.scenario.clock
         self.strict_realtime = strict_realtime
-        self._t_wall_start = self._t_sim_start = math.nan  # first progress line (virtual)
+        # virtual clock: wall time of the first report past waiting and of the last final one
+        self._t_wall_start = self._t_sim_start = self._t_wall_end = math.nan
         self.scenario_path = scenario_path
         self.rundir = RunDirectory(out)
         self.duration_s = duration_s
@@ -165,6 +166,10 @@ class Launcher:
                 self.reports[r.car] = r
                 if r.state != "waiting" and not math.isfinite(self._t_wall_start):
                     self._t_wall_start, self._t_sim_start = time.monotonic(), r.t_s
+                if r.state in ("stopped", "failed") and not math.isfinite(self._t_wall_end) and all(
+                    x.state in ("stopped", "failed") for x in self.reports.values()
+                ) and len(self.reports) == len(self.scenario.car_ids):
+                    self._t_wall_end = time.monotonic()
 
     def _progress_line(self) -> str:
         parts = []
@@ -184,7 +189,8 @@ class Launcher:
         if self.clock_mode == "virtual":  # the slowest car sets the pace
             t = min((r.t_s for r in self.reports.values() if math.isfinite(r.t_s)),
                     default=math.nan)
-            wall = time.monotonic() - self._t_wall_start
+            end = self._t_wall_end if math.isfinite(self._t_wall_end) else time.monotonic()
+            wall = end - self._t_wall_start
             return virtual_progress(t, t - self._t_sim_start, wall) + " | " + " | ".join(parts)
         return f"t = {t:7.2f} s | " + " | ".join(parts)
 

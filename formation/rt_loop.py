@@ -1,0 +1,239 @@
+"""The real-time loop of one car process (``--clock real``): the nominal grid, caught up when late.
+
+A car in this tool emulates a car with its own computer; the shared machine's scheduling noise
+belongs to the emulation, not to the system studied. So the loop runs the exact sampled-data
+system whatever the wall clock does:
+
+- ticks on the nominal grid t_k = k / f of the car's run clock: tick k samples, computes and
+  applies its input *at t_k* and holds it for exactly dt = 1 / f (the plant advances once per
+  tick, by dt; the observer's ZOH matrix Phi(dt) is constant, computed once);
+- a tick that wakes late is not skipped: it runs at once with t_k, and the following ticks run
+  back to back until the loop is on time again (catch-up). ``lateness_s`` in the timing table
+  (the wall time the tick ran minus t_k) says how far behind the loop was;
+- arrivals are stamped: a sample taken from the bus within ``ARRIVAL_TOL`` periods of a tick's
+  time counts as arrived by that time (it came during the wake-up latency, or before); one taken
+  later (a late, catching-up tick) is stamped with the actual time and waits for the first tick
+  whose time has passed it (`bus.subscription.PoseSubscriber.drain(now_s, arrival_s)`). A
+  follower therefore uses only the samples that had arrived by its tick's own time;
+- pre-roll publications are on their grid j / f_pub too (source time the nominal instant);
+- after start-up: ``gc.collect(); gc.freeze()`` (the start-up objects never scanned again).
+
+Whether the loop held real time is judged afterwards from the timing table
+(``formation/realtime.py``: late ticks and the largest lag, with documented bounds).
+
+Options where the system permits (environment of the car process, inherited from
+``formation run``; default: none, a normal time-sharing process):
+
+- ``FORMATION_RT_PRIORITY=N`` (1..99): SCHED_FIFO at priority N (needs root or CAP_SYS_NICE;
+  a refusal is logged and the run goes on). A FIFO process that overloads a core starves
+  everything below it; the kernel's RT throttling (``sched_rt_runtime_us``) still leaves 5 %.
+- ``FORMATION_RT_CPUS=0,1``: CPU affinity of the car process.
+"""
+
+from __future__ import annotations
+
+import gc
+import logging
+import math
+import os
+import time
+from collections.abc import Mapping
+from typing import Any, Protocol
+
+import numpy as np
+
+from agents.car import Car, TickRecord
+from agents.config import SimConfig
+from bus.clock import RunClock
+from bus.session import StopFlag
+
+log = logging.getLogger("formation.car")
+
+ARRIVAL_TOL = 0.5  # of a control period: a sample taken this soon after t_k arrived by t_k
+LONG_SLEEP_S = 0.05  # sleeps longer than this wait on the stop flag (interruptible), s
+ENV_PRIORITY = "FORMATION_RT_PRIORITY"
+ENV_CPUS = "FORMATION_RT_CPUS"
+
+
+class RealtimeCarProcess(Protocol):
+    """What the loop needs from ``formation.car_process.CarProcess``."""
+
+    sim: SimConfig
+    car: Car
+    car_id: str
+    preroll_s: float
+    chunk_s: float
+    report_s: float
+    stop: StopFlag
+    tables: Any
+    state: str
+    t_last: float
+    stale_ticks: int
+    clock_offset_s: float
+    clock_drift_ppm: float
+
+    def receive(self, t_tick_s: float, t_arrival_s: float) -> None:
+        """Take the bus's samples (stamped t_arrival_s) and insert those due at t_tick_s."""
+
+    def publish_pose(self, t_s: float, y: np.ndarray) -> None:
+        """Publish a measured position with source time t_s."""
+
+    def periodic(self, state: str, rec: TickRecord | None) -> None:
+        """Report progress, check control messages and the supervisor."""
+
+    def flush_tables(self) -> None:
+        """Send the buffered rows as telemetry chunks."""
+
+
+def apply_rt_options(env: Mapping[str, str]) -> list[str]:
+    """Apply ``FORMATION_RT_PRIORITY`` / ``FORMATION_RT_CPUS``; what was applied (for the log).
+
+    Raises ValueError (naming the variable) on a malformed value; a refusal by the system
+    (permissions) is logged as a warning and not raised.
+    """
+    done: list[str] = []
+    cpus = env.get(ENV_CPUS, "").strip()
+    if cpus:
+        try:
+            ids = {int(c) for c in cpus.split(",") if c.strip()}
+        except ValueError as exc:
+            raise ValueError(f"{ENV_CPUS}={cpus!r}: expected CPU numbers such as 0,1") from exc
+        if not ids or min(ids) < 0:
+            raise ValueError(f"{ENV_CPUS}={cpus!r}: expected CPU numbers such as 0,1")
+        try:
+            os.sched_setaffinity(0, ids)
+            done.append(f"affinity {sorted(ids)}")
+        except OSError as exc:
+            log.warning("%s=%s refused by the system: %s", ENV_CPUS, cpus, exc)
+    prio = env.get(ENV_PRIORITY, "").strip()
+    if prio:
+        try:
+            p = int(prio)
+        except ValueError as exc:
+            raise ValueError(f"{ENV_PRIORITY}={prio!r}: expected an integer 1..99") from exc
+        if not 1 <= p <= 99:
+            raise ValueError(f"{ENV_PRIORITY}={prio!r}: expected an integer 1..99")
+        try:
+            n = _fifo_all_threads(p)
+            done.append(f"SCHED_FIFO {p} ({n} threads)")
+        except OSError as exc:
+            log.warning("%s=%s refused by the system: %s (running time-shared)",
+                        ENV_PRIORITY, prio, exc)
+    return done
+
+
+def _fifo_all_threads(priority: int) -> int:
+    """SCHED_FIFO for every thread of this process (Zenoh's I/O threads too); how many.
+
+    ``sched_setscheduler(0, ...)`` would change the calling thread only (Linux): a FIFO control
+    loop whose session threads stay time-shared gets its samples late and loses some under load.
+    """
+    tids = [int(t) for t in os.listdir("/proc/self/task")] if os.path.isdir("/proc/self/task") \
+        else [0]
+    param = os.sched_param(priority)
+    n = 0
+    for tid in tids:
+        try:
+            os.sched_setscheduler(tid, os.SCHED_FIFO, param)
+            n += 1
+        except ProcessLookupError:  # a thread that has just ended
+            continue
+    return n
+
+
+def sleep_until(clock: RunClock, stop: StopFlag, t_run_s: float) -> None:
+    """Sleep until the run clock reads ``t_run_s`` (absolute deadline, no drift).
+
+    Short sleeps (a control period) use time.sleep, the more precise here; long ones wait on
+    the stop flag, so SIGINT/SIGTERM end them at once.
+    """
+    delay = clock.seconds_until(t_run_s)
+    if delay > LONG_SLEEP_S:
+        stop.wait(delay)
+    elif delay > 0:
+        time.sleep(delay)
+
+
+def arrival_stamp(t_now_s: float, t_tick_s: float, tol_s: float) -> float:
+    """The arrival stamp of samples taken at t_now_s by the tick of time t_tick_s (s)."""
+    return t_tick_s if t_now_s - t_tick_s <= tol_s else t_now_s
+
+
+def preroll_realtime(proc: RealtimeCarProcess, clock: RunClock) -> bool:
+    """Publish the straight pre-roll on its grid until t = 0; False when stopped early."""
+    f_pub = proc.sim.timing.publish_rate_hz
+    tol = ARRIVAL_TOL / proc.sim.timing.control_rate_hz
+    j = math.ceil(max(-proc.preroll_s, clock.now()) * f_pub - 1e-9)
+    next_report = -math.inf
+    while j < 0:
+        t_pub = j / f_pub
+        sleep_until(clock, proc.stop, t_pub)
+        if proc.stop.is_set():
+            return False
+        t_now = clock.now()
+        if t_now >= 0.0:
+            break
+        proc.receive(t_pub, arrival_stamp(t_now, t_pub, tol))
+        proc.publish_pose(t_pub, proc.car.measured_position(t_pub))
+        proc.t_last = t_pub
+        if t_pub >= next_report:
+            proc.periodic("preroll", None)
+            next_report = t_pub + proc.report_s
+        j += 1
+    return True
+
+
+def run_realtime(proc: RealtimeCarProcess, clock: RunClock) -> None:
+    """The control loop on the nominal grid (module docstring); rows into ``proc.tables``."""
+    tm = proc.sim.timing
+    f_ctrl, f_pub = tm.control_rate_hz, tm.publish_rate_hz
+    dt = 1.0 / f_ctrl
+    tol = ARRIVAL_TOL * dt
+    n_ticks = int(round(tm.duration_s * f_ctrl))
+    substeps = int(tm.rk4_substeps)
+    ticks_per_chunk = max(1, int(round(proc.chunk_s * f_ctrl)))
+    ticks_per_report = max(1, int(round(proc.report_s * f_ctrl)))
+    car = proc.car
+    car.start(0.0)
+    proc.state = "running"
+    skewed = proc.clock_offset_s != 0.0 or proc.clock_drift_ppm != 0.0
+    rate = 1.0 + proc.clock_drift_ppm * 1e-6  # car clock seconds per run-clock second
+    offset = proc.clock_offset_s
+    next_pub = 0
+    cars_rows, timing_rows = proc.tables.cars, proc.tables.timing
+    perf, now, stop = time.perf_counter, clock.now, proc.stop
+    receive, publish = proc.receive, proc.publish_pose
+    gc.collect()
+    gc.freeze()  # start-up objects: never scanned again
+    for k in range(n_ticks):
+        t_k = k * dt
+        delay = clock.seconds_until(t_k)
+        if delay > 0:
+            if delay > LONG_SLEEP_S:
+                stop.wait(delay)
+            else:
+                time.sleep(delay)
+        t_now = now()
+        c0 = perf()
+        receive(t_k, t_k if t_now - t_k <= tol else t_now)
+        rec = car.tick(t_k, dt, substeps)
+        t_applied = now()
+        if next_pub / f_pub <= t_k + 1e-9:
+            publish(t_k, rec.y_meas)
+            next_pub = math.floor(t_k * f_pub + 1e-9) + 1
+        compute = perf() - c0
+        proc.stale_ticks += rec.stale
+        row = rec.row()
+        if skewed:  # the table's time is the true run clock (ground truth for analysis)
+            row = ((row[0] - offset) / rate, *row[1:])
+        cars_rows.append(row)
+        timing_rows.append((k, t_k, t_now - t_k, compute, t_applied - t_now, 0.0))
+        proc.t_last = t_k
+        if (k + 1) % ticks_per_chunk == 0:
+            proc.flush_tables()
+            cars_rows, timing_rows = proc.tables.cars, proc.tables.timing
+        if (k + 1) % ticks_per_report == 0:
+            proc.periodic("running", rec)
+        if stop.is_set():
+            break
+    gc.unfreeze()
