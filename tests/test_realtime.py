@@ -1,0 +1,141 @@
+"""Overload is never silent (formation/realtime.py) and the real-time loop's input rule
+(formation/rt_loop.py, bus/subscription.py): a follower uses only the samples that had arrived
+by its tick's own time.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from bus.messages import PoseSample
+from bus.session import EmbeddedRouter, open_session
+from bus.subscription import PosePublisher, PoseSubscriber
+from formation.realtime import (
+    EXIT_NOT_REALTIME,
+    LAG_BOUND_S,
+    LATE_FRACTION_MAX,
+    check_realtime,
+    realtime_metrics,
+)
+from formation.rt_loop import ENV_CPUS, ENV_PRIORITY, apply_rt_options, arrival_stamp
+from tests.e2e_util import SCENARIOS, launch, wait_exit
+
+
+def _timing(lateness: np.ndarray, rate_hz: float = 1000.0) -> dict[str, np.ndarray]:
+    n = lateness.size
+    t = np.arange(n) / rate_hz
+    return {"tick": np.arange(n, dtype=float), "t_s": t, "lateness_s": lateness,
+            "compute_s": np.full(n, 5e-5), "sample_to_actuation_s": np.full(n, 1e-5),
+            "missed": np.zeros(n)}
+
+
+# --------------------------------------------------------------------------- verdict
+def test_a_car_on_time_holds_real_time() -> None:
+    rng = np.random.default_rng(1)
+    rt = realtime_metrics({"L": _timing(rng.uniform(0, 2e-4, 5000))}, {"L": 1000.0})
+    assert rt["ok"] is True and rt["cars"]["L"]["ok"] is True
+    assert rt["cars"]["L"]["late_ticks"] == 0
+    assert rt["cars"]["L"]["tick_period_max_s"] < 1.3e-3
+
+
+def test_too_many_late_ticks_or_one_long_lag_fail() -> None:
+    n = 10000
+    lat = np.zeros(n)
+    lat[: int(n * LATE_FRACTION_MAX) + 5] = 1.5e-3  # just over the late-tick bound
+    one_lag = np.zeros(n)
+    one_lag[500] = LAG_BOUND_S * 1.2  # a single stall beyond the lag bound
+    rt = realtime_metrics({"A": _timing(lat), "B": _timing(one_lag), "C": _timing(np.zeros(n))},
+                          {"A": 1e3, "B": 1e3, "C": 1e3})
+    assert rt["ok"] is False
+    assert not rt["cars"]["A"]["ok"] and not rt["cars"]["B"]["ok"] and rt["cars"]["C"]["ok"]
+    assert rt["cars"]["A"]["late_fraction"] > LATE_FRACTION_MAX
+
+
+def test_skipped_deadlines_of_old_run_directories_count_as_late() -> None:
+    table = _timing(np.zeros(1000))
+    table["missed"][10] = 50.0  # the old loop skipped 50 deadlines before tick 10
+    car = realtime_metrics({"L": table}, {"L": 1000.0})["cars"]["L"]
+    assert car["late_ticks"] == 50 and car["ticks"] == 1050 and not car["ok"]
+
+
+def test_a_car_without_timing_fails() -> None:
+    rt = realtime_metrics({}, {"L": 1000.0})
+    assert rt["ok"] is False and rt["cars"]["L"]["ticks"] == 0
+
+
+def test_the_warning_names_the_cars_and_strict_exits_3() -> None:
+    rt = realtime_metrics({"L": _timing(np.zeros(100)), "F2": _timing(np.full(100, 0.2))},
+                          {"L": 1e3, "F2": 1e3})
+    said: list[str] = []
+    assert check_realtime({"realtime": rt}, False, said.append) == 0
+    assert check_realtime({"realtime": rt}, True, said.append) == EXIT_NOT_REALTIME
+    assert "real time" in said[0] and "F2" in said[0] and "L (" not in said[0]
+    quiet: list[str] = []
+    ok = realtime_metrics({"L": _timing(np.zeros(100))}, {"L": 1e3})
+    assert check_realtime({"realtime": ok}, True, quiet.append) == 0 and not quiet
+    assert check_realtime({}, True, quiet.append) == EXIT_NOT_REALTIME and quiet
+
+
+def test_rt_options_are_validated() -> None:
+    assert apply_rt_options({}) == []
+    for env in ({ENV_PRIORITY: "x"}, {ENV_PRIORITY: "0"}, {ENV_PRIORITY: "100"},
+                {ENV_CPUS: "a,b"}, {ENV_CPUS: "-1"}):
+        with pytest.raises(ValueError, match=next(iter(env))):
+            apply_rt_options(env)
+
+
+def test_arrival_stamp_rule() -> None:
+    assert arrival_stamp(1.0002, 1.0, 5e-4) == 1.0  # woke on time: arrived by the tick
+    assert arrival_stamp(1.0070, 1.0, 5e-4) == 1.0070  # a late tick: stamped as it is
+
+
+# --------------------------------------------------------------------------- on the bus
+@pytest.mark.integration
+def test_a_sample_taken_by_a_late_tick_waits_for_a_tick_past_its_arrival() -> None:
+    with EmbeddedRouter() as router, open_session(router.peer_settings()) as s:
+        sub = PoseSubscriber(s, "formation/t9/car/L/pose", "L")
+        pub = PosePublisher(s, "formation/t9/car/L/pose")
+        try:
+            assert pub.wait_for_subscribers(5.0)
+            pub.put(PoseSample(car_id="L", seq=0, t_source_s=0.9, x_m=1.0, y_m=2.0))
+            deadline = time.monotonic() + 5.0
+            held: list = []
+            while time.monotonic() < deadline and not sub.pending:
+                held += sub.drain(1.0, arrival_s=1.5)  # tick t = 1.0 running at 1.5
+                time.sleep(0.002)
+            assert held == [] and sub.pending == 1
+            assert sub.drain(1.001, arrival_s=1.5001) == []  # still before its arrival
+            got = sub.drain(1.5, arrival_s=1.5)
+            assert len(got) == 1
+            assert got[0].t_arrival_s == 1.5 and got[0].t_receive_s == 1.5
+            log = sub.take_log()
+            assert log["t_arrival_s"].tolist() == [1.5] and log["t_receive_s"].tolist() == [1.5]
+        finally:
+            pub.close()
+            sub.close()
+
+
+@pytest.mark.integration
+def test_an_overloaded_run_warns_and_strict_exits_3(tmp_path: Path) -> None:
+    # 20 kHz control: a tick costs more than its 50 us period on any machine here, so the
+    # loop falls behind (and catches up after the end): the run must say so.
+    text = (SCENARIOS / "paper.toml").read_text()
+    assert "control_rate_hz = 1000.0" in text
+    path = tmp_path / "overload.toml"
+    path.write_text(text.replace("control_rate_hz = 1000.0", "control_rate_hz = 20000.0"))
+    run = launch(path, tmp_path / "run", "--duration", "0.5", "--strict-realtime")
+    rc = wait_exit(run, 120)
+    err = run.stderr()
+    assert rc == EXIT_NOT_REALTIME, f"{rc}\n{run.stdout()[-2000:]}\n{err[-2000:]}"
+    assert "real time" in err and "L (" in err and "F1 (" in err
+    metrics = json.loads((tmp_path / "run" / "metrics.json").read_text())
+    rt = metrics["realtime"]
+    assert rt["ok"] is False
+    for car in ("L", "F1"):
+        assert rt["cars"][car]["ticks"] == 10000  # caught up: every tick ran, none skipped
+        assert rt["cars"][car]["lag_max_s"] > LAG_BOUND_S
