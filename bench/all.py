@@ -12,7 +12,8 @@ import subprocess
 import sys
 
 BENCHES = ["bench.bench_tick", "bench.bench_history", "bench.bench_bus", "bench.bench_rundir"]
-SLOW = ["bench.bench_paper_e2e"]
+RUNTIME = ["bench.bench_runtime"]  # issue 9: tick CPU, late ticks and virtual speed vs chain
+SLOW = ["bench.bench_paper_e2e", *RUNTIME]
 
 
 def main(argv: list[str] | None = None) -> int:

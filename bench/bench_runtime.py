@@ -1,0 +1,279 @@
+"""Runtime benchmarks of distributed runs (issue 9): real-time loop cost, late ticks, virtual clock.
+
+    .venv/bin/python -m bench.bench_runtime [--only tick|late|virtual] [--duration S]
+        [--chains 1,5,10,20] [--rates 1000,250] [--out DIR]
+
+- ``tick``: CPU time (user + system, from /proc/<pid>/stat; not wall time) per 1 kHz tick of each
+  car process of the paper pair in real time, over the running phase, against the one-process
+  tight loop (``agents.harness.simulate``, process CPU time per car-tick). The car process's
+  figure holds everything it does per tick (bus drain, tick, telemetry rows and chunks, status
+  reports, Zenoh's own threads). With ``--spy`` also what dominates (py-spy, if installed).
+- ``late``: the late-tick fraction (formation/realtime.py: ticks that ran a period or more after
+  their deadline) and the largest lag against the chain length (followers 1, 5, 10, 20), at
+  1 kHz and 250 Hz, real time: a table and ``late_ticks.png``.
+- ``virtual``: the virtual clock's speed factor (simulated s per wall s over the cars' run,
+  from the launcher's progress) against the chain length, and ``virtual_speed.png``.
+
+Chains are chain5.toml's options with n followers (scenarios/chain<n>.toml is used when it
+exists). Every figure depends on the machine's load: the output starts with ``uptime``; take
+figures under ``flock /tmp/formation-timing.lock`` and say what else ran.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import re
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+SCENARIOS = ROOT / "scenarios"
+CLK_TCK = os.sysconf("SC_CLK_TCK")
+_SPEED = re.compile(r"sim t = +([-0-9.]+) s, +([0-9.]+) x real time")
+
+
+def chain_scenario(n: int, rate_hz: float, directory: Path) -> Path:
+    """A chain of n followers (chain5.toml's options) at ``rate_hz`` control, written to disk."""
+    shipped = SCENARIOS / f"chain{n}.toml"
+    if n == 1:
+        text = (SCENARIOS / "paper.toml").read_text()
+    elif shipped.exists():
+        text = shipped.read_text()
+    else:
+        text = (SCENARIOS / "chain5.toml").read_text()
+        head = text.split('[[cars]]\nid = "F1"')[0]
+        ids = ["L"] + [f"F{i}" for i in range(1, n + 1)]
+        text = head.replace('name = "chain5"', f'name = "chain{n}"') + "".join(
+            f'[[cars]]\nid = "{ids[i]}"\nrole = "follower"\nfollows = "{ids[i - 1]}"\n\n'
+            for i in range(1, n + 1)
+        )
+    text = re.sub(r"(?m)^control_rate_hz = [0-9.]+", f"control_rate_hz = {rate_hz!r}", text)
+    if "control_rate_hz" not in text:
+        text = text.replace("[scenario]\n", f"[scenario]\ncontrol_rate_hz = {rate_hz!r}\n", 1)
+    path = directory / f"chain{n}_{int(rate_hz)}.toml"
+    path.write_text(text)
+    return path
+
+
+def _formation(*args: str, env: dict[str, str] | None = None) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([sys.executable, "-m", "formation", *args], cwd=ROOT, text=True,
+                          capture_output=True, env={**os.environ, **(env or {})})
+
+
+def _cpu_s(pid: int) -> float | None:
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except OSError:
+        return None
+    return (int(fields[11]) + int(fields[12])) / CLK_TCK  # utime + stime
+
+
+def _uptime() -> str:
+    return subprocess.run(["uptime"], text=True, capture_output=True).stdout.strip()
+
+
+# --------------------------------------------------------------------------- tick CPU
+def bench_tick(duration_s: float, work: Path, spy: bool) -> None:
+    """CPU per tick of the paper pair's car processes vs the tight loop."""
+    from agents.harness import simulate
+    from formation.inprocess import _with_duration, build_links
+    from formation.scenario import load_scenario
+
+    scn = load_scenario(SCENARIOS / "paper.toml")
+    cfg = _with_duration(scn.to_sim_config(), 10.0)
+    c0 = time.process_time()
+    simulate(cfg, build_links(scn))
+    tight_us = (time.process_time() - c0) / (2 * 10_000) * 1e6
+
+    out = work / "tick"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "formation", "run", str(SCENARIOS / "paper.toml"), "--out",
+         str(out), "--duration", str(duration_s), "--quiet"],
+        cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+    )
+    pids: dict[str, int] = {}
+    first: dict[str, tuple[float, float]] = {}
+    last: dict[str, tuple[float, float]] = {}
+    spy_txt: str | None = None
+    while proc.poll() is None:
+        try:
+            pids = json.loads((out / "log" / "processes.json").read_text())
+        except (OSError, ValueError):
+            time.sleep(0.1)
+            continue
+        running = (out / "cars" / "F1.csv").exists()
+        for name in ("car-L", "car-F1"):
+            if name in pids and running:
+                cpu = _cpu_s(pids[name])
+                if cpu is not None:
+                    first.setdefault(name, (time.monotonic(), cpu))
+                    last[name] = (time.monotonic(), cpu)
+        if spy and running and spy_txt is None and _py_spy() and "car-F1" in pids:
+            spy_txt = _spy(pids["car-F1"], min(10.0, duration_s / 2))
+        time.sleep(0.2)
+    print(f"{_uptime()}")
+    print(f"tight loop (harness, one process): {tight_us:.1f} us CPU per car-tick")
+    for name in ("car-L", "car-F1"):
+        if name in first and name in last and last[name][0] > first[name][0] + 1.0:
+            (w0, c0_), (w1, c1) = first[name], last[name]
+            per_tick = (c1 - c0_) / ((w1 - w0) * 1000.0) * 1e6
+            print(f"{name}: {per_tick:.1f} us CPU per 1 kHz tick in real time "
+                  f"({per_tick / tight_us:.1f} x the tight loop), over {w1 - w0:.1f} s")
+    try:
+        rt = json.loads((out / "metrics.json").read_text())["realtime"]
+        for car, v in rt["cars"].items():
+            print(f"  {car}: late {100 * (v['late_fraction'] or 0):.2f} %, lag max "
+                  f"{1e3 * (v['lag_max_s'] or 0):.2f} ms, tick period max "
+                  f"{1e3 * (v['tick_period_max_s'] or 0):.2f} ms")
+    except (OSError, KeyError, ValueError):
+        print("  (no metrics.json)")
+    if spy_txt:
+        print("what dominates car-F1 (py-spy, share of its samples, main thread):")
+        print(spy_txt)
+
+
+def _py_spy() -> str | None:
+    """py-spy next to this interpreter (the venv) or on PATH."""
+    here = Path(sys.executable).parent / "py-spy"
+    return str(here) if here.exists() else shutil.which("py-spy")
+
+
+def _spy(pid: int, seconds: float) -> str:
+    with tempfile.NamedTemporaryFile(suffix=".txt") as f:
+        subprocess.run([str(_py_spy()), "record", "-p", str(pid), "-d", str(int(seconds)),
+                        "-r", "250", "-f", "raw", "-o", f.name], capture_output=True)
+        lines = Path(f.name).read_text().splitlines()
+    own: dict[str, int] = {}
+    total = 0
+    for line in lines:
+        stack, _, n = line.rpartition(" ")
+        if "run_realtime" not in stack:
+            continue  # other threads (Zenoh's, idle)
+        total += int(n)
+        frames = stack.split(";")
+        i = next(i for i, fr in enumerate(frames) if fr.startswith("run_realtime"))
+        key = frames[i + 1].split(" (")[0] if i + 1 < len(frames) else "run_realtime (self)"
+        if "sleep" in key or "wait" in key:
+            key = "sleeping until the next tick"
+        own[key] = own.get(key, 0) + int(n)
+    rows = sorted(own.items(), key=lambda kv: -kv[1])[:8]
+    return "\n".join(f"  {100 * n / max(total, 1):5.1f} %  {k}" for k, n in rows)
+
+
+# --------------------------------------------------------------------------- late ticks
+def bench_late(chains: list[int], rates: list[float], duration_s: float, work: Path) -> None:
+    """Late-tick fraction vs chain length, real time."""
+    print(_uptime())
+    results: dict[float, list[tuple[int, float, float, float, bool]]] = {}
+    print(f"{'followers':>9} {'rate [Hz]':>9} {'late max [%]':>12} {'late mean [%]':>13} "
+          f"{'lag max [ms]':>12} {'ok':>4}")
+    for rate in rates:
+        for n in chains:
+            path = chain_scenario(n, rate, work)
+            out = work / f"late_{n}_{int(rate)}"
+            _formation("run", str(path), "--out", str(out), "--duration", str(duration_s),
+                       "--quiet")
+            try:
+                rt = json.loads((out / "metrics.json").read_text())["realtime"]
+            except (OSError, KeyError, ValueError):
+                print(f"{n:>9} {rate:>9g}  (no metrics.json: the run failed)")
+                continue
+            fr = [v["late_fraction"] or 0.0 for v in rt["cars"].values()]
+            lag = max(v["lag_max_s"] or 0.0 for v in rt["cars"].values())
+            row = (n, 100 * max(fr), 100 * sum(fr) / len(fr), 1e3 * lag, bool(rt["ok"]))
+            results.setdefault(rate, []).append(row)
+            print(f"{n:>9} {rate:>9g} {row[1]:>12.2f} {row[2]:>13.2f} {row[3]:>12.1f} "
+                  f"{'yes' if row[4] else 'NO':>4}", flush=True)
+    _plot(results, "followers", "late ticks, worst car [%]", work.parent / "late_ticks.png",
+          log=True)
+
+
+# --------------------------------------------------------------------------- virtual clock
+def bench_virtual(chains: list[int], duration_s: float, work: Path) -> None:
+    """Virtual clock speed factor vs chain length."""
+    print(_uptime())
+    print(f"{'followers':>9} {'speed [x real time]':>20} {'wall [s]':>9}")
+    rows = []
+    for n in chains:
+        path = chain_scenario(n, 1000.0, work)
+        out = work / f"virtual_{n}"
+        t0 = time.monotonic()
+        res = _formation("run", str(path), "--out", str(out), "--duration", str(duration_s),
+                         "--clock", "virtual")
+        wall = time.monotonic() - t0
+        speeds = _SPEED.findall(res.stdout)
+        if res.returncode != 0 or not speeds:
+            print(f"{n:>9}  failed (exit {res.returncode}): {res.stderr[-300:]}")
+            continue
+        speed = float(speeds[-1][1])
+        rows.append((n, speed, speed, 0.0, True))
+        print(f"{n:>9} {speed:>20.2f} {wall:>9.1f}", flush=True)
+    _plot({1000.0: rows}, "followers", "speed [simulated s / wall s]",
+          work.parent / "virtual_speed.png", log=False, one=True)
+
+
+def _plot(results: dict[float, list[tuple[int, float, float, float, bool]]], xlabel: str,
+          ylabel: str, path: Path, log: bool, one: bool = False) -> None:
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        return
+    fig, ax = plt.subplots(figsize=(5, 3.5))
+    for rate, rows in results.items():
+        if rows:
+            ax.plot([r[0] for r in rows], [max(r[1], 1e-3) if log else r[1] for r in rows],
+                    "o-", label=None if one else f"{rate:g} Hz")
+    if one:
+        ax.axhline(1.0, color="grey", lw=0.8, ls="--")
+    else:
+        ax.axhline(1.0, color="grey", lw=0.8, ls="--", label="1 % bound")
+        ax.legend()
+    if log:
+        ax.set_yscale("log")
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
+    ax.grid(True, alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    print(f"figure: {path}")
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--only", choices=("tick", "late", "virtual"), default=None)
+    ap.add_argument("--duration", type=float, default=10.0, help="run length, s (default 10)")
+    ap.add_argument("--chains", default="1,5,10,20", help="followers per chain")
+    ap.add_argument("--rates", default="1000,250", help="control rates for --only late, Hz")
+    ap.add_argument("--out", default=None, help="directory for runs and figures")
+    ap.add_argument("--spy", action="store_true", help="py-spy the follower (tick)")
+    args = ap.parse_args(argv)
+    chains = [int(c) for c in args.chains.split(",")]
+    rates = [float(r) for r in args.rates.split(",")]
+    base = Path(args.out) if args.out else Path(tempfile.mkdtemp(prefix="bench-runtime-"))
+    work = base / "runs"
+    work.mkdir(parents=True, exist_ok=True)
+    if args.only in (None, "tick"):
+        print("===== CPU per tick in a real-time car process")
+        bench_tick(args.duration, work, args.spy)
+    if args.only in (None, "late"):
+        print("===== late ticks vs chain length (real time)")
+        bench_late(chains, rates, args.duration, work)
+    if args.only in (None, "virtual"):
+        print("===== virtual clock speed vs chain length")
+        bench_virtual(chains, args.duration, work)
+    print(f"runs in {work}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
