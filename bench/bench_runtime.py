@@ -83,6 +83,7 @@ def bench_tick(duration_s: float, work: Path, spy: bool) -> None:
     """CPU per tick of the paper pair's car processes vs the tight loop."""
     from agents.harness import simulate
     from formation.inprocess import _with_duration, build_links
+    from formation.rundir import table_exists
     from formation.scenario import load_scenario
 
     scn = load_scenario(SCENARIOS / "paper.toml")
@@ -107,7 +108,7 @@ def bench_tick(duration_s: float, work: Path, spy: bool) -> None:
         except (OSError, ValueError):
             time.sleep(0.1)
             continue
-        running = (out / "cars" / "F1.csv").exists()
+        running = table_exists(out / "cars" / "F1.parquet")
         for name in ("car-L", "car-F1"):
             if name in pids and running:
                 cpu = _cpu_s(pids[name])

@@ -122,8 +122,8 @@ def test_a_sample_taken_by_a_late_tick_waits_for_a_tick_past_its_arrival() -> No
 
 @pytest.mark.integration
 def test_an_overloaded_run_warns_and_strict_exits_3(tmp_path: Path) -> None:
-    # 20 kHz control: a tick costs more than its 50 us period on any machine here, so the
-    # loop falls behind (and catches up after the end): the run must say so.
+    # 20 kHz control: a tick costs about its 50 us period or more here, so the loop falls
+    # behind again and again (and catches up after the end): the run must say so.
     text = (SCENARIOS / "paper.toml").read_text()
     assert "control_rate_hz = 1000.0" in text
     path = tmp_path / "overload.toml"
@@ -137,5 +137,7 @@ def test_an_overloaded_run_warns_and_strict_exits_3(tmp_path: Path) -> None:
     rt = metrics["realtime"]
     assert rt["ok"] is False
     for car in ("L", "F1"):
-        assert rt["cars"][car]["ticks"] == 10000  # caught up: every tick ran, none skipped
-        assert rt["cars"][car]["lag_max_s"] > LAG_BOUND_S
+        c = rt["cars"][car]
+        assert c["ticks"] == 10000 and c["skipped_ticks"] == 0  # caught up, none skipped
+        assert not c["ok"]
+        assert c["late_fraction"] > LATE_FRACTION_MAX or c["lag_max_s"] > LAG_BOUND_S
