@@ -54,8 +54,9 @@ import numpy as np
 import zenoh
 
 from agents.car import TELEMETRY_COLUMNS, Car, TickRecord
+from agents.config import preroll_s
 from agents.delayed_reference import PositionSample
-from agents.harness import chain_order, default_preroll_s
+from agents.plant import sensor_rng
 from agents.references import make_reference
 from bus.clock import RunClock
 from bus.config import BusSettings, split_endpoints
@@ -65,7 +66,6 @@ from bus.liveliness import LivelinessWatcher, declare_car_token
 from bus.messages import Control, PoseSample
 from bus.session import StopFlag, install_signal_handlers, open_session, undeclare_quietly
 from bus.subscription import (
-    LINK_COLUMNS,
     MessageSubscriber,
     PosePublisher,
     PoseSubscriber,
@@ -82,6 +82,7 @@ from formation.virtual_clock import (
     horizon_wait_s,
     run_virtual,
 )
+from linklog import LINK_COLUMNS
 
 log = logging.getLogger("formation.car")
 
@@ -171,16 +172,9 @@ class CarProcess:
         timing = sim.timing if duration_s is None else replace(sim.timing, duration_s=duration_s)
         self.sim = replace(sim, timing=timing)
         self.cfg = next(c for c in self.sim.cars if c.car_id == car_id)
-        chain_order(self.sim.cars)  # validates the formation
-        index = [c.car_id for c in self.sim.cars].index(car_id)  # the harness's noise index
-        rng = np.random.default_rng(
-            np.random.SeedSequence([int(self.sim.seed), int(self.cfg.seed), index])
-        )
         reference = make_reference(self.sim.reference) if self.cfg.role == "leader" else None
-        self.car = Car(self.cfg, reference, rng)
-        self.preroll_s = (
-            default_preroll_s(self.sim) if timing.preroll_s is None else float(timing.preroll_s)
-        )
+        self.car = Car(self.cfg, reference, sensor_rng(self.sim, car_id))  # as the harness does
+        self.preroll_s = preroll_s(self.sim)
         clock_cfg = scenario.car(car_id).clock
         self.clock_offset_s = float(clock_cfg.offset_s)
         self.clock_drift_ppm = float(clock_cfg.drift_ppm)
