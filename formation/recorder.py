@@ -367,7 +367,8 @@ def finalize_run(
     eps = {c.car_id: c.clutch_eps_s for c in cars}
     links = run.read_links()
     guards = {c: r.guards for c, r in reports.items() if r.guards}
-    history = {c: r.history_outcomes for c, r in reports.items() if r.history_outcomes}
+    history = {c: r.history_outcomes for c, r in reports.items() if r.history_outcomes
+               or scenario.car(c).follows is None}  # a leader's {} as in --inprocess
     rejected: dict[tuple[str, str], dict[str, int]] = {}
     for c, r in reports.items():
         pred = scenario.car(c).follows

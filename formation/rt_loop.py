@@ -15,7 +15,8 @@ system whatever the wall clock does:
   later (a late, catching-up tick) is stamped with the actual time and waits for the first tick
   whose time has passed it (`bus.subscription.PoseSubscriber.drain(now_s, arrival_s)`). A
   follower therefore uses only the samples that had arrived by its tick's own time;
-- pre-roll publications are on their grid j / f_pub too (source time the nominal instant);
+- the pre-roll runs on the control grid too (drained every period, published at the publish
+  instants, source time the nominal instant);
 - after start-up: ``gc.collect(); gc.freeze()`` (the start-up objects never scanned again).
 
 Whether the loop held real time is judged afterwards from the timing table
@@ -28,6 +29,8 @@ Options where the system permits (environment of the car process, inherited from
   a refusal is logged and the run goes on). A FIFO process that overloads a core starves
   everything below it; the kernel's RT throttling (``sched_rt_runtime_us``) still leaves 5 %.
 - ``FORMATION_RT_CPUS=0,1``: CPU affinity of the car process.
+- ``FORMATION_RT_GC_FREEZE=0``: no ``gc.freeze()`` (diagnostics: shows the collector's pauses,
+  logged per generation at the end of every run either way).
 """
 
 from __future__ import annotations
@@ -51,8 +54,10 @@ log = logging.getLogger("formation.car")
 
 ARRIVAL_TOL = 0.5  # of a control period: a sample taken this soon after t_k arrived by t_k
 LONG_SLEEP_S = 0.05  # sleeps longer than this wait on the stop flag (interruptible), s
+GC_PAUSE_WARN_S = 0.002  # a longer collector pause is logged as a warning, s
 ENV_PRIORITY = "FORMATION_RT_PRIORITY"
 ENV_CPUS = "FORMATION_RT_CPUS"
+ENV_GC_FREEZE = "FORMATION_RT_GC_FREEZE"
 
 
 class RealtimeCarProcess(Protocol):
@@ -141,6 +146,51 @@ def _fifo_all_threads(priority: int) -> int:
     return n
 
 
+class GcPauses:
+    """Garbage-collector pauses of this process, per generation (``gc.callbacks``; cheap).
+
+    A full (generation 2) collection of a car process's ~40 000 start-up objects takes 10-30 ms;
+    without ``gc.freeze()`` one comes every few seconds and stalls the loop (issue 9's 10 ms
+    latency cluster). The loop logs ``summary()`` at its end.
+    """
+
+    def __init__(self) -> None:
+        self.count = [0, 0, 0]
+        self.max_s = [0.0, 0.0, 0.0]
+        self._t0 = 0.0
+
+    def __call__(self, phase: str, info: dict[str, int]) -> None:
+        if phase == "start":
+            self._t0 = time.perf_counter()
+            return
+        g = min(int(info.get("generation", 2)), 2)
+        d = time.perf_counter() - self._t0
+        self.count[g] += 1
+        if d > self.max_s[g]:
+            self.max_s[g] = d
+
+    def __enter__(self) -> GcPauses:
+        gc.callbacks.append(self)
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        if self in gc.callbacks:
+            gc.callbacks.remove(self)
+
+    def summary(self) -> str:
+        """``gen0 n (max x ms), gen1 ..., gen2 ...``."""
+        return ", ".join(f"gen{g} {self.count[g]} (max {1e3 * self.max_s[g]:.2f} ms)"
+                         for g in range(3))
+
+
+def gc_freeze_enabled(env: Mapping[str, str]) -> bool:
+    """``FORMATION_RT_GC_FREEZE`` (default 1): 0 leaves the collector as it is (diagnostics)."""
+    text = env.get(ENV_GC_FREEZE, "1").strip()
+    if text not in ("0", "1"):
+        raise ValueError(f"{ENV_GC_FREEZE}={text!r}: expected 0 or 1")
+    return text == "1"
+
+
 def sleep_until(clock: RunClock, stop: StopFlag, t_run_s: float) -> None:
     """Sleep until the run clock reads ``t_run_s`` (absolute deadline, no drift).
 
@@ -160,42 +210,74 @@ def arrival_stamp(t_now_s: float, t_tick_s: float, tol_s: float) -> float:
 
 
 def preroll_realtime(proc: RealtimeCarProcess, clock: RunClock) -> bool:
-    """Publish the straight pre-roll on its grid until t = 0; False when stopped early."""
-    f_pub = proc.sim.timing.publish_rate_hz
-    tol = ARRIVAL_TOL / proc.sim.timing.control_rate_hz
-    j = math.ceil(max(-proc.preroll_s, clock.now()) * f_pub - 1e-9)
+    """Drive the straight pre-roll until t = 0 on the control grid; False when stopped early.
+
+    The bus is drained every control period (not only at publish instants: polling at the
+    publish rate quantised every pre-roll sample's arrival to the 10 ms publish period, the
+    "10 ms latency cluster" of about 1-2 % of a run's samples); the measured pre-roll position
+    is published at the publish instants j / f_pub (served by the first control instant at or
+    after each, source time that instant, as in the run).
+    """
+    tm = proc.sim.timing
+    f_pub, f_ctrl = tm.publish_rate_hz, tm.control_rate_hz
+    dt = 1.0 / f_ctrl
+    tol = ARRIVAL_TOL * dt
+    k = math.ceil(max(-proc.preroll_s, clock.now()) * f_ctrl - 1e-9)
+    next_pub = math.ceil(k * dt * f_pub - 1e-9)  # index of the next publish instant
     next_report = -math.inf
-    while j < 0:
-        t_pub = j / f_pub
-        sleep_until(clock, proc.stop, t_pub)
+    while k < 0:
+        t_k = k * dt
+        sleep_until(clock, proc.stop, t_k)
         if proc.stop.is_set():
             return False
         t_now = clock.now()
         if t_now >= 0.0:
             break
-        proc.receive(t_pub, arrival_stamp(t_now, t_pub, tol))
-        proc.publish_pose(t_pub, proc.car.measured_position(t_pub))
-        proc.t_last = t_pub
-        if t_pub >= next_report:
+        proc.receive(t_k, arrival_stamp(t_now, t_k, tol))
+        if next_pub / f_pub <= t_k + 1e-9:
+            proc.publish_pose(t_k, proc.car.measured_position(t_k))
+            next_pub = math.floor(t_k * f_pub + 1e-9) + 1
+        proc.t_last = t_k
+        if t_k >= next_report:
             proc.periodic("preroll", None)
-            next_report = t_pub + proc.report_s
-        j += 1
+            next_report = t_k + proc.report_s
+        k += 1
     return True
 
 
 def run_realtime(proc: RealtimeCarProcess, clock: RunClock) -> None:
     """The control loop on the nominal grid (module docstring); rows into ``proc.tables``."""
     tm = proc.sim.timing
-    f_ctrl, f_pub = tm.control_rate_hz, tm.publish_rate_hz
+    f_ctrl = tm.control_rate_hz
     dt = 1.0 / f_ctrl
     tol = ARRIVAL_TOL * dt
     n_ticks = int(round(tm.duration_s * f_ctrl))
     substeps = int(tm.rk4_substeps)
     ticks_per_chunk = max(1, int(round(proc.chunk_s * f_ctrl)))
     ticks_per_report = max(1, int(round(proc.report_s * f_ctrl)))
-    car = proc.car
-    car.start(0.0)
+    proc.car.start(0.0)
     proc.state = "running"
+    freeze = gc_freeze_enabled(os.environ)
+    if freeze:
+        gc.collect()
+        gc.freeze()  # start-up objects: never scanned again (no 10-30 ms full collections)
+    with GcPauses() as pauses:
+        _ticks(proc, clock, n_ticks, dt, tol, substeps, ticks_per_chunk, ticks_per_report)
+    (log.warning if max(pauses.max_s) > GC_PAUSE_WARN_S else log.info)(
+        "car %s: garbage collector pauses during the run (gc.freeze %s): %s", proc.car_id,
+        "on" if freeze else "off", pauses.summary())
+    if freeze:
+        gc.unfreeze()
+
+
+def _ticks(
+    proc: RealtimeCarProcess, clock: RunClock, n_ticks: int, dt: float, tol: float,
+    substeps: int, ticks_per_chunk: int, ticks_per_report: int,
+) -> None:
+    """The tick loop proper (see `run_realtime`)."""
+    tm = proc.sim.timing
+    f_pub = tm.publish_rate_hz
+    car = proc.car
     skewed = proc.clock_offset_s != 0.0 or proc.clock_drift_ppm != 0.0
     rate = 1.0 + proc.clock_drift_ppm * 1e-6  # car clock seconds per run-clock second
     offset = proc.clock_offset_s
@@ -203,8 +285,6 @@ def run_realtime(proc: RealtimeCarProcess, clock: RunClock) -> None:
     cars_rows, timing_rows = proc.tables.cars, proc.tables.timing
     perf, now, stop = time.perf_counter, clock.now, proc.stop
     receive, publish = proc.receive, proc.publish_pose
-    gc.collect()
-    gc.freeze()  # start-up objects: never scanned again
     for k in range(n_ticks):
         t_k = k * dt
         delay = clock.seconds_until(t_k)
@@ -236,4 +316,3 @@ def run_realtime(proc: RealtimeCarProcess, clock: RunClock) -> None:
             proc.periodic("running", rec)
         if stop.is_set():
             break
-    gc.unfreeze()

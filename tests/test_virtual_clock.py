@@ -1,11 +1,11 @@
 """The virtual clock (formation/virtual_clock.py): real car processes on a real Zenoh bus, in
 simulated time, must give exactly the one-process harness's result, and never deadlock.
 
-Equality is checked on what each side recorded: every telemetry column of ``cars/<id>.parquet``
-(except the error columns, which the distributed recorder computes from the CSV's 15-digit
-values) and every link table must be identical, and every car's error figures in metrics.json
-must agree to 1e-9 relative. The failure tests kill or freeze a car and require a clear error
-and no process left.
+Equality is checked on what each side recorded: every column of ``cars/<id>.parquet`` (the
+error columns too) and every link table must be identical; every car's error figures in
+metrics.json must agree to 1e-9 relative (the issue's bound) and, the tables being exact
+float64, the whole per-car and per-link metrics must in fact be identical. The failure tests
+kill or freeze a car and require a clear error and no process left.
 """
 
 from __future__ import annotations
@@ -92,9 +92,8 @@ def _assert_equal_runs(virtual: Path, inproc: Path, cars: list[str]) -> None:
         a = read_table(virtual / "cars" / f"{cid}.parquet")
         b = read_table(inproc / "cars" / f"{cid}.parquet")
         assert set(a) == set(b)
+        assert set(ERROR_COLUMNS) <= set(a)
         for col in a:
-            if col in ERROR_COLUMNS:
-                continue
             assert np.array_equal(a[col], b[col], equal_nan=True), f"{cid}.{col} differs"
     links_v = sorted(p.name for p in (virtual / "links").iterdir())
     assert links_v == sorted(p.name for p in (inproc / "links").iterdir())
@@ -113,6 +112,19 @@ def _assert_equal_runs(virtual: Path, inproc: Path, cars: list[str]) -> None:
                 continue
             assert math.isfinite(y)
             assert abs(x - y) <= REL_TOL * abs(y), (cid, key, x, y)
+    # Parquet tables are exact float64: the whole per-car and per-link metrics are identical.
+    assert _same(mv["cars"], mi["cars"]) and _same(mv["links"], mi["links"])
+
+
+def _same(a: object, b: object) -> bool:
+    """Equal JSON values, NaN equal to NaN."""
+    if isinstance(a, dict) and isinstance(b, dict):
+        return a.keys() == b.keys() and all(_same(a[k], b[k]) for k in a)
+    if isinstance(a, list) and isinstance(b, list):
+        return len(a) == len(b) and all(_same(x, y) for x, y in zip(a, b, strict=True))
+    if isinstance(a, float) and isinstance(b, float) and math.isnan(a) and math.isnan(b):
+        return True
+    return a == b
 
 
 @pytest.mark.integration
