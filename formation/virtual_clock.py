@@ -57,6 +57,7 @@ from typing import Any, Literal, Protocol
 
 import numpy as np
 import zenoh
+from pydantic import ValidationError
 
 from agents.car import Car, TickRecord
 from agents.config import SimConfig
@@ -145,14 +146,22 @@ class VirtualPublisher:
             reliability=zenoh.Reliability.RELIABLE,
         )
         self.sent = 0
+        self.skipped = 0  # observer copies not sent (position outside the pose schema)
 
     def publish(self, car_id: str, t_s: float, y: np.ndarray, t_next_s: float) -> None:
         """Publish the sample (t_s, y) with the horizon (sent, t_next_s)."""
         x_m, y_m = float(y[0]), float(y[1])
         self._horizon.put(encode_horizon(self.sent + 1, t_next_s, self.sent, t_s, x_m, y_m))
-        self._pose.put(encode(PoseSample(
-            car_id=car_id, seq=self.sent, t_source_s=t_s, x_m=x_m, y_m=y_m,
-        )))
+        try:  # the observers' copy only: a diverged car (|x| > 1e6 m) must not end the run
+            pose = PoseSample(car_id=car_id, seq=self.sent, t_source_s=t_s, x_m=x_m, y_m=y_m)
+        except ValidationError:
+            self.skipped += 1
+            if self.skipped == 1:
+                log.warning("virtual clock: %s at (%g, %g) m is outside the pose schema; its "
+                            "observer copies are skipped (the run goes on, as --inprocess)",
+                            car_id, x_m, y_m)
+        else:
+            self._pose.put(encode(pose))
         self.sent += 1
 
     def finish(self) -> None:
