@@ -89,6 +89,8 @@ log = logging.getLogger("formation.car")
 LAUNCHER_ID = "__launcher__"  # liveliness id of the launcher that supervises a run
 CHUNK_S = 0.1  # telemetry batching period, s
 REPORT_S = 0.5  # progress report period, s
+VIRTUAL_CHUNK_S = 1.0  # telemetry batching under the virtual clock, simulated s (a car may run
+# many times faster than real time; a recorder fed 0.1 s chunks fell behind and lost some)
 WAITING_REPORT_S = 0.2
 MAX_START_LEAD_S = 60.0  # a start epoch further ahead than pre-roll + this is refused, s
 SUPERVISOR_SEEN_S = 10.0  # a supervised process that never sees its launcher stops, s
@@ -187,6 +189,8 @@ class CarProcess:
         self._last_error = math.nan
         self.t_last = math.nan
         self.chunk_s, self.report_s = CHUNK_S, REPORT_S
+        if clock_mode == "virtual":  # simulated seconds: fewer, larger chunks for the recorder
+            self.chunk_s = VIRTUAL_CHUNK_S
         self.inbox: VirtualInbox | None = None
         self._next_wait_report = 0.0
         self._mode = 0
