@@ -333,19 +333,21 @@ def summary_table(metrics: dict[str, Any]) -> str:
     lines = [
         f"{'car':<8}{'role':<9}{'follows':<8}{'rms [mm]':>10}{'max [mm]':>10}"
         f"{'last10 [mm]':>12}{'global [mm]':>12}{'blend max':>10}"
-        f"{'rate [Hz]':>10}{'late p99 [ms]':>14}{'misses':>7}",
+        f"{'rate [Hz]':>10}{'lag p99 [ms]':>13}{'late [%]':>9}",
     ]
+    rt_cars = (metrics.get("realtime") or {}).get("cars") or {}
     for cid in metrics.get("chain", []):
         c = metrics["cars"][cid]
         loop = c.get("loop") or {}
+        late = (rt_cars.get(cid) or {}).get("late_fraction")
         lines.append(
             f"{cid:<8}{c['role']:<9}{(c['follows'] or '-'):<8}"
             f"{f(c['rms_error_m'], 1e3):>10}{f(c['max_error_m'], 1e3):>10}"
             f"{f(c['rms_error_last10s_m'], 1e3):>12}{f(c['global_rms_error_m'], 1e3):>12}"
             f"{f(c['max_error_blend_m'], 1e3):>10}"
             f"{f(loop.get('control_rate_hz'), 1, '{:.1f}'):>10}"
-            f"{f(loop.get('tick_lateness_p99_s'), 1e3):>14}"
-            f"{f(loop.get('deadline_misses'), 1, '{:.0f}'):>7}"
+            f"{f(loop.get('tick_lateness_p99_s'), 1e3):>13}"
+            f"{f(late, 100, '{:.2f}'):>9}"
         )
     links = metrics.get("links") or {}
     if links:
