@@ -71,7 +71,13 @@ from bus.subscription import (
     PoseSubscriber,
     fifo_capacity_for,
 )
-from formation.rt_loop import apply_rt_options, preroll_realtime, run_realtime, sleep_until
+from formation.rt_loop import (
+    apply_rt_options,
+    freeze_startup,
+    preroll_realtime,
+    run_realtime,
+    sleep_until,
+)
 from formation.rundir import TIMING_COLUMNS
 from formation.scenario import Scenario, ScenarioError, load_scenario
 from formation.telemetry import CarReport, encode_chunk, encode_report
@@ -422,6 +428,7 @@ class CarProcess:
             self._undeclare()
             raise
         try:
+            freeze_startup(os.environ)
             clock = self._wait_for_start()
             if clock is None:
                 self._report("stopped", final=True, message="stopped before start")

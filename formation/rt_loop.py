@@ -17,7 +17,8 @@ system whatever the wall clock does:
   follower therefore uses only the samples that had arrived by its tick's own time;
 - the pre-roll runs on the control grid too (drained every period, published at the publish
   instants, source time the nominal instant);
-- after start-up: ``gc.collect(); gc.freeze()`` (the start-up objects never scanned again).
+- after start-up, before the start message: ``gc.collect(); gc.freeze()`` (`freeze_startup`:
+  the start-up objects are never scanned again).
 
 Whether the loop held real time is judged afterwards from the timing table
 (``formation/realtime.py``: late ticks and the largest lag, with documented bounds).
@@ -191,6 +192,19 @@ def gc_freeze_enabled(env: Mapping[str, str]) -> bool:
     return text == "1"
 
 
+def freeze_startup(env: Mapping[str, str]) -> bool:
+    """``gc.collect(); gc.freeze()`` once start-up is done, before the start message; True if done.
+
+    Not at t = 0: a full collection costs 10-30 ms per process, and every car reaching t = 0 at
+    the same instant made all of them late together (21 cars on 2 cores: 300 ms).
+    """
+    if not gc_freeze_enabled(env):
+        return False
+    gc.collect()
+    gc.freeze()  # start-up objects: never scanned again (no 10-30 ms full collections)
+    return True
+
+
 def sleep_until(clock: RunClock, stop: StopFlag, t_run_s: float) -> None:
     """Sleep until the run clock reads ``t_run_s`` (absolute deadline, no drift).
 
@@ -257,17 +271,11 @@ def run_realtime(proc: RealtimeCarProcess, clock: RunClock) -> None:
     ticks_per_report = max(1, int(round(proc.report_s * f_ctrl)))
     proc.car.start(0.0)
     proc.state = "running"
-    freeze = gc_freeze_enabled(os.environ)
-    if freeze:
-        gc.collect()
-        gc.freeze()  # start-up objects: never scanned again (no 10-30 ms full collections)
     with GcPauses() as pauses:
         _ticks(proc, clock, n_ticks, dt, tol, substeps, ticks_per_chunk, ticks_per_report)
     (log.warning if max(pauses.max_s) > GC_PAUSE_WARN_S else log.info)(
-        "car %s: garbage collector pauses during the run (gc.freeze %s): %s", proc.car_id,
-        "on" if freeze else "off", pauses.summary())
-    if freeze:
-        gc.unfreeze()
+        "car %s: garbage collector pauses during the run (%d objects frozen): %s", proc.car_id,
+        gc.get_freeze_count(), pauses.summary())
 
 
 def _ticks(
