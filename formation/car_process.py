@@ -77,6 +77,7 @@ from formation.rt_loop import (
     preroll_realtime,
     run_realtime,
     sleep_until,
+    warm_up,
 )
 from formation.rundir import TIMING_COLUMNS
 from formation.scenario import Scenario, ScenarioError, load_scenario
@@ -428,6 +429,8 @@ class CarProcess:
             self._undeclare()
             raise
         try:
+            if self.clock_mode == "real":
+                warm_up(self.cfg, self.sim)
             freeze_startup(os.environ)
             clock = self._wait_for_start()
             if clock is None:

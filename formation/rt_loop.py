@@ -47,7 +47,10 @@ from typing import Any, Protocol
 import numpy as np
 
 from agents.car import Car, TickRecord
-from agents.config import SimConfig
+from agents.config import CarConfig, SimConfig
+from agents.delayed_reference import PositionSample
+from agents.plant import preroll_state
+from agents.references import make_reference
 from bus.clock import RunClock
 from bus.session import StopFlag
 
@@ -190,6 +193,28 @@ def gc_freeze_enabled(env: Mapping[str, str]) -> bool:
     if text not in ("0", "1"):
         raise ValueError(f"{ENV_GC_FREEZE}={text!r}: expected 0 or 1")
     return text == "1"
+
+
+def warm_up(cfg: CarConfig, sim: SimConfig, ticks: int = 20) -> None:
+    """Run a throw-away copy of the car for a few ticks during start-up (before the start).
+
+    First calls are slow (numpy/LAPACK paths, the observer's matrix exponential, lazily built
+    caches): done by every car at t = 0 together they made all of them late at once. The copy
+    (a follower fed its own pre-roll line as the predecessor's samples) shares nothing with the
+    real car: its own plant, sensor (noise from a separate generator) and controller.
+    """
+    dt = 1.0 / sim.timing.control_rate_hz
+    reference = make_reference(sim.reference) if cfg.role == "leader" else None
+    car = Car(cfg, reference, np.random.default_rng(0))
+    if car.history is not None:
+        f_pub = sim.timing.publish_rate_hz
+        for j in range(-int(f_pub), 1):
+            t = j / f_pub
+            x, y = preroll_state(cfg.initial, t - cfg.delay_s)[:2]  # type: ignore[arg-type]
+            car.receive(PositionSample(j + int(f_pub), t - cfg.delay_s, t, float(x), float(y)))
+    car.start(0.0)
+    for k in range(ticks):
+        car.tick(k * dt, dt, int(sim.timing.rk4_substeps)).row()
 
 
 def freeze_startup(env: Mapping[str, str]) -> bool:
