@@ -78,6 +78,8 @@ class FollowerOptions:
     m_from: Literal["v_hat", "unclutched"] = "v_hat"  # choice 2
     use_disturbance: bool = True  # False: z = 0 (what the GPI observer buys)
     rest_decel_mps2: float = 0.5  # deceleration when the reference has timed out
+    rest_lat_accel_mps2: float = 2.0  # lateral acceleration bound while stopping (outage.py)
+    catchup_accel_mps2: float = 2.0  # bound on the catch-up offset's acceleration (outage.py)
 
 
 @dataclass(frozen=True, slots=True)
@@ -89,6 +91,7 @@ class ReconstructionOptions:
     capacity: int = 4096  # samples kept (bounded history)
     max_extrapolation_s: float = 0.1  # horizon past the newest sample before holding
     stale_timeout_s: float = 0.5  # stale longer than this: the follower comes to rest
+    max_gap_s: float = 0.25  # samples further apart are not fitted across (a history gap)
 
 
 @dataclass(frozen=True, slots=True)

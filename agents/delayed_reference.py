@@ -39,6 +39,14 @@ Staleness (t_query > t_newest: no sample on the right side)
     from the oldest samples, with stale = False, stale_for_s = 0 and extrapolated_s the backward
     distance (capped at H).
 
+Gaps (``max_gap_s``)
+    Two consecutive samples further apart than max_gap_s split the history into segments, and
+    no fit crosses a segment boundary. A query inside such a gap is stale, evaluated exactly as
+    if the samples after the gap had not arrived yet (stale_for_s = t_query - the sample before
+    the gap), so a follower sees a long outage the same way in real time and in a replay, and
+    never tracks a chord across it. A query at or after the first sample past the gap is fresh,
+    fitted from that segment only. The widening rules above act within the segment.
+
 History
     Bounded at ``capacity`` samples (the oldest is evicted), sorted by source time in Python lists
     with a moving start offset (amortised O(1) append, O(1) eviction, bisect look-ups; list bisect
@@ -344,7 +352,11 @@ class ReferenceHistory:
             raise ValueError(
                 f"ReferenceHistory: max_extrapolation_s must be finite and >= 0, got {H!r}"
             )
+        G = options.max_gap_s
+        if not (isinstance(G, int | float) and math.isfinite(G) and G > 0.0):
+            raise ValueError(f"ReferenceHistory: max_gap_s must be finite and > 0, got {G!r}")
         self.options = options
+        self._gap = float(G)
         self._h = float(h)
         self._deg = d
         self._cap = cap
@@ -467,21 +479,69 @@ class ReferenceHistory:
             self._cache_key = key
         return self._cache_fit  # type: ignore[return-value]
 
-    def _edge_window(self, newest: bool) -> tuple[int, int, int]:
-        """Index range and degree of the extrapolation fit at the newest (or oldest) end."""
+    def _edge_window(self, newest: bool, i_end: int | None = None) -> tuple[int, int, int]:
+        """Index range and degree of the extrapolation fit at the newest (or oldest) end.
+
+        ``i_end`` (newest only): treat the samples before this index as the whole history (the
+        left side of a gap). The range never crosses a gap (``max_gap_s``).
+        """
         ts = self._t
         start = self._start
-        end = len(ts)
+        end = len(ts) if i_end is None else i_end
         deg = min(self._deg, EXTRAPOLATION_MAX_DEGREE)
+        gap = self._gap
         if newest:
             i1 = end
-            i0 = bisect_left(ts, ts[-1] - 2.0 * self._h, start, end)
+            i0 = bisect_left(ts, ts[i1 - 1] - 2.0 * self._h, start, i1)
             i0 = max(start, min(i0, i1 - (deg + 1)))
+            if ts[i1 - 1] - ts[i0] > gap:
+                for j in range(i1 - 1, i0, -1):
+                    if ts[j] - ts[j - 1] > gap:
+                        i0 = j
+                        break
         else:
             i0 = start
             i1 = bisect_right(ts, ts[start] + 2.0 * self._h, start, end)
             i1 = min(end, max(i1, i0 + deg + 1))
+            if ts[i1 - 1] - ts[i0] > gap:
+                for j in range(i0 + 1, i1):
+                    if ts[j] - ts[j - 1] > gap:
+                        i1 = j
+                        break
         return i0, i1, deg
+
+    def _segment_window(self, lo: int, hi: int, mid: int, deg: int) -> tuple[int, int]:
+        """[lo, hi) cut to the segment holding sample ``mid`` (no gap > max_gap_s inside), then
+        widened within that segment to deg + 1 samples where it has them."""
+        ts = self._t
+        gap = self._gap
+        for j in range(mid, lo, -1):
+            if ts[j] - ts[j - 1] > gap:
+                lo = j
+                break
+        for j in range(mid + 1, hi):
+            if ts[j] - ts[j - 1] > gap:
+                hi = j
+                break
+        start, end = self._start, len(ts)
+        while hi - lo < deg + 1:
+            if hi < end and ts[hi] - ts[hi - 1] <= gap:
+                hi += 1
+            elif lo > start and ts[lo] - ts[lo - 1] <= gap:
+                lo -= 1
+            else:
+                break
+        return lo, hi
+
+    def _stale_at(self, tq: float, i_end: int) -> DelayedReference:
+        """Stale result for tq past the sample i_end - 1 (the newest, or the left of a gap)."""
+        t_new = self._t[i_end - 1]
+        stale_for = tq - t_new
+        ext = min(stale_for, self._H)
+        i0, i1, deg = self._edge_window(True, i_end)
+        px, py, dx, dy = _poly_eval(self._fit_cached(i0, i1, deg), t_new + ext)
+        return DelayedReference(tq, np.array((px, py)), np.array((dx, dy)), True, stale_for,
+                                ext, i1 - i0, True)
 
     def evaluate(self, t_query_s: float) -> DelayedReference:
         """Predecessor's position and velocity at t_query_s = t - T (its source clock).
@@ -507,12 +567,7 @@ class ReferenceHistory:
         t_new = ts[-1]
         t_old = ts[start]
         if tq > t_new:
-            stale_for = tq - t_new
-            ext = min(stale_for, self._H)
-            i0, i1, deg = self._edge_window(newest=True)
-            px, py, dx, dy = _poly_eval(self._fit_cached(i0, i1, deg), t_new + ext)
-            return DelayedReference(tq, np.array((px, py)), np.array((dx, dy)), True, stale_for,
-                                    ext, i1 - i0, True)
+            return self._stale_at(tq, end)
         if tq < t_old:
             ext = min(t_old - tq, self._H)
             i0, i1, deg = self._edge_window(newest=False)
@@ -523,6 +578,9 @@ class ReferenceHistory:
         deg = self._deg
         m = self._side
         mid = bisect_left(ts, tq, start, end)  # first sample with t >= tq: the right side
+        gap = self._gap
+        if mid > start and ts[mid] - ts[mid - 1] > gap and tq < ts[mid]:
+            return self._stale_at(tq, mid)  # inside a gap: as if nothing after it had come yet
         lo = min(bisect_left(ts, tq - h, start, mid), max(start, mid - m))
         hi = max(bisect_right(ts, tq + h, mid, end), min(end, mid + m))
         while hi - lo < deg + 1 and (lo > start or hi < end):
@@ -530,6 +588,8 @@ class ReferenceHistory:
                 lo -= 1
             if hi - lo < deg + 1 and hi < end:
                 hi += 1
+        if ts[hi - 1] - ts[lo] > gap:  # the window may cross a gap: keep tq's segment only
+            lo, hi = self._segment_window(lo, hi, mid, deg)
         px, py, dx, dy = _poly_eval(self._fit_cached(lo, hi, deg), tq)
         return DelayedReference(tq, np.array((px, py)), np.array((dx, dy)), False, 0.0, 0.0,
                                 hi - lo, True)

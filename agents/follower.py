@@ -37,33 +37,32 @@ Guards (counted in ``guards``, flagged in the ``ControlOutput``)
   leader: the plant's speed floor (``ActuatorLimits.v_min_mps = 0``) is what keeps a car from
   reversing (the "robust options").
 
-Stale / rest / resume policy (``ReconstructionOptions``, ``FollowerOptions.rest_decel_mps2``)
--------------------------------------------------------------------------------------------
+Stale / rest / resume policy (``ReconstructionOptions``, ``FollowerOptions``; rules in
+``agents/outage.py``)
+--------------------------------------------------------------------------------------------
 The mode is decided at the start of each tick from the ``DelayedReference`` of this tick.
 
-- Mode 0, track: the reference is fresh (a sample at or after t - T exists).
-- Mode 1, stale (``ref.stale`` and ``ref.stale_for_s <= stale_timeout_s``): keep the law running
-  on the reference the history gives: extrapolated up to ``max_extrapolation_s`` past the newest
-  sample, then held. Counted per tick in ``stale_ticks``. The reference's rate used in
-  v_hat is ``ref.dp`` while extrapolating and 0 once the position is held
-  (``stale_for_s > extrapolated_s``): held, the reference point does not move, so the car's
-  velocity is e2_hat + 0 (the history keeps ``dp`` only to give a direction).
-- Mode 2, rest (stale for longer than ``stale_timeout_s``, or no sample at all): the law is
-  disengaged and the car is brought smoothly to rest along its current heading:
-  a = -min(rest_decel, s_est / REST_TAU_S), w = 0. s_est starts at the entry as
-  max(0, v_own . d), the observer's own-speed estimate (v_own = e2_hat + reference rate)
-  projected on the direction d of M, and is then dead-reckoned with the commanded a held over
-  each tick (s_est += a dt, floored at 0): the plant's speed obeys v' = a exactly, so this does
-  not depend on an observer whose reference has stopped. The observer keeps running
-  (b = a d, the flat acceleration of that command). ``rest_entries`` counts the entries. The
-  car stops within about v / rest_decel + a few REST_TAU_S (an error in the entry estimate
-  leaves that much speed, or reverses by it without a speed floor).
-- Resume (in rest and the reference fresh again): the observer is re-initialised at the measured
-  error e with e2 = s_est d - r' (s_est the dead-reckoned speed, so e2_hat + r' equals the
-  car's own velocity estimate; z = 0), the clutch restarts from 0 at this tick, ``resumes``
-  is counted and the tick runs in mode 0.
-  From stale (mode 1) a fresh reference simply returns to mode 0 (not counted as a resume: the
-  law never stopped).
+- Mode 0, track: the reference is fresh (a sample at or after t - T exists, in the same segment
+  of the history: ``ReconstructionOptions.max_gap_s``).
+- Mode 1, stale, while extrapolating (``ref.stale`` and ``ref.stale_for_s <= extrapolated_s``,
+  at most ``max_extrapolation_s``): the law keeps running on the extrapolated reference; a fresh
+  reference simply returns to mode 0 (the law never stopped). Counted in ``stale_ticks``.
+- Safe stop (``agents.outage.SafeStop``), entered once the reference is held (past the
+  horizon), timed out, or absent: the law is disengaged and the car keeps its current path
+  (heading and curvature at the entry), dead-reckoned from its own commands. Mode 1 (stale,
+  counted in ``stale_ticks``) while ``stale_for_s <= stale_timeout_s``: coast, a = 0. Mode 2
+  (rest) afterwards: decelerate, a = -min(rest_decel, s / REST_TAU_S), w = kappa s, with
+  s^2 |kappa| <= ``rest_lat_accel_mps2``. ``rest_entries`` counts the entries into mode 2.
+  The speed never rises during the stop and never goes below 0. (Chasing the held point
+  instead, as the first version did, reverses the car at the paper's speed.) The observer keeps
+  running (b = the flat acceleration of the command); it is re-initialised at the resume.
+- Resume (stopped and the reference fresh again): a catch-up (``agents.outage.CatchUp``) shifts
+  the reference by an offset D(t) that puts it exactly on the car (position, dead-reckoned
+  velocity) and decays to 0 as a quintic whose acceleration is at most
+  ``catchup_accel_mps2``. The observer is re-initialised at zero error on the shifted
+  reference (e2 = 0, z = 0), the clutch restarts from 0 (the disturbance estimate z starts at
+  0), ``resumes`` is counted and the tick runs in mode 0 on r + D. The reported ``ref_p`` /
+  ``ref_dp`` are those of the shifted reference while the catch-up lasts.
 
 :meth:`start` needs a valid reference (at least one sample in the history).
 
@@ -91,8 +90,9 @@ from agents.control_output import (
 from agents.delayed_reference import DelayedReference
 from agents.gains import controller_gains, observer_gains
 from agents.observer import GPIObserver
+from agents.outage import REST_TAU_S, CatchUp, SafeStop
 
-REST_TAU_S = 0.5  # time constant of the final approach to rest, s
+__all__ = ["REST_TAU_S", "FollowerController"]
 _TINY_SPEED = 1e-12  # m/s: below this a velocity has no usable direction
 
 
@@ -125,8 +125,8 @@ class FollowerController:
             raise ValueError(f"clutch_eps_s must be > 0, got {cfg.clutch_eps_s!r}")
         if not (cfg.s_min_mps > 0.0 and math.isfinite(cfg.s_min_mps)):
             raise ValueError(f"s_min_mps must be > 0, got {cfg.s_min_mps!r}")
-        if not (opts.rest_decel_mps2 > 0.0 and math.isfinite(opts.rest_decel_mps2)):
-            raise ValueError(f"rest_decel_mps2 must be > 0, got {opts.rest_decel_mps2!r}")
+        if not (opts.catchup_accel_mps2 > 0.0 and math.isfinite(opts.catchup_accel_mps2)):
+            raise ValueError(f"catchup_accel_mps2 must be > 0, got {opts.catchup_accel_mps2!r}")
         timeout = cfg.reconstruction.stale_timeout_s
         if not (timeout >= 0.0 and math.isfinite(timeout)):
             raise ValueError(f"stale_timeout_s must be finite and >= 0, got {timeout!r}")
@@ -145,14 +145,17 @@ class FollowerController:
         self._eps = float(cfg.clutch_eps_s)
         self._s_min = float(cfg.s_min_mps)
         self._timeout = float(timeout)
-        self._rest_decel = float(opts.rest_decel_mps2)
+        self._stop = SafeStop(opts.rest_decel_mps2, opts.rest_lat_accel_mps2)
+        self._catchup_accel = float(opts.catchup_accel_mps2)
+        self._catchup: CatchUp | None = None
+        self._v_own = (0.0, 0.0)  # the law's own-velocity estimate e2_hat + r' (last tick), m/s
+        self._s_fresh = math.inf  # |v_own| at the last fresh tick: the stop's speed cap, m/s
         self._tc: float | None = None  # clutch origin (start or last resume), s
         self._t_prev: float | None = None
         self._y_prev = np.zeros(2)
         self._b_prev = np.zeros(2)
         self._dir = (1.0, 0.0)  # unit direction of the last M (heading estimate)
         self._zero2 = np.zeros(2)
-        self._s_rest = 0.0  # dead-reckoned speed in the rest mode, m/s
 
     @property
     def started(self) -> bool:
@@ -227,28 +230,29 @@ class FollowerController:
                 )
             obs.step(elapsed, self._y_prev, self._b_prev)
         self._t_prev = float(t_s)
-        # 2. Mode.
+        # 2. Mode (policy: module docstring and agents/outage.py).
         g = self.guards
-        held = ref.stale and ref.stale_for_s > ref.extrapolated_s
-        rdx, rdy = (0.0, 0.0) if held else ref.dp.tolist()
-        timed_out = (not ref.valid) or (ref.stale and ref.stale_for_s > self._timeout)
-        xi = obs.xi
-        if self.mode == MODE_REST:
-            if ref.valid and not ref.stale:
-                self._resume(t_s, y, ref, xi)
-                xi = obs.xi
-            else:
-                return self._rest_tick(y, ref, xi, rdx, rdy, dt_s, False)
-        elif timed_out:
-            g.rest_entries += 1
-            self.mode = MODE_REST
-            return self._rest_tick(y, ref, xi, rdx, rdy, dt_s, True)
-        elif ref.stale:
-            self.mode = MODE_STALE
-        else:
-            self.mode = MODE_TRACK
-        if self.mode == MODE_STALE:
+        fresh = ref.valid and not ref.stale
+        if self._stop.active:
+            if not fresh:
+                return self._stop_tick(y, ref, dt_s)
+            self._resume(t_s, y, ref)
+        elif not fresh and (not ref.valid or ref.stale_for_s > ref.extrapolated_s
+                            or ref.stale_for_s > self._timeout):
+            self._stop.enter(self._v_own[0] * self._dir[0] + self._v_own[1] * self._dir[1],
+                             math.atan2(self._dir[1], self._dir[0]), self._s_fresh)
+            return self._stop_tick(y, ref, dt_s)
+        self.mode = MODE_TRACK if fresh else MODE_STALE
+        if not fresh:
             g.stale_ticks += 1
+        cu = self._catchup
+        if cu is not None:
+            if cu.done(t_s):
+                self._catchup = None
+            else:
+                ref = self._shifted(t_s, ref, cu)
+        rdx, rdy = ref.dp.tolist()
+        xi = obs.xi
         # 3. Law, eq. (22), (23).
         c = clutch(t_s - self._tc, self._eps)
         xl = xi.tolist()
@@ -283,7 +287,12 @@ class FollowerController:
             g.reversal += 1
         self._dir = (vx / s, vy / s)
         # u = M_inv(v_g) a_vec, written out; b = M(v_g) u = a_vec.
-        u = np.array([(vx * ax + vy * ay) / s, (vx * ay - vy * ax) / (s * s)])
+        w = (vx * ay - vy * ax) / (s * s)
+        u = np.array([(vx * ax + vy * ay) / s, w])
+        self._v_own = (e2x + rdx, e2y + rdy)
+        self._stop.observe_command(s, w, dt_s)
+        if fresh:
+            self._s_fresh = math.hypot(*self._v_own)
         self._y_prev[0] = ex
         self._y_prev[1] = ey
         self._b_prev[0] = ax
@@ -294,35 +303,55 @@ class FollowerController:
             guard_reversal=reversal,
         )
 
-    def _resume(self, t_s: float, y: np.ndarray, ref: DelayedReference, xi: np.ndarray) -> None:
-        s_est = self._s_rest
-        v_own = np.array([s_est * self._dir[0], s_est * self._dir[1]])
-        self.observer.reset(y - ref.p, v_own - ref.dp)
+    @staticmethod
+    def _shifted(t_s: float, ref: DelayedReference, cu: CatchUp) -> DelayedReference:
+        """The catch-up reference r + D, r' + D' (agents/outage.py)."""
+        dx, dy, ddx, ddy = cu.offset(t_s)
+        p = ref.p.tolist()
+        dp = ref.dp.tolist()
+        return replace(ref, p=np.array((p[0] + dx, p[1] + dy)),
+                       dp=np.array((dp[0] + ddx, dp[1] + ddy)))
+
+    def _resume(self, t_s: float, y: np.ndarray, ref: DelayedReference) -> None:
+        """Fresh again after a stop: plan the catch-up, re-initialise the observer on it."""
+        vx, vy = self._stop.velocity()
+        self._stop.leave()
+        d0 = y - ref.p
+        dd0 = np.array((vx, vy)) - ref.dp
+        self._catchup = CatchUp.plan(t_s, d0, dd0, self._catchup_accel)
+        self.observer.reset(np.zeros(2), np.zeros(2))  # e = y - (r + D) = 0, e2 = 0, z = 0
         self._tc = float(t_s)
         self.guards.resumes += 1
         self.mode = MODE_TRACK
 
-    def _own_speed(self, xi: np.ndarray, rdx: float, rdy: float) -> float:
-        vx = float(xi[1][0]) + rdx
-        vy = float(xi[1][1]) + rdy
-        return max(0.0, vx * self._dir[0] + vy * self._dir[1])
-
-    def _rest_tick(
-        self, y: np.ndarray, ref: DelayedReference, xi: np.ndarray, rdx: float, rdy: float,
-        dt_s: float, entering: bool,
-    ) -> ControlOutput:
-        if entering:
-            self._s_rest = self._own_speed(xi, rdx, rdy)
-        a = -min(self._rest_decel, self._s_rest / REST_TAU_S)
-        self._s_rest = max(0.0, self._s_rest + a * dt_s)  # dead reckoning of the held a
-        dx, dy = self._dir
-        # The observer keeps running on e = y - r with b = the flat acceleration a d.
+    def _stop_tick(self, y: np.ndarray, ref: DelayedReference, dt_s: float) -> ControlOutput:
+        """One tick of the safe stop: coast (mode 1) until the timeout, then rest (mode 2)."""
+        stop = self._stop
+        resting = (not ref.valid) or ref.stale_for_s > self._timeout
+        if resting and self.mode != MODE_REST:
+            self.guards.rest_entries += 1
+        self.mode = MODE_REST if resting else MODE_STALE
+        if not resting:
+            self.guards.stale_ticks += 1
+        self._catchup = None
+        xi = self.observer.xi
+        th = stop.heading_rad
+        vx, vy = xi[1].tolist()
+        if ref.valid and ref.stale_for_s <= ref.extrapolated_s:  # reference still moving
+            vx, vy = vx + float(ref.dp[0]), vy + float(ref.dp[1])
+        a, w = stop.command(resting, dt_s, vx * math.cos(th) + vy * math.sin(th))
+        th = stop.heading_rad
+        s = stop.speed_mps
+        dx, dy = math.cos(th), math.sin(th)
+        # The observer keeps running on e = y - r with b = the flat acceleration of (a, w).
         self._y_prev[0] = float(y[0]) - float(ref.p[0])
         self._y_prev[1] = float(y[1]) - float(ref.p[1])
-        self._b_prev[0] = a * dx
-        self._b_prev[1] = a * dy
+        self._b_prev[0] = a * dx - s * w * dy
+        self._b_prev[1] = a * dy + s * w * dx
+        if s > _TINY_SPEED:
+            self._dir = (dx, dy)
         z1 = xi[2] if self._use_z else self._zero2
         return ControlOutput(
-            u=np.array([a, 0.0]), e_hat=xi[0], e2_hat=xi[1], z1=np.array(z1), ref_p=ref.p,
-            ref_dp=ref.dp, c=0.0, mode=MODE_REST,
+            u=np.array([a, w]), e_hat=xi[0], e2_hat=xi[1], z1=np.array(z1), ref_p=ref.p,
+            ref_dp=ref.dp, c=0.0, mode=self.mode,
         )

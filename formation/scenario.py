@@ -297,6 +297,8 @@ class FollowerSection(_Model):
     m_from: Literal["v_hat", "unclutched"] = _default(ac.FollowerOptions, "m_from")
     use_disturbance: bool = _default(ac.FollowerOptions, "use_disturbance")
     rest_decel_mps2: PosFloat = _default(ac.FollowerOptions, "rest_decel_mps2")
+    rest_lat_accel_mps2: PosFloat = _default(ac.FollowerOptions, "rest_lat_accel_mps2")
+    catchup_accel_mps2: PosFloat = _default(ac.FollowerOptions, "catchup_accel_mps2")
 
 
 class ReconstructionSection(_Model):
@@ -309,6 +311,7 @@ class ReconstructionSection(_Model):
     )
     max_extrapolation_s: NonNegFloat = _default(ac.ReconstructionOptions, "max_extrapolation_s")
     stale_timeout_s: PosFloat = _default(ac.ReconstructionOptions, "stale_timeout_s")
+    max_gap_s: PosFloat = _default(ac.ReconstructionOptions, "max_gap_s")
 
 
 class InitialSection(_Model):

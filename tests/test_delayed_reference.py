@@ -107,12 +107,37 @@ def test_circle_at_100hz_errors_are_tiny_and_beat_linear_interpolation():
 
 def test_gap_in_the_samples_is_bridged_by_widening():
     times = np.array([t for t in np.arange(0, 300) * DT if not 1.0 <= t <= 1.3])
-    h = filled(cubic, times)
+    h = filled(cubic, times, replace(OPTS, max_gap_s=0.5))  # a 0.31 s gap: bridged
     r = h.evaluate(1.15)  # nothing within +-50 ms
     p, dp = cubic(1.15)
     assert not r.stale and r.n_used >= 4
     assert np.max(np.abs(r.p - p)) < 1e-9
     assert np.max(np.abs(r.dp - dp)) < 1e-9
+
+
+def test_a_gap_longer_than_max_gap_is_not_fitted_across():
+    times = np.array([t for t in np.arange(0, 300) * DT if not 1.0 <= t <= 1.3])
+    assert OPTS.max_gap_s < 0.31
+    h = filled(cubic, times)
+    t_left = float(times[times < 1.0].max())
+    t_right = float(times[times > 1.3].min())
+    # Inside the gap: stale from its left side, as if the samples after it had not come yet.
+    far = ReferenceHistory(OPTS)
+    for k, t in enumerate(times[times < 1.0]):
+        p, _ = cubic(t)
+        far.insert(PositionSample(k, float(t), float(t), float(p[0]), float(p[1])))
+    for tq in (1.05, 1.15, 1.29):
+        r, r_ref = h.evaluate(tq), far.evaluate(tq)
+        assert r.stale and math.isclose(r.stale_for_s, tq - t_left, abs_tol=1e-12)
+        np.testing.assert_array_equal(r.p, r_ref.p)
+        np.testing.assert_array_equal(r.dp, r_ref.dp)
+    # At and just after the first sample past the gap: fresh, fitted from the right side only
+    # (a cubic through samples of a cubic: exact), not from a chord across the gap.
+    for tq in (t_right, t_right + 0.003):
+        r = h.evaluate(tq)
+        p, dp = cubic(tq)
+        assert not r.stale and r.n_used >= 4
+        assert np.max(np.abs(r.p - p)) < 1e-9 and np.max(np.abs(r.dp - dp)) < 1e-7
 
 
 def test_too_few_samples_lower_the_degree():

@@ -152,49 +152,71 @@ def test_reversal_flag_counts():
 
 
 def test_stale_rest_resume_policy():
+    """Closed loop on a real plant along a line at 1 m/s: the law on the extrapolated
+    reference, the coast once it is held (a = 0), rest after the timeout (a in [-0.5, 0],
+    w = 0 on a straight path), at rest without reversing, then the resume."""
+    from agents.plant import Plant
+
     c = cfg()
     f = FollowerController(c)
     timeout = c.reconstruction.stale_timeout_s
-    f.start(0.0, np.zeros(2), ref())
+    plant = Plant(InitialState(0.0, 0.0, 0.0, 1.0))
+    f.start(0.0, plant.position, ref())
     t = 0.0
-    for _ in range(100):  # track at 1 m/s along x
-        out = f.step(t, DT, np.array([t, 0.0]), ref(p=(t, 0.0)))
+
+    def tick(r: DelayedReference):
+        nonlocal t
+        out = f.step(t, DT, plant.position, r)
+        plant.advance(out.u, DT, 1)
         t += DT
-    assert out.mode == MODE_TRACK
-    out = f.step(t, DT, np.array([t, 0.0]),
-                 ref(p=(t, 0.0), stale=True, stale_for=0.05, ext=0.05))
-    assert out.mode == MODE_STALE and f.guards.stale_ticks == 1
-    # Held reference (past the 0.1 s horizon) while the car still moves at 1 m/s: still stale,
-    # and the observer learns the car's own speed relative to the held point.
-    p_hold = (t, 0.0)
-    n_held = int(round((timeout - 0.05) / DT))
-    for i in range(n_held):
-        t += DT
-        out = f.step(t, DT, np.array([t, 0.0]),
-                     ref(p=p_hold, stale=True, stale_for=0.05 + (i + 1) * DT, ext=0.1))
-        assert out.mode == MODE_STALE
-    assert f.guards.stale_ticks == 1 + n_held and f.guards.rest_entries == 0
-    t += DT
-    out = f.step(t, DT, np.array([t, 0.0]),
-                 ref(p=p_hold, stale=True, stale_for=timeout + 0.01, ext=0.1))
-    assert out.mode == MODE_REST and f.guards.rest_entries == 1
-    assert out.u[1] == 0.0 and out.u[0] == -0.5 and out.c == 0.0  # s_est ~ 1 m/s: full decel
-    # Staying in rest: no second entry; deceleration fades as the dead-reckoned speed falls.
-    a_prev = out.u[0]
-    for _ in range(6000):
-        t += DT
-        out = f.step(t, DT, np.array([t, 0.0]), ref(p=p_hold, stale=True, stale_for=1.0,
-                                                     ext=0.1))
-        assert out.mode == MODE_REST and out.u[0] >= a_prev - 1e-12
-        a_prev = out.u[0]
-    assert f.guards.rest_entries == 1 and abs(out.u[0]) < 1e-3
-    # Fresh again: resume, clutch restarts at 0, counted once.
-    t += DT
-    out = f.step(t, DT, np.array([t, 0.0]), ref(p=(t, 0.0)))
+        return out
+
+    for _ in range(3000):  # track the line p = (t, 0)
+        out = tick(ref(p=(t, 0.0)))
+    assert out.mode == MODE_TRACK and abs(plant.state[3] - 1.0) < 1e-3
+    v_fresh = plant.state[3]
+    t_lost = t
+    t_new = t_lost - 0.05  # newest sample, on the reference's clock (p = (t, 0))
+    speeds, accels, turns, modes, law = [], [], [], [], []
+    while t - t_lost < timeout + 4.0:
+        ext = min(t - t_new, 0.1)
+        out = tick(ref(p=(t_new + ext, 0.0), dp=(1.0, 0.0), stale=True, stale_for=t - t_new,
+                       ext=ext))
+        speeds.append(plant.state[3])
+        accels.append(out.u[0])
+        turns.append(out.u[1])
+        modes.append(out.mode)
+        law.append(t - DT - t_new <= 0.1)  # extrapolating: the law still runs
+    modes, speeds, accels, law = map(np.array, (modes, speeds, accels, law))
+    assert np.all(modes[law] == MODE_STALE)
+    coast = (modes == MODE_STALE) & ~law
+    n_law, n_coast = int(law.sum()), int(coast.sum())
+    assert n_law > 0 and n_coast > 0
+    assert np.all(modes[: n_law + n_coast] == MODE_STALE)  # extrapolate, coast, then rest
+    assert np.all(modes[n_law + n_coast:] == MODE_REST) and f.guards.rest_entries == 1
+    assert abs((n_law + n_coast) * DT - (timeout - 0.05)) < 2.5 * DT
+    assert np.all(np.abs(accels[coast]) <= 0.5 + 1e-12) and np.all(accels[coast] <= 0.0)
+    speeds = speeds[n_law:]
+    turns = turns[n_law:]
+    accels_stop = accels[n_law:]
+    assert np.all(accels_stop >= -0.5 - 1e-12) and np.all(accels_stop <= 0.0)
+    assert np.all(np.abs(np.array(turns)) < 1e-6)  # straight path: kappa ~ 0
+    assert np.all(np.diff(speeds) <= 1e-12) and speeds.max() <= v_fresh + 1e-9
+    assert speeds.min() >= 0.0 and speeds[-1] < 5e-3  # (nearly) at rest, never reversed
+    assert f.guards.resumes == 0
+    # Fresh again, the reference 3 m ahead: resume once, the clutch restarts at 0, the shifted
+    # reference starts on the car (zero error) and the error to the true reference closes.
+    out = tick(ref(p=(t, 0.0)))
     assert out.mode == MODE_TRACK and out.c == 0.0 and f.guards.resumes == 1
-    t += DT
-    out = f.step(t, DT, np.array([t, 0.0]), ref(p=(t, 0.0)))
-    assert out.mode == MODE_TRACK and f.guards.resumes == 1 and 0.0 < out.c < 1e-6
+    np.testing.assert_allclose(out.ref_p, plant.state[:2] - DT * plant.state[3] * np.array(
+        [1.0, 0.0]), atol=1e-9)
+    while True:
+        out = tick(ref(p=(t, 0.0)))
+        assert out.mode == MODE_TRACK and f.guards.resumes == 1
+        assert plant.state[3] >= 0.0
+        if t > t_lost + timeout + 4.0 + 15.0:
+            break
+    assert np.hypot(plant.state[0] - (t - DT), plant.state[1]) < 1e-3
 
 
 def test_no_sample_at_all_means_rest():

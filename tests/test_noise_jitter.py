@@ -237,30 +237,41 @@ def test_outage_stale_then_rest_then_resume(outage):
     g = outage.guards["f1"]
     t0, t1 = OUTAGE
     print(f"\noutage [{t0}, {t1}) s: guards {g}")
-    # Newest sample 2.99 s: stale once t - T > 2.99, rest after stale_timeout 0.5 s more,
-    # resume when the first sample after the outage arrives (t = 7.0, fresh since 7.0 > t - T).
+    # Newest sample 2.99 s: stale once t - T > 2.99 (the law on the extrapolated reference, then
+    # the coast once it is held), rest after stale_timeout 0.5 s more; the history does not fit
+    # across the 4 s gap (max_gap_s), so the reference is fresh again when t - T reaches the
+    # first sample after the outage (7.0 s): resume at t1 + T.
     stale_t = t[mode == MODE_STALE]
     rest_t = t[mode == MODE_REST]
     assert abs(stale_t.min() - (t0 - 0.01 + T)) < 2e-3
     assert abs(stale_t.max() - (t0 - 0.01 + T + 0.5)) < 2e-3
-    assert abs(rest_t.min() - (t0 - 0.01 + T + 0.5)) < 3e-3 and abs(rest_t.max() - t1) < 2e-3
-    assert np.all(mode[t >= t1 + 0.002] == MODE_TRACK)
+    assert abs(rest_t.min() - (t0 - 0.01 + T + 0.5)) < 3e-3
+    assert abs(rest_t.max() - (t1 + T)) < 2e-3
+    assert np.all(mode[t >= t1 + T + 0.002] == MODE_TRACK)
     assert np.all(mode[t < t0 - 0.01 + T] == MODE_TRACK)
     assert g["rest_entries"] == 1 and g["resumes"] == 1
     assert g["stale_ticks"] == int(np.sum(mode == MODE_STALE))
-    # In rest: w = 0, decelerating at most rest_decel, and (nearly) at rest before the link
-    # returns (measured 0.011 m/s left: the error of the entry speed estimate).
+    # In rest: along the current path (one curvature w / v for the whole stop, here 0.22 1/m:
+    # the car was still converging onto the 4 m circle; lateral acceleration v w within the
+    # 2 m/s^2 bound), decelerating at most rest_decel, never speeding up, and (nearly) at rest
+    # before the reference returns.
     rest = mode == MODE_REST
-    assert np.all(F["w_radps"][rest] == 0.0) and np.all(F["a_mps2"][rest] >= -0.5 - 1e-12)
-    assert np.all(F["a_mps2"][rest] <= 0.0)
-    v_entry = F["v_mps"][rest][0]
-    v_end = F["v_mps"][(t > t1 - 0.1) & (t < t1)]
-    print(f"speed at the rest entry {v_entry:.3f} m/s, just before the link returns "
+    v_r, w_r = F["v_mps"][rest], F["w_radps"][rest]
+    kappa = w_r[v_r > 1e-3] / v_r[v_r > 1e-3]
+    print(f"curvature in rest {kappa.min():.4f}..{kappa.max():.4f} 1/m")
+    assert np.ptp(kappa) < 1e-2 * abs(kappa[0]) and 0.1 < kappa[0] < 0.3  # measured 2.8e-3
+    assert np.all(np.abs(v_r * w_r) <= 2.0)
+    assert np.all(F["a_mps2"][rest] >= -0.5 - 1e-12) and np.all(F["a_mps2"][rest] <= 0.0)
+    assert np.all(np.diff(v_r) <= 1e-12)
+    v_entry = v_r[0]
+    v_end = F["v_mps"][(t > t1 + T - 0.1) & (t < t1 + T)]
+    print(f"speed at the rest entry {v_entry:.3f} m/s, just before the reference returns "
           f"{v_end.max():.2e} m/s")
     assert np.all(v_end < 0.02) and v_end.max() < 0.05 * v_entry
     # The clutch restarts at the resume.
     c = F["clutch"]
-    assert c[np.searchsorted(t, t1)] < 1e-6 and np.all(c[t >= t1 + 2.6] == 1.0)
+    k = np.searchsorted(t, t1 + T)
+    assert c[k] < 1e-6 and np.all(c[t >= t1 + T + 2.6] == 1.0)
 
 
 def test_outage_resumed_follower_converges_again(outage):
@@ -268,7 +279,7 @@ def test_outage_resumed_follower_converges_again(outage):
     gap = window(t, e, 6.0, 7.0)[1]
     end = window(t, e, 14.0)[1]
     print(f"\nlocal error at rest {gap:.3f} m, in the last second {end:.4e} m")
-    assert gap > 1.0  # the leader drove on (measured 1.37 m)
+    assert gap > 0.5  # the leader drove on (measured 0.98 m: the follower coasted 0.5 s)
     assert end < 1e-3  # measured 1.5e-4 m, still converging at the controller's rate
     assert np.all(outage.telemetry["f1"]["v_mps"] >= 0.0)
 

@@ -1,0 +1,256 @@
+"""What a follower does while its predecessor is lost, and how it gets back: safe stop, catch-up.
+
+Pure (numpy and the standard library); no clock, no I/O. ``agents/follower.py`` owns the modes
+and calls into this module; this module owns the rules of the outage policy.
+
+Safe stop (``SafeStop``), entered when the reference is no longer usable (held past the
+extrapolation horizon, timed out, or no sample at all)
+    The car keeps its *current path*: its heading theta and curvature kappa at the entry, and is
+    dead-reckoned from its own commands (the plant obeys v' = a, theta' = w exactly)::
+
+        coast  (stale, until stale_for_s > stale_timeout_s):  a = 0
+        rest   (afterwards):  a = -min(rest_decel_mps2, s_m / REST_TAU_S)
+        w = kappa s,   s' = a (floored at 0),   theta' = w
+
+    with two corrections. (1) While s is above s_cap, the speed estimate at the last fresh tick
+    (the speed "before the fault"), a = -min(rest_decel_mps2, (s - s_cap) / dt): the quadratic
+    extrapolation of a curved path speeds the car up slightly (0.15 % on the paper's circle),
+    and the stop takes that back first. (2) The final approach uses s_m = min(s, max(0, s_obs)),
+    where s_obs is the observer's own-speed estimate on the held reference (e2_hat + r' along
+    the heading, corrected by the measurements): the dead-reckoned s alone carries the error of
+    the entry estimate (measured 2e-4 m/s at the paper's speed, which reversed the car by that
+    much), while s_m never exceeds a correct estimate, so the true speed decays to 0 without
+    crossing it.
+
+    so the longitudinal acceleration is bounded by ``rest_decel_mps2`` and the lateral one,
+    s^2 |kappa|, by ``rest_lat_accel_mps2`` (kappa is clipped at the entry to
+    rest_lat_accel_mps2 / s0^2; s only decreases afterwards). The speed never rises above its
+    entry value s0 (a <= 0) and never goes below 0 (a only while s > 0): no reversal, provided the
+    entry estimate s0 is the car's true speed. s0 = max(0, v_own . d), the observer's own-velocity
+    estimate (e2_hat + r') projected on the heading d; kappa = w / s from the law's last commands,
+    low-pass filtered with ``CURVATURE_TAU_S``. On the paper's circle the car therefore stays on
+    the circle while it coasts and stops.
+
+Catch-up (``CatchUp``), started when the reference is fresh again
+    A bounded transient back onto p_{k-1}(t - T): the law tracks the shifted reference
+    r_c(t) = r(t) + D(t), where the offset D (per axis) is the quintic that starts at
+    D(t0) = y - r(t0), D'(t0) = v_car - r'(t0), D''(t0) = 0 and reaches D = D' = D'' = 0 at
+    t0 + duration. At t0 the shifted reference sits exactly on the car (position and velocity),
+    so the observer is re-initialised there with zero error (e1 = y - r_c, e2 = 0, z = 0). The
+    duration is the shortest that keeps the offset's acceleration |D''| <= catchup_accel_mps2
+    (found by bisection over a grid of the quintic's basis; at least ``CATCHUP_MIN_S``), so the
+    car's flat acceleration is r'' + D'' plus small feedback: bounded by the predecessor's own
+    acceleration plus ``catchup_accel_mps2``. After t0 + duration the law tracks r itself.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+REST_TAU_S = 0.5  # time constant of the final approach to rest, s
+CURVATURE_TAU_S = 0.05  # low-pass time constant of the curvature estimate kept for a stop, s
+CATCHUP_MIN_S = 0.5  # shortest catch-up, s
+CATCHUP_MAX_S = 60.0  # longest catch-up, s (reached only for offsets of hundreds of metres)
+_GRID = np.linspace(0.0, 1.0, 65)
+# Quintic Hermite basis on tau in [0, 1] with end values 0: second derivatives of
+# h0 (value 1 at 0) and h1 (slope 1 at 0), per unit duration.
+_H0_DD = -60.0 * _GRID + 180.0 * _GRID**2 - 120.0 * _GRID**3
+_H1_DD = -36.0 * _GRID + 96.0 * _GRID**2 - 60.0 * _GRID**3
+
+
+def _quintic(tau: float) -> tuple[float, float, float, float]:
+    """(h0, h0', h1, h1') of the quintic basis at tau in [0, 1] (derivatives in tau).
+
+    h0 = 1 - 10 tau^3 + 15 tau^4 - 6 tau^5 (value 1 -> 0), h1 = tau - 6 tau^3 + 8 tau^4 - 3 tau^5
+    (slope 1 -> 0); both have zero second derivative at tau = 0 and zero value, slope and second
+    derivative at tau = 1.
+    """
+    t2 = tau * tau
+    t3 = t2 * tau
+    h0 = 1.0 - 10.0 * t3 + 15.0 * t3 * tau - 6.0 * t3 * t2
+    dh0 = -30.0 * t2 + 60.0 * t3 - 30.0 * t2 * t2
+    h1 = tau - 6.0 * t3 + 8.0 * t3 * tau - 3.0 * t3 * t2
+    dh1 = 1.0 - 18.0 * t2 + 32.0 * t3 - 15.0 * t2 * t2
+    return h0, dh0, h1, dh1
+
+
+def catchup_duration(d0: np.ndarray, dd0: np.ndarray, accel_max_mps2: float) -> float:
+    """Shortest duration (s) of the catch-up quintic with max_t |D''(t)| <= accel_max_mps2.
+
+    Parameters
+    ----------
+    d0 : np.ndarray, shape (2,)
+        Initial offset y - r(t0), m.
+    dd0 : np.ndarray, shape (2,)
+        Initial offset rate v_car - r'(t0), m/s.
+    accel_max_mps2 : float
+        Bound on |D''|, m/s^2 (> 0).
+
+    Returns
+    -------
+    float
+        In [CATCHUP_MIN_S, CATCHUP_MAX_S]; the bound holds on the 65-point grid of the quintic.
+    """
+    if not (accel_max_mps2 > 0.0 and math.isfinite(accel_max_mps2)):
+        raise ValueError(f"catchup_duration: accel_max_mps2 must be > 0, got {accel_max_mps2!r}")
+    d0 = np.asarray(d0, dtype=np.float64)
+    dd0 = np.asarray(dd0, dtype=np.float64)
+
+    def peak(dur: float) -> float:
+        ddx = d0[0] * _H0_DD / dur**2 + dd0[0] * _H1_DD / dur
+        ddy = d0[1] * _H0_DD / dur**2 + dd0[1] * _H1_DD / dur
+        return float(np.max(np.hypot(ddx, ddy)))
+
+    if peak(CATCHUP_MIN_S) <= accel_max_mps2:
+        return CATCHUP_MIN_S
+    if peak(CATCHUP_MAX_S) > accel_max_mps2:
+        return CATCHUP_MAX_S
+    lo, hi = CATCHUP_MIN_S, CATCHUP_MAX_S  # peak(dur) decreases with dur (1/dur, 1/dur^2 terms)
+    for _ in range(40):
+        mid = 0.5 * (lo + hi)
+        if peak(mid) > accel_max_mps2:
+            lo = mid
+        else:
+            hi = mid
+    return hi
+
+
+@dataclass(slots=True)
+class CatchUp:
+    """The decaying offset D(t) of the catch-up (module docstring), from t0 for ``duration_s``.
+
+    Attributes
+    ----------
+    t0_s : float
+        Start (the resume tick), s.
+    d0 : np.ndarray, shape (2,)
+        D(t0), m.
+    dd0 : np.ndarray, shape (2,)
+        D'(t0), m/s.
+    duration_s : float
+        Length of the catch-up, s.
+    """
+
+    t0_s: float
+    d0: np.ndarray
+    dd0: np.ndarray
+    duration_s: float
+
+    @classmethod
+    def plan(cls, t0_s: float, d0: np.ndarray, dd0: np.ndarray, accel_max_mps2: float) -> CatchUp:
+        """The catch-up from offset d0 (m) and offset rate dd0 (m/s) with |D''| bounded."""
+        d0 = np.array(d0, dtype=np.float64)
+        dd0 = np.array(dd0, dtype=np.float64)
+        return cls(float(t0_s), d0, dd0, catchup_duration(d0, dd0, accel_max_mps2))
+
+    def done(self, t_s: float) -> bool:
+        """True once t_s is at or past the end of the catch-up."""
+        return t_s >= self.t0_s + self.duration_s
+
+    def offset(self, t_s: float) -> tuple[float, float, float, float]:
+        """(Dx, Dy, Dx', Dy') at t_s, m and m/s (zero after the end)."""
+        dur = self.duration_s
+        tau = (t_s - self.t0_s) / dur
+        if tau >= 1.0:
+            return 0.0, 0.0, 0.0, 0.0
+        tau = max(tau, 0.0)
+        h0, dh0, h1, dh1 = _quintic(tau)
+        d0x, d0y = self.d0.tolist()
+        v0x, v0y = self.dd0.tolist()
+        return (d0x * h0 + v0x * dur * h1, d0y * h0 + v0y * dur * h1,
+                d0x * dh0 / dur + v0x * dh1, d0y * dh0 / dur + v0y * dh1)
+
+
+class SafeStop:
+    """Dead-reckoned coast and stop along the current path (module docstring).
+
+    Parameters
+    ----------
+    rest_decel_mps2 : float
+        Longitudinal deceleration bound in rest, m/s^2 (> 0).
+    rest_lat_accel_mps2 : float
+        Lateral acceleration bound s^2 |kappa|, m/s^2 (> 0).
+
+    Attributes
+    ----------
+    active : bool
+        True between :meth:`enter` and :meth:`leave`.
+    speed_mps : float
+        Dead-reckoned speed s, m/s (>= 0).
+    entry_speed_mps : float
+        s0 at the last entry, m/s.
+    heading_rad : float
+        Dead-reckoned heading, rad.
+    curvature_per_m : float
+        kappa kept for the stop (clipped), 1/m.
+    """
+
+    def __init__(self, rest_decel_mps2: float, rest_lat_accel_mps2: float) -> None:
+        for name, val in (("rest_decel_mps2", rest_decel_mps2),
+                          ("rest_lat_accel_mps2", rest_lat_accel_mps2)):
+            if not (val > 0.0 and math.isfinite(val)):
+                raise ValueError(f"{name} must be finite and > 0, got {val!r}")
+        self._decel = float(rest_decel_mps2)
+        self._lat = float(rest_lat_accel_mps2)
+        self.active = False
+        self.speed_mps = 0.0
+        self.entry_speed_mps = 0.0
+        self.heading_rad = 0.0
+        self.curvature_per_m = 0.0
+        self._kappa_f = 0.0  # filtered curvature of the law's commands while tracking
+        self._cap = math.inf  # speed cap s_cap of the current stop, m/s
+
+    def observe_command(self, speed_mps: float, w_radps: float, dt_s: float) -> None:
+        """Feed one tracking tick's speed estimate (m/s) and commanded w (rad/s) to the filter."""
+        if speed_mps > 1e-6 and math.isfinite(w_radps):
+            k = w_radps / speed_mps
+            alpha = min(1.0, dt_s / CURVATURE_TAU_S)
+            self._kappa_f += alpha * (k - self._kappa_f)
+
+    def enter(self, speed_mps: float, heading_rad: float, cap_mps: float = math.inf) -> None:
+        """Start a stop at the estimated speed (m/s, floored at 0) and heading (rad); the speed
+        is brought down to ``cap_mps`` (the last fresh tick's estimate, m/s) first."""
+        s0 = max(0.0, float(speed_mps)) if math.isfinite(speed_mps) else 0.0
+        self._cap = max(0.0, float(cap_mps)) if not math.isnan(cap_mps) else math.inf
+        self.active = True
+        self.speed_mps = s0
+        self.entry_speed_mps = s0
+        self.heading_rad = float(heading_rad)
+        k = self._kappa_f
+        if s0 > 0.0:
+            k_max = self._lat / (s0 * s0)
+            k = max(-k_max, min(k_max, k))
+        self.curvature_per_m = k
+
+    def command(
+        self, decelerate: bool, dt_s: float, observed_speed_mps: float = math.inf
+    ) -> tuple[float, float]:
+        """(a m/s^2, w rad/s) for the next hold of dt_s, and dead-reckon s and theta over it.
+
+        ``observed_speed_mps``: the observer's own-speed estimate s_obs (module docstring).
+        """
+        s = self.speed_mps
+        if s > self._cap:
+            a = -min(self._decel, (s - self._cap) / dt_s)
+        elif decelerate:
+            s_obs = observed_speed_mps if math.isfinite(observed_speed_mps) else s
+            s_m = min(s, max(0.0, s_obs))
+            a = -min(self._decel, s_m / REST_TAU_S)
+        else:
+            a = 0.0
+        w = self.curvature_per_m * s
+        self.heading_rad += w * dt_s
+        self.speed_mps = max(0.0, s + a * dt_s)
+        return a, w
+
+    def velocity(self) -> tuple[float, float]:
+        """Dead-reckoned velocity (vx, vy), m/s."""
+        s = self.speed_mps
+        return s * math.cos(self.heading_rad), s * math.sin(self.heading_rad)
+
+    def leave(self) -> None:
+        """End the stop (the law takes over)."""
+        self.active = False
