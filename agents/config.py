@@ -91,7 +91,7 @@ class ReconstructionOptions:
     capacity: int = 4096  # samples kept (bounded history)
     max_extrapolation_s: float = 0.1  # horizon past the newest sample before holding
     stale_timeout_s: float = 0.5  # stale longer than this: the follower comes to rest
-    max_gap_s: float = 0.25  # samples further apart are not fitted across (a history gap)
+    max_gap_s: float = 1.0  # samples further apart are not fitted across (a history gap)
 
 
 @dataclass(frozen=True, slots=True)

@@ -47,13 +47,17 @@ The mode is decided at the start of each tick from the ``DelayedReference`` of t
 - Mode 1, stale, while extrapolating (``ref.stale`` and ``ref.stale_for_s <= extrapolated_s``,
   at most ``max_extrapolation_s``): the law keeps running on the extrapolated reference; a fresh
   reference simply returns to mode 0 (the law never stopped). Counted in ``stale_ticks``.
-- Safe stop (``agents.outage.SafeStop``), entered once the reference is held (past the
-  horizon), timed out, or absent: the law is disengaged and the car keeps its current path
-  (heading and curvature at the entry), dead-reckoned from its own commands. Mode 1 (stale,
-  counted in ``stale_ticks``) while ``stale_for_s <= stale_timeout_s``: coast, a = 0. Mode 2
-  (rest) afterwards: decelerate, a = -min(rest_decel, s / REST_TAU_S), w = kappa s, with
-  s^2 |kappa| <= ``rest_lat_accel_mps2``. ``rest_entries`` counts the entries into mode 2.
-  The speed never rises during the stop and never goes below 0. (Chasing the held point
+- Mode 1 also while the reference is held (past the horizon) but its newest sample still
+  advances within ``max_extrapolation_s`` (a link slower than T + horizon, not an outage): the
+  law runs on the held point with reference rate 0 in v_hat (held, the point does not move
+  between samples).
+- Safe stop (``agents.outage.SafeStop``), entered once the reference is held and its newest sample
+  has not advanced for ``max_extrapolation_s``, timed out, or absent: the law is disengaged and the
+  car keeps its current path (heading and curvature at the entry), dead-reckoned from its own
+  commands. Mode 1 (stale, counted in ``stale_ticks``) while ``stale_for_s <= stale_timeout_s``:
+  coast, a = 0. Mode 2 (rest) afterwards: decelerate, a = -min(rest_decel, s / REST_TAU_S), w =
+  kappa s, with s^2 |kappa| <= ``rest_lat_accel_mps2``. ``rest_entries`` counts the entries into
+  mode 2. The speed never rises during the stop and never goes below 0. (Chasing the held point
   instead, as the first version did, reverses the car at the paper's speed.) The observer keeps
   running (b = the flat acceleration of the command); it is re-initialised at the resume.
 - Resume (stopped and the reference fresh again): a catch-up (``agents.outage.CatchUp``) shifts
@@ -150,6 +154,9 @@ class FollowerController:
         self._catchup: CatchUp | None = None
         self._v_own = (0.0, 0.0)  # the law's own-velocity estimate e2_hat + r' (last tick), m/s
         self._s_fresh = math.inf  # |v_own| at the last fresh tick: the stop's speed cap, m/s
+        self._horizon = float(cfg.reconstruction.max_extrapolation_s)
+        self._newest: float | None = None  # newest sample time while stale, s (source clock)
+        self._t_advanced = 0.0  # tick time at which it last advanced, s
         self._tc: float | None = None  # clutch origin (start or last resume), s
         self._t_prev: float | None = None
         self._y_prev = np.zeros(2)
@@ -233,12 +240,20 @@ class FollowerController:
         # 2. Mode (policy: module docstring and agents/outage.py).
         g = self.guards
         fresh = ref.valid and not ref.stale
+        held = ref.stale and ref.stale_for_s > ref.extrapolated_s
+        if fresh:
+            self._newest = None
+        else:
+            newest = ref.t_query_s - ref.stale_for_s
+            if self._newest is None or newest > self._newest:
+                self._newest = newest
+                self._t_advanced = float(t_s)
         if self._stop.active:
             if not fresh:
                 return self._stop_tick(y, ref, dt_s)
             self._resume(t_s, y, ref)
-        elif not fresh and (not ref.valid or ref.stale_for_s > ref.extrapolated_s
-                            or ref.stale_for_s > self._timeout):
+        elif not fresh and (not ref.valid or ref.stale_for_s > self._timeout or (
+                held and t_s - self._t_advanced > self._horizon)):
             self._stop.enter(self._v_own[0] * self._dir[0] + self._v_own[1] * self._dir[1],
                              math.atan2(self._dir[1], self._dir[0]), self._s_fresh)
             return self._stop_tick(y, ref, dt_s)
@@ -251,7 +266,7 @@ class FollowerController:
                 self._catchup = None
             else:
                 ref = self._shifted(t_s, ref, cu)
-        rdx, rdy = ref.dp.tolist()
+        rdx, rdy = (0.0, 0.0) if held else ref.dp.tolist()
         xi = obs.xi
         # 3. Law, eq. (22), (23).
         c = clutch(t_s - self._tc, self._eps)
@@ -289,7 +304,7 @@ class FollowerController:
         # u = M_inv(v_g) a_vec, written out; b = M(v_g) u = a_vec.
         w = (vx * ay - vy * ax) / (s * s)
         u = np.array([(vx * ax + vy * ay) / s, w])
-        self._v_own = (e2x + rdx, e2y + rdy)
+        self._v_own = (e2x + rdpx, e2y + rdpy)  # own velocity: the reference's true rate
         self._stop.observe_command(s, w, dt_s)
         if fresh:
             self._s_fresh = math.hypot(*self._v_own)

@@ -107,7 +107,8 @@ def test_circle_at_100hz_errors_are_tiny_and_beat_linear_interpolation():
 
 def test_gap_in_the_samples_is_bridged_by_widening():
     times = np.array([t for t in np.arange(0, 300) * DT if not 1.0 <= t <= 1.3])
-    h = filled(cubic, times, replace(OPTS, max_gap_s=0.5))  # a 0.31 s gap: bridged
+    assert OPTS.max_gap_s > 0.31
+    h = filled(cubic, times)  # a 0.31 s gap, within the default max_gap_s: bridged
     r = h.evaluate(1.15)  # nothing within +-50 ms
     p, dp = cubic(1.15)
     assert not r.stale and r.n_used >= 4
@@ -117,12 +118,12 @@ def test_gap_in_the_samples_is_bridged_by_widening():
 
 def test_a_gap_longer_than_max_gap_is_not_fitted_across():
     times = np.array([t for t in np.arange(0, 300) * DT if not 1.0 <= t <= 1.3])
-    assert OPTS.max_gap_s < 0.31
-    h = filled(cubic, times)
+    opts = replace(OPTS, max_gap_s=0.25)
+    h = filled(cubic, times, opts)
     t_left = float(times[times < 1.0].max())
     t_right = float(times[times > 1.3].min())
     # Inside the gap: stale from its left side, as if the samples after it had not come yet.
-    far = ReferenceHistory(OPTS)
+    far = ReferenceHistory(opts)
     for k, t in enumerate(times[times < 1.0]):
         p, _ = cubic(t)
         far.insert(PositionSample(k, float(t), float(t), float(p[0]), float(p[1])))

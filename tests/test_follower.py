@@ -20,8 +20,8 @@ def cfg(**kw) -> CarConfig:
     return CarConfig(car_id="f1", role="follower", follows="leader", **kw)
 
 
-def ref(p=(0.0, 0.0), dp=(1.0, 0.0), stale=False, stale_for=0.0, ext=0.0, valid=True):
-    return DelayedReference(0.0, np.array(p, float), np.array(dp, float), stale, stale_for, ext,
+def ref(p=(0.0, 0.0), dp=(1.0, 0.0), stale=False, stale_for=0.0, ext=0.0, valid=True, tq=0.0):
+    return DelayedReference(tq, np.array(p, float), np.array(dp, float), stale, stale_for, ext,
                             11, valid)
 
 
@@ -176,12 +176,12 @@ def test_stale_rest_resume_policy():
     assert out.mode == MODE_TRACK and abs(plant.state[3] - 1.0) < 1e-3
     v_fresh = plant.state[3]
     t_lost = t
-    t_new = t_lost - 0.05  # newest sample, on the reference's clock (p = (t, 0))
+    t_new = t_lost - DT  # newest sample, on the reference's clock (p = (t, 0), t_query = t)
     speeds, accels, turns, modes, law = [], [], [], [], []
     while t - t_lost < timeout + 4.0:
         ext = min(t - t_new, 0.1)
         out = tick(ref(p=(t_new + ext, 0.0), dp=(1.0, 0.0), stale=True, stale_for=t - t_new,
-                       ext=ext))
+                       ext=ext, tq=t))
         speeds.append(plant.state[3])
         accels.append(out.u[0])
         turns.append(out.u[1])
@@ -194,7 +194,7 @@ def test_stale_rest_resume_policy():
     assert n_law > 0 and n_coast > 0
     assert np.all(modes[: n_law + n_coast] == MODE_STALE)  # extrapolate, coast, then rest
     assert np.all(modes[n_law + n_coast:] == MODE_REST) and f.guards.rest_entries == 1
-    assert abs((n_law + n_coast) * DT - (timeout - 0.05)) < 2.5 * DT
+    assert abs((n_law + n_coast) * DT - timeout) < 2.5 * DT
     assert np.all(np.abs(accels[coast]) <= 0.5 + 1e-12) and np.all(accels[coast] <= 0.0)
     speeds = speeds[n_law:]
     turns = turns[n_law:]
