@@ -71,7 +71,14 @@ from bus.subscription import (
     PoseSubscriber,
     fifo_capacity_for,
 )
-from formation.rt_loop import apply_rt_options, preroll_realtime, run_realtime, sleep_until
+from formation.rt_loop import (
+    apply_rt_options,
+    freeze_startup,
+    preroll_realtime,
+    run_realtime,
+    sleep_until,
+    warm_up,
+)
 from formation.rundir import TIMING_COLUMNS
 from formation.scenario import Scenario, ScenarioError, load_scenario
 from formation.telemetry import CarReport, encode_chunk, encode_report
@@ -89,6 +96,8 @@ log = logging.getLogger("formation.car")
 LAUNCHER_ID = "__launcher__"  # liveliness id of the launcher that supervises a run
 CHUNK_S = 0.1  # telemetry batching period, s
 REPORT_S = 0.5  # progress report period, s
+VIRTUAL_CHUNK_S = 1.0  # telemetry batching under the virtual clock, simulated s (a car may run
+# many times faster than real time; a recorder fed 0.1 s chunks fell behind and lost some)
 WAITING_REPORT_S = 0.2
 EPOCH_WAIT_S = 60.0  # how long a car waits for the run's start message (--epoch-wait-s), s
 MAX_START_LEAD_S = 60.0  # a start epoch further ahead than pre-roll + this is refused, s
@@ -188,6 +197,8 @@ class CarProcess:
         self._last_error = math.nan
         self.t_last = math.nan
         self.chunk_s, self.report_s = CHUNK_S, REPORT_S
+        if clock_mode == "virtual":  # simulated seconds: fewer, larger chunks for the recorder
+            self.chunk_s = VIRTUAL_CHUNK_S
         self.inbox: VirtualInbox | None = None
         self._next_wait_report = 0.0
         self._mode = 0
@@ -419,6 +430,9 @@ class CarProcess:
             self._undeclare()
             raise
         try:
+            if self.clock_mode == "real":
+                warm_up(self.cfg, self.sim)
+            freeze_startup(os.environ)
             clock = self._wait_for_start()
             if clock is None:
                 self._report("stopped", final=True, message="stopped before start")
