@@ -104,8 +104,7 @@ def bus_settings_for(scenario: Scenario, connect: list[str] | None) -> BusSettin
     settings = BusSettings.from_env(scenario.bus)
     if connect:
         endpoints = [e for c in connect for e in split_endpoints(c, "--connect")]
-        settings = settings.model_copy(update={"connect": endpoints})
-        settings = BusSettings.model_validate(settings.model_dump())
+        settings = settings.with_connect(endpoints)  # validated
     return settings
 
 
