@@ -168,13 +168,12 @@ class Circle:
     phase_rad : float
     """
 
+    _D = _DEFAULTS["circle"]
+
     def __init__(
-        self,
-        radius_m: float = _DEFAULTS["circle"]["radius_m"],
-        omega_radps: float = _DEFAULTS["circle"]["omega_radps"],
-        center: tuple[float, float] = (_DEFAULTS["circle"]["center_x_m"],
-                                       _DEFAULTS["circle"]["center_y_m"]),
-        phase_rad: float = _DEFAULTS["circle"]["phase_rad"],
+        self, radius_m: float = _D["radius_m"], omega_radps: float = _D["omega_radps"],
+        center: tuple[float, float] = (_D["center_x_m"], _D["center_y_m"]),
+        phase_rad: float = _D["phase_rad"],
     ) -> None:
         self.radius = _positive("radius_m", radius_m)
         self.omega, self.center, self.phase = _rate_center_phase(omega_radps, center, phase_rad)
@@ -206,14 +205,13 @@ class FigureEight:
     phase_rad : float
     """
 
+    _D = _DEFAULTS["figure_eight"]
+
     def __init__(
-        self,
-        amplitude_x_m: float = _DEFAULTS["figure_eight"]["amplitude_x_m"],
-        amplitude_y_m: float = _DEFAULTS["figure_eight"]["amplitude_y_m"],
-        omega_radps: float = _DEFAULTS["figure_eight"]["omega_radps"],
-        center: tuple[float, float] = (_DEFAULTS["figure_eight"]["center_x_m"],
-                                       _DEFAULTS["figure_eight"]["center_y_m"]),
-        phase_rad: float = _DEFAULTS["figure_eight"]["phase_rad"],
+        self, amplitude_x_m: float = _D["amplitude_x_m"],
+        amplitude_y_m: float = _D["amplitude_y_m"], omega_radps: float = _D["omega_radps"],
+        center: tuple[float, float] = (_D["center_x_m"], _D["center_y_m"]),
+        phase_rad: float = _D["phase_rad"],
     ) -> None:
         self.ax = _positive("amplitude_x_m", amplitude_x_m)
         self.ay = _positive("amplitude_y_m", amplitude_y_m)
