@@ -22,7 +22,17 @@ from formation.realtime import (
     check_realtime,
     realtime_metrics,
 )
-from formation.rt_loop import ENV_CPUS, ENV_PRIORITY, apply_rt_options, arrival_stamp
+from formation.rt_loop import (
+    ENV_CPUS,
+    ENV_GC_FREEZE,
+    ENV_PRIORITY,
+    GcPauses,
+    apply_rt_options,
+    arrival_stamp,
+    freeze_startup,
+    gc_freeze_enabled,
+    warm_up,
+)
 from tests.e2e_util import SCENARIOS, launch, wait_exit
 
 
@@ -141,3 +151,25 @@ def test_an_overloaded_run_warns_and_strict_exits_3(tmp_path: Path) -> None:
         assert c["ticks"] == 10000 and c["skipped_ticks"] == 0  # caught up, none skipped
         assert not c["ok"]
         assert c["late_fraction"] > LATE_FRACTION_MAX or c["lag_max_s"] > LAG_BOUND_S
+
+
+def test_warm_up_leaves_the_real_car_untouched() -> None:
+    from formation.scenario import load_scenario
+
+    sim = load_scenario(SCENARIOS / "paper.toml").to_sim_config()
+    for cfg in sim.cars:
+        warm_up(cfg, sim, ticks=5)  # leader and follower paths (the follower engages)
+    assert gc_freeze_enabled({}) and not gc_freeze_enabled({ENV_GC_FREEZE: "0"})
+    with pytest.raises(ValueError, match=ENV_GC_FREEZE):
+        gc_freeze_enabled({ENV_GC_FREEZE: "yes"})
+    assert freeze_startup({ENV_GC_FREEZE: "0"}) is False
+
+
+def test_gc_pauses_are_recorded_per_generation() -> None:
+    import gc
+
+    with GcPauses() as p:
+        gc.collect(0)
+        gc.collect(2)
+    assert p.count[0] >= 1 and p.count[2] >= 1 and p.max_s[2] > 0.0
+    assert p not in gc.callbacks and "gen2" in p.summary()
