@@ -11,7 +11,8 @@ import argparse
 import subprocess
 import sys
 
-BENCHES = ["bench.bench_tick", "bench.bench_history", "bench.bench_bus", "bench.bench_rundir"]
+BENCHES = ["bench.bench_tick", "bench.bench_history", "bench.bench_bus", "bench.bench_rundir",
+           "bench.bench_sweep"]
 SLOW = ["bench.bench_paper_e2e"]
 
 

@@ -8,6 +8,7 @@ Subcommands::
     formation record --scenario FILE --run-id ID --out DIR [--connect EP ...]
     formation plot RUN
     formation export RUN --csv [--out DIR]
+    formation sweep SCENARIO --set PATH=V1,V2 [...] --out DIR   (formation/sweep_cli.py)
     formation compose SCENARIO [-o FILE]
     formation router --listen EP [--listen EP ...]
     formation scenario check FILE...
@@ -53,6 +54,7 @@ DISPATCH: dict[str, tuple[str, str]] = {
     "compose": ("formation.compose", "cli_compose"),
     "router": ("formation.router", "cli_router"),
     "export": ("formation.export", "cli_export"),
+    "sweep": ("formation.sweep_cli", "cli_sweep"),
 }
 
 
@@ -249,6 +251,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--csv", action="store_true", help="write CSV (the only format so far)")
     p.add_argument("--out", metavar="DIR", default=None, help="output directory (default RUN/csv)")
     p.set_defaults(handler=_dispatch("export"))
+
+    from formation.sweep_cli import add_parser as add_sweep_parser
+
+    add_sweep_parser(sub, common, _dispatch("sweep"))
 
     p = sub.add_parser("compose", parents=[common], help="docker-compose file for a scenario",
                        description="Write a docker-compose file that runs a scenario's cars "

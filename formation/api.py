@@ -1,0 +1,275 @@
+"""The Python API for notebooks: load a scenario, run it, open what a run or a sweep wrote.
+
+    import formation
+    scn = formation.load_scenario("scenarios/jitter_loss.toml", scenario__duration_s=8.0,
+                                  **{"links.0.impairment.loss.p": 0.1})
+    result = formation.run(scn, clock="inprocess")        # -> RunResult
+    with formation.open_run(result.path) as run:          # lazy; tables read when asked for
+        df = run.telemetry("F1").to_pandas()              # Arrow tables: pandas, polars, DuckDB
+        run.metrics["cars"]["F1"]["rms_error_m"]
+    sweep = formation.open_sweep("sweeps/jl")             # results table + its runs
+
+The shape follows xarray's ``open_dataset``/``load_dataset``: the path comes first, options are
+keyword-only, the lazy :func:`open_run` is also a context manager, the eager :func:`load_run`
+reads every table at once, and the objects have a short, informative repr. Overrides use the
+dotted paths of ``formation sweep --set`` (``formation/overrides.py``); in a keyword argument, a
+double underscore stands for the dot (``cars__F1__delay_s=0.3``).
+"""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import tempfile
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from types import TracebackType
+from typing import Any
+
+import pyarrow as pa
+
+from formation.overrides import dumps_toml, scenario_with
+from formation.rundir import RunDirectory, read_arrow
+from formation.scenario import Scenario
+from formation.scenario import load_scenario as _load_file
+
+CLOCKS = ("inprocess", "real", "virtual")
+
+
+def load_scenario(path: str | Path, /, **overrides: Any) -> Scenario:
+    """A scenario file, validated, with dotted-path ``overrides`` applied.
+
+    ``load_scenario("s.toml", scenario__duration_s=8)`` or
+    ``load_scenario("s.toml", **{"links.0.impairment.loss.p": 0.05})``. Raises
+    ``formation.scenario.ScenarioError`` naming the file, the path and the problem.
+    """
+    if not overrides:
+        return _load_file(path)
+    ov = {k.replace("__", ".") if "." not in k else k: v for k, v in overrides.items()}
+    scn, _ = scenario_with(path, ov)
+    return scn
+
+
+@dataclass(frozen=True)
+class RunResult:
+    """What :func:`run` returns: the run directory, the exit code and the metrics."""
+
+    path: Path
+    exit_code: int
+    metrics: dict[str, Any] | None
+
+    @property
+    def ok(self) -> bool:
+        return self.exit_code == 0
+
+    def open(self) -> Run:
+        """The run directory, opened (:func:`open_run`)."""
+        return open_run(self.path)
+
+    def __repr__(self) -> str:
+        return f"RunResult(path={str(self.path)!r}, exit_code={self.exit_code})"
+
+
+def run(
+    scenario: Scenario | str | Path,
+    /,
+    *,
+    clock: str = "inprocess",
+    out: str | Path | None = None,
+    duration_s: float | None = None,
+    plots: bool = True,
+) -> RunResult:
+    """Run a scenario and return its :class:`RunResult`.
+
+    Parameters
+    ----------
+    scenario : a Scenario (:func:`load_scenario`) or the path of a scenario file
+    clock : ``"inprocess"`` (every car in this process, simulated time: fast, deterministic),
+        ``"real"`` (``formation run``: one process per car on Zenoh, real time) or
+        ``"virtual"`` (one process per car on a virtual clock, where available)
+    out : the run directory (default ``runs/<name>-<YYYYmmdd-HHMMSS>``)
+    duration_s : override of ``[scenario] duration_s``, s
+    plots : draw the run's figures (in-process runs; distributed runs always do)
+    """
+    if clock not in CLOCKS:
+        raise ValueError(f"clock must be one of {', '.join(CLOCKS)}, got {clock!r}")
+    scn = _load_file(scenario) if isinstance(scenario, str | Path) else scenario
+    from formation.rundir import default_run_path
+
+    target = Path(out) if out is not None else default_run_path(scn.name)
+    if clock == "inprocess":
+        from formation.inprocess import run_inprocess
+
+        path = run_inprocess(scn, target, duration_s=duration_s, plots=plots)
+        return RunResult(Path(path), 0, RunDirectory(path).read_metrics())
+    if clock == "virtual":
+        from formation.sweep import _clock_supported
+
+        if not _clock_supported():
+            raise ValueError("clock='virtual': this installation has no virtual clock yet")
+    with tempfile.TemporaryDirectory(prefix="formation-run-") as tmp:
+        if scn.source is not None:
+            file = Path(scn.source)
+        else:  # built with overrides: write it out for the car processes
+            file = Path(tmp) / f"{scn.name}.toml"
+            file.write_text(dumps_toml(scn.resolved_dict(), ["written by formation.run()"]),
+                            encoding="utf-8")
+        cmd = [sys.executable, "-m", "formation.cli", "run", str(file), "--out", str(target),
+               "--quiet"]
+        from formation.sweep import _clock_supported
+
+        if _clock_supported():
+            cmd += ["--clock", clock]
+        if duration_s is not None:
+            cmd += ["--duration", repr(float(duration_s))]
+        rc = subprocess.run(cmd, stdin=subprocess.DEVNULL, check=False).returncode
+    metrics = RunDirectory(target).read_metrics() if target.is_dir() else None
+    return RunResult(target, rc, metrics)
+
+
+class Run:
+    """An opened run directory: its tables as Arrow (read when first asked for), its metrics.
+
+    Use :func:`open_run` (lazy) or :func:`load_run` (eager). Tables: :meth:`telemetry`,
+    :meth:`link`, :meth:`timing`; every one at once: :attr:`tables`. ``close()`` (or leaving a
+    ``with`` block) drops the cached tables.
+    """
+
+    def __init__(self, path: str | Path) -> None:
+        self._dir = RunDirectory.open(path)
+        self.path = self._dir.path
+        self.metrics: dict[str, Any] = self._dir.read_metrics() or {}
+        self.scenario: dict[str, Any] = self._dir.read_resolved() or {}
+        self._cache: dict[str, pa.Table] = {}
+        self._closed = False
+
+    # -- what is there ---------------------------------------------------------------------
+    @property
+    def cars(self) -> list[str]:
+        """Car ids with a telemetry table, sorted."""
+        return self._dir.car_ids()
+
+    @property
+    def links(self) -> list[tuple[str, str]]:
+        """(src, dst) of every link table."""
+        out = []
+        for p in self._dir.table_paths():
+            src, sep, dst = p.name.removesuffix(".parquet").partition("__")
+            if p.parent.name == "links" and sep:
+                out.append((src, dst))
+        return sorted(out)
+
+    # -- tables ----------------------------------------------------------------------------
+    def _get(self, key: str, path: Path) -> pa.Table:
+        if self._closed:
+            raise ValueError(f"{self.path}: run is closed")
+        if key not in self._cache:
+            self._cache[key] = read_arrow(path)
+        return self._cache[key]
+
+    def telemetry(self, car: str) -> pa.Table:
+        """``cars/<car>.parquet``: one row per control tick (columns: docs/architecture.md)."""
+        return self._get(f"cars/{car}", self._dir.car_path(car))
+
+    def link(self, src: str, dst: str) -> pa.Table:
+        """``links/<src>__<dst>.parquet``: the per-sample ground truth of the link."""
+        return self._get(f"links/{src}__{dst}", self._dir.link_path(src, dst))
+
+    def timing(self, car: str) -> pa.Table:
+        """``timing/<car>.parquet``: loop timing (distributed runs only)."""
+        return self._get(f"timing/{car}", self._dir.timing_path(car))
+
+    @property
+    def tables(self) -> dict[str, pa.Table]:
+        """Every table, keyed ``cars/<id>``, ``links/<src>__<dst>``, ``timing/<id>``."""
+        out: dict[str, pa.Table] = {}
+        for p in self._dir.table_paths():
+            key = f"{p.parent.name}/{p.name.removesuffix('.parquet')}"
+            out[key] = self._get(key, p)
+        return out
+
+    def summary(self) -> pa.Table:
+        """One row per car: role, follows, and the main errors of ``metrics.json`` (m)."""
+        fields = ("rms_error_m", "max_error_m", "rms_error_last10s_m", "global_rms_error_m")
+        rows = []
+        for cid, m in (self.metrics.get("cars") or {}).items():
+            m = m or {}
+            rows.append({"car": cid, "role": m.get("role"), "follows": m.get("follows"),
+                         **{f: m.get(f) for f in fields}})
+        return pa.Table.from_pylist(rows)
+
+    # -- lifecycle -------------------------------------------------------------------------
+    def load(self) -> Run:
+        """Read every table now; returns self."""
+        self.tables  # noqa: B018 - reading is the point
+        return self
+
+    def close(self) -> None:
+        """Drop the cached tables (idempotent)."""
+        self._cache.clear()
+        self._closed = True
+
+    def __enter__(self) -> Run:
+        return self
+
+    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
+                 tb: TracebackType | None) -> None:
+        self.close()
+
+    def __repr__(self) -> str:
+        name = (self.scenario.get("scenario") or {}).get("name", "?")
+        mode = self.metrics.get("mode") or (self.metrics.get("run") or {}).get("mode") or "?"
+        end = self.metrics.get("end_s")
+        lines = [f"<formation.Run {str(self.path)!r}: scenario {name}, {mode}"
+                 + (f", {end:.1f} s" if isinstance(end, int | float) else "") + ">"]
+        for cid, m in (self.metrics.get("cars") or {}).items():
+            rms = (m or {}).get("rms_error_m")
+            rms_s = f"{rms * 1e3:.3g} mm" if isinstance(rms, int | float) else "-"
+            lines.append(f"  car {cid:<6} {(m or {}).get('role', '?'):<8} rms error {rms_s}")
+        for lk, m in (self.metrics.get("links") or {}).items():
+            lines.append(f"  link {lk:<10} lost {(m or {}).get('lost')} of "
+                         f"{(m or {}).get('samples')}")
+        lines.append(f"  tables: {', '.join(self._table_keys())}")
+        return "\n".join(lines)
+
+    def _table_keys(self) -> Iterator[str]:
+        for p in self._dir.table_paths():
+            yield f"{p.parent.name}/{p.name.removesuffix('.parquet')}"
+
+
+def open_run(path: str | Path, /) -> Run:
+    """Open a run directory lazily (tables are read when first asked for)."""
+    return Run(path)
+
+
+def load_run(path: str | Path, /) -> Run:
+    """Open a run directory and read every table at once."""
+    return Run(path).load()
+
+
+@dataclass(frozen=True)
+class SweepResult:
+    """An opened sweep directory: its spec, its results table, its runs."""
+
+    path: Path
+    spec: dict[str, Any]
+    results: pa.Table
+
+    def run(self, job: str, /) -> Run:
+        """The run directory of one job (``results["job"]``), opened."""
+        return open_run(self.path / "runs" / job)
+
+    def __repr__(self) -> str:
+        sets = ", ".join(f"{p} ({len(v)} values)" for p, v in self.spec.get("sets", []))
+        return (f"<formation.SweepResult {str(self.path)!r}: {self.results.num_rows} runs, "
+                f"{self.spec.get('seeds')} seed(s), clock {self.spec.get('clock')}; {sets}>")
+
+
+def open_sweep(path: str | Path, /) -> SweepResult:
+    """A sweep directory written by ``formation sweep`` (its ``results.parquet``)."""
+    from formation.sweep import load_spec
+    from formation.sweep_results import read_results
+
+    p = Path(path)
+    return SweepResult(p, dict(load_spec(p)), read_results(p))
