@@ -208,6 +208,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="scenario file (default: the shipped scenarios/paper.toml)")
     p.add_argument("--out", metavar="DIR", default=None,
                    help="run directory (default: runs/<scenario>-<YYYYmmdd-HHMMSS>)")
+    p.add_argument("--live", metavar="PORT", nargs="?", type=int, const=8765, default=None,
+                   help="serve the run live to Foxglove on ws://127.0.0.1:PORT (default 8765; "
+                        "0: any free port, written to RUN/log/live.json)")
     p.add_argument("--inprocess", action="store_true",
                    help="simulate every car in this process (the harness; simulated time)")
     p.add_argument("--duration", metavar="S", type=float, default=None,

@@ -5,12 +5,13 @@ impairment configuration (``bus.impairment.LinkImpairment(config, seed)``, seeds
 ``Scenario.link_seeds()``: the same seeds the distributed run uses), runs
 ``agents.harness.simulate`` and writes the same run directory as a distributed run
 (``formation/rundir.py``): ``scenario.toml``, ``scenario.resolved.json``, ``cars/``, ``links/``,
-``metrics.json`` (``formation/metrics.py``), ``figures/`` and ``log/inprocess.log``. There is no
+``metrics.json`` (``formation/metrics.py``), ``recording.mcap`` (``formation/recording.py``),
+``figures/`` and ``log/inprocess.log``. There is no
 ``timing/`` (no real-time loop) and no decoder, so no rejections. Reading the two directories
 side by side gives the cost of distribution.
 
 ``metrics.json`` gets one extra top-level field here: ``run`` = {``mode``: "inprocess",
-``simulate_wall_s``, ``write_wall_s`` (tables and metrics), ``plots_wall_s``} (wall-clock
+``simulate_wall_s``, ``write_wall_s`` (tables, metrics, recording), ``plots_wall_s``} (wall-clock
 seconds).
 """
 
@@ -109,6 +110,9 @@ def run_inprocess(
     result = simulate(cfg, build_links(scn))
     t1 = time.perf_counter()
     metrics = write_result(run, result)
+    from formation.recording import record_tables
+
+    record_tables(scn, run.recording_path, result.telemetry, result.links, cfg.timing.duration_s)
     t2 = time.perf_counter()
     wall = {"mode": "inprocess", "simulate_wall_s": t1 - t0, "write_wall_s": t2 - t1}
     metrics["run"] = wall

@@ -387,6 +387,10 @@ def cli_run(args: argparse.Namespace) -> int:
         print(exc, file=sys.stderr)
         return 2
     out = Path(args.out) if args.out else default_run_path(scenario.name)
+    from formation.recording import live_option
+
+    if (rc := live_option(args)) is not None:
+        return rc
     if args.inprocess:
         from formation.inprocess import run_inprocess
 

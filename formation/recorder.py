@@ -98,6 +98,7 @@ class Recorder:
         self.epoch_unix_s: float | None = None
         self.orphaned_at: float | None = None
         self._t_created = time.monotonic()
+        self.recording = _open_recording(scenario, self.rundir, self.duration_s)
 
     # ------------------------------------------------------------------ bus
     def _declare(self) -> None:
@@ -179,7 +180,32 @@ class Recorder:
         if chunk.seq in seen:
             return
         seen.add(chunk.seq)
-        w.append_rows(chunk.to_array())
+        rows = chunk.to_array()
+        w.append_rows(rows)
+        self._record_mcap(chunk, rows)
+
+    def _record_mcap(self, chunk: TableChunk, rows: Any) -> None:
+        """Feed recording.mcap and the live view; a failure there never touches the tables."""
+        if self.recording is None:
+            return
+        try:
+            if chunk.table == "cars":
+                self.recording.add_car_rows(chunk.car, chunk.cols, rows)
+            elif chunk.table == "links":
+                pred = self.scenario.car(chunk.car).follows
+                if pred is not None:
+                    self.recording.add_link_rows(pred, chunk.car, chunk.cols, rows)
+        except Exception:  # noqa: BLE001 - the recording is a view; the tables are the data
+            log.exception("recorder: recording.mcap failed; the tables go on")
+            self._close_recording()
+
+    def _close_recording(self) -> None:
+        rec, self.recording = self.recording, None
+        if rec is not None:
+            try:
+                rec.close()
+            except Exception:  # noqa: BLE001
+                log.exception("recorder: closing recording.mcap failed")
 
     # ------------------------------------------------------------------ phases
     def _check_supervisor(self) -> None:
@@ -305,6 +331,7 @@ class Recorder:
                     w.close()  # merges the table's parts
                 except Exception:  # noqa: BLE001 - the parts stay readable; close the others
                     log.exception("recorder: could not merge the table %s/%s", *key)
+            self._close_recording()
             self._undeclare()
         self._finalize()
         failed = [c for c, r in self.final.items() if r.state == "failed"]
@@ -345,6 +372,26 @@ class Recorder:
             if len(seen) < expected:
                 gaps[table] = expected - len(seen)
         return gaps
+
+
+def _open_recording(scenario: Scenario, run: RunDirectory, duration_s: float) -> Any:
+    """The run's Recording (recording.mcap, and the live view if FORMATION_LIVE_PORT is set),
+    or None if it cannot be opened (the run goes on without it, said in the log)."""
+    from formation.recording import ENV_LIVE_PORT, for_scenario
+
+    port = os.environ.get(ENV_LIVE_PORT)
+    try:
+        rec = for_scenario(scenario, run.recording_path,
+                           int(port) if port not in (None, "") else None, duration_s)
+    except Exception:  # noqa: BLE001 - e.g. the live port is taken: record the tables anyway
+        log.exception("recorder: recording.mcap / live view could not be opened")
+        return None
+    if rec.port is not None:
+        from formation.rundir import write_json
+
+        write_json(run.log_dir / "live.json", {"host": "127.0.0.1", "port": rec.port})
+        log.warning("live view: ws://127.0.0.1:%d (Foxglove WebSocket)", rec.port)
+    return rec
 
 
 def finalize_run(
