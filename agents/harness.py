@@ -25,8 +25,8 @@ Initial states: ``CarConfig.initial`` when given, else the design notes' offset 
 car's depth in the chain (leader 0). Several followers of the same car at the same depth get the
 same offset-rule start (give ``initial`` explicitly to separate them).
 
-Randomness: car i (its index in ``SimConfig.cars``) draws its sensor noise from
-``np.random.default_rng(np.random.SeedSequence([SimConfig.seed, CarConfig.seed, i]))``; links
+Randomness: each car draws its sensor noise from `agents.plant.sensor_rng` (seeded by the master
+seed, the car's seed and its index in ``SimConfig.cars``; the car process uses the same); links
 carry their own seeds. The result is deterministic from the seeds.
 
 Pre-roll: ``TimingConfig.preroll_s`` or, when None, max T + max half_window_s + 0.25 s.
@@ -43,16 +43,11 @@ from typing import Protocol
 import numpy as np
 
 from agents.car import TELEMETRY_COLUMNS, Car
-from agents.config import CarConfig, SimConfig
+from agents.config import CarConfig, SimConfig, preroll_s
 from agents.delayed_reference import PositionSample
-from agents.plant import offset_rule_initial
+from agents.plant import offset_rule_initial, sensor_rng
 from agents.references import make_reference
-
-LINK_COLUMNS: tuple[str, ...] = (
-    "seq", "t_source_s", "t_arrival_s", "injected_delay_s", "t_receive_s", "dropped",
-    "duplicate",
-)
-PREROLL_MARGIN_S = 0.25
+from linklog import LinkLog
 
 
 class Link(Protocol):
@@ -147,38 +142,8 @@ def resolve_initial_states(cfg: SimConfig) -> SimConfig:
 
 
 def default_preroll_s(cfg: SimConfig) -> float:
-    """Pre-roll length when ``TimingConfig.preroll_s`` is None, s."""
-    t_max = max((c.delay_s for c in cfg.cars if c.role == "follower"), default=0.0)
-    w_max = max(c.reconstruction.half_window_s for c in cfg.cars)
-    return t_max + w_max + PREROLL_MARGIN_S
-
-
-class _LinkLog:
-    """Rows of one link table, filled as samples are published and delivered."""
-
-    def __init__(self) -> None:
-        self.cols: dict[str, list[float]] = {k: [] for k in LINK_COLUMNS}
-
-    def add(self, seq: int, t_src: float, delay: float, dropped: bool, dup: bool) -> int:
-        c = self.cols
-        c["seq"].append(seq)
-        c["t_source_s"].append(t_src)
-        c["t_arrival_s"].append(t_src)
-        c["injected_delay_s"].append(delay)
-        c["t_receive_s"].append(math.nan)
-        c["dropped"].append(1 if dropped else 0)
-        c["duplicate"].append(1 if dup else 0)
-        return len(c["seq"]) - 1
-
-    def received(self, row: int, t_receive: float) -> None:
-        self.cols["t_receive_s"][row] = t_receive
-
-    def table(self) -> dict[str, np.ndarray]:
-        out: dict[str, np.ndarray] = {}
-        for k, v in self.cols.items():
-            dtype = np.int64 if k in ("seq", "dropped", "duplicate") else np.float64
-            out[k] = np.asarray(v, dtype=dtype)
-        return out
+    """Pre-roll length, s (`agents.config.preroll_s`, which owns the rule)."""
+    return preroll_s(cfg)
 
 
 def simulate(cfg: SimConfig, links: Mapping[tuple[str, str], Link] | None = None) -> SimResult:
@@ -211,7 +176,7 @@ def simulate(cfg: SimConfig, links: Mapping[tuple[str, str], Link] | None = None
     for key in links:
         if key not in known:
             raise ValueError(f"link {key} is not a (predecessor, follower) pair of the formation")
-    preroll = default_preroll_s(cfg) if tm.preroll_s is None else float(tm.preroll_s)
+    preroll = preroll_s(cfg)
     if not (math.isfinite(preroll) and preroll >= 0.0):
         raise ValueError(f"TimingConfig.preroll_s must be finite and >= 0, got {preroll!r}")
 
@@ -219,19 +184,18 @@ def simulate(cfg: SimConfig, links: Mapping[tuple[str, str], Link] | None = None
     cars: list[Car] = []
     for i in order:
         c = cfg.cars[i]
-        rng = np.random.default_rng(np.random.SeedSequence([int(cfg.seed), int(c.seed), i]))
-        cars.append(Car(c, reference if c.role == "leader" else None, rng))
+        cars.append(Car(c, reference if c.role == "leader" else None, sensor_rng(cfg, c.car_id)))
     by_id = {car.car_id: car for car in cars}
     followers_of: dict[str, list[str]] = {car.car_id: [] for car in cars}
     for car in cars:
         if not car.is_leader:
             followers_of[car.cfg.follows].append(car.car_id)  # type: ignore[index]
     link_objs: dict[tuple[str, str], Link] = {}
-    logs: dict[tuple[str, str], _LinkLog] = {}
+    logs: dict[tuple[str, str], LinkLog] = {}
     for src, dsts in followers_of.items():
         for dst in dsts:
             link_objs[(src, dst)] = links.get((src, dst), IdealLink())
-            logs[(src, dst)] = _LinkLog()
+            logs[(src, dst)] = LinkLog()
     # Per destination: heap of (due time, tiebreak, sample, link key, row).
     inbox: dict[str, list[tuple[float, int, PositionSample, tuple[str, str], int]]] = {
         car.car_id: [] for car in cars
@@ -247,13 +211,13 @@ def simulate(cfg: SimConfig, links: Mapping[tuple[str, str], Link] | None = None
             log = logs[key]
             delays = list(link_objs[key].decide(t_src))
             if not delays:
-                log.add(seq, t_src, math.nan, True, False)
+                log.add(seq, t_src, t_src, math.nan, dropped=True)
                 continue
             for n, d in enumerate(delays):
                 d = float(d)
                 if not (math.isfinite(d) and d >= 0.0):
                     raise ValueError(f"link {key} returned an invalid delay {d!r}")
-                row = log.add(seq, t_src, d, False, n > 0)
+                row = log.add(seq, t_src, t_src, d, duplicate=n > 0)
                 due = t_src + d
                 sample = PositionSample(seq, t_src, due, float(y[0]), float(y[1]))
                 counter[0] += 1

@@ -13,7 +13,7 @@ import math
 
 import numpy as np
 
-from agents.config import ActuatorLimits, InitialState
+from agents.config import ActuatorLimits, InitialState, SimConfig
 
 OFFSET_M = (0.3, -0.3)  # design notes: follower offset from p_{k-1}(-T), times s_k
 HEADING_OFFSET_RAD = 0.3  # design notes: heading theta_{k-1}(0) - 0.3 s_k
@@ -84,16 +84,16 @@ def _initial_vector(initial: InitialState) -> np.ndarray:
     return vec
 
 
-def _check_limits(limits: ActuatorLimits) -> None:
-    for name in ("v_max_mps", "w_max_radps", "a_max_mps2"):
-        val = getattr(limits, name)
-        if val is not None and not (val > 0.0 and math.isfinite(val)):
-            raise ValueError(f"ActuatorLimits.{name} must be finite and > 0, got {val!r}")
-    vmin, vmax = limits.v_min_mps, limits.v_max_mps
-    if vmin is not None and not math.isfinite(vmin):
-        raise ValueError(f"ActuatorLimits.v_min_mps must be finite, got {vmin!r}")
-    if vmin is not None and vmax is not None and vmin > vmax:
-        raise ValueError(f"ActuatorLimits: v_min_mps {vmin} > v_max_mps {vmax}")
+def check_initial_speed(initial: InitialState, limits: ActuatorLimits) -> None:
+    """Raise ValueError unless the initial speed lies within [v_min_mps, v_max_mps].
+
+    The limits themselves are checked by `ActuatorLimits` when it is built (their declaration).
+    """
+    v = initial.v_mps
+    if limits.v_min_mps is not None and v < limits.v_min_mps:
+        raise ValueError(f"initial speed {v} below v_min_mps {limits.v_min_mps}")
+    if limits.v_max_mps is not None and v > limits.v_max_mps:
+        raise ValueError(f"initial speed {v} above v_max_mps {limits.v_max_mps}")
 
 
 class Plant:
@@ -118,13 +118,8 @@ class Plant:
 
     def __init__(self, initial: InitialState, limits: ActuatorLimits | None = None) -> None:
         self.limits = limits if limits is not None else ActuatorLimits()
-        _check_limits(self.limits)
         self._state = _initial_vector(initial)
-        v = self._state[3]
-        if self.limits.v_min_mps is not None and v < self.limits.v_min_mps:
-            raise ValueError(f"initial speed {v} below v_min_mps {self.limits.v_min_mps}")
-        if self.limits.v_max_mps is not None and v > self.limits.v_max_mps:
-            raise ValueError(f"initial speed {v} above v_max_mps {self.limits.v_max_mps}")
+        check_initial_speed(initial, self.limits)
         self.saturations = 0
         self.last_applied = np.zeros(2)
 
@@ -212,6 +207,20 @@ def preroll_state(initial: InitialState, t_s: float) -> np.ndarray:
         raise ValueError(f"preroll_state: t_s must be finite and <= 0, got {t_s!r}")
     x0, y0, th0, v0 = _initial_vector(initial)
     return np.array([x0 + v0 * math.cos(th0) * t_s, y0 + v0 * math.sin(th0) * t_s, th0, v0])
+
+
+def sensor_rng(sim: SimConfig, car_id: str) -> np.random.Generator:
+    """The sensor-noise generator of car ``car_id``: the one definition every runner uses.
+
+    ``default_rng(SeedSequence([SimConfig.seed, CarConfig.seed, i]))`` with i the car's index in
+    ``SimConfig.cars`` (the order of ``[[cars]]`` in the file, not the chain order), so a car
+    draws the same noise in the one-process harness and in its own process.
+    """
+    ids = [c.car_id for c in sim.cars]
+    if car_id not in ids:
+        raise ValueError(f"sensor_rng: no car {car_id!r} in {ids}")
+    i = ids.index(car_id)
+    return np.random.default_rng(np.random.SeedSequence([int(sim.seed), int(sim.cars[i].seed), i]))
 
 
 class PositionSensor:

@@ -40,10 +40,7 @@ from pydantic import BaseModel
 from bus.impairment import LinkImpairment, ReleaseQueue
 from bus.messages import PoseSample, Rejection, RejectionCounter, decode, decode_pose, encode
 from bus.session import undeclare_quietly, wait_until
-
-LINK_COLUMNS: tuple[str, ...] = (
-    "seq", "t_source_s", "t_arrival_s", "injected_delay_s", "t_receive_s", "dropped", "duplicate",
-)
+from linklog import LinkLog
 
 T = TypeVar("T")
 M = TypeVar("M", bound=BaseModel)
@@ -132,45 +129,6 @@ class PoseCounters:
         }
 
 
-class _LinkLog:
-    """Column buffers of the ground-truth link table; `take()` returns and clears them."""
-
-    __slots__ = ("_cols",)
-
-    def __init__(self) -> None:
-        self._cols: dict[str, list[Any]] = {c: [] for c in LINK_COLUMNS}
-
-    def add(
-        self, seq: int, t_source_s: float, t_arrival_s: float, delay_s: float,
-        t_receive_s: float, dropped: bool, duplicate: bool,
-    ) -> None:
-        c = self._cols
-        c["seq"].append(seq)
-        c["t_source_s"].append(t_source_s)
-        c["t_arrival_s"].append(t_arrival_s)
-        c["injected_delay_s"].append(delay_s)
-        c["t_receive_s"].append(t_receive_s)
-        c["dropped"].append(dropped)
-        c["duplicate"].append(duplicate)
-
-    def __len__(self) -> int:
-        return len(self._cols["seq"])
-
-    def take(self) -> dict[str, np.ndarray]:
-        c = self._cols
-        out = {
-            "seq": np.asarray(c["seq"], dtype=np.int64),
-            "t_source_s": np.asarray(c["t_source_s"], dtype=np.float64),
-            "t_arrival_s": np.asarray(c["t_arrival_s"], dtype=np.float64),
-            "injected_delay_s": np.asarray(c["injected_delay_s"], dtype=np.float64),
-            "t_receive_s": np.asarray(c["t_receive_s"], dtype=np.float64),
-            "dropped": np.asarray(c["dropped"], dtype=np.int8),
-            "duplicate": np.asarray(c["duplicate"], dtype=np.int8),
-        }
-        self._cols = {k: [] for k in LINK_COLUMNS}
-        return out
-
-
 class PoseSubscriber:
     """Pose samples of one car, on a FIFO channel drained once per control tick.
 
@@ -218,7 +176,7 @@ class PoseSubscriber:
         self.counters = PoseCounters()
         self.rejections = RejectionCounter(name=self.key)  # rate-limited warning log
         self._log_enabled = log
-        self._log = _LinkLog()
+        self._log = LinkLog()
         self._queue = ReleaseQueue()
         self._last_seq: int | None = None
         self._subscriber = session.declare_subscriber(
@@ -227,12 +185,18 @@ class PoseSubscriber:
 
     # ----------------------------------------------------------------- per tick
 
-    def drain(self, now_s: float | None = None) -> list[ReceivedPose]:
+    def drain(
+        self, now_s: float | None = None, arrival_s: float | None = None
+    ) -> list[ReceivedPose]:
         """Take every waiting sample (non-blocking) and return the copies due at `now_s`.
 
         Parameters
         ----------
         now_s : run-clock time (s) of this tick; default ``clock.now()``.
+        arrival_s : the arrival stamp (s) of the samples taken now (default `now_s`). A control
+            loop that runs a tick late passes its tick time as `now_s` and the actual time as
+            `arrival_s`: a sample that arrived after the tick's own time waits for a later tick
+            (each copy is released once ``max(arrival, now) + delay <= now_s`` of a tick).
 
         Returns
         -------
@@ -242,6 +206,7 @@ class PoseSubscriber:
             if self.clock is None:
                 raise ValueError("drain() needs now_s when the subscriber has no clock")
             now_s = self.clock.now()
+        t_arr = now_s if arrival_s is None else float(arrival_s)
         c = self.counters
         t_min = None if math.isinf(self.max_age_s) else now_s - self.max_age_s
         t_max = now_s + self.max_future_s
@@ -261,18 +226,20 @@ class PoseSubscriber:
                 c.rejected[reason] = c.rejected.get(reason, 0) + 1
                 self.rejections.add(result)
                 continue
-            self._admit(result, now_s, out)
+            self._admit(result, t_arr, out, now_s)
         c.received += taken
         if taken > c.max_drained:
             c.max_drained = taken
         if taken >= self.fifo_capacity:
             c.fifo_full_drains += 1
-        if self.impairment is not None and len(self._queue):
+        if len(self._queue):
             for copy in self._queue.pop_due(now_s):
                 out.append(self._release(copy, now_s))
         return out
 
-    def _admit(self, pose: PoseSample, now_s: float, out: list[ReceivedPose]) -> None:
+    def _admit(
+        self, pose: PoseSample, now_s: float, out: list[ReceivedPose], tick_s: float
+    ) -> None:
         c = self.counters
         c.accepted += 1
         seq = int(pose.seq)
@@ -284,11 +251,14 @@ class PoseSubscriber:
         else:
             c.seq_backwards += 1
         t_source = float(pose.t_source_s)
+        if self.impairment is None and now_s > tick_s:  # arrived after this tick's time
+            self._queue.push(now_s, (pose, now_s, 0.0, False))
+            return
         if self.impairment is None:
-            copy = ReceivedPose(seq, t_source, now_s, 0.0, now_s, False, pose)
+            copy = ReceivedPose(seq, t_source, now_s, 0.0, tick_s, False, pose)
             c.released += 1
             if self._log_enabled:
-                self._log.add(seq, t_source, now_s, 0.0, now_s, False, False)
+                self._log.add(seq, t_source, now_s, 0.0, tick_s, False, False)
             out.append(copy)
             return
         delays = self.impairment.decide(now_s, seq)

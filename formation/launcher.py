@@ -34,7 +34,7 @@ from typing import IO, Any
 
 import zenoh
 
-from agents.harness import default_preroll_s
+from agents.config import preroll_s
 from bus.config import ENV_CONNECT, ENV_MODE, BusSettings
 from bus.keys import RunKeys, new_run_id
 from bus.liveliness import declare_car_token
@@ -91,7 +91,8 @@ class Launcher:
         self.scenario = scenario
         self.clock_mode = clock_mode or scenario.scenario.clock
         self.strict_realtime = strict_realtime
-        self._t_wall_start = self._t_sim_start = math.nan  # first progress line (virtual)
+        # virtual clock: wall time of the first report past waiting and of the last final one
+        self._t_wall_start = self._t_sim_start = self._t_wall_end = math.nan
         self.scenario_path = scenario_path
         self.rundir = RunDirectory(out)
         self.duration_s = duration_s
@@ -165,6 +166,10 @@ class Launcher:
                 self.reports[r.car] = r
                 if r.state != "waiting" and not math.isfinite(self._t_wall_start):
                     self._t_wall_start, self._t_sim_start = time.monotonic(), r.t_s
+                if r.state in ("stopped", "failed") and not math.isfinite(self._t_wall_end) and all(
+                    x.state in ("stopped", "failed") for x in self.reports.values()
+                ) and len(self.reports) == len(self.scenario.car_ids):
+                    self._t_wall_end = time.monotonic()
 
     def _progress_line(self) -> str:
         parts = []
@@ -184,7 +189,8 @@ class Launcher:
         if self.clock_mode == "virtual":  # the slowest car sets the pace
             t = min((r.t_s for r in self.reports.values() if math.isfinite(r.t_s)),
                     default=math.nan)
-            wall = time.monotonic() - self._t_wall_start
+            end = self._t_wall_end if math.isfinite(self._t_wall_end) else time.monotonic()
+            wall = end - self._t_wall_start
             return virtual_progress(t, t - self._t_sim_start, wall) + " | " + " | ".join(parts)
         return f"t = {t:7.2f} s | " + " | ".join(parts)
 
@@ -249,7 +255,7 @@ class Launcher:
         """How long a healthy run can take, from the children's start to the recorder's end, s."""
         sim = self.scenario.to_sim_config()
         tm = sim.timing
-        preroll = default_preroll_s(sim) if tm.preroll_s is None else float(tm.preroll_s)
+        preroll = preroll_s(sim)
         duration = tm.duration_s if self.duration_s is None else float(self.duration_s)
         if self.clock_mode == "virtual":  # a stalled car fails on its own (HORIZON_WAIT_S)
             duration *= VIRTUAL_SLOWDOWN_ALLOWANCE * len(self.scenario.car_ids)

@@ -55,7 +55,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from agents.car import TELEMETRY_COLUMNS
-from agents.harness import LINK_COLUMNS
+from linklog import LINK_COLUMNS
 
 Table = dict[str, np.ndarray]
 
