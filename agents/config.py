@@ -224,6 +224,12 @@ class FollowerOptions:
     use_disturbance: bool = option(True, "False: z = 0 (what the GPI observer buys)")
     rest_decel_mps2: float = option(0.5, "deceleration when the reference has timed out",
                                     unit="m/s^2", gt=0.0)
+    rest_lat_accel_mps2: float = option(
+        2.0, "lateral acceleration bound while stopping along the path (agents/outage.py)",
+        unit="m/s^2", gt=0.0)
+    catchup_accel_mps2: float = option(
+        2.0, "bound on the catch-up offset's acceleration after a loss (agents/outage.py)",
+        unit="m/s^2", gt=0.0)
 
 
 @dataclass(frozen=True, slots=True)
@@ -239,6 +245,8 @@ class ReconstructionOptions:
                                         unit="s", ge=0.0)
     stale_timeout_s: float = option(0.5, "stale longer than this: the follower comes to rest",
                                     unit="s", gt=0.0)
+    max_gap_s: float = option(1.0, "samples further apart are never fitted across",
+                              unit="s", gt=0.0)
 
 
 @dataclass(frozen=True, slots=True)
