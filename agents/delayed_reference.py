@@ -47,6 +47,17 @@ Gaps (``max_gap_s``)
     never tracks a chord across it. A query at or after the first sample past the gap is fresh,
     fitted from that segment only. The widening rules above act within the segment.
 
+Incarnations
+    A sample carries the incarnation of its publisher (``bus.messages``: a restarted process
+    publishes a larger one and starts its sequence numbers again). The history follows the
+    newest incarnation seen. A sample of a newer incarnation starts a new segment: it is never
+    fitted together with the older ones (a boundary, like a gap), every kept sample of older
+    incarnations at or after its source time is dropped (counted as ``superseded``: the new
+    process owns that time), and duplicates are judged per incarnation from then on (its seq 0
+    is not the old seq 0). The older samples before it are kept, so a query between the two
+    incarnations is stale from the old side, exactly as across a gap. A late sample of an older
+    incarnation is rejected as ``OLD_INCARNATION`` (history unchanged).
+
 History
     Bounded at ``capacity`` samples (the oldest is evicted), sorted by source time in Python lists
     with a moving start offset (amortised O(1) append, O(1) eviction, bisect look-ups; list bisect
@@ -88,6 +99,8 @@ class PositionSample:
         Time the sample entered the follower's history, s, on the follower's clock (informational).
     x_m, y_m : float
         Measured position, m.
+    incarnation : int
+        Run of the publishing process (larger: newer; 0 when unknown).
     """
 
     seq: int
@@ -95,6 +108,7 @@ class PositionSample:
     t_receive_s: float
     x_m: float
     y_m: float
+    incarnation: int = 0
 
 
 @dataclass(frozen=True, slots=True)
@@ -138,8 +152,10 @@ class InsertOutcome(Enum):
     """Fate of a sample given to :meth:`ReferenceHistory.insert` (values are the counter keys).
 
     ``insert`` returns one of ACCEPTED (newest so far, appended), REORDERED (older than the newest,
-    inserted in place), DUPLICATE, TOO_OLD or INVALID. FULL_EVICTED is never returned: it counts
-    kept samples later dropped (oldest first) to make room for a new one.
+    inserted in place), DUPLICATE, TOO_OLD, INVALID or OLD_INCARNATION. FULL_EVICTED and
+    SUPERSEDED are never returned: they count kept samples later dropped (oldest first) to make
+    room for a new one, and kept samples of an older incarnation dropped at an incarnation
+    switch.
     """
 
     ACCEPTED = "accepted"
@@ -147,7 +163,9 @@ class InsertOutcome(Enum):
     DUPLICATE = "duplicate"
     TOO_OLD = "too_old"
     INVALID = "invalid"
+    OLD_INCARNATION = "old_incarnation"
     FULL_EVICTED = "full_evicted"
+    SUPERSEDED = "superseded"
 
     @property
     def accepted(self) -> bool:
@@ -370,6 +388,8 @@ class ReferenceHistory:
         self._seq: list[int] = []
         self._seqs: set[int] = set()
         self._counts: dict[str, int] = {o.value: 0 for o in InsertOutcome}
+        self._inc: int | None = None  # incarnation followed (the newest seen)
+        self._bounds: list[float] = []  # first source time of each newer incarnation (sorted)
         self._cache_key: tuple[float, float, int, int] | None = None
         self._cache_fit: _Fit | None = None
 
@@ -434,10 +454,16 @@ class ReferenceHistory:
                   and math.isfinite(y) and math.isfinite(sample.t_receive_s))
         except TypeError:
             ok = False
-        if not ok:
+        inc = sample.incarnation
+        if not ok or type(inc) is not int:
             return self._count(InsertOutcome.INVALID)
         t = float(t)
-        if seq in self._seqs:
+        if inc != self._inc:
+            if self._inc is not None and inc < self._inc:
+                return self._count(InsertOutcome.OLD_INCARNATION)
+            self._switch_incarnation(inc, t)
+        key = (inc, seq)  # duplicates are judged per incarnation
+        if key in self._seqs:
             return self._count(InsertOutcome.DUPLICATE)
         ts = self._t
         start = self._start
@@ -448,8 +474,8 @@ class ReferenceHistory:
             ts.append(t)
             self._x.append(float(x))
             self._y.append(float(y))
-            self._seq.append(seq)
-            self._seqs.add(seq)
+            self._seq.append(key)
+            self._seqs.add(key)
             return self._count(InsertOutcome.ACCEPTED)
         if end - start >= self._cap and t < ts[start]:
             return self._count(InsertOutcome.TOO_OLD)
@@ -464,9 +490,50 @@ class ReferenceHistory:
         self._t.insert(pos, t)
         self._x.insert(pos, float(x))
         self._y.insert(pos, float(y))
-        self._seq.insert(pos, seq)
-        self._seqs.add(seq)
+        self._seq.insert(pos, key)
+        self._seqs.add(key)
         return self._count(InsertOutcome.REORDERED)
+
+    def _switch_incarnation(self, inc: int, t: float) -> None:
+        """Follow incarnation ``inc`` whose first sample here has source time t (docstring)."""
+        first = self._inc is None
+        self._inc = inc
+        if first:
+            return
+        ts = self._t
+        start = self._start
+        cut = bisect_left(ts, t, start, len(ts))
+        n_drop = len(ts) - cut
+        if n_drop:
+            self._seqs.difference_update(self._seq[cut:])
+            del ts[cut:], self._x[cut:], self._y[cut:], self._seq[cut:]
+            self._counts[InsertOutcome.SUPERSEDED.value] += n_drop
+        self._bounds = [b for b in self._bounds if b < t]
+        if len(ts) > start:
+            self._bounds.append(t)
+        self._cache_key = None
+
+    def _split(self, j: int) -> bool:
+        """True when samples j - 1 and j must not be fitted together (a gap or a boundary)."""
+        ts = self._t
+        if ts[j] - ts[j - 1] > self._gap:
+            return True
+        b = self._bounds
+        if b:
+            k = bisect_left(b, ts[j])
+            return k < len(b) and b[k] == ts[j]
+        return False
+
+    def _crosses(self, i0: int, i1: int) -> bool:
+        """True when samples i0..i1-1 may hold a split (cheap test; exact scan follows)."""
+        ts = self._t
+        if ts[i1 - 1] - ts[i0] > self._gap:
+            return True
+        b = self._bounds
+        if b:
+            k = bisect_right(b, ts[i0])
+            return k < len(b) and b[k] <= ts[i1 - 1]
+        return False
 
     # -------------------------------------------------------------------------------- evaluate
     def _fit_cached(self, i0: int, i1: int, deg: int) -> _Fit:
@@ -489,23 +556,22 @@ class ReferenceHistory:
         start = self._start
         end = len(ts) if i_end is None else i_end
         deg = min(self._deg, EXTRAPOLATION_MAX_DEGREE)
-        gap = self._gap
         if newest:
             i1 = end
             i0 = bisect_left(ts, ts[i1 - 1] - 2.0 * self._h, start, i1)
             i0 = max(start, min(i0, i1 - (deg + 1)))
-            if ts[i1 - 1] - ts[i0] > gap:
+            if self._crosses(i0, i1):
                 for j in range(i1 - 1, i0, -1):
-                    if ts[j] - ts[j - 1] > gap:
+                    if self._split(j):
                         i0 = j
                         break
         else:
             i0 = start
             i1 = bisect_right(ts, ts[start] + 2.0 * self._h, start, end)
             i1 = min(end, max(i1, i0 + deg + 1))
-            if ts[i1 - 1] - ts[i0] > gap:
+            if self._crosses(i0, i1):
                 for j in range(i0 + 1, i1):
-                    if ts[j] - ts[j - 1] > gap:
+                    if self._split(j):
                         i1 = j
                         break
         return i0, i1, deg
@@ -514,20 +580,19 @@ class ReferenceHistory:
         """[lo, hi) cut to the segment holding sample ``mid`` (no gap > max_gap_s inside), then
         widened within that segment to deg + 1 samples where it has them."""
         ts = self._t
-        gap = self._gap
         for j in range(mid, lo, -1):
-            if ts[j] - ts[j - 1] > gap:
+            if self._split(j):
                 lo = j
                 break
         for j in range(mid + 1, hi):
-            if ts[j] - ts[j - 1] > gap:
+            if self._split(j):
                 hi = j
                 break
         start, end = self._start, len(ts)
         while hi - lo < deg + 1:
-            if hi < end and ts[hi] - ts[hi - 1] <= gap:
+            if hi < end and not self._split(hi):
                 hi += 1
-            elif lo > start and ts[lo] - ts[lo - 1] <= gap:
+            elif lo > start and not self._split(lo):
                 lo -= 1
             else:
                 break
@@ -578,8 +643,7 @@ class ReferenceHistory:
         deg = self._deg
         m = self._side
         mid = bisect_left(ts, tq, start, end)  # first sample with t >= tq: the right side
-        gap = self._gap
-        if mid > start and ts[mid] - ts[mid - 1] > gap and tq < ts[mid]:
+        if mid > start and tq < ts[mid] and self._split(mid):
             return self._stale_at(tq, mid)  # inside a gap: as if nothing after it had come yet
         lo = min(bisect_left(ts, tq - h, start, mid), max(start, mid - m))
         hi = max(bisect_right(ts, tq + h, mid, end), min(end, mid + m))
@@ -588,7 +652,7 @@ class ReferenceHistory:
                 lo -= 1
             if hi - lo < deg + 1 and hi < end:
                 hi += 1
-        if ts[hi - 1] - ts[lo] > gap:  # the window may cross a gap: keep tq's segment only
+        if self._crosses(lo, hi):  # the window may cross a gap: keep tq's segment only
             lo, hi = self._segment_window(lo, hi, mid, deg)
         px, py, dx, dy = _poly_eval(self._fit_cached(lo, hi, deg), tq)
         return DelayedReference(tq, np.array((px, py)), np.array((dx, dy)), False, 0.0, 0.0,

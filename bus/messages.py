@@ -2,22 +2,31 @@
 
 Only this file owns the wire format of pose, status, telemetry and control messages.
 
-Wire format (schema version 1)
-------------------------------
+Wire format (schema version 1; pose samples version 2)
+------------------------------------------------------
 Every message is one msgpack array: a one-letter tag, the schema version, then the model's
 fields in declaration order (``WIRE_FIELDS``); floats are float64, ``None`` is nil::
 
-    PoseSample  ["P", 1, car_id: str, seq: int, t_source_s: float, x_m: float, y_m: float]
+    PoseSample  ["P", 2, car_id: str, incarnation: int, seq: int, t_source_s: float,
+                 x_m: float, y_m: float]
+                (version 1, still decoded: ["P", 1, car_id, seq, t_source_s, x_m, y_m], read
+                as incarnation 0)
     Status      ["S", 1, car_id: str, state: str, t_s: float, message: str]
     Telemetry   ["T", 1, car_id: str, t_s: float, error_m: float | nil, mode: str,
                  tick_rate_hz: float, rx_rate_hz: float]
     Control     ["C", 1, kind: str, run_id: str, epoch_unix_s: float | nil,
                  t_start_s: float | nil]
 
-A pose sample for car id ``car1`` is 37 bytes. A decoder accepts an int where a float is
-expected (msgpack may carry 0 as an int) but never a bool for a number, a float for an int, or
-a string for a number. A reader of version 1 rejects any other version (``schema_version``)
-before it looks at the fields, so a later version may change them freely.
+A pose sample for car id ``car1`` is 37 bytes in version 1 and 38-46 in version 2 (the
+incarnation, an int of 1-9 bytes). The incarnation names one run of the publishing process: a
+restarted process publishes a larger one (``new_incarnation()``: its start time in
+microseconds), so a follower can tell its samples from the previous process's, whose sequence
+numbers restarted (``agents/delayed_reference.py`` handles the switch).
+
+A decoder accepts an int where a float is expected (msgpack may carry 0 as an int) but never a
+bool for a number, a float for an int, or a string for a number. A reader rejects any version it
+does not know (``schema_version``) before it looks at the fields, so a later version may change
+them freely; pose decoders know ``POSE_SCHEMA_VERSIONS`` = (1, 2).
 
 Decoding
 --------
@@ -48,6 +57,8 @@ from bus.keys import ID_PATTERN
 
 __all__ = [
     "MAX_PAYLOAD_BYTES",
+    "POSE_SCHEMA_VERSION",
+    "POSE_SCHEMA_VERSIONS",
     "SCHEMA_VERSION",
     "TAGS",
     "WIRE_FIELDS",
@@ -63,9 +74,12 @@ __all__ = [
     "decode_pose",
     "decode_pose_validated",
     "encode",
+    "new_incarnation",
 ]
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 1  # status, telemetry, control
+POSE_SCHEMA_VERSION = 2  # pose samples (2: with the incarnation)
+POSE_SCHEMA_VERSIONS = (1, 2)  # pose versions the decoders accept
 MAX_PAYLOAD_BYTES = 1024  # larger payloads are rejected unparsed ("too_large")
 POS_LIMIT_M = 1e6  # |x_m|, |y_m| bound
 TIME_LIMIT_S = 1e9  # |t| bound on any run-clock time in a message (about 31 years)
@@ -90,9 +104,12 @@ class PoseSample(BaseModel):
     """
 
     model_config = _CONFIG
-    schema_version: Literal[1] = SCHEMA_VERSION
+    schema_version: Literal[1, 2] = POSE_SCHEMA_VERSION
     car_id: str = Field(pattern=_ID, max_length=64, description="publishing car")
-    seq: int = Field(ge=0, lt=SEQ_LIMIT, description="per-publisher sample counter, from 0")
+    incarnation: int = Field(
+        0, ge=0, lt=SEQ_LIMIT, description="run of the publishing process (larger: newer)"
+    )
+    seq: int = Field(ge=0, lt=SEQ_LIMIT, description="per-incarnation sample counter, from 0")
     t_source_s: float = Field(
         ge=-TIME_LIMIT_S, le=TIME_LIMIT_S, description="run-clock time of the measurement (s)"
     )
@@ -161,6 +178,17 @@ WIRE_FIELDS: dict[type[BaseModel], tuple[str, ...]] = {
     cls: tuple(f for f in cls.model_fields if f != "schema_version") for cls in TAGS
 }
 _TAG_SET = frozenset(TAGS.values())
+#: Pose fields on the wire per version (version 1 has no incarnation).
+POSE_WIRE_FIELDS: dict[int, tuple[str, ...]] = {
+    2: WIRE_FIELDS[PoseSample],
+    1: tuple(f for f in WIRE_FIELDS[PoseSample] if f != "incarnation"),
+}
+
+
+def new_incarnation() -> int:
+    """An incarnation id for a publishing process that starts now: UNIX time in microseconds
+    (a restarted process gets a larger one as long as the host's clock does not step back)."""
+    return time.time_ns() // 1000
 
 
 # --------------------------------------------------------------------------- rejections
@@ -268,8 +296,8 @@ def encode(message: BaseModel) -> bytes:
     if cls is PoseSample:
         m: Any = message
         return msgpack.packb(
-            ["P", SCHEMA_VERSION, m.car_id, int(m.seq), float(m.t_source_s), float(m.x_m),
-             float(m.y_m)]
+            ["P", POSE_SCHEMA_VERSION, m.car_id, int(m.incarnation), int(m.seq),
+             float(m.t_source_s), float(m.x_m), float(m.y_m)]
         )
     values = [getattr(message, f) for f in WIRE_FIELDS[cls]]
     return msgpack.packb([tag, SCHEMA_VERSION, *values])
@@ -305,8 +333,9 @@ def _unpack(payload: Any, max_bytes: int) -> Any:
         return _rej(RejectReason.NOT_MSGPACK, f"unpack failed ({type(exc).__name__})")
 
 
-def _header(obj: Any, tag: str, n_fields: int) -> Rejection | None:
-    """Check ``[tag, version, *fields]``; None when fine."""
+def _header(obj: Any, tag: str, n_fields: int | dict[int, int]) -> Rejection | None:
+    """Check ``[tag, version, *fields]``; None when fine. ``n_fields``: the field count, or
+    {version: field count} for a message with several accepted versions (pose)."""
     if type(obj) is not list or len(obj) < 2:
         return _rej(RejectReason.WRONG_TYPE, f"not a message array ({type(obj).__name__})")
     t = obj[0]
@@ -317,7 +346,12 @@ def _header(obj: Any, tag: str, n_fields: int) -> Rejection | None:
     v = obj[1]
     if type(v) is not int:
         return _rej(RejectReason.WRONG_TYPE, f"schema_version is a {type(v).__name__}")
-    if v != SCHEMA_VERSION:
+    if isinstance(n_fields, dict):
+        if v not in n_fields:
+            return _rej(RejectReason.SCHEMA_VERSION,
+                        f"schema_version {v}, expected one of {sorted(n_fields)}")
+        n_fields = n_fields[v]
+    elif v != SCHEMA_VERSION:
         return _rej(RejectReason.SCHEMA_VERSION, f"schema_version {v}, expected {SCHEMA_VERSION}")
     if len(obj) != n_fields + 2:
         return _rej(RejectReason.WRONG_TYPE, f"{len(obj) - 2} fields, expected {n_fields}")
@@ -335,13 +369,18 @@ _new = object.__new__
 _set = object.__setattr__
 
 
-def _pose_unchecked(car_id: str, seq: int, t: float, x: float, y: float) -> PoseSample:
+_POSE_COUNTS = {v: len(f) for v, f in POSE_WIRE_FIELDS.items()}
+
+
+def _pose_unchecked(
+    version: int, car_id: str, inc: int, seq: int, t: float, x: float, y: float
+) -> PoseSample:
     """A PoseSample from values already checked against the schema (what model_construct
     does, without its overhead)."""
     obj = _new(PoseSample)
     _set(obj, "__dict__", {
-        "schema_version": SCHEMA_VERSION, "car_id": car_id, "seq": seq, "t_source_s": t,
-        "x_m": x, "y_m": y,
+        "schema_version": version, "car_id": car_id, "incarnation": inc, "seq": seq,
+        "t_source_s": t, "x_m": x, "y_m": y,
     })
     _set(obj, "__pydantic_fields_set__", set(_WIRE_POSE_FIELDS))
     _set(obj, "__pydantic_extra__", None)
@@ -383,13 +422,19 @@ def decode_pose(
     obj = _unpack(payload, MAX_PAYLOAD_BYTES)
     if type(obj) is Rejection:
         return obj
-    bad = _header(obj, "P", 5)
+    bad = _header(obj, "P", _POSE_COUNTS)
     if bad is not None:
         return bad
-    _, _, car, seq, t, x, y = obj
+    if obj[1] == 1:
+        _, version, car, seq, t, x, y = obj
+        inc = 0
+    else:
+        _, version, car, inc, seq, t, x, y = obj
     # Types of every field first (int accepted for a float; bool never a number).
     if type(car) is not str:
         return _rej(RejectReason.WRONG_TYPE, f"car_id is a {type(car).__name__}")
+    if type(inc) is not int:
+        return _rej(RejectReason.WRONG_TYPE, f"incarnation is a {type(inc).__name__}")
     if type(seq) is not int:
         return _rej(RejectReason.WRONG_TYPE, f"seq is a {type(seq).__name__}")
     tt, tx, ty = type(t), type(x), type(y)
@@ -404,6 +449,8 @@ def decode_pose(
         return _rej(RejectReason.NON_FINITE, "NaN or infinite value")
     if not 0 <= seq < SEQ_LIMIT:
         return _rej(RejectReason.OUT_OF_RANGE, f"seq {seq} outside [0, 2^63)")
+    if not 0 <= inc < SEQ_LIMIT:
+        return _rej(RejectReason.OUT_OF_RANGE, f"incarnation {inc} outside [0, 2^63)")
     if not (-TIME_LIMIT_S <= t <= TIME_LIMIT_S):
         return _rej(RejectReason.OUT_OF_RANGE, f"t_source_s {t!r} beyond +-{TIME_LIMIT_S:g}")
     if not (-POS_LIMIT_M <= x <= POS_LIMIT_M and -POS_LIMIT_M <= y <= POS_LIMIT_M):
@@ -411,7 +458,7 @@ def decode_pose(
     bad = _window(t, t_min_s, t_max_s)
     if bad is not None:
         return bad
-    return _pose_unchecked(car, seq, t, x, y)
+    return _pose_unchecked(version, car, inc, seq, t, x, y)
 
 
 _TYPE_ERRORS = frozenset({
@@ -456,7 +503,10 @@ def _classify(
 
 
 def _validated(obj: list[Any], cls: type[M]) -> M | ValidationError | Rejection:
-    data = dict(zip(WIRE_FIELDS[cls], obj[2:], strict=True))
+    fields = POSE_WIRE_FIELDS[obj[1]] if cls is PoseSample else WIRE_FIELDS[cls]
+    data = dict(zip(fields, obj[2:], strict=True))
+    if cls is PoseSample:
+        data["schema_version"] = obj[1]
     try:
         return cls.model_validate(data, strict=True)
     except ValidationError as exc:
@@ -478,7 +528,7 @@ def decode_pose_validated(
     obj = _unpack(payload, MAX_PAYLOAD_BYTES)
     if type(obj) is Rejection:
         return obj
-    bad = _header(obj, "P", len(_POSE_FIELDS))
+    bad = _header(obj, "P", _POSE_COUNTS)
     if bad is not None:
         return bad
     res = _validated(obj, PoseSample)
@@ -513,7 +563,8 @@ def decode(payload: bytes, model: type[M], max_bytes: int = MAX_PAYLOAD_BYTES) -
     obj = _unpack(payload, max_bytes)
     if type(obj) is Rejection:
         return obj
-    bad = _header(obj, tag, len(WIRE_FIELDS[model]))  # type: ignore[index]
+    bad = _header(obj, tag, _POSE_COUNTS if model is PoseSample
+                  else len(WIRE_FIELDS[model]))  # type: ignore[index]
     if bad is not None:
         return bad
     res = _validated(obj, model)

@@ -179,6 +179,7 @@ class PoseSubscriber:
         self._log = LinkLog()
         self._queue = ReleaseQueue()
         self._last_seq: int | None = None
+        self._last_inc: int | None = None  # incarnation of the last admitted sample
         self._subscriber = session.declare_subscriber(
             self.key, zenoh.handlers.FifoChannel(fifo_capacity)
         )
@@ -243,6 +244,9 @@ class PoseSubscriber:
         c = self.counters
         c.accepted += 1
         seq = int(pose.seq)
+        if pose.incarnation != self._last_inc:  # a restarted publisher counts from its own seq
+            self._last_inc = pose.incarnation
+            self._last_seq = None
         last = self._last_seq
         if last is None or seq > last:
             if last is not None and seq > last + 1:

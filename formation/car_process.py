@@ -63,7 +63,7 @@ from bus.config import BusSettings, split_endpoints
 from bus.impairment import LinkImpairment
 from bus.keys import RunKeys
 from bus.liveliness import LivelinessWatcher, declare_car_token
-from bus.messages import Control, PoseSample
+from bus.messages import Control, PoseSample, new_incarnation
 from bus.session import StopFlag, install_signal_handlers, open_session, undeclare_quietly
 from bus.subscription import (
     MessageSubscriber,
@@ -191,6 +191,7 @@ class CarProcess:
         self._next_wait_report = 0.0
         self._mode = 0
         self._pose_seq = 0
+        self.incarnation = new_incarnation()  # this process's run of the car (bus/messages.py)
         self.ignored_starts = 0
         self._t_created = time.monotonic()
 
@@ -398,14 +399,15 @@ class CarProcess:
         if sub is None:
             return
         for r in sub.drain(t_tick_s, t_arrival_s):
-            self.car.receive(PositionSample(r.seq, r.t_source_s, r.t_receive_s, r.x_m, r.y_m))
+            self.car.receive(PositionSample(r.seq, r.t_source_s, r.t_receive_s, r.x_m, r.y_m,
+                                            r.pose.incarnation))
             self._latencies.append(r.t_receive_s - r.t_source_s)
 
     def publish_pose(self, t: float, y: np.ndarray) -> None:
         """Publish the measured position y (m) with source time t (s)."""
         self.pose_pub.put(PoseSample(
-            car_id=self.car_id, seq=self._pose_seq, t_source_s=t, x_m=float(y[0]),
-            y_m=float(y[1]),
+            car_id=self.car_id, incarnation=self.incarnation, seq=self._pose_seq, t_source_s=t,
+            x_m=float(y[0]), y_m=float(y[1]),
         ))
         self._pose_seq += 1
 

@@ -341,3 +341,50 @@ def test_any_arrival_order_with_duplicates_gives_the_sorted_result(data, n, cap,
     queries += data.draw(st.lists(st.floats(t0 - 0.2, t1 + 0.2), min_size=1, max_size=4))
     for tq in queries:
         assert same(h.evaluate(tq), ref.evaluate(tq))
+
+
+# ------------------------------------------------------------------------------ incarnations
+def test_a_restarted_publisher_is_accepted_and_its_old_history_handled():
+    # Incarnation 1 publishes 0..2 s (seq 0..200) and dies; incarnation 2 restarts at 2.5 s with
+    # seq 0 again. Before, its samples were rejected as duplicates while the old ones were kept.
+    h = ReferenceHistory(OPTS)
+    old = [replace(s, incarnation=1) for s in samples(circle, np.arange(0, 201) * DT)]
+    for s in old:
+        assert h.insert(s) is InsertOutcome.ACCEPTED
+    new_times = 2.5 + np.arange(0, 101) * DT
+    new = [replace(s, incarnation=2) for s in samples(circle, new_times)]
+    assert new[0].seq == old[0].seq == 0
+    for s in new:
+        assert h.insert(s) is InsertOutcome.ACCEPTED
+    assert h.counters["duplicate"] == 0 and len(h) == len(old) + len(new)
+    # The two incarnations are never fitted together: a query between them is stale from the
+    # old side (the gap is shorter than max_gap_s, so it would be bridged without the boundary).
+    assert 2.5 - 2.0 < OPTS.max_gap_s
+    r = h.evaluate(2.3)
+    assert r.stale and math.isclose(r.stale_for_s, 2.3 - 2.0, abs_tol=1e-9)
+    # Just after the restart: fresh, from the new incarnation only (exact on the circle's fit).
+    r = h.evaluate(2.5)
+    p, dp = circle(2.5)
+    assert not r.stale and np.max(np.abs(r.p - p)) < 1e-6 and np.max(np.abs(r.dp - dp)) < 1e-4
+    only_new = filled(circle, new_times)
+    assert same(r, only_new.evaluate(2.5))
+    # A late sample of the old incarnation is rejected, and the history is unchanged.
+    late = replace(old[-1], seq=999, t_source_s=2.005)
+    assert h.insert(late) is InsertOutcome.OLD_INCARNATION
+    assert len(h) == len(old) + len(new) and same(h.evaluate(2.5), r)
+    # Duplicates are judged per incarnation.
+    assert h.insert(new[5]) is InsertOutcome.DUPLICATE
+
+
+def test_a_new_incarnation_supersedes_old_samples_at_or_after_its_start():
+    # A restarted process whose clock is behind the old one's newest samples: the old samples
+    # at or after its first source time are dropped (counted), the older ones kept.
+    h = ReferenceHistory(OPTS)
+    for s in samples(cubic, np.arange(0, 201) * DT):
+        assert h.insert(replace(s, incarnation=5)).accepted
+    first = replace(samples(cubic, [1.5])[0], incarnation=6, seq=0)
+    assert h.insert(first) is InsertOutcome.ACCEPTED
+    assert h.counters["superseded"] == 51  # 1.50 .. 2.00
+    assert h.t_newest_s == 1.5 and len(h) == 150 + 1
+    r = h.evaluate(1.495)
+    assert r.stale  # between the incarnations: stale from the old side

@@ -39,7 +39,8 @@ ids = st.text(
 coords = st.floats(-1e6, 1e6, allow_nan=False)
 times = st.floats(-1e9, 1e9, allow_nan=False)
 seqs = st.integers(0, 2**63 - 1)
-poses = st.builds(PoseSample, car_id=ids, seq=seqs, t_source_s=times, x_m=coords, y_m=coords)
+poses = st.builds(PoseSample, car_id=ids, incarnation=seqs, seq=seqs, t_source_s=times,
+                  x_m=coords, y_m=coords)
 
 
 def _pack(*fields, tag="P", version=1) -> bytes:
@@ -70,9 +71,9 @@ def _reason(result) -> RejectReason:
 
 
 def test_pose_sample_schema_has_only_position_fields():
-    assert set(PoseSample.model_fields) == {"schema_version", "car_id", "seq", "t_source_s",
-                                            "x_m", "y_m"}
-    assert WIRE_FIELDS[PoseSample] == ("car_id", "seq", "t_source_s", "x_m", "y_m")
+    assert set(PoseSample.model_fields) == {"schema_version", "car_id", "incarnation", "seq",
+                                            "t_source_s", "x_m", "y_m"}
+    assert WIRE_FIELDS[PoseSample] == ("car_id", "incarnation", "seq", "t_source_s", "x_m", "y_m")
     with pytest.raises(ValidationError, match="heading"):
         PoseSample(car_id="a", seq=0, t_source_s=0.0, x_m=0.0, y_m=0.0, heading=1.0)
     with pytest.raises(ValidationError, match="seq"):
@@ -82,8 +83,27 @@ def test_pose_sample_schema_has_only_position_fields():
 def test_wire_format_is_a_compact_array():
     p = PoseSample(car_id="car1", seq=7, t_source_s=1.5, x_m=2.0, y_m=-3.0)
     b = encode(p)
-    assert len(b) == 37
-    assert msgpack.unpackb(b) == ["P", 1, "car1", 7, 1.5, 2.0, -3.0]
+    assert len(b) == 38  # version 1 was 37 bytes; the incarnation 0 adds one
+    assert msgpack.unpackb(b) == ["P", 2, "car1", 0, 7, 1.5, 2.0, -3.0]
+    q = PoseSample(car_id="car1", incarnation=2**62, seq=7, t_source_s=1.5, x_m=2.0, y_m=-3.0)
+    assert len(encode(q)) == 46 and _pose(encode(q)) == q
+
+
+def test_version_1_pose_is_still_decoded_as_incarnation_0():
+    got = _pose(_pack(*GOOD, version=1))
+    assert isinstance(got, PoseSample)
+    assert got.schema_version == 1 and got.incarnation == 0 and got.seq == 7
+    assert (got.t_source_s, got.x_m, got.y_m) == (1.5, 2.0, -3.0)
+    assert decode(_pack(*GOOD, version=1), PoseSample) == got
+
+
+@pytest.mark.parametrize("inc, reason", [
+    (-1, RejectReason.OUT_OF_RANGE), (2**63, RejectReason.OUT_OF_RANGE),
+    (1.0, RejectReason.WRONG_TYPE), (True, RejectReason.WRONG_TYPE),
+    ("1", RejectReason.WRONG_TYPE), (None, RejectReason.WRONG_TYPE),
+])
+def test_version_2_incarnation_is_validated(inc, reason):
+    assert _reason(_pose(_pack("car1", inc, 7, 1.5, 2.0, -3.0, version=2))) is reason
 
 
 def test_control_start_requires_epoch():
@@ -174,7 +194,7 @@ def test_trailing_bytes_are_not_msgpack(p, tail):
 
 
 @MANY
-@given(st.integers(-(2**63), 2**64 - 1).filter(lambda v: v != 1))
+@given(st.integers(-(2**63), 2**64 - 1).filter(lambda v: v not in (1, 2)))
 def test_wrong_schema_version(v):
     assert _reason(_pose(_pack(*GOOD, version=v))) is RejectReason.SCHEMA_VERSION
 
@@ -185,7 +205,7 @@ def test_schema_version_of_wrong_type(v):
 
 
 def test_future_version_with_other_fields_is_a_version_rejection():
-    assert _reason(_pose(_pack("car1", 1, version=2))) is RejectReason.SCHEMA_VERSION
+    assert _reason(_pose(_pack("car1", 1, version=3))) is RejectReason.SCHEMA_VERSION
 
 
 _non_finite = st.sampled_from([math.nan, math.inf, -math.inf])
@@ -451,7 +471,7 @@ def test_rejection_counter_rejects_bad_interval():
 
 
 def test_fast_decoded_sample_behaves_like_a_validated_model():
-    b = _pack(*GOOD)
+    b = _pack("car1", 0, 7, 1.5, 2.0, -3.0, version=2)
     fast = decode_pose(b, "car1")
     ref = decode_pose_validated(b, "car1")
     assert isinstance(fast, PoseSample) and fast == ref
