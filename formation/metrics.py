@@ -41,6 +41,10 @@ cars.<id>:  (a car without telemetry rows gets rows = 0 and null everywhere else
     guard_ticks          ticks with each telemetry guard flag set: s_min, reversal, saturation
     mode_ticks           ticks in each mode: track, stale, rest
     history_outcomes     reference-history insert outcomes (followers), null if not given
+    recoveries           followers: one entry per loss of the predecessor, {lost_s, returned_s,
+                         detected_s, resumed_s, time_to_1mm_s, max_error_m}
+                         (formation/recoveries.py); null for the leader
+    final_speed_mps      speed of the last telemetry row, m/s
     loop                 per car loop:
         control_rate_hz         achieved: (ticks - 1) / (t_last - t_first) (timing table if
                                 present, else telemetry), Hz
@@ -99,6 +103,7 @@ from formation.error_series import (
     window_stats,
     with_error_columns,
 )
+from formation.recoveries import RECOVERY_FIELDS, recovery_metrics
 
 __all__ = [
     "BLEND_WINDOW_S", "LAST_WINDOW_S", "SCHEMA_VERSION", "Cars", "ChainCar", "ErrorSeries", "Table",
@@ -213,7 +218,7 @@ _CAR_FIELDS: tuple[str, ...] = (
     "rms_error_m", "max_error_m", "rms_error_last10s_m", "max_error_last10s_m", "blend_window_s",
     "max_error_blend_m", "global_rms_error_m", "global_max_error_m",
     "global_rms_error_last10s_m", "peak_error_ratio", "interp_error_bound_m", "guards",
-    "guard_ticks", "mode_ticks", "history_outcomes", "loop",
+    "guard_ticks", "mode_ticks", "history_outcomes", "loop", *RECOVERY_FIELDS,
 )  # fmt: skip
 
 
@@ -321,6 +326,9 @@ def compute_metrics_and_series(
             ),
             "loop": _loop_metrics(tel, (timing or {}).get(cid)),
         }
+        link = (links or {}).get((str(info.follows), cid)) if info.follows else None
+        cars_out[cid].update(  # recoveries, final_speed_mps (formation/recoveries.py)
+            recovery_metrics(tel, s.error_m, link, info.role == "follower"))
     for cid, info in chain.items():
         if info.role == "follower" and chain[str(info.follows)].role == "follower":
             mine, theirs = cars_out[cid]["max_error_m"], cars_out[str(info.follows)]["max_error_m"]

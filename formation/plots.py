@@ -16,6 +16,7 @@ Who follows whom (for the errors) is read from ``metrics.json`` if present, else
 
 from __future__ import annotations
 
+import json
 import sys
 from collections.abc import Mapping, Sequence
 from pathlib import Path
@@ -94,8 +95,10 @@ def plot_time(
     order: Sequence[str],
     lead: str | None,
     path: Path,
+    shade: Sequence[tuple[float, float]] = (),
 ) -> Path:
-    """Fig. 2-like time plots (see module docstring)."""
+    """Fig. 2-like time plots (see module docstring); ``shade``: loss intervals [t0, t1], s
+    (``formation.recoveries.loss_intervals``), shaded grey on every panel."""
     fig = Figure(figsize=(12, 12))
     fig.subplots_adjust(left=0.07, right=0.98, bottom=0.05, top=0.98, wspace=0.2, hspace=0.12)
     axes = fig.subplots(4, 2, sharex=True)
@@ -127,6 +130,8 @@ def plot_time(
         ax.set_ylabel(ylabel)
     for ax in axes.flat:
         ax.grid(True, alpha=0.3)
+        for t0, t1 in shade:
+            ax.axvspan(t0, t1, color="0.5", alpha=0.2, lw=0)
     for ax in axes[-1]:
         ax.set_xlabel("t (s)")
     axes[0, 0].legend(fontsize=8, loc="best")
@@ -215,6 +220,17 @@ def plot_latency(src: str, dst: str, table: Table, path: Path) -> Path:
     return _save(fig, path)
 
 
+def _loss_intervals(run: RunDirectory) -> list[tuple[float, float]]:
+    """Every follower's loss intervals from metrics.json (none when it is absent)."""
+    from formation.recoveries import loss_intervals
+
+    if not run.metrics_path.exists():
+        return []
+    metrics = json.loads(run.metrics_path.read_text(encoding="utf-8"))
+    end = float(metrics.get("end_s") or 0.0)
+    return [iv for c in (metrics.get("cars") or {}).values() for iv in loss_intervals(c, end)]
+
+
 def plot_run(run_dir: str | Path) -> list[Path]:
     """Write every figure of a run directory into its ``figures/``; return their paths.
 
@@ -231,7 +247,8 @@ def plot_run(run_dir: str | Path) -> list[Path]:
     lead = fm.leader_id(chain)
     order = _ordered(chain, telemetry)
     out = [
-        plot_time(telemetry, series, order, lead, run.figures_dir / "time.png"),
+        plot_time(telemetry, series, order, lead, run.figures_dir / "time.png",
+                  _loss_intervals(run)),
         plot_xy(telemetry, order, lead, run.figures_dir / "xy.png"),
         plot_errors_log(series, order, run.figures_dir / "errors_log.png"),
     ]

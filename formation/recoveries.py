@@ -1,0 +1,109 @@
+"""Loss and recovery events of each follower, and every car's final speed (``metrics.json``).
+
+Ground truth of a loss comes from the receive side: the follower's link table (one row per
+sample of its predecessor that reached its subscription, with ``t_source_s`` and ``dropped``).
+A *loss event* is a gap longer than ``LOSS_GAP_S`` between consecutive delivered samples
+(dropped = 0), or from the last delivered sample to the end of the follower's telemetry: every
+fault ends up there, whatever caused it (a link outage, a partition, a killed, paused or
+restarted predecessor, a lost router). Per event (times in s, run clock):
+
+- ``lost_s``: source time of the last sample delivered before the gap;
+- ``returned_s``: source time of the first sample delivered after it (null: never came back);
+- ``detected_s``: the follower's first tick at or after ``lost_s`` not in mode track (it went
+  stale, or a liveliness loss made it stop); null if it never noticed;
+- ``resumed_s``: its first tick in mode track after ``detected_s`` (null: still stopped);
+- ``time_to_1mm_s``: from ``returned_s`` until the local error |p_k(t) - p_{k-1}(t - T)| stays
+  below 1 mm to the end of the event's window (the next event's ``lost_s`` or the end of the
+  run); 0 if it never reached 1 mm after the return; null if it never came back below 1 mm or
+  the predecessor never returned;
+- ``max_error_m``: the largest local error from ``lost_s`` to the end of the event's window.
+
+``final_speed_mps``: the speed of the car's last telemetry row (every car), m/s.
+``loss_intervals(metrics, car)`` gives the [lost_s, end] intervals the time plot shades.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from typing import Any
+
+import numpy as np
+
+RECOVERY_FIELDS: tuple[str, ...] = ("recoveries", "final_speed_mps")  # metrics.json per car
+LOSS_GAP_S = 0.2  # delivered samples further apart than this: a loss event, s
+ERROR_BOUND_M = 1e-3  # the "1 mm" of time_to_1mm_s, m
+
+Table = Mapping[str, np.ndarray]
+
+
+def _first(t: np.ndarray, mask: np.ndarray) -> float | None:
+    idx = np.nonzero(mask)[0]
+    return float(t[idx[0]]) if idx.size else None
+
+
+def recovery_events(tel: Table, error_m: np.ndarray, link: Table | None) -> list[dict[str, Any]]:
+    """The loss events of one follower (module docstring).
+
+    Parameters
+    ----------
+    tel : the follower's telemetry (``t_s``, ``mode``).
+    error_m : its local error series on ``tel["t_s"]``, m (NaN where unknown).
+    link : its predecessor's link table (``t_source_s``, ``dropped``), or None.
+    """
+    t = np.asarray(tel["t_s"], dtype=np.float64)
+    if link is None or t.size == 0 or "mode" not in tel:
+        return []
+    mode = np.asarray(tel["mode"])
+    src = np.asarray(link["t_source_s"], dtype=np.float64)
+    ok = (np.asarray(link["dropped"]) == 0) & np.isfinite(src)
+    src = np.unique(src[ok])
+    if src.size == 0:
+        return []
+    t_end = float(t[-1])
+    gaps: list[tuple[float, float | None]] = []
+    d = np.diff(src)
+    for i in np.nonzero(d > LOSS_GAP_S)[0]:
+        gaps.append((float(src[i]), float(src[i + 1])))
+    if t_end - float(src[-1]) > LOSS_GAP_S + 1.0:  # never came back (allow the delay T < 1 s)
+        gaps.append((float(src[-1]), None))
+    e = np.asarray(error_m, dtype=np.float64)
+    out: list[dict[str, Any]] = []
+    for k, (lost, back) in enumerate(gaps):
+        win_end = gaps[k + 1][0] if k + 1 < len(gaps) else t_end
+        detected = _first(t, (t >= lost) & (t <= win_end) & (mode != 0))
+        resumed = None
+        if detected is not None:
+            resumed = _first(t, (t > detected) & (t <= win_end) & (mode == 0))
+        in_win = (t >= lost) & (t <= win_end) & np.isfinite(e)
+        max_err = float(np.max(e[in_win])) if np.any(in_win) else None
+        t_1mm = None
+        if back is not None:
+            after = (t >= back) & (t <= win_end) & np.isfinite(e)
+            if np.any(after):
+                above = np.nonzero(after & (e >= ERROR_BOUND_M))[0]
+                if above.size == 0:
+                    t_1mm = 0.0
+                elif above[-1] + 1 < t.size and t[above[-1] + 1] <= win_end:
+                    t_1mm = float(t[above[-1] + 1] - back)
+        out.append({"lost_s": lost, "returned_s": back, "detected_s": detected,
+                    "resumed_s": resumed, "time_to_1mm_s": t_1mm, "max_error_m": max_err})
+    return out
+
+
+def recovery_metrics(tel: Table, error_m: np.ndarray | None, link: Table | None,
+                     follower: bool) -> dict[str, Any]:
+    """``{"recoveries": [...] or None (leader), "final_speed_mps": float or None}``."""
+    v = np.asarray(tel["v_mps"], dtype=np.float64) if "v_mps" in tel else np.zeros(0)
+    final = float(v[-1]) if v.size else None
+    if not follower or error_m is None:
+        return {"recoveries": None, "final_speed_mps": final}
+    return {"recoveries": recovery_events(tel, error_m, link), "final_speed_mps": final}
+
+
+def loss_intervals(car_metrics: Mapping[str, Any], t_end_s: float) -> list[tuple[float, float]]:
+    """[lost_s, resumed_s (or returned_s, or the end)] of every recovery of one car, s."""
+    out = []
+    for r in car_metrics.get("recoveries") or []:
+        end = r.get("resumed_s") or r.get("returned_s") or t_end_s
+        out.append((float(r["lost_s"]), float(end)))
+    return out

@@ -1,0 +1,66 @@
+"""metrics.json ``recoveries`` and ``final_speed_mps`` (formation/recoveries.py), and the shaded
+loss intervals of the time plot."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from formation.inprocess import write_result
+from formation.plots import plot_run
+from formation.recoveries import loss_intervals, recovery_events
+from formation.rundir import RunDirectory
+from tests.test_outage import T_LOST, T, local_error, run_outage
+
+
+def test_recoveries_of_a_3s_outage(tmp_path):
+    res = run_outage(3.0)
+    run = RunDirectory(tmp_path / "run")
+    run.write_scenario(text="# test\n")
+    metrics = write_result(run, res)
+    f1 = metrics["cars"]["F1"]
+    assert metrics["cars"]["L"]["recoveries"] is None
+    rec = f1["recoveries"]
+    print(f"\nrecoveries {rec}, final speed {f1['final_speed_mps']}")
+    assert len(rec) == 1
+    r = rec[0]
+    # Ground truth from the link table: the last sample before the outage, the first after.
+    assert math.isclose(r["lost_s"], T_LOST - 0.01, abs_tol=1e-9)
+    assert math.isclose(r["returned_s"], T_LOST + 3.0, abs_tol=1e-9)
+    # The follower noticed when t - T passed the newest sample, and resumed when it reached the
+    # first sample after the gap.
+    assert abs(r["detected_s"] - (T_LOST - 0.01 + T)) <= 2e-3
+    assert abs(r["resumed_s"] - (T_LOST + 3.0 + T)) <= 2e-3
+    # time_to_1mm_s against an independent computation (np.interp of the true positions).
+    t, e = local_error(res)
+    above = np.nonzero((t >= r["returned_s"]) & (e >= 1e-3))[0]
+    assert abs(r["time_to_1mm_s"] - (t[above[-1]] + 1e-3 - r["returned_s"])) < 2e-3
+    assert 0.0 < r["time_to_1mm_s"] <= 10.0
+    assert abs(r["max_error_m"] - e[t >= r["lost_s"]].max()) < 1e-6
+    assert abs(f1["final_speed_mps"] - 2.0) < 1e-2
+    # The time plot shades [lost_s, resumed_s].
+    assert loss_intervals(f1, metrics["end_s"]) == [(r["lost_s"], r["resumed_s"])]
+    paths = plot_run(run.path)
+    assert any(p.name == "time.png" and p.stat().st_size > 0 for p in paths)
+
+
+def test_a_predecessor_that_never_returns():
+    t = np.arange(0, 30000) * 1e-3
+    mode = np.where(t < 20.5, 0, np.where(t < 21.0, 1, 2))
+    tel = {"t_s": t, "mode": mode, "v_mps": np.maximum(0.0, 2.0 - np.maximum(0, t - 21.0))}
+    src = np.arange(0, 2001) * 0.01  # samples up to 20.0 s, then nothing
+    link = {"t_source_s": src, "dropped": np.zeros(src.size, dtype=np.int64)}
+    err = np.where(t < 20.5, 1e-5, 1.0)
+    (r,) = recovery_events(tel, err, link)
+    assert r["lost_s"] == 20.0 and r["returned_s"] is None and r["resumed_s"] is None
+    assert r["time_to_1mm_s"] is None and abs(r["detected_s"] - 20.5) < 1e-9
+    assert r["max_error_m"] == 1.0
+    # A dropped sample is not a delivered one: a window of drops is a loss too.
+    dropped = ((src > 10.0) & (src < 11.0)).astype(np.int64)
+    link2 = {"t_source_s": src, "dropped": dropped}
+    events = recovery_events(tel, err, link2)
+    assert len(events) == 2 and events[0]["lost_s"] == 10.0
+    assert math.isclose(events[0]["returned_s"], 11.0)
+    assert events[0]["detected_s"] is None  # the follower never left track in [10, 20]
+    assert events[0]["time_to_1mm_s"] == 0.0  # never above 1 mm after the return
