@@ -1,6 +1,6 @@
 """One car as an OS process: the real-time I/O shell around `agents.car.Car`.
 
-``formation car --scenario FILE --car ID --run-id RUN`` (or ``python -m agents ...``) runs one car
+``formation car --scenario FILE --car ID --run-id RUN`` runs one car
 of a scenario on the run clock. Only this module reads a clock for a car; the car itself
 (`agents.car.Car`: plant, sensor, controller, reference history) is pure.
 
@@ -46,7 +46,6 @@ import argparse
 import logging
 import math
 import os
-import sys
 import time
 from dataclasses import dataclass, replace
 
@@ -512,11 +511,4 @@ def cli_car(args: argparse.Namespace) -> int:
             return EXIT_FAILED
 
 
-def main(argv: list[str] | None = None) -> int:
-    """``python -m agents``: the same as ``formation car``."""
-    from formation.cli import main as cli_main
-
-    return cli_main(["car", *(argv if argv is not None else sys.argv[1:])])
-
-
-__all__ = ["CarProcess", "cli_car", "main", "LAUNCHER_ID", "TIMING_COLUMNS"]
+__all__ = ["CarProcess", "cli_car", "LAUNCHER_ID", "TIMING_COLUMNS"]
