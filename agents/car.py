@@ -139,6 +139,7 @@ class Car:
         else:
             raise ValueError(f"Car {cfg.car_id!r}: unknown role {cfg.role!r}")
         self._delay = float(cfg.delay_s)
+        self._ff = cfg.role == "follower" and cfg.follower.feedforward != "none"
         self._t: float | None = None  # time the plant state refers to (after start)
         self._t0: float | None = None
         self._engaged = False
@@ -237,7 +238,10 @@ class Car:
             if not self._engaged:
                 ctl.start(t_s, y, ref)  # type: ignore[call-arg]
                 self._engaged = True
-            out = ctl.step(t_s, dt_s, y, ref)  # type: ignore[call-arg]
+            acc = None
+            if self._ff and ref.valid and not ref.stale and ref.extrapolated_s == 0.0:
+                acc = self.history.acceleration_at(ref.t_query_s)  # type: ignore[union-attr]
+            out = ctl.step(t_s, dt_s, y, ref, acc)  # type: ignore[call-arg]
             stale = ref.stale
         saturated = self.plant.advance(out.u, dt_s, substeps)
         self._u_held = self.plant.last_applied

@@ -78,6 +78,8 @@ class FollowerOptions:
     m_from: Literal["v_hat", "unclutched"] = "v_hat"  # choice 2
     use_disturbance: bool = True  # False: z = 0 (what the GPI observer buys)
     rest_decel_mps2: float = 0.5  # deceleration when the reference has timed out
+    # "reference_acceleration": add p''_{k-1}(t - T) of the reconstruction fit to eq. (22)
+    feedforward: Literal["none", "reference_acceleration"] = "none"
 
 
 @dataclass(frozen=True, slots=True)

@@ -317,6 +317,19 @@ def _poly_eval(fit: _Fit, t: float) -> tuple[float, float, float, float]:
     return x0 + px, y0 + py, dx * inv_s, dy * inv_s
 
 
+def _poly_accel(fit: _Fit, t: float) -> tuple[float, float]:
+    """(ddx, ddy) of a fit at time t (s): m/s^2 (0 for a fit of degree < 2)."""
+    c, inv_s, ax, ay, _, _ = fit
+    u = (t - c) * inv_s
+    ddx = 0.0
+    ddy = 0.0
+    for k in range(len(ax) - 1, 1, -1):  # Horner on sum_k k (k - 1) a_k u^(k-2)
+        ddx = ddx * u + k * (k - 1) * ax[k]
+        ddy = ddy * u + k * (k - 1) * ay[k]
+    s2 = inv_s * inv_s
+    return ddx * s2, ddy * s2
+
+
 class ReferenceHistory:
     """Bounded, sorted history of the predecessor's samples and the delayed-reference fit.
 
@@ -533,3 +546,16 @@ class ReferenceHistory:
         px, py, dx, dy = _poly_eval(self._fit_cached(lo, hi, deg), tq)
         return DelayedReference(tq, np.array((px, py)), np.array((dx, dy)), False, 0.0, 0.0,
                                 hi - lo, True)
+
+    def acceleration_at(self, t_s: float) -> tuple[float, float]:
+        """Second derivative p''_{k-1} (m/s^2) of the fit the last :meth:`evaluate` used, at t_s.
+
+        Call it right after ``evaluate(t_s)`` with the same time (the fit is the cached one, so
+        this costs a few multiplications); (0, 0) when no fit has been made yet. The follower's
+        optional acceleration feed-forward (``FollowerOptions.feedforward``) uses it only on
+        interior (not stale, not extrapolated) evaluations.
+        """
+        fit = self._cache_fit
+        if fit is None:
+            return 0.0, 0.0
+        return _poly_accel(fit, float(t_s))

@@ -142,6 +142,9 @@ class FollowerController:
         self.guards = GuardCounters()
         self.mode = MODE_TRACK
         self._unclutched = opts.m_from == "unclutched"
+        if opts.feedforward not in ("none", "reference_acceleration"):
+            raise ValueError(f"unknown follower feedforward option {opts.feedforward!r}")
+        self._ff = opts.feedforward == "reference_acceleration"
         self._eps = float(cfg.clutch_eps_s)
         self._s_min = float(cfg.s_min_mps)
         self._timeout = float(timeout)
@@ -190,7 +193,8 @@ class FollowerController:
             self._dir = (vx / s, vy / s)
 
     def step(
-        self, t_s: float, dt_s: float, y_meas: np.ndarray, ref: DelayedReference
+        self, t_s: float, dt_s: float, y_meas: np.ndarray, ref: DelayedReference,
+        ref_accel: tuple[float, float] | None = None,
     ) -> ControlOutput:
         """One control tick (ordering as in ``agents/leader.py``).
 
@@ -204,6 +208,10 @@ class FollowerController:
             Own measured position at t_k, m.
         ref : DelayedReference
             ``ReferenceHistory.evaluate(t_k - T)``.
+        ref_accel : (float, float) or None
+            p''_{k-1}(t_k - T), m/s^2, for the ``feedforward = "reference_acceleration"``
+            option (``ReferenceHistory.acceleration_at``); None or an option "none": no
+            feed-forward. Used in mode track only.
 
         Returns
         -------
@@ -264,6 +272,11 @@ class FollowerController:
             vx, vy = c * e2x + rdx, c * e2y + rdy
         ax = -c * z1x - self.k1 * c * e2x - self.k0 * ex
         ay = -c * z1y - self.k1 * c * e2y - self.k0 * ey
+        fx = fy = 0.0
+        if self._ff and ref_accel is not None and self.mode == MODE_TRACK:
+            fx, fy = ref_accel
+            if not (math.isfinite(fx) and math.isfinite(fy)):
+                fx = fy = 0.0
         # Guards.
         s = math.hypot(vx, vy)
         if not math.isfinite(s):
@@ -282,8 +295,11 @@ class FollowerController:
         if reversal:
             g.reversal += 1
         self._dir = (vx / s, vy / s)
-        # u = M_inv(v_g) a_vec, written out; b = M(v_g) u = a_vec.
-        u = np.array([(vx * ax + vy * ay) / s, (vx * ay - vy * ax) / (s * s)])
+        # u = M_inv(v_g) (a_vec + a_ff), written out; the observer's b is the feedback part
+        # a_vec only (its disturbance is then the residual a_ff - r'', not -r'').
+        tx = ax + fx
+        ty = ay + fy
+        u = np.array([(vx * tx + vy * ty) / s, (vx * ty - vy * tx) / (s * s)])
         self._y_prev[0] = ex
         self._y_prev[1] = ey
         self._b_prev[0] = ax

@@ -297,6 +297,8 @@ class FollowerSection(_Model):
     m_from: Literal["v_hat", "unclutched"] = _default(ac.FollowerOptions, "m_from")
     use_disturbance: bool = _default(ac.FollowerOptions, "use_disturbance")
     rest_decel_mps2: PosFloat = _default(ac.FollowerOptions, "rest_decel_mps2")
+    feedforward: Literal["none", "reference_acceleration"] = _default(
+        ac.FollowerOptions, "feedforward")
 
 
 class ReconstructionSection(_Model):
