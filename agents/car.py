@@ -240,7 +240,9 @@ class Car:
                 self._engaged = True
             acc = None
             if self._ff and ref.valid and not ref.stale and ref.extrapolated_s == 0.0:
-                acc = self.history.acceleration_at(ref.t_query_s)  # type: ignore[union-attr]
+                # the held input's mean over [t_k, t_k + dt] is p''(t_k + dt/2 - T) (ZOH-exact)
+                acc = self.history.acceleration_at(  # type: ignore[union-attr]
+                    ref.t_query_s + 0.5 * dt_s)
             out = ctl.step(t_s, dt_s, y, ref, acc)  # type: ignore[call-arg]
             stale = ref.stale
         saturated = self.plant.advance(out.u, dt_s, substeps)

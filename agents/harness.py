@@ -20,10 +20,11 @@ N = round(duration_s * control_rate_hz)):
   samples, tick, publish. So a zero-delay sample taken at t_k reaches a follower's history at
   its tick t_k.
 
-Initial states: ``CarConfig.initial`` when given, else the design notes' offset rule
-(``agents.plant.offset_rule_initial``) from the predecessor's resolved initial state, with k the
-car's depth in the chain (leader 0). Several followers of the same car at the same depth get the
-same offset-rule start (give ``initial`` explicitly to separate them).
+Initial states: ``CarConfig.initial`` when given, else the design notes' offset rule from the
+predecessor's resolved initial state, with k the car's depth in the chain (leader 0); the graph
+(exactly one leader, order, depth, offset rule) is ``agents.formation_graph``. Several
+followers of the same car at the same depth get the same offset-rule start (give ``initial``
+explicitly to separate them).
 
 Randomness: car i (its index in ``SimConfig.cars``) draws its sensor noise from
 ``np.random.default_rng(np.random.SeedSequence([SimConfig.seed, CarConfig.seed, i]))``; links
@@ -45,7 +46,7 @@ import numpy as np
 from agents.car import TELEMETRY_COLUMNS, Car
 from agents.config import CarConfig, SimConfig
 from agents.delayed_reference import PositionSample
-from agents.plant import offset_rule_initial
+from agents.formation_graph import FormationGraph
 from agents.references import make_reference
 
 LINK_COLUMNS: tuple[str, ...] = (
@@ -95,55 +96,26 @@ class SimResult:
 
 
 def chain_order(cars: Sequence[CarConfig]) -> tuple[list[int], dict[str, int]]:
-    """Indices of the cars with every predecessor before its followers, and each car's depth.
+    """Indices of the cars in chain order (``agents.formation_graph``) and each car's depth.
 
     Raises
     ------
-    ValueError
-        Duplicate ids, a follower of an unknown car, a leader with ``follows``, or a cycle.
+    agents.formation_graph.FormationError
+        (a ValueError) Duplicate ids, not exactly one leader, a follower of an unknown car, a
+        leader with ``follows``, or a cycle.
     """
-    ids = [c.car_id for c in cars]
-    if len(set(ids)) != len(ids):
-        raise ValueError(f"duplicate car ids in {ids}")
-    by_id = {c.car_id: i for i, c in enumerate(cars)}
-    depth: dict[str, int] = {}
-    order: list[int] = []
-    for c in cars:
-        if c.role == "leader":
-            if c.follows is not None:
-                raise ValueError(f"leader {c.car_id!r} must not follow anyone")
-            depth[c.car_id] = 0
-            order.append(by_id[c.car_id])
-        elif c.follows not in by_id:
-            raise ValueError(f"car {c.car_id!r} follows unknown car {c.follows!r}")
-    if not order:
-        raise ValueError("a formation needs at least one leader")
-    pending = [c for c in cars if c.role != "leader"]
-    while pending:
-        ready = [c for c in pending if c.follows in depth]
-        if not ready:
-            raise ValueError(f"cycle among followers {[c.car_id for c in pending]}")
-        for c in ready:
-            depth[c.car_id] = depth[c.follows] + 1  # type: ignore[index]
-            order.append(by_id[c.car_id])
-        pending = [c for c in pending if c.car_id not in depth]
-    return order, depth
+    graph = FormationGraph.of(cars)
+    index = {c.car_id: i for i, c in enumerate(cars)}
+    return [index[cid] for cid in graph.order], dict(graph.depth)
 
 
 def resolve_initial_states(cfg: SimConfig) -> SimConfig:
     """``cfg`` with every car's ``initial`` given (offset rule along the chain where None)."""
-    order, depth = chain_order(cfg.cars)
-    resolved: dict[str, CarConfig] = {}
-    for i in order:
-        c = cfg.cars[i]
-        if c.initial is None:
-            if c.role == "leader":
-                raise ValueError(f"leader {c.car_id!r} needs an initial state")
-            pred = resolved[c.follows]  # type: ignore[index]
-            init = offset_rule_initial(pred.initial, c.delay_s, depth[c.car_id])  # type: ignore[arg-type]
-            c = replace(c, initial=init)
-        resolved[c.car_id] = c
-    return replace(cfg, cars=tuple(resolved[c.car_id] for c in cfg.cars))
+    graph = FormationGraph.of(cfg.cars)
+    initials = graph.resolve_initials(
+        {c.car_id: c.initial for c in cfg.cars}, {c.car_id: c.delay_s for c in cfg.cars}
+    )
+    return replace(cfg, cars=tuple(replace(c, initial=initials[c.car_id]) for c in cfg.cars))
 
 
 def default_preroll_s(cfg: SimConfig) -> float:

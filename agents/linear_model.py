@@ -193,6 +193,30 @@ def sampled_state_space(
     return Ad, Bd, C
 
 
+def sampled_state_space_inputs(
+    gains: LoopGains, dt_s: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The sampled-data loop with the acceleration feed-forward as a second input.
+
+    X_{k+1} = Ad X_k + Br r_k + Ba f_k, x_F(t_k) = C X_k: ``sampled_state_space`` plus f_k, the
+    feed-forward p''_{k-1}(t_k - T) of ``FollowerOptions.feedforward = "reference_acceleration"``,
+    added to the held input (a_k = law + f_k) but not to the observer's b_k (the law part only,
+    as in ``agents/follower.py``).
+
+    Returns
+    -------
+    Ad : np.ndarray, shape (N + 2, N + 2)
+    Br, Ba : np.ndarray, shape (N + 2,)
+    C : np.ndarray, shape (N + 2,)
+    """
+    Ad, Br, C = sampled_state_space(gains, dt_s)
+    h = float(dt_s)
+    Ba = np.zeros_like(Br)
+    Ba[0] = 0.5 * h * h
+    Ba[1] = h
+    return Ad, Br, Ba, C
+
+
 def _tf(A: np.ndarray, B: np.ndarray, C: np.ndarray, s: complex) -> complex:
     m = A.shape[0]
     x = np.linalg.solve(s * np.eye(m, dtype=complex) - A, B.astype(complex))

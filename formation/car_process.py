@@ -54,7 +54,8 @@ import zenoh
 
 from agents.car import TELEMETRY_COLUMNS, Car
 from agents.delayed_reference import PositionSample
-from agents.harness import chain_order, default_preroll_s
+from agents.formation_graph import FormationGraph
+from agents.harness import default_preroll_s
 from agents.references import make_reference
 from bus.clock import RunClock
 from bus.config import BusSettings, split_endpoints
@@ -161,8 +162,7 @@ class CarProcess:
         timing = sim.timing if duration_s is None else replace(sim.timing, duration_s=duration_s)
         self.sim = replace(sim, timing=timing)
         self.cfg = next(c for c in self.sim.cars if c.car_id == car_id)
-        order, _ = chain_order(self.sim.cars)
-        index = [self.sim.cars[i].car_id for i in order].index(car_id)
+        index = FormationGraph.of(self.sim.cars).order.index(car_id)
         rng = np.random.default_rng(
             np.random.SeedSequence([int(self.sim.seed), int(self.cfg.seed), index])
         )

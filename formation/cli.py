@@ -11,6 +11,8 @@ Subcommands::
     formation scenario check FILE...
     formation scenario schema [-o FILE]
     formation scenario resolve FILE [-o FILE]
+    formation scenario chain N --base FILE [-o FILE]
+    formation analyze SCENARIO [--plot FILE] [--json FILE]
 
 Only this module parses the command line. ``scenario`` is implemented here; every other
 subcommand is dispatched lazily (imported when used) to ``<module>.cli_<name>(args)``, which
@@ -50,6 +52,8 @@ DISPATCH: dict[str, tuple[str, str]] = {
     "plot": ("formation.plots", "cli_plot"),
     "compose": ("formation.compose", "cli_compose"),
     "router": ("formation.router", "cli_router"),
+    "analyze": ("formation.analyze", "cli_analyze"),
+    "scenario chain": ("formation.chain_scenario", "cli_chain"),
 }
 
 
@@ -264,6 +268,25 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("-o", "--output", metavar="FILE", default=None,
                    help="output file (default: stdout)")
     q.set_defaults(handler=_cmd_scenario_resolve)
+    q = ssub.add_parser("chain", parents=[common], help="write a chain of N followers",
+                        description="Write a scenario: the base's header, defaults and leader, "
+                                    "then followers F1..FN, each following the one before, "
+                                    "starting by the offset rule.")
+    q.add_argument("n", metavar="N", type=int, help="number of followers")
+    q.add_argument("--base", metavar="FILE", required=True, help="base scenario file")
+    q.add_argument("-o", "--output", metavar="FILE", default=None,
+                   help="output file (default: stdout)")
+    q.set_defaults(handler=_dispatch("scenario chain"))
+
+    p = sub.add_parser("analyze", parents=[common], help="string stability of a scenario",
+                       description="Linearised sampled-data string-stability analysis: per "
+                                   "follower sup |H|, its frequency, the amplification after k "
+                                   "cars, a verdict and a magnitude plot.")
+    p.add_argument("scenario", metavar="SCENARIO", help="scenario file")
+    p.add_argument("--plot", metavar="FILE", default=None,
+                   help="magnitude plot (default: <name>-string-stability.png)")
+    p.add_argument("--json", metavar="FILE", default=None, help="also write the figures as JSON")
+    p.set_defaults(handler=_dispatch("analyze"))
     return parser
 
 

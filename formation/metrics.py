@@ -105,6 +105,8 @@ from typing import Any
 
 import numpy as np
 
+from agents.formation_graph import FormationGraph
+
 Table = Mapping[str, np.ndarray]
 SCHEMA_VERSION = 1
 BLEND_WINDOW_S: tuple[float, float] = (15.0, 20.0)
@@ -183,19 +185,7 @@ def chain_info(cars: Any) -> dict[str, ChainCar]:
         if not np.isfinite(delay) or delay < 0:
             raise ValueError(f"car {cid!r}: delay_s must be finite and >= 0, got {delay}")
         out[str(cid)] = ChainCar(str(cid), role, follows, delay)
-    leaders = [c for c in out.values() if c.role == "leader"]
-    if len(leaders) != 1:
-        raise ValueError(f"the chain needs exactly one leader, got {[c.car_id for c in leaders]}")
-    for c in out.values():
-        if c.role == "follower" and c.follows not in out:
-            raise ValueError(f"follower {c.car_id!r} follows unknown car {c.follows!r}")
-    for c in out.values():  # every follower must reach the leader without a cycle
-        seen, cur = set(), c
-        while cur.role == "follower":
-            if cur.car_id in seen:
-                raise ValueError(f"cycle in the chain through {cur.car_id!r}")
-            seen.add(cur.car_id)
-            cur = out[str(cur.follows)]
+    FormationGraph.of(out.values())  # exactly one leader, known predecessors, no cycle
     return out
 
 
@@ -206,24 +196,13 @@ def leader_id(chain: Mapping[str, ChainCar]) -> str:
 
 def cumulative_delays(chain: Mapping[str, ChainCar]) -> dict[str, float]:
     """D_k per car: the sum of the delays from the car up to the leader (0 for the leader), s."""
-    out: dict[str, float] = {}
-    for cid in chain:
-        d, cur = 0.0, chain[cid]
-        while cur.role == "follower":
-            d += cur.delay_s
-            cur = chain[str(cur.follows)]
-        out[cid] = d
-    return out
+    graph = FormationGraph.of(chain.values())
+    return graph.cumulative({c.car_id: c.delay_s for c in chain.values()})
 
 
 def chain_order(chain: Mapping[str, ChainCar]) -> list[str]:
-    """Car ids from the leader down, breadth first (ties in input order)."""
-    order = [leader_id(chain)]
-    i = 0
-    while i < len(order):
-        order += [c.car_id for c in chain.values() if c.follows == order[i]]
-        i += 1
-    return order
+    """Car ids from the leader down, by (depth, input order) (``agents.formation_graph``)."""
+    return list(FormationGraph.of(chain.values()).order)
 
 
 def _col(table: Table, name: str) -> np.ndarray:

@@ -46,6 +46,7 @@ from pydantic import (
 )
 
 from agents import config as ac
+from agents.formation_graph import FormationGraph, Node, graph_problems
 from bus.config import BusSettings
 from bus.impairment import ImpairmentConfig
 
@@ -515,16 +516,18 @@ class Scenario(_Model):
         raise ValueError(f"no car {car_id!r} in scenario {self.name!r}; cars: "
                          f"{', '.join(self.car_ids)}")
 
+    def graph(self) -> FormationGraph:
+        """The formation graph (``agents.formation_graph``)."""
+        return FormationGraph.of(self.cars)
+
     def depth(self, car_id: str) -> int:
         """k: number of links from the leader to `car_id` (0 for the leader)."""
-        k, c = 0, self.car(car_id)
-        while c.follows is not None:
-            k, c = k + 1, self.car(c.follows)
-        return k
+        self.car(car_id)
+        return self.graph().depth[car_id]
 
     def chain_order(self) -> tuple[str, ...]:
         """Car ids so that every car comes after the car it follows (stable in file order)."""
-        return tuple(sorted(self.car_ids, key=lambda i: (self.depth(i), self.car_ids.index(i))))
+        return self.graph().order
 
     def link(self, src: str, dst: str) -> LinkSection | None:
         """The [[links]] entry for (src -> dst), or None (an ideal link)."""
@@ -561,14 +564,13 @@ class Scenario(_Model):
     def car_configs(self) -> dict[str, ac.CarConfig]:
         """CarConfig per car id, with initial states resolved (offset rule) in chain order."""
         resolved: dict[str, ac.CarConfig] = {}
+        initials = self.graph().resolve_initials(
+            {c.id: None if c.initial is None else c.initial.to_initial() for c in self.cars},
+            {c.id: c.delay_s for c in self.cars},
+        )
         for car_id in self.chain_order():
             c = self.car(car_id)
-            if c.initial is not None:
-                initial = c.initial.to_initial()
-            else:
-                if c.follows is None:  # unreachable: CarSection._check_role
-                    raise ValueError(f"cars: {c.id} needs either initial or follows")
-                initial = _offset_rule(resolved[c.follows].initial, c.delay_s, self.depth(car_id))
+            initial = initials[car_id]
             resolved[car_id] = ac.CarConfig(
                 car_id=c.id,
                 role=c.role,
@@ -670,15 +672,6 @@ def _dump(model: Any) -> Any:
     return model
 
 
-def _offset_rule(pred: ac.InitialState | None, delay_s: float, k: int) -> ac.InitialState:
-    """Design notes: p_{k-1}(-T) + s_k (0.3, -0.3), heading theta_{k-1}(0) - 0.3 s_k, 0.32 m/s."""
-    if pred is None:
-        raise ValueError("offset rule: the predecessor has no initial state")
-    from agents.plant import offset_rule_initial
-
-    return offset_rule_initial(pred, delay_s, k)
-
-
 _CarNode = tuple[str | None, str | None, str | None]  # (id, role, follows); None if not a str
 
 
@@ -704,57 +697,18 @@ def _graph_of(data: Any) -> tuple[list[_CarNode], list[tuple[str | None, str | N
 def _formation_problems(data: Any) -> Iterator[str]:
     """Cross-field checks of the formation graph, each ``path: message``.
 
-    Exactly one leader; unique ids; every follower's ``follows`` names another existing car; no
-    cycles; a link joins a follower to the car it follows, at most once per pair.
+    The cars' graph (``agents.formation_graph.graph_problems``: exactly one leader; unique ids;
+    every follower's ``follows`` names another existing car; no cycles); a link joins a follower
+    to the car it follows, at most once per pair.
     """
     cars, links = _graph_of(data)
+    yield from graph_problems([Node(*c) for c in cars], check_roles=False)
     ids = [c[0] for c in cars]
     where: dict[str, int] = {}
-    for i, (cid, _, _) in enumerate(cars):
-        if cid is None:
-            continue
-        if cid in where:
-            yield f"cars[{i}].id: duplicate id {cid!r} (also cars[{where[cid]}])"
-        else:
+    for i, cid in enumerate(ids):
+        if cid is not None and cid not in where:
             where[cid] = i
     known = ", ".join(c for c in ids if c is not None)
-    leaders = [i for i, c in enumerate(cars) if c[1] == "leader"]
-    if not leaders and cars:
-        yield "cars: no car has role = \"leader\"; exactly one is needed"
-    elif len(leaders) > 1:
-        names = ", ".join(f"cars[{i}] ({cars[i][0]})" for i in leaders)
-        yield f"cars: exactly one leader is allowed, found {len(leaders)}: {names}"
-    graph_ok = True
-    for i, (cid, role, follows) in enumerate(cars):
-        if follows is None or role == "leader":
-            continue
-        if follows not in where:
-            graph_ok = False
-            close = difflib.get_close_matches(follows, list(where), n=1)
-            hint = f" (did you mean {close[0]!r}?)" if close else ""
-            yield f"cars[{i}] ({cid}).follows: no car has id {follows!r}{hint}; cars: {known}"
-        elif follows == cid:
-            graph_ok = False
-            yield f"cars[{i}] ({cid}).follows: a car cannot follow itself"
-    if graph_ok:
-        reported: set[frozenset[str]] = set()
-        for i, (cid, role, follows) in enumerate(cars):
-            if cid is None or role == "leader":
-                continue
-            seen = [cid]
-            cur = follows
-            while cur is not None:
-                if cur in seen:
-                    cycle = seen[seen.index(cur):]
-                    if frozenset(cycle) not in reported:
-                        reported.add(frozenset(cycle))
-                        chain = " -> ".join([*cycle, cur])
-                        yield (f"cars[{i}] ({cid}).follows: cycle ({chain}, where '->' reads "
-                               "'follows'); every chain must end at the leader")
-                    break
-                seen.append(cur)
-                nxt = cars[where[cur]]
-                cur = nxt[2] if nxt[1] != "leader" else None
     by_pair: dict[tuple[str, str], int] = {}
     for j, (src, dst) in enumerate(links):
         if dst is None or src is None:
