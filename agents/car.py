@@ -16,6 +16,13 @@ Tick (``agents/leader.py`` gives the ordering; the follower uses the same one):
    ``stale_ticks``) and engages at the first tick that has one.
 4. Apply u_k (the plant's limits act and are counted) and integrate the plant to t_k + dt.
 
+Divergence (``agents.config.DivergenceOptions``): before step 3 the car checks its envelope on
+the measured tracking error (follower: |y_k - p_{k-1}(t_k - T)| from the reconstruction;
+leader: |y_k - p*(t_k)|), its speed |v| and the finiteness of its state. Outside it, the car is
+diverged from then on (``diverged_at_s``, ``diverged_reason``): the controller is no longer
+called (it could fail on a runaway state) and the car brakes at ``stop_decel_mps2`` towards
+v = 0 with w = 0 (mode 3, clutch 0), then stays at rest.
+
 The :class:`TickRecord` carries the telemetry columns (``TELEMETRY_COLUMNS``, the order of
 docs/architecture.md) for the state at the start of the tick.
 
@@ -31,7 +38,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from agents.config import CarConfig
-from agents.control_output import MODE_STALE, ControlOutput
+from agents.control_output import MODE_DIVERGED, MODE_STALE, ControlOutput
 from agents.delayed_reference import (
     DelayedReference,
     InsertOutcome,
@@ -50,6 +57,7 @@ TELEMETRY_COLUMNS: tuple[str, ...] = (
     "guard_s_min", "guard_reversal", "guard_saturation",
 )
 _TIME_TOL_S = 1e-9
+_STOP_TAU_S = 0.25  # s: time constant of the last part of a diverged car's braking
 
 
 @dataclass(frozen=True, slots=True)
@@ -139,6 +147,17 @@ class Car:
         else:
             raise ValueError(f"Car {cfg.car_id!r}: unknown role {cfg.role!r}")
         self._delay = float(cfg.delay_s)
+        self._reference = reference
+        div = cfg.divergence
+        for name in ("max_error_m", "max_speed_mps", "stop_decel_mps2"):
+            v = getattr(div, name)
+            if not (v > 0.0):
+                raise ValueError(f"Car {cfg.car_id!r}: divergence.{name} must be > 0, got {v!r}")
+        self._max_err = float(div.max_error_m)
+        self._max_speed = float(div.max_speed_mps)
+        self._stop_decel = float(div.stop_decel_mps2)
+        self.diverged_at_s: float | None = None
+        self.diverged_reason = ""
         self._ff = cfg.role == "follower" and cfg.follower.feedforward != "none"
         self._t: float | None = None  # time the plant state refers to (after start)
         self._t0: float | None = None
@@ -216,6 +235,16 @@ class Car:
         self._t_meas = float(t_s)
         self._y_meas = y
         stale = False
+        ref_now = None if self.is_leader else self.history.evaluate(  # type: ignore[union-attr]
+            t_s - self._delay)
+        if self.diverged_at_s is None:
+            self._check_envelope(t_s, state, y, ref_now)
+        if self.diverged_at_s is not None:
+            out = self._stop_output(state, ref_now)
+            saturated = self.plant.advance(out.u, dt_s, substeps)
+            self._u_held = self.plant.last_applied
+            self._t = float(t_s) + float(dt_s)
+            return TickRecord(t_s, state, y, out, self._u_held, False, saturated)
         if self.is_leader:
             ctl = self.controller
             if not self._engaged:
@@ -223,7 +252,7 @@ class Car:
                 self._engaged = True
             out = ctl.step(t_s, dt_s, y)  # type: ignore[call-arg]
         else:
-            ref = self.history.evaluate(t_s - self._delay)  # type: ignore[union-attr]
+            ref = ref_now  # type: ignore[assignment]
             ctl = self.controller
             if not self._engaged and not ref.valid:
                 # No sample of the predecessor yet (a link slower than the pre-roll, a late
@@ -249,6 +278,50 @@ class Car:
         self._u_held = self.plant.last_applied
         self._t = float(t_s) + float(dt_s)
         return TickRecord(t_s, state, y, out, self._u_held, stale, saturated)
+
+    @property
+    def diverged(self) -> bool:
+        """True once the car has left its envelope (latched)."""
+        return self.diverged_at_s is not None
+
+    def _check_envelope(
+        self, t_s: float, state: np.ndarray, y: np.ndarray, ref: DelayedReference | None
+    ) -> None:
+        sx, sy, th, v = state.tolist()
+        yx, yy = y.tolist()
+        if not all(map(math.isfinite, (sx, sy, th, v, yx, yy))):
+            why = "state not finite"
+        elif abs(v) > self._max_speed:
+            why = f"speed {abs(v):.3g} m/s > {self._max_speed:g} m/s"
+        else:
+            if ref is None:  # the leader: error to its own reference p*(t)
+                p = self._reference.evaluate(t_s).p  # type: ignore[union-attr]
+                ex, ey = yx - float(p[0]), yy - float(p[1])
+            elif ref.valid and self._engaged:
+                ex, ey = yx - float(ref.p[0]), yy - float(ref.p[1])
+            else:
+                return
+            e = math.hypot(ex, ey)
+            if not (e <= self._max_err):
+                why = f"tracking error {e:.3g} m > {self._max_err:g} m"
+            else:
+                return
+        self.diverged_at_s = float(t_s)
+        self.diverged_reason = why
+
+    def _stop_output(self, state: np.ndarray, ref: DelayedReference | None) -> ControlOutput:
+        """Brake towards rest: a = -sign(v) min(stop_decel, |v| / _STOP_TAU_S), w = 0."""
+        v = float(state[3])
+        a = 0.0
+        if math.isfinite(v) and v != 0.0:
+            a = -math.copysign(min(self._stop_decel, abs(v) / _STOP_TAU_S), v)
+        z = np.zeros(2)
+        rp = ref.p if ref is not None else z
+        rdp = ref.dp if ref is not None else z
+        return ControlOutput(
+            u=np.array([a, 0.0]), e_hat=z, e2_hat=z, z1=z, ref_p=rp, ref_dp=rdp, c=0.0,
+            mode=MODE_DIVERGED, guard_s_min=False, guard_reversal=False, guard_saturation=False,
+        )
 
     @staticmethod
     def _coast_output(ref: DelayedReference) -> ControlOutput:

@@ -94,6 +94,18 @@ class ReconstructionOptions:
 
 
 @dataclass(frozen=True, slots=True)
+class DivergenceOptions:
+    """Envelope of a plausible car (``agents/car.py``): a car whose measured tracking error
+    (follower: local, |y - p_{k-1}(t - T)|; leader: |y - p*(t)|) exceeds ``max_error_m``, whose
+    speed |v| exceeds ``max_speed_mps``, or whose state is not finite, is declared diverged
+    (latched, mode 3) and braked to rest at ``stop_decel_mps2`` with w = 0."""
+
+    max_error_m: float = 5.0
+    max_speed_mps: float = 10.0
+    stop_decel_mps2: float = 2.0
+
+
+@dataclass(frozen=True, slots=True)
 class CarConfig:
     """Everything one car process needs to know about itself."""
 
@@ -112,6 +124,7 @@ class CarConfig:
     sensor_noise_std_m: float = 0.0  # Gaussian, per axis, on every measured position
     limits: ActuatorLimits = field(default_factory=ActuatorLimits)
     seed: int = 0
+    divergence: DivergenceOptions = field(default_factory=DivergenceOptions)
 
 
 @dataclass(frozen=True, slots=True)

@@ -5,7 +5,8 @@ Only this module owns :class:`ControlOutput` and :class:`GuardCounters`; the lea
 and count their guards in a ``GuardCounters``.
 
 ``mode`` is an ``int`` so it goes straight into the telemetry column ``mode``:
-``MODE_TRACK`` = 0, ``MODE_STALE`` = 1, ``MODE_REST`` = 2.
+``MODE_TRACK`` = 0, ``MODE_STALE`` = 1, ``MODE_REST`` = 2, ``MODE_DIVERGED`` = 3 (the car left
+its envelope, ``agents.config.DivergenceOptions``, and is braked to rest; latched).
 """
 
 from __future__ import annotations
@@ -17,7 +18,9 @@ import numpy as np
 MODE_TRACK = 0
 MODE_STALE = 1
 MODE_REST = 2
-MODE_NAMES: dict[int, str] = {MODE_TRACK: "track", MODE_STALE: "stale", MODE_REST: "rest"}
+MODE_DIVERGED = 3
+MODE_NAMES: dict[int, str] = {MODE_TRACK: "track", MODE_STALE: "stale", MODE_REST: "rest",
+                              MODE_DIVERGED: "diverged"}
 
 
 @dataclass(frozen=True, slots=True)

@@ -139,6 +139,8 @@ class FollowerController:
         if not self._use_z:
             design = replace(design, disturbance_order=0, poles=None)
         self.observer = GPIObserver(observer_gains(design, n=2), n=2, axes=2)
+        # disturbance_order = 0 is the z = 0 loop too (no z1 state to use)
+        self._use_z = self._use_z and self.observer.p >= 1
         self.guards = GuardCounters()
         self.mode = MODE_TRACK
         self._unclutched = opts.m_from == "unclutched"

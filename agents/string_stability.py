@@ -39,6 +39,8 @@ from agents.linear_model import LoopGains, loop_gains, sampled_state_space_input
 
 #: |H| at or below 1 + this counts as "not amplifying" (round-off of the frequency response).
 STABLE_TOLERANCE = 1e-9
+#: Reference chain length for the verdict's "growth over N cars" figure.
+VERDICT_CARS = 100
 #: Frequency grid of the sweep: points per decade, and the lowest frequency, rad/s.
 POINTS_PER_DECADE = 400
 OMEGA_MIN_RADPS = 1e-2
@@ -262,12 +264,15 @@ class ChainAnalysis:
             return "no followers: nothing to analyse"
         worst = max(self.followers, key=lambda f: f.sup_gain)
         last = self.followers[-1]
+        where = f"{worst.peak_omega_radps:.3g} rad/s ({worst.car_id})"
         if self.string_stable:
             return (f"string stable: sup|H| = {worst.sup_gain:.6f} <= 1 for every follower "
-                    f"(worst {worst.car_id})")
-        return (f"NOT string stable: sup|H| = {worst.sup_gain:.4f} at {worst.peak_omega_radps:.3g} "
-                f"rad/s ({worst.car_id}); a small perturbation of the leader's path is predicted "
-                f"to grow {last.amplification:.4g}x by {last.car_id} (depth {last.depth})")
+                    f"(worst at {where})")
+        growth = worst.sup_gain ** VERDICT_CARS
+        return (f"NOT string stable: sup|H| = {worst.sup_gain:.6f} at {where}; a small "
+                f"perturbation of the leader's path is predicted to grow "
+                f"{last.amplification:.4g}x by {last.car_id} (depth {last.depth}), "
+                f"{growth:.4g}x over {VERDICT_CARS} such cars")
 
 
 def analyze(cfg: SimConfig) -> ChainAnalysis:

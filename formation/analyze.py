@@ -36,13 +36,13 @@ def analysis_dict(result: ChainAnalysis) -> dict[str, Any]:
 
 def plot_magnitude(result: ChainAnalysis, path: Path, title: str) -> None:
     """|H(w)| per distinct loop and the product along the chain to the last car (log-log)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
 
     w = result.omega_radps
-    fig, ax = plt.subplots(figsize=(7.5, 4.5))
+    fig = Figure(figsize=(7.5, 4.5))
+    FigureCanvasAgg(fig)
+    ax = fig.add_subplot(1, 1, 1)
     shown: list[np.ndarray] = []
     for f in result.followers:
         mag = result.magnitude[f.car_id]
@@ -70,7 +70,6 @@ def plot_magnitude(result: ChainAnalysis, path: Path, title: str) -> None:
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=110)
-    plt.close(fig)
 
 
 def cli_analyze(args: argparse.Namespace) -> int:

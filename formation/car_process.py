@@ -356,10 +356,16 @@ class CarProcess:
             self._latencies.append(r.t_receive_s - r.t_source_s)
 
     def _publish(self, t: float, y: np.ndarray) -> None:
-        self.pose_pub.put(PoseSample(
-            car_id=self.car_id, seq=self._pose_seq, t_source_s=t, x_m=float(y[0]),
-            y_m=float(y[1]),
-        ))
+        try:  # never raise on the car's own state (a runaway position fails validation)
+            sample = PoseSample(car_id=self.car_id, seq=self._pose_seq, t_source_s=t,
+                                x_m=float(y[0]), y_m=float(y[1]))
+        except ValueError as exc:
+            self.poses_unpublishable = getattr(self, "poses_unpublishable", 0) + 1
+            if self.poses_unpublishable == 1:
+                log.error("%s: pose at t = %.3f s not publishable (%s); not sent, counted",
+                          self.car_id, t, str(exc).splitlines()[0])
+            return
+        self.pose_pub.put(sample)
         self._pose_seq += 1
 
     def _preroll(self, clock: RunClock) -> bool:

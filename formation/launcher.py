@@ -334,6 +334,9 @@ def summary_table(metrics: dict[str, Any]) -> str:
                 f"{f(lk['latency_p50_s'], 1e3):>13}{f(lk['latency_p99_s'], 1e3):>9}"
                 f"{f(lk['latency_max_s'], 1e3):>9}{f(lk['stale_s']):>10}"
             )
+    from formation.chain_metrics import summary_lines
+
+    lines += summary_lines(metrics)
     return "\n".join(lines)
 
 

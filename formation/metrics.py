@@ -32,7 +32,7 @@ Top level:
     schema_version       1
     eps_s                clutch epsilon of the [eps, end] window (the largest if per car), s
     end_s                last telemetry time over all cars, s
-    chain                car ids from the leader down, in chain order (breadth first)
+    chain                car ids from the leader down, by (depth, file order)
     cars                 per car id, below
     links                per link "src->dst", below
 
@@ -60,7 +60,12 @@ cars.<id>:  (a car without telemetry rows gets rows = 0 and null everywhere else
     guards               the car's GuardCounters as a dict (s_min, reversal, saturation,
                          stale_ticks, rest_entries, resumes), null if not given
     guard_ticks          ticks with each telemetry guard flag set: s_min, reversal, saturation
-    mode_ticks           ticks in each mode: track, stale, rest
+    mode_ticks           ticks in each mode: track, stale, rest, diverged
+    diverged             true when the car left its envelope (telemetry mode 3); its error
+                         series are cut at that time, so every error above stops growing there
+                         (``formation/chain_metrics.py``)
+    diverged_at_s        the detection time (first row in mode 3), s; null if not diverged
+    chain_position       k, the car's depth in the chain (leader 0)
     history_outcomes     reference-history insert outcomes (followers), null if not given
     loop                 per car loop:
         control_rate_hz         achieved: (ticks - 1) / (t_last - t_first) (timing table if
@@ -106,6 +111,7 @@ from typing import Any
 import numpy as np
 
 from agents.formation_graph import FormationGraph
+from formation.chain_metrics import CHAIN_CAR_FIELDS, car_fields, cut_at_divergence
 
 Table = Mapping[str, np.ndarray]
 SCHEMA_VERSION = 1
@@ -430,7 +436,7 @@ _CAR_FIELDS: tuple[str, ...] = (
     "rms_error_m", "max_error_m", "rms_error_last10s_m", "max_error_last10s_m", "blend_window_s",
     "max_error_blend_m", "global_rms_error_m", "global_max_error_m",
     "global_rms_error_last10s_m", "peak_error_ratio", "interp_error_bound_m", "guards",
-    "guard_ticks", "mode_ticks", "history_outcomes", "loop",
+    "guard_ticks", "mode_ticks", "history_outcomes", "loop", *CHAIN_CAR_FIELDS,
 )  # fmt: skip
 
 
@@ -470,14 +476,16 @@ def compute_metrics_and_series(
     """:func:`compute_metrics` and the error series it used (for plots)."""
     chain = chain_info(cars)
     eps_of = _eps_per_car(eps_s, chain)
-    series = error_series(telemetry, chain)
+    series = cut_at_divergence(error_series(telemetry, chain), telemetry)
     dsum = cumulative_delays(chain)
+    depth = FormationGraph.of(chain.values()).depth
     end_all = max((float(series[c].t_s[-1]) for c in series), default=0.0)
     cars_out: dict[str, Any] = {}
     for cid in chain_order(chain):
         info = chain[cid]
         if cid not in series:  # no telemetry at all: the car's fields stay null
-            cars_out[cid] = _null_car(info, dsum[cid], eps_of[cid])
+            cars_out[cid] = {**_null_car(info, dsum[cid], eps_of[cid]),
+                             **car_fields(None, depth[cid])}
             continue
         s, tel = series[cid], telemetry[cid]
         t = s.t_s
@@ -506,7 +514,7 @@ def compute_metrics_and_series(
         mode = np.asarray(tel["mode"]) if "mode" in tel else None
         modes = {
             name: int(np.sum(mode == code)) if mode is not None else None
-            for code, name in ((0, "track"), (1, "stale"), (2, "rest"))
+            for code, name in ((0, "track"), (1, "stale"), (2, "rest"), (3, "diverged"))
         }
         cars_out[cid] = {
             "role": info.role,
@@ -537,6 +545,7 @@ def compute_metrics_and_series(
                 else None
             ),
             "loop": _loop_metrics(tel, (timing or {}).get(cid)),
+            **car_fields(tel, depth[cid]),
         }
     for cid, info in chain.items():
         if info.role == "follower" and chain[str(info.follows)].role == "follower":

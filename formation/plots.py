@@ -8,7 +8,9 @@
 - ``xy.png``: the paper's Fig. 3: x-y paths of all cars with the leader's reference p*;
 - ``errors_log.png``: the same errors on a log scale;
 - ``latency_<src>__<dst>.png``: per link, the histogram of t_receive - t_source (ms) over the
-  delivered copies, with the loss count in the title.
+  delivered copies, with the loss count in the title;
+- ``chain_errors.png``: peak and steady errors against chain position, log scale
+  (``formation/chain_metrics.py``; needs ``metrics.json``).
 
 Who follows whom (for the errors) is read from ``metrics.json`` if present, else from
 ``scenario.resolved.json`` (its ``cars`` list), else a single car is taken as the leader.
@@ -26,7 +28,8 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
 from formation import metrics as fm
-from formation.rundir import RunDirectory, Table
+from formation.chain_metrics import cut_at_divergence, plot_chain_errors
+from formation.rundir import RunDirectory, Table, read_json
 
 _DPI = 110
 _MAX_POINTS = 4000  # per plotted line: min/max decimation keeps every spike visible
@@ -228,6 +231,7 @@ def plot_run(run_dir: str | Path) -> list[Path]:
     telemetry = run.read_telemetry()
     chain = chain_of_run(run, list(telemetry))
     series = fm.error_series(telemetry, chain)  # cars without telemetry are left out
+    series = cut_at_divergence(series, telemetry)
     lead = fm.leader_id(chain)
     order = _ordered(chain, telemetry)
     out = [
@@ -237,6 +241,10 @@ def plot_run(run_dir: str | Path) -> list[Path]:
     ]
     for (src, dst), table in sorted(run.read_links().items()):
         out.append(plot_latency(src, dst, table, run.figures_dir / f"latency_{src}__{dst}.png"))
+    if run.metrics_path.exists():
+        chain_png = run.figures_dir / "chain_errors.png"
+        if plot_chain_errors(read_json(run.metrics_path), chain_png):
+            out.append(chain_png)
     return out
 
 

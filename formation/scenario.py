@@ -357,6 +357,15 @@ class ClockSection(_Model):
     drift_ppm: Annotated[float, Field(ge=-1e4, le=1e4)] = 0.0
 
 
+class DivergenceSection(_Model):
+    """The envelope of a plausible car; outside it the car is declared diverged and brought to
+    rest (``agents.config.DivergenceOptions``)."""
+
+    max_error_m: PosFloat = _default(ac.DivergenceOptions, "max_error_m")
+    max_speed_mps: PosFloat = _default(ac.DivergenceOptions, "max_speed_mps")
+    stop_decel_mps2: PosFloat = _default(ac.DivergenceOptions, "stop_decel_mps2")
+
+
 _CAR_FIELDS_NOT_IN_DEFAULTS = frozenset({"id", "role", "follows", "initial", "seed"})
 
 
@@ -377,6 +386,7 @@ class CarDefaults(_Model):
     sensor_noise_std_m: NonNegFloat | None = None
     limits: LimitsSection | None = None
     clock: ClockSection | None = None
+    divergence: DivergenceSection | None = None
 
 
 class CarSection(_Model):
@@ -399,6 +409,7 @@ class CarSection(_Model):
     sensor_noise_std_m: NonNegFloat = _default(ac.CarConfig, "sensor_noise_std_m")
     limits: LimitsSection = Field(default_factory=LimitsSection)
     clock: ClockSection = Field(default_factory=ClockSection)
+    divergence: DivergenceSection = Field(default_factory=DivergenceSection)
     seed: Annotated[int, Field(ge=0)] | None = Field(
         default=None, description="noise seed (default: the car's index in [[cars]])"
     )
@@ -587,6 +598,7 @@ class Scenario(_Model):
                 sensor_noise_std_m=c.sensor_noise_std_m,
                 limits=ac.ActuatorLimits(**c.limits.model_dump()),
                 seed=self.car_ids.index(c.id) if c.seed is None else c.seed,
+                divergence=ac.DivergenceOptions(**c.divergence.model_dump()),
             )
         return {i: resolved[i] for i in self.car_ids}
 

@@ -72,8 +72,8 @@ def plotted(tmp_path_factory: pytest.TempPathFactory) -> tuple[rd.RunDirectory, 
 def test_plot_run_writes_every_figure(plotted: tuple[rd.RunDirectory, list[Path]]) -> None:
     run, paths = plotted
     names = sorted(p.name for p in paths)
-    assert names == ["errors_log.png", "latency_f1__f2.png", "latency_lead__f1.png", "time.png",
-                     "xy.png"]
+    assert names == ["chain_errors.png", "errors_log.png", "latency_f1__f2.png",
+                     "latency_lead__f1.png", "time.png", "xy.png"]
     for p in paths:
         assert p.parent == run.figures_dir
         _png_ok(p)

@@ -370,7 +370,8 @@ def test_link_loop_and_guard_metrics() -> None:
     car = m["cars"]["F"]
     assert car["guards"] == {"s_min": 3, "reversal": 0}
     assert car["guard_ticks"] == {"s_min": 3, "reversal": 0, "saturation": 0}
-    assert car["mode_ticks"] == {"track": t.size - 250, "stale": 250, "rest": 0}
+    assert car["mode_ticks"] == {"track": t.size - 250, "stale": 250, "rest": 0,
+                                 "diverged": 0}
     assert car["history_outcomes"] == {"ACCEPTED": 101}
     loop = car["loop"]
     assert loop["control_rate_hz"] == pytest.approx(1000.0, rel=1e-9)
@@ -400,7 +401,7 @@ def test_duplicates_counted_and_included_in_latency() -> None:
     "cars, msg",
     [
         (_chain(("A", "follower", "B", 0.5), ("B", "follower", "A", 0.5)), "exactly one leader"),
-        (_chain(("L", "leader", None, 0.0), ("F", "follower", "X", 0.5)), "unknown car"),
+        (_chain(("L", "leader", None, 0.0), ("F", "follower", "X", 0.5)), "no car has id"),
         (_chain(("L", "leader", None, 0.0), ("F", "follower", "L", -1.0)), "delay_s"),
         (_chain(("L", "leader", None, 0.0), ("A", "follower", "B", 0.1),
                 ("B", "follower", "A", 0.1)), "cycle"),

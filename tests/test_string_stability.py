@@ -220,3 +220,25 @@ def test_analysis_agrees_with_the_harness(ff: str, monkeypatch: pytest.MonkeyPat
           f"{[round(r, 4) for r in meas]}")
     for r in meas:
         assert r == pytest.approx(pred, rel=0.005)  # measured within 0.2 %
+
+
+def test_formation_analyze_cli(tmp_path, capsys) -> None:
+    import json
+    from pathlib import Path
+
+    from formation.cli import main
+
+    root = Path(__file__).resolve().parents[1]
+    png, js = tmp_path / "h.png", tmp_path / "h.json"
+    rc = main(["analyze", str(root / "scenarios" / "chain5.toml"), "--plot", str(png),
+               "--json", str(js)])
+    out = capsys.readouterr().out
+    assert rc == 0
+    assert png.stat().st_size > 10_000
+    data = json.loads(js.read_text())
+    assert [f["car"] for f in data["followers"]] == ["F1", "F2", "F3", "F4", "F5"]
+    assert not data["string_stable"]
+    assert "NOT string stable" in out and "F5" in out
+    f5 = data["followers"][-1]
+    assert f5["amplification"] == pytest.approx(data["followers"][0]["sup_gain"] ** 5, rel=1e-6)
+    assert main(["analyze", str(tmp_path / "missing.toml")]) == 2
