@@ -57,7 +57,6 @@ TELEMETRY_COLUMNS: tuple[str, ...] = (
     "guard_s_min", "guard_reversal", "guard_saturation",
 )
 _TIME_TOL_S = 1e-9
-_STOP_TAU_S = 0.25  # s: time constant of the last part of a diverged car's braking
 
 
 @dataclass(frozen=True, slots=True)
@@ -240,7 +239,7 @@ class Car:
         if self.diverged_at_s is None:
             self._check_envelope(t_s, state, y, ref_now)
         if self.diverged_at_s is not None:
-            out = self._stop_output(state, ref_now)
+            out = self._stop_output(state, ref_now, dt_s)
             saturated = self.plant.advance(out.u, dt_s, substeps)
             self._u_held = self.plant.last_applied
             self._t = float(t_s) + float(dt_s)
@@ -309,12 +308,15 @@ class Car:
         self.diverged_at_s = float(t_s)
         self.diverged_reason = why
 
-    def _stop_output(self, state: np.ndarray, ref: DelayedReference | None) -> ControlOutput:
-        """Brake towards rest: a = -sign(v) min(stop_decel, |v| / _STOP_TAU_S), w = 0."""
+    def _stop_output(
+        self, state: np.ndarray, ref: DelayedReference | None, dt_s: float
+    ) -> ControlOutput:
+        """Brake to rest: a = -sign(v) min(stop_decel, |v| / dt), w = 0 (v = 0 after the last
+        tick of braking, then a = 0)."""
         v = float(state[3])
         a = 0.0
         if math.isfinite(v) and v != 0.0:
-            a = -math.copysign(min(self._stop_decel, abs(v) / _STOP_TAU_S), v)
+            a = -math.copysign(min(self._stop_decel, abs(v) / dt_s), v)
         z = np.zeros(2)
         rp = ref.p if ref is not None else z
         rdp = ref.dp if ref is not None else z
