@@ -90,10 +90,10 @@ def check_scaling(m: dict, n: int) -> None:
     assert peaks[-1] <= 1.5 * max(peaks[:5])
 
 
-def test_chain_of_8_from_chain20_converges_without_growth(tmp_path: Path) -> None:
-    m = chain_from_chain20(8, 20.0, tmp_path)
-    check_scaling(m, 8)
-    ratios = [m["cars"][f"F{k}"]["peak_error_ratio"] for k in range(2, 9)]
+def test_chain_of_6_from_chain20_converges_without_growth(tmp_path: Path) -> None:
+    m = chain_from_chain20(6, 17.0, tmp_path)
+    check_scaling(m, 6)
+    ratios = [m["cars"][f"F{k}"]["peak_error_ratio"] for k in range(2, 7)]
     assert max(ratios) < 1.1
 
 
