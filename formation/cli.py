@@ -3,9 +3,11 @@
 Subcommands::
 
     formation run [SCENARIO] [--out DIR] [--inprocess] [--duration S] [--quiet]
+                  [--clock real|virtual] [--strict-realtime]
     formation car --scenario FILE --car ID [--run-id ID] [--connect EP ...] [--epoch-wait-s S]
     formation record --scenario FILE --run-id ID --out DIR [--connect EP ...]
     formation plot RUN
+    formation export RUN --csv [--out DIR]
     formation compose SCENARIO [-o FILE]
     formation router --listen EP [--listen EP ...]
     formation scenario check FILE...
@@ -54,6 +56,7 @@ DISPATCH: dict[str, tuple[str, str]] = {
     "router": ("formation.router", "cli_router"),
     "analyze": ("formation.analyze", "cli_analyze"),
     "scenario chain": ("formation.chain_scenario", "cli_chain"),
+    "export": ("formation.export", "cli_export"),
 }
 
 
@@ -176,6 +179,13 @@ def _run_process_args(p: argparse.ArgumentParser) -> None:
                    help="override [scenario] duration_s (s; also FORMATION_DURATION_S)")
     p.add_argument("--supervised", action="store_true",
                    help="stop when the launcher's liveliness token disappears")
+    _clock_arg(p)
+
+
+def _clock_arg(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--clock", choices=("real", "virtual"), default=None,
+                   help="run clock: real time, or virtual (simulated time, deterministic, "
+                        "equal to --inprocess); default: [scenario] clock, else real")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -205,6 +215,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--duration", metavar="S", type=float, default=None,
                    help="override [scenario] duration_s (s)")
     p.add_argument("--quiet", action="store_true", help="print only errors")
+    _clock_arg(p)
+    p.add_argument("--strict-realtime", action="store_true",
+                   help="exit with 3 when a car did not hold real time (metrics.json: realtime)")
     p.set_defaults(handler=_dispatch("run"))
 
     p = sub.add_parser("car", parents=[common], help="run one car process",
@@ -233,6 +246,13 @@ def build_parser() -> argparse.ArgumentParser:
                        description="Write figures/*.png of a run directory.")
     p.add_argument("run", metavar="RUN", help="run directory")
     p.set_defaults(handler=_dispatch("plot"))
+
+    p = sub.add_parser("export", parents=[common], help="export a run directory's tables",
+                       description="Write CSV copies of a run directory's Parquet tables.")
+    p.add_argument("run", metavar="RUN", help="run directory")
+    p.add_argument("--csv", action="store_true", help="write CSV (the only format so far)")
+    p.add_argument("--out", metavar="DIR", default=None, help="output directory (default RUN/csv)")
+    p.set_defaults(handler=_dispatch("export"))
 
     p = sub.add_parser("compose", parents=[common], help="docker-compose file for a scenario",
                        description="Write a docker-compose file that runs a scenario's cars "

@@ -8,7 +8,8 @@ the ``recorder`` service of a compose file):
    ``epoch = now + START_LEAD_S + preroll_s`` (UNIX s), repeated every 0.2 s until every car has
    left ``waiting`` (a sample published before a subscription has propagated is lost);
 3. writes every telemetry chunk (`formation.telemetry.TableChunk`) to the run directory as it
-   arrives (``cars/``, ``links/``, ``timing/``; whole lines, flushed every chunk);
+   arrives (``cars/``, ``links/``, ``timing/``: complete Parquet part files at least every
+   ``FLUSH_AFTER_S``, merged into one table per car and kind at the end, ``formation/rundir.py``);
 4. ends when every car has sent its final report and every chunk it announced has arrived
    (or a grace period after a car's liveliness token disappears: a crashed car), or on
    SIGINT/SIGTERM; then writes ``metrics.json`` and the figures from what it has. If the
@@ -54,6 +55,8 @@ CRASH_GRACE_S = 1.0  # after a car's token disappears without a final report, s
 FINAL_GRACE_S = 3.0  # after a final report, for chunks still in flight, s
 ORPHAN_GRACE_S = 5.0  # after the supervising launcher disappeared, s
 EXIT_INCOMPLETE = 4  # every car finished, but some announced telemetry never arrived
+FLUSH_AFTER_S = 1.0  # longest time received rows wait in memory before a part file, s
+FLUSH_ROWS = 20_000  # or this many rows of one table
 
 
 class Recorder:
@@ -69,8 +72,10 @@ class Recorder:
         supervised: bool = False,
         duration_s: float | None = None,
         alive_timeout_s: float = 60.0,
+        clock_mode: str = "real",
     ) -> None:
         self.scenario = scenario
+        self.clock_mode = clock_mode
         self.run_id = run_id
         self.session = session
         self.stop = stop
@@ -145,15 +150,15 @@ class Recorder:
         w = self.writers.get(key)
         if w is None:
             if chunk.table == "cars":
-                w = self.rundir.car_writer(chunk.car, flush_every=1)
+                w = self.rundir.car_writer(chunk.car, FLUSH_ROWS, FLUSH_AFTER_S)
             elif chunk.table == "timing":
-                w = self.rundir.timing_writer(chunk.car, flush_every=1)
+                w = self.rundir.timing_writer(chunk.car, FLUSH_ROWS, FLUSH_AFTER_S)
             else:
                 pred = self.scenario.car(chunk.car).follows
                 if pred is None:
                     log.warning("link table from leader %r ignored", chunk.car)
                     return None
-                w = self.rundir.link_writer(pred, chunk.car, flush_every=1)
+                w = self.rundir.link_writer(pred, chunk.car, FLUSH_ROWS, FLUSH_AFTER_S)
             if tuple(chunk.cols) != w.columns:
                 log.error("chunk columns of %s/%s differ from the table's", *key)
                 w.close()
@@ -175,7 +180,6 @@ class Recorder:
             return
         seen.add(chunk.seq)
         w.append_rows(chunk.to_array())
-        w.flush()
 
     # ------------------------------------------------------------------ phases
     def _check_supervisor(self) -> None:
@@ -275,6 +279,8 @@ class Recorder:
             if self._done():
                 return
             if not got:
+                for w in self.writers.values():
+                    w.flush_if_due()
                 time.sleep(0.01)
 
     def run(self) -> int:
@@ -294,8 +300,11 @@ class Recorder:
                 stop = encode(Control(kind="stop", run_id=self.run_id))
                 self.control_pub.put(stop)
         finally:
-            for w in self.writers.values():
-                w.close()
+            for key, w in self.writers.items():
+                try:
+                    w.close()  # merges the table's parts
+                except Exception:  # noqa: BLE001 - the parts stay readable; close the others
+                    log.exception("recorder: could not merge the table %s/%s", *key)
             self._undeclare()
         self._finalize()
         failed = [c for c, r in self.final.items() if r.state == "failed"]
@@ -317,6 +326,7 @@ class Recorder:
             "run_id": self.run_id,
             "epoch_unix_s": self.epoch_unix_s,
             "mode": "distributed",
+            "clock": self.clock_mode,
             "rejected_telemetry_chunks": self.rejected_chunks,
             "missing_chunks": incomplete,
             "final_reports": {c: r.model_dump() for c, r in self.final.items()},
@@ -347,6 +357,7 @@ def finalize_run(
     from formation.metrics import compute_metrics_and_series, with_error_columns
     from formation.plots import plot_run
 
+    run.consolidate()  # parts left by an interrupted recording
     telemetry = {c: t for c, t in run.read_telemetry().items() if len(t.get("t_s", ())) > 0}
     if not telemetry:
         log.error("no telemetry recorded in %s", run.path)
@@ -367,6 +378,11 @@ def finalize_run(
     )
     if extra:
         metrics.update(extra)
+    if (extra or {}).get("clock", "real") == "real":
+        from formation.realtime import realtime_metrics
+
+        rates = {c.car_id: sim.timing.control_rate_hz for c in cars}
+        metrics["realtime"] = realtime_metrics(run.read_timing(), rates)
     run.write_metrics(metrics)
     for car_id, table in telemetry.items():
         run.write_telemetry(car_id, with_error_columns(table, series[car_id]))
@@ -397,6 +413,7 @@ def cli_record(args: argparse.Namespace) -> int:
             scenario, run_id, out, session, stop,
             supervised=bool(getattr(args, "supervised", False)), duration_s=duration,
             alive_timeout_s=float(getattr(args, "alive_timeout_s", 60.0) or 60.0),
+            clock_mode=getattr(args, "clock", None) or scenario.scenario.clock,
         )
         if not (out / "scenario.toml").exists() and scenario.source is not None:
             rec.rundir.write_scenario(source=scenario.source)
