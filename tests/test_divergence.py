@@ -76,10 +76,10 @@ def test_the_publish_path_never_raises_on_the_cars_own_state() -> None:
 
     cp = object.__new__(CarProcess)  # only the publish path: no session, no loop
     cp.car_id, cp._pose_seq, cp.pose_pub = "F1", 0, _Pub()
-    cp._publish(1.0, np.array([2e6, 0.0]))  # beyond the message's position range
-    cp._publish(1.01, np.array([1.0, math.nan]))
+    cp.publish_pose(1.0, np.array([2e6, 0.0]))  # beyond the message's position range
+    cp.publish_pose(1.01, np.array([1.0, math.nan]))
     assert cp.pose_pub.sent == [] and cp.poses_unpublishable == 2
-    cp._publish(1.02, np.array([1.0, 2.0]))
+    cp.publish_pose(1.02, np.array([1.0, 2.0]))
     assert [(s.seq, s.x_m, s.y_m) for s in cp.pose_pub.sent] == [(0, 1.0, 2.0)]
 
 
