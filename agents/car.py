@@ -16,12 +16,14 @@ Tick (``agents/leader.py`` gives the ordering; the follower uses the same one):
    ``stale_ticks``) and engages at the first tick that has one.
 4. Apply u_k (the plant's limits act and are counted) and integrate the plant to t_k + dt.
 
-Divergence (``agents.config.DivergenceOptions``): before step 3 the car checks its envelope on
-the measured tracking error (follower: |y_k - p_{k-1}(t_k - T)| from the reconstruction;
-leader: |y_k - p*(t_k)|), its speed |v| and the finiteness of its state. Outside it, the car is
-diverged from then on (``diverged_at_s``, ``diverged_reason``): the controller is no longer
-called (it could fail on a runaway state) and the car brakes at ``stop_decel_mps2`` towards
-v = 0 with w = 0 (mode 3, clutch 0), then stays at rest.
+Divergence (``agents.config.DivergenceOptions``): before step 3 the car checks that its state
+is finite and its speed |v| within ``max_speed_mps``; after step 3, in mode track, that the
+measured error to the reference the law tracked this tick (``ControlOutput.ref_p``: follower
+p_{k-1}(t_k - T), or its catch-up shift after a stop; leader p*(t_k)) is within
+``max_error_m`` (a stopped or stale follower is not judged on its error: it is meant to fall
+behind). A law that fails on a runaway estimate (ValueError) counts as diverged too. From then
+on (``diverged_at_s``, ``diverged_reason``) the controller is no longer called and the car
+brakes at ``stop_decel_mps2`` to v = 0 with w = 0 (mode 3, clutch 0), then stays at rest.
 
 The :class:`TickRecord` carries the telemetry columns (``TELEMETRY_COLUMNS``, the order of
 docs/architecture.md) for the state at the start of the tick.
@@ -38,7 +40,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from agents.config import CarConfig
-from agents.control_output import MODE_DIVERGED, MODE_STALE, ControlOutput
+from agents.control_output import MODE_DIVERGED, MODE_STALE, MODE_TRACK, ControlOutput
 from agents.delayed_reference import (
     DelayedReference,
     InsertOutcome,
@@ -146,7 +148,7 @@ class Car:
         else:
             raise ValueError(f"Car {cfg.car_id!r}: unknown role {cfg.role!r}")
         self._delay = float(cfg.delay_s)
-        self._reference = reference
+        self._last_record: TickRecord | None = None
         div = cfg.divergence
         for name in ("max_error_m", "max_speed_mps", "stop_decel_mps2"):
             v = getattr(div, name)
@@ -237,13 +239,32 @@ class Car:
         ref_now = None if self.is_leader else self.history.evaluate(  # type: ignore[union-attr]
             t_s - self._delay)
         if self.diverged_at_s is None:
-            self._check_envelope(t_s, state, y, ref_now)
+            self._check_state(t_s, state, y)
         if self.diverged_at_s is not None:
-            out = self._stop_output(state, ref_now, dt_s)
-            saturated = self.plant.advance(out.u, dt_s, substeps)
-            self._u_held = self.plant.last_applied
-            self._t = float(t_s) + float(dt_s)
-            return TickRecord(t_s, state, y, out, self._u_held, False, saturated)
+            return self._stop_tick(t_s, dt_s, substeps, state, y, ref_now)
+        try:
+            out, stale = self._control(t_s, dt_s, substeps, y, ref_now)
+        except ValueError as exc:  # the law failed on a runaway estimate: the car diverged
+            self._declare(t_s, f"controller: {str(exc).splitlines()[0]}")
+            return self._stop_tick(t_s, dt_s, substeps, state, y, ref_now)
+        if out is None:  # coasting before the first sample (the plant was advanced)
+            return self._last_record
+        if out.mode == MODE_TRACK:  # the error envelope, on the reference the law tracked
+            e = math.hypot(float(y[0]) - float(out.ref_p[0]), float(y[1]) - float(out.ref_p[1]))
+            if not (e <= self._max_err):
+                self._declare(t_s, f"tracking error {e:.3g} m > {self._max_err:g} m")
+                return self._stop_tick(t_s, dt_s, substeps, state, y, ref_now)
+        saturated = self.plant.advance(out.u, dt_s, substeps)
+        self._u_held = self.plant.last_applied
+        self._t = float(t_s) + float(dt_s)
+        return TickRecord(t_s, state, y, out, self._u_held, stale, saturated)
+
+    def _control(
+        self, t_s: float, dt_s: float, substeps: int, y: np.ndarray,
+        ref: DelayedReference | None,
+    ) -> tuple[ControlOutput | None, bool]:
+        """Step 3 of the tick: (the controller's output, stale); (None, True) while coasting."""
+        stale = False
         if self.is_leader:
             ctl = self.controller
             if not self._engaged:
@@ -251,7 +272,7 @@ class Car:
                 self._engaged = True
             out = ctl.step(t_s, dt_s, y)  # type: ignore[call-arg]
         else:
-            ref = ref_now  # type: ignore[assignment]
+            assert ref is not None
             ctl = self.controller
             if not self._engaged and not ref.valid:
                 # No sample of the predecessor yet (a link slower than the pre-roll, a late
@@ -259,10 +280,12 @@ class Car:
                 # stale and counted, and engage at the first tick that has a reference.
                 ctl.guards.stale_ticks += 1  # type: ignore[union-attr]
                 out = self._coast_output(ref)
+                state = self.plant.state
                 saturated = self.plant.advance(out.u, dt_s, substeps)
                 self._u_held = self.plant.last_applied
                 self._t = float(t_s) + float(dt_s)
-                return TickRecord(t_s, state, y, out, self._u_held, True, saturated)
+                self._last_record = TickRecord(t_s, state, y, out, self._u_held, True, saturated)
+                return None, True
             if not self._engaged:
                 ctl.start(t_s, y, ref)  # type: ignore[call-arg]
                 self._engaged = True
@@ -273,40 +296,35 @@ class Car:
                     ref.t_query_s + 0.5 * dt_s)
             out = ctl.step(t_s, dt_s, y, ref, acc)  # type: ignore[call-arg]
             stale = ref.stale
-        saturated = self.plant.advance(out.u, dt_s, substeps)
-        self._u_held = self.plant.last_applied
-        self._t = float(t_s) + float(dt_s)
-        return TickRecord(t_s, state, y, out, self._u_held, stale, saturated)
+        return out, stale
 
     @property
     def diverged(self) -> bool:
         """True once the car has left its envelope (latched)."""
         return self.diverged_at_s is not None
 
-    def _check_envelope(
-        self, t_s: float, state: np.ndarray, y: np.ndarray, ref: DelayedReference | None
-    ) -> None:
+    def _declare(self, t_s: float, why: str) -> None:
+        self.diverged_at_s = float(t_s)
+        self.diverged_reason = why
+
+    def _check_state(self, t_s: float, state: np.ndarray, y: np.ndarray) -> None:
+        """Before the law: a finite state and measurement, |v| within the envelope."""
         sx, sy, th, v = state.tolist()
         yx, yy = y.tolist()
         if not all(map(math.isfinite, (sx, sy, th, v, yx, yy))):
-            why = "state not finite"
+            self._declare(t_s, "state not finite")
         elif abs(v) > self._max_speed:
-            why = f"speed {abs(v):.3g} m/s > {self._max_speed:g} m/s"
-        else:
-            if ref is None:  # the leader: error to its own reference p*(t)
-                p = self._reference.evaluate(t_s).p  # type: ignore[union-attr]
-                ex, ey = yx - float(p[0]), yy - float(p[1])
-            elif ref.valid and self._engaged:
-                ex, ey = yx - float(ref.p[0]), yy - float(ref.p[1])
-            else:
-                return
-            e = math.hypot(ex, ey)
-            if not (e <= self._max_err):
-                why = f"tracking error {e:.3g} m > {self._max_err:g} m"
-            else:
-                return
-        self.diverged_at_s = float(t_s)
-        self.diverged_reason = why
+            self._declare(t_s, f"speed {abs(v):.3g} m/s > {self._max_speed:g} m/s")
+
+    def _stop_tick(
+        self, t_s: float, dt_s: float, substeps: int, state: np.ndarray, y: np.ndarray,
+        ref: DelayedReference | None,
+    ) -> TickRecord:
+        out = self._stop_output(state, ref, dt_s)
+        saturated = self.plant.advance(out.u, dt_s, substeps)
+        self._u_held = self.plant.last_applied
+        self._t = float(t_s) + float(dt_s)
+        return TickRecord(t_s, state, y, out, self._u_held, False, saturated)
 
     def _stop_output(
         self, state: np.ndarray, ref: DelayedReference | None, dt_s: float

@@ -116,9 +116,12 @@ def test_paper_chain_of_12_diverges_is_flagged_and_reports_no_runaway(tmp_path: 
     env = DivergenceOptions()
     for cid, t_div in div.items():
         assert f"DIVERGED: {cid} left its envelope at t = {t_div:.3f} s" in summary
-        v = tel[cid]["v_mps"]
-        assert abs(v[-1]) < 1e-9  # at rest by the end
-        assert np.max(np.abs(v)) <= env.max_speed_mps + 1.0  # caught near the envelope
+        t, v = tel[cid]["t_s"], np.abs(tel[cid]["v_mps"])
+        assert np.max(v) <= env.max_speed_mps + 1.0  # caught near the envelope
+        after = t >= t_div
+        v0 = v[after][0]  # braked at stop_decel from the detection on, to rest
+        bound = np.maximum(0.0, v0 - env.stop_decel_mps2 * (t[after] - t_div - 1e-3))
+        assert np.all(v[after] <= bound + 1e-9)
     errs = _all_errors(metrics)
     assert all(math.isfinite(e) for e in errs)
     assert max(errs) < env.max_error_m + 1.0  # reported errors stopped at detection
