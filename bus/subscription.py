@@ -37,6 +37,7 @@ import numpy as np
 import zenoh
 from pydantic import BaseModel
 
+from bus.encodings import POSE, encoding
 from bus.impairment import LinkImpairment, ReleaseQueue
 from bus.messages import PoseSample, Rejection, RejectionCounter, decode, decode_pose, encode
 from bus.session import undeclare_quietly, wait_until
@@ -336,6 +337,7 @@ class PosePublisher:
             congestion_control=zenoh.CongestionControl.DROP,
             priority=zenoh.Priority.REAL_TIME,
             express=express,
+            encoding=encoding(POSE),
         )
         self.sent = 0
 
@@ -395,7 +397,8 @@ class MessagePublisher:
 
     def put(self, message: BaseModel) -> None:
         """Encode and publish `message`."""
-        self._publisher.put(encode(message))
+        self._publisher.put(encode(message),
+                            encoding=encoding(f"formation.{type(message).__name__}"))
         self.sent += 1
 
     def has_subscribers(self) -> bool:

@@ -60,6 +60,7 @@ from agents.plant import sensor_rng
 from agents.references import make_reference
 from bus.clock import RunClock
 from bus.config import BusSettings, split_endpoints
+from bus.encodings import CAR_REPORT, TABLE_CHUNK, encoding
 from bus.impairment import LinkImpairment
 from bus.keys import RunKeys
 from bus.liveliness import LivelinessWatcher, declare_car_token
@@ -212,12 +213,13 @@ class CarProcess:
         self.token = declare_car_token(s, k, self.car_id)
         self.control = MessageSubscriber(s, k.control(), Control, fifo_capacity=64)
         self.status_pub = s.declare_publisher(
-            k.status(self.car_id), congestion_control=zenoh.CongestionControl.DROP
+            k.status(self.car_id), congestion_control=zenoh.CongestionControl.DROP,
+            encoding=encoding(CAR_REPORT),
         )
         self.telemetry_pub = s.declare_publisher(
             k.telemetry(self.car_id),
             congestion_control=zenoh.CongestionControl.BLOCK,
-            reliability=zenoh.Reliability.RELIABLE,
+            reliability=zenoh.Reliability.RELIABLE, encoding=encoding(TABLE_CHUNK),
         )
         self.pose_sub: PoseSubscriber | None = None
         self.watcher = LivelinessWatcher(s, k) if self.supervised else None

@@ -8,6 +8,7 @@ Subcommands::
     formation record --scenario FILE --run-id ID --out DIR [--connect EP ...]
     formation plot RUN
     formation export RUN --csv [--out DIR]
+    formation echo [--run ID|RUN_DIR] [--json] KEYEXPR                (formation/echo.py)
     formation sweep SCENARIO --set PATH=V1,V2 [...] --out DIR   (formation/sweep_cli.py)
     formation compose SCENARIO [-o FILE]
     formation router --listen EP [--listen EP ...]
@@ -55,6 +56,7 @@ DISPATCH: dict[str, tuple[str, str]] = {
     "router": ("formation.router", "cli_router"),
     "export": ("formation.export", "cli_export"),
     "sweep": ("formation.sweep_cli", "cli_sweep"),
+    "echo": ("formation.echo", "cli_echo"),
 }
 
 
@@ -255,6 +257,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", metavar="DIR", default=None, help="output directory (default RUN/csv)")
     p.set_defaults(handler=_dispatch("export"))
 
+    from formation.echo_cli import add_parser as add_echo_parser
+
+    add_echo_parser(sub, common, _dispatch("echo"))
     from formation.sweep_cli import add_parser as add_sweep_parser
 
     add_sweep_parser(sub, common, _dispatch("sweep"))

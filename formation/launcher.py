@@ -36,6 +36,7 @@ import zenoh
 
 from agents.config import preroll_s
 from bus.config import ENV_CONNECT, ENV_MODE, BusSettings
+from bus.encodings import CONTROL, encoding
 from bus.keys import RunKeys, new_run_id
 from bus.liveliness import declare_car_token
 from bus.session import (
@@ -120,6 +121,8 @@ class Launcher:
         env[ENV_CONNECT] = ",".join(connect)
         env[ENV_MODE] = "client" if self.clock_mode == "virtual" and mode == "peer" else mode
         env[ENV_RUN_ID] = self.run_id
+        write_json(self.rundir.log_dir / "bus.json",  # for `formation echo --run RUN_DIR`
+                   {"run_id": self.run_id, "connect": list(connect)})
         env.setdefault("PYTHONUNBUFFERED", "1")
         common = ["--scenario", str(self.scenario_path), "--run-id", self.run_id, "--supervised",
                   "--clock", self.clock_mode]
@@ -135,7 +138,8 @@ class Launcher:
             try:
                 from bus.messages import Control, encode
 
-                session.put(self.keys.control(), encode(Control(kind="stop", run_id=self.run_id)))
+                session.put(self.keys.control(), encode(Control(kind="stop", run_id=self.run_id)),
+                            encoding=encoding(CONTROL))
             except Exception:  # noqa: BLE001 - best effort; signals follow
                 pass
         cars = [c for c in self.children if c.name != "recorder"]

@@ -31,6 +31,7 @@ import zenoh
 
 from agents.config import preroll_s
 from bus.config import BusSettings
+from bus.encodings import CONTROL, encoding
 from bus.keys import RunKeys
 from bus.liveliness import LivelinessWatcher, declare_car_token
 from bus.messages import Control, encode
@@ -108,7 +109,7 @@ class Recorder:
             k.telemetry_all(), zenoh.handlers.FifoChannel(65536)
         )
         self.status_sub = s.declare_subscriber(k.status_all(), zenoh.handlers.FifoChannel(4096))
-        self.control_pub = s.declare_publisher(k.control())
+        self.control_pub = s.declare_publisher(k.control(), encoding=encoding(CONTROL))
         self.watcher = LivelinessWatcher(s, k)
 
     def _undeclare(self) -> None:

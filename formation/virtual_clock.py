@@ -62,6 +62,7 @@ from pydantic import ValidationError
 from agents.car import Car, TickRecord
 from agents.config import SimConfig
 from agents.delayed_reference import PositionSample
+from bus.encodings import HORIZON, POSE, encoding
 from bus.impairment import LinkImpairment
 from bus.messages import PoseSample, encode
 from bus.session import StopFlag, undeclare_quietly
@@ -139,11 +140,11 @@ class VirtualPublisher:
 
     def __init__(self, session: zenoh.Session, pose_key: str, horizon_key: str) -> None:
         self._pose = session.declare_publisher(
-            pose_key, congestion_control=zenoh.CongestionControl.DROP
+            pose_key, congestion_control=zenoh.CongestionControl.DROP, encoding=encoding(POSE)
         )
         self._horizon = session.declare_publisher(
             horizon_key, congestion_control=zenoh.CongestionControl.BLOCK,
-            reliability=zenoh.Reliability.RELIABLE,
+            reliability=zenoh.Reliability.RELIABLE, encoding=encoding(HORIZON),
         )
         self.sent = 0
         self.skipped = 0  # observer copies not sent (position outside the pose schema)
