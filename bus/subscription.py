@@ -37,6 +37,7 @@ import numpy as np
 import zenoh
 from pydantic import BaseModel
 
+from bus.encodings import POSE, encoding
 from bus.impairment import LinkImpairment, ReleaseQueue
 from bus.messages import PoseSample, Rejection, RejectionCounter, decode, decode_pose, encode
 from bus.session import undeclare_quietly, wait_until
@@ -332,6 +333,7 @@ class PosePublisher:
             congestion_control=zenoh.CongestionControl.DROP,
             priority=zenoh.Priority.REAL_TIME,
             express=express,
+            encoding=encoding(POSE),
         )
         self.sent = 0
 

@@ -59,6 +59,7 @@ from agents.plant import sensor_rng
 from agents.references import make_reference
 from bus.clock import RunClock
 from bus.config import BusSettings, split_endpoints
+from bus.encodings import CAR_REPORT, TABLE_CHUNK, encoding
 from bus.impairment import LinkImpairment
 from bus.keys import RunKeys
 from bus.liveliness import LivelinessWatcher, declare_car_token
@@ -211,12 +212,13 @@ class CarProcess:
         self.token = declare_car_token(s, k, self.car_id)
         self.control = MessageSubscriber(s, k.control(), Control, fifo_capacity=64)
         self.status_pub = s.declare_publisher(
-            k.status(self.car_id), congestion_control=zenoh.CongestionControl.DROP
+            k.status(self.car_id), congestion_control=zenoh.CongestionControl.DROP,
+            encoding=encoding(CAR_REPORT),
         )
         self.telemetry_pub = s.declare_publisher(
             k.telemetry(self.car_id),
             congestion_control=zenoh.CongestionControl.BLOCK,
-            reliability=zenoh.Reliability.RELIABLE,
+            reliability=zenoh.Reliability.RELIABLE, encoding=encoding(TABLE_CHUNK),
         )
         self.pose_sub: PoseSubscriber | None = None
         self.watcher = LivelinessWatcher(s, k) if self.supervised else None
@@ -414,11 +416,19 @@ class CarProcess:
             self._latencies.append(r.t_receive_s - r.t_source_s)
 
     def publish_pose(self, t: float, y: np.ndarray) -> None:
-        """Publish the measured position y (m) with source time t (s)."""
-        self.pose_pub.put(PoseSample(
-            car_id=self.car_id, incarnation=self.incarnation, seq=self._pose_seq, t_source_s=t,
-            x_m=float(y[0]), y_m=float(y[1]),
-        ))
+        """Publish the measured position y (m) with source time t (s); never raises on the
+        car's own state (a runaway position fails validation: not sent, counted, logged once)."""
+        try:
+            sample = PoseSample(car_id=self.car_id, incarnation=self.incarnation,
+                                seq=self._pose_seq, t_source_s=t, x_m=float(y[0]),
+                                y_m=float(y[1]))
+        except ValueError as exc:
+            self.poses_unpublishable = getattr(self, "poses_unpublishable", 0) + 1
+            if self.poses_unpublishable == 1:
+                log.error("%s: pose at t = %.3f s not publishable (%s); not sent, counted",
+                          self.car_id, t, str(exc).splitlines()[0])
+            return
+        self.pose_pub.put(sample)
         self._pose_seq += 1
 
     def run(self) -> int:

@@ -26,6 +26,7 @@ from typing import Any
 from agents.config import SimConfig
 from agents.harness import SimResult, simulate
 from bus.impairment import LinkImpairment
+from formation.chain_metrics import cut_at_divergence
 from formation.metrics import compute_metrics, error_series, with_error_columns
 from formation.rundir import RunDirectory, default_run_path
 from formation.scenario import Scenario, load_scenario
@@ -55,7 +56,8 @@ def write_result(
     rejected: Mapping[tuple[str, str], Mapping[str, int]] | None = None,
 ) -> dict[str, Any]:
     """Write a SimResult's tables (with the error columns) and metrics.json; return the metrics."""
-    series = error_series(result.telemetry, result.config.cars)
+    series = cut_at_divergence(error_series(result.telemetry, result.config.cars),
+                               result.telemetry)
     metrics = compute_metrics(
         result.telemetry,
         result.links,

@@ -11,7 +11,7 @@ Top level:
     schema_version       1
     eps_s                clutch epsilon of the [eps, end] window (the largest if per car), s
     end_s                last telemetry time over all cars, s
-    chain                car ids from the leader down, in chain order (breadth first)
+    chain                car ids from the leader down, by (depth, file order)
     cars                 per car id, below
     links                per link "src->dst", below
 
@@ -39,7 +39,12 @@ cars.<id>:  (a car without telemetry rows gets rows = 0 and null everywhere else
     guards               the car's GuardCounters as a dict (s_min, reversal, saturation,
                          stale_ticks, rest_entries, resumes), null if not given
     guard_ticks          ticks with each telemetry guard flag set: s_min, reversal, saturation
-    mode_ticks           ticks in each mode: track, stale, rest
+    mode_ticks           ticks in each mode: track, stale, rest, diverged
+    diverged             true when the car left its envelope (telemetry mode 3); its error
+                         series are cut at that time, so every error above stops growing there
+                         (``formation/chain_metrics.py``)
+    diverged_at_s        the detection time (first row in mode 3), s; null if not diverged
+    chain_position       k, the car's depth in the chain (leader 0)
     history_outcomes     reference-history insert outcomes (followers), null if not given
     recoveries           followers: one entry per loss of the predecessor, {lost_s, returned_s,
                          detected_s, resumed_s, time_to_1mm_s, max_error_m}
@@ -88,6 +93,8 @@ from typing import Any
 import numpy as np
 
 from agents.control_output import MODE_NAMES
+from agents.formation_graph import FormationGraph
+from formation.chain_metrics import CHAIN_CAR_FIELDS, car_fields, cut_at_divergence
 from formation.error_series import (
     Cars,
     ChainCar,
@@ -219,7 +226,8 @@ _CAR_FIELDS: tuple[str, ...] = (
     "rms_error_m", "max_error_m", "rms_error_last10s_m", "max_error_last10s_m", "blend_window_s",
     "max_error_blend_m", "global_rms_error_m", "global_max_error_m",
     "global_rms_error_last10s_m", "peak_error_ratio", "interp_error_bound_m", "guards",
-    "guard_ticks", "mode_ticks", "history_outcomes", "loop", *RECOVERY_FIELDS,
+    "guard_ticks", "mode_ticks", "history_outcomes", "loop", *CHAIN_CAR_FIELDS,
+    *RECOVERY_FIELDS,
 )  # fmt: skip
 
 
@@ -282,13 +290,16 @@ def compute_metrics(
     eps_of = _eps_per_car(eps_s, chain)
     if series is None:
         series = error_series(telemetry, chain)
+    series = cut_at_divergence(series, telemetry)  # idempotent
     dsum = cumulative_delays(chain)
+    depth = FormationGraph.of(chain.values()).depth
     end_all = max((float(series[c].t_s[-1]) for c in series), default=0.0)
     cars_out: dict[str, Any] = {}
     for cid in chain_order(chain):
         info = chain[cid]
         if cid not in series:  # no telemetry at all: the car's fields stay null
-            cars_out[cid] = _null_car(info, dsum[cid], eps_of[cid])
+            cars_out[cid] = {**_null_car(info, dsum[cid], eps_of[cid]),
+                             **car_fields(None, depth[cid])}
             continue
         s, tel = series[cid], telemetry[cid]
         t = s.t_s
@@ -348,6 +359,7 @@ def compute_metrics(
                 else None
             ),
             "loop": _loop_metrics(tel, (timing or {}).get(cid)),
+            **car_fields(tel, depth[cid]),
         }
         link = (links or {}).get((str(info.follows), cid)) if info.follows else None
         cars_out[cid].update(  # recoveries, final_speed_mps (formation/recoveries.py)

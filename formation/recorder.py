@@ -31,6 +31,7 @@ import zenoh
 
 from agents.config import preroll_s
 from bus.config import BusSettings
+from bus.encodings import CONTROL, encoding
 from bus.keys import RunKeys
 from bus.liveliness import LivelinessWatcher, declare_car_token
 from bus.messages import Control, encode
@@ -108,7 +109,7 @@ class Recorder:
             k.telemetry_all(), zenoh.handlers.FifoChannel(65536)
         )
         self.status_sub = s.declare_subscriber(k.status_all(), zenoh.handlers.FifoChannel(4096))
-        self.control_pub = s.declare_publisher(k.control())
+        self.control_pub = s.declare_publisher(k.control(), encoding=encoding(CONTROL))
         self.watcher = LivelinessWatcher(s, k)
 
     def _undeclare(self) -> None:
@@ -401,6 +402,7 @@ def finalize_run(
     extra: dict[str, Any] | None = None,
 ) -> dict[str, Any] | None:
     """Compute ``metrics.json`` and the figures from the tables on disk; return the metrics."""
+    from formation.chain_metrics import cut_at_divergence
     from formation.metrics import compute_metrics, error_series, with_error_columns
     from formation.plots import plot_run
 
@@ -421,7 +423,7 @@ def finalize_run(
         pred = scenario.car(c).follows
         if pred is not None:
             rejected[(pred, c)] = dict(r.rejected)
-    series = error_series(telemetry, cars)
+    series = cut_at_divergence(error_series(telemetry, cars), telemetry)
     metrics = compute_metrics(
         telemetry, links, cars, eps, run.read_timing(), guards, rejected, history, series=series,
     )

@@ -39,6 +39,7 @@ from typing import Any
 from pydantic import Field, PrivateAttr, ValidationError, model_validator
 
 from agents import config as ac
+from agents.formation_graph import FormationGraph
 from bus.config import BusSettings
 from bus.impairment import ImpairmentConfig
 from formation import scenario_convert as _convert
@@ -173,16 +174,18 @@ class Scenario(_Model):
         raise ValueError(f"no car {car_id!r} in scenario {self.name!r}; cars: "
                          f"{', '.join(self.car_ids)}")
 
+    def graph(self) -> FormationGraph:
+        """The formation graph (``agents.formation_graph``)."""
+        return FormationGraph.of(self.cars)
+
     def depth(self, car_id: str) -> int:
         """k: number of links from the leader to `car_id` (0 for the leader)."""
-        k, c = 0, self.car(car_id)
-        while c.follows is not None:
-            k, c = k + 1, self.car(c.follows)
-        return k
+        self.car(car_id)
+        return self.graph().depth[car_id]
 
     def chain_order(self) -> tuple[str, ...]:
         """Car ids so that every car comes after the car it follows (stable in file order)."""
-        return tuple(sorted(self.car_ids, key=lambda i: (self.depth(i), self.car_ids.index(i))))
+        return self.graph().order
 
     def link(self, src: str, dst: str) -> LinkSection | None:
         """The [[links]] entry for (src -> dst), or None (an ideal link)."""

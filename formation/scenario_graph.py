@@ -1,15 +1,16 @@
 """Cross-field checks of a scenario's formation graph (ids, leader, follows, cycles, links).
 
 Read leniently from raw (not yet validated) or validated data, so that a graph problem is
-reported beside the field errors of the same file. The chains issue moves these checks into a
-pure `agents.formation_graph`; until then this module is their only owner.
+reported beside the field errors of the same file. The cars' graph rules are
+`agents.formation_graph` (their one owner); the link rules are here.
 """
 
 from __future__ import annotations
 
-import difflib
 from collections.abc import Iterator, Mapping
 from typing import Any
+
+from agents.formation_graph import Node, graph_problems
 
 _CarNode = tuple[str | None, str | None, str | None]  # (id, role, follows); None if not a str
 
@@ -36,57 +37,18 @@ def _graph_of(data: Any) -> tuple[list[_CarNode], list[tuple[str | None, str | N
 def formation_problems(data: Any) -> Iterator[str]:
     """Cross-field checks of the formation graph, each ``path: message``.
 
-    Exactly one leader; unique ids; every follower's ``follows`` names another existing car; no
-    cycles; a link joins a follower to the car it follows, at most once per pair.
+    The cars' graph (``agents.formation_graph.graph_problems``: exactly one leader; unique ids;
+    every follower's ``follows`` names another existing car; no cycles); a link joins a follower
+    to the car it follows, at most once per pair.
     """
     cars, links = _graph_of(data)
+    yield from graph_problems([Node(*c) for c in cars], check_roles=False)
     ids = [c[0] for c in cars]
     where: dict[str, int] = {}
-    for i, (cid, _, _) in enumerate(cars):
-        if cid is None:
-            continue
-        if cid in where:
-            yield f"cars[{i}].id: duplicate id {cid!r} (also cars[{where[cid]}])"
-        else:
+    for i, cid in enumerate(ids):
+        if cid is not None and cid not in where:
             where[cid] = i
     known = ", ".join(c for c in ids if c is not None)
-    leaders = [i for i, c in enumerate(cars) if c[1] == "leader"]
-    if not leaders and cars:
-        yield "cars: no car has role = \"leader\"; exactly one is needed"
-    elif len(leaders) > 1:
-        names = ", ".join(f"cars[{i}] ({cars[i][0]})" for i in leaders)
-        yield f"cars: exactly one leader is allowed, found {len(leaders)}: {names}"
-    graph_ok = True
-    for i, (cid, role, follows) in enumerate(cars):
-        if follows is None or role == "leader":
-            continue
-        if follows not in where:
-            graph_ok = False
-            close = difflib.get_close_matches(follows, list(where), n=1)
-            hint = f" (did you mean {close[0]!r}?)" if close else ""
-            yield f"cars[{i}] ({cid}).follows: no car has id {follows!r}{hint}; cars: {known}"
-        elif follows == cid:
-            graph_ok = False
-            yield f"cars[{i}] ({cid}).follows: a car cannot follow itself"
-    if graph_ok:
-        reported: set[frozenset[str]] = set()
-        for i, (cid, role, follows) in enumerate(cars):
-            if cid is None or role == "leader":
-                continue
-            seen = [cid]
-            cur = follows
-            while cur is not None:
-                if cur in seen:
-                    cycle = seen[seen.index(cur):]
-                    if frozenset(cycle) not in reported:
-                        reported.add(frozenset(cycle))
-                        chain = " -> ".join([*cycle, cur])
-                        yield (f"cars[{i}] ({cid}).follows: cycle ({chain}, where '->' reads "
-                               "'follows'); every chain must end at the leader")
-                    break
-                seen.append(cur)
-                nxt = cars[where[cur]]
-                cur = nxt[2] if nxt[1] != "leader" else None
     by_pair: dict[tuple[str, str], int] = {}
     for j, (src, dst) in enumerate(links):
         if dst is None or src is None:
