@@ -29,7 +29,7 @@ import zenoh
 from bus import encodings as enc
 from bus.config import BusSettings, split_endpoints
 from bus.keys import RunKeys
-from bus.messages import Control, PoseSample, Status, Telemetry, decode
+from bus.messages import Control, PoseSample, decode
 from bus.session import open_session, undeclare_quietly
 
 BUS_FILE = "bus.json"  # in <run>/log/: {"run_id", "connect"} (written by the launcher)
@@ -52,8 +52,7 @@ def _plain(v: Any) -> Any:
 def decode_sample(key: str, encoding: str, payload: bytes) -> tuple[str, Any]:
     """(schema, value) of one sample; never raises (an undecodable payload says why)."""
     schema = enc.schema_of(encoding) or _BY_LEAF.get(key.rsplit("/", 1)[-1])
-    models = {enc.POSE: PoseSample, enc.CONTROL: Control, enc.STATUS: Status,
-              enc.TELEMETRY: Telemetry}
+    models = {enc.POSE: PoseSample, enc.CONTROL: Control}  # status/telemetry: formation.telemetry
     try:
         if schema in models:
             msg = decode(payload, models[schema])
