@@ -340,7 +340,7 @@ class Car:
         rdp = ref.dp if ref is not None else z
         return ControlOutput(
             u=np.array([a, 0.0]), e_hat=z, e2_hat=z, z1=z, ref_p=rp, ref_dp=rdp, c=0.0,
-            mode=MODE_DIVERGED, guard_s_min=False, guard_reversal=False, guard_saturation=False,
+            mode=MODE_DIVERGED, guard_s_min=False, guard_reversal=False,
         )
 
     @staticmethod
