@@ -14,6 +14,25 @@ chosen for one host and a real-time control loop (see /work/shared/design/zenoh-
   the parent is null;
 - ``scouting_delay_ms = 0``: a peer's ``open()`` returns at once (instead of waiting 0.5 s) and
   connects in the background; callers wait for matching subscribers or liveliness instead.
+
+Where settings come from (`resolve_settings`), lowest to highest precedence; every layer sets only
+the fields it names, and the result is validated once, after the last layer:
+
+1. the defaults of `BusSettings`;
+2. the scenario's ``[bus]`` table;
+3. the environment: ``FORMATION_ZENOH_MODE``, ``_CONNECT``, ``_LISTEN``, ``_CONNECT_TIMEOUT_MS``
+   and ``FORMATION_PKI``;
+4. command-line flags (``--mode``, ``--connect``, ``--pki``): flags win.
+
+If no layer names a mode and an endpoint to connect to is not on this host (not loopback), the
+session is a *client* of that router: a peer listening on loopback only could not be reached from
+the other hosts, and the router does not relay between peers, so nothing would ever flow. A peer
+named explicitly in that situation is refused at once with what to do instead.
+
+Secure profile (`TlsFiles`): every link is ``tls/`` with mutual TLS; the process presents its own
+certificate (CN = its identity) and trusts only the run's CA; the router also enforces the
+access-control block built by `bus.acl`. A secure session is a client with scouting off, because
+direct peer links would bypass the router's access control and multicast is never filtered.
 """
 
 from __future__ import annotations
@@ -34,6 +53,7 @@ ENV_CONNECT = "FORMATION_ZENOH_CONNECT"
 ENV_MODE = "FORMATION_ZENOH_MODE"
 ENV_LISTEN = "FORMATION_ZENOH_LISTEN"
 ENV_CONNECT_TIMEOUT = "FORMATION_ZENOH_CONNECT_TIMEOUT_MS"
+ENV_PKI = "FORMATION_PKI"
 CLIENT_CONNECT_TIMEOUT_MS = 30_000  # a client waits this long for its router (containers start
 # in any order); Zenoh's own default makes a client fail at once when no router is up yet
 
@@ -85,10 +105,38 @@ def validate_endpoint(endpoint: str, field_name: str = "endpoint") -> str:
     return text
 
 
+def endpoint_is_local(endpoint: str) -> bool:
+    """True if `endpoint`'s host is this host's loopback (127.0.0.0/8, ::1, localhost)."""
+    host = endpoint.partition("/")[2].rpartition(":")[0].strip("[]")
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
 def split_endpoints(text: str, field_name: str) -> list[str]:
     """Split a comma-separated endpoint list (an environment variable) and validate each."""
     parts = [p.strip() for p in text.split(",") if p.strip()]
     return [validate_endpoint(p, field_name) for p in parts]
+
+
+class TlsFiles(BaseModel):
+    """The secure profile's files of one process (PEM paths).
+
+    Attributes
+    ----------
+    root_ca_certificate : the run's CA (``ca.crt``): the only issuer trusted.
+    certificate, private_key : this process's certificate (CN = its identity) and key; a router
+        presents them to clients (listen) and to other routers (connect), a client to its router.
+    """
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    root_ca_certificate: str
+    certificate: str
+    private_key: str
 
 
 class BusSettings(BaseModel):
@@ -111,6 +159,11 @@ class BusSettings(BaseModel):
     scouting_delay_ms : how long `open()` waits for scouting (0: return at once).
     adminspace : expose the session's admin space (read only); the embedded router uses it to report
         the port it actually bound.
+    tls : the secure profile's certificate files (None: plain links). With them every endpoint
+        must be ``tls/``, and only TLS links are accepted or opened (mutual TLS, the peer's name
+        verified against its certificate).
+    access_control : a router's Zenoh ``access_control`` block (`bus.acl.access_control`); None:
+        everything allowed. Only a router enforces it.
     """
 
     model_config = ConfigDict(extra="forbid", frozen=True)
@@ -129,6 +182,8 @@ class BusSettings(BaseModel):
     retry_period_increase_factor: float = Field(default=2.0, ge=1.0)
     scouting_delay_ms: int | None = Field(default=0, ge=0)
     adminspace: bool = False
+    tls: TlsFiles | None = None
+    access_control: dict[str, Any] | None = None
 
     @field_validator("connect", mode="after")
     @classmethod
@@ -153,6 +208,22 @@ class BusSettings(BaseModel):
             raise ValueError("connect: a client needs at least one router endpoint")
         if self.mode == "client" and self.listen:
             raise ValueError("listen: a client does not listen; leave listen empty")
+        if self.tls is not None:
+            for name, endpoints in (("connect", self.connect), ("listen", self.listen or [])):
+                plain = [e for e in endpoints if not e.startswith("tls/")]
+                if plain:
+                    raise ValueError(
+                        f"{name}: the secure profile uses tls/ endpoints only, got {plain} "
+                        f"(e.g. tls/<router host>:7447)"
+                    )
+            if self.mode == "peer":
+                raise ValueError("mode: the secure profile needs a client (or the router): direct "
+                                 "peer links would bypass the router's access control")
+            if self.multicast_scouting:
+                raise ValueError("multicast_scouting: never filtered by access control; the "
+                                 "secure profile needs it off")
+        if self.access_control is not None and self.mode != "router":
+            raise ValueError("access_control: only a router enforces access control")
         return self
 
     @property
@@ -183,15 +254,31 @@ class BusSettings(BaseModel):
         }
         if self.scouting_delay_ms is not None:
             scouting["delay"] = self.scouting_delay_ms
-        return {
+        link: dict[str, Any] = {"tx": {"lease": self.lease_ms, "keep_alive": self.keep_alive}}
+        if self.tls is not None:
+            link["protocols"] = ["tls"]
+            tls: dict[str, Any] = {
+                "root_ca_certificate": self.tls.root_ca_certificate,
+                "enable_mtls": True,
+                "connect_certificate": self.tls.certificate,
+                "connect_private_key": self.tls.private_key,
+            }
+            if self.mode == "router":
+                tls["listen_certificate"] = self.tls.certificate
+                tls["listen_private_key"] = self.tls.private_key
+            link["tls"] = tls
+        out: dict[str, Any] = {
             "mode": self.mode,
             "connect": connect,
             "listen": {"endpoints": self.listen_endpoints},
             "scouting": scouting,
             "timestamping": {"enabled": self.timestamping},
-            "transport": {"link": {"tx": {"lease": self.lease_ms, "keep_alive": self.keep_alive}}},
+            "transport": {"link": link},
             "adminspace": {"enabled": self.adminspace},
         }
+        if self.access_control is not None:
+            out["access_control"] = self.access_control
+        return out
 
     def to_zenoh_config(self) -> zenoh.Config:
         """Build the `zenoh.Config` (unset keys keep Zenoh's defaults)."""
@@ -201,40 +288,97 @@ class BusSettings(BaseModel):
     def from_env(
         cls, base: BusSettings | None = None, environ: Mapping[str, str] | None = None
     ) -> BusSettings:
-        """Apply ``FORMATION_ZENOH_CONNECT``, ``_MODE``, ``_LISTEN`` and ``_CONNECT_TIMEOUT_MS``.
-
-        Parameters
-        ----------
-        base : settings to start from (default `BusSettings()`).
-        environ : the environment (default `os.environ`).
-
-        CONNECT and LISTEN are comma-separated endpoint lists; an empty LISTEN means no listener.
-        Unset variables leave `base` unchanged. Raises ValueError naming the variable on bad input.
-        """
-        env = os.environ if environ is None else environ
-        base = cls() if base is None else base
-        update: dict[str, Any] = {}
-        if ENV_CONNECT in env:
-            update["connect"] = split_endpoints(env[ENV_CONNECT], ENV_CONNECT)
-        if ENV_MODE in env:
-            mode = env[ENV_MODE].strip()
-            if mode not in ("peer", "client", "router"):
-                raise ValueError(f"{ENV_MODE}: expected peer, client or router, got {mode!r}")
-            update["mode"] = mode
-        if ENV_LISTEN in env:
-            update["listen"] = split_endpoints(env[ENV_LISTEN], ENV_LISTEN)
-        if env.get(ENV_CONNECT_TIMEOUT, "").strip():
-            text = env[ENV_CONNECT_TIMEOUT].strip()
-            if not text.lstrip("-").isdigit() or int(text) < -1:
-                raise ValueError(f"{ENV_CONNECT_TIMEOUT}: expected an integer >= -1 (ms), got "
-                                 f"{text!r}")
-            update["connect_timeout_ms"] = int(text)
-        data = base.model_dump()
-        data.update(update)
-        return cls.model_validate(data)
+        """`resolve_settings` without flags (the base, then the environment)."""
+        return resolve_settings(base, environ)
 
     def with_connect(self, endpoints: list[str]) -> BusSettings:
         """A copy connecting to `endpoints` (validated)."""
         data = self.model_dump()
         data["connect"] = list(endpoints)
         return type(self).model_validate(data)
+
+
+def env_layer(environ: Mapping[str, str]) -> dict[str, Any]:
+    """The fields the ``FORMATION_ZENOH_*`` variables set (not validated together yet).
+
+    CONNECT and LISTEN are comma-separated endpoint lists; an empty LISTEN means no listener.
+    Raises ValueError naming the variable on bad input.
+    """
+    env = environ
+    update: dict[str, Any] = {}
+    if ENV_CONNECT in env:
+        update["connect"] = split_endpoints(env[ENV_CONNECT], ENV_CONNECT)
+    if ENV_MODE in env:
+        mode = env[ENV_MODE].strip()
+        if mode not in ("peer", "client", "router"):
+            raise ValueError(f"{ENV_MODE}: expected peer, client or router, got {mode!r}")
+        update["mode"] = mode
+    if ENV_LISTEN in env:
+        update["listen"] = split_endpoints(env[ENV_LISTEN], ENV_LISTEN)
+    if env.get(ENV_CONNECT_TIMEOUT, "").strip():
+        text = env[ENV_CONNECT_TIMEOUT].strip()
+        if not text.lstrip("-").isdigit() or int(text) < -1:
+            raise ValueError(f"{ENV_CONNECT_TIMEOUT}: expected an integer >= -1 (ms), got "
+                             f"{text!r}")
+        update["connect_timeout_ms"] = int(text)
+    return update
+
+
+def resolve_settings(
+    base: BusSettings | None = None,
+    environ: Mapping[str, str] | None = None,
+    *,
+    mode: str | None = None,
+    connect: list[str] | None = None,
+    tls: TlsFiles | None = None,
+) -> BusSettings:
+    """Merge the layers of the module docstring: defaults < `base` < `environ` < flags.
+
+    Parameters
+    ----------
+    base : the scenario's ``[bus]`` (only the fields it set count as set).
+    environ : the environment (default `os.environ`).
+    mode, connect, tls : command-line flags (None: not given). ``FORMATION_PKI`` in the
+        environment is turned into `tls` by the caller, which knows the process's identity.
+
+    Raises
+    ------
+    ValueError
+        Naming the variable, flag or field at fault (pydantic's ValidationError is a ValueError).
+    """
+    env = os.environ if environ is None else environ
+    base = BusSettings() if base is None else base
+    data = base.model_dump()
+    named = set(base.model_fields_set)
+    layer = env_layer(env)
+    data.update(layer)
+    named |= set(layer)
+    flags: dict[str, Any] = {}
+    if mode is not None:
+        if mode not in ("peer", "client", "router"):
+            raise ValueError(f"--mode: expected peer, client or router, got {mode!r}")
+        flags["mode"] = mode
+    if connect:
+        flags["connect"] = [validate_endpoint(e, "--connect") for e in connect]
+    if tls is not None:
+        flags["tls"] = tls.model_dump()
+    data.update(flags)
+    named |= set(flags)
+    remote = [e for e in data["connect"] if not endpoint_is_local(e)]
+    if data["mode"] == "peer" and (remote or data.get("tls")):
+        listen = data.get("listen")
+        local_only = listen is None or all(endpoint_is_local(e) for e in listen)
+        if "mode" not in named and (local_only or data.get("tls")):
+            data["mode"] = "client"  # the module docstring's rule
+            if listen is not None and "listen" not in named:
+                data["listen"] = None
+        elif remote and local_only and not data.get("tls"):
+            raise ValueError(
+                f"mode: a peer listening on loopback only cannot be reached from other hosts, "
+                f"so nothing would flow through the router at {remote[0]}: run as a client "
+                f"({ENV_MODE}=client or --mode client), or listen on an address the other "
+                f"hosts reach ({ENV_LISTEN}=tcp/<this host's address>:0)"
+            )
+    if data["mode"] == "client" and "listen" not in named:
+        data["listen"] = None
+    return BusSettings.model_validate(data)

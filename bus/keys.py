@@ -22,7 +22,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 
-__all__ = ["ID_MAX_LEN", "ID_PATTERN", "RunKeys", "new_run_id", "validate_id"]
+__all__ = ["ID_MAX_LEN", "ID_PATTERN", "AnyRunKeys", "RunKeys", "new_run_id", "validate_id"]
 
 ID_MAX_LEN = 64
 ID_PATTERN = re.compile(r"[A-Za-z0-9_-]{1,64}")
@@ -147,3 +147,20 @@ class RunKeys:
         else:
             return None
         return car if ID_PATTERN.fullmatch(car) else None
+
+
+@dataclass(frozen=True, slots=True)
+class AnyRunKeys(RunKeys):
+    """The key names of `RunKeys` with the run id replaced by the wildcard ``*``.
+
+    For rules that must hold for every run on a bus (the secure profile's access control), e.g.
+    ``AnyRunKeys().pose("L")`` is ``formation/*/car/L/pose``.
+    """
+
+    run_id: str = "*"
+
+    def __post_init__(self) -> None:
+        if self.run_id != "*":
+            raise ValueError("AnyRunKeys: run_id is always '*'")
+        for seg in self.prefix.split("/"):
+            validate_id(seg, f"prefix segment of {self.prefix!r}")

@@ -57,7 +57,7 @@ from agents.delayed_reference import PositionSample
 from agents.harness import chain_order, default_preroll_s
 from agents.references import make_reference
 from bus.clock import RunClock
-from bus.config import BusSettings, split_endpoints
+from bus.config import BusSettings
 from bus.impairment import LinkImpairment
 from bus.keys import RunKeys
 from bus.liveliness import LivelinessWatcher, declare_car_token
@@ -89,14 +89,14 @@ ENV_DURATION = "FORMATION_DURATION_S"
 EXIT_OK, EXIT_USAGE, EXIT_NO_START, EXIT_LATE, EXIT_FAILED = 0, 2, 3, 4, 1
 
 
-def bus_settings_for(scenario: Scenario, connect: list[str] | None) -> BusSettings:
-    """The scenario's [bus] settings, then the environment, then ``--connect``."""
-    settings = BusSettings.from_env(scenario.bus)
-    if connect:
-        endpoints = [e for c in connect for e in split_endpoints(c, "--connect")]
-        settings = settings.model_copy(update={"connect": endpoints})
-        settings = BusSettings.model_validate(settings.model_dump())
-    return settings
+def bus_settings_for(scenario: Scenario, connect: list[str] | None, identity: str = "",
+                     args: argparse.Namespace | None = None) -> BusSettings:
+    """Defaults < the scenario's [bus] < the environment < flags (``--connect``, ``--mode``,
+    ``--pki`` in `args`); `identity` is the certificate name (`formation.secure.bus_settings`)."""
+    from formation.secure import bus_settings
+
+    return bus_settings(scenario.bus, identity, connect=connect,
+                        mode=getattr(args, "mode", None), pki=getattr(args, "pki", None))
 
 
 def duration_override(value: float | None) -> float | None:
@@ -500,7 +500,7 @@ def cli_car(args: argparse.Namespace) -> int:
         return EXIT_USAGE
     run_id = getattr(args, "run_id", None) or os.environ.get(ENV_RUN_ID) or "default"
     try:
-        settings = bus_settings_for(scenario, getattr(args, "connect", None))
+        settings = bus_settings_for(scenario, getattr(args, "connect", None), car_id, args)
         duration = duration_override(getattr(args, "duration", None))
         RunKeys(run_id)
     except ValueError as exc:

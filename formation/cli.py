@@ -50,6 +50,7 @@ DISPATCH: dict[str, tuple[str, str]] = {
     "plot": ("formation.plots", "cli_plot"),
     "compose": ("formation.compose", "cli_compose"),
     "router": ("formation.router", "cli_router"),
+    "pki": ("formation.secure", "cli_pki"),
 }
 
 
@@ -165,6 +166,16 @@ def _connect_arg(p: argparse.ArgumentParser) -> None:
     p.add_argument("--connect", metavar="EP", nargs="+", action="extend", default=None,
                    help="Zenoh endpoint(s) to connect to, e.g. tcp/127.0.0.1:7447 "
                         "(repeatable; default: the scenario's [bus] and FORMATION_ZENOH_*)")
+    p.add_argument("--mode", choices=("peer", "client"), default=None,
+                   help="Zenoh session mode (default: [bus] mode, FORMATION_ZENOH_MODE; a remote "
+                        "--connect without either makes a client). Flags win over both")
+    _pki_arg(p)
+
+
+def _pki_arg(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--pki", metavar="DIR", default=None,
+                   help="secure profile: present DIR/<identity>.crt, trust DIR/ca.crt only, "
+                        "tls/ endpoints (also FORMATION_PKI; see formation pki init)")
 
 
 def _run_process_args(p: argparse.ArgumentParser) -> None:
@@ -201,6 +212,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--duration", metavar="S", type=float, default=None,
                    help="override [scenario] duration_s (s)")
     p.add_argument("--quiet", action="store_true", help="print only errors")
+    p.add_argument("--secure", action="store_true",
+                   help="secure profile: an mTLS router with access control, every process a "
+                        "client with its own certificate (a fresh PKI in <run>/pki/)")
+    p.add_argument("--pki", metavar="DIR", default=None,
+                   help="with --secure: use this PKI instead of a fresh one")
     p.set_defaults(handler=_dispatch("run"))
 
     p = sub.add_parser("car", parents=[common], help="run one car process",
@@ -242,7 +258,24 @@ def build_parser() -> argparse.ArgumentParser:
                        description="Host a Zenoh router (the local stand-in for zenohd).")
     p.add_argument("--listen", metavar="EP", action="append", required=True,
                    help="endpoint to listen on, e.g. tcp/127.0.0.1:7447 (repeatable)")
+    _pki_arg(p)
+    p.add_argument("--scenario", metavar="FILE", default=None,
+                   help="with --pki: the scenario whose cars the access control admits")
     p.set_defaults(handler=_dispatch("router"))
+
+    p = sub.add_parser("pki", parents=[common], help="certificates of the secure profile",
+                       description="Create the secure profile's certificates.")
+    psub = p.add_subparsers(dest="pki_command", metavar="ACTION", required=True)
+    q = psub.add_parser("init", parents=[common], help="a CA and one certificate per process",
+                        description="Create DIR/ca.crt and DIR/<name>.crt, DIR/<name>.key for "
+                                    "every car, the recorder, the launcher and the router.")
+    q.add_argument("dir", metavar="DIR", help="directory to create (must not hold a PKI)")
+    q.add_argument("--scenario", metavar="FILE", required=True, help="scenario file (its cars)")
+    q.add_argument("--san", metavar="NAME", action="append", default=[],
+                   help="an IP address or DNS name clients use to reach the router (repeatable;"
+                        " 127.0.0.1 and localhost are always included)")
+    q.add_argument("--days", metavar="N", type=int, default=90, help="validity (days)")
+    q.set_defaults(handler=_dispatch("pki"))
 
     p = sub.add_parser("scenario", parents=[common], help="check scenario files, export schema",
                        description="Scenario files: validate them, export the JSON schema, "

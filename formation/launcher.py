@@ -94,6 +94,8 @@ class Launcher:
         self.keys = RunKeys(self.run_id)
         self.children: list[Child] = []
         self.reports: dict[str, CarReport] = {}
+        self.secure_pki: Path | None = None  # secure profile (formation.secure): its PKI
+        self.child_env: dict[str, str] = {}
 
     # ------------------------------------------------------------------ children
     def _spawn(self, name: str, args: list[str], env: dict[str, str]) -> Child:
@@ -114,6 +116,7 @@ class Launcher:
         env[ENV_MODE] = mode
         env[ENV_RUN_ID] = self.run_id
         env.setdefault("PYTHONUNBUFFERED", "1")
+        env.update(self.child_env)
         common = ["--scenario", str(self.scenario_path), "--run-id", self.run_id, "--supervised"]
         if self.duration_s is not None:
             common += ["--duration", repr(float(self.duration_s))]
@@ -190,7 +193,15 @@ class Launcher:
         session: zenoh.Session | None = None
         code = 1
         try:
-            if external:
+            if self.secure_pki is not None:
+                from formation.secure import SecureBus
+
+                session_cm = SecureBus(self.scenario_path, self.scenario, self.secure_pki,
+                                       self.rundir.log_dir)
+                session = session_cm.__enter__()
+                connect, mode = [session_cm.endpoint], "client"
+                self.child_env = session_cm.child_env
+            elif external:
                 settings = BusSettings.from_env(self.scenario.bus)
                 session_cm = open_session(settings)
                 session = session_cm.__enter__()
@@ -376,7 +387,13 @@ def cli_run(args: argparse.Namespace) -> int:
         print(summary_table(metrics))
         print(f"run directory: {run_dir}")
         return 0
+    launcher = Launcher(scenario, path, out, args.duration, bool(args.quiet))
+    if getattr(args, "secure", False):
+        launcher.secure_pki = Path(args.pki) if args.pki else out / "pki"
+    elif getattr(args, "pki", None):
+        print("formation run: --pki needs --secure", file=sys.stderr)
+        return 2
     try:
-        return Launcher(scenario, path, out, args.duration, bool(args.quiet)).run()
+        return launcher.run()
     except KeyboardInterrupt:  # a further Ctrl-C after the children were reaped (summary)
         return 130

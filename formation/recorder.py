@@ -41,6 +41,7 @@ from formation.car_process import (
     bus_settings_for,
     duration_override,
 )
+from formation.pki import RECORDER as RECORDER_IDENTITY
 from formation.rundir import RunDirectory, TableWriter
 from formation.scenario import Scenario, ScenarioError, load_scenario
 from formation.telemetry import CarReport, TableChunk, decode_chunk, decode_report
@@ -383,7 +384,8 @@ def cli_record(args: argparse.Namespace) -> int:
         return 2
     run_id = getattr(args, "run_id", None) or os.environ.get(ENV_RUN_ID) or "default"
     try:
-        settings: BusSettings = bus_settings_for(scenario, getattr(args, "connect", None))
+        settings: BusSettings = bus_settings_for(scenario, getattr(args, "connect", None),
+                                                 RECORDER_IDENTITY, args)
         duration = duration_override(getattr(args, "duration", None))
         RunKeys(run_id)
     except ValueError as exc:

@@ -5,6 +5,13 @@ role (cars connect to it as clients), same settings as every other process of a 
 scouting off, ``lease_ms = 1000``, ``keep_alive = 4``; see `bus.config.BusSettings`), no binary
 needed. It listens on the given endpoints, prints one line per bound endpoint once they accept
 connections, serves until SIGINT or SIGTERM, closes its session and returns 0.
+
+Secure profile: ``formation router --listen tls/<host>:7447 --pki DIR --scenario FILE`` presents
+``DIR/router.crt``, accepts only clients with a certificate of ``DIR/ca.crt`` (mutual TLS, no
+plain tcp listener), and enforces the access control derived from the scenario's follow graph
+(`formation.secure.router_access_control`). Every denied message is counted by certificate CN,
+action and key (`formation.acl_log`): the first of each kind is logged at once, a summary at most
+every 5 s and on exit, on stderr.
 """
 
 from __future__ import annotations
@@ -44,7 +51,8 @@ def router_settings(listen: Sequence[str]) -> BusSettings:
     return _bus_router_settings(listen=endpoints, multicast_scouting=False)
 
 
-def serve(listen: Sequence[str], stop: StopFlag, out: TextIO = sys.stdout) -> list[str]:
+def serve(listen: Sequence[str], stop: StopFlag, out: TextIO = sys.stdout,
+          settings: BusSettings | None = None) -> list[str]:
     """Host the router until `stop` is set; return the endpoints it listened on.
 
     Parameters
@@ -53,8 +61,9 @@ def serve(listen: Sequence[str], stop: StopFlag, out: TextIO = sys.stdout) -> li
     stop : set it (a signal handler, another thread) to close the router.
     out : where the ``READY_PREFIX + endpoint`` lines go (flushed at once, after the listeners
         are bound).
+    settings : the router's settings (default: `router_settings(listen)`).
     """
-    with EmbeddedRouter(router_settings(listen)) as router:
+    with EmbeddedRouter(router_settings(listen) if settings is None else settings) as router:
         endpoints = router.endpoints
         for endpoint in endpoints:
             out.write(f"{READY_PREFIX}{endpoint}\n")
@@ -84,12 +93,39 @@ def cli_router(args: argparse.Namespace) -> int:
     listen = args.listen
     if isinstance(listen, str):
         listen = [listen]
+    listen = list(listen or [])
+    settings = None
+    pki = getattr(args, "pki", None)
+    from formation.secure import pki_dir_from
+
+    pki = pki_dir_from(pki)
+    if pki:
+        from formation.scenario import ScenarioError, load_scenario
+        from formation.secure import secure_router_settings
+
+        if not getattr(args, "scenario", None):
+            print("formation router: --pki needs --scenario FILE (the access control follows "
+                  "its cars)", file=sys.stderr)
+            return 2
+        try:
+            settings = secure_router_settings(listen, pki, load_scenario(args.scenario))
+        except (ScenarioError, ValueError) as exc:
+            print(f"formation router: {exc}", file=sys.stderr)
+            return 2
     stop = install_signal_handlers()
+    denials = None
+    if settings is not None:
+        from formation.acl_log import DenialCounter
+
+        denials = DenialCounter().start()
     try:
-        serve(list(listen or []), stop)
+        serve(listen, stop, settings=settings)
     except ValueError as exc:
         print(f"formation router: {exc}", file=sys.stderr)
         return 2
+    finally:
+        if denials is not None:
+            denials.close()
     return 0
 
 
@@ -99,6 +135,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--listen", action="append", required=True,
                         help="endpoint to listen on, e.g. tcp/127.0.0.1:7447 (repeatable)")
     parser.add_argument("--log-level", default="warning")
+    parser.add_argument("--pki", default=None)
+    parser.add_argument("--scenario", default=None)
     return cli_router(parser.parse_args(argv))
 
 

@@ -74,3 +74,34 @@ def test_the_bus_and_the_harness_write_the_same_link_table() -> None:
     from formation.rundir import LINK_COLUMNS as rundir_cols
 
     assert bus_cols == harness_cols == rundir_cols
+
+
+def test_layers_merge_defaults_scenario_environment_flags_and_flags_win() -> None:
+    from bus.config import resolve_settings
+
+    # the defect: the environment's client mode and the flag's router, validated once
+    s = resolve_settings(None, {ENV_MODE: "client"}, connect=["tcp/10.0.0.1:7447"])
+    assert s.mode == "client" and s.connect == ["tcp/10.0.0.1:7447"]
+    scenario = BusSettings(connect=["tcp/127.0.0.1:7000"], lease_ms=2000)
+    s = resolve_settings(scenario, {ENV_CONNECT: "tcp/127.0.0.1:7001"})
+    assert s.connect == ["tcp/127.0.0.1:7001"] and s.lease_ms == 2000  # env over scenario
+    s = resolve_settings(scenario, {ENV_CONNECT: "tcp/127.0.0.1:7001"},
+                         connect=["tcp/127.0.0.1:7002"], mode="peer")
+    assert s.connect == ["tcp/127.0.0.1:7002"] and s.mode == "peer"  # flags over both
+    with pytest.raises(ValueError, match="--mode"):
+        resolve_settings(None, {}, mode="server")
+
+
+def test_a_remote_router_without_a_mode_makes_a_client_and_an_unreachable_peer_is_refused(
+) -> None:
+    from bus.config import resolve_settings
+
+    s = resolve_settings(None, {}, connect=["tcp/10.211.0.1:7447"])
+    assert s.mode == "client" and s.listen_endpoints == []
+    s = resolve_settings(None, {ENV_LISTEN: "tcp/0.0.0.0:0"}, connect=["tcp/10.211.0.1:7447"])
+    assert s.mode == "peer"  # a listener the other hosts can reach: gossip works
+    with pytest.raises(ValueError, match="client") as err:
+        resolve_settings(None, {ENV_MODE: "peer"}, connect=["tcp/router.lan:7447"])
+    assert ENV_LISTEN in str(err.value)
+    s = resolve_settings(None, {}, connect=["tcp/127.0.0.1:7447"])
+    assert s.mode == "peer"  # one host: the embedded default is unchanged
