@@ -6,9 +6,10 @@
 `bus.keys` (the single owner of key names) and from the follow graph:
 
 =========  =========================================================================================
-car C      put its own ``pose``, ``status``, ``telemetry``; declare its own liveliness token
-           ``alive/C``; subscribe to the pose of the car it follows and to ``control``; watch
-           liveliness (a supervised car notices its launcher vanish)
+car C      put its own ``pose``, ``horizon`` (virtual clock), ``status``, ``telemetry``; declare
+           its own liveliness token ``alive/C``; subscribe to the pose and horizon of the car it
+           follows and to ``control``; watch liveliness (a supervised car notices its launcher
+           vanish)
 recorder   subscribe to every car's ``telemetry`` and ``status``; put on ``control`` (it conducts
            the start: the epoch; a hand-started run has no launcher); its own token; watch
            liveliness (which cars are alive)
@@ -108,9 +109,9 @@ def access_control(
         if pred is not None and pred not in follows:
             raise ValueError(f"access control: car {car!r} follows {pred!r}, which is not a car")
         rid = f"car-{car}"
-        listen = [k.control()] + ([k.pose(pred)] if pred is not None else [])
+        listen = [k.control()] + ([k.pose(pred), k.horizon(pred)] if pred is not None else [])
         add(rid, car, [
-            *_publisher(rid, [k.pose(car), k.status(car), k.telemetry(car)],
+            *_publisher(rid, [k.pose(car), k.horizon(car), k.status(car), k.telemetry(car)],
                         [k.status_all(), k.telemetry_all()]),
             *_token(rid, k.liveliness(car)),
             *_subscriber(rid, listen),

@@ -84,9 +84,10 @@ def test_access_control_follows_the_graph_and_the_key_names() -> None:
 
     for car, pred in (("L", None), ("F1", "L"), ("F2", "F1")):
         sid = f"car-{car}"
-        assert keys(sid, "ingress", "put") == {k.pose(car), k.status(car), k.telemetry(car)}
+        assert keys(sid, "ingress", "put") == {k.pose(car), k.horizon(car), k.status(car),
+                                               k.telemetry(car)}
         assert keys(sid, "ingress", "liveliness_token") == {k.liveliness(car)}
-        expect = {k.control()} | ({k.pose(pred)} if pred else set())
+        expect = {k.control()} | ({k.pose(pred), k.horizon(pred)} if pred else set())
         assert keys(sid, "ingress", "declare_subscriber") == expect
         assert keys(sid, "egress", "put") == expect
     assert keys("recorder", "ingress", "declare_subscriber") == {k.telemetry_all(),
