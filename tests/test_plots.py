@@ -58,7 +58,8 @@ def _synthetic_run(path: Path, with_metrics: bool = True) -> rd.RunDirectory:
              dict(id="f2", role="follower", follows="f1", delay_s=0.5)]
     run.write_resolved({"cars": chain})
     if with_metrics:
-        m = fm.compute_metrics(run.read_telemetry(), run.read_links(), chain, eps_s=2.5)
+        m = fm.compute_metrics(run.read_telemetry(), run.read_links(), fm.chain_from_json(chain),
+                               eps_s=2.5)
         run.write_metrics(m)
     return run
 
@@ -90,7 +91,7 @@ def test_plot_run_from_resolved_only(tmp_path: Path) -> None:
 
 def test_plot_run_with_a_car_that_never_ticked(tmp_path: Path) -> None:
     run = _synthetic_run(tmp_path / "run")
-    run.car_path("f1").write_text(",".join(rd.TELEMETRY_COLUMNS) + "\n")  # header only
+    rd.write_table(run.car_path("f1"), {c: np.empty(0) for c in rd.TELEMETRY_COLUMNS})  # no rows
     names = sorted(p.name for p in plots.plot_run(run.path))
     assert "time.png" in names and "errors_log.png" in names
     _png_ok(run.figures_dir / "errors_log.png", min_bytes=4000)
