@@ -27,13 +27,16 @@ import re
 import threading
 import time
 from collections import Counter
-from typing import TextIO
+from typing import Any, TextIO
 
 import zenoh
 
 ACL_TARGET = "zenoh::net::routing::interceptor::access_control"
 LOG_FILTER = f"error,{ACL_TARGET}=trace"
 SUMMARY_S = 5.0
+POLICY_LINES = 9
+"""Decision lines of one policy computation (one per action: put, delete, query, reply,
+subscriber, queryable, liveliness token, liveliness query, liveliness subscriber)."""
 REPORTED_POLICY = ("Put (ingress)", "Declare/Undeclare Subscriber (ingress)",
                    "Declare/Undeclare Liveliness Token (ingress)")
 """Refused first uses worth a line: the messages the secure profile governs (`bus.acl`)."""
@@ -62,7 +65,7 @@ class DenialCounter:
         self.refused: set[Kind] = set()
         self._fd = fd
         self._cn: dict[bytes, str] = {}
-        self._block: tuple[bytes, bytes] | None = None  # (thread, key) of a policy computation
+        self._blocks: dict[bytes, list[Any]] = {}  # thread -> [key, lines left] of a policy
         self._lock = threading.Lock()
         self._saved_fd: int | None = None
         self._out = out
@@ -94,23 +97,32 @@ class DenialCounter:
             os.write(self._saved_fd, text.encode())
 
     def _pump(self, read_fd: int) -> None:
-        with os.fdopen(read_fd, "rb") as pipe:
-            for line in pipe:
+        tail = b""
+        while True:
+            chunk = os.read(read_fd, 1 << 16)
+            if not chunk:
+                break
+            *lines, tail = (tail + chunk).split(b"\n")
+            passthrough = []
+            for line in lines:
                 if b"access_control" not in line:
-                    if self._saved_fd is not None:
-                        os.write(self._saved_fd, line)
-                    continue
-                try:
-                    self._acl_line(_ANSI.sub(b"", line))
-                except Exception:  # noqa: BLE001 - a log line must never stop the pump
-                    pass
+                    passthrough.append(line)
+                elif self._blocks or b"unauthorized" in line or b"caching" in line:
+                    try:
+                        self._acl_line(_ANSI.sub(b"", line))
+                    except Exception:  # noqa: BLE001 - a log line must never stop the pump
+                        pass
+                # else: an "authorized" decision outside a policy computation: dropped
+            if passthrough and self._saved_fd is not None:
+                os.write(self._saved_fd, b"\n".join(passthrough) + b"\n")
+        os.close(read_fd)
 
     def _acl_line(self, line: bytes) -> None:
         thread = _THREAD.search(line)
         tid = thread.group(1) if thread else b""
         caching = _CACHING.search(line)
         if caching is not None:
-            self._block = (tid, caching.group(1))
+            self._blocks[tid] = [caching.group(1), POLICY_LINES]
             return
         m = _DECISION.search(line)
         if m is None:
@@ -120,9 +132,12 @@ class DenialCounter:
             cn = _CN.search(m.group("subject"))
             if cn is not None:
                 self._cn[zid] = cn.group(1).decode(errors="replace")
-        policy = self._block == (tid, key)
-        if not policy:
-            self._block = None
+        block = self._blocks.get(tid)
+        policy = block is not None and block[0] == key
+        if block is not None:
+            block[1] -= 1
+            if not policy or block[1] <= 0:
+                del self._blocks[tid]
         if m.group("verdict") != b"unauthorized":
             return
         action = m.group("action").decode(errors="replace")

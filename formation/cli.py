@@ -272,6 +272,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("scenario", metavar="SCENARIO", help="scenario file (in scenarios/)")
     p.add_argument("-o", "--output", metavar="FILE", default=None,
                    help="output file (default: stdout)")
+    p.add_argument("--secure", action="store_true",
+                   help="the secure variant: mTLS router with access control, certificates "
+                        "from ./pki mounted as secrets")
     p.set_defaults(handler=_dispatch("compose"))
 
     p = sub.add_parser("router", parents=[common], help="host a Zenoh router in this process",
@@ -281,6 +284,9 @@ def build_parser() -> argparse.ArgumentParser:
     _pki_arg(p)
     p.add_argument("--scenario", metavar="FILE", default=None,
                    help="with --pki: the scenario whose cars the access control admits")
+    p.add_argument("--no-log-denials", dest="log_denials", action="store_false",
+                   help="with --pki: do not read Zenoh's access-control trace log to count and "
+                        "log refused messages (it costs latency: bench/bench_tls.py)")
     p.set_defaults(handler=_dispatch("router"))
 
     p = sub.add_parser("pki", parents=[common], help="certificates of the secure profile",

@@ -14,6 +14,14 @@ Layout (one compose project per scenario):
 - ``recorder``: ``formation record ... --out /app/runs/<name>-compose`` with ``./runs`` mounted on
   ``/app/runs``, so the run directory lands in the checkout's ``runs/``.
 
+Secure variant (``formation compose SCENARIO --secure``, `compose_model(..., secure=True)`): the
+``router`` service is ``formation router --pki`` from the project image (mutual TLS on
+``tls/0.0.0.0:7447``, the access control derived from the scenario), every process a client of
+``tls/router:7447`` with ``--pki /run/secrets``, and each service gets as Docker secrets only
+``ca.crt`` and its own ``<identity>.crt`` / ``<identity>.key`` from ``./pki`` (created by
+``formation pki init pki --scenario scenarios/<file> --san router``: the clients verify the name
+``router``).
+
 The output is deterministic text (no timestamps; services in the scenario's car order), so the
 committed ``docker-compose.yml`` can be checked against ``formation compose scenarios/paper.toml``.
 The YAML is written by hand in a small subset: block mappings, scalars as JSON strings, and
@@ -50,6 +58,11 @@ RUN_ID = "${RUN_ID:-compose}"
 LEASE_MS = 1000
 KEEP_ALIVE = 4
 """The router's lease when the scenario has no [bus] section (the cars' default, bus.config)."""
+SECURE_PORT = 7447
+SECURE_ENDPOINT = f"tls/{ROUTER_SERVICE}:{SECURE_PORT}"
+SECURE_LISTEN = f"tls/0.0.0.0:{SECURE_PORT}"
+SECRETS_DIR = "/run/secrets"
+HOST_PKI = "./pki"
 MAX_FLOW_LINE = 100
 """A list whose flow form would make a longer line is written as a block sequence."""
 
@@ -111,13 +124,24 @@ def _project_name(scenario_name: str) -> str:
     return f"formation-{slug}"
 
 
-def _bus_environment() -> dict[str, str]:
+def _bus_environment(secure: bool = False) -> dict[str, str]:
     # An empty LISTEN: a client has no listener, whatever the scenario's [bus] says.
     return {
         "FORMATION_ZENOH_MODE": "client",
-        "FORMATION_ZENOH_CONNECT": ROUTER_ENDPOINT,
+        "FORMATION_ZENOH_CONNECT": SECURE_ENDPOINT if secure else ROUTER_ENDPOINT,
         "FORMATION_ZENOH_LISTEN": "",
     }
+
+
+def identity_secrets(identity: str) -> list[str]:
+    """The secrets a service of `identity` gets: ``ca.crt``, ``<identity>.crt``, ``.key``."""
+    return ["ca.crt", f"{identity}.crt", f"{identity}.key"]
+
+
+def _secure(service: dict[str, Any], identity: str) -> dict[str, Any]:
+    service["command"] = [*service["command"], "--pki", SECRETS_DIR]
+    service["secrets"] = identity_secrets(identity)
+    return service
 
 
 def _formation_service(command: list[str], environment: dict[str, str]) -> dict[str, Any]:
@@ -132,7 +156,8 @@ def _formation_service(command: list[str], environment: dict[str, str]) -> dict[
     }
 
 
-def compose_model(scenario: _ScenarioLike, scenario_file: str) -> dict[str, Any]:
+def compose_model(scenario: _ScenarioLike, scenario_file: str,
+                  secure: bool = False) -> dict[str, Any]:
     """The compose file as nested dicts and lists (the order of keys is the output order).
 
     Parameters
@@ -140,6 +165,7 @@ def compose_model(scenario: _ScenarioLike, scenario_file: str) -> dict[str, Any]
     scenario : a loaded scenario (`formation.scenario.Scenario`): ``name`` and ``cars``, each
         with ``id``, ``role`` ("leader" | "follower") and ``follows`` (predecessor id or None).
     scenario_file : the scenario's file name inside the image's ``/app/scenarios/``.
+    secure : the secure variant (module docstring).
 
     Raises
     ------
@@ -167,10 +193,22 @@ def compose_model(scenario: _ScenarioLike, scenario_file: str) -> dict[str, Any]
             ],
         }
     }
+    if secure:
+        from formation.pki import RECORDER, ROUTER
+
+        services[ROUTER_SERVICE] = {
+            "image": project_image(),
+            "build": {"context": ".", "dockerfile": "Dockerfile"},
+            "init": True,
+            "entrypoint": [ENTRYPOINT],
+            "command": ["router", "--listen", SECURE_LISTEN, "--pki", SECRETS_DIR,
+                        "--scenario", container_scenario],
+            "secrets": identity_secrets(ROUTER),
+        }
     for car in cars:
         car_id = str(car.id)
         follows = None if car.follows is None else str(car.follows)
-        env = _bus_environment()
+        env = _bus_environment(secure)
         labels = {"formation.car": car_id, "formation.role": str(car.role)}
         if follows is not None:
             env["FORMATION_FOLLOWS"] = follows
@@ -179,6 +217,8 @@ def compose_model(scenario: _ScenarioLike, scenario_file: str) -> dict[str, Any]
             ["car", "--scenario", container_scenario, "--car", car_id, "--run-id", RUN_ID], env
         )
         service["labels"] = labels
+        if secure:
+            _secure(service, car_id)
         name = car_service(car_id)
         if name in services:
             raise ValueError(f"car id {car_id!r}: service name {name!r} is already taken "
@@ -189,12 +229,18 @@ def compose_model(scenario: _ScenarioLike, scenario_file: str) -> dict[str, Any]
             "record", "--scenario", container_scenario, "--run-id", RUN_ID,
             "--out", f"{CONTAINER_RUNS}/{scenario.name}-compose",
         ],
-        _bus_environment(),
+        _bus_environment(secure),
     )
     recorder["user"] = "${FORMATION_UID:-1000}:${FORMATION_GID:-1000}"
     recorder["volumes"] = [f"{HOST_RUNS}:{CONTAINER_RUNS}"]
+    if secure:
+        _secure(recorder, RECORDER)
     services[RECORDER_SERVICE] = recorder
-    return {"name": _project_name(str(scenario.name)), "services": services}
+    model: dict[str, Any] = {"name": _project_name(str(scenario.name)), "services": services}
+    if secure:
+        names = sorted({s for svc in services.values() for s in svc.get("secrets", [])})
+        model["secrets"] = {n: {"file": f"{HOST_PKI}/{n}"} for n in names}
+    return model
 
 
 def _header(scenario_path: str, scenario: _ScenarioLike) -> list[str]:
@@ -283,7 +329,24 @@ def render_yaml(model: Mapping[str, Any], header: Sequence[str] = (), indent: in
     return "\n".join(lines) + "\n"
 
 
-def compose_for(scenario_path: str | Path) -> str:
+def _secure_header(scenario_path: str, plain: list[str]) -> list[str]:
+    """The plain header with the router lines replaced by the secure variant's."""
+    first = plain.index(next(h for h in plain if h.startswith("# Every car is its own")))
+    last = plain.index(next(h for h in plain if "No port is published" in h))
+    return [
+        plain[0].replace("`formation compose ", "`formation compose --secure "),
+        *plain[1:first],
+        "# Secure variant: every car is its own container and a Zenoh client of the",
+        f"# `{ROUTER_SERVICE}` service (`formation router --pki` from the project image) at",
+        f"# {SECURE_ENDPOINT}: mutual TLS, access control by certificate CN, multicast off, no",
+        "# port published on the host. Each service mounts only ca.crt and its own certificate",
+        f"# and key from {HOST_PKI} as secrets. Create them first, naming the router's DNS name:",
+        f"#   formation pki init pki --scenario {scenario_path} --san {ROUTER_SERVICE}",
+        *plain[last + 1:],
+    ]
+
+
+def compose_for(scenario_path: str | Path, secure: bool = False) -> str:
     """The docker-compose YAML for the scenario file at `scenario_path`.
 
     The file must be one of the checkout's ``scenarios/``: the image carries that directory at
@@ -293,14 +356,17 @@ def compose_for(scenario_path: str | Path) -> str:
 
     path = Path(scenario_path)
     scenario = load_scenario(path)
-    model = compose_model(scenario, path.name)
-    return render_yaml(model, _header(f"scenarios/{path.name}", scenario))
+    model = compose_model(scenario, path.name, secure=secure)
+    header = _header(f"scenarios/{path.name}", scenario)
+    if secure:
+        header = _secure_header(f"scenarios/{path.name}", header)
+    return render_yaml(model, header)
 
 
 def cli_compose(args: argparse.Namespace) -> int:
     """Entry of ``formation compose SCENARIO [-o FILE]``: write the YAML to FILE or stdout."""
     try:
-        text = compose_for(args.scenario)
+        text = compose_for(args.scenario, secure=bool(getattr(args, "secure", False)))
     except (OSError, ValueError) as exc:
         print(f"formation compose: {exc}", file=sys.stderr)
         return 2

@@ -11,7 +11,8 @@ Secure profile: ``formation router --listen tls/<host>:7447 --pki DIR --scenario
 plain tcp listener), and enforces the access control derived from the scenario's follow graph
 (`formation.secure.router_access_control`). Every denied message is counted by certificate CN,
 action and key (`formation.acl_log`): the first of each kind is logged at once, a summary at most
-every 5 s and on exit, on stderr.
+every 5 s and on exit, on stdout. Zenoh reports these decisions only in its trace log, one line
+per routed message, which costs latency (bench/bench_tls.py); ``--no-log-denials`` turns it off.
 """
 
 from __future__ import annotations
@@ -114,7 +115,7 @@ def cli_router(args: argparse.Namespace) -> int:
             return 2
     stop = install_signal_handlers()
     denials = None
-    if settings is not None:
+    if settings is not None and getattr(args, "log_denials", True):
         from formation.acl_log import DenialCounter
 
         denials = DenialCounter().start()
@@ -137,6 +138,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--log-level", default="warning")
     parser.add_argument("--pki", default=None)
     parser.add_argument("--scenario", default=None)
+    parser.add_argument("--no-log-denials", dest="log_denials", action="store_false")
     return cli_router(parser.parse_args(argv))
 
 
