@@ -8,6 +8,7 @@ Subcommands::
     formation record --scenario FILE --run-id ID --out DIR [--connect EP ...]
     formation plot RUN
     formation export RUN --csv [--out DIR]
+    formation sweep SCENARIO --set PATH=V1,V2 [...] --out DIR   (formation/sweep_cli.py)
     formation compose SCENARIO [-o FILE]
     formation router --listen EP [--listen EP ...]
     formation scenario check FILE...
@@ -54,6 +55,7 @@ DISPATCH: dict[str, tuple[str, str]] = {
     "router": ("formation.router", "cli_router"),
     "pki": ("formation.secure", "cli_pki"),
     "export": ("formation.export", "cli_export"),
+    "sweep": ("formation.sweep_cli", "cli_sweep"),
 }
 
 
@@ -217,6 +219,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="scenario file (default: the shipped scenarios/paper.toml)")
     p.add_argument("--out", metavar="DIR", default=None,
                    help="run directory (default: runs/<scenario>-<YYYYmmdd-HHMMSS>)")
+    p.add_argument("--live", metavar="PORT", nargs="?", type=int, const=8765, default=None,
+                   help="serve the run live to Foxglove on ws://127.0.0.1:PORT (default 8765; "
+                        "0: any free port, written to RUN/log/live.json)")
     p.add_argument("--inprocess", action="store_true",
                    help="simulate every car in this process (the harness; simulated time)")
     p.add_argument("--duration", metavar="S", type=float, default=None,
@@ -265,6 +270,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--csv", action="store_true", help="write CSV (the only format so far)")
     p.add_argument("--out", metavar="DIR", default=None, help="output directory (default RUN/csv)")
     p.set_defaults(handler=_dispatch("export"))
+
+    from formation.sweep_cli import add_parser as add_sweep_parser
+
+    add_sweep_parser(sub, common, _dispatch("sweep"))
 
     p = sub.add_parser("compose", parents=[common], help="docker-compose file for a scenario",
                        description="Write a docker-compose file that runs a scenario's cars "
