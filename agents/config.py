@@ -230,6 +230,9 @@ class FollowerOptions:
     catchup_accel_mps2: float = option(
         2.0, "bound on the catch-up offset's acceleration after a loss (agents/outage.py)",
         unit="m/s^2", gt=0.0)
+    feedforward: Literal["none", "reference_acceleration"] = option(
+        "none", "\"reference_acceleration\": add p''_{k-1}(t - T) of the reconstruction fit to "
+        "eq. (22) (scenarios/chain20.toml); \"none\": the paper's law")
 
 
 @dataclass(frozen=True, slots=True)
@@ -247,6 +250,21 @@ class ReconstructionOptions:
                                     unit="s", gt=0.0)
     max_gap_s: float = option(1.0, "samples further apart are never fitted across",
                               unit="s", gt=0.0)
+
+
+@dataclass(frozen=True, slots=True)
+@_checked
+class DivergenceOptions:
+    """Envelope of a plausible car (``agents/car.py``): a car whose measured tracking error
+    (follower: local, |y - p_{k-1}(t - T)|; leader: |y - p*(t)|) exceeds ``max_error_m``, whose
+    speed |v| exceeds ``max_speed_mps``, or whose state is not finite, is declared diverged
+    (latched, mode 3) and braked to rest at ``stop_decel_mps2`` with w = 0."""
+
+    max_error_m: float = option(5.0, "largest plausible measured tracking error", unit="m",
+                                gt=0.0)
+    max_speed_mps: float = option(10.0, "largest plausible speed |v|", unit="m/s", gt=0.0)
+    stop_decel_mps2: float = option(2.0, "braking of a diverged car to rest", unit="m/s^2",
+                                    gt=0.0)
 
 
 @dataclass(frozen=True, slots=True)
@@ -271,6 +289,7 @@ class CarConfig:
                                        unit="m", ge=0.0)
     limits: ActuatorLimits = field(default_factory=ActuatorLimits)
     seed: int = 0
+    divergence: DivergenceOptions = field(default_factory=DivergenceOptions)
 
     def __post_init__(self) -> None:
         check_options(self)
@@ -301,6 +320,7 @@ CAR_TABLES: dict[str, type] = {
     "follower": FollowerOptions,
     "reconstruction": ReconstructionOptions,
     "limits": ActuatorLimits,
+    "divergence": DivergenceOptions,
 }
 
 

@@ -33,15 +33,6 @@ def merge(base: Mapping[str, Any], over: Mapping[str, Any]) -> dict[str, Any]:
     return out
 
 
-def offset_rule(pred: ac.InitialState | None, delay_s: float, k: int) -> ac.InitialState:
-    """Design notes: p_{k-1}(-T) + s_k (0.3, -0.3), heading theta_{k-1}(0) - 0.3 s_k, 0.32 m/s."""
-    if pred is None:
-        raise ValueError("offset rule: the predecessor has no initial state")
-    from agents.plant import offset_rule_initial
-
-    return offset_rule_initial(pred, delay_s, k)
-
-
 def car_config(c: CarSection, initial: ac.InitialState, seed: int) -> ac.CarConfig:
     """The `agents.config.CarConfig` of one car section, with its resolved initial state."""
     options = {name: getattr(c, name) for name in ac.options_of(ac.CarConfig)}
@@ -51,16 +42,18 @@ def car_config(c: CarSection, initial: ac.InitialState, seed: int) -> ac.CarConf
 
 
 def car_configs(scn: Scenario) -> dict[str, ac.CarConfig]:
-    """CarConfig per car id (file order), initial states resolved (offset rule) in chain order."""
+    """CarConfig per car id (file order), initial states resolved (offset rule,
+    ``agents.formation_graph``) in chain order."""
+    graph = scn.graph()
+    initials = graph.resolve_initials(
+        {c.id: None if c.initial is None else c.initial.to_config() for c in scn.cars},
+        {c.id: c.delay_s for c in scn.cars},
+    )
     resolved: dict[str, ac.CarConfig] = {}
-    for car_id in scn.chain_order():
+    for car_id in graph.order:
         c = scn.car(car_id)
-        if c.initial is not None:
-            initial = c.initial.to_config()
-        else:
-            if c.follows is None:  # unreachable: CarSection._check_role
-                raise ValueError(f"cars: {c.id} needs either initial or follows")
-            initial = offset_rule(resolved[c.follows].initial, c.delay_s, scn.depth(car_id))
+        initial = initials[car_id]
+        if c.initial is None:
             try:
                 check_initial_speed(initial, c.limits.to_config())
             except ValueError as exc:
