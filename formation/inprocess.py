@@ -25,6 +25,7 @@ from typing import Any
 from agents.config import SimConfig
 from agents.harness import SimResult, simulate
 from bus.impairment import LinkImpairment
+from formation.faults import FAULTS_CSV, planned_rows, write_faults_csv
 from formation.metrics import compute_metrics_and_series, with_error_columns
 from formation.rundir import RunDirectory, default_run_path
 from formation.scenario import Scenario, load_scenario
@@ -105,6 +106,8 @@ def run_inprocess(
         resolved["scenario"]["duration_s"] = cfg.timing.duration_s
     run.write_resolved(resolved)
 
+    if scn.faults:  # partitions act through the links; faults.csv is their ground truth
+        write_faults_csv(run.path / FAULTS_CSV, planned_rows(scn.faults))
     t0 = time.perf_counter()
     result = simulate(cfg, build_links(scn))
     t1 = time.perf_counter()

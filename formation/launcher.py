@@ -46,6 +46,7 @@ from bus.session import (
     undeclare_quietly,
 )
 from formation.car_process import ENV_RUN_ID, LAUNCHER_ID
+from formation.faults import FaultRunner, unsupported
 from formation.realtime import check_realtime
 from formation.recorder import EXIT_INCOMPLETE
 from formation.rundir import RunDirectory, default_run_path, read_json, write_json
@@ -101,6 +102,9 @@ class Launcher:
         self.keys = RunKeys(self.run_id)
         self.children: list[Child] = []
         self.reports: dict[str, CarReport] = {}
+        self._faults: FaultRunner | None = None
+        self._t_run = math.nan  # run clock (s): the newest car report ...
+        self._t_run_mono = math.nan  # ... and time.monotonic() when it arrived
 
     # ------------------------------------------------------------------ children
     def _spawn(self, name: str, args: list[str], env: dict[str, str]) -> Child:
@@ -227,9 +231,14 @@ class Launcher:
             self._say(f"bus: {'external ' if external else 'embedded router '}{connect[0]}; "
                       f"run directory {self.rundir.path}")
             self._start_children(connect, mode)
+            self._faults = FaultRunner(self.scenario.faults, {
+                c.name[4:]: c.pid for c in self.children if c.name.startswith("car-")},
+                self.rundir.path) if self.scenario.faults else None
             try:
                 code = self._monitor(stop, status, session)
             finally:
+                if self._faults is not None:
+                    self._faults.finish()
                 undeclare_quietly(status, token)
         except KeyboardInterrupt:  # the second Ctrl-C: no more waiting
             self._error("interrupted again: ending every process now; the tables are kept, "
@@ -277,9 +286,21 @@ class Launcher:
                 self._say(f"stopping on signal {signal.Signals(signum).name}; keeping the data")
                 self._stop_children(session)
                 return EXIT_INTERRUPTED.get(signal.Signals(signum), 130)
+            if self._faults is not None and self._faults.pending:
+                # Run clock: the newest car report (t_s, sent every 0.5 s) plus the time since.
+                t_rep = max((r.t_s for r in self.reports.values() if math.isfinite(r.t_s)
+                             and r.state not in ("waiting", "preroll")), default=math.nan)
+                if math.isfinite(t_rep) and t_rep != self._t_run:
+                    self._t_run, self._t_run_mono = t_rep, time.monotonic()
+                if math.isfinite(self._t_run):
+                    t_now = self._t_run + time.monotonic() - self._t_run_mono
+                    for line in self._faults.poll(t_now):
+                        self._say(line)
+            killed = self._faults.killed if self._faults is not None else set()
             crashed = [
                 c for c in self.children
                 if c is not recorder and c.proc.poll() not in (None, 0)
+                and c.name[4:] not in killed  # a declared kill is not a crash
             ]
             if crashed:
                 c = crashed[0]
@@ -291,7 +312,7 @@ class Launcher:
             if rc is not None:
                 cars = [c for c in self.children if c is not recorder]
                 _wait_all(cars, TERM_GRACE_S)
-                bad = [c for c in cars if c.proc.poll() != 0]
+                bad = [c for c in cars if c.proc.poll() != 0 and c.name[4:] not in killed]
                 if rc != 0 or bad:
                     why = ("some telemetry never arrived (metrics.json: missing_chunks)"
                            if rc == EXIT_INCOMPLETE else f"recorder exited with {rc}")
@@ -395,6 +416,10 @@ def cli_run(args: argparse.Namespace) -> int:
         print(exc, file=sys.stderr)
         return 2
     out = Path(args.out) if args.out else default_run_path(scenario.name)
+    bad_faults = unsupported(scenario.faults, bool(args.inprocess))  # formation/faults.py
+    if bad_faults:
+        print("\n".join(f"{path}: {m}" for m in bad_faults), file=sys.stderr)
+        return 2
     if args.inprocess:
         from formation.inprocess import run_inprocess
 

@@ -42,6 +42,7 @@ from formation.car_process import (
     bus_settings_for,
     duration_override,
 )
+from formation.faults import killed_cars
 from formation.rundir import RunDirectory, TableWriter
 from formation.scenario import Scenario, ScenarioError, load_scenario
 from formation.telemetry import CarReport, TableChunk, decode_chunk, decode_report
@@ -308,7 +309,8 @@ class Recorder:
             self._undeclare()
         self._finalize()
         failed = [c for c, r in self.final.items() if r.state == "failed"]
-        missing = [c for c in self.cars if c not in self.final]
+        killed = killed_cars(self.scenario.faults)  # declared kills send no final report
+        missing = [c for c in self.cars if c not in self.final and c not in killed]
         if failed or missing:
             log.error("recorder: failed cars %s, cars without a final report %s", failed, missing)
             return 1

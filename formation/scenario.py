@@ -42,6 +42,12 @@ from agents import config as ac
 from bus.config import BusSettings
 from bus.impairment import ImpairmentConfig
 from formation import scenario_convert as _convert
+from formation.faults import (
+    FaultSection,
+    fault_problems,
+    fault_problems_of_data,
+    with_partitions,
+)
 from formation.scenario_errors import ScenarioError
 from formation.scenario_errors import problems as _problems
 from formation.scenario_graph import formation_problems as _formation_problems
@@ -122,6 +128,7 @@ class Scenario(_Model):
     defaults: DefaultsSection = Field(default_factory=DefaultsSection)
     cars: list[CarSection] = Field(min_length=1)
     links: list[LinkSection] = Field(default_factory=list)
+    faults: list[FaultSection] = Field(default_factory=list)  # formation/faults.py
 
     _source: Path | None = PrivateAttr(default=None)
 
@@ -143,6 +150,7 @@ class Scenario(_Model):
     @model_validator(mode="after")
     def _check_formation(self) -> Scenario:
         problems = list(_formation_problems(self))
+        problems += fault_problems(self.faults, self.car_ids)
         if problems:
             raise ValueError("\n".join(problems))
         return self
@@ -195,7 +203,7 @@ class Scenario(_Model):
             if c.follows is not None:
                 lk = self.link(c.follows, c.id)
                 out[(c.follows, c.id)] = lk.impairment if lk is not None else ImpairmentConfig()
-        return out
+        return with_partitions(out, self.faults)  # [[faults]] kind = "partition"
 
     def link_seeds(self) -> dict[tuple[str, str], int]:
         """Seed of `bus.impairment.LinkImpairment` per (predecessor, follower) pair.
@@ -272,6 +280,7 @@ def parse_scenario(data: Mapping[str, Any], source: str | Path = "<scenario>") -
     except ValidationError as exc:
         problems = _problems(exc, data, Scenario)
         problems += [p for p in _formation_problems(data) if p not in problems]
+        problems += [p for p in fault_problems_of_data(data) if p not in problems]
         raise ScenarioError(str(source), problems) from None
     except ValueError as exc:  # raised outside pydantic's wrapping (should not happen)
         raise ScenarioError(str(source), [str(exc)]) from None
