@@ -48,18 +48,20 @@ The mode is decided at the start of each tick from the ``DelayedReference`` of t
   at most ``max_extrapolation_s``): the law keeps running on the extrapolated reference; a fresh
   reference simply returns to mode 0 (the law never stopped). Counted in ``stale_ticks``.
 - Mode 1 also while the reference is held (past the horizon) but its newest sample still
-  advances within ``max_extrapolation_s`` (a link slower than T + horizon, not an outage): the
+  advances within half of ``max_extrapolation_s`` (a link slower than T + horizon, not an
+  outage): the
   law runs on the held point with reference rate 0 in v_hat (held, the point does not move
   between samples).
 - Safe stop (``agents.outage.SafeStop``), entered once the reference is held and its newest sample
-  has not advanced for ``max_extrapolation_s``, timed out, or absent: the law is disengaged and the
-  car keeps its current path (heading and curvature at the entry), dead-reckoned from its own
-  commands. Mode 1 (stale, counted in ``stale_ticks``) while ``stale_for_s <= stale_timeout_s``:
-  coast, a = 0. Mode 2 (rest) afterwards: decelerate, a = -min(rest_decel, s / REST_TAU_S), w =
-  kappa s, with s^2 |kappa| <= ``rest_lat_accel_mps2``. ``rest_entries`` counts the entries into
-  mode 2. The speed never rises during the stop and never goes below 0. (Chasing the held point
-  instead, as the first version did, reverses the car at the paper's speed.) The observer keeps
-  running (b = the flat acceleration of the command); it is re-initialised at the resume.
+  has not advanced for half of ``max_extrapolation_s``, timed out, or absent: the law is disengaged
+  and the car keeps its current path (heading and curvature at the entry), dead-reckoned from its
+  own commands. Mode 1 (stale, counted in ``stale_ticks``) while ``stale_for_s <=
+  stale_timeout_s``: coast, a = 0. Mode 2 (rest) afterwards: decelerate, a = -min(rest_decel, s /
+  REST_TAU_S), w = kappa s, with s^2 |kappa| <= ``rest_lat_accel_mps2``. ``rest_entries`` counts
+  the entries into mode 2. The speed never rises during the stop and never goes below 0. (Chasing
+  the held point instead, as the first version did, reverses the car at the paper's speed.) The
+  observer keeps running (b = the flat acceleration of the command); it is re-initialised at the
+  resume.
 - Resume (stopped and the reference fresh again): a catch-up (``agents.outage.CatchUp``) shifts
   the reference by an offset D(t) that puts it exactly on the car (position, dead-reckoned
   velocity) and decays to 0 as a quintic whose acceleration is at most
@@ -253,9 +255,11 @@ class FollowerController:
                 return self._stop_tick(y, ref, dt_s)
             self._resume(t_s, y, ref)
         elif not fresh and (not ref.valid or ref.stale_for_s > self._timeout or (
-                held and t_s - self._t_advanced > self._horizon)):
-            self._stop.enter(self._v_own[0] * self._dir[0] + self._v_own[1] * self._dir[1],
-                             math.atan2(self._dir[1], self._dir[0]), self._s_fresh)
+                held and t_s - self._t_advanced > 0.5 * self._horizon)):
+            vx, vy = self._v_own  # the car's own velocity: its speed and heading
+            s0 = math.hypot(vx, vy)
+            th = math.atan2(vy, vx) if s0 > _TINY_SPEED else math.atan2(self._dir[1], self._dir[0])
+            self._stop.enter(s0, th, self._s_fresh)
             return self._stop_tick(y, ref, dt_s)
         self.mode = MODE_TRACK if fresh else MODE_STALE
         if not fresh:
@@ -304,8 +308,9 @@ class FollowerController:
         # u = M_inv(v_g) a_vec, written out; b = M(v_g) u = a_vec.
         w = (vx * ay - vy * ax) / (s * s)
         u = np.array([(vx * ax + vy * ay) / s, w])
-        self._v_own = (e2x + rdpx, e2y + rdpy)  # own velocity: the reference's true rate
-        self._stop.observe_command(s, w, dt_s)
+        if not held:  # held, the observer's e2 is relative to a point that just stopped moving
+            self._v_own = (e2x + rdpx, e2y + rdpy)  # own velocity: the reference's true rate
+            self._stop.observe_command(s, w, dt_s)
         if fresh:
             self._s_fresh = math.hypot(*self._v_own)
         self._y_prev[0] = ex
