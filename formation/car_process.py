@@ -204,6 +204,7 @@ class CarProcess:
         self._pose_seq = 0
         self.incarnation = new_incarnation()  # this process's run of the car (bus/messages.py)
         self.ignored_starts = 0
+        self.frozen_skipped = 0  # ticks skipped after a freeze (formation/rt_loop.py)
         self._t_created = time.monotonic()
 
     # ------------------------------------------------------------------ bus objects

@@ -30,7 +30,8 @@ from typing import Any
 import numpy as np
 
 RECOVERY_FIELDS: tuple[str, ...] = ("recoveries", "final_speed_mps")  # metrics.json per car
-LOSS_GAP_S = 0.2  # delivered samples further apart than this: a loss event, s
+LOSS_GAP_S = 0.5  # delivered samples further apart than this: a loss event, s (start-up
+# stalls of a loaded machine reach 0.2-0.4 s; a follower with T = 0.5 s rides those out)
 ERROR_BOUND_M = 1e-3  # the "1 mm" of time_to_1mm_s, m
 
 Table = Mapping[str, np.ndarray]

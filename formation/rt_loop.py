@@ -7,9 +7,12 @@ system whatever the wall clock does:
 - ticks on the nominal grid t_k = k / f of the car's run clock: tick k samples, computes and
   applies its input *at t_k* and holds it for exactly dt = 1 / f (the plant advances once per
   tick, by dt; the observer's ZOH matrix Phi(dt) is constant, computed once);
-- a tick that wakes late is not skipped: it runs at once with t_k, and the following ticks run
-  back to back until the loop is on time again (catch-up). ``lateness_s`` in the timing table
-  (the wall time the tick ran minus t_k) says how far behind the loop was;
+- a tick that wakes late is not skipped: it runs at once with t_k, and the following ticks run back
+  to back until the loop is on time again (catch-up). Except after a freeze: a tick more than
+  ``FROZEN_S`` late (the process was stopped, e.g. a ``[[faults]]`` pause) jumps to the current
+  tick; ``Car.tick`` first moves the plant over the frozen interval under the held input, as a real
+  car's would while its computer is frozen (counted in ``frozen_skipped``). ``lateness_s`` in the
+  timing table (the wall time the tick ran minus t_k) says how far behind the loop was;
 - arrivals are stamped: a sample taken from the bus within ``ARRIVAL_TOL`` periods of a tick's
   time counts as arrived by that time (it came during the wake-up latency, or before); one taken
   later (a late, catching-up tick) is stamped with the actual time and waits for the first tick
@@ -59,6 +62,7 @@ log = logging.getLogger("formation.car")
 ARRIVAL_TOL = 0.5  # of a control period: a sample taken this soon after t_k arrived by t_k
 LONG_SLEEP_S = 0.05  # sleeps longer than this wait on the stop flag (interruptible), s
 GC_PAUSE_WARN_S = 0.002  # a longer collector pause is logged as a warning, s
+FROZEN_S = 0.5  # a tick later than this: the process was frozen; skip to the current tick, s
 ENV_PRIORITY = "FORMATION_RT_PRIORITY"
 ENV_CPUS = "FORMATION_RT_CPUS"
 ENV_GC_FREEZE = "FORMATION_RT_GC_FREEZE"
@@ -318,9 +322,16 @@ def _ticks(
     cars_rows, timing_rows = proc.tables.cars, proc.tables.timing
     perf, now, stop = time.perf_counter, clock.now, proc.stop
     receive, publish = proc.receive, proc.publish_pose
-    for k in range(n_ticks):
+    k = -1
+    while k + 1 < n_ticks:
+        k += 1
         t_k = k * dt
         delay = clock.seconds_until(t_k)
+        if delay < -FROZEN_S:  # the computer was frozen (SIGSTOP, [[faults]] pause): skip ahead
+            k_now = min(n_ticks - 1, int(math.floor(-delay / dt)) + k)
+            proc.frozen_skipped += k_now - k
+            k, t_k = k_now, k_now * dt  # Car.tick moves the plant over the gap, input held
+            delay = clock.seconds_until(t_k)
         if delay > 0:
             if delay > LONG_SLEEP_S:
                 stop.wait(delay)

@@ -126,8 +126,7 @@ def test_leader_paused_3s_distributed(tmp_path):
     metrics = json.loads((out / "metrics.json").read_text())
     f1 = metrics["cars"]["F1"]
     print(f"\nleader paused 3 s: {f1['recoveries']}")
-    assert len(f1["recoveries"]) >= 1
-    r = f1["recoveries"][0]
+    (r,) = [x for x in f1["recoveries"] if abs(x["lost_s"] - 20.0) < 0.2]
     assert r["returned_s"] is not None and r["time_to_1mm_s"] is not None
     assert r["time_to_1mm_s"] <= 10.0
     tel = read_table(out / "cars" / "F1.parquet")
