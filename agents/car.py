@@ -16,6 +16,15 @@ Tick (``agents/leader.py`` gives the ordering; the follower uses the same one):
    ``stale_ticks``) and engages at the first tick that has one.
 4. Apply u_k (the plant's limits act and are counted) and integrate the plant to t_k + dt.
 
+Divergence (``agents.config.DivergenceOptions``): before step 3 the car checks that its state
+is finite and its speed |v| within ``max_speed_mps``; after step 3, in mode track, that the
+measured error to the reference the law tracked this tick (``ControlOutput.ref_p``: follower
+p_{k-1}(t_k - T), or its catch-up shift after a stop; leader p*(t_k)) is within
+``max_error_m`` (a stopped or stale follower is not judged on its error: it is meant to fall
+behind). A law that fails on a runaway estimate (ValueError) counts as diverged too. From then
+on (``diverged_at_s``, ``diverged_reason``) the controller is no longer called and the car
+brakes at ``stop_decel_mps2`` to v = 0 with w = 0 (mode 3, clutch 0), then stays at rest.
+
 The :class:`TickRecord` carries the telemetry columns (``TELEMETRY_COLUMNS``, the order of
 docs/architecture.md) for the state at the start of the tick.
 
@@ -31,7 +40,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from agents.config import CarConfig
-from agents.control_output import MODE_STALE, ControlOutput
+from agents.control_output import MODE_DIVERGED, MODE_STALE, MODE_TRACK, ControlOutput
 from agents.delayed_reference import (
     DelayedReference,
     InsertOutcome,
@@ -139,6 +148,18 @@ class Car:
         else:
             raise ValueError(f"Car {cfg.car_id!r}: unknown role {cfg.role!r}")
         self._delay = float(cfg.delay_s)
+        self._last_record: TickRecord | None = None
+        div = cfg.divergence
+        for name in ("max_error_m", "max_speed_mps", "stop_decel_mps2"):
+            v = getattr(div, name)
+            if not (v > 0.0):
+                raise ValueError(f"Car {cfg.car_id!r}: divergence.{name} must be > 0, got {v!r}")
+        self._max_err = float(div.max_error_m)
+        self._max_speed = float(div.max_speed_mps)
+        self._stop_decel = float(div.stop_decel_mps2)
+        self.diverged_at_s: float | None = None
+        self.diverged_reason = ""
+        self._ff = cfg.role == "follower" and cfg.follower.feedforward != "none"
         self._t: float | None = None  # time the plant state refers to (after start)
         self._t0: float | None = None
         self._engaged = False
@@ -215,6 +236,35 @@ class Car:
         self._t_meas = float(t_s)
         self._y_meas = y
         stale = False
+        ref_now = None if self.is_leader else self.history.evaluate(  # type: ignore[union-attr]
+            t_s - self._delay)
+        if self.diverged_at_s is None:
+            self._check_state(t_s, state, y)
+        if self.diverged_at_s is not None:
+            return self._stop_tick(t_s, dt_s, substeps, state, y, ref_now)
+        try:
+            out, stale = self._control(t_s, dt_s, substeps, y, ref_now)
+        except ValueError as exc:  # the law failed on a runaway estimate: the car diverged
+            self._declare(t_s, f"controller: {str(exc).splitlines()[0]}")
+            return self._stop_tick(t_s, dt_s, substeps, state, y, ref_now)
+        if out is None:  # coasting before the first sample (the plant was advanced)
+            return self._last_record
+        if out.mode == MODE_TRACK:  # the error envelope, on the reference the law tracked
+            e = math.hypot(float(y[0]) - float(out.ref_p[0]), float(y[1]) - float(out.ref_p[1]))
+            if not (e <= self._max_err):
+                self._declare(t_s, f"tracking error {e:.3g} m > {self._max_err:g} m")
+                return self._stop_tick(t_s, dt_s, substeps, state, y, ref_now)
+        saturated = self.plant.advance(out.u, dt_s, substeps)
+        self._u_held = self.plant.last_applied
+        self._t = float(t_s) + float(dt_s)
+        return TickRecord(t_s, state, y, out, self._u_held, stale, saturated)
+
+    def _control(
+        self, t_s: float, dt_s: float, substeps: int, y: np.ndarray,
+        ref: DelayedReference | None,
+    ) -> tuple[ControlOutput | None, bool]:
+        """Step 3 of the tick: (the controller's output, stale); (None, True) while coasting."""
+        stale = False
         if self.is_leader:
             ctl = self.controller
             if not self._engaged:
@@ -222,7 +272,7 @@ class Car:
                 self._engaged = True
             out = ctl.step(t_s, dt_s, y)  # type: ignore[call-arg]
         else:
-            ref = self.history.evaluate(t_s - self._delay)  # type: ignore[union-attr]
+            assert ref is not None
             ctl = self.controller
             if not self._engaged and not ref.valid:
                 # No sample of the predecessor yet (a link slower than the pre-roll, a late
@@ -230,19 +280,68 @@ class Car:
                 # stale and counted, and engage at the first tick that has a reference.
                 ctl.guards.stale_ticks += 1  # type: ignore[union-attr]
                 out = self._coast_output(ref)
+                state = self.plant.state
                 saturated = self.plant.advance(out.u, dt_s, substeps)
                 self._u_held = self.plant.last_applied
                 self._t = float(t_s) + float(dt_s)
-                return TickRecord(t_s, state, y, out, self._u_held, True, saturated)
+                self._last_record = TickRecord(t_s, state, y, out, self._u_held, True, saturated)
+                return None, True
             if not self._engaged:
                 ctl.start(t_s, y, ref)  # type: ignore[call-arg]
                 self._engaged = True
-            out = ctl.step(t_s, dt_s, y, ref)  # type: ignore[call-arg]
+            acc = None
+            if self._ff and ref.valid and not ref.stale and ref.extrapolated_s == 0.0:
+                # the held input's mean over [t_k, t_k + dt] is p''(t_k + dt/2 - T) (ZOH-exact)
+                acc = self.history.acceleration_at(  # type: ignore[union-attr]
+                    ref.t_query_s + 0.5 * dt_s)
+            out = ctl.step(t_s, dt_s, y, ref, acc)  # type: ignore[call-arg]
             stale = ref.stale
+        return out, stale
+
+    @property
+    def diverged(self) -> bool:
+        """True once the car has left its envelope (latched)."""
+        return self.diverged_at_s is not None
+
+    def _declare(self, t_s: float, why: str) -> None:
+        self.diverged_at_s = float(t_s)
+        self.diverged_reason = why
+
+    def _check_state(self, t_s: float, state: np.ndarray, y: np.ndarray) -> None:
+        """Before the law: a finite state and measurement, |v| within the envelope."""
+        sx, sy, th, v = state.tolist()
+        yx, yy = y.tolist()
+        if not all(map(math.isfinite, (sx, sy, th, v, yx, yy))):
+            self._declare(t_s, "state not finite")
+        elif abs(v) > self._max_speed:
+            self._declare(t_s, f"speed {abs(v):.3g} m/s > {self._max_speed:g} m/s")
+
+    def _stop_tick(
+        self, t_s: float, dt_s: float, substeps: int, state: np.ndarray, y: np.ndarray,
+        ref: DelayedReference | None,
+    ) -> TickRecord:
+        out = self._stop_output(state, ref, dt_s)
         saturated = self.plant.advance(out.u, dt_s, substeps)
         self._u_held = self.plant.last_applied
         self._t = float(t_s) + float(dt_s)
-        return TickRecord(t_s, state, y, out, self._u_held, stale, saturated)
+        return TickRecord(t_s, state, y, out, self._u_held, False, saturated)
+
+    def _stop_output(
+        self, state: np.ndarray, ref: DelayedReference | None, dt_s: float
+    ) -> ControlOutput:
+        """Brake to rest: a = -sign(v) min(stop_decel, |v| / dt), w = 0 (v = 0 after the last
+        tick of braking, then a = 0)."""
+        v = float(state[3])
+        a = 0.0
+        if math.isfinite(v) and v != 0.0:
+            a = -math.copysign(min(self._stop_decel, abs(v) / dt_s), v)
+        z = np.zeros(2)
+        rp = ref.p if ref is not None else z
+        rdp = ref.dp if ref is not None else z
+        return ControlOutput(
+            u=np.array([a, 0.0]), e_hat=z, e2_hat=z, z1=z, ref_p=rp, ref_dp=rdp, c=0.0,
+            mode=MODE_DIVERGED, guard_s_min=False, guard_reversal=False, guard_saturation=False,
+        )
 
     @staticmethod
     def _coast_output(ref: DelayedReference) -> ControlOutput:

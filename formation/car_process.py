@@ -418,11 +418,19 @@ class CarProcess:
             self._latencies.append(r.t_receive_s - r.t_source_s)
 
     def publish_pose(self, t: float, y: np.ndarray) -> None:
-        """Publish the measured position y (m) with source time t (s)."""
-        self.pose_pub.put(PoseSample(
-            car_id=self.car_id, incarnation=self.incarnation, seq=self._pose_seq, t_source_s=t,
-            x_m=float(y[0]), y_m=float(y[1]),
-        ))
+        """Publish the measured position y (m) with source time t (s); never raises on the
+        car's own state (a runaway position fails validation: not sent, counted, logged once)."""
+        try:
+            sample = PoseSample(car_id=self.car_id, incarnation=self.incarnation,
+                                seq=self._pose_seq, t_source_s=t, x_m=float(y[0]),
+                                y_m=float(y[1]))
+        except ValueError as exc:
+            self.poses_unpublishable = getattr(self, "poses_unpublishable", 0) + 1
+            if self.poses_unpublishable == 1:
+                log.error("%s: pose at t = %.3f s not publishable (%s); not sent, counted",
+                          self.car_id, t, str(exc).splitlines()[0])
+            return
+        self.pose_pub.put(sample)
         self._pose_seq += 1
 
     def run(self) -> int:

@@ -268,6 +268,11 @@ class LimitsSection(section_model(ac.ActuatorLimits)):  # type: ignore[misc]
         return self
 
 
+class DivergenceSection(section_model(ac.DivergenceOptions)):  # type: ignore[misc]
+    """The envelope of a plausible car; outside it the car is declared diverged and brought to
+    rest (``agents.config.DivergenceOptions``)."""
+
+
 class ClockSection(_Model):
     """The car's run clock relative to the shared epoch (to study unsynchronised clocks).
 
@@ -286,6 +291,7 @@ CAR_SECTIONS: dict[str, type[_Model]] = {
     "follower": FollowerSection,
     "reconstruction": ReconstructionSection,
     "limits": LimitsSection,
+    "divergence": DivergenceSection,
     "clock": ClockSection,
 }
 if set(CAR_SECTIONS) - {"clock"} != set(ac.CAR_TABLES):  # pragma: no cover - a coding error
