@@ -6,8 +6,6 @@ picks the decoder by the schema:
 
     formation.PoseSample   bus/messages.py, the pose key
     formation.Control      bus/messages.py, the control key
-    formation.Status       bus/messages.py
-    formation.Telemetry    bus/messages.py
     formation.CarReport    formation/telemetry.py, the status key
     formation.TableChunk   formation/telemetry.py, the telemetry key
     formation.Horizon      formation/virtual_clock.py, the virtual clock's horizon key
@@ -23,12 +21,10 @@ MSGPACK = "application/msgpack"
 SCHEMA_PREFIX = "formation."
 POSE = "formation.PoseSample"
 CONTROL = "formation.Control"
-STATUS = "formation.Status"
-TELEMETRY = "formation.Telemetry"
 CAR_REPORT = "formation.CarReport"
 TABLE_CHUNK = "formation.TableChunk"
 HORIZON = "formation.Horizon"
-SCHEMAS = (POSE, CONTROL, STATUS, TELEMETRY, CAR_REPORT, TABLE_CHUNK, HORIZON)
+SCHEMAS = (POSE, CONTROL, CAR_REPORT, TABLE_CHUNK, HORIZON)
 
 
 def encoding(schema: str) -> zenoh.Encoding:

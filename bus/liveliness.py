@@ -119,23 +119,12 @@ class LivelinessWatcher:
         """Cars holding a token, as of the last `poll()`."""
         return frozenset(self._alive)
 
-    def alive_since(self, car_id: str) -> float | None:
-        """`time.monotonic()` (s) of the PUT that made `car_id` alive, None if not alive."""
-        return self._alive.get(car_id)
-
     def last_event(self, car_id: str, alive: bool | None = None) -> LivelinessEvent | None:
         """The newest event of `car_id` polled so far (of the given kind when `alive` is set)."""
         for event in reversed(self.events):
             if event.car_id == car_id and (alive is None or event.alive == alive):
                 return event
         return None
-
-    def take_events(self) -> list[LivelinessEvent]:
-        """Poll, then return and clear every event recorded so far (bounded memory)."""
-        self.poll()
-        with self._lock:
-            out, self.events = self.events, []
-        return out
 
     def wait_for(self, cars: Iterable[str], timeout_s: float, poll_s: float = 0.002) -> bool:
         """Wait up to `timeout_s` (s) until every car in `cars` is alive; True if they are."""
