@@ -29,10 +29,11 @@ from typing import Any
 
 import pyarrow as pa
 
-from formation.overrides import dumps_toml, scenario_with
+from formation.overrides import scenario_with
 from formation.rundir import RunDirectory, read_arrow
 from formation.scenario import Scenario
 from formation.scenario import load_scenario as _load_file
+from formation.toml_out import dumps_toml
 
 CLOCKS = ("inprocess", "real", "virtual")
 

@@ -17,17 +17,14 @@ Only this module knows the path syntax; sweeps (``formation/sweep.py``) and the 
 from __future__ import annotations
 
 import copy
-import math
-import re
 import tomllib
-from collections.abc import Iterable, Mapping
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
 from formation.scenario import Scenario, ScenarioError, parse_scenario
 
 ID_LISTS = ("cars",)  # lists whose entries may be chosen by their "id" field
-_BARE_KEY = re.compile(r"^[A-Za-z0-9_-]+$")
 
 
 class OverrideError(ValueError):
@@ -162,59 +159,3 @@ def scenario_with(path: str | Path, overrides: Mapping[str, Any]) -> tuple[Scena
     return scn, new
 
 
-# ------------------------------------------------------------------------------ TOML out
-def _key(k: str) -> str:
-    return k if _BARE_KEY.match(k) else '"' + k.replace("\\", "\\\\").replace('"', '\\"') + '"'
-
-
-def _value(v: Any) -> str:
-    if isinstance(v, bool):
-        return "true" if v else "false"
-    if isinstance(v, int):
-        return str(v)
-    if isinstance(v, float):
-        if math.isnan(v):
-            return "nan"
-        if math.isinf(v):
-            return "inf" if v > 0 else "-inf"
-        return repr(v)
-    if isinstance(v, str):
-        esc = v.replace("\\", "\\\\").replace('"', '\\"').replace("\n", "\\n")
-        return f'"{esc}"'
-    if isinstance(v, list):
-        return "[" + ", ".join(_value(x) for x in v) + "]"
-    if isinstance(v, Mapping):
-        return "{ " + ", ".join(f"{_key(k)} = {_value(x)}" for k, x in v.items()
-                               if x is not None) + " }"
-    raise OverrideError(f"cannot write {type(v).__name__} to TOML: {v!r}")
-
-
-def _is_table_list(v: Any) -> bool:
-    return isinstance(v, list) and bool(v) and all(isinstance(x, Mapping) for x in v)
-
-
-def _emit(table: Mapping[str, Any], prefix: str, lines: list[str]) -> None:
-    subs: list[tuple[str, Any]] = []
-    for k, v in table.items():
-        if v is None:
-            continue  # TOML has no null: absent means the default
-        if isinstance(v, Mapping) or _is_table_list(v):
-            subs.append((k, v))
-        else:
-            lines.append(f"{_key(k)} = {_value(v)}")
-    for k, v in subs:
-        name = f"{prefix}.{_key(k)}" if prefix else _key(k)
-        if isinstance(v, Mapping):
-            lines += ["", f"[{name}]"]
-            _emit(v, name, lines)
-        else:
-            for entry in v:
-                lines += ["", f"[[{name}]]"]
-                _emit(entry, name, lines)
-
-
-def dumps_toml(data: Mapping[str, Any], header: Iterable[str] = ()) -> str:
-    """TOML text of a parsed scenario (``None`` values are left out); ``header``: comments."""
-    lines = [f"# {h}" for h in header]
-    _emit(data, "", lines)
-    return "\n".join(lines).lstrip("\n") + "\n"

@@ -47,13 +47,13 @@ from typing import Any
 from formation.overrides import (
     OverrideError,
     apply_overrides,
-    dumps_toml,
     parse_set,
     read_toml,
     scenario_with,
 )
 from formation.rundir import RESOLVED_FILE, read_json, write_json
 from formation.scenario import ScenarioError
+from formation.toml_out import dumps_toml
 
 SWEEP_VERSION = 1
 CLOCKS = ("inprocess", "virtual", "real")

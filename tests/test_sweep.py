@@ -14,6 +14,7 @@ import pytest
 from formation import overrides as ov
 from formation.cli import main
 from formation.scenario import ScenarioError, packaged_scenario
+from formation.toml_out import dumps_toml
 
 JL = packaged_scenario("jitter_loss")
 JIT = "links.0.impairment.jitter.high_s"
@@ -51,7 +52,7 @@ def test_apply_by_index_and_by_car_id() -> None:
 def test_toml_writer_round_trips_every_shipped_scenario() -> None:
     for f in sorted(packaged_scenario("paper").parent.glob("*.toml")):
         data = ov.read_toml(f)
-        assert tomllib.loads(ov.dumps_toml(data, ["header"])) == data, f.name
+        assert tomllib.loads(dumps_toml(data, ["header"])) == data, f.name
 
 
 def test_scenario_with_validates_the_result() -> None:
