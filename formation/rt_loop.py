@@ -68,8 +68,8 @@ ENV_CPUS = "FORMATION_RT_CPUS"
 ENV_GC_FREEZE = "FORMATION_RT_GC_FREEZE"
 
 
-class RealtimeCarProcess(Protocol):
-    """What the loop needs from ``formation.car_process.CarProcess``."""
+class CarLoopHost(Protocol):
+    """What a car loop, real-time or virtual, needs from ``formation.car_process.CarProcess``."""
 
     sim: SimConfig
     car: Car
@@ -82,6 +82,17 @@ class RealtimeCarProcess(Protocol):
     state: str
     t_last: float
     stale_ticks: int
+
+    def periodic(self, state: str, rec: TickRecord | None) -> None:
+        """Report progress, check control messages and the supervisor."""
+
+    def flush_tables(self) -> None:
+        """Send the buffered rows as telemetry chunks."""
+
+
+class RealtimeCarProcess(CarLoopHost, Protocol):
+    """What the real-time loop needs besides `CarLoopHost`: the bus and the car's own clock."""
+
     clock_offset_s: float
     clock_drift_ppm: float
 
@@ -90,12 +101,6 @@ class RealtimeCarProcess(Protocol):
 
     def publish_pose(self, t_s: float, y: np.ndarray) -> None:
         """Publish a measured position with source time t_s."""
-
-    def periodic(self, state: str, rec: TickRecord | None) -> None:
-        """Report progress, check control messages and the supervisor."""
-
-    def flush_tables(self) -> None:
-        """Send the buffered rows as telemetry chunks."""
 
 
 def apply_rt_options(env: Mapping[str, str]) -> list[str]:

@@ -53,19 +53,19 @@ import threading
 import time
 from collections import deque
 from collections.abc import Callable, Mapping
-from typing import Any, Literal, Protocol
+from typing import Literal, Protocol
 
 import numpy as np
 import zenoh
 from pydantic import ValidationError
 
-from agents.car import Car, TickRecord
-from agents.config import SimConfig
+from agents.car import Car
 from agents.delayed_reference import PositionSample
 from bus.encodings import HORIZON, POSE, encoding
 from bus.impairment import LinkImpairment
 from bus.messages import PoseSample, encode
-from bus.session import StopFlag, undeclare_quietly
+from bus.session import undeclare_quietly
+from formation.rt_loop import CarLoopHost
 from linklog import LINK_COLUMNS
 
 ClockMode = Literal["real", "virtual"]
@@ -386,28 +386,11 @@ def run_virtual(proc: VirtualCarProcess) -> None:
     pub.finish()
 
 
-class VirtualCarProcess(Protocol):
-    """What `run_virtual` needs from a car process (``formation.car_process.CarProcess``)."""
+class VirtualCarProcess(CarLoopHost, Protocol):
+    """What `run_virtual` needs besides `CarLoopHost`: the virtual inbox and publisher."""
 
-    sim: SimConfig
-    car: Car
-    car_id: str
     inbox: VirtualInbox | None
     vpub: VirtualPublisher
-    preroll_s: float
-    chunk_s: float
-    report_s: float
-    stop: StopFlag
-    tables: Any
-    state: str
-    t_last: float
-    stale_ticks: int
-
-    def periodic(self, state: str, rec: TickRecord | None) -> None:
-        """Report progress, check control messages and the supervisor."""
-
-    def flush_tables(self) -> None:
-        """Send the buffered rows as telemetry chunks."""
 
 
 VIRTUAL_SLOWDOWN_ALLOWANCE = 2.0  # launcher's overall deadline: this x cars x duration, wall s
