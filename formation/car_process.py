@@ -73,6 +73,7 @@ from bus.subscription import (
 )
 from formation.rt_loop import (
     apply_rt_options,
+    env_seconds,
     freeze_startup,
     preroll_realtime,
     run_realtime,
@@ -123,15 +124,7 @@ def duration_override(value: float | None) -> float | None:
     if value is not None:
         return float(value)
     text = os.environ.get(ENV_DURATION)
-    if text:
-        try:
-            d = float(text)
-        except ValueError as exc:
-            raise ValueError(f"{ENV_DURATION}={text!r} is not a number of seconds") from exc
-        if not (math.isfinite(d) and d > 0):
-            raise ValueError(f"{ENV_DURATION}={text!r} must be > 0 s")
-        return d
-    return None
+    return env_seconds(ENV_DURATION, text) if text else None
 
 
 @dataclass

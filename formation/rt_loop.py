@@ -103,6 +103,20 @@ class RealtimeCarProcess(CarLoopHost, Protocol):
         """Publish a measured position with source time t_s."""
 
 
+def env_seconds(name: str, text: str) -> float:
+    """The value of environment variable ``name`` as a duration (s, finite, > 0).
+
+    Raises ValueError naming the variable; the one parser of every ``FORMATION_*_S`` variable.
+    """
+    try:
+        v = float(text)
+    except ValueError as exc:
+        raise ValueError(f"{name}={text!r} is not a number of seconds") from exc
+    if not (math.isfinite(v) and v > 0):
+        raise ValueError(f"{name}={text!r} must be > 0 s")
+    return v
+
+
 def apply_rt_options(env: Mapping[str, str]) -> list[str]:
     """Apply ``FORMATION_RT_PRIORITY`` / ``FORMATION_RT_CPUS``; what was applied (for the log).
 

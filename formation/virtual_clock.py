@@ -65,7 +65,7 @@ from bus.encodings import HORIZON, POSE, encoding
 from bus.impairment import LinkImpairment
 from bus.messages import PoseSample, encode
 from bus.session import undeclare_quietly
-from formation.rt_loop import CarLoopHost
+from formation.rt_loop import CarLoopHost, env_seconds
 from linklog import LINK_COLUMNS
 
 ClockMode = Literal["real", "virtual"]
@@ -80,15 +80,7 @@ ENV_WAIT = "FORMATION_VIRTUAL_WAIT_S"  # overrides HORIZON_WAIT_S (s), e.g. for 
 def horizon_wait_s(env: Mapping[str, str]) -> float:
     """HORIZON_WAIT_S, or ``FORMATION_VIRTUAL_WAIT_S`` when set (s, > 0)."""
     text = env.get(ENV_WAIT)
-    if not text:
-        return HORIZON_WAIT_S
-    try:
-        v = float(text)
-    except ValueError as exc:
-        raise ValueError(f"{ENV_WAIT}={text!r} is not a number of seconds") from exc
-    if not (math.isfinite(v) and v > 0):
-        raise ValueError(f"{ENV_WAIT}={text!r} must be > 0 s")
-    return v
+    return env_seconds(ENV_WAIT, text) if text else HORIZON_WAIT_S
 _ALIVE_S = 0.2  # a waiting car reports and checks for stop messages this often, s
 log = logging.getLogger("formation.virtual_clock")
 _HORIZON = struct.Struct("<4sqdqddd")
