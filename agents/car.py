@@ -39,7 +39,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from agents.config import CarConfig
+from agents.config import CarConfig, InitialState
 from agents.control_output import MODE_DIVERGED, MODE_STALE, MODE_TRACK, ControlOutput
 from agents.delayed_reference import (
     DelayedReference,
@@ -188,6 +188,24 @@ class Car:
             self.plant.advance(self._u_held, t0_s, max(1, int(math.ceil(t0_s / 1e-3))))
             self._t = float(t0_s)
 
+    def restart_at(self, t0_s: float, x_m: float, y_m: float, theta_rad: float) -> None:
+        """Start a restarted car's new computer at t0_s (s) instead of :meth:`start`: the car
+        stands where its old computer died, (x_m, y_m, theta_rad), at speed 0. A follower engages
+        at rest and rejoins through the catch-up (``FollowerController.start_at_rest``); a leader
+        is refused (its law has no catch-up from rest)."""
+        if not isinstance(self.controller, FollowerController):
+            raise ValueError(f"Car {self.car_id!r}: only a follower can be restarted")
+        if self._t0 is not None:
+            raise ValueError("Car.restart_at after start")
+        if not all(map(math.isfinite, (t0_s, x_m, y_m, theta_rad))):
+            raise ValueError("Car.restart_at: t0_s and the pose must be finite")
+        self.plant = Plant(InitialState(float(x_m), float(y_m), float(theta_rad), 0.0),
+                           self.cfg.limits)
+        self._t0 = self._t = float(t0_s)
+        self._t_meas = math.nan
+        self.controller.start_at_rest(float(t0_s), float(theta_rad))
+        self._engaged = True
+
     @property
     def started(self) -> bool:
         """True after :meth:`start`."""
@@ -203,6 +221,13 @@ class Car:
         if self.history is None:
             raise ValueError(f"Car {self.car_id!r}: a leader does not receive samples")
         return self.history.insert(sample)
+
+    def predecessor_alive(self, alive: bool) -> None:
+        """The predecessor's process vanished (False: rest at once, ``agents/follower.py``
+        ``predecessor_lost``) or is back (True). Followers only; ignored by a leader."""
+        ctl = self.controller
+        if isinstance(ctl, FollowerController):
+            ctl.predecessor_back() if alive else ctl.predecessor_lost()
 
     # ----------------------------------------------------------------------------- tick
     def tick(self, t_s: float, dt_s: float, substeps: int = 1) -> TickRecord:

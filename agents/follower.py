@@ -160,6 +160,18 @@ class FollowerController:
         self._b_prev = np.zeros(2)
         self._dir = (1.0, 0.0)  # unit direction of the last M (heading estimate)
         self._zero2 = np.zeros(2)
+        self._lost = False  # the predecessor's liveliness token is gone (predecessor_lost)
+
+    def predecessor_lost(self) -> None:
+        """The predecessor's process is gone (its liveliness token vanished): from the next
+        tick on the reference counts as not fresh and the car rests at once (no coast, no wait
+        for the stale timeout) until :meth:`predecessor_back`."""
+        self._lost = True
+
+    def predecessor_back(self) -> None:
+        """The predecessor's token is back: the usual freshness rules apply again (the old
+        incarnation's samples end before the gap, so only new samples make it fresh)."""
+        self._lost = False
 
     @property
     def started(self) -> bool:
@@ -190,6 +202,19 @@ class FollowerController:
         self._tc = float(t_s)
         self._t_prev = None
         self.mode = MODE_TRACK
+
+    def start_at_rest(self, t_s: float, heading_rad: float) -> None:
+        """Engage a restarted car standing still (``agents.car.Car.restart_at``): the safe stop
+        at speed 0 with the given heading; the first fresh reference resumes it through the
+        catch-up from rest (``_resume``), as after a long outage."""
+        if not (math.isfinite(t_s) and math.isfinite(heading_rad)):
+            raise ValueError("FollowerController.start_at_rest: t_s and heading must be finite")
+        self.observer.reset(np.zeros(2), np.zeros(2))
+        self._stop.enter(0.0, heading_rad)
+        self._dir = (math.cos(heading_rad), math.sin(heading_rad))
+        self._tc = float(t_s)
+        self._t_prev = None
+        self.mode = MODE_REST
 
     def _set_dir(self, vx: float, vy: float) -> None:
         s = math.hypot(vx, vy)
@@ -231,20 +256,24 @@ class FollowerController:
         self._t_prev = float(t_s)
         # 2. Mode (policy: module docstring and agents/outage.py).
         g = self.guards
-        fresh = ref.valid and not ref.stale
+        fresh = ref.valid and not ref.stale and not self._lost
         held = ref.stale and ref.stale_for_s > ref.extrapolated_s
         if fresh:
             self._newest = None
         else:
             newest = ref.t_query_s - ref.stale_for_s
             if self._newest is None or newest > self._newest:
+                if self._newest is not None:  # samples still arrive: a slow link, no outage
+                    self._s_fresh = math.inf
                 self._newest = newest
                 self._t_advanced = float(t_s)
         if self._stop.active:
-            if not fresh:
+            # Resume only on a reference inside the samples: a query before the oldest sample
+            # (a restarted car's first samples) is a backward extrapolation, not fresh data.
+            if not fresh or ref.extrapolated_s > 0.0:
                 return self._stop_tick(y, ref, dt_s)
             self._resume(t_s, y, ref)
-        elif not fresh and (not ref.valid or ref.stale_for_s > self._timeout or (
+        elif not fresh and (self._lost or not ref.valid or ref.stale_for_s > self._timeout or (
                 held and t_s - self._t_advanced > 0.5 * self._horizon)):
             vx, vy = self._v_own  # the car's own velocity: its speed and heading
             s0 = math.hypot(vx, vy)
@@ -302,6 +331,13 @@ class FollowerController:
         ty = ay + fy
         u = u_from_flat(vx, vy, s, tx, ty)
         w = float(u[1])
+        if not fresh and math.isfinite(self._s_fresh) and u[0] > 0.0:
+            # Outage, before the stop: never speed up on the extrapolated reference (the
+            # quadratic extrapolation of a circle would, by 0.15 %): a <= 0, so the true speed
+            # never exceeds its value at the last fresh tick; b is the flat acceleration applied.
+            u[0] = 0.0
+            dx, dy = vx / s, vy / s
+            ax, ay = -s * w * dy, s * w * dx
         if not held:  # held, the observer's e2 is relative to a point that just stopped moving
             self._v_own = (e2x + rdpx, e2y + rdpy)  # own velocity: the reference's true rate
             self._stop.observe_command(s, w, dt_s)
@@ -341,7 +377,7 @@ class FollowerController:
     def _stop_tick(self, y: np.ndarray, ref: DelayedReference, dt_s: float) -> ControlOutput:
         """One tick of the safe stop: coast (mode 1) until the timeout, then rest (mode 2)."""
         stop = self._stop
-        resting = (not ref.valid) or ref.stale_for_s > self._timeout
+        resting = self._lost or (not ref.valid) or ref.stale_for_s > self._timeout
         if resting and self.mode != MODE_REST:
             self.guards.rest_entries += 1
         self.mode = MODE_REST if resting else MODE_STALE

@@ -44,6 +44,7 @@ from typing import Protocol
 import numpy as np
 
 from agents.car import TELEMETRY_COLUMNS, Car
+from agents.computer_faults import ComputerFault, Computers
 from agents.config import CarConfig, SimConfig, preroll_s
 from agents.delayed_reference import PositionSample
 from agents.formation_graph import FormationGraph
@@ -119,7 +120,8 @@ def default_preroll_s(cfg: SimConfig) -> float:
     return preroll_s(cfg)
 
 
-def simulate(cfg: SimConfig, links: Mapping[tuple[str, str], Link] | None = None) -> SimResult:
+def simulate(cfg: SimConfig, links: Mapping[tuple[str, str], Link] | None = None,
+             faults: Sequence[ComputerFault] = ()) -> SimResult:
     """Run a whole formation in simulated time.
 
     Parameters
@@ -128,6 +130,8 @@ def simulate(cfg: SimConfig, links: Mapping[tuple[str, str], Link] | None = None
         Cars, reference, timing and master seed.
     links : mapping (src_id, dst_id) -> Link, optional
         Link of each (predecessor, follower) pair; missing pairs get an :class:`IdealLink`.
+    faults : computer faults (kill, pause, restart; ``agents/computer_faults.py``). A car
+        whose computer is down has no telemetry rows for those ticks.
 
     Returns
     -------
@@ -174,6 +178,10 @@ def simulate(cfg: SimConfig, links: Mapping[tuple[str, str], Link] | None = None
         car.car_id: [] for car in cars
     }
     seqs = {car.car_id: 0 for car in cars}
+    computers = Computers(faults, followers_of, lambda cid: Car(
+        next(c for c in cfg.cars if c.car_id == cid), None, sensor_rng(cfg, cid))) if faults \
+        else None
+    incarnation = computers.incarnation if computers is not None else {}
     counter = [0]
 
     def publish(src: Car, t_src: float, y: np.ndarray) -> None:
@@ -192,7 +200,8 @@ def simulate(cfg: SimConfig, links: Mapping[tuple[str, str], Link] | None = None
                     raise ValueError(f"link {key} returned an invalid delay {d!r}")
                 row = log.add(seq, t_src, t_src, d, duplicate=n > 0)
                 due = t_src + d
-                sample = PositionSample(seq, t_src, due, float(y[0]), float(y[1]))
+                sample = PositionSample(seq, t_src, due, float(y[0]), float(y[1]),
+                                        incarnation.get(src.car_id, 0))
                 counter[0] += 1
                 heapq.heappush(inbox[dst], (due, counter[0], sample, key, row))
 
@@ -220,10 +229,19 @@ def simulate(cfg: SimConfig, links: Mapping[tuple[str, str], Link] | None = None
     rows = {car.car_id: np.empty((n_ticks, ncol)) for car in cars}
     next_pub = 0  # index j of the next publish instant j / f_pub
     substeps = int(tm.rk4_substeps)
+    kept = {car.car_id: np.ones(n_ticks, dtype=bool) for car in cars}
     for k in range(n_ticks):
         t = k * dt
         due_pub = next_pub / f_pub <= t + 1e-9
+        if computers is not None:
+            for cid in computers.update(t, cars):  # a restart: new computer, new sequence
+                seqs[cid] = 0
+                inbox[cid].clear()  # the new process subscribes anew
+                by_id[cid] = next(c for c in cars if c.car_id == cid)
         for car in cars:
+            if computers is not None and not computers.running(car.car_id):
+                kept[car.car_id][k] = False
+                continue
             deliver(car, t)
             rec = car.tick(t, dt, substeps)
             rows[car.car_id][k] = rec.row()
@@ -233,7 +251,7 @@ def simulate(cfg: SimConfig, links: Mapping[tuple[str, str], Link] | None = None
             next_pub = int(math.floor(t * f_pub + 1e-9)) + 1
 
     telemetry = {
-        cid: {name: arr[:, i].copy() for i, name in enumerate(TELEMETRY_COLUMNS)}
+        cid: {name: arr[kept[cid], i] for i, name in enumerate(TELEMETRY_COLUMNS)}
         for cid, arr in rows.items()
     }
     for table in telemetry.values():

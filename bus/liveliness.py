@@ -156,3 +156,42 @@ class LivelinessWatcher:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+class PredecessorWatch:
+    """The liveliness of one car's predecessor, checked by the control loop every tick.
+
+    Shares a `LivelinessWatcher` (the supervisor check polls it too): it looks at the events
+    appended since its last call, whoever polled them, in order. A DELETE of the predecessor
+    (its process was killed, or this car lost its router: every token vanishes then) and a PUT
+    (it is back: restarted, or the router returned) are handed to `on_change(alive, event)`.
+
+    Detection latency: Zenoh delivers a SIGKILLed peer's DELETE when the kernel closes its
+    socket (1.5-3 ms on loopback, peer mode with a direct link); a hung process's only when its
+    transport lease expires (``lease_ms``, ~0.9 s by default). The control loop sees the event
+    at its next tick (+ one control period at most).
+    """
+
+    def __init__(self, watcher: LivelinessWatcher, pred_id: str,
+                 on_change: Callable[[bool, LivelinessEvent], None]) -> None:
+        self._watcher = watcher
+        self._pred = pred_id
+        self._on_change = on_change
+        self._seen = len(watcher.events)
+        self.lost_events = 0
+
+    def check(self) -> None:
+        """Poll the watcher and hand over the predecessor's new events (never blocks)."""
+        w = self._watcher
+        w.poll()
+        events = w.events
+        n = len(events)
+        if n == self._seen:
+            return
+        new, self._seen = events[self._seen:n], n
+        for ev in new:
+            if ev.car_id == self._pred:
+                if not ev.alive:
+                    self.lost_events += 1
+                self._on_change(ev.alive, ev)
+

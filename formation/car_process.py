@@ -62,7 +62,7 @@ from bus.config import BusSettings
 from bus.encodings import CAR_REPORT, TABLE_CHUNK, encoding
 from bus.impairment import LinkImpairment
 from bus.keys import RunKeys
-from bus.liveliness import LivelinessWatcher, declare_car_token
+from bus.liveliness import LivelinessEvent, LivelinessWatcher, PredecessorWatch, declare_car_token
 from bus.messages import Control, PoseSample, new_incarnation
 from bus.session import StopFlag, install_signal_handlers, open_session, undeclare_quietly
 from bus.subscription import (
@@ -199,6 +199,7 @@ class CarProcess:
         self.incarnation = new_incarnation()  # this process's run of the car (bus/messages.py)
         self.ignored_starts = 0
         self.frozen_skipped = 0  # ticks skipped after a freeze (formation/rt_loop.py)
+        self.epoch_unix_s = math.nan  # run-clock 0 (UNIX s), once the start message came
         self._t_created = time.monotonic()
 
     # ------------------------------------------------------------------ bus objects
@@ -216,7 +217,11 @@ class CarProcess:
             reliability=zenoh.Reliability.RELIABLE, encoding=encoding(TABLE_CHUNK),
         )
         self.pose_sub: PoseSubscriber | None = None
-        self.watcher = LivelinessWatcher(s, k) if self.supervised else None
+        follower = self.cfg.role == "follower"
+        real = self.clock_mode == "real"
+        self.watcher = LivelinessWatcher(s, k) if self.supervised or (follower and real) else None
+        self.pred_watch = (PredecessorWatch(self.watcher, str(self.cfg.follows), self._pred_alive)
+                           if follower and real and self.watcher is not None else None)
         if self.clock_mode == "virtual":
             self._declare_virtual()
             return
@@ -381,7 +386,7 @@ class CarProcess:
 
     def _check_supervisor(self) -> None:
         w = self.watcher
-        if w is None:
+        if w is None or not self.supervised:
             return
         w.poll()
         if LAUNCHER_ID in w.alive:
@@ -400,11 +405,23 @@ class CarProcess:
                 log.info("car %s: stop requested", self.car_id)
                 self.stop.set()
 
+    def _pred_alive(self, alive: bool, ev: LivelinessEvent) -> None:
+        """The predecessor's liveliness token vanished or came back (`PredecessorWatch`)."""
+        self.car.predecessor_alive(alive)
+        t_ev = ev.t_unix_s - self.epoch_unix_s if math.isfinite(self.epoch_unix_s) else math.nan
+        what = "back (token declared)" if alive else "lost (token gone): resting now"
+        (log.info if alive else log.warning)(
+            "car %s: predecessor %s %s; event at t = %.4f s, tick t = %.4f s", self.car_id,
+            self.cfg.follows, what, t_ev, self.t_last)
+
     def receive(self, t_tick_s: float, t_arrival_s: float) -> None:
         """Take the bus's samples (stamped t_arrival_s); insert the copies due at t_tick_s."""
         sub = self.pose_sub
         if sub is None:
             return
+        self.t_last = t_tick_s
+        if self.pred_watch is not None:
+            self.pred_watch.check()
         for r in sub.drain(t_tick_s, t_arrival_s):
             self.car.receive(PositionSample(r.seq, r.t_source_s, r.t_receive_s, r.x_m, r.y_m,
                                             r.pose.incarnation))
@@ -439,6 +456,8 @@ class CarProcess:
                 warm_up(self.cfg, self.sim)
             freeze_startup(os.environ)
             clock = self._wait_for_start()
+            if clock is not None:
+                self.epoch_unix_s = clock.epoch_unix_s
             if clock is None:
                 self._report("stopped", final=True, message="stopped before start")
                 return EXIT_OK

@@ -24,11 +24,16 @@ What each kind means, and who applies it:
   and ``agents.car.Car.tick`` first integrates the plant over the frozen interval with the held
   input (zero-order hold) before it measures and controls again (its timing table counts the
   missed deadlines). Its followers notice through the stale policy.
-- ``restart``: accepted by the schema but not applied in this version: ``formation run`` refuses
-  a scenario with a restart fault (exit 2, nothing started). See the closing note of issue 10.
+- ``restart``: SIGKILL at at_s; at until_s a new process of the car starts where the old one
+  died, at speed 0, with a new incarnation, and rejoins (followers only; the leader's law has no
+  catch-up from rest: refused).
 
-Under ``--inprocess`` only ``partition`` applies; a scenario with another kind is refused (exit
-2) rather than run without its faults.
+A killed predecessor is noticed by its followers from its liveliness token (``bus.liveliness.
+PredecessorWatch``): they rest at once instead of waiting for the stale timeout.
+
+Under ``--inprocess`` the computer faults (kill, pause, restart) are applied by the harness
+(``agents/computer_faults.py``, same meanings; a kill is told to the followers at once, the
+equivalent of the token) and partitions by the links.
 
 Ground truth: ``<run>/faults.csv`` with one row per action: ``car, kind, action`` (``partition``,
 ``kill``, ``stop``, ``cont``), ``t_planned_s`` (the schedule), ``t_applied_s`` (run clock when
@@ -51,8 +56,7 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 FAULT_KINDS = ("kill", "pause", "partition", "restart")
 FAULTS_CSV = "faults.csv"
 FAULT_COLUMNS: tuple[str, ...] = ("car", "kind", "action", "t_planned_s", "t_applied_s", "pid")
-INPROCESS_KINDS = frozenset({"partition"})
-NOT_APPLIED_KINDS = frozenset({"restart"})
+COMPUTER_KINDS = frozenset({"kill", "pause", "restart"})  # faults of the car's computer
 
 
 class FaultSection(BaseModel):
@@ -154,16 +158,44 @@ def killed_cars(faults: Iterable[FaultSection]) -> frozenset[str]:
     return frozenset(f.car for f in faults if f.kind in ("kill", "restart"))
 
 
-def unsupported(faults: Iterable[FaultSection], inprocess: bool) -> list[str]:
-    """Human-readable reasons why a run cannot apply these faults (empty: it can)."""
+def unsupported(faults: Iterable[FaultSection], inprocess: bool,
+                leader: str | None = None) -> list[str]:
+    """Human-readable reasons why a run cannot apply these faults (empty: it can). Every kind
+    applies in both modes; a restart of the leader is refused (its law has no catch-up from
+    rest: ``agents.car.Car.restart_at``)."""
     out = []
     for i, f in enumerate(faults):
-        if f.kind in NOT_APPLIED_KINDS:
-            out.append(f"faults[{i}].kind: {f.kind!r} is not applied in this version")
-        elif inprocess and f.kind not in INPROCESS_KINDS:
-            out.append(f"faults[{i}].kind: {f.kind!r} has no --inprocess equivalent here "
-                       "(only 'partition'); run it distributed")
+        if f.kind == "restart" and not inprocess:
+            out.append(f"faults[{i}].kind: a distributed 'restart' is not applied in this "
+                       "version (use --inprocess)")
+        elif f.kind == "restart" and f.car == leader:
+            out.append(f"faults[{i}].car: a restart of the leader {f.car!r} is not supported "
+                       "(it has no catch-up from rest); restart a follower, or kill the leader")
     return out
+
+
+def computer_faults(faults: Iterable[FaultSection]) -> list[Any]:
+    """The kill, pause and restart faults as ``agents.computer_faults.ComputerFault`` (the
+    ``--inprocess`` equivalent, applied by ``agents.harness.simulate``)."""
+    from agents.computer_faults import ComputerFault
+
+    return [ComputerFault(f.car, f.kind, float(f.at_s), f.until_s)  # type: ignore[arg-type]
+            for f in faults if f.kind in COMPUTER_KINDS]
+
+
+def inprocess_rows(faults: Iterable[FaultSection], control_rate_hz: float) -> list[dict[str, Any]]:
+    """faults.csv rows of a ``--inprocess`` run: partitions at their planned times, computer
+    faults at the first control tick at or after them (where the harness applies them)."""
+    faults = list(faults)
+    rows = planned_rows(faults)
+    acts = {"kill": ("kill",), "pause": ("stop", "cont"), "restart": ("kill", "restart")}
+    for f in faults:
+        if f.kind in COMPUTER_KINDS:
+            for action, t in zip(acts[f.kind], (f.at_s, f.until_s), strict=False):
+                t_tick = math.ceil(float(t) * control_rate_hz - 1e-9) / control_rate_hz
+                rows.append({"car": f.car, "kind": f.kind, "action": action,
+                             "t_planned_s": t, "t_applied_s": t_tick, "pid": ""})
+    return rows
 
 
 def planned_rows(faults: Iterable[FaultSection]) -> list[dict[str, Any]]:
@@ -188,6 +220,35 @@ def write_faults_csv(path: Path, rows: Iterable[Mapping[str, Any]]) -> Path:
                         "" if r["t_applied_s"] is None else f"{float(r['t_applied_s']):.17g}",
                         r["pid"]])
     return path
+
+
+class FaultClock:
+    """The run clock as the launcher sees it: ``time.time() - epoch`` (s), the epoch taken from
+    the recorder's start message on the control key (NaN until one came). Exact to the wall
+    clock's resolution, unlike the car reports (sent every 0.5 s, drained every 50 ms)."""
+
+    def __init__(self, session: Any, control_key: str, run_id: str) -> None:
+        from bus.messages import Control
+        from bus.subscription import MessageSubscriber
+
+        self._sub = MessageSubscriber(session, control_key, Control, fifo_capacity=64)
+        self._run_id = run_id
+        self.epoch_unix_s = math.nan
+
+    def now(self) -> float:
+        """Run-clock seconds now (NaN before the start message)."""
+        import time
+
+        if not math.isfinite(self.epoch_unix_s):
+            for msg in self._sub.drain():
+                c = msg.message
+                if c.run_id == self._run_id and c.kind == "start" and c.epoch_unix_s is not None:
+                    self.epoch_unix_s = float(c.epoch_unix_s)
+        return time.time() - self.epoch_unix_s
+
+    def close(self) -> None:
+        """Undeclare the subscription."""
+        self._sub.close()
 
 
 class FaultRunner:
@@ -225,6 +286,10 @@ class FaultRunner:
     def pending(self) -> bool:
         """True while some action is still to come."""
         return bool(self._todo)
+
+    def next_due_s(self) -> float:
+        """Run-clock time of the next action, s (inf when none is left)."""
+        return self._todo[0][0] if self._todo else math.inf
 
     def poll(self, t_run_s: float) -> list[str]:
         """Apply every action due by t_run_s (s); return short descriptions of what was done."""

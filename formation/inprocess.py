@@ -27,7 +27,7 @@ from agents.config import SimConfig
 from agents.harness import SimResult, simulate
 from bus.impairment import LinkImpairment
 from formation.chain_metrics import cut_at_divergence
-from formation.faults import FAULTS_CSV, planned_rows, write_faults_csv
+from formation.faults import FAULTS_CSV, computer_faults, inprocess_rows, write_faults_csv
 from formation.metrics import compute_metrics, error_series, with_error_columns
 from formation.rundir import RunDirectory, default_run_path
 from formation.scenario import Scenario, load_scenario
@@ -111,10 +111,11 @@ def run_inprocess(
         resolved["scenario"]["duration_s"] = cfg.timing.duration_s
     run.write_resolved(resolved)
 
-    if scn.faults:  # partitions act through the links; faults.csv is their ground truth
-        write_faults_csv(run.path / FAULTS_CSV, planned_rows(scn.faults))
+    if scn.faults:  # partitions through the links, the rest in the harness (faults.py)
+        write_faults_csv(run.path / FAULTS_CSV,
+                         inprocess_rows(scn.faults, cfg.timing.control_rate_hz))
     t0 = time.perf_counter()
-    result = simulate(cfg, build_links(scn))
+    result = simulate(cfg, build_links(scn), computer_faults(scn.faults))
     t1 = time.perf_counter()
     metrics = write_result(run, result)
     from formation.recording import record_tables

@@ -47,7 +47,7 @@ from bus.session import (
     undeclare_quietly,
 )
 from formation.car_process import ENV_RUN_ID, LAUNCHER_ID
-from formation.faults import FaultRunner, unsupported
+from formation.faults import FaultClock, FaultRunner, unsupported
 from formation.realtime import check_realtime
 from formation.recorder import EXIT_INCOMPLETE
 from formation.rundir import RunDirectory, default_run_path, read_json, write_json
@@ -104,8 +104,7 @@ class Launcher:
         self.children: list[Child] = []
         self.reports: dict[str, CarReport] = {}
         self._faults: FaultRunner | None = None
-        self._t_run = math.nan  # run clock (s): the newest car report ...
-        self._t_run_mono = math.nan  # ... and time.monotonic() when it arrived
+        self._fault_clock: FaultClock | None = None
         self.secure_pki: Path | None = None  # secure profile (formation.secure): its PKI
         self.child_env: dict[str, str] = {}
 
@@ -249,11 +248,15 @@ class Launcher:
             self._faults = FaultRunner(self.scenario.faults, {
                 c.name[4:]: c.pid for c in self.children if c.name.startswith("car-")},
                 self.rundir.path) if self.scenario.faults else None
+            self._fault_clock = (FaultClock(session, self.keys.control(), self.run_id)
+                                 if self._faults is not None else None)
             try:
                 code = self._monitor(stop, status, session)
             finally:
                 if self._faults is not None:
                     self._faults.finish()
+                if self._fault_clock is not None:
+                    self._fault_clock.close()
                 undeclare_quietly(status, token)
         except KeyboardInterrupt:  # the second Ctrl-C: no more waiting
             self._error("interrupted again: ending every process now; the tables are kept, "
@@ -301,16 +304,13 @@ class Launcher:
                 self._say(f"stopping on signal {signal.Signals(signum).name}; keeping the data")
                 self._stop_children(session)
                 return EXIT_INTERRUPTED.get(signal.Signals(signum), 130)
+            nap = 0.05
             if self._faults is not None and self._faults.pending:
-                # Run clock: the newest car report (t_s, sent every 0.5 s) plus the time since.
-                t_rep = max((r.t_s for r in self.reports.values() if math.isfinite(r.t_s)
-                             and r.state not in ("waiting", "preroll")), default=math.nan)
-                if math.isfinite(t_rep) and t_rep != self._t_run:
-                    self._t_run, self._t_run_mono = t_rep, time.monotonic()
-                if math.isfinite(self._t_run):
-                    t_now = self._t_run + time.monotonic() - self._t_run_mono
+                t_now = self._fault_clock.now()  # type: ignore[union-attr]
+                if math.isfinite(t_now):  # run clock from the start message's epoch
                     for line in self._faults.poll(t_now):
                         self._say(line)
+                    nap = min(nap, max(0.001, self._faults.next_due_s() - t_now))
             killed = self._faults.killed if self._faults is not None else set()
             crashed = [
                 c for c in self.children
@@ -340,7 +340,7 @@ class Launcher:
             if now >= next_progress:
                 self._say(self._progress_line())
                 next_progress = now + PROGRESS_S
-            time.sleep(0.05)
+            time.sleep(nap)
 
     # ------------------------------------------------------------------ output
     def _say(self, text: str) -> None:
@@ -434,7 +434,8 @@ def cli_run(args: argparse.Namespace) -> int:
         print(exc, file=sys.stderr)
         return 2
     out = Path(args.out) if args.out else default_run_path(scenario.name)
-    bad_faults = unsupported(scenario.faults, bool(args.inprocess))  # formation/faults.py
+    bad_faults = unsupported(scenario.faults, bool(args.inprocess),  # formation/faults.py
+                             leader=scenario.chain_order()[0])
     if bad_faults:
         print("\n".join(f"{path}: {m}" for m in bad_faults), file=sys.stderr)
         return 2

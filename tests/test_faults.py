@@ -103,15 +103,79 @@ def test_leader_killed_distributed_follower_comes_to_rest(tmp_path):
     assert rc == 0, text[-3000:]
     rows = list(csv.DictReader(open(out / "faults.csv", encoding="utf-8")))
     (kill,) = [x for x in rows if x["action"] == "kill"]
-    assert abs(float(kill["t_applied_s"]) - 20.0) < 0.2 and kill["pid"]
+    t_kill = float(kill["t_applied_s"])
+    assert abs(t_kill - 20.0) < 0.2 and kill["pid"]
     metrics = json.loads((out / "metrics.json").read_text())
     f1 = metrics["cars"]["F1"]
     (r,) = f1["recoveries"]
-    print(f"\nleader killed at 20 s: {r}, final speed {f1['final_speed_mps']}")
-    assert r["returned_s"] is None and r["detected_s"] is not None
     tel = read_table(out / "cars" / "F1.parquet")
-    assert float(np.min(tel["v_mps"])) >= 0.0  # no reversal
+    t, mode, v = tel["t_s"], tel["mode"], tel["v_mps"]
+    # Ground truth: the kill time of faults.csv; the first tick after it not tracking, from the
+    # telemetry (the follower still had 0.5 s of valid delayed reference: only the liveliness
+    # token can tell it this early), and the log line that says when it noticed.
+    i_det = int(np.nonzero((t >= t_kill) & (mode != 0))[0][0])
+    print(f"\nleader killed at {t_kill:.4f} s: detected at {t[i_det]:.4f} s "
+          f"(+{1e3 * (t[i_det] - t_kill):.1f} ms), {r}, final speed {f1['final_speed_mps']}")
+    assert 0.0 <= t[i_det] - t_kill <= 0.1
+    assert mode[i_det] == 2  # rest at once, no coast until the stale timeout
+    assert r["returned_s"] is None and r["detected_s"] == pytest.approx(t[i_det])
+    log_text = (out / "log" / "car-F1.log").read_text(encoding="utf-8")
+    assert "predecessor L lost (token gone)" in log_text
+    assert float(np.min(v)) >= 0.0  # no reversal
+    assert float(np.max(v[i_det:])) <= float(v[i_det])  # never faster than when it noticed
     assert f1["final_speed_mps"] <= 0.05
+
+
+T_DELAY = 0.5  # the paper scenario's delay T, s
+
+
+def _ground_truth_recovery(out: Path, t_lost: float) -> dict[str, float]:
+    """One loss of L -> F1 judged from ground truth only: the link table (samples delivered),
+    both cars' true states (telemetry) and F1's mode column; no metrics.json figure is used.
+
+    Returns the return time (first sample delivered after the gap), the detection tick, the
+    speed there, the largest speed from there to the resume, the smallest speed of the run and
+    the time from the return until |p_F1(t) - p_L(t - T)| stays below 1 mm.
+    """
+    link = read_table(out / "links" / "L__F1.parquet")
+    src = np.sort(np.asarray(link["t_source_s"])[np.asarray(link["dropped"]) == 0])
+    t_back = float(src[src > t_lost + 0.5][0])
+    F, L = read_table(out / "cars" / "F1.parquet"), read_table(out / "cars" / "L.parquet")
+    t, v, mode = F["t_s"], F["v_mps"], F["mode"]
+    e = np.hypot(F["x_m"] - np.interp(t - T_DELAY, L["t_s"], L["x_m"]),
+                 F["y_m"] - np.interp(t - T_DELAY, L["t_s"], L["y_m"]))
+    i_det = int(np.nonzero((t >= t_lost) & (mode != 0))[0][0])
+    i_res = i_det + int(np.nonzero(mode[i_det:] == 0)[0][0])
+    # the window of this event ends 10 s after the return (the next fault comes later)
+    win = (t >= t_back) & (t <= t_back + 10.5)
+    above = np.nonzero(win & (e >= 1e-3))[0]
+    t_1mm = float(t[above[-1] + 1] - t_back) if above.size else 0.0
+    return {"t_back": t_back, "t_det": float(t[i_det]), "v_det": float(v[i_det]),
+            "v_stop_max": float(np.max(v[i_det:i_res])), "v_min": float(np.min(v)),
+            "t_1mm": t_1mm, "e_end": float(e[np.nonzero(win)[0][-1]])}
+
+
+def _assert_safe_recovery(g: dict[str, float]) -> None:
+    assert g["v_min"] >= 0.0  # no reversal
+    assert g["v_stop_max"] <= g["v_det"]  # never faster in the stop than when it noticed
+    assert 0.0 < g["t_1mm"] <= 10.0 and g["e_end"] < 1e-3
+
+
+@pytest.mark.slow
+@pytest.mark.integration
+def test_outages_1_3_10s_distributed(tmp_path):
+    # One distributed run, three outages of the link L -> F1 at the paper's speed (on the
+    # circle), each followed by more than 10 s of tracking.
+    windows = [(20.0, 21.0), (32.0, 35.0), (46.0, 56.0)]
+    text = "[[links]]\nfrom = \"L\"\nto = \"F1\"\n[links.impairment]\noutages = [" + ", ".join(
+        f"[{a}, {b}]" for a, b in windows) + "]\n"
+    rc, out, log_text = _distributed(tmp_path, text, duration_s=67.0)
+    assert rc == 0, log_text[-3000:]
+    for a, b in windows:
+        g = _ground_truth_recovery(out, a - 0.05)
+        print(f"\noutage {b - a:.0f} s distributed: {g}")
+        assert abs(g["t_back"] - b) < 0.05  # the impairment's window, applied on the source time
+        _assert_safe_recovery(g)
 
 
 @pytest.mark.slow
@@ -123,11 +187,8 @@ def test_leader_paused_3s_distributed(tmp_path):
     assert rc == 0, text[-3000:]
     rows = list(csv.DictReader(open(out / "faults.csv", encoding="utf-8")))
     assert [x["action"] for x in rows] == ["stop", "cont"]
-    metrics = json.loads((out / "metrics.json").read_text())
-    f1 = metrics["cars"]["F1"]
-    print(f"\nleader paused 3 s: {f1['recoveries']}")
-    (r,) = [x for x in f1["recoveries"] if abs(x["lost_s"] - 20.0) < 0.2]
-    assert r["returned_s"] is not None and r["time_to_1mm_s"] is not None
-    assert r["time_to_1mm_s"] <= 10.0
-    tel = read_table(out / "cars" / "F1.parquet")
-    assert float(np.min(tel["v_mps"])) >= 0.0
+    t_stop, t_cont = (float(x["t_applied_s"]) for x in rows)
+    g = _ground_truth_recovery(out, t_stop - 0.05)
+    print(f"\nleader paused 3 s distributed: {g}")
+    assert t_cont <= g["t_back"] < t_cont + 0.5  # samples resume once the leader runs again
+    _assert_safe_recovery(g)

@@ -73,12 +73,13 @@ def test_outage_at_paper_speed(outage_s):
           f"min speed {v.min():.2e} m/s, max error {e[t > T_LOST].max():.3f} m, "
           f"time to 1 mm {t_1mm:.2f} s, final error {e[-1]:.2e} m, guards {g}")
     assert v.min() >= 0.0  # no reversal (no speed floor is set: the plant could reverse)
-    # The law on the quadratic extrapolation (0.1 s) speeds the car up by 0.15 % on the circle;
-    # the stop takes that back first, at rest_decel (< 10 ms), then never exceeds v_fresh.
-    assert v_stop_max <= v_fresh * 1.002
-    settled = stop & (t >= t[stop][0] + 0.01)
-    assert float(v[settled].max()) <= v_fresh + 1e-9
-    assert float(v[mode == MODE_REST].max()) <= v_fresh + 1e-9
+    # From the first tick that is not tracking (the fault noticed) to the resume, the true
+    # speed never exceeds its value at that tick: exactly, no tolerance (the law's quadratic
+    # extrapolation of the circle would speed the car up by 0.15 %; a is clipped at 0 there).
+    i_det = int(np.nonzero((t > T_LOST) & (mode != MODE_TRACK))[0][0])
+    i_res = i_det + int(np.nonzero(mode[i_det:] == MODE_TRACK)[0][0])
+    assert float(v[i_det:i_res].max()) <= float(v[i_det])
+    assert float(v[i_det]) <= v_fresh + 1e-3 * 1e-3  # one 1 ms tick at |a| <= 1e-3 m/s^2
     assert np.all(np.diff(v[stop]) <= 1e-9)  # never speeds up while stopped
     assert 0.0 < t_1mm <= 10.0
     assert e[-1] < 1e-4
