@@ -52,6 +52,13 @@ The mode is decided at the start of each tick from the ``DelayedReference`` of t
   outage): the
   law runs on the held point with reference rate 0 in v_hat (held, the point does not move
   between samples).
+- In mode 1 with the law running, its tangential acceleration is clipped at a <= 0 (the speed
+  never exceeds its value when the loss was noticed; the quadratic extrapolation of a circle
+  would add 0.15 %), except within the staleness the link has recently shown and recovered from
+  (late samples, remembered for ``LATE_MEMORY_S``) and on a slow link whose held reference still
+  advances.
+- The predecessor's liveliness token gone (``predecessor_lost``): not fresh whatever the
+  history holds; the safe stop is entered at once, directly in rest (mode 2).
 - Safe stop (``agents.outage.SafeStop``), entered once the reference is held and its newest sample
   has not advanced for half of ``max_extrapolation_s``, timed out, or absent: the law is disengaged
   and the car keeps its current path (heading and curvature at the entry), dead-reckoned from its
@@ -103,6 +110,7 @@ from agents.outage import REST_TAU_S, CatchUp, SafeStop
 
 __all__ = ["REST_TAU_S", "FollowerController"]
 _TINY_SPEED = 1e-12  # m/s: below this a velocity has no usable direction
+LATE_MEMORY_S = 5.0  # how long a recovered staleness counts as the link's lateness, s
 
 
 class FollowerController:
@@ -161,6 +169,9 @@ class FollowerController:
         self._dir = (1.0, 0.0)  # unit direction of the last M (heading estimate)
         self._zero2 = np.zeros(2)
         self._lost = False  # the predecessor's liveliness token is gone (predecessor_lost)
+        self._stale_peak = 0.0  # largest stale_for_s of the current stale episode, s
+        self._late_allow = 0.0  # largest staleness that ended fresh without a stop, s ...
+        self._t_late = 0.0  # ... at this tick time, s (it decays with LATE_MEMORY_S)
 
     def predecessor_lost(self) -> None:
         """The predecessor's process is gone (its liveliness token vanished): from the next
@@ -260,7 +271,13 @@ class FollowerController:
         held = ref.stale and ref.stale_for_s > ref.extrapolated_s
         if fresh:
             self._newest = None
+            if self._stale_peak > 0.0 and not self._stop.active:
+                # that staleness ended fresh: lateness of the link, remembered for a while
+                allow = self._late_allow * math.exp(-(t_s - self._t_late) / LATE_MEMORY_S)
+                self._late_allow, self._t_late = max(allow, self._stale_peak), float(t_s)
+            self._stale_peak = 0.0
         else:
+            self._stale_peak = max(self._stale_peak, ref.stale_for_s)
             newest = ref.t_query_s - ref.stale_for_s
             if self._newest is None or newest > self._newest:
                 if self._newest is not None:  # samples still arrive: a slow link, no outage
@@ -331,10 +348,14 @@ class FollowerController:
         ty = ay + fy
         u = u_from_flat(vx, vy, s, tx, ty)
         w = float(u[1])
-        if not fresh and math.isfinite(self._s_fresh) and u[0] > 0.0:
+        if (not fresh and math.isfinite(self._s_fresh) and u[0] > 0.0
+                and ref.stale_for_s
+                > self._late_allow * math.exp(-(t_s - self._t_late) / LATE_MEMORY_S)):
             # Outage, before the stop: never speed up on the extrapolated reference (the
             # quadratic extrapolation of a circle would, by 0.15 %): a <= 0, so the true speed
-            # never exceeds its value at the last fresh tick; b is the flat acceleration applied.
+            # never exceeds its value when the loss was noticed; b is the flat acceleration
+            # applied. Staleness no longer than the link has shown and recovered from before
+            # (_late_allow: late samples, not a fault) still runs the law unclipped.
             u[0] = 0.0
             dx, dy = vx / s, vy / s
             ax, ay = -s * w * dy, s * w * dx

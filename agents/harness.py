@@ -200,8 +200,9 @@ def simulate(cfg: SimConfig, links: Mapping[tuple[str, str], Link] | None = None
                     raise ValueError(f"link {key} returned an invalid delay {d!r}")
                 row = log.add(seq, t_src, t_src, d, duplicate=n > 0)
                 due = t_src + d
+                inc = incarnation.get(src.car_id, 0)  # > 0 after a restart only
                 sample = PositionSample(seq, t_src, due, float(y[0]), float(y[1]),
-                                        incarnation.get(src.car_id, 0))
+                                        *((inc,) if inc else ()))
                 counter[0] += 1
                 heapq.heappush(inbox[dst], (due, counter[0], sample, key, row))
 
