@@ -71,6 +71,7 @@ from bus.subscription import (
     PoseSubscriber,
     fifo_capacity_for,
 )
+from formation.restart import RESTART_SEQ_BASE, RestartArgs, StateFile, read_state
 from formation.rt_loop import (
     apply_rt_options,
     env_seconds,
@@ -162,6 +163,7 @@ class CarProcess:
         duration_s: float | None = None,
         epoch_wait_s: float = EPOCH_WAIT_S,
         clock_mode: ClockMode = "real",
+        restart: RestartArgs | None = None,
     ) -> None:
         self.scenario = scenario
         self.clock_mode = clock_mode
@@ -200,6 +202,10 @@ class CarProcess:
         self.ignored_starts = 0
         self.frozen_skipped = 0  # ticks skipped after a freeze (formation/rt_loop.py)
         self.epoch_unix_s = math.nan  # run-clock 0 (UNIX s), once the start message came
+        self.restart = restart or RestartArgs()  # formation/restart.py
+        self.state_file = StateFile(self.restart.state_file) if self.restart.state_file else None
+        if self.restart.number:
+            self.tables.seq = {k: self.restart.number * RESTART_SEQ_BASE for k in self.tables.seq}
         self._t_created = time.monotonic()
 
     # ------------------------------------------------------------------ bus objects
@@ -263,7 +269,8 @@ class CarProcess:
 
     def _undeclare(self) -> None:
         """Undeclare whatever `_declare` got to (it may have failed half way)."""
-        for name in ("pose_sub", "inbox", "vpub", "control", "watcher", "pose_pub"):
+        for name in ("pose_sub", "inbox", "vpub", "control", "watcher", "pose_pub",
+                     "state_file"):
             obj = getattr(self, name, None)
             if obj is not None:
                 obj.close()
@@ -418,14 +425,21 @@ class CarProcess:
         """Take the bus's samples (stamped t_arrival_s); insert the copies due at t_tick_s."""
         sub = self.pose_sub
         if sub is None:
+            self._write_state(t_tick_s)
             return
         self.t_last = t_tick_s
         if self.pred_watch is not None:
             self.pred_watch.check()
+        self._write_state(t_tick_s)
         for r in sub.drain(t_tick_s, t_arrival_s):
             self.car.receive(PositionSample(r.seq, r.t_source_s, r.t_receive_s, r.x_m, r.y_m,
                                             r.pose.incarnation))
             self._latencies.append(r.t_receive_s - r.t_source_s)
+
+    def _write_state(self, t_tick_s: float) -> None:
+        """The car body's state, for a restart (formation/restart.py); every tick."""
+        if self.state_file is not None and self.car.started:
+            self.state_file.write(t_tick_s, self.car.plant.state.tolist())
 
     def publish_pose(self, t: float, y: np.ndarray) -> None:
         """Publish the measured position y (m) with source time t (s); never raises on the
@@ -443,6 +457,33 @@ class CarProcess:
         self.pose_pub.put(sample)
         self._pose_seq += 1
 
+    def _finish(self) -> int:
+        self._flush(final=True)
+        for _ in range(FINAL_REPORT_REPEATS):  # the recorder keeps the first it gets
+            self._report("stopped", final=True)
+            time.sleep(0.07)  # also lets the reliable telemetry queue drain before closing
+        return EXIT_OK
+
+    def _run_restarted(self) -> int:
+        """A restarted process (formation/restart.py): the run clock from ``--epoch``, the car
+        standing where the old process died, the real-time loop from the next tick."""
+        r = self.restart
+        clock = RunClock(float(r.epoch_unix_s), self.clock_offset_s, self.clock_drift_ppm)
+        self.epoch_unix_s = clock.epoch_unix_s
+        t_died, x, y, th, _ = read_state(r.state_file)
+        f = self.sim.timing.control_rate_hz
+        t0 = math.floor(clock.now() * f) / f
+        if not 0.0 <= t0 < self.sim.timing.duration_s:
+            raise ValueError(f"car {self.car_id}: restart at t = {t0:.3f} s is outside the run")
+        self.car.restart_at(t0, x, y, th)
+        log.warning("car %s: restart %d at t = %.3f s from (%.4f, %.4f, %.4f) rad, the state at "
+                    "t = %.4f s", self.car_id, r.number, t0, x, y, th, t_died)
+        applied = apply_rt_options(os.environ)
+        if applied:
+            log.info("car %s: %s", self.car_id, ", ".join(applied))
+        run_realtime(self, clock)
+        return self._finish()
+
     def run(self) -> int:
         """Run the whole lifecycle; the exit code of the process."""
         try:
@@ -455,6 +496,8 @@ class CarProcess:
             if self.clock_mode == "real":
                 warm_up(self.cfg, self.sim)
             freeze_startup(os.environ)
+            if self.restart.number:
+                return self._run_restarted()
             clock = self._wait_for_start()
             if clock is not None:
                 self.epoch_unix_s = clock.epoch_unix_s
@@ -479,11 +522,7 @@ class CarProcess:
                     log.info("car %s: %s", self.car_id, ", ".join(applied))
                 if preroll_realtime(self, clock) and not self.stop.is_set():
                     run_realtime(self, clock)
-            self._flush(final=True)
-            for _ in range(FINAL_REPORT_REPEATS):  # the recorder keeps the first it gets
-                self._report("stopped", final=True)
-                time.sleep(0.07)  # also lets the reliable telemetry queue drain before closing
-            return EXIT_OK
+            return self._finish()
         except Exception as exc:
             log.exception("car %s failed", self.car_id)
             try:
@@ -511,6 +550,7 @@ def cli_car(args: argparse.Namespace) -> int:
     try:
         settings = bus_settings_for(scenario, getattr(args, "connect", None), car_id, args)
         duration = duration_override(getattr(args, "duration", None))
+        restart = RestartArgs.of(args)
         RunKeys(run_id)
     except ValueError as exc:
         print(f"formation car: {exc}")
@@ -525,6 +565,7 @@ def cli_car(args: argparse.Namespace) -> int:
             epoch_wait_s=(EPOCH_WAIT_S if getattr(args, "epoch_wait_s", None) is None
                           else float(args.epoch_wait_s)),
             clock_mode=getattr(args, "clock", None) or scenario.scenario.clock,
+            restart=restart,
         )
         try:
             return proc.run()

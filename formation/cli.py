@@ -252,6 +252,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--epoch-wait-s", metavar="S", type=float, default=None,
                    help="how long to wait for the run's epoch (s; default "
                    "formation.car_process.EPOCH_WAIT_S)")
+    p.add_argument("--state-file", metavar="PATH", default=None,
+                   help="write the car's true state every tick (for a restart fault)")
+    p.add_argument("--restart", metavar="N", type=int, default=0,
+                   help="restart N of the car: start where --state-file says "
+                   "(formation/restart.py)")
+    p.add_argument("--epoch", metavar="UNIX_S", type=float, default=None,
+                   help="the run's epoch, for a restart (no start message is waited for)")
     _run_process_args(p)
     p.set_defaults(handler=_dispatch("car"))
 

@@ -47,7 +47,7 @@ import csv
 import math
 import os
 import signal
-from collections.abc import Iterable, Iterator, Mapping, Sequence
+from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from pathlib import Path
 from typing import Any, Literal
 
@@ -165,10 +165,7 @@ def unsupported(faults: Iterable[FaultSection], inprocess: bool,
     rest: ``agents.car.Car.restart_at``)."""
     out = []
     for i, f in enumerate(faults):
-        if f.kind == "restart" and not inprocess:
-            out.append(f"faults[{i}].kind: a distributed 'restart' is not applied in this "
-                       "version (use --inprocess)")
-        elif f.kind == "restart" and f.car == leader:
+        if f.kind == "restart" and f.car == leader:
             out.append(f"faults[{i}].car: a restart of the leader {f.car!r} is not supported "
                        "(it has no catch-up from rest); restart a follower, or kill the leader")
     return out
@@ -265,9 +262,11 @@ class FaultRunner:
     """
 
     def __init__(self, faults: Sequence[FaultSection], pids: Mapping[str, int],
-                 out_dir: Path) -> None:
+                 out_dir: Path, respawn: Callable[[str, int], int] | None = None) -> None:
         self._path = Path(out_dir) / FAULTS_CSV
         self._pids = dict(pids)
+        self._respawn = respawn  # (car, restart number) -> PID of the new process
+        self.restarts: dict[str, int] = {}
         self.rows: list[dict[str, Any]] = planned_rows(faults)
         self._todo: list[tuple[float, str, str, int]] = []  # (t, car, action, signal)
         for f in faults:
@@ -276,10 +275,15 @@ class FaultRunner:
             elif f.kind == "pause":
                 self._todo.append((f.at_s, f.car, "stop", signal.SIGSTOP))
                 self._todo.append((float(f.until_s), f.car, "cont", signal.SIGCONT))  # type: ignore
+            elif f.kind == "restart":
+                self._todo.append((f.at_s, f.car, "kill", signal.SIGKILL))
+                self._todo.append((float(f.until_s), f.car, "restart", 0))  # type: ignore
         self._todo.sort()
-        self._kind = {(f.car, a): f.kind for f in faults for a in ("kill", "stop", "cont")}
+        self._kind = {(f.car, a): f.kind for f in faults
+                      for a in ("kill", "stop", "cont", "restart")}
         self._stopped: set[str] = set()
-        self.killed: set[str] = set()
+        self.killed: set[str] = set()  # cars whose process is dead by a declared fault
+        self.killed_pids: set[int] = set()  # processes ended by a declared kill (not crashes)
         write_faults_csv(self._path, self.rows)
 
     @property
@@ -297,13 +301,23 @@ class FaultRunner:
         while self._todo and self._todo[0][0] <= t_run_s:
             t_plan, car, action, sig = self._todo.pop(0)
             pid = self._pids.get(car)
-            if pid is not None and car not in self.killed:
+            if action == "restart":
+                n = self.restarts.get(car, 0) + 1
+                pid = self._respawn(car, n) if self._respawn is not None else None
+                self.restarts[car] = n
+                if pid is not None:
+                    self._pids[car] = pid
+            elif pid is not None and car not in self.killed:
                 try:
                     os.killpg(pid, sig)
+                    if sig == signal.SIGKILL:
+                        self.killed_pids.add(pid)
                 except ProcessLookupError:
                     pid = None
             if action == "kill":
                 self.killed.add(car)
+            elif action == "restart":
+                self.killed.discard(car)
             elif action == "stop":
                 self._stopped.add(car)
             else:

@@ -135,8 +135,25 @@ class Launcher:
         if self.duration_s is not None:
             common += ["--duration", repr(float(self.duration_s))]
         self._spawn("recorder", ["record", *common, "--out", str(self.rundir.path)], env)
+        self._car_args = (common, env)  # for a restart (formation/restart.py)
         for car in self.scenario.chain_order():
-            self._spawn(f"car-{car}", ["car", *common, "--car", car], env)
+            self._spawn(f"car-{car}", ["car", *common, "--car", car, *self._state_args(car)], env)
+
+    def _state_args(self, car: str) -> list[str]:
+        """``--state-file`` for a car with a declared restart (formation/restart.py)."""
+        if any(f.car == car and f.kind == "restart" for f in self.scenario.faults):
+            return ["--state-file", str(self.rundir.log_dir / f"state-{car}.bin")]
+        return []
+
+    def _respawn(self, car: str, n: int) -> int | None:
+        """Start restart n of `car` (a [[faults]] restart); its PID, None without an epoch."""
+        epoch = self._fault_clock.epoch_unix_s if self._fault_clock is not None else math.nan
+        if not math.isfinite(epoch):
+            return None
+        common, env = self._car_args
+        return self._spawn(f"car-{car}-r{n}", ["car", *common, "--car", car,
+                                               *self._state_args(car), "--restart", str(n),
+                                               "--epoch", repr(epoch)], env).pid
 
     def _stop_children(self, session: zenoh.Session | None) -> None:
         """Orderly stop: stop message, SIGTERM to cars, then the recorder finalises."""
@@ -247,7 +264,7 @@ class Launcher:
             self._start_children(connect, mode)
             self._faults = FaultRunner(self.scenario.faults, {
                 c.name[4:]: c.pid for c in self.children if c.name.startswith("car-")},
-                self.rundir.path) if self.scenario.faults else None
+                self.rundir.path, self._respawn) if self.scenario.faults else None
             self._fault_clock = (FaultClock(session, self.keys.control(), self.run_id)
                                  if self._faults is not None else None)
             try:
@@ -311,11 +328,11 @@ class Launcher:
                     for line in self._faults.poll(t_now):
                         self._say(line)
                     nap = min(nap, max(0.001, self._faults.next_due_s() - t_now))
-            killed = self._faults.killed if self._faults is not None else set()
+            killed = self._faults.killed_pids if self._faults is not None else set()
             crashed = [
                 c for c in self.children
                 if c is not recorder and c.proc.poll() not in (None, 0)
-                and c.name[4:] not in killed  # a declared kill is not a crash
+                and c.pid not in killed  # a declared kill is not a crash
             ]
             if crashed:
                 c = crashed[0]
@@ -327,7 +344,7 @@ class Launcher:
             if rc is not None:
                 cars = [c for c in self.children if c is not recorder]
                 _wait_all(cars, TERM_GRACE_S)
-                bad = [c for c in cars if c.proc.poll() != 0 and c.name[4:] not in killed]
+                bad = [c for c in cars if c.proc.poll() != 0 and c.pid not in killed]
                 if rc != 0 or bad:
                     why = ("some telemetry never arrived (metrics.json: missing_chunks)"
                            if rc == EXIT_INCOMPLETE else f"recorder exited with {rc}")

@@ -45,6 +45,7 @@ from formation.car_process import (
 )
 from formation.faults import killed_cars
 from formation.pki import RECORDER as RECORDER_IDENTITY
+from formation.restart import chunk_gaps
 from formation.rundir import RunDirectory, TableWriter
 from formation.scenario import Scenario, ScenarioError, load_scenario
 from formation.telemetry import CarReport, TableChunk, decode_chunk, decode_report
@@ -294,8 +295,8 @@ class Recorder:
 
     def _complete(self, car: str) -> bool:
         announced = self.final[car].chunks
-        for table, n in announced.items():
-            if len(self.chunks_seen.get((car, table), ())) < n:
+        for table, n in announced.items():  # per process: formation/restart.py
+            if chunk_gaps(self.chunks_seen.get((car, table), ()), n) > 0:
                 return False
         return True
 
@@ -372,9 +373,9 @@ class Recorder:
         report = self.final.get(car)
         for table in ("cars", "timing", "links"):
             seen = self.chunks_seen.get((car, table), set())
-            expected = report.chunks.get(table, 0) if report else (max(seen) + 1 if seen else 0)
-            if len(seen) < expected:
-                gaps[table] = expected - len(seen)
+            n = chunk_gaps(seen, report.chunks.get(table, 0) if report else None)
+            if n > 0:
+                gaps[table] = n
         return gaps
 
 

@@ -317,7 +317,8 @@ def run_realtime(proc: RealtimeCarProcess, clock: RunClock) -> None:
     substeps = int(tm.rk4_substeps)
     ticks_per_chunk = max(1, int(round(proc.chunk_s * f_ctrl)))
     ticks_per_report = max(1, int(round(proc.report_s * f_ctrl)))
-    proc.car.start(0.0)
+    if not proc.car.started:  # a restarted car is already started (formation/restart.py)
+        proc.car.start(0.0)
     proc.state = "running"
     with GcPauses() as pauses:
         _ticks(proc, clock, n_ticks, dt, tol, substeps, ticks_per_chunk, ticks_per_report)

@@ -192,3 +192,46 @@ def test_leader_paused_3s_distributed(tmp_path):
     print(f"\nleader paused 3 s distributed: {g}")
     assert t_cont <= g["t_back"] < t_cont + 0.5  # samples resume once the leader runs again
     _assert_safe_recovery(g)
+
+
+F2_CAR = '\n[[cars]]\nid = "F2"\nrole = "follower"\nfollows = "F1"\ndelay_s = 0.5\n'
+
+
+@pytest.mark.slow
+@pytest.mark.integration
+def test_follower_restarted_distributed_rejoins(tmp_path):
+    # L -> F1 -> F2; F1's process killed at 20 s and started again at 23 s (the launcher).
+    rc, out, text = _distributed(
+        tmp_path, F2_CAR + '[[faults]]\ncar = "F1"\nkind = "restart"\nat_s = 20.0\n'
+        'until_s = 23.0\n', duration_s=40.0)
+    assert rc == 0, text[-3000:]
+    rows = list(csv.DictReader(open(out / "faults.csv", encoding="utf-8")))
+    assert [x["action"] for x in rows] == ["kill", "restart"] and rows[1]["pid"]
+    t_kill, t_spawn = (float(x["t_applied_s"]) for x in rows)
+    F1, L, F2 = (read_table(out / "cars" / f"{c}.parquet") for c in ("F1", "L", "F2"))
+    t = F1["t_s"]
+    i = int(np.nonzero(t > t_kill)[0][0])  # the restarted process's first row
+    t_restart = float(t[i])
+    assert t_spawn <= t_restart < t_spawn + 10.0 and F1["v_mps"][i] == 0.0
+    # It stands where the old process died: the last row that reached the recorder, moved on
+    # at its speed until the kill of faults.csv (chunks of the last 0.1-0.2 s are lost with it)
+    gap = np.hypot(F1["x_m"][i] - F1["x_m"][i - 1], F1["y_m"][i] - F1["y_m"][i - 1])
+    assert abs(gap - F1["v_mps"][i - 1] * (t_kill - t[i - 1])) < 0.01
+    e1 = np.hypot(F1["x_m"] - np.interp(t - T_DELAY, L["t_s"], L["x_m"]),
+                  F1["y_m"] - np.interp(t - T_DELAY, L["t_s"], L["y_m"]))
+    above = np.nonzero((t >= t_restart) & (e1 >= 1e-3))[0]
+    t1_1mm = float(t[above[-1] + 1] - t_restart)
+    t2 = F2["t_s"]
+    e2 = np.hypot(F2["x_m"] - np.interp(t2 - T_DELAY, t, F1["x_m"]),
+                  F2["y_m"] - np.interp(t2 - T_DELAY, t, F1["y_m"]))
+    j = int(np.nonzero((t2 >= t_kill) & (F2["mode"] == 2))[0][0])
+    link = read_table(out / "links" / "F1__F2.parquet")
+    src = np.asarray(link["t_source_s"])[np.asarray(link["dropped"]) == 0]
+    print(f"\nF1 restarted: killed {t_kill:.3f}, started {t_spawn:.3f}, first tick {t_restart:.3f}"
+          f" s; F1 time to 1 mm {t1_1mm:.2f} s; F2 rests at {t2[j]:.3f} s; F2 final error "
+          f"{e2[-1]:.2e} m")
+    assert 0.0 < t1_1mm <= 12.0 and e1[-1] < 1e-3
+    assert t2[j] - t_kill <= 0.1  # F2 noticed F1's token vanish
+    assert np.any(src >= t_restart)  # the new incarnation's samples reached F2 ...
+    assert e2[-1] < 1e-3  # ... and F2 tracks it again
+    assert float(F1["v_mps"].min()) >= 0.0 and float(F2["v_mps"][t2 >= 19.0].min()) >= 0.0
