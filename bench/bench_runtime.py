@@ -1,8 +1,11 @@
 """Runtime benchmarks of distributed runs (issue 9): real-time loop cost, late ticks, virtual clock.
 
-    .venv/bin/python -m bench.bench_runtime [--only tick|late|virtual] [--duration S]
+    .venv/bin/python -m bench.bench_runtime [--only floor|tick|late|virtual] [--duration S]
         [--chains 1,5,10,20] [--rates 1000,250] [--out DIR]
 
+- ``floor``: the machine's own floor: a bare loop that only sleeps to the 1 kHz grid (no bus, no
+  car), time-shared and SCHED_FIFO (if permitted), one and two at once: its late-tick fraction
+  (woke a period or more late) and largest lateness. No car loop can do better than this.
 - ``tick``: CPU time (user + system, from /proc/<pid>/stat; not wall time) per 1 kHz tick of each
   car process of the paper pair in real time, over the running phase, against the one-process
   tight loop (``agents.harness.simulate``, process CPU time per car-tick). The car process's
@@ -76,6 +79,45 @@ def _cpu_s(pid: int) -> float | None:
 
 def _uptime() -> str:
     return subprocess.run(["uptime"], text=True, capture_output=True).stdout.strip()
+
+
+# --------------------------------------------------------------------------- floor
+_FLOOR = '''
+import os, sys, time
+prio, n = int(sys.argv[1]), int(sys.argv[2])
+if prio:
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(prio))
+    except OSError:
+        print("refused"); raise SystemExit
+t0, late, worst = time.monotonic() + 0.05, 0, 0.0
+for k in range(n):
+    d = t0 + k * 1e-3 - time.monotonic()
+    if d > 0:
+        time.sleep(d)
+    lat = time.monotonic() - (t0 + k * 1e-3)
+    late += lat >= 1e-3
+    worst = max(worst, lat)
+print(late, worst)
+'''
+
+
+def bench_floor(duration_s: float) -> None:
+    """Late wake-ups of a bare 1 kHz sleep loop: the floor under every real-time figure."""
+    print(_uptime())
+    n = int(duration_s * 1000)
+    print(f"{'loop':>28} {'late [%]':>9} {'max lateness [ms]':>18}")
+    for label, prios in (("time-shared", [0]), ("SCHED_FIFO 10", [10]),
+                         ("two at once, time-shared", [0, 0]), ("two at once, FIFO 10", [10, 10])):
+        procs = [subprocess.Popen([sys.executable, "-c", _FLOOR, str(p), str(n)], text=True,
+                                  stdout=subprocess.PIPE) for p in prios]
+        outs = [p.communicate()[0].split() for p in procs]
+        if any(o == ["refused"] for o in outs):
+            print(f"{label:>28}  (SCHED_FIFO refused by the system)")
+            continue
+        for o in outs:
+            print(f"{label:>28} {100 * int(o[0]) / n:>9.3f} {1e3 * float(o[1]):>18.1f}",
+                  flush=True)
 
 
 # --------------------------------------------------------------------------- tick CPU
@@ -251,7 +293,7 @@ def _plot(results: dict[float, list[tuple[int, float, float, float, bool]]], xla
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--only", choices=("tick", "late", "virtual"), default=None)
+    ap.add_argument("--only", choices=("floor", "tick", "late", "virtual"), default=None)
     ap.add_argument("--duration", type=float, default=10.0, help="run length, s (default 10)")
     ap.add_argument("--chains", default="1,5,10,20", help="followers per chain")
     ap.add_argument("--rates", default="1000,250", help="control rates for --only late, Hz")
@@ -263,6 +305,9 @@ def main(argv: list[str] | None = None) -> int:
     base = Path(args.out) if args.out else Path(tempfile.mkdtemp(prefix="bench-runtime-"))
     work = base / "runs"
     work.mkdir(parents=True, exist_ok=True)
+    if args.only in (None, "floor"):
+        print("===== the machine's floor: a bare 1 kHz sleep loop")
+        bench_floor(args.duration)
     if args.only in (None, "tick"):
         print("===== CPU per tick in a real-time car process")
         bench_tick(args.duration, work, args.spy)

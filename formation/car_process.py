@@ -83,6 +83,7 @@ from formation.rt_loop import (
 from formation.rundir import TIMING_COLUMNS
 from formation.scenario import Scenario, ScenarioError, load_scenario
 from formation.telemetry import CarReport, encode_chunk, encode_report
+from formation.telemetry_sender import TelemetrySender
 from formation.virtual_clock import (
     ClockMode,
     VirtualInbox,
@@ -103,6 +104,7 @@ WAITING_REPORT_S = 0.2
 EPOCH_WAIT_S = 60.0  # how long a car waits for the run's start message (--epoch-wait-s), s
 MAX_START_LEAD_S = 60.0  # a start epoch further ahead than pre-roll + this is refused, s
 SUPERVISOR_SEEN_S = 10.0  # a supervised process that never sees its launcher stops, s
+WARM_UP_WAIT_S = 0.5  # warm_up_telemetry: how long to wait for the warm-up puts, s
 FINAL_REPORT_REPEATS = 3  # the final report goes out on a lossy key: send it more than once
 ENV_RUN_ID = "FORMATION_RUN_ID"
 ENV_DURATION = "FORMATION_DURATION_S"
@@ -200,6 +202,7 @@ class CarProcess:
         self.ignored_starts = 0
         self.frozen_skipped = 0  # ticks skipped after a freeze (formation/rt_loop.py)
         self._t_created = time.monotonic()
+        self.scheduling = "time-shared"  # what apply_rt_options did (final report)
 
     # ------------------------------------------------------------------ bus objects
     def _declare(self) -> None:
@@ -215,6 +218,8 @@ class CarProcess:
             congestion_control=zenoh.CongestionControl.BLOCK,
             reliability=zenoh.Reliability.RELIABLE, encoding=encoding(TABLE_CHUNK),
         )
+        # puts off the control thread (a blocked reliable put stalled the loop 6-30 ms)
+        self.sender = TelemetrySender(self.telemetry_pub.put, name=f"telemetry-{self.car_id}")
         self.pose_sub: PoseSubscriber | None = None
         self.watcher = LivelinessWatcher(s, k) if self.supervised else None
         if self.clock_mode == "virtual":
@@ -258,6 +263,8 @@ class CarProcess:
 
     def _undeclare(self) -> None:
         """Undeclare whatever `_declare` got to (it may have failed half way)."""
+        if getattr(self, "sender", None) is not None:
+            self.sender.close()
         for name in ("pose_sub", "inbox", "vpub", "control", "watcher", "pose_pub"):
             obj = getattr(self, name, None)
             if obj is not None:
@@ -292,6 +299,7 @@ class CarProcess:
             guards=self.car.guards() if final else {},
             history_outcomes=self.car.history_outcomes() if final else {},
             chunks=dict(self.tables.seq) if final else {},
+            runtime=self._runtime() if final else {},
             message=message,
         )
         self._latencies = []
@@ -299,6 +307,27 @@ class CarProcess:
             self.status_pub.put(encode_report(report))
         except Exception as exc:  # noqa: BLE001 - a report must never stop the car
             log.warning("status put failed: %s", exc)
+
+    def _runtime(self) -> dict[str, float | str]:
+        """The final report's ``runtime``: scheduling applied and the telemetry sender's counts."""
+        d: dict[str, float | str] = {"scheduling": self.scheduling}
+        sender = getattr(self, "sender", None)
+        if sender is not None:
+            d.update({f"telemetry_{k}": v for k, v in sender.counters.as_dict().items()})
+        return d
+
+    def warm_up_telemetry(self) -> None:
+        """One empty chunk per table before t = 0 (first-use costs of the put path, e.g. the
+        route of a new key, cost 60-90 ms per car in chain20 when they came at the first flush).
+
+        Sent after the start message (the recorder is subscribed), as chunk 0 of each table.
+        """
+        tables = [("cars", TELEMETRY_COLUMNS), ("timing", TIMING_COLUMNS)]
+        if self.pose_sub is not None:
+            tables.append(("links", LINK_COLUMNS))
+        for table, cols in tables:
+            self._put_chunk(table, cols, np.zeros((0, len(cols))))
+        self.sender.drain(WARM_UP_WAIT_S)
 
     def _flush(self, final: bool = False) -> None:
         t = self.tables
@@ -338,7 +367,7 @@ class CarProcess:
             self.car_id, table, self.tables.seq[table], list(cols),  # type: ignore[arg-type]
             np.asarray(rows, dtype=float),
         )
-        self.telemetry_pub.put(payload)
+        self.sender.submit(table, self.tables.seq[table], payload)
         self.tables.seq[table] += 1
 
     # ------------------------------------------------------------------ phases
@@ -455,12 +484,15 @@ class CarProcess:
                 return EXIT_LATE
             else:
                 self.state = "preroll"
-                applied = apply_rt_options(os.environ)
-                if applied:
-                    log.info("car %s: %s", self.car_id, ", ".join(applied))
+                self.warm_up_telemetry()
+                applied = apply_rt_options(os.environ, len(self.sim.cars),
+                                           self.sim.timing.control_rate_hz)
+                self.scheduling = ", ".join(applied)
+                log.info("car %s: %s", self.car_id, self.scheduling)
                 if preroll_realtime(self, clock) and not self.stop.is_set():
                     run_realtime(self, clock)
             self._flush(final=True)
+            self.sender.close()  # every chunk put (or counted as lost) before the final report
             for _ in range(FINAL_REPORT_REPEATS):  # the recorder keeps the first it gets
                 self._report("stopped", final=True)
                 time.sleep(0.07)  # also lets the reliable telemetry queue drain before closing

@@ -53,15 +53,23 @@ def car_realtime(timing: Mapping[str, np.ndarray], rate_hz: float) -> dict[str, 
 
 
 def realtime_metrics(
-    timing: Mapping[str, Mapping[str, np.ndarray]], rates_hz: Mapping[str, float]
+    timing: Mapping[str, Mapping[str, np.ndarray]], rates_hz: Mapping[str, float],
+    runtime: Mapping[str, Mapping[str, Any]] | None = None,
 ) -> dict[str, Any]:
-    """``metrics.json["realtime"]`` from every car's timing table (a car without one fails)."""
+    """``metrics.json["realtime"]`` from every car's timing table (a car without one fails).
+
+    ``runtime``: per car, its final report's ``runtime`` (scheduling applied, telemetry sender
+    counts), copied into the car's entry as ``"runtime"``.
+    """
     cars = {
         cid: (car_realtime(timing[cid], rate) if cid in timing
               else {"ok": False, "ticks": 0, "late_ticks": 0, "late_fraction": None,
                     "lag_max_s": None, "lag_p99_s": None, "tick_period_max_s": None})
         for cid, rate in rates_hz.items()
     }
+    for cid, info in (runtime or {}).items():
+        if cid in cars and info:
+            cars[cid]["runtime"] = dict(info)
     return {
         "ok": all(c["ok"] for c in cars.values()),
         "late_fraction_max": LATE_FRACTION_MAX,

@@ -436,7 +436,8 @@ def finalize_run(
         from formation.realtime import realtime_metrics
 
         rates = {c.car_id: sim.timing.control_rate_hz for c in cars}
-        metrics["realtime"] = realtime_metrics(run.read_timing(), rates)
+        metrics["realtime"] = realtime_metrics(run.read_timing(), rates,
+                                               {c: r.runtime for c, r in reports.items()})
     run.write_metrics(metrics)
     for car_id, table in telemetry.items():
         run.write_telemetry(car_id, with_error_columns(table, series[car_id]))

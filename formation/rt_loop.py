@@ -26,12 +26,19 @@ system whatever the wall clock does:
 Whether the loop held real time is judged afterwards from the timing table
 (``formation/realtime.py``: late ticks and the largest lag, with documented bounds).
 
-Options where the system permits (environment of the car process, inherited from
-``formation run``; default: none, a normal time-sharing process):
+Scheduling (environment of the car process, inherited from ``formation run``):
 
-- ``FORMATION_RT_PRIORITY=N`` (1..99): SCHED_FIFO at priority N (needs root or CAP_SYS_NICE;
-  a refusal is logged and the run goes on). A FIFO process that overloads a core starves
-  everything below it; the kernel's RT throttling (``sched_rt_runtime_us``) still leaves 5 %.
+- ``FORMATION_RT_PRIORITY`` unset or ``auto`` (the default): SCHED_FIFO at ``AUTO_PRIORITY``
+  for every thread of the car process when the system permits it (root or CAP_SYS_NICE) *and*
+  the run's cars fit: n_cars * rate * ``AUTO_TICK_CPU_S`` <= ``AUTO_CPU_SHARE`` * CPUs (the paper
+  pair and chain5 at 1 kHz on 2 cores, chain20 up to ~250 Hz). Otherwise time-shared: FIFO cars
+  that overload the cores would starve the router and the recorder (the kernel's RT throttling,
+  ``sched_rt_runtime_us``, leaves them 5 %). Measured on the 2-core machine (issue 9 note):
+  chain5 at 1 kHz 1.2-1.7 % late ticks with FIFO against 3.2-5.1 % time-shared; under load the
+  gap is larger. A refusal falls back to time-sharing; what was applied is in the car's log and
+  in ``metrics.json["realtime"]["cars"][car]["runtime"]["scheduling"]``.
+- ``FORMATION_RT_PRIORITY=N`` (1..99): SCHED_FIFO at priority N whatever the load; ``0`` or
+  ``off``: time-shared.
 - ``FORMATION_RT_CPUS=0,1``: CPU affinity of the car process.
 - ``FORMATION_RT_GC_FREEZE=0``: no ``gc.freeze()`` (diagnostics: shows the collector's pauses,
   logged per generation at the end of every run either way).
@@ -66,6 +73,9 @@ FROZEN_S = 0.5  # a tick later than this: the process was frozen; skip to the cu
 ENV_PRIORITY = "FORMATION_RT_PRIORITY"
 ENV_CPUS = "FORMATION_RT_CPUS"
 ENV_GC_FREEZE = "FORMATION_RT_GC_FREEZE"
+AUTO_PRIORITY = 10  # SCHED_FIFO priority of the default (auto) scheduling
+AUTO_TICK_CPU_S = 200e-6  # CPU per tick of a car process, all threads (bench_runtime --only tick)
+AUTO_CPU_SHARE = 0.75  # auto FIFO only while the cars need at most this share of the CPUs
 
 
 class CarLoopHost(Protocol):
@@ -117,11 +127,21 @@ def env_seconds(name: str, text: str) -> float:
     return v
 
 
-def apply_rt_options(env: Mapping[str, str]) -> list[str]:
+def auto_fifo(n_cars: int, rate_hz: float, cpus: int | None = None) -> tuple[bool, str]:
+    """Whether the default scheduling asks for SCHED_FIFO, and why (for the log)."""
+    cpus = cpus or os.cpu_count() or 1
+    need = n_cars * rate_hz * AUTO_TICK_CPU_S
+    fits = need <= AUTO_CPU_SHARE * cpus
+    return fits, (f"{n_cars} cars at {rate_hz:g} Hz need about {need:.2f} of {cpus} CPUs "
+                  f"({'within' if fits else 'over'} {AUTO_CPU_SHARE:g} x)")
+
+
+def apply_rt_options(env: Mapping[str, str], n_cars: int, rate_hz: float) -> list[str]:
     """Apply ``FORMATION_RT_PRIORITY`` / ``FORMATION_RT_CPUS``; what was applied (for the log).
 
-    Raises ValueError (naming the variable) on a malformed value; a refusal by the system
-    (permissions) is logged as a warning and not raised.
+    ``n_cars``, ``rate_hz``: the run's, for the default (``auto``) priority. Raises ValueError
+    (naming the variable) on a malformed value; a refusal by the system (permissions) falls back
+    to time-sharing, logged (a warning when the priority was asked for explicitly).
     """
     done: list[str] = []
     cpus = env.get(ENV_CPUS, "").strip()
@@ -137,20 +157,30 @@ def apply_rt_options(env: Mapping[str, str]) -> list[str]:
             done.append(f"affinity {sorted(ids)}")
         except OSError as exc:
             log.warning("%s=%s refused by the system: %s", ENV_CPUS, cpus, exc)
-    prio = env.get(ENV_PRIORITY, "").strip()
-    if prio:
+    prio = env.get(ENV_PRIORITY, "auto").strip().lower() or "auto"
+    auto = prio == "auto"
+    if auto:
+        fits, why = auto_fifo(n_cars, rate_hz)
+        if not fits:
+            return [*done, f"time-shared (auto: {why})"]
+        p = AUTO_PRIORITY
+    elif prio in ("0", "off"):
+        return [*done, f"time-shared ({ENV_PRIORITY}={prio})"]
+    else:
         try:
             p = int(prio)
         except ValueError as exc:
-            raise ValueError(f"{ENV_PRIORITY}={prio!r}: expected an integer 1..99") from exc
+            raise ValueError(f"{ENV_PRIORITY}={prio!r}: expected auto, off or 1..99") from exc
         if not 1 <= p <= 99:
-            raise ValueError(f"{ENV_PRIORITY}={prio!r}: expected an integer 1..99")
-        try:
-            n = _fifo_all_threads(p)
-            done.append(f"SCHED_FIFO {p} ({n} threads)")
-        except OSError as exc:
-            log.warning("%s=%s refused by the system: %s (running time-shared)",
-                        ENV_PRIORITY, prio, exc)
+            raise ValueError(f"{ENV_PRIORITY}={prio!r}: expected auto, off or 1..99")
+    try:
+        n = _fifo_all_threads(p)
+        done.append(f"SCHED_FIFO {p} ({n} threads{', auto' if auto else ''})")
+    except OSError as exc:
+        (log.info if auto else log.warning)(
+            "%s=%s: SCHED_FIFO refused by the system: %s (running time-shared)",
+            ENV_PRIORITY, prio, exc)
+        done.append(f"time-shared (SCHED_FIFO refused: {exc.strerror or exc})")
     return done
 
 

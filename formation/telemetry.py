@@ -74,6 +74,7 @@ class CarReport(BaseModel):
     guards: dict[str, int] = Field(default_factory=dict)
     history_outcomes: dict[str, int] = Field(default_factory=dict)
     chunks: dict[str, int] = Field(default_factory=dict)  # chunks sent per table (final report)
+    runtime: dict[str, float | str] = Field(default_factory=dict)  # scheduling, sender counts
     message: str = ""
 
 

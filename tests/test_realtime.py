@@ -6,6 +6,7 @@ by its tick's own time.
 from __future__ import annotations
 
 import json
+import os
 import time
 from pathlib import Path
 
@@ -29,6 +30,7 @@ from formation.rt_loop import (
     GcPauses,
     apply_rt_options,
     arrival_stamp,
+    auto_fifo,
     freeze_startup,
     gc_freeze_enabled,
     warm_up,
@@ -92,11 +94,52 @@ def test_the_warning_names_the_cars_and_strict_exits_3() -> None:
 
 
 def test_rt_options_are_validated() -> None:
-    assert apply_rt_options({}) == []
-    for env in ({ENV_PRIORITY: "x"}, {ENV_PRIORITY: "0"}, {ENV_PRIORITY: "100"},
+    # never the default (auto) here: it could make this test process SCHED_FIFO
+    assert apply_rt_options({ENV_PRIORITY: "off"}, 2, 1e3) == [
+        f"time-shared ({ENV_PRIORITY}=off)"]
+    assert apply_rt_options({ENV_PRIORITY: "0"}, 2, 1e3)[0].startswith("time-shared")
+    for env in ({ENV_PRIORITY: "x"}, {ENV_PRIORITY: "-1"}, {ENV_PRIORITY: "100"},
                 {ENV_CPUS: "a,b"}, {ENV_CPUS: "-1"}):
         with pytest.raises(ValueError, match=next(iter(env))):
-            apply_rt_options(env)
+            apply_rt_options(env, 2, 1e3)
+
+
+def test_auto_fifo_only_when_the_cars_fit_the_cpus() -> None:
+    assert auto_fifo(2, 1000.0, cpus=2)[0]  # the paper pair
+    assert auto_fifo(6, 1000.0, cpus=2)[0]  # chain5
+    assert not auto_fifo(21, 1000.0, cpus=2)[0]  # chain20 at 1 kHz would starve the rest
+    assert auto_fifo(21, 250.0, cpus=2)[0]
+    fits, why = auto_fifo(21, 1000.0, cpus=2)
+    assert "21 cars" in why and "over" in why
+    before = os.sched_getscheduler(0)
+    done = apply_rt_options({}, 21, 1000.0)  # auto, does not fit: nothing changed
+    assert done[0].startswith("time-shared (auto:") and os.sched_getscheduler(0) == before
+
+
+_PROBE = """
+import os, sys
+from formation.rt_loop import apply_rt_options
+if sys.argv[1] == "drop" and os.geteuid() == 0:
+    os.setgid(65534); os.setuid(65534)  # an unprivileged process: FIFO is refused
+print(apply_rt_options({}, 2, 1000.0)[0])
+print(os.sched_getscheduler(0) == os.SCHED_FIFO)
+"""
+
+
+@pytest.mark.parametrize("who", ["as_is", "drop"])
+def test_default_scheduling_is_fifo_where_permitted_and_falls_back_cleanly(who: str) -> None:
+    import subprocess
+    import sys
+
+    res = subprocess.run([sys.executable, "-c", _PROBE, who], capture_output=True, text=True,
+                         cwd=Path(__file__).resolve().parents[1], timeout=60)
+    assert res.returncode == 0, res.stderr
+    applied, is_fifo = res.stdout.split("\n")[:2]
+    permitted = who == "as_is" and os.geteuid() == 0
+    if permitted:
+        assert applied.startswith("SCHED_FIFO 10") and "auto" in applied and is_fifo == "True"
+    elif who == "drop" or os.geteuid() != 0:
+        assert applied.startswith("time-shared (SCHED_FIFO refused") and is_fifo == "False"
 
 
 def test_arrival_stamp_rule() -> None:
@@ -151,6 +194,9 @@ def test_an_overloaded_run_warns_and_strict_exits_3(tmp_path: Path) -> None:
         assert c["ticks"] == 10000 and c["skipped_ticks"] == 0  # caught up, none skipped
         assert not c["ok"]
         assert c["late_fraction"] > LATE_FRACTION_MAX or c["lag_max_s"] > LAG_BOUND_S
+        rt_info = c["runtime"]  # the car's own account: scheduling and telemetry sender
+        assert rt_info["scheduling"] and rt_info["telemetry_sent"] >= 3  # warm-up + data
+        assert not any(k.startswith("telemetry_lost") for k in rt_info)
 
 
 def test_warm_up_leaves_the_real_car_untouched() -> None:

@@ -1,0 +1,160 @@
+"""Telemetry puts off the control thread: one sender thread behind a bounded queue.
+
+A car's telemetry chunks go out reliably with blocking congestion control (losing recorded data
+is worse than slowing a publisher), and such a put waits whenever the router or the recorder is
+slow: 6-30 ms were measured inside the real-time loop (issue 9), i.e. 6-30 late ticks each time.
+So the loop only encodes a chunk and hands it to `TelemetrySender.submit`; this module's thread
+does the puts. Zenoh's ``put`` releases the GIL while it waits, so a blocked put does not stall
+the control thread.
+
+Nothing is dropped silently:
+
+- a full queue makes ``submit`` wait for room (the car slows down, its late ticks show it, and
+  the waits are counted: ``queue_waits``, ``queue_wait_max_s``), it never discards a chunk;
+- a put that raises is retried ``PUT_ATTEMPTS`` times (``PUT_RETRY_S`` apart), then the chunk
+  is counted as lost per table (``lost``) and logged with its table and sequence number; the
+  recorder independently reports every chunk it did not receive (``missing_chunks``);
+- ``close`` waits (bounded) for the queue to drain and counts what it could not send.
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+log = logging.getLogger("formation.car")
+
+QUEUE_CHUNKS = 256  # chunks waiting at most (0.1 s chunks, 3 tables: ~8 s of a car's data)
+PUT_ATTEMPTS = 3
+PUT_RETRY_S = 0.05
+CLOSE_WAIT_S = 10.0  # close(): how long to wait for the queue to drain, s
+
+_STOP = object()
+
+
+@dataclass
+class SenderCounters:
+    """What the sender did (all counts since start)."""
+
+    sent: int = 0
+    queue_waits: int = 0  # submits that found the queue full and waited for room
+    queue_wait_max_s: float = 0.0
+    retries: int = 0
+    lost: dict[str, int] = field(default_factory=dict)  # chunks given up, per table
+
+    def as_dict(self) -> dict[str, float]:
+        """Flat counters for the car's final report (``lost_<table>`` per table)."""
+        d: dict[str, float] = {"sent": self.sent, "queue_waits": self.queue_waits,
+                               "queue_wait_max_s": self.queue_wait_max_s,
+                               "retries": self.retries}
+        d.update({f"lost_{t}": n for t, n in self.lost.items()})
+        return d
+
+
+class TelemetrySender:
+    """Puts payloads with ``put`` on a thread of its own, in submission order.
+
+    Parameters
+    ----------
+    put : the publisher's put (may block; may raise).
+    name : thread name (diagnostics).
+    capacity : chunks the queue holds before ``submit`` waits.
+    """
+
+    def __init__(self, put: Callable[[bytes], object], name: str = "telemetry",
+                 capacity: int = QUEUE_CHUNKS) -> None:
+        if capacity < 1:
+            raise ValueError(f"TelemetrySender: capacity must be >= 1, got {capacity}")
+        self._put = put
+        self._q: queue.Queue[object] = queue.Queue(maxsize=capacity)
+        self.counters = SenderCounters()
+        self._closed = False
+        self._thread = threading.Thread(target=self._run, name=name, daemon=True)
+        self._thread.start()
+
+    def submit(self, table: str, seq: int, payload: bytes) -> None:
+        """Queue one chunk; waits for room when the queue is full (counted), never drops."""
+        if self._closed:
+            raise RuntimeError("TelemetrySender.submit after close")
+        item = (table, seq, payload)
+        try:
+            self._q.put_nowait(item)
+            return
+        except queue.Full:
+            pass
+        t0 = time.monotonic()
+        self._q.put(item)
+        c = self.counters
+        c.queue_waits += 1
+        c.queue_wait_max_s = max(c.queue_wait_max_s, time.monotonic() - t0)
+
+    def pending(self) -> int:
+        """Chunks queued or being put."""
+        return self._q.unfinished_tasks
+
+    def drain(self, timeout_s: float) -> bool:
+        """Wait until every submitted chunk was put (or given up); False on timeout."""
+        deadline = time.monotonic() + timeout_s
+        while self._q.unfinished_tasks:
+            if time.monotonic() >= deadline:
+                return False
+            time.sleep(0.005)
+        return True
+
+    def close(self, timeout_s: float = CLOSE_WAIT_S) -> int:
+        """Send what is queued (waiting at most timeout_s), stop the thread; chunks not sent.
+
+        Chunks still queued at the timeout are counted as lost (per table) and logged.
+        """
+        if self._closed:
+            return 0
+        drained = self.drain(timeout_s)
+        self._closed = True
+        unsent = 0
+        if not drained:
+            while True:
+                try:
+                    item = self._q.get_nowait()
+                except queue.Empty:
+                    break
+                if item is not _STOP:
+                    table = item[0]  # type: ignore[index]
+                    self.counters.lost[table] = self.counters.lost.get(table, 0) + 1
+                    unsent += 1
+                self._q.task_done()
+            log.error("telemetry: %d chunks not sent within %.1f s at close (lost: %s)",
+                      unsent, timeout_s, self.counters.lost)
+        self._q.put(_STOP)
+        self._thread.join(timeout=1.0)
+        return unsent
+
+    def _run(self) -> None:
+        while True:
+            item = self._q.get()
+            try:
+                if item is _STOP:
+                    return
+                table, seq, payload = item  # type: ignore[misc]
+                self._send(table, seq, payload)
+            finally:
+                self._q.task_done()
+
+    def _send(self, table: str, seq: int, payload: bytes) -> None:
+        c = self.counters
+        for attempt in range(1, PUT_ATTEMPTS + 1):
+            try:
+                self._put(payload)
+                c.sent += 1
+                return
+            except Exception as exc:  # noqa: BLE001 - counted, logged, never kills the thread
+                if attempt == PUT_ATTEMPTS:
+                    c.lost[table] = c.lost.get(table, 0) + 1
+                    log.error("telemetry: chunk %s #%d lost after %d attempts: %s", table, seq,
+                              attempt, exc)
+                    return
+                c.retries += 1
+                time.sleep(PUT_RETRY_S)
