@@ -486,7 +486,8 @@ class CarProcess:
                 self.state = "preroll"
                 self.warm_up_telemetry()
                 applied = apply_rt_options(os.environ, len(self.sim.cars),
-                                           self.sim.timing.control_rate_hz)
+                                           self.sim.timing.control_rate_hz,
+                                           background=(self.sender.native_id,))
                 self.scheduling = ", ".join(applied)
                 log.info("car %s: %s", self.car_id, self.scheduling)
                 if preroll_realtime(self, clock) and not self.stop.is_set():

@@ -136,10 +136,15 @@ def auto_fifo(n_cars: int, rate_hz: float, cpus: int | None = None) -> tuple[boo
                   f"({'within' if fits else 'over'} {AUTO_CPU_SHARE:g} x)")
 
 
-def apply_rt_options(env: Mapping[str, str], n_cars: int, rate_hz: float) -> list[str]:
+def apply_rt_options(env: Mapping[str, str], n_cars: int, rate_hz: float,
+                     background: tuple[int, ...] = ()) -> list[str]:
     """Apply ``FORMATION_RT_PRIORITY`` / ``FORMATION_RT_CPUS``; what was applied (for the log).
 
-    ``n_cars``, ``rate_hz``: the run's, for the default (``auto``) priority. Raises ValueError
+    ``n_cars``, ``rate_hz``: the run's, for the default (``auto``) priority. ``background``:
+    native ids of threads that stay time-shared under SCHED_FIFO (the telemetry sender: a FIFO
+    sender busy in a put would hold the core against the control thread, FIFO threads of equal
+    priority do not preempt each other; seen as 6-9 ms late ticks at the first two flushes of
+    both cars of the paper pair at once). Raises ValueError
     (naming the variable) on a malformed value; a refusal by the system (permissions) falls back
     to time-sharing, logged (a warning when the priority was asked for explicitly).
     """
@@ -174,8 +179,9 @@ def apply_rt_options(env: Mapping[str, str], n_cars: int, rate_hz: float) -> lis
         if not 1 <= p <= 99:
             raise ValueError(f"{ENV_PRIORITY}={prio!r}: expected auto, off or 1..99")
     try:
-        n = _fifo_all_threads(p)
-        done.append(f"SCHED_FIFO {p} ({n} threads{', auto' if auto else ''})")
+        n = _fifo_all_threads(p, background)
+        done.append(f"SCHED_FIFO {p} ({n} threads{', auto' if auto else ''}"
+                    f"{f', {len(background)} time-shared' if background else ''})")
     except OSError as exc:
         (log.info if auto else log.warning)(
             "%s=%s: SCHED_FIFO refused by the system: %s (running time-shared)",
@@ -184,8 +190,9 @@ def apply_rt_options(env: Mapping[str, str], n_cars: int, rate_hz: float) -> lis
     return done
 
 
-def _fifo_all_threads(priority: int) -> int:
-    """SCHED_FIFO for every thread of this process (Zenoh's I/O threads too); how many.
+def _fifo_all_threads(priority: int, background: tuple[int, ...] = ()) -> int:
+    """SCHED_FIFO for every thread of this process (Zenoh's I/O threads too) but the
+    ``background`` ones; how many.
 
     ``sched_setscheduler(0, ...)`` would change the calling thread only (Linux): a FIFO control
     loop whose session threads stay time-shared gets its samples late and loses some under load.
@@ -195,6 +202,8 @@ def _fifo_all_threads(priority: int) -> int:
     param = os.sched_param(priority)
     n = 0
     for tid in tids:
+        if tid in background:
+            continue
         try:
             os.sched_setscheduler(tid, os.SCHED_FIFO, param)
             n += 1

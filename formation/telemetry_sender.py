@@ -92,6 +92,11 @@ class TelemetrySender:
         c.queue_waits += 1
         c.queue_wait_max_s = max(c.queue_wait_max_s, time.monotonic() - t0)
 
+    @property
+    def native_id(self) -> int:
+        """The sender thread's kernel id (kept time-shared under SCHED_FIFO, rt_loop)."""
+        return int(self._thread.native_id or 0)
+
     def pending(self) -> int:
         """Chunks queued or being put."""
         return self._q.unfinished_tasks

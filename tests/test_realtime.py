@@ -27,6 +27,7 @@ from formation.rt_loop import (
     ENV_CPUS,
     ENV_GC_FREEZE,
     ENV_PRIORITY,
+    FROZEN_S,
     GcPauses,
     apply_rt_options,
     arrival_stamp,
@@ -117,12 +118,17 @@ def test_auto_fifo_only_when_the_cars_fit_the_cpus() -> None:
 
 
 _PROBE = """
-import os, sys
+import os, sys, threading
 from formation.rt_loop import apply_rt_options
 if sys.argv[1] == "drop" and os.geteuid() == 0:
     os.setgid(65534); os.setuid(65534)  # an unprivileged process: FIFO is refused
-print(apply_rt_options({}, 2, 1000.0)[0])
+ev = threading.Event()
+bg = threading.Thread(target=ev.wait)
+bg.start()
+print(apply_rt_options({}, 2, 1000.0, background=(bg.native_id,))[0])
 print(os.sched_getscheduler(0) == os.SCHED_FIFO)
+print(os.sched_getscheduler(bg.native_id) == os.SCHED_OTHER)
+ev.set()
 """
 
 
@@ -134,10 +140,12 @@ def test_default_scheduling_is_fifo_where_permitted_and_falls_back_cleanly(who: 
     res = subprocess.run([sys.executable, "-c", _PROBE, who], capture_output=True, text=True,
                          cwd=Path(__file__).resolve().parents[1], timeout=60)
     assert res.returncode == 0, res.stderr
-    applied, is_fifo = res.stdout.split("\n")[:2]
+    applied, is_fifo, bg_shared = res.stdout.split("\n")[:3]
+    assert bg_shared == "True"  # the background thread (telemetry sender) stays time-shared
     permitted = who == "as_is" and os.geteuid() == 0
     if permitted:
         assert applied.startswith("SCHED_FIFO 10") and "auto" in applied and is_fifo == "True"
+        assert "1 time-shared" in applied
     elif who == "drop" or os.geteuid() != 0:
         assert applied.startswith("time-shared (SCHED_FIFO refused") and is_fifo == "False"
 
@@ -191,7 +199,11 @@ def test_an_overloaded_run_warns_and_strict_exits_3(tmp_path: Path) -> None:
     assert rt["ok"] is False
     for car in ("L", "F1"):
         c = rt["cars"][car]
-        assert c["ticks"] == 10000 and c["skipped_ticks"] == 0  # caught up, none skipped
+        assert c["skipped_ticks"] == 0
+        if c["lag_max_s"] < FROZEN_S:  # caught up, none skipped
+            assert c["ticks"] == 10000
+        else:  # a loaded machine: a lag beyond FROZEN_S is taken for a freeze (skip ahead)
+            assert 0 < c["ticks"] < 10000
         assert not c["ok"]
         assert c["late_fraction"] > LATE_FRACTION_MAX or c["lag_max_s"] > LAG_BOUND_S
         rt_info = c["runtime"]  # the car's own account: scheduling and telemetry sender
