@@ -18,7 +18,8 @@ from typing import Protocol
 
 import zenoh
 
-from bus.session import undeclare_quietly
+from bus.closing import Closing
+from bus.session import undeclare_quietly, wait_until
 
 
 class LivelinessKeys(Protocol):
@@ -56,7 +57,7 @@ class LivelinessEvent:
     t_unix_s: float
 
 
-class LivelinessWatcher:
+class LivelinessWatcher(Closing):
     """Tracks which cars of a run hold a liveliness token.
 
     Parameters
@@ -137,22 +138,13 @@ class LivelinessWatcher:
         return self._wait(lambda: not (wanted & self._alive.keys()), timeout_s, poll_s)
 
     def _wait(self, done: Callable[[], bool], timeout_s: float, poll_s: float) -> bool:
-        deadline = time.monotonic() + timeout_s
-        while True:
+        def polled() -> bool:
             self.poll()
-            if done():
-                return True
-            if time.monotonic() >= deadline:
-                return False
-            time.sleep(poll_s)
+            return done()
+
+        return wait_until(polled, timeout_s, poll_s)
 
     def close(self) -> None:
         """Undeclare the liveliness subscriber. Idempotent."""
         sub, self._subscriber = self._subscriber, None
         undeclare_quietly(sub)
-
-    def __enter__(self) -> LivelinessWatcher:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()

@@ -39,11 +39,12 @@ import threading
 import time
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
-from types import FrameType, TracebackType
+from types import FrameType
 from typing import Any
 
 import zenoh
 
+from bus.closing import Closing
 from bus.config import BusSettings, validate_endpoint
 
 
@@ -171,7 +172,7 @@ def router_settings(**overrides: Any) -> BusSettings:
     return BusSettings(**data)
 
 
-class EmbeddedRouter:
+class EmbeddedRouter(Closing):
     """A Zenoh router hosted in this Python process (the launcher's).
 
     Parameters
@@ -258,14 +259,6 @@ class EmbeddedRouter:
 
     def __enter__(self) -> EmbeddedRouter:
         return self.start()
-
-    def __exit__(
-        self,
-        exc_type: type[BaseException] | None,
-        exc: BaseException | None,
-        tb: TracebackType | None,
-    ) -> None:
-        self.close()
 
 
 def undeclare_quietly(*entities: Any) -> None:

@@ -29,7 +29,6 @@ the sequence numbers in the payload already give the same information.
 from __future__ import annotations
 
 import math
-import time
 from dataclasses import dataclass, field
 from typing import Any, Generic, Protocol, TypeVar
 
@@ -37,6 +36,7 @@ import numpy as np
 import zenoh
 from pydantic import BaseModel
 
+from bus.closing import Closing
 from bus.encodings import POSE, encoding
 from bus.impairment import LinkImpairment, ReleaseQueue
 from bus.messages import PoseSample, Rejection, RejectionCounter, decode, decode_pose, encode
@@ -130,7 +130,7 @@ class PoseCounters:
         }
 
 
-class PoseSubscriber:
+class PoseSubscriber(Closing):
     """Pose samples of one car, on a FIFO channel drained once per control tick.
 
     Parameters
@@ -312,14 +312,8 @@ class PoseSubscriber:
         sub, self._subscriber = self._subscriber, None
         undeclare_quietly(sub)
 
-    def __enter__(self) -> PoseSubscriber:
-        return self
 
-    def __exit__(self, *exc: object) -> None:
-        self.close()
-
-
-class PosePublisher:
+class PosePublisher(Closing):
     """Publishes one car's pose samples: express (no batching), congestion control DROP.
 
     A real-time stream prefers a lost sample to a `put()` that stalls behind a slow receiver
@@ -357,12 +351,6 @@ class PosePublisher:
         """Undeclare the publisher. Idempotent."""
         pub, self._publisher = self._publisher, None
         undeclare_quietly(pub)
-
-    def __enter__(self) -> PosePublisher:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
 
 
 # --------------------------------------------------------------------------- generic messages
@@ -419,14 +407,13 @@ class MessageSubscriber(Generic[M]):
 
     def recv(self, timeout_s: float, poll_s: float = 0.002) -> Received[M] | None:
         """Wait up to `timeout_s` (s) for one message (for launchers and tests, not loops)."""
-        deadline = time.monotonic() + timeout_s
-        while True:
-            got = self.drain(limit=1)
-            if got:
-                return got[0]
-            if time.monotonic() >= deadline:
-                return None
-            time.sleep(poll_s)
+        got: list[Received[M]] = []
+
+        def arrived() -> bool:
+            got.extend(self.drain(limit=1))
+            return bool(got)
+
+        return got[0] if wait_until(arrived, timeout_s, poll_s) else None
 
     def close(self) -> None:
         """Undeclare the subscriber. Idempotent."""

@@ -24,11 +24,11 @@ import tempfile
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from types import TracebackType
 from typing import Any
 
 import pyarrow as pa
 
+from bus.closing import Closing
 from formation.overrides import scenario_with
 from formation.rundir import RunDirectory, read_arrow
 from formation.scenario import Scenario
@@ -129,7 +129,7 @@ def run(
     return RunResult(target, rc, metrics)
 
 
-class Run:
+class Run(Closing):
     """An opened run directory: its tables as Arrow (read when first asked for), its metrics.
 
     Use :func:`open_run` (lazy) or :func:`load_run` (eager). Tables: :meth:`telemetry`,
@@ -210,13 +210,6 @@ class Run:
         """Drop the cached tables (idempotent)."""
         self._cache.clear()
         self._closed = True
-
-    def __enter__(self) -> Run:
-        return self
-
-    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
-                 tb: TracebackType | None) -> None:
-        self.close()
 
     def __repr__(self) -> str:
         name = (self.scenario.get("scenario") or {}).get("name", "?")

@@ -39,6 +39,7 @@ from foxglove import messages as fm
 
 from agents.control_output import MODE_NAMES
 from agents.references import make_reference
+from bus.closing import Closing
 
 ENV_LIVE_PORT = "FORMATION_LIVE_PORT"  # set by `formation run --live`: the recorder serves there
 RECORD_RATE_HZ = 50.0
@@ -89,7 +90,7 @@ class _CarChannels:
         self.mode: int | None = None
 
 
-class Recording:
+class Recording(Closing):
     """An MCAP file and/or a live server fed with a run's telemetry rows as they arrive.
 
     Parameters
@@ -232,12 +233,6 @@ class Recording:
         finally:
             if self.server is not None:
                 self.server.stop()
-
-    def __enter__(self) -> Recording:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
 
 
 def _firsts(t: np.ndarray, rate_hz: float, ch: _CarChannels, attr: str) -> list[int]:

@@ -47,7 +47,6 @@ import time
 from collections.abc import Mapping, Sequence
 from datetime import datetime
 from pathlib import Path
-from types import TracebackType
 from typing import Any
 
 import numpy as np
@@ -55,6 +54,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from agents.car import TELEMETRY_COLUMNS
+from bus.closing import Closing
 from linklog import LINK_COLUMNS
 
 Table = dict[str, np.ndarray]
@@ -219,7 +219,7 @@ def consolidate(path: str | Path, columns: Sequence[str] | None = None) -> bool:
     return existed
 
 
-class TableWriter:
+class TableWriter(Closing):
     """Incremental, crash-safe writer of one table (see the module docstring).
 
     Parameters
@@ -330,17 +330,6 @@ class TableWriter:
         """True once :meth:`close` has run."""
         return self._closed
 
-    def __enter__(self) -> TableWriter:
-        return self
-
-    def __exit__(
-        self,
-        exc_type: type[BaseException] | None,
-        exc: BaseException | None,
-        tb: TracebackType | None,
-    ) -> None:
-        self.close()
-
     # -- internals -----------------------------------------------------------------------
     def _add(self, arr: np.ndarray) -> None:
         if self._closed:
@@ -425,6 +414,15 @@ def default_run_path(
     return candidate
 
 
+def _entry(name: str) -> property:
+    """A read-only attribute: the path of the run directory's entry ``name``."""
+
+    def path(self: RunDirectory) -> Path:
+        return self.path / name
+
+    return property(path, doc=f"<run directory>/{name}")
+
+
 class RunDirectory:
     """A run directory: creates the layout and names every file in it.
 
@@ -470,29 +468,12 @@ class RunDirectory:
         return cls(path, create=False)
 
     # -- paths ---------------------------------------------------------------------------
-    @property
-    def scenario_path(self) -> Path:
-        return self.path / SCENARIO_FILE
-
-    @property
-    def resolved_path(self) -> Path:
-        return self.path / RESOLVED_FILE
-
-    @property
-    def metrics_path(self) -> Path:
-        return self.path / METRICS_FILE
-
-    @property
-    def recording_path(self) -> Path:
-        return self.path / RECORDING_FILE
-
-    @property
-    def figures_dir(self) -> Path:
-        return self.path / "figures"
-
-    @property
-    def log_dir(self) -> Path:
-        return self.path / "log"
+    scenario_path = _entry(SCENARIO_FILE)
+    resolved_path = _entry(RESOLVED_FILE)
+    metrics_path = _entry(METRICS_FILE)
+    recording_path = _entry(RECORDING_FILE)
+    figures_dir = _entry("figures")
+    log_dir = _entry("log")
 
     def car_path(self, car_id: str) -> Path:
         return self.path / "cars" / f"{validate_id(car_id)}{TABLE_SUFFIX}"

@@ -32,6 +32,7 @@ from typing import IO, Any
 import zenoh
 
 from bus.acl import access_control
+from bus.closing import Closing
 from bus.config import ENV_PKI, BusSettings, TlsFiles, resolve_settings, split_endpoints
 from bus.session import close_quietly
 from formation import pki as pkimod
@@ -119,7 +120,7 @@ def cli_pki(args: argparse.Namespace) -> int:
     return 0
 
 
-class SecureBus:
+class SecureBus(Closing):
     """The launcher's secure bus: a ``formation router --pki`` child and a ``launcher`` client.
 
     Parameters
@@ -146,9 +147,6 @@ class SecureBus:
         except BaseException:
             self.close()
             raise
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
 
     @property
     def child_env(self) -> dict[str, str]:
