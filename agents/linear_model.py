@@ -101,6 +101,38 @@ def _law_row(N: int, p: int, k0: float, k1: float) -> tuple[np.ndarray, float]:
     return k_xi, -k0
 
 
+def _closed_loop(
+    gains: LoopGains,
+    plant: np.ndarray,
+    plant_b: np.ndarray,
+    observer: tuple[np.ndarray, np.ndarray, np.ndarray],
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Close the loop a = k_e (x - r) + k_xi xi around plant (x, x') and observer xi.
+
+    ``plant``, ``plant_b``: (x, x') <- plant (x, x') + plant_b a (2 x 2, 2); ``observer``:
+    (M, G_b, G_y) with xi <- M xi + G_b a + G_y e, e = x - r (continuous: A - L C, B, L;
+    sampled: the observer's exact discretisation). Returns (A, B, C) of the state (x, x', xi).
+    """
+    M, g_b, g_y = observer
+    N = M.shape[0]
+    k_xi, k_e = _law_row(N, N - 2, gains.k0, gains.k1)  # p = N - n, n = 2
+    a_row = np.zeros(N + 2)
+    a_row[0] = k_e
+    a_row[2:] = k_xi
+    a_r = -k_e
+    b_a = np.concatenate([plant_b, g_b])  # where a enters
+    A = np.zeros((N + 2, N + 2))
+    A[:2, :2] = plant
+    A[2:, 2:] = M
+    A += np.outer(b_a, a_row)
+    B = b_a * a_r
+    A[2:, 0] += g_y  # G_y e = G_y (x - r)
+    B[2:] -= g_y
+    C = np.zeros(N + 2)
+    C[0] = 1.0
+    return A, B, C
+
+
 def continuous_state_space(gains: LoopGains) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Closed loop x' = A x + B r, output x_F = C x, state (x, x', xi).
 
@@ -114,29 +146,9 @@ def continuous_state_space(gains: LoopGains) -> tuple[np.ndarray, np.ndarray, np
     B : np.ndarray, shape (N + 2,)
     C : np.ndarray, shape (N + 2,)
     """
-    l = _check_gains(gains)  # noqa: E741
-    obs = GPIObserver(l, n=2, axes=1)
-    N = obs.N
-    k_xi, k_e = _law_row(N, obs.p, gains.k0, gains.k1)
-    # a = k_e (x - r) + k_xi xi
-    a_row = np.zeros(N + 2)
-    a_row[0] = k_e
-    a_row[2:] = k_xi
-    a_r = -k_e
-    A = np.zeros((N + 2, N + 2))
-    B = np.zeros(N + 2)
-    A[0, 1] = 1.0
-    A[1] = a_row
-    B[1] = a_r
-    A_err, Bo, Lo = obs.A_err, obs.B, obs.L
-    A[2:, 2:] = A_err
-    A[2:] += np.outer(Bo, a_row)
-    B[2:] += Bo * a_r
-    A[2:, 0] += Lo  # L e = L (x - r)
-    B[2:] -= Lo
-    C = np.zeros(N + 2)
-    C[0] = 1.0
-    return A, B, C
+    obs = GPIObserver(_check_gains(gains), n=2, axes=1)
+    plant = np.array([[0.0, 1.0], [0.0, 0.0]])  # x'' = a
+    return _closed_loop(gains, plant, np.array([0.0, 1.0]), (obs.A_err, obs.B, obs.L))
 
 
 def sampled_state_space(
@@ -162,35 +174,11 @@ def sampled_state_space(
     """
     if not (math.isfinite(dt_s) and dt_s > 0.0):
         raise ValueError(f"sampled_state_space: dt_s must be finite and > 0, got {dt_s!r}")
-    l = _check_gains(gains)  # noqa: E741
-    obs = GPIObserver(l, n=2, axes=1)
-    N = obs.N
-    Phi, Gb, Gy = obs.discrete_matrices(dt_s)
-    k_xi, k_e = _law_row(N, obs.p, gains.k0, gains.k1)
-    a_row = np.zeros(N + 2)
-    a_row[0] = k_e
-    a_row[2:] = k_xi
-    a_r = -k_e
-    Ad = np.zeros((N + 2, N + 2))
-    Bd = np.zeros(N + 2)
+    obs = GPIObserver(_check_gains(gains), n=2, axes=1)
     h = float(dt_s)
     # plant: x+ = x + h x' + h^2/2 a, x'+ = x' + h a
-    Ad[0, 0] = 1.0
-    Ad[0, 1] = h
-    Ad[1, 1] = 1.0
-    Ad[0] += 0.5 * h * h * a_row
-    Bd[0] += 0.5 * h * h * a_r
-    Ad[1] += h * a_row
-    Bd[1] += h * a_r
-    # observer: xi+ = Phi xi + Gb a + Gy (x - r)
-    Ad[2:, 2:] = Phi
-    Ad[2:] += np.outer(Gb, a_row)
-    Bd[2:] += Gb * a_r
-    Ad[2:, 0] += Gy
-    Bd[2:] -= Gy
-    C = np.zeros(N + 2)
-    C[0] = 1.0
-    return Ad, Bd, C
+    plant = np.array([[1.0, h], [0.0, 1.0]])
+    return _closed_loop(gains, plant, np.array([0.5 * h * h, h]), obs.discrete_matrices(h))
 
 
 def sampled_state_space_inputs(

@@ -78,6 +78,15 @@ def expm(a: np.ndarray) -> np.ndarray:
     return r
 
 
+def _copy_of(attr: str, doc: str) -> property:
+    """A read-only matrix attribute: a copy of ``self.<attr>`` (callers cannot alter the model)."""
+
+    def copy(self: GPIObserver) -> np.ndarray:
+        return getattr(self, attr).copy()
+
+    return property(copy, doc=doc)
+
+
 class GPIObserver:
     """Eq. (7): GPI observer for ``axes`` independent outputs, exact ZOH discretisation.
 
@@ -127,25 +136,11 @@ class GPIObserver:
         self._est_rows = np.array([0, 1, self.n]) if self.n >= 2 and self.p >= 1 else None
 
     # --- matrices -------------------------------------------------------------------------
-    @property
-    def A_cont(self) -> np.ndarray:
-        """Continuous error-free model matrix A (upper shift), shape (N, N)."""
-        return self._A.copy()
-
-    @property
-    def A_err(self) -> np.ndarray:
-        """A - L C, the estimation-error dynamics, shape (N, N); eigenvalues = design poles."""
-        return self._A_err.copy()
-
-    @property
-    def L(self) -> np.ndarray:
-        """Output-injection column L, shape (N,), L[j] = l_{N-1-j}."""
-        return self._L.copy()
-
-    @property
-    def B(self) -> np.ndarray:
-        """Input column B, shape (N,): b enters row n - 1 (e_n')."""
-        return self._B.copy()
+    A_cont = _copy_of("_A", "Continuous error-free model matrix A (upper shift), shape (N, N).")
+    A_err = _copy_of("_A_err", "A - L C, the estimation-error dynamics, shape (N, N); "
+                               "eigenvalues = design poles.")
+    L = _copy_of("_L", "Output-injection column L, shape (N,), L[j] = l_{N-1-j}.")
+    B = _copy_of("_B", "Input column B, shape (N,): b enters row n - 1 (e_n').")
 
     def _phi(self, dt_s: float) -> np.ndarray:
         if not (dt_s > 0.0 and dt_s < 1e6):
