@@ -54,24 +54,27 @@ __all__ = [
 DROP_REASONS: tuple[str, ...] = ("bernoulli", "burst", "outage")
 """Reasons recorded for a dropped sample ("" when delivered)."""
 
-_MODEL = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 _BLOCK = 1024  # random draws fetched per refill of a stream
 
 
 # --------------------------------------------------------------------------- configuration
 
 
-class NoJitter(BaseModel):
+class _Model(BaseModel):
+    """Every impairment table: unknown keys, NaN and infinity rejected; frozen."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
+
+
+class NoJitter(_Model):
     """No jitter: every copy is delayed by exactly ``delay_s``."""
 
-    model_config = _MODEL
     kind: Literal["none"] = "none"
 
 
-class UniformJitter(BaseModel):
+class UniformJitter(_Model):
     """Jitter uniform on [``low_s``, ``high_s``] (s), added to the fixed delay."""
 
-    model_config = _MODEL
     kind: Literal["uniform"] = "uniform"
     low_s: float = Field(0.0, ge=0.0, description="lower bound of the jitter (s), >= 0")
     high_s: float = Field(..., ge=0.0, description="upper bound of the jitter (s), >= low_s")
@@ -83,14 +86,13 @@ class UniformJitter(BaseModel):
         return self
 
 
-class NormalJitter(BaseModel):
+class NormalJitter(_Model):
     """Jitter N(``mean_s``, ``std_s``^2) truncated to [0, inf) (s).
 
     Truncated (resampled), not clipped: there is no point mass at 0, and the total delay is
     never below ``delay_s``. ``mean_s`` = 0 gives a half-normal, mean ``std_s`` sqrt(2/pi).
     """
 
-    model_config = _MODEL
     kind: Literal["normal"] = "normal"
     std_s: float = Field(..., gt=0.0, description="standard deviation before truncation (s)")
     mean_s: float = Field(
@@ -98,15 +100,14 @@ class NormalJitter(BaseModel):
     )
 
 
-class ExponentialJitter(BaseModel):
+class ExponentialJitter(_Model):
     """Exponential jitter with mean ``mean_s`` (s)."""
 
-    model_config = _MODEL
     kind: Literal["exponential"] = "exponential"
     mean_s: float = Field(..., gt=0.0, description="mean of the jitter (s)")
 
 
-class ParetoJitter(BaseModel):
+class ParetoJitter(_Model):
     """Heavy-tailed jitter: Pareto type II (Lomax) with scale ``scale_s`` (s), shape ``alpha``.
 
     P(jitter > x) = (1 + x / scale_s)^(-alpha) for x >= 0; mean scale_s / (alpha - 1), which
@@ -114,7 +115,6 @@ class ParetoJitter(BaseModel):
     a classical Pareto with minimum ``scale_s``, shifted left by ``scale_s``.
     """
 
-    model_config = _MODEL
     kind: Literal["pareto"] = "pareto"
     scale_s: float = Field(..., gt=0.0, description="scale of the tail (s)")
     alpha: float = Field(..., gt=1.0, description="tail shape (dimensionless), > 1")
@@ -126,22 +126,20 @@ JitterConfig = Annotated[
 ]
 
 
-class NoLoss(BaseModel):
+class NoLoss(_Model):
     """No random loss (outages still apply)."""
 
-    model_config = _MODEL
     kind: Literal["none"] = "none"
 
 
-class BernoulliLoss(BaseModel):
+class BernoulliLoss(_Model):
     """Independent loss of each sample with probability ``p``. Drop reason ``"bernoulli"``."""
 
-    model_config = _MODEL
     kind: Literal["bernoulli"] = "bernoulli"
     p: float = Field(..., ge=0.0, le=1.0, description="loss probability per sample")
 
 
-class GilbertElliottLoss(BaseModel):
+class GilbertElliottLoss(_Model):
     """Two-state Markov (Gilbert-Elliott) burst loss, stepped once per sample.
 
     Each sample is lost with probability ``loss_in_good`` or ``loss_in_bad`` according to the
@@ -153,7 +151,6 @@ class GilbertElliottLoss(BaseModel):
     ``"burst"``, losses in the good state as ``"bernoulli"``.
     """
 
-    model_config = _MODEL
     kind: Literal["gilbert_elliott"] = "gilbert_elliott"
     p_good_to_bad: float = Field(..., ge=0.0, le=1.0, description="P(good -> bad) per sample")
     p_bad_to_good: float = Field(..., gt=0.0, le=1.0, description="P(bad -> good) per sample")
@@ -166,19 +163,18 @@ LossConfig = Annotated[
 ]
 
 
-class ReorderConfig(BaseModel):
+class ReorderConfig(_Model):
     """Explicit reordering: with probability ``p`` a copy is held an extra ``delay_s`` (s).
 
     Samples published during the hold overtake it. Reordering also follows from jitter wider
     than the publish period, without this option.
     """
 
-    model_config = _MODEL
     p: float = Field(0.0, ge=0.0, le=1.0, description="probability a copy is held back")
     delay_s: float = Field(0.0, ge=0.0, description="extra hold of a held copy (s)")
 
 
-class ImpairmentConfig(BaseModel):
+class ImpairmentConfig(_Model):
     """Impairment of one link (publisher -> one subscriber), applied on the receiving side.
 
     The delay of a delivered copy is ``delay_s`` + jitter (+ ``reorder.delay_s`` when held).
@@ -186,7 +182,6 @@ class ImpairmentConfig(BaseModel):
     during which every sample is dropped. The default configuration is ``IDEAL``.
     """
 
-    model_config = _MODEL
     delay_s: float = Field(0.0, ge=0.0, description="fixed one-way delay (s)")
     jitter: JitterConfig = Field(default_factory=NoJitter, description="random extra delay")
     loss: LossConfig = Field(default_factory=NoLoss, description="random loss model")

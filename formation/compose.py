@@ -277,15 +277,11 @@ def _header(scenario_path: str, scenario: _ScenarioLike) -> list[str]:
 
 
 def _scalar(value: Any) -> str:
-    if isinstance(value, bool):
-        return "true" if value else "false"
-    if isinstance(value, int):
-        return str(value)
-    if isinstance(value, str):
-        return json.dumps(value)
-    if isinstance(value, list | tuple):
-        return "[" + ", ".join(_scalar(v) for v in value) + "]"
-    raise ValueError(f"cannot write {type(value).__name__} value {value!r} as a YAML scalar")
+    """A bool, int or str, or a list of them, as JSON, which YAML 1.2 reads as the same value."""
+    items = value if isinstance(value, list | tuple) else [value]
+    if not all(isinstance(v, bool | int | str) for v in items):
+        raise ValueError(f"cannot write {type(value).__name__} value {value!r} as a YAML scalar")
+    return json.dumps(value)
 
 
 def _key(key: str) -> str:
