@@ -47,13 +47,12 @@ import logging
 import math
 import os
 import time
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 import numpy as np
 import zenoh
 
 from agents.car import TELEMETRY_COLUMNS, Car, TickRecord
-from agents.config import preroll_s
 from agents.delayed_reference import PositionSample
 from agents.plant import sensor_rng
 from agents.references import make_reference
@@ -80,6 +79,7 @@ from formation.rt_loop import (
     sleep_until,
     warm_up,
 )
+from formation.run_member import RunMember
 from formation.rundir import TIMING_COLUMNS
 from formation.scenario import Scenario, ScenarioError, load_scenario
 from formation.telemetry import CarReport, encode_chunk, encode_report
@@ -136,7 +136,7 @@ class _Tables:
     seq: dict[str, int]
 
 
-class CarProcess:
+class CarProcess(RunMember):
     """The real-time runner of one car (see the module docstring).
 
     Parameters
@@ -163,21 +163,12 @@ class CarProcess:
         epoch_wait_s: float = EPOCH_WAIT_S,
         clock_mode: ClockMode = "real",
     ) -> None:
-        self.scenario = scenario
-        self.clock_mode = clock_mode
+        super().__init__(scenario, run_id, session, stop, supervised, duration_s, clock_mode)
         self.car_id = car_id
-        self.run_id = run_id
-        self.session = session
-        self.stop = stop
-        self.supervised = supervised
         self.epoch_wait_s = float(epoch_wait_s)
-        sim = scenario.to_sim_config()
-        timing = sim.timing if duration_s is None else replace(sim.timing, duration_s=duration_s)
-        self.sim = replace(sim, timing=timing)
         self.cfg = next(c for c in self.sim.cars if c.car_id == car_id)
         reference = make_reference(self.sim.reference) if self.cfg.role == "leader" else None
         self.car = Car(self.cfg, reference, sensor_rng(self.sim, car_id))  # as the harness does
-        self.preroll_s = preroll_s(self.sim)
         clock_cfg = scenario.car(car_id).clock
         self.clock_offset_s = float(clock_cfg.offset_s)
         self.clock_drift_ppm = float(clock_cfg.drift_ppm)

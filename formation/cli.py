@@ -36,6 +36,7 @@ import logging
 import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
+from typing import Any
 
 from formation import __version__
 
@@ -203,6 +204,30 @@ def _clock_arg(p: argparse.ArgumentParser) -> None:
                         "equal to --inprocess); default: [scenario] clock, else real")
 
 
+def _process_parser(
+    sub: Any, common: argparse.ArgumentParser, name: str, description: str,
+    own: tuple[str, str, str], run_id_required: bool, wait: tuple[str, str, str],
+) -> None:
+    """A subcommand that runs one process of a distributed run (``car``, ``record``).
+
+    ``own``: its required flag (flag, metavar, help); ``wait``: its start-up wait flag (flag,
+    what it waits for, default), seconds.
+    """
+    p = sub.add_parser(name, parents=[common], help=description[0].lower() + description[1:-1],
+                       description=description)
+    p.add_argument("--scenario", metavar="FILE", required=True, help="scenario file")
+    flag, metavar, help_ = own
+    p.add_argument(flag, metavar=metavar, required=True, help=help_)
+    p.add_argument("--run-id", metavar="ID", required=run_id_required, default=None,
+                   help="run id (the bus key prefix)")
+    flag, what, default = wait
+    p.add_argument(flag, metavar="S", type=float, default=None,
+                   help=f"how long to wait for {what} (s; default {default})")
+    _connect_arg(p)
+    _run_process_args(p)
+    p.set_defaults(handler=_dispatch(name))
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of `formation` (every subcommand and its options)."""
     common = argparse.ArgumentParser(add_help=False)
@@ -243,28 +268,14 @@ def build_parser() -> argparse.ArgumentParser:
                    help="exit with 3 when a car did not hold real time (metrics.json: realtime)")
     p.set_defaults(handler=_dispatch("run"))
 
-    p = sub.add_parser("car", parents=[common], help="run one car process",
-                       description="Run one car of a scenario as its own process.")
-    p.add_argument("--scenario", metavar="FILE", required=True, help="scenario file")
-    p.add_argument("--car", metavar="ID", required=True, help="the car's id in [[cars]]")
-    p.add_argument("--run-id", metavar="ID", default=None, help="run id (the bus key prefix)")
-    _connect_arg(p)
-    p.add_argument("--epoch-wait-s", metavar="S", type=float, default=None,
-                   help="how long to wait for the run's epoch (s; default "
-                   "formation.car_process.EPOCH_WAIT_S)")
-    _run_process_args(p)
-    p.set_defaults(handler=_dispatch("car"))
-
-    p = sub.add_parser("record", parents=[common], help="record a distributed run",
-                       description="Record every car's telemetry of a run into a run directory.")
-    p.add_argument("--scenario", metavar="FILE", required=True, help="scenario file")
-    p.add_argument("--run-id", metavar="ID", required=True, help="run id (the bus key prefix)")
-    p.add_argument("--out", metavar="DIR", required=True, help="run directory to write")
-    _connect_arg(p)
-    p.add_argument("--alive-timeout-s", metavar="S", type=float, default=None,
-                   help="how long to wait for every car to be alive and waiting (s, default 60)")
-    _run_process_args(p)
-    p.set_defaults(handler=_dispatch("record"))
+    _process_parser(sub, common, "car", "Run one car of a scenario as its own process.",
+                    ("--car", "ID", "the car's id in [[cars]]"), run_id_required=False,
+                    wait=("--epoch-wait-s", "the run's epoch",
+                          "formation.car_process.EPOCH_WAIT_S"))
+    _process_parser(sub, common, "record", "Record every car's telemetry of a run into a run "
+                    "directory.", ("--out", "DIR", "run directory to write"), run_id_required=True,
+                    wait=("--alive-timeout-s", "every car to be alive and waiting",
+                          "formation.recorder.ALIVE_TIMEOUT_S"))
 
     p = sub.add_parser("plot", parents=[common], help="draw the figures of a run directory",
                        description="Write figures/*.png of a run directory.")

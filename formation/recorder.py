@@ -29,7 +29,6 @@ from typing import Any
 
 import zenoh
 
-from agents.config import preroll_s
 from bus.config import BusSettings
 from bus.encodings import CONTROL, encoding
 from bus.keys import RunKeys
@@ -45,9 +44,11 @@ from formation.car_process import (
 )
 from formation.faults import killed_cars
 from formation.pki import RECORDER as RECORDER_IDENTITY
+from formation.run_member import RunMember
 from formation.rundir import RunDirectory, TableWriter
 from formation.scenario import Scenario, ScenarioError, load_scenario
 from formation.telemetry import CarReport, TableChunk, decode_chunk, decode_report
+from formation.virtual_clock import ClockMode
 
 log = logging.getLogger("formation.recorder")
 
@@ -60,9 +61,10 @@ ORPHAN_GRACE_S = 5.0  # after the supervising launcher disappeared, s
 EXIT_INCOMPLETE = 4  # every car finished, but some announced telemetry never arrived
 FLUSH_AFTER_S = 1.0  # longest time received rows wait in memory before a part file, s
 FLUSH_ROWS = 20_000  # or this many rows of one table
+ALIVE_TIMEOUT_S = 60.0  # default wait for every car to be alive and waiting, s
 
 
-class Recorder:
+class Recorder(RunMember):
     """Conducts one run and records it (see the module docstring)."""
 
     def __init__(
@@ -74,22 +76,13 @@ class Recorder:
         stop: StopFlag,
         supervised: bool = False,
         duration_s: float | None = None,
-        alive_timeout_s: float = 60.0,
-        clock_mode: str = "real",
+        alive_timeout_s: float = ALIVE_TIMEOUT_S,
+        clock_mode: ClockMode = "real",
     ) -> None:
-        self.scenario = scenario
-        self.clock_mode = clock_mode
-        self.run_id = run_id
-        self.session = session
-        self.stop = stop
-        self.supervised = supervised
+        super().__init__(scenario, run_id, session, stop, supervised, duration_s, clock_mode)
         self.alive_timeout_s = alive_timeout_s
         self.keys = RunKeys(run_id)
         self.cars = list(scenario.car_ids)
-        sim = scenario.to_sim_config()
-        tm = sim.timing
-        self.duration_s = tm.duration_s if duration_s is None else duration_s
-        self.preroll_s = preroll_s(sim)
         self.rundir = RunDirectory(out)
         self.writers: dict[tuple[str, str], TableWriter] = {}
         self.chunks_seen: dict[tuple[str, str], set[int]] = {}
@@ -467,7 +460,7 @@ def cli_record(args: argparse.Namespace) -> int:
         rec = Recorder(
             scenario, run_id, out, session, stop,
             supervised=bool(getattr(args, "supervised", False)), duration_s=duration,
-            alive_timeout_s=float(getattr(args, "alive_timeout_s", 60.0) or 60.0),
+            alive_timeout_s=float(getattr(args, "alive_timeout_s", None) or ALIVE_TIMEOUT_S),
             clock_mode=getattr(args, "clock", None) or scenario.scenario.clock,
         )
         if not (out / "scenario.toml").exists() and scenario.source is not None:

@@ -1,0 +1,54 @@
+"""`RunMember`: what every process of a distributed run (a car, the recorder) is given.
+
+One owner for the scenario as this run sees it: the ``--duration`` override is applied to the
+simulation config once, here, and the pre-roll is derived from that config, so the recorder and
+the cars agree on both.
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import zenoh
+
+from agents.config import preroll_s
+from bus.session import StopFlag
+from formation.scenario import Scenario
+from formation.virtual_clock import ClockMode
+
+
+class RunMember:
+    """Scenario, run id, session, stop flag, supervision and clock of one run's process.
+
+    Parameters
+    ----------
+    scenario : the validated scenario.
+    run_id : the run's id (keys of the run).
+    session : an open Zenoh session.
+    stop : set by signals (and by a ``stop`` message or a lost launcher).
+    supervised : stop when the launcher's liveliness token disappears.
+    duration_s : overrides the scenario's duration when given, s.
+    clock_mode : ``"real"`` or ``"virtual"``.
+    """
+
+    def __init__(
+        self,
+        scenario: Scenario,
+        run_id: str,
+        session: zenoh.Session,
+        stop: StopFlag,
+        supervised: bool,
+        duration_s: float | None,
+        clock_mode: ClockMode,
+    ) -> None:
+        self.scenario = scenario
+        self.clock_mode = clock_mode
+        self.run_id = run_id
+        self.session = session
+        self.stop = stop
+        self.supervised = supervised
+        sim = scenario.to_sim_config()
+        timing = sim.timing if duration_s is None else replace(sim.timing, duration_s=duration_s)
+        self.sim = replace(sim, timing=timing)
+        self.duration_s = self.sim.timing.duration_s
+        self.preroll_s = preroll_s(self.sim)
