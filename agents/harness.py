@@ -4,21 +4,12 @@ Cars exchange only :class:`PositionSample` objects, through links (``Link``: any
 ``decide(t_s) -> Sequence[float]``, the delays in s of the delivered copies, empty = dropped;
 ``bus.impairment.LinkImpairment`` is one, :class:`IdealLink` returns ``[0.0]``).
 
-Schedule (control period dt = 1 / control_rate_hz, ticks t_k = k dt, k = 0..N-1,
-N = round(duration_s * control_rate_hz)):
-
-- Publishing: every car publishes its *measured* (noisy) position at the publish instants
-  t_j = j / publish_rate_hz from the first one >= -preroll_s to the end; the source time is the
-  sampling time. Before t = 0 the position is the car's straight pre-roll; from t = 0 on, a
-  publish instant is served by the first control tick at or after it (t_source = that tick's
-  time, the tick's own measurement), so on a tick grid that contains the publish grid the
-  instants are exact.
-- Delivery: each published sample goes through the link (src, dst) of every car that follows
-  the source; a copy with delay d is due at t_source + d. A follower inserts every due copy
-  (due time <= its tick time) before its tick, with t_receive_s = the due time.
-- Order within a tick: cars in chain order (a predecessor before its followers): deliver due
-  samples, tick, publish. So a zero-delay sample taken at t_k reaches a follower's history at
-  its tick t_k.
+Schedule: ``agents.schedule`` (its one owner; the virtual clock runs the same): pre-roll publish
+instants, then ticks t_k = k dt; at each event, cars in chain order (a predecessor before its
+followers) take their due deliveries, tick, publish. Each car publishes its *measured* (noisy)
+position; before t = 0 that is its straight pre-roll. Each published sample goes through the
+link (src, dst) of every car that follows the source (``agents.schedule.LinkQueue``). So a
+zero-delay sample taken at t_k reaches a follower's history at its tick t_k.
 
 Initial states: ``CarConfig.initial`` when given, else the design notes' offset rule from the
 predecessor's resolved initial state, with k the car's depth in the chain (leader 0); the graph
@@ -35,7 +26,6 @@ Pre-roll: ``TimingConfig.preroll_s`` or, when None, max T + max half_window_s + 
 
 from __future__ import annotations
 
-import heapq
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, replace
@@ -45,11 +35,10 @@ import numpy as np
 
 from agents.car import TELEMETRY_COLUMNS, Car
 from agents.config import CarConfig, SimConfig, preroll_s
-from agents.delayed_reference import PositionSample
 from agents.formation_graph import FormationGraph
 from agents.plant import sensor_rng
 from agents.references import make_reference
-from linklog import LinkLog
+from agents.schedule import LinkQueue, Schedule
 
 
 class Link(Protocol):
@@ -164,52 +153,32 @@ def simulate(cfg: SimConfig, links: Mapping[tuple[str, str], Link] | None = None
         if not car.is_leader:
             followers_of[car.cfg.follows].append(car.car_id)  # type: ignore[index]
     link_objs: dict[tuple[str, str], Link] = {}
-    logs: dict[tuple[str, str], LinkLog] = {}
+    queues: dict[tuple[str, str], LinkQueue] = {}
+    incoming: dict[str, LinkQueue] = {}  # each follower has one predecessor, so one link in
     for src, dsts in followers_of.items():
         for dst in dsts:
             link_objs[(src, dst)] = links.get((src, dst), IdealLink())
-            logs[(src, dst)] = LinkLog()
-    # Per destination: heap of (due time, tiebreak, sample, link key, row).
-    inbox: dict[str, list[tuple[float, int, PositionSample, tuple[str, str], int]]] = {
-        car.car_id: [] for car in cars
-    }
+            queues[(src, dst)] = incoming[dst] = LinkQueue()
     seqs = {car.car_id: 0 for car in cars}
-    counter = [0]
 
     def publish(src: Car, t_src: float, y: np.ndarray) -> None:
         seq = seqs[src.car_id]
         seqs[src.car_id] = seq + 1
         for dst in followers_of[src.car_id]:
             key = (src.car_id, dst)
-            log = logs[key]
-            delays = list(link_objs[key].decide(t_src))
-            if not delays:
-                log.add(seq, t_src, t_src, math.nan, dropped=True)
-                continue
-            for n, d in enumerate(delays):
-                d = float(d)
-                if not (math.isfinite(d) and d >= 0.0):
-                    raise ValueError(f"link {key} returned an invalid delay {d!r}")
-                row = log.add(seq, t_src, t_src, d, duplicate=n > 0)
-                due = t_src + d
-                sample = PositionSample(seq, t_src, due, float(y[0]), float(y[1]))
-                counter[0] += 1
-                heapq.heappush(inbox[dst], (due, counter[0], sample, key, row))
+            try:
+                queues[key].send(seq, t_src, float(y[0]), float(y[1]),
+                                 list(link_objs[key].decide(t_src)))
+            except ValueError as exc:
+                raise ValueError(f"link {key}: {exc}") from None
 
     def deliver(car: Car, t_now: float) -> None:
-        box = inbox[car.car_id]
-        while box and box[0][0] <= t_now + 1e-12:
-            due, _, sample, key, row = heapq.heappop(box)
-            car.receive(sample)
-            logs[key].received(row, due)
+        queue = incoming.get(car.car_id)
+        if queue is not None:
+            queue.deliver(t_now, car)
 
-    f_pub = float(tm.publish_rate_hz)
-    dt = 1.0 / float(tm.control_rate_hz)
-    n_ticks = int(round(tm.duration_s * tm.control_rate_hz))
-    # Pre-roll publications (t < 0), interleaved in time across cars.
-    j0 = int(math.ceil(-preroll * f_pub - 1e-9))
-    for j in range(j0, 0):
-        t_src = j / f_pub
+    sched = Schedule.of(tm, preroll)
+    for _, t_src in sched.preroll():  # pre-roll publications (t < 0), interleaved across cars
         for car in cars:
             deliver(car, t_src)
             publish(car, t_src, car.measured_position(t_src))
@@ -217,20 +186,15 @@ def simulate(cfg: SimConfig, links: Mapping[tuple[str, str], Link] | None = None
         car.start(0.0)
 
     ncol = len(TELEMETRY_COLUMNS)
-    rows = {car.car_id: np.empty((n_ticks, ncol)) for car in cars}
-    next_pub = 0  # index j of the next publish instant j / f_pub
-    substeps = int(tm.rk4_substeps)
-    for k in range(n_ticks):
-        t = k * dt
-        due_pub = next_pub / f_pub <= t + 1e-9
+    rows = {car.car_id: np.empty((sched.n_ticks, ncol)) for car in cars}
+    dt, substeps = sched.dt, int(tm.rk4_substeps)
+    for k, t, next_pub in sched.ticks():
         for car in cars:
             deliver(car, t)
             rec = car.tick(t, dt, substeps)
             rows[car.car_id][k] = rec.row()
-            if due_pub:
+            if next_pub is not None:
                 publish(car, t, rec.y_meas)
-        if due_pub:
-            next_pub = int(math.floor(t * f_pub + 1e-9)) + 1
 
     telemetry = {
         cid: {name: arr[:, i].copy() for i, name in enumerate(TELEMETRY_COLUMNS)}
@@ -243,7 +207,7 @@ def simulate(cfg: SimConfig, links: Mapping[tuple[str, str], Link] | None = None
     return SimResult(
         config=cfg,
         telemetry=ordered,
-        links={key: log.table() for key, log in logs.items()},
+        links={key: q.log.table() for key, q in queues.items()},
         guards={c.car_id: by_id[c.car_id].guards() for c in cfg.cars},
         history_outcomes={c.car_id: by_id[c.car_id].history_outcomes() for c in cfg.cars},
     )

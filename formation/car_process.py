@@ -299,15 +299,11 @@ class CarProcess(RunMember):
         if t.timing:
             self._put_chunk("timing", TIMING_COLUMNS, t.timing)
             t.timing = []
-        if self.pose_sub is not None:
-            link = self.pose_sub.take_log(final=final)
-            if len(link["seq"]):
+        for source in (self.pose_sub, self.inbox):  # real time / virtual clock
+            link = source.take_log(final=final) if source is not None else None
+            if link is not None and len(link["seq"]):
                 rows = np.column_stack([np.asarray(link[c], dtype=float) for c in LINK_COLUMNS])
                 self._put_chunk("links", LINK_COLUMNS, rows)
-        if self.inbox is not None:
-            vrows = self.inbox.take_log(final=final)
-            if len(vrows):
-                self._put_chunk("links", LINK_COLUMNS, vrows)
 
     def flush_tables(self) -> None:
         """Send the buffered rows as telemetry chunks (virtual clock)."""

@@ -54,6 +54,7 @@ from agents.config import CarConfig, SimConfig
 from agents.delayed_reference import PositionSample
 from agents.plant import preroll_state
 from agents.references import make_reference
+from agents.schedule import PUB_TOL_S, next_publish_index
 from bus.clock import RunClock
 from bus.session import StopFlag
 
@@ -285,7 +286,7 @@ def preroll_realtime(proc: RealtimeCarProcess, clock: RunClock) -> bool:
     dt = 1.0 / f_ctrl
     tol = ARRIVAL_TOL * dt
     k = math.ceil(max(-proc.preroll_s, clock.now()) * f_ctrl - 1e-9)
-    next_pub = math.ceil(k * dt * f_pub - 1e-9)  # index of the next publish instant
+    next_pub = math.ceil(k * dt * f_pub - PUB_TOL_S)  # index of the next publish instant
     next_report = -math.inf
     while k < 0:
         t_k = k * dt
@@ -296,9 +297,9 @@ def preroll_realtime(proc: RealtimeCarProcess, clock: RunClock) -> bool:
         if t_now >= 0.0:
             break
         proc.receive(t_k, arrival_stamp(t_now, t_k, tol))
-        if next_pub / f_pub <= t_k + 1e-9:
+        if next_pub / f_pub <= t_k + PUB_TOL_S:
             proc.publish_pose(t_k, proc.car.measured_position(t_k))
-            next_pub = math.floor(t_k * f_pub + 1e-9) + 1
+            next_pub = next_publish_index(t_k, f_pub)
         proc.t_last = t_k
         if t_k >= next_report:
             proc.periodic("preroll", None)
@@ -361,9 +362,9 @@ def _ticks(
         receive(t_k, t_k if t_now - t_k <= tol else t_now)
         rec = car.tick(t_k, dt, substeps)
         t_applied = now()
-        if next_pub / f_pub <= t_k + 1e-9:
+        if next_pub / f_pub <= t_k + PUB_TOL_S:
             publish(t_k, rec.y_meas)
-            next_pub = math.floor(t_k * f_pub + 1e-9) + 1
+            next_pub = next_publish_index(t_k, f_pub)
         compute = perf() - c0
         proc.stale_ticks += rec.stale
         row = rec.row()

@@ -45,7 +45,6 @@ predecessor; a dead one is also seen by the launcher at once), so a run never de
 
 from __future__ import annotations
 
-import heapq
 import logging
 import math
 import struct
@@ -60,18 +59,15 @@ import zenoh
 from pydantic import ValidationError
 
 from agents.car import Car
-from agents.delayed_reference import PositionSample
+from agents.schedule import DUE_TOL_S, LinkQueue, Schedule
 from bus.encodings import HORIZON, POSE, encoding
 from bus.impairment import LinkImpairment
 from bus.messages import PoseSample, encode
 from bus.session import undeclare_quietly
 from formation.rt_loop import CarLoopHost, env_seconds
-from linklog import LINK_COLUMNS
 
 ClockMode = Literal["real", "virtual"]
 CLOCK_MODES: tuple[str, ...] = ("real", "virtual")
-DUE_TOL_S = 1e-12  # the harness's delivery tolerance (agents/harness.py, deliver), s
-PUB_TOL_S = 1e-9  # the harness's publish-instant tolerance, s
 HORIZON_MARGIN_S = 2e-9  # h = next publish instant - this: a lower bound of its tick time, s
 HORIZON_WAIT_S = 30.0  # wall time without progress from the predecessor before failing, s
 ENV_WAIT = "FORMATION_VIRTUAL_WAIT_S"  # overrides HORIZON_WAIT_S (s), e.g. for tests
@@ -202,11 +198,7 @@ class VirtualInbox:
         self.dropped = 0
         self.h_n = 0
         self.h_t = -math.inf
-        self._heap: list[tuple[float, int, PositionSample, int]] = []
-        self._count = 0
-        self._rows: list[list[float]] = []  # link rows in the harness's order
-        self._row0 = 0  # index (in the whole table) of self._rows[0]
-        self._latencies: list[float] = []
+        self.link = LinkQueue(keep_latencies=True)  # the harness's link, rows in its order
         self._sub = session.declare_subscriber(horizon_key, self._on_sample)
 
     def _on_sample(self, sample: zenoh.Sample) -> None:  # Zenoh's thread
@@ -239,19 +231,8 @@ class VirtualInbox:
                 "expected (a lost or repeated sample cannot be replayed deterministically)"
             )
         self.received += 1
-        delays = self.impairment.decide(t_src, seq)
-        if not delays:
+        if not self.link.send(seq, t_src, x, y, self.impairment.decide(t_src, seq)):
             self.dropped += 1
-            self._rows.append([seq, t_src, t_src, math.nan, math.nan, 1, 0])
-            return
-        for n, d in enumerate(delays):
-            d = float(d)
-            row = self._row0 + len(self._rows)
-            self._rows.append([seq, t_src, t_src, d, math.nan, 0, 1 if n > 0 else 0])
-            due = t_src + d
-            self._count += 1
-            heapq.heappush(self._heap, (due, self._count, PositionSample(seq, t_src, due, x, y),
-                                        row))
 
     def _ready(self, t: float) -> bool:
         if self.received < self.h_n:
@@ -283,41 +264,18 @@ class VirtualInbox:
     def deliver(self, t: float, car: Car) -> int:
         """The harness's ``deliver(car, t)``: insert every copy due by t; the number inserted."""
         self.wait_for(t)
-        heap = self._heap
-        n = 0
-        lim = t + DUE_TOL_S
-        while heap and heap[0][0] <= lim:
-            due, _, sample, row = heapq.heappop(heap)
-            car.receive(sample)
-            self._rows[row - self._row0][4] = due
-            self._latencies.append(due - sample.t_source_s)
-            n += 1
+        n = self.link.deliver(t, car)
         self.released += n
         return n
 
     # ----------------------------------------------------------------- bookkeeping
     def take_latencies(self) -> list[float]:
         """Latencies (s) of the copies delivered since the last call."""
-        out, self._latencies = self._latencies, []
-        return out
+        return self.link.take_latencies()
 
-    def take_log(self, final: bool = False) -> np.ndarray:
-        """Link rows (``LINK_COLUMNS``) complete so far, in the harness's order; all when final.
-
-        A row is complete when dropped or delivered; rows after the first incomplete one wait,
-        so the table keeps the harness's row order.
-        """
-        rows = self._rows
-        if final:
-            k = len(rows)
-        else:
-            k = 0
-            while k < len(rows) and (rows[k][5] == 1 or rows[k][4] == rows[k][4]):
-                k += 1
-        out = np.asarray(rows[:k], dtype=float).reshape(-1, len(LINK_COLUMNS))
-        del rows[:k]
-        self._row0 += k
-        return out
+    def take_log(self, final: bool = False) -> dict[str, np.ndarray]:
+        """Link rows (``LINK_COLUMNS``) settled so far, in the harness's order; all when final."""
+        return self.link.take_settled(final)
 
     def close(self) -> None:
         """Undeclare the subscriber. Idempotent."""
@@ -333,39 +291,31 @@ def run_virtual(proc: VirtualCarProcess) -> None:
     publish when a publish instant is due (``agents.harness.simulate``, line for line).
     """
     tm = proc.sim.timing
-    f_pub = float(tm.publish_rate_hz)
-    dt = 1.0 / float(tm.control_rate_hz)
-    n_ticks = int(round(tm.duration_s * tm.control_rate_hz))
-    substeps = int(tm.rk4_substeps)
+    sched = Schedule.of(tm, proc.preroll_s)
+    f_pub, dt, substeps = sched.f_pub, sched.dt, int(tm.rk4_substeps)
     car, inbox, pub, cid = proc.car, proc.inbox, proc.vpub, proc.car_id
     ticks_per_chunk = max(1, int(round(proc.chunk_s * tm.control_rate_hz)))
     ticks_per_report = max(1, int(round(proc.report_s * tm.control_rate_hz)))
     pubs_per_report = max(1, int(round(proc.report_s * f_pub)))
-    j0 = int(math.ceil(-proc.preroll_s * f_pub - PUB_TOL_S))
-    for j in range(j0, 0):
-        t = j / f_pub
+    for j, t in sched.preroll():
         if inbox is not None:
             inbox.deliver(t, car)
         pub.publish(cid, t, car.measured_position(t), next_publish_lower_bound(j + 1, f_pub))
         proc.t_last = t
-        if (j - j0) % pubs_per_report == 0:
+        if (j - sched.j0) % pubs_per_report == 0:
             proc.periodic("preroll", None)
             if proc.stop.is_set():
                 return
     car.start(0.0)
     proc.state = "running"
     rows = proc.tables.cars
-    next_pub = 0
-    for k in range(n_ticks):
-        t = k * dt
-        due_pub = next_pub / f_pub <= t + PUB_TOL_S
+    for k, t, next_pub in sched.ticks():
         if inbox is not None:
             inbox.deliver(t, car)
         rec = car.tick(t, dt, substeps)
         rows.append(rec.row())
         proc.stale_ticks += rec.stale
-        if due_pub:
-            next_pub = int(math.floor(t * f_pub + PUB_TOL_S)) + 1
+        if next_pub is not None:
             pub.publish(cid, t, rec.y_meas, next_publish_lower_bound(next_pub, f_pub))
         proc.t_last = t
         if (k + 1) % ticks_per_chunk == 0:

@@ -32,16 +32,17 @@ __all__ = ["LINK_COLUMNS", "LinkLog"]
 class LinkLog:
     """Column buffers of one link table; rows are added as copies arrive."""
 
-    __slots__ = ("_cols",)
+    __slots__ = ("_cols", "_base")
 
     def __init__(self) -> None:
         self._cols: dict[str, list[float]] = {c: [] for c in LINK_COLUMNS}
+        self._base = 0  # index of the first row held (rows taken before it)
 
     def add(
         self, seq: int, t_source_s: float, t_arrival_s: float, injected_delay_s: float,
         t_receive_s: float = math.nan, dropped: bool = False, duplicate: bool = False,
     ) -> int:
-        """Append one row; return its index (for :meth:`received`)."""
+        """Append one row; return its index (for :meth:`received`; counts taken rows too)."""
         c = self._cols
         c["seq"].append(seq)
         c["t_source_s"].append(t_source_s)
@@ -50,11 +51,11 @@ class LinkLog:
         c["t_receive_s"].append(t_receive_s)
         c["dropped"].append(1 if dropped else 0)
         c["duplicate"].append(1 if duplicate else 0)
-        return len(c["seq"]) - 1
+        return self._base + len(c["seq"]) - 1
 
     def received(self, row: int, t_receive_s: float) -> None:
-        """Set the time row ``row`` was handed to the follower, s."""
-        self._cols["t_receive_s"][row] = t_receive_s
+        """Set the time row ``row`` (not yet taken) was handed to the follower, s."""
+        self._cols["t_receive_s"][row - self._base] = t_receive_s
 
     def __len__(self) -> int:
         return len(self._cols["seq"])
@@ -68,6 +69,21 @@ class LinkLog:
 
     def take(self) -> dict[str, np.ndarray]:
         """:meth:`table`, then clear the buffers."""
-        out = self.table()
-        self._cols = {c: [] for c in LINK_COLUMNS}
+        return self.take_settled(final=True)
+
+    def take_settled(self, final: bool = False) -> dict[str, np.ndarray]:
+        """Take the rows up to the first unsettled one (neither dropped nor received), as
+        :meth:`table` does; every row when ``final``. Later rows wait, so order is kept."""
+        c = self._cols
+        k = len(c["seq"])
+        if not final:
+            dropped, rec = c["dropped"], c["t_receive_s"]
+            k = next((i for i in range(k) if not dropped[i] and rec[i] != rec[i]), k)
+        out = {
+            name: np.asarray(v[:k], dtype=np.int64 if name in _INT_COLUMNS else np.float64)
+            for name, v in c.items()
+        }
+        for v in c.values():
+            del v[:k]
+        self._base += k
         return out

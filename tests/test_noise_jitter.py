@@ -26,6 +26,7 @@ import numpy as np
 import pytest
 
 import agents.harness as harness
+import agents.schedule as schedule
 from agents.config import (
     ActuatorLimits,
     CarConfig,
@@ -171,7 +172,7 @@ def test_reconstruction_uses_source_times(jitter_pair, monkeypatch):
     # receive time as its source time, as a history that ignored t_source would see it. The
     # 1.5x bound of the jitter test is then broken by three decades: it is meaningful.
     clean, lossy = jitter_pair
-    monkeypatch.setattr(harness, "PositionSample",
+    monkeypatch.setattr(schedule, "PositionSample",  # where the links make samples
                         lambda seq, t_src, t_rcv, x, y: PositionSample(seq, t_rcv, t_rcv, x, y))
     imp = ImpairmentConfig(jitter=UniformJitter(low_s=0.0, high_s=0.04),
                            loss=BernoulliLoss(p=0.05))

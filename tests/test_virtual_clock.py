@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from agents.schedule import Schedule
 from formation.inprocess import run_inprocess
 from formation.rundir import ERROR_COLUMNS, read_table, table_exists
 from formation.virtual_clock import (
@@ -65,17 +66,21 @@ def test_hostile_horizon_payloads_are_rejected(payload: bytes) -> None:
 
 
 def test_horizon_is_a_lower_bound_of_the_harness_publish_tick() -> None:
-    # The harness publishes at the first tick k dt with next_pub / f_pub <= k dt + 1e-9.
+    # The publish ticks of the one schedule (agents.schedule) that the harness runs.
     for f_ctrl, f_pub in ((1000.0, 100.0), (1000.0, 30.0), (250.0, 100.0), (997.0, 61.0)):
         dt = 1.0 / f_ctrl
-        next_pub = 0
-        for k in range(3000):
-            t = k * dt
-            if next_pub / f_pub <= t + 1e-9:
-                assert next_publish_lower_bound(next_pub, f_pub) <= t
-                # and tight: no earlier tick lies between the bound and the publish tick
-                assert (k - 1) * dt < next_publish_lower_bound(next_pub, f_pub) or k == 0
-                next_pub = int(math.floor(t * f_pub + 1e-9)) + 1
+        sched = Schedule(f_pub=f_pub, dt=dt, n_ticks=3000, j0=0)
+        served, publishes = 0, 0  # index of the publish instant the next publish tick serves
+        for k, t, next_pub in sched.ticks():
+            if next_pub is None:
+                continue
+            assert served / f_pub <= t + 1e-9  # due (and, below, at its first tick)
+            assert next_publish_lower_bound(served, f_pub) <= t
+            # and tight: no earlier tick lies between the bound and the publish tick
+            assert (k - 1) * dt < next_publish_lower_bound(served, f_pub) or k == 0
+            served, publishes = next_pub, publishes + 1
+        # every instant j / f_pub in [0, 3000 dt) is served exactly once (none skipped here)
+        assert publishes == math.ceil(3000 * dt * f_pub - 1e-9)
 
 
 def test_wait_override_is_validated() -> None:
