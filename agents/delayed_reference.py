@@ -23,7 +23,8 @@ Fit (fresh case, t_oldest <= t_query <= t_newest)
     change of time, so the fitted function is the same; centring on the samples instead of on
     t_query makes the fit a function of the sample set alone, so it is computed once per set and
     reused by every 1 ms tick until the set changes (about every 10 ms).
-    Solved by the normal equations (Hankel matrix of power sums, Cholesky) in plain Python: for
+    Solved by the normal equations (Hankel matrix of power sums, Cholesky) in plain Python
+    (``agents.poly_fit``): for
     ~11 samples this is several times cheaper than numpy.linalg (see bench/bench_history.py).
 
 Staleness (t_query > t_newest: no sample on the right side)
@@ -79,10 +80,10 @@ from enum import Enum
 import numpy as np
 
 from agents.config import MAX_FIT_DEGREE, ReconstructionOptions
+from agents.poly_fit import Fit, fit_samples, poly_accel, poly_eval
 
 EXTRAPOLATION_MAX_DEGREE = 2  # degree cap of the fit used past the newest (or oldest) sample
 MAX_DEGREE = MAX_FIT_DEGREE  # declared in agents.config (conditioning of the fit)
-_RANK_TOL = 1e-12  # Cholesky pivot below this fraction of the diagonal: rank deficient
 
 
 @dataclass(frozen=True, slots=True)
@@ -173,189 +174,6 @@ class InsertOutcome(Enum):
         return self is InsertOutcome.ACCEPTED or self is InsertOutcome.REORDERED
 
 
-_Fit = tuple[float, float, list[float], list[float], float, float]  # c, inv_s, ax, ay, x0, y0
-
-
-def _cholesky_solve_4(S: list[float], bx: list[float], by: list[float]):
-    """:func:`_cholesky_solve` for degree 3 (4 x 4), unrolled on scalars (the default, hot path)."""
-    s0, s1, s2, s3, s4, s5, s6 = S
-    tol = _RANK_TOL
-    if s0 <= 0.0:
-        return None
-    l00 = math.sqrt(s0)
-    l10 = s1 / l00
-    l20 = s2 / l00
-    l30 = s3 / l00
-    d = s2 - l10 * l10
-    if d <= tol * s2:
-        return None
-    l11 = math.sqrt(d)
-    l21 = (s3 - l20 * l10) / l11
-    l31 = (s4 - l30 * l10) / l11
-    d = s4 - l20 * l20 - l21 * l21
-    if d <= tol * s4:
-        return None
-    l22 = math.sqrt(d)
-    l32 = (s5 - l30 * l20 - l31 * l21) / l22
-    d = s6 - l30 * l30 - l31 * l31 - l32 * l32
-    if d <= tol * s6:
-        return None
-    l33 = math.sqrt(d)
-    out = []
-    for b0, b1, b2, b3 in (bx, by):
-        z0 = b0 / l00
-        z1 = (b1 - l10 * z0) / l11
-        z2 = (b2 - l20 * z0 - l21 * z1) / l22
-        z3 = (b3 - l30 * z0 - l31 * z1 - l32 * z2) / l33
-        a3 = z3 / l33
-        a2 = (z2 - l32 * a3) / l22
-        a1 = (z1 - l21 * a2 - l31 * a3) / l11
-        a0 = (z0 - l10 * a1 - l20 * a2 - l30 * a3) / l00
-        out.append([a0, a1, a2, a3])
-    return out[0], out[1]
-
-
-def _cholesky_solve(S: list[float], bx: list[float], by: list[float], deg: int):
-    """Solve the Hankel normal equations G a = b (G[i][j] = S[i + j]) for two right-hand sides.
-
-    Returns (ax, ay) or None when G is numerically rank deficient.
-    """
-    if deg == 3:
-        return _cholesky_solve_4(S, bx, by)
-    m = deg + 1
-    L = [[0.0] * m for _ in range(m)]
-    for i in range(m):
-        Li = L[i]
-        for j in range(i + 1):
-            Lj = L[j]
-            acc = S[i + j]
-            for k in range(j):
-                acc -= Li[k] * Lj[k]
-            if i == j:
-                if acc <= _RANK_TOL * S[2 * i]:
-                    return None
-                Li[i] = math.sqrt(acc)
-            else:
-                Li[j] = acc / Lj[j]
-    out = []
-    for b in (bx, by):
-        z = [0.0] * m
-        for i in range(m):
-            acc = b[i]
-            Li = L[i]
-            for k in range(i):
-                acc -= Li[k] * z[k]
-            z[i] = acc / Li[i]
-        a = [0.0] * m
-        for i in range(m - 1, -1, -1):
-            acc = z[i]
-            for k in range(i + 1, m):
-                acc -= L[k][i] * a[k]
-            a[i] = acc / L[i][i]
-        out.append(a)
-    return out[0], out[1]
-
-
-def _fit(ts: list[float], xs: list[float], ys: list[float], i0: int, i1: int, deg: int,
-         fallback_scale_s: float) -> _Fit:
-    """Least-squares polynomial of degree <= deg through samples i0..i1-1 (sorted, distinct t).
-
-    Returns (c, inv_s, ax, ay, x0, y0): p(t) = (x0, y0) + sum_k (ax[k], ay[k]) tau^k with
-    tau = (t - c) * inv_s.
-    """
-    t_first = ts[i0]
-    t_last = ts[i1 - 1]
-    c = 0.5 * (t_first + t_last)
-    half = 0.5 * (t_last - t_first)
-    inv_s = 1.0 / (half if half > 0.0 else fallback_scale_s)
-    x0 = xs[i0]
-    y0 = ys[i0]
-    deg = min(deg, i1 - i0 - 1)
-    while True:
-        nm = 2 * deg + 1
-        S = [0.0] * nm
-        bx = [0.0] * (deg + 1)
-        by = [0.0] * (deg + 1)
-        if deg == 3:  # the default: unrolled
-            s0 = s1 = s2 = s3 = s4 = s5 = s6 = 0.0
-            x_0 = x_1 = x_2 = x_3 = y_0 = y_1 = y_2 = y_3 = 0.0
-            for i in range(i0, i1):
-                u = (ts[i] - c) * inv_s
-                x = xs[i] - x0
-                y = ys[i] - y0
-                u2 = u * u
-                u3 = u2 * u
-                s1 += u
-                s2 += u2
-                s3 += u3
-                s4 += u2 * u2
-                s5 += u2 * u3
-                s6 += u3 * u3
-                x_0 += x
-                x_1 += u * x
-                x_2 += u2 * x
-                x_3 += u3 * x
-                y_0 += y
-                y_1 += u * y
-                y_2 += u2 * y
-                y_3 += u3 * y
-            s0 = float(i1 - i0)
-            S = [s0, s1, s2, s3, s4, s5, s6]
-            bx = [x_0, x_1, x_2, x_3]
-            by = [y_0, y_1, y_2, y_3]
-        else:
-            for i in range(i0, i1):
-                u = (ts[i] - c) * inv_s
-                x = xs[i] - x0
-                y = ys[i] - y0
-                pw = 1.0
-                for k in range(nm):
-                    S[k] += pw
-                    if k <= deg:
-                        bx[k] += pw * x
-                        by[k] += pw * y
-                    pw *= u
-        sol = _cholesky_solve(S, bx, by, deg)
-        if sol is not None:
-            return c, inv_s, sol[0], sol[1], x0, y0
-        deg -= 1  # rank deficient: lower the degree (deg 0 never fails: S[0] = n >= 1)
-
-
-def _poly_eval(fit: _Fit, t: float) -> tuple[float, float, float, float]:
-    """(x, y, dx, dy) of a fit at time t (s): m and m/s."""
-    c, inv_s, ax, ay, x0, y0 = fit
-    u = (t - c) * inv_s
-    if len(ax) == 4:  # the default cubic, unrolled
-        a0, a1, a2, a3 = ax
-        b0, b1, b2, b3 = ay
-        return (x0 + a0 + u * (a1 + u * (a2 + u * a3)), y0 + b0 + u * (b1 + u * (b2 + u * b3)),
-                (a1 + u * (2.0 * a2 + u * 3.0 * a3)) * inv_s,
-                (b1 + u * (2.0 * b2 + u * 3.0 * b3)) * inv_s)
-    px = ax[-1]
-    py = ay[-1]
-    dx = 0.0
-    dy = 0.0
-    for k in range(len(ax) - 2, -1, -1):
-        dx = dx * u + px
-        dy = dy * u + py
-        px = px * u + ax[k]
-        py = py * u + ay[k]
-    return x0 + px, y0 + py, dx * inv_s, dy * inv_s
-
-
-def _poly_accel(fit: _Fit, t: float) -> tuple[float, float]:
-    """(ddx, ddy) of a fit at time t (s): m/s^2 (0 for a fit of degree < 2)."""
-    c, inv_s, ax, ay, _, _ = fit
-    u = (t - c) * inv_s
-    ddx = 0.0
-    ddy = 0.0
-    for k in range(len(ax) - 1, 1, -1):  # Horner on sum_k k (k - 1) a_k u^(k-2)
-        ddx = ddx * u + k * (k - 1) * ax[k]
-        ddy = ddy * u + k * (k - 1) * ay[k]
-    s2 = inv_s * inv_s
-    return ddx * s2, ddy * s2
-
-
 class ReferenceHistory:
     """Bounded, sorted history of the predecessor's samples and the delayed-reference fit.
 
@@ -404,7 +222,7 @@ class ReferenceHistory:
         self._inc: int | None = None  # incarnation followed (the newest seen)
         self._bounds: list[float] = []  # first source time of each newer incarnation (sorted)
         self._cache_key: tuple[float, float, int, int] | None = None
-        self._cache_fit: _Fit | None = None
+        self._cache_fit: Fit | None = None
 
     # ----------------------------------------------------------------------------- inspection
     def __len__(self) -> int:
@@ -549,13 +367,13 @@ class ReferenceHistory:
         return False
 
     # -------------------------------------------------------------------------------- evaluate
-    def _fit_cached(self, i0: int, i1: int, deg: int) -> _Fit:
+    def _fit_cached(self, i0: int, i1: int, deg: int) -> Fit:
         ts = self._t
         key = (ts[i0], ts[i1 - 1], i1 - i0, deg)
         if key != self._cache_key:
             # Samples are immutable and only the oldest is ever removed, so between two calls the
             # samples within [first, last] can only grow: (first, last, count) names the set.
-            self._cache_fit = _fit(ts, self._x, self._y, i0, i1, deg, self._h)
+            self._cache_fit = fit_samples(ts, self._x, self._y, i0, i1, deg, self._h)
             self._cache_key = key
         return self._cache_fit  # type: ignore[return-value]
 
@@ -617,7 +435,7 @@ class ReferenceHistory:
         stale_for = tq - t_new
         ext = min(stale_for, self._H)
         i0, i1, deg = self._edge_window(True, i_end)
-        px, py, dx, dy = _poly_eval(self._fit_cached(i0, i1, deg), t_new + ext)
+        px, py, dx, dy = poly_eval(self._fit_cached(i0, i1, deg), t_new + ext)
         return DelayedReference(tq, np.array((px, py)), np.array((dx, dy)), True, stale_for,
                                 ext, i1 - i0, True)
 
@@ -649,7 +467,7 @@ class ReferenceHistory:
         if tq < t_old:
             ext = min(t_old - tq, self._H)
             i0, i1, deg = self._edge_window(newest=False)
-            px, py, dx, dy = _poly_eval(self._fit_cached(i0, i1, deg), t_old - ext)
+            px, py, dx, dy = poly_eval(self._fit_cached(i0, i1, deg), t_old - ext)
             return DelayedReference(tq, np.array((px, py)), np.array((dx, dy)), False, 0.0,
                                     ext, i1 - i0, True)
         h = self._h
@@ -667,7 +485,7 @@ class ReferenceHistory:
                 hi += 1
         if self._crosses(lo, hi):  # the window may cross a gap: keep tq's segment only
             lo, hi = self._segment_window(lo, hi, mid, deg)
-        px, py, dx, dy = _poly_eval(self._fit_cached(lo, hi, deg), tq)
+        px, py, dx, dy = poly_eval(self._fit_cached(lo, hi, deg), tq)
         return DelayedReference(tq, np.array((px, py)), np.array((dx, dy)), False, 0.0, 0.0,
                                 hi - lo, True)
 
@@ -682,4 +500,4 @@ class ReferenceHistory:
         fit = self._cache_fit
         if fit is None:
             return 0.0, 0.0
-        return _poly_accel(fit, float(t_s))
+        return poly_accel(fit, float(t_s))
