@@ -5,14 +5,17 @@ T = 0.5 s, 40 s, 1 kHz control, 100 Hz publish. Errors from the true positions:
 leader |p_L(t) - p*(t)|, follower |p_F(t) - p_L(t - T)| (local = global for k = 1), in the
 windows after the clutch [eps, end], the last 10 s and the blend [15 + kT, 20 + kT].
 
-Bounds: after the clutch, the designed decay rate of the error dynamics and the start offset;
-the steady values against the linear prediction and round-off. The blend windows still use the
-measured values (printed by ``pytest -s``) times about 1.5.
+Bounds, none taken from this code's output: after the clutch, the designed decay rate of the
+error dynamics and the start offset; the steady values against the linear prediction and
+round-off; in the blend, the follower's error against the linear sampled-data loop
+(``agents.linear_model``) driven by the leader's path, and the leader's error by its order in dt
+(a held-input error: halving dt halves it).
 """
 
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -27,7 +30,7 @@ from agents.config import (
 )
 from agents.control_output import MODE_TRACK
 from agents.harness import SimResult, default_paper_config, simulate
-from agents.linear_model import loop_gains, predicted_circle_error
+from agents.linear_model import loop_gains, predicted_circle_error, sampled_state_space
 from agents.references import make_reference
 
 T = 0.5
@@ -109,18 +112,67 @@ def _converges_at_the_design_rate(t: np.ndarray, e: np.ndarray) -> None:
     assert later < 2.0 * (1.0 + WN_C * d) * math.exp(-WN_C * d) * peak
 
 
-def test_leader_converges_to_its_reference(paper, table):
+@pytest.fixture(scope="module")
+def leader_half_dt(paper) -> tuple[float, float]:
+    """The leader alone at twice the control rate, up to the blend's end: (RMS, max) there."""
+    cfg = paper.config
+    tm = cfg.timing
+    fast = replace(cfg, cars=cfg.cars[:1],
+                   timing=replace(tm, control_rate_hz=2.0 * tm.control_rate_hz, duration_s=20.0))
+    return _stats(*leader_error(simulate(fast)), 15.0, 20.0)
+
+
+def test_leader_converges_to_its_reference(paper, table, leader_half_dt):
     _converges_at_the_design_rate(*leader_error(paper))
+    # In the blend the reference's curvature changes and the error is the held input's: the law
+    # is exact in continuous time and (a, w) is held over a tick, so the error is first order
+    # in dt. Halving dt must halve it (2 +- 5 %: the O(dt^2) rest is of relative order
+    # omega dt = 5e-4); an error of the law (a wrong feedforward or gain) would not scale.
     rms, mx = table["leader blend"]
-    assert rms < 1.1e-4 and mx < 1.9e-4  # measured 7.27e-5, 1.25e-4
+    rms2, mx2 = leader_half_dt
+    assert abs(rms / rms2 - 2.0) < 0.1 and abs(mx / mx2 - 2.0) < 0.1, (rms, rms2, mx, mx2)
+    assert mx < 1e-2 * float(leader_error(paper)[1][0])  # and small against the start offset
     rms, mx = table["leader last 10 s"]
     assert mx < 1e-10  # observer on the tracking error: round-off (measured ~3e-12)
 
 
+def _linear_follower_error(res: SimResult, t_start: float) -> tuple[np.ndarray, np.ndarray]:
+    """(t, |e|) of the linear sampled-data loop (``sampled_state_space``, per axis) driven by the
+    leader's true path T late, from t_start (on the path at rest in the error coordinates; the
+    mismatch of the observer's state decays by (1 + 2 d) e^(-2 d) after d seconds)."""
+    F, L = res.telemetry["f1"], res.telemetry["leader"]
+    t = F["t_s"]
+    dt = 1.0 / res.config.timing.control_rate_hz
+    Ad, Bd, C = sampled_state_space(loop_gains(res.config.cars[1]), dt)
+    k0 = int(np.searchsorted(t, t_start))
+    e = np.zeros((t.size - k0, 2))
+    for ax, col in enumerate(("x_m", "y_m")):
+        r = np.interp(t - T, L["t_s"], L[col])
+        X = np.zeros(Ad.shape[0])
+        X[0], X[1] = r[k0], (r[k0 + 1] - r[k0 - 1]) / (2.0 * dt)
+        for k in range(k0, t.size):
+            e[k - k0, ax] = C @ X - r[k]
+            X = Ad @ X + Bd * r[k]
+    return t[k0:], e
+
+
 def test_follower_tracks_the_leaders_path_half_a_second_late(paper, table):
     _converges_at_the_design_rate(*follower_error(paper))
-    rms, mx = table["follower blend"]
-    assert rms < 1.03e-3 and mx < 1.4e-3  # measured 6.84e-4, 9.27e-4
+    # In the blend: the error is the linear loop's response to the leader's changing path,
+    # point by point within 1 % of its peak (what the model leaves out, the reconstruction fit's
+    # error and the rotation of the held acceleration within a tick, is of relative order
+    # omega dt = 5e-4 and less). 10 s after the start of the model its own transient is < 1e-8.
+    t_lin, e_lin = _linear_follower_error(paper, EPS)
+    F, L = paper.telemetry["f1"], paper.telemetry["leader"]
+    k0 = F["t_s"].size - t_lin.size
+    e_car = np.column_stack([
+        F[c][k0:] - np.interp(t_lin - T, L["t_s"], L[c]) for c in ("x_m", "y_m")])
+    blend = (t_lin >= 15.0 + T) & (t_lin <= 20.0 + T)
+    peak_lin = float(np.max(np.hypot(*e_lin[blend].T)))
+    gap = float(np.max(np.hypot(*(e_car - e_lin)[blend].T)))
+    assert gap < 1e-2 * peak_lin, (gap, peak_lin)
+    _, mx = table["follower blend"]
+    assert abs(mx / peak_lin - 1.0) < 1e-2
     rms, mx = table["follower last 10 s"]
     g = loop_gains(paper.config.cars[1])
     pred = predicted_circle_error(4.0, 0.5, T, g, 1e-3)
