@@ -7,7 +7,7 @@ Subcommands::
     formation car --scenario FILE --car ID [--run-id ID] [--connect EP ...] [--epoch-wait-s S]
     formation record --scenario FILE --run-id ID --out DIR [--connect EP ...]
     formation plot RUN
-    formation export RUN --csv [--out DIR]
+    formation export RUN --csv|--parquet [--out DIR]
     formation echo [--run ID|RUN_DIR] [--json] KEYEXPR                (formation/echo.py)
     formation sweep SCENARIO --set PATH=V1,V2 [...] --out DIR   (formation/sweep_cli.py)
     formation compose SCENARIO [-o FILE]
@@ -272,10 +272,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(handler=_dispatch("plot"))
 
     p = sub.add_parser("export", parents=[common], help="export a run directory's tables",
-                       description="Write CSV copies of a run directory's Parquet tables.")
+                       description="Write CSV or plain float64 Parquet copies of a run "
+                                   "directory's (compactly stored) Parquet tables.")
     p.add_argument("run", metavar="RUN", help="run directory")
-    p.add_argument("--csv", action="store_true", help="write CSV (the only format so far)")
-    p.add_argument("--out", metavar="DIR", default=None, help="output directory (default RUN/csv)")
+    p.add_argument("--csv", action="store_true", help="write CSV")
+    p.add_argument("--parquet", action="store_true",
+                   help="write plain float64 Parquet, readable by any Parquet tool")
+    p.add_argument("--out", metavar="DIR", default=None,
+                   help="output directory (default RUN/csv or RUN/parquet)")
     p.set_defaults(handler=_dispatch("export"))
 
     from formation.echo_cli import add_parser as add_echo_parser

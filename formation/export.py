@@ -1,8 +1,10 @@
-"""``formation export RUN --csv [--out DIR]``: CSV copies of a run directory's Parquet tables.
+"""``formation export RUN --csv|--parquet [--out DIR]``: plain copies of a run's tables.
 
-The run directory keeps its tables as Parquet (``formation/rundir.py``); this writes, for anyone
-who wants plain text, ``DIR/cars/<id>.csv``, ``DIR/links/<src>__<dst>.csv`` and
-``DIR/timing/<id>.csv`` (default ``DIR``: ``RUN/csv``).
+The run directory keeps its tables as compact lossless Parquet (``formation/rundir.py``,
+``formation/table_codec.py``: readable through the project's readers). This writes, for any other
+tool, ``DIR/cars/<id>.csv``, ``DIR/links/<src>__<dst>.csv`` and ``DIR/timing/<id>.csv`` (default
+``DIR``: ``RUN/csv``), or with ``--parquet`` the same names as plain float64 ``.parquet`` files,
+bit-identical values (default ``DIR``: ``RUN/parquet``).
 
 CSV format: one header line of column names, then one line per row, comma separated, numbers as
 ``%.15g`` (``%.17g`` for time stamps, whose names start with ``t_``, so run-clock stamps far from
@@ -19,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from formation.rundir import RunDirectory, read_table
+from formation.rundir import RunDirectory, read_arrow, read_table, write_plain_parquet
 
 _DEFAULT_FMT = "%.15g"
 _TIME_FMT = "%.17g"
@@ -73,16 +75,31 @@ def export_csv(run_dir: str | Path, out: str | Path | None = None) -> list[Path]
     return written
 
 
+def export_parquet(run_dir: str | Path, out: str | Path | None = None) -> list[Path]:
+    """Write every table of ``run_dir`` as plain float64 Parquet under ``out`` (default
+    ``run_dir/parquet``). Returns the files written. ValueError if not a run directory."""
+    run = RunDirectory.open(run_dir)
+    dest = Path(out) if out is not None else run.path / "parquet"
+    written: list[Path] = []
+    for table in run.table_paths():
+        target = dest / table.parent.name / table.name
+        target.parent.mkdir(parents=True, exist_ok=True)
+        write_plain_parquet(target, read_arrow(table))
+        written.append(target)
+    return written
+
+
 def cli_export(args: argparse.Namespace) -> int:
-    """``formation export RUN --csv [--out DIR]``; exit 2 if RUN is not a run directory."""
-    if not args.csv:
-        print("formation export: choose a format (--csv)", file=sys.stderr)
+    """``formation export RUN --csv|--parquet [--out DIR]``; exit 2 on a bad RUN or format."""
+    fmt = [f for f in ("csv", "parquet") if getattr(args, f, False)]
+    if len(fmt) != 1:
+        print("formation export: choose one format (--csv or --parquet)", file=sys.stderr)
         return 2
     try:
-        files = export_csv(args.run, args.out)
+        files = (export_csv if fmt[0] == "csv" else export_parquet)(args.run, args.out)
     except ValueError as exc:
         print(f"formation export: {exc}", file=sys.stderr)
         return 2
-    print(f"wrote {len(files)} CSV table(s) under "
-          f"{Path(args.out) if args.out else Path(args.run) / 'csv'}")
+    print(f"wrote {len(files)} {fmt[0].upper()} table(s) under "
+          f"{Path(args.out) if args.out else Path(args.run) / fmt[0]}")
     return 0

@@ -36,6 +36,7 @@ import foxglove
 import numpy as np
 from foxglove import channels as fc
 from foxglove import messages as fm
+from foxglove.mcap import MCAPWriteOptions
 
 from agents.control_output import MODE_NAMES
 from agents.references import make_reference
@@ -46,6 +47,7 @@ SCENE_RATE_HZ = 10.0
 REFERENCE_EVERY_S = 1.0
 REFERENCE_STEP_S = 0.05  # sampling of the drawn reference path, s
 FRAME = "world"
+MCAP_ZSTD_LEVEL = 9  # chunks of 1 MiB: measured 12 % smaller than the default level, +0.3 s / 7 MB
 
 ERROR_SCHEMA = {
     "title": "formation.TrackingError", "type": "object",
@@ -114,8 +116,10 @@ class Recording:
         metadata: Mapping[str, Any] | None = None,
     ) -> None:
         self.ctx = foxglove.Context()
-        self.writer = (foxglove.open_mcap(Path(path), allow_overwrite=True, context=self.ctx)
-                       if path is not None else None)
+        self.writer = (foxglove.open_mcap(
+            Path(path), allow_overwrite=True, context=self.ctx,
+            writer_options=MCAPWriteOptions(compression_level=MCAP_ZSTD_LEVEL))
+            if path is not None else None)
         self.server = (foxglove.start_server(name="formation", host="127.0.0.1",
                                              port=int(live_port), context=self.ctx)
                        if live_port is not None else None)

@@ -15,12 +15,12 @@ API ``formation/api.py``, sweeps, tests, benchmarks) reads through it::
     <run>/figures/                   see formation/plots.py
     <run>/log/                       launcher and per-car logs
 
-Table format: Apache Parquet, every column float64 (integer-valued columns such as ``seq``,
-``mode`` and flags hold integral values), zstd level ``ZSTD_LEVEL``; integral-valued columns
-dictionary-encoded, the others BYTE_STREAM_SPLIT (which lets zstd see the slowly changing
-sign/exponent bytes of smooth signals apart from the noisy low mantissa bytes). float64 is
-kept: a leader tracks its reference to ~1e-13 m, float32 would round that away.
-``formation export RUN --csv`` writes CSV copies (``formation/export.py``).
+Table format: Apache Parquet, zstd level ``ZSTD_LEVEL``; every column is float64 as read
+(integer-valued ones such as ``seq``, ``mode`` and flags hold integral values), stored in the
+lossless compact form of ``formation/table_codec.py`` (duplicate columns once, smooth columns as
+integer differences of their bit patterns; exact float64 restored by :func:`read_arrow`; part
+files plain). float64 kept: a leader tracks its reference to ~1e-13 m. ``formation export RUN
+--csv|--parquet`` writes CSV or plain Parquet copies (``formation/export.py``).
 
 Crash safety (choice: per-chunk part files merged at the end). A :class:`TableWriter` writes what
 it has buffered (at most ``flush_every`` rows or ``flush_after_s`` seconds of arrivals) as a
@@ -55,6 +55,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from agents.car import TELEMETRY_COLUMNS
+from formation import table_codec as codec
 from linklog import LINK_COLUMNS
 
 Table = dict[str, np.ndarray]
@@ -119,16 +120,11 @@ def to_arrow(table: Mapping[str, np.ndarray], columns: Sequence[str] | None = No
     return pa.table([pa.array(a, type=pa.float64()) for a in arrays], names=list(cols))
 
 
-def _integral(col: pa.ChunkedArray) -> bool:
-    a = col.to_numpy()
-    a = a[np.isfinite(a)]
-    return bool(np.all(a == np.round(a)))
-
-
-def _write_parquet(path: Path, table: pa.Table, level: int = ZSTD_LEVEL) -> None:
-    """Write ``table`` to ``path`` atomically (a ``.tmp`` file in the same directory, renamed)."""
-    dictionary = [n for n in table.column_names if _integral(table[n])]
-    split = [n for n in table.column_names if n not in dictionary]
+def _write_parquet(path: Path, table: pa.Table, level: int = ZSTD_LEVEL,
+                   compact: bool = True) -> None:
+    """Write ``table`` to ``path`` atomically (a ``.tmp`` file in the same directory, renamed),
+    in the lossless compact form of ``formation/table_codec.py`` (plain: ``compact`` False)."""
+    table, dictionary, split = codec.encode(table, plain=not compact or codec.plain_requested())
     tmp = path.with_name(path.name + ".tmp")
     try:
         pq.write_table(
@@ -139,6 +135,11 @@ def _write_parquet(path: Path, table: pa.Table, level: int = ZSTD_LEVEL) -> None
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise
+
+
+def write_plain_parquet(path: str | Path, table: pa.Table) -> None:
+    """Write an Arrow table as plain float64 Parquet (no codec), atomically."""
+    _write_parquet(Path(path), table, compact=False)
 
 
 def parts_dir(path: str | Path) -> Path:
@@ -177,13 +178,13 @@ def read_arrow(path: str | Path) -> pa.Table:
     p = Path(path)
     try:
         if p.is_file():
-            return pq.read_table(p)
+            return codec.decode(pq.read_table(p))
         parts = _part_files(p)
         if not parts:
             if parts_dir(p).is_dir():
                 raise ValueError(f"{p}: recording started, no rows written yet")
             raise FileNotFoundError(f"{p}: no such table")
-        return pa.concat_tables([pq.read_table(f) for f in parts])
+        return pa.concat_tables([codec.decode(pq.read_table(f)) for f in parts])
     except (pa.ArrowInvalid, OSError) as exc:
         if isinstance(exc, FileNotFoundError):
             raise
@@ -211,7 +212,7 @@ def consolidate(path: str | Path, columns: Sequence[str] | None = None) -> bool:
     parts = _part_files(p)
     if not p.is_file():
         if parts:
-            _write_parquet(p, pa.concat_tables([pq.read_table(f) for f in parts]))
+            _write_parquet(p, pa.concat_tables([codec.decode(pq.read_table(f)) for f in parts]))
         elif columns is not None:
             _write_parquet(p, to_arrow({c: np.empty(0) for c in columns}, columns))
     existed = parts_dir(p).is_dir()
@@ -305,7 +306,8 @@ class TableWriter:
         self._n_pending = 0
         table = pa.table([pa.array(data[:, i]) for i in range(data.shape[1])],
                          names=list(self.columns))
-        _write_parquet(parts_dir(self.path) / f"{self._parts:06d}{TABLE_SUFFIX}", table, 1)
+        _write_parquet(parts_dir(self.path) / f"{self._parts:06d}{TABLE_SUFFIX}", table, 1,
+                       compact=False)
         self._parts += 1
         self.rows_written += data.shape[0]
 
