@@ -3,6 +3,8 @@
 Prints median and p99 (over repetitions) of: whole-table writes, the incremental writer's
 1000-row chunk (what a recorder pays per second of a 1 kHz car), read_table, compute_metrics and
 plot_run. Run: ``.venv/bin/python -m bench.bench_rundir [--reps N]``.
+Sizes of real run directories against their CSV form (``bench/rundir_sizes.py``):
+``.venv/bin/python -m bench.bench_rundir --sizes RUN [RUN ...] [--columns]``.
 """
 
 from __future__ import annotations
@@ -54,7 +56,16 @@ def main() -> None:
     ap.add_argument("--reps", type=int, default=5)
     ap.add_argument("--inprocess", action="store_true",
                     help="also time run_inprocess on the paper scenario (40 s, real harness)")
+    ap.add_argument("--sizes", nargs="+", metavar="RUN", default=None,
+                    help="only report the sizes of these run directories against CSV")
+    ap.add_argument("--columns", action="store_true", help="with --sizes: per-column bytes")
     args = ap.parse_args()
+    if args.sizes:
+        from bench.rundir_sizes import report
+
+        for run_dir in args.sizes:
+            print("\n".join(report(run_dir, args.columns)))
+        return
     tables, link = _tables(), _link()
     chain = [dict(car_id="leader", role="leader"),
              dict(car_id="f1", role="follower", follows="leader", delay_s=0.5)]

@@ -13,7 +13,8 @@
   ``METRICS`` over the grid (log colour scale under the same rule), values written in.
 
 Failed jobs (``exit_code`` != 0) are left out and counted in the title; at most ``MAX_CARS``
-cars get a panel (the first in column order).
+cars get a panel: the worst ones (largest ``MAIN_METRIC`` over every successful job; a car
+with no finite value counts as worst, it diverged or failed), shown in chain (column) order.
 """
 
 from __future__ import annotations
@@ -62,6 +63,18 @@ def _cars(columns: Sequence[str]) -> list[str]:
     return out
 
 
+def worst_cars(rows: list[dict[str, Any]], cars: Sequence[str], n: int = MAX_CARS) -> list[str]:
+    """The ``n`` cars with the largest ``MAIN_METRIC`` over ``rows`` (no finite value: worst),
+    in their order in ``cars``."""
+    def worst(car: str) -> float:
+        v = [r.get(f"cars.{car}.{MAIN_METRIC}") for r in rows]
+        f = [float(x) for x in v if x is not None and math.isfinite(float(x))]
+        return math.inf if len(f) < len(v) or not f else max(f)
+
+    keep = set(sorted(cars, key=worst, reverse=True)[:n])
+    return [c for c in cars if c in keep]
+
+
 def _stats(rows: list[dict[str, Any]], col: str) -> tuple[float, float, float]:
     v = np.array([r[col] for r in rows if r.get(col) is not None], dtype=float)
     v = v[np.isfinite(v)]
@@ -81,8 +94,9 @@ def _grid(fig: Figure, nrows: int, ncols: int) -> np.ndarray:
 
 
 def plot_vs(rows: list[dict[str, Any]], sets: list[tuple[str, list[Any]]], index: int,
-            cars: list[str], failed: int, path: Path) -> Path:
-    """Main errors of each car against swept path number ``index`` (see module docstring)."""
+            cars: list[str], failed: int, path: Path, n_cars: int = 0) -> Path:
+    """Main errors of each car against swept path number ``index`` (see module docstring);
+    ``n_cars``: how many cars the sweep has (the title says when only the worst are shown)."""
     name, values = sets[index]
     others = [(p, v) for i, (p, v) in enumerate(sets) if i != index]
     numeric = _numeric(values)
@@ -122,6 +136,8 @@ def plot_vs(rows: list[dict[str, Any]], sets: list[tuple[str, list[Any]]], index
             for ax in axes[r]:
                 ax.set_yscale("log")
     note = f"; {failed} failed job(s) left out" if failed else ""
+    if n_cars > len(cars):
+        note += f"; the {len(cars)} worst of {n_cars} cars"
     fig.suptitle(f"errors vs {name}: mean over seeds, bars min..max{note}", fontsize=10)
     return _save(fig, path)
 
@@ -184,13 +200,15 @@ def plot_sweep(out: str | Path) -> list[Path]:
         raise ValueError(f"{out}: no results.parquet ({exc})") from None
     all_rows = table.to_pylist()
     rows = [r for r in all_rows if r.get("exit_code") == 0]
-    cars = _cars(table.column_names)[:MAX_CARS]
+    all_cars = _cars(table.column_names)
+    cars = worst_cars(rows, all_cars)
     figdir = out / "figures"
     figdir.mkdir(exist_ok=True)
     if not cars or not rows:
         return []
     written = [plot_vs(rows, sets, i, cars, len(all_rows) - len(rows),
-                       figdir / f"{p.replace('.', '_')}.png") for i, (p, _) in enumerate(sets)]
+                       figdir / f"{p.replace('.', '_')}.png", len(all_cars))
+               for i, (p, _) in enumerate(sets)]
     if len(sets) == 2:
         written.append(plot_heatmap(rows, sets, cars, figdir / "heatmap.png"))
     return written

@@ -127,3 +127,16 @@ def test_two_by_two_jitter_loss_sweep(tmp_path: Path, capsys: pytest.CaptureFixt
     (out / "figures" / "heatmap.png").unlink()
     assert main(["sweep", "--plot", str(out)]) == 0
     assert (out / "figures" / "heatmap.png").is_file()
+
+
+def test_sweep_figures_show_the_worst_cars_in_chain_order() -> None:
+    from formation.sweep_plots import MAIN_METRIC, worst_cars
+
+    cars = [f"F{i}" for i in range(1, 9)]
+    err = {"F1": 1e-5, "F2": 3e-3, "F3": 2e-5, "F4": 5e-2, "F5": 1e-4, "F6": 9e-3,
+           "F7": 4e-5, "F8": 1e-3}
+    rows = [{f"cars.{c}.{MAIN_METRIC}": e for c, e in err.items()},
+            {f"cars.{c}.{MAIN_METRIC}": e / 10 for c, e in err.items()}]
+    rows[1]["cars.F1.rms_error_m"] = None  # F1 diverged in one job: counts as the worst
+    assert worst_cars(rows, cars, 4) == ["F1", "F2", "F4", "F6"]
+    assert worst_cars(rows, cars, 20) == cars
