@@ -47,13 +47,12 @@ import logging
 import math
 import os
 import time
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 import numpy as np
 import zenoh
 
 from agents.car import TELEMETRY_COLUMNS, Car, TickRecord
-from agents.config import preroll_s
 from agents.delayed_reference import PositionSample
 from agents.plant import sensor_rng
 from agents.references import make_reference
@@ -81,9 +80,11 @@ from formation.rt_loop import (
     sleep_until,
     warm_up,
 )
+from formation.run_member import RunMember
 from formation.rundir import TIMING_COLUMNS
 from formation.scenario import Scenario, ScenarioError, load_scenario
 from formation.telemetry import CarReport, encode_chunk, encode_report
+from formation.telemetry_sender import TelemetrySender
 from formation.virtual_clock import (
     ClockMode,
     VirtualInbox,
@@ -104,6 +105,7 @@ WAITING_REPORT_S = 0.2
 EPOCH_WAIT_S = 60.0  # how long a car waits for the run's start message (--epoch-wait-s), s
 MAX_START_LEAD_S = 60.0  # a start epoch further ahead than pre-roll + this is refused, s
 SUPERVISOR_SEEN_S = 10.0  # a supervised process that never sees its launcher stops, s
+WARM_UP_WAIT_S = 0.5  # warm_up_telemetry: how long to wait for the warm-up puts, s
 FINAL_REPORT_REPEATS = 3  # the final report goes out on a lossy key: send it more than once
 ENV_RUN_ID = "FORMATION_RUN_ID"
 ENV_DURATION = "FORMATION_DURATION_S"
@@ -137,7 +139,7 @@ class _Tables:
     seq: dict[str, int]
 
 
-class CarProcess:
+class CarProcess(RunMember):
     """The real-time runner of one car (see the module docstring).
 
     Parameters
@@ -165,21 +167,12 @@ class CarProcess:
         clock_mode: ClockMode = "real",
         restart: RestartArgs | None = None,
     ) -> None:
-        self.scenario = scenario
-        self.clock_mode = clock_mode
+        super().__init__(scenario, run_id, session, stop, supervised, duration_s, clock_mode)
         self.car_id = car_id
-        self.run_id = run_id
-        self.session = session
-        self.stop = stop
-        self.supervised = supervised
         self.epoch_wait_s = float(epoch_wait_s)
-        sim = scenario.to_sim_config()
-        timing = sim.timing if duration_s is None else replace(sim.timing, duration_s=duration_s)
-        self.sim = replace(sim, timing=timing)
         self.cfg = next(c for c in self.sim.cars if c.car_id == car_id)
         reference = make_reference(self.sim.reference) if self.cfg.role == "leader" else None
         self.car = Car(self.cfg, reference, sensor_rng(self.sim, car_id))  # as the harness does
-        self.preroll_s = preroll_s(self.sim)
         clock_cfg = scenario.car(car_id).clock
         self.clock_offset_s = float(clock_cfg.offset_s)
         self.clock_drift_ppm = float(clock_cfg.drift_ppm)
@@ -207,6 +200,7 @@ class CarProcess:
         if self.restart.number:
             self.tables.seq = {k: self.restart.number * RESTART_SEQ_BASE for k in self.tables.seq}
         self._t_created = time.monotonic()
+        self.scheduling = "time-shared"  # what apply_rt_options did (final report)
 
     # ------------------------------------------------------------------ bus objects
     def _declare(self) -> None:
@@ -222,6 +216,8 @@ class CarProcess:
             congestion_control=zenoh.CongestionControl.BLOCK,
             reliability=zenoh.Reliability.RELIABLE, encoding=encoding(TABLE_CHUNK),
         )
+        # puts off the control thread (a blocked reliable put stalled the loop 6-30 ms)
+        self.sender = TelemetrySender(self.telemetry_pub.put, name=f"telemetry-{self.car_id}")
         self.pose_sub: PoseSubscriber | None = None
         follower = self.cfg.role == "follower"
         real = self.clock_mode == "real"
@@ -269,6 +265,8 @@ class CarProcess:
 
     def _undeclare(self) -> None:
         """Undeclare whatever `_declare` got to (it may have failed half way)."""
+        if getattr(self, "sender", None) is not None:
+            self.sender.close()
         for name in ("pose_sub", "inbox", "vpub", "control", "watcher", "pose_pub",
                      "state_file"):
             obj = getattr(self, name, None)
@@ -304,6 +302,7 @@ class CarProcess:
             guards=self.car.guards() if final else {},
             history_outcomes=self.car.history_outcomes() if final else {},
             chunks=dict(self.tables.seq) if final else {},
+            runtime=self._runtime() if final else {},
             message=message,
         )
         self._latencies = []
@@ -311,6 +310,27 @@ class CarProcess:
             self.status_pub.put(encode_report(report))
         except Exception as exc:  # noqa: BLE001 - a report must never stop the car
             log.warning("status put failed: %s", exc)
+
+    def _runtime(self) -> dict[str, float | str]:
+        """The final report's ``runtime``: scheduling applied and the telemetry sender's counts."""
+        d: dict[str, float | str] = {"scheduling": self.scheduling}
+        sender = getattr(self, "sender", None)
+        if sender is not None:
+            d.update({f"telemetry_{k}": v for k, v in sender.counters.as_dict().items()})
+        return d
+
+    def warm_up_telemetry(self) -> None:
+        """One empty chunk per table before t = 0 (first-use costs of the put path, e.g. the
+        route of a new key, cost 60-90 ms per car in chain20 when they came at the first flush).
+
+        Sent after the start message (the recorder is subscribed), as chunk 0 of each table.
+        """
+        tables = [("cars", TELEMETRY_COLUMNS), ("timing", TIMING_COLUMNS)]
+        if self.pose_sub is not None:
+            tables.append(("links", LINK_COLUMNS))
+        for table, cols in tables:
+            self._put_chunk(table, cols, np.zeros((0, len(cols))))
+        self.sender.drain(WARM_UP_WAIT_S)
 
     def _flush(self, final: bool = False) -> None:
         t = self.tables
@@ -320,15 +340,11 @@ class CarProcess:
         if t.timing:
             self._put_chunk("timing", TIMING_COLUMNS, t.timing)
             t.timing = []
-        if self.pose_sub is not None:
-            link = self.pose_sub.take_log(final=final)
-            if len(link["seq"]):
+        for source in (self.pose_sub, self.inbox):  # real time / virtual clock
+            link = source.take_log(final=final) if source is not None else None
+            if link is not None and len(link["seq"]):
                 rows = np.column_stack([np.asarray(link[c], dtype=float) for c in LINK_COLUMNS])
                 self._put_chunk("links", LINK_COLUMNS, rows)
-        if self.inbox is not None:
-            vrows = self.inbox.take_log(final=final)
-            if len(vrows):
-                self._put_chunk("links", LINK_COLUMNS, vrows)
 
     def flush_tables(self) -> None:
         """Send the buffered rows as telemetry chunks (virtual clock)."""
@@ -350,7 +366,7 @@ class CarProcess:
             self.car_id, table, self.tables.seq[table], list(cols),  # type: ignore[arg-type]
             np.asarray(rows, dtype=float),
         )
-        self.telemetry_pub.put(payload)
+        self.sender.submit(table, self.tables.seq[table], payload)
         self.tables.seq[table] += 1
 
     # ------------------------------------------------------------------ phases
@@ -459,6 +475,7 @@ class CarProcess:
 
     def _finish(self) -> int:
         self._flush(final=True)
+        self.sender.close()  # every chunk put (or counted as lost) before the final report
         for _ in range(FINAL_REPORT_REPEATS):  # the recorder keeps the first it gets
             self._report("stopped", final=True)
             time.sleep(0.07)  # also lets the reliable telemetry queue drain before closing
@@ -478,9 +495,11 @@ class CarProcess:
         self.car.restart_at(t0, x, y, th)
         log.warning("car %s: restart %d at t = %.3f s from (%.4f, %.4f, %.4f) rad, the state at "
                     "t = %.4f s", self.car_id, r.number, t0, x, y, th, t_died)
-        applied = apply_rt_options(os.environ)
-        if applied:
-            log.info("car %s: %s", self.car_id, ", ".join(applied))
+        self.warm_up_telemetry()
+        applied = apply_rt_options(os.environ, len(self.sim.cars),
+                                   self.sim.timing.control_rate_hz,
+                                   background=(self.sender.native_id,))
+        self.scheduling = ", ".join(applied)
         run_realtime(self, clock)
         return self._finish()
 
@@ -517,9 +536,12 @@ class CarProcess:
                 return EXIT_LATE
             else:
                 self.state = "preroll"
-                applied = apply_rt_options(os.environ)
-                if applied:
-                    log.info("car %s: %s", self.car_id, ", ".join(applied))
+                self.warm_up_telemetry()
+                applied = apply_rt_options(os.environ, len(self.sim.cars),
+                                           self.sim.timing.control_rate_hz,
+                                           background=(self.sender.native_id,))
+                self.scheduling = ", ".join(applied)
+                log.info("car %s: %s", self.car_id, self.scheduling)
                 if preroll_realtime(self, clock) and not self.stop.is_set():
                     run_realtime(self, clock)
             return self._finish()

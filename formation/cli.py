@@ -7,7 +7,7 @@ Subcommands::
     formation car --scenario FILE --car ID [--run-id ID] [--connect EP ...] [--epoch-wait-s S]
     formation record --scenario FILE --run-id ID --out DIR [--connect EP ...]
     formation plot RUN
-    formation export RUN --csv [--out DIR]
+    formation export RUN --csv|--parquet [--out DIR]
     formation echo [--run ID|RUN_DIR] [--json] KEYEXPR                (formation/echo.py)
     formation sweep SCENARIO --set PATH=V1,V2 [...] --out DIR   (formation/sweep_cli.py)
     formation compose SCENARIO [-o FILE]
@@ -36,6 +36,7 @@ import logging
 import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
+from typing import Any
 
 from formation import __version__
 
@@ -203,6 +204,31 @@ def _clock_arg(p: argparse.ArgumentParser) -> None:
                         "equal to --inprocess); default: [scenario] clock, else real")
 
 
+def _process_parser(
+    sub: Any, common: argparse.ArgumentParser, name: str, description: str,
+    own: tuple[str, str, str], run_id_required: bool, wait: tuple[str, str, str],
+) -> argparse.ArgumentParser:
+    """A subcommand that runs one process of a distributed run (``car``, ``record``).
+
+    ``own``: its required flag (flag, metavar, help); ``wait``: its start-up wait flag (flag,
+    what it waits for, default), seconds.
+    """
+    p = sub.add_parser(name, parents=[common], help=description[0].lower() + description[1:-1],
+                       description=description)
+    p.add_argument("--scenario", metavar="FILE", required=True, help="scenario file")
+    flag, metavar, help_ = own
+    p.add_argument(flag, metavar=metavar, required=True, help=help_)
+    p.add_argument("--run-id", metavar="ID", required=run_id_required, default=None,
+                   help="run id (the bus key prefix)")
+    flag, what, default = wait
+    p.add_argument(flag, metavar="S", type=float, default=None,
+                   help=f"how long to wait for {what} (s; default {default})")
+    _connect_arg(p)
+    _run_process_args(p)
+    p.set_defaults(handler=_dispatch(name))
+    return p
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of `formation` (every subcommand and its options)."""
     common = argparse.ArgumentParser(add_help=False)
@@ -243,15 +269,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="exit with 3 when a car did not hold real time (metrics.json: realtime)")
     p.set_defaults(handler=_dispatch("run"))
 
-    p = sub.add_parser("car", parents=[common], help="run one car process",
-                       description="Run one car of a scenario as its own process.")
-    p.add_argument("--scenario", metavar="FILE", required=True, help="scenario file")
-    p.add_argument("--car", metavar="ID", required=True, help="the car's id in [[cars]]")
-    p.add_argument("--run-id", metavar="ID", default=None, help="run id (the bus key prefix)")
-    _connect_arg(p)
-    p.add_argument("--epoch-wait-s", metavar="S", type=float, default=None,
-                   help="how long to wait for the run's epoch (s; default "
-                   "formation.car_process.EPOCH_WAIT_S)")
+    p = _process_parser(sub, common, "car", "Run one car of a scenario as its own process.",
+                    ("--car", "ID", "the car's id in [[cars]]"), run_id_required=False,
+                    wait=("--epoch-wait-s", "the run's epoch",
+                          "formation.car_process.EPOCH_WAIT_S"))
     p.add_argument("--state-file", metavar="PATH", default=None,
                    help="write the car's true state every tick (for a restart fault)")
     p.add_argument("--restart", metavar="N", type=int, default=0,
@@ -259,19 +280,10 @@ def build_parser() -> argparse.ArgumentParser:
                    "(formation/restart.py)")
     p.add_argument("--epoch", metavar="UNIX_S", type=float, default=None,
                    help="the run's epoch, for a restart (no start message is waited for)")
-    _run_process_args(p)
-    p.set_defaults(handler=_dispatch("car"))
-
-    p = sub.add_parser("record", parents=[common], help="record a distributed run",
-                       description="Record every car's telemetry of a run into a run directory.")
-    p.add_argument("--scenario", metavar="FILE", required=True, help="scenario file")
-    p.add_argument("--run-id", metavar="ID", required=True, help="run id (the bus key prefix)")
-    p.add_argument("--out", metavar="DIR", required=True, help="run directory to write")
-    _connect_arg(p)
-    p.add_argument("--alive-timeout-s", metavar="S", type=float, default=None,
-                   help="how long to wait for every car to be alive and waiting (s, default 60)")
-    _run_process_args(p)
-    p.set_defaults(handler=_dispatch("record"))
+    _process_parser(sub, common, "record", "Record every car's telemetry of a run into a run "
+                    "directory.", ("--out", "DIR", "run directory to write"), run_id_required=True,
+                    wait=("--alive-timeout-s", "every car to be alive and waiting",
+                          "formation.recorder.ALIVE_TIMEOUT_S"))
 
     p = sub.add_parser("plot", parents=[common], help="draw the figures of a run directory",
                        description="Write figures/*.png of a run directory.")
@@ -279,10 +291,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(handler=_dispatch("plot"))
 
     p = sub.add_parser("export", parents=[common], help="export a run directory's tables",
-                       description="Write CSV copies of a run directory's Parquet tables.")
+                       description="Write CSV or plain float64 Parquet copies of a run "
+                                   "directory's (compactly stored) Parquet tables.")
     p.add_argument("run", metavar="RUN", help="run directory")
-    p.add_argument("--csv", action="store_true", help="write CSV (the only format so far)")
-    p.add_argument("--out", metavar="DIR", default=None, help="output directory (default RUN/csv)")
+    p.add_argument("--csv", action="store_true", help="write CSV")
+    p.add_argument("--parquet", action="store_true",
+                   help="write plain float64 Parquet, readable by any Parquet tool")
+    p.add_argument("--out", metavar="DIR", default=None,
+                   help="output directory (default RUN/csv or RUN/parquet)")
     p.set_defaults(handler=_dispatch("export"))
 
     from formation.echo_cli import add_parser as add_echo_parser

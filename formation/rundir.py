@@ -15,12 +15,12 @@ API ``formation/api.py``, sweeps, tests, benchmarks) reads through it::
     <run>/figures/                   see formation/plots.py
     <run>/log/                       launcher and per-car logs
 
-Table format: Apache Parquet, every column float64 (integer-valued columns such as ``seq``,
-``mode`` and flags hold integral values), zstd level ``ZSTD_LEVEL``; integral-valued columns
-dictionary-encoded, the others BYTE_STREAM_SPLIT (which lets zstd see the slowly changing
-sign/exponent bytes of smooth signals apart from the noisy low mantissa bytes). float64 is
-kept: a leader tracks its reference to ~1e-13 m, float32 would round that away.
-``formation export RUN --csv`` writes CSV copies (``formation/export.py``).
+Table format: Apache Parquet, zstd level ``ZSTD_LEVEL``; every column is float64 as read
+(integer-valued ones such as ``seq``, ``mode`` and flags hold integral values), stored in the
+lossless compact form of ``formation/table_codec.py`` (duplicate columns once, smooth columns as
+integer differences of their bit patterns; exact float64 restored by :func:`read_arrow`; part
+files plain). float64 kept: a leader tracks its reference to ~1e-13 m. ``formation export RUN
+--csv|--parquet`` writes CSV or plain Parquet copies (``formation/export.py``).
 
 Crash safety (choice: per-chunk part files merged at the end). A :class:`TableWriter` writes what
 it has buffered (at most ``flush_every`` rows or ``flush_after_s`` seconds of arrivals) as a
@@ -47,7 +47,6 @@ import time
 from collections.abc import Mapping, Sequence
 from datetime import datetime
 from pathlib import Path
-from types import TracebackType
 from typing import Any
 
 import numpy as np
@@ -55,6 +54,8 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from agents.car import TELEMETRY_COLUMNS
+from bus.closing import Closing
+from formation import table_codec as codec
 from linklog import LINK_COLUMNS
 
 Table = dict[str, np.ndarray]
@@ -119,16 +120,11 @@ def to_arrow(table: Mapping[str, np.ndarray], columns: Sequence[str] | None = No
     return pa.table([pa.array(a, type=pa.float64()) for a in arrays], names=list(cols))
 
 
-def _integral(col: pa.ChunkedArray) -> bool:
-    a = col.to_numpy()
-    a = a[np.isfinite(a)]
-    return bool(np.all(a == np.round(a)))
-
-
-def _write_parquet(path: Path, table: pa.Table, level: int = ZSTD_LEVEL) -> None:
-    """Write ``table`` to ``path`` atomically (a ``.tmp`` file in the same directory, renamed)."""
-    dictionary = [n for n in table.column_names if _integral(table[n])]
-    split = [n for n in table.column_names if n not in dictionary]
+def _write_parquet(path: Path, table: pa.Table, level: int = ZSTD_LEVEL,
+                   compact: bool = True) -> None:
+    """Write ``table`` to ``path`` atomically (a ``.tmp`` file in the same directory, renamed),
+    in the lossless compact form of ``formation/table_codec.py`` (plain: ``compact`` False)."""
+    table, dictionary, split = codec.encode(table, plain=not compact or codec.plain_requested())
     tmp = path.with_name(path.name + ".tmp")
     try:
         pq.write_table(
@@ -139,6 +135,11 @@ def _write_parquet(path: Path, table: pa.Table, level: int = ZSTD_LEVEL) -> None
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise
+
+
+def write_plain_parquet(path: str | Path, table: pa.Table) -> None:
+    """Write an Arrow table as plain float64 Parquet (no codec), atomically."""
+    _write_parquet(Path(path), table, compact=False)
 
 
 def parts_dir(path: str | Path) -> Path:
@@ -177,13 +178,13 @@ def read_arrow(path: str | Path) -> pa.Table:
     p = Path(path)
     try:
         if p.is_file():
-            return pq.read_table(p)
+            return codec.decode(pq.read_table(p))
         parts = _part_files(p)
         if not parts:
             if parts_dir(p).is_dir():
                 raise ValueError(f"{p}: recording started, no rows written yet")
             raise FileNotFoundError(f"{p}: no such table")
-        return pa.concat_tables([pq.read_table(f) for f in parts])
+        return pa.concat_tables([codec.decode(pq.read_table(f)) for f in parts])
     except (pa.ArrowInvalid, OSError) as exc:
         if isinstance(exc, FileNotFoundError):
             raise
@@ -211,7 +212,7 @@ def consolidate(path: str | Path, columns: Sequence[str] | None = None) -> bool:
     parts = _part_files(p)
     if not p.is_file():
         if parts:
-            _write_parquet(p, pa.concat_tables([pq.read_table(f) for f in parts]))
+            _write_parquet(p, pa.concat_tables([codec.decode(pq.read_table(f)) for f in parts]))
         elif columns is not None:
             _write_parquet(p, to_arrow({c: np.empty(0) for c in columns}, columns))
     existed = parts_dir(p).is_dir()
@@ -219,7 +220,7 @@ def consolidate(path: str | Path, columns: Sequence[str] | None = None) -> bool:
     return existed
 
 
-class TableWriter:
+class TableWriter(Closing):
     """Incremental, crash-safe writer of one table (see the module docstring).
 
     Parameters
@@ -305,7 +306,8 @@ class TableWriter:
         self._n_pending = 0
         table = pa.table([pa.array(data[:, i]) for i in range(data.shape[1])],
                          names=list(self.columns))
-        _write_parquet(parts_dir(self.path) / f"{self._parts:06d}{TABLE_SUFFIX}", table, 1)
+        _write_parquet(parts_dir(self.path) / f"{self._parts:06d}{TABLE_SUFFIX}", table, 1,
+                       compact=False)
         self._parts += 1
         self.rows_written += data.shape[0]
 
@@ -329,17 +331,6 @@ class TableWriter:
     def closed(self) -> bool:
         """True once :meth:`close` has run."""
         return self._closed
-
-    def __enter__(self) -> TableWriter:
-        return self
-
-    def __exit__(
-        self,
-        exc_type: type[BaseException] | None,
-        exc: BaseException | None,
-        tb: TracebackType | None,
-    ) -> None:
-        self.close()
 
     # -- internals -----------------------------------------------------------------------
     def _add(self, arr: np.ndarray) -> None:
@@ -425,6 +416,15 @@ def default_run_path(
     return candidate
 
 
+def _entry(name: str) -> property:
+    """A read-only attribute: the path of the run directory's entry ``name``."""
+
+    def path(self: RunDirectory) -> Path:
+        return self.path / name
+
+    return property(path, doc=f"<run directory>/{name}")
+
+
 class RunDirectory:
     """A run directory: creates the layout and names every file in it.
 
@@ -470,29 +470,12 @@ class RunDirectory:
         return cls(path, create=False)
 
     # -- paths ---------------------------------------------------------------------------
-    @property
-    def scenario_path(self) -> Path:
-        return self.path / SCENARIO_FILE
-
-    @property
-    def resolved_path(self) -> Path:
-        return self.path / RESOLVED_FILE
-
-    @property
-    def metrics_path(self) -> Path:
-        return self.path / METRICS_FILE
-
-    @property
-    def recording_path(self) -> Path:
-        return self.path / RECORDING_FILE
-
-    @property
-    def figures_dir(self) -> Path:
-        return self.path / "figures"
-
-    @property
-    def log_dir(self) -> Path:
-        return self.path / "log"
+    scenario_path = _entry(SCENARIO_FILE)
+    resolved_path = _entry(RESOLVED_FILE)
+    metrics_path = _entry(METRICS_FILE)
+    recording_path = _entry(RECORDING_FILE)
+    figures_dir = _entry("figures")
+    log_dir = _entry("log")
 
     def car_path(self, car_id: str) -> Path:
         return self.path / "cars" / f"{validate_id(car_id)}{TABLE_SUFFIX}"
