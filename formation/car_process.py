@@ -70,7 +70,7 @@ from bus.subscription import (
     PoseSubscriber,
     fifo_capacity_for,
 )
-from formation.restart import RESTART_SEQ_BASE, RestartArgs, StateFile, read_state
+from formation.restart import RESTART_SEQ_BASE, RestartArgs, StateFile
 from formation.rt_loop import (
     apply_rt_options,
     env_seconds,
@@ -482,25 +482,11 @@ class CarProcess(RunMember):
         return EXIT_OK
 
     def _run_restarted(self) -> int:
-        """A restarted process (formation/restart.py): the run clock from ``--epoch``, the car
-        standing where the old process died, the real-time loop from the next tick."""
-        r = self.restart
-        clock = RunClock(float(r.epoch_unix_s), self.clock_offset_s, self.clock_drift_ppm)
-        self.epoch_unix_s = clock.epoch_unix_s
-        t_died, x, y, th, _ = read_state(r.state_file)
-        f = self.sim.timing.control_rate_hz
-        t0 = math.floor(clock.now() * f) / f
-        if not 0.0 <= t0 < self.sim.timing.duration_s:
-            raise ValueError(f"car {self.car_id}: restart at t = {t0:.3f} s is outside the run")
-        self.car.restart_at(t0, x, y, th)
-        log.warning("car %s: restart %d at t = %.3f s from (%.4f, %.4f, %.4f) rad, the state at "
-                    "t = %.4f s", self.car_id, r.number, t0, x, y, th, t_died)
-        self.warm_up_telemetry()
-        applied = apply_rt_options(os.environ, len(self.sim.cars),
-                                   self.sim.timing.control_rate_hz,
-                                   background=(self.sender.native_id,))
-        self.scheduling = ", ".join(applied)
-        run_realtime(self, clock)
+        """A restarted process: ``formation.restart.run_restarted``."""
+        from formation.restart import run_restarted
+
+        run_restarted(self, RunClock(float(self.restart.epoch_unix_s), self.clock_offset_s,
+                                     self.clock_drift_ppm))
         return self._finish()
 
     def run(self) -> int:

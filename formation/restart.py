@@ -113,3 +113,29 @@ def chunk_gaps(seen: Iterable[int], announced: int | None) -> int:
     if last is not None and last not in by_proc:
         gaps += int(announced) - last * RESTART_SEQ_BASE
     return gaps
+
+
+def run_restarted(proc: Any, clock: Any) -> None:
+    """Run a restarted car process (``formation.car_process.CarProcess``) on `clock` (the run
+    clock from ``--epoch``): the car standing where the old process died, the real-time loop
+    from the next control tick (module docstring)."""
+    import logging
+
+    from formation.rt_loop import apply_rt_options, run_realtime
+
+    r = proc.restart
+    proc.epoch_unix_s = clock.epoch_unix_s
+    t_died, x, y, th, _ = read_state(r.state_file)
+    f = proc.sim.timing.control_rate_hz
+    t0 = math.floor(clock.now() * f) / f
+    if not 0.0 <= t0 < proc.sim.timing.duration_s:
+        raise ValueError(f"car {proc.car_id}: restart at t = {t0:.3f} s is outside the run")
+    proc.car.restart_at(t0, x, y, th)
+    logging.getLogger("formation.car").warning(
+        "car %s: restart %d at t = %.3f s from (%.4f, %.4f, %.4f rad), the state at t = %.4f s",
+        proc.car_id, r.number, t0, x, y, th, t_died)
+    proc.warm_up_telemetry()
+    applied = apply_rt_options(os.environ, len(proc.sim.cars), f,
+                               background=(proc.sender.native_id,))
+    proc.scheduling = ", ".join(applied)
+    run_realtime(proc, clock)
