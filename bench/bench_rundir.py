@@ -67,8 +67,8 @@ def main() -> None:
             print("\n".join(report(run_dir, args.columns)))
         return
     tables, link = _tables(), _link()
-    chain = [dict(car_id="leader", role="leader"),
-             dict(car_id="f1", role="follower", follows="leader", delay_s=0.5)]
+    chain = [fm.ChainCar("leader", "leader", None, 0.0),
+             fm.ChainCar("f1", "follower", "leader", 0.5)]
     res: dict[str, list[float]] = {k: [] for k in ("write", "read", "metrics", "plots")}
     chunk_times: list[float] = []
     with tempfile.TemporaryDirectory() as tmp:
