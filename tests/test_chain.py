@@ -13,6 +13,11 @@ local errors are steady to ~1e-3 of their value by 14 s).
   1e109 m). The documented robust option ``m_from = "unclutched"`` (M built from the observer's
   own-velocity estimate e2_hat + p'_{k-1}(t - T)) keeps every car moving forward and converging,
   with no speed floor or actuator limit needed.
+
+Bounds, none taken from this code's output: the steady local errors against the sampled-data
+prediction (``agents.linear_model``); the growth of the errors along the chain against the
+string-stability analysis (``agents.string_stability``): e_{k+1}(w) = H(w) e_k(w), so by
+Parseval ||e_{k+1}||_2 <= sup_w |H(w)| ||e_k||_2 for loops that start at rest.
 """
 
 from __future__ import annotations
@@ -33,6 +38,7 @@ from agents.config import (
 from agents.harness import SimResult, simulate
 from agents.linear_model import loop_gains, predicted_circle_error
 from agents.plant import preroll_state
+from agents.string_stability import analyze
 
 R, W, T, N, DUR = 4.0, 0.5, 0.5, 5, 16.0
 LEADER0 = InitialState(R, 0.0, math.pi / 2, R * W)
@@ -70,12 +76,14 @@ def errors(res: SimResult, k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, 
 
 
 def report(res: SimResult, label: str) -> dict[str, np.ndarray]:
-    peaks, lasts, glob = [], [], []
+    peaks, lasts, glob, l2 = [], [], [], []
+    dt = 1.0 / res.config.timing.control_rate_hz
     for k in range(1, N + 1):
         tl, el, tg, eg = errors(res, k)
         peaks.append(el.max())
         lasts.append(el[tl >= DUR - 2.0].max())
         glob.append(eg[tg >= DUR - 2.0].max())
+        l2.append(math.sqrt(float(np.sum(el ** 2)) * dt))  # ||e_k||_2 over the run, m s^0.5
     peaks_a = np.array(peaks)
     print(f"\n{label}:")
     for k in range(N):
@@ -83,7 +91,15 @@ def report(res: SimResult, label: str) -> dict[str, np.ndarray]:
               f"global {glob[k]:.4e} m, min v {res.telemetry[f'f{k + 1}']['v_mps'].min():.3f}"
               f" m/s, guards {res.guards[f'f{k + 1}']}")
     print("  peak local ratios f(k+1)/f(k):", np.round(peaks_a[1:] / peaks_a[:-1], 4).tolist())
-    return {"peak": peaks_a, "last": np.array(lasts), "global": np.array(glob)}
+    l2_a = np.array(l2)
+    print("  L2 local ratios f(k+1)/f(k):", np.round(l2_a[1:] / l2_a[:-1], 4).tolist())
+    return {"peak": peaks_a, "last": np.array(lasts), "global": np.array(glob), "l2": l2_a}
+
+
+def sup_gains(res: SimResult) -> np.ndarray:
+    """sup_w |H(w)| of followers f2..fN (the string-stability analysis of the chain)."""
+    by_id = {f.car_id: f.sup_gain for f in analyze(res.config).followers}
+    return np.array([by_id[f"f{k}"] for k in range(2, N + 1)])
 
 
 @pytest.fixture(scope="module")
@@ -102,10 +118,11 @@ def test_chain_on_references_steady_local_errors_equal_global_linear(on_ref):
     assert np.all(np.abs(r["last"] / pred - 1.0) < 5e-3)
     k = np.arange(1, N + 1)
     assert np.all(np.abs(r["global"] / (k * pred) - 1.0) < 1e-2)
-    # Peak local errors along the chain (the turn onto the circle under the clutch): measured
-    # 0.400, 0.114, 0.0084, 0.0057, 0.0065 m, ratios 0.29, 0.07, 0.68, 1.13.
-    ratios = r["peak"][1:] / r["peak"][:-1]
-    assert np.all(ratios < 1.5)
+    # Along the chain (the turn onto the circle under the clutch): every car starts on its
+    # reference, at rest in its error coordinates, so no car may amplify its predecessor's error
+    # by more than its loop's peak gain (in L2); the paper's law is not string stable
+    # (sup |H| > 1, tests/test_string_stability.py), so this is all the design promises.
+    assert np.all(r["l2"][1:] <= sup_gains(on_ref) * r["l2"][:-1])
     for k in range(1, N + 1):
         assert np.all(on_ref.telemetry[f"f{k}"]["v_mps"] > 0.0)
 
@@ -119,11 +136,10 @@ def test_chain_off_references_robust_options_no_car_diverges(offset):
         assert offset.guards[f"f{k}"]["rest_entries"] == 0
     # Converged to the steady error (the prediction) in the last 2 s.
     assert np.all(np.abs(r["last"] / pred - 1.0) < 5e-3)
-    # Peak local errors: the start-up transient (measured 1.09, 1.59, 0.80, 0.79, 0.79 m;
-    # ratios 1.46, 0.50, 0.99, 1.00).
-    assert np.all(r["peak"] < 2.5)
-    ratios = r["peak"][1:] / r["peak"][:-1]
-    assert np.all(ratios < 2.0)
+    # Along the chain: the same string-stability bound as on the references. The offset start
+    # is outside the linear theory (cars start off their references), so here it is the design
+    # bound the chain must keep to, not an exact law.
+    assert np.all(r["l2"][1:] <= sup_gains(offset) * r["l2"][:-1])
 
 
 def test_chain_is_deterministic_and_tables_complete(offset):
