@@ -346,6 +346,20 @@ class TimingConfig:
     preroll_s: float | None = option(
         None, "straight drive before t = 0 (default: T_max + window + margin)", unit="s", ge=0.0)
 
+    def __post_init__(self) -> None:
+        check_options(self)
+        check_rates(self.publish_rate_hz, self.control_rate_hz)
+
+
+def check_rates(publish_rate_hz: float, control_rate_hz: float) -> None:
+    """A publish instant is served by a control tick: publish_rate_hz <= control_rate_hz (Hz).
+
+    The one rule for the car (``TimingConfig``) and ``formation scenario check``.
+    """
+    if publish_rate_hz > control_rate_hz:
+        raise ValueError(f"publish_rate_hz: {publish_rate_hz:g} Hz must be <= control_rate_hz "
+                         f"({control_rate_hz:g} Hz)")
+
 
 @dataclass(frozen=True, slots=True)
 class SimConfig:

@@ -122,15 +122,7 @@ def simulate(cfg: SimConfig, links: Mapping[tuple[str, str], Link] | None = None
     -------
     SimResult
     """
-    tm = cfg.timing
-    for name, val in (("duration_s", tm.duration_s), ("control_rate_hz", tm.control_rate_hz),
-                      ("publish_rate_hz", tm.publish_rate_hz)):
-        if not (math.isfinite(val) and val > 0.0):
-            raise ValueError(f"TimingConfig.{name} must be finite and > 0, got {val!r}")
-    if int(tm.rk4_substeps) != tm.rk4_substeps or tm.rk4_substeps < 1:
-        raise ValueError(
-            f"TimingConfig.rk4_substeps must be an integer >= 1, got {tm.rk4_substeps!r}"
-        )
+    tm = cfg.timing  # checked by its declaration (agents.config.TimingConfig)
     cfg = resolve_initial_states(cfg)
     order, _ = chain_order(cfg.cars)
     links = dict(links or {})

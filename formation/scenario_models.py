@@ -100,11 +100,7 @@ class ScenarioSection(section_model(ac.TimingConfig)):  # type: ignore[misc]
 
     @model_validator(mode="after")
     def _check_rates(self) -> ScenarioSection:
-        if self.publish_rate_hz > self.control_rate_hz:
-            raise ValueError(
-                f"publish_rate_hz: {self.publish_rate_hz:g} Hz must be <= control_rate_hz "
-                f"({self.control_rate_hz:g} Hz)"
-            )
+        ac.check_rates(self.publish_rate_hz, self.control_rate_hz)  # the car's own rule
         return self
 
 

@@ -168,3 +168,49 @@ def test_a_law_that_reads_z1_needs_a_disturbance_state(
         path.write_text(BASE.format(defaults="", v0=0.0, **tables), "utf-8")
         assert main(["scenario", "check", str(path)]) == 0, capsys.readouterr().out
         simulate(load_scenario(path).to_sim_config())  # runs with p = 0
+
+
+TIMING_CASES = [
+    pytest.param(spec, value, inside, id=f"scenario.{spec.name}={value!r}")
+    for spec in ac.options_of(ac.TimingConfig).values() if spec.bounds
+    for value, inside in _values(spec)
+]
+
+
+def _scenario_toml(name: str, value: Any) -> str:
+    """The scenario with ``[scenario] name = value`` (replacing the line if BASE has one)."""
+    lines = BASE.format(defaults="", leader="", follower="", v0=0.0).splitlines()
+    mine = f"{name} = {value!r}"
+    for i, line in enumerate(lines):
+        if line.startswith(f"{name} = "):
+            lines[i] = mine
+            break
+    else:
+        lines.insert(lines.index('name = "ranges"') + 1, mine)
+    return "\n".join(lines) + "\n"
+
+
+@pytest.mark.parametrize("spec, value, inside", TIMING_CASES)
+def test_check_rejects_exactly_the_timing_a_run_rejects(
+    spec: ac.OptionSpec, value: Any, inside: bool, tmp_path: Path,
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    """The same for the ranged ``[scenario]`` timing options (every car runs with them)."""
+    base = load_scenario_text(BASE.format(defaults="", leader="", follower="", v0=0.0))
+    base = base.to_sim_config()
+    try:
+        simulate(dataclasses.replace(base, timing=dataclasses.replace(base.timing,
+                                                                      **{spec.name: value})))
+        run_error = None
+    except ValueError as exc:
+        run_error = str(exc)
+    path = tmp_path / "s.toml"
+    path.write_text(_scenario_toml(spec.name, value), encoding="utf-8")
+    code = main(["scenario", "check", str(path)])
+    out = capsys.readouterr().out
+    assert (code == 0) == (run_error is None), (
+        f"{spec.name} = {value!r}: check exit {code}, run error {run_error!r}\n{out}")
+    if run_error is not None:
+        assert spec.name in out and spec.name in run_error, (out, run_error)
+    if not inside:
+        assert run_error is not None, f"{spec.name} = {value!r} is outside its declared range"
