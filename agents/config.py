@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import math
 import typing
-from dataclasses import MISSING, dataclass, field, fields
+from dataclasses import MISSING, dataclass, field, fields, replace
 from functools import cache
 from typing import Any, Literal
 
@@ -373,6 +373,16 @@ class SimConfig:
 
 #: Margin added to the default pre-roll, s (see :func:`preroll_s`).
 PREROLL_MARGIN_S = 0.25
+
+
+def with_duration(cfg: SimConfig, duration_s: float | None) -> SimConfig:
+    """``cfg`` with its run length overridden (``--duration``, ``duration_s=``), s; None: as is.
+
+    The one place an override enters a run; ``TimingConfig`` checks the value.
+    """
+    if duration_s is None:
+        return cfg
+    return replace(cfg, timing=replace(cfg.timing, duration_s=float(duration_s)))
 
 
 def preroll_s(cfg: SimConfig) -> float:

@@ -31,7 +31,7 @@ import pyarrow as pa
 from bus.closing import Closing
 from formation.overrides import scenario_with
 from formation.rundir import RunDirectory, read_arrow
-from formation.scenario import Scenario
+from formation.scenario import Scenario, as_scenario
 from formation.scenario import load_scenario as _load_file
 from formation.toml_out import dumps_toml
 
@@ -83,19 +83,19 @@ def run(
 ) -> RunResult:
     """Run a scenario and return its :class:`RunResult`.
 
+    ``scenario``, ``duration_s`` and ``plots`` as for :func:`formation.inprocess.run_inprocess`
+    (``plots``: in-process runs only; distributed runs always draw the figures).
+
     Parameters
     ----------
-    scenario : a Scenario (:func:`load_scenario`) or the path of a scenario file
     clock : ``"inprocess"`` (every car in this process, simulated time: fast, deterministic),
         ``"real"`` (``formation run``: one process per car on Zenoh, real time) or
         ``"virtual"`` (one process per car on a virtual clock, where available)
     out : the run directory (default ``runs/<name>-<YYYYmmdd-HHMMSS>``)
-    duration_s : override of ``[scenario] duration_s``, s
-    plots : draw the run's figures (in-process runs; distributed runs always do)
     """
     if clock not in CLOCKS:
         raise ValueError(f"clock must be one of {', '.join(CLOCKS)}, got {clock!r}")
-    scn = _load_file(scenario) if isinstance(scenario, str | Path) else scenario
+    scn = as_scenario(scenario)
     from formation.rundir import default_run_path
 
     target = Path(out) if out is not None else default_run_path(scn.name)

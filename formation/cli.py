@@ -49,21 +49,19 @@ EXIT_INTERRUPTED = 130
 
 LOG_LEVELS = ("debug", "info", "warning", "error", "critical")
 
-#: subcommand -> (module, function) it is dispatched to.
-DISPATCH: dict[str, tuple[str, str]] = {
-    "run": ("formation.launcher", "cli_run"),
-    "car": ("formation.car_process", "cli_car"),
-    "record": ("formation.recorder", "cli_record"),
-    "plot": ("formation.plots", "cli_plot"),
-    "compose": ("formation.compose", "cli_compose"),
-    "router": ("formation.router", "cli_router"),
-    "pki": ("formation.secure", "cli_pki"),
-    "analyze": ("formation.analyze", "cli_analyze"),
-    "scenario chain": ("formation.chain_scenario", "cli_chain"),
-    "export": ("formation.export", "cli_export"),
-    "sweep": ("formation.sweep_cli", "cli_sweep"),
-    "echo": ("formation.echo", "cli_echo"),
+#: subcommand -> the module it is dispatched to (function ``cli_<last word>``, `_handler_of`).
+DISPATCH: dict[str, str] = {
+    "run": "formation.launcher", "car": "formation.car_process", "record": "formation.recorder",
+    "plot": "formation.plots", "compose": "formation.compose", "router": "formation.router",
+    "pki": "formation.secure", "analyze": "formation.analyze",
+    "scenario chain": "formation.chain_scenario", "export": "formation.export",
+    "sweep": "formation.sweep_cli", "echo": "formation.echo",
 }
+
+
+def _handler_of(command: str) -> tuple[str, str]:
+    """(module, function) of a subcommand: ``formation scenario chain`` -> ``cli_chain``."""
+    return DISPATCH[command], "cli_" + command.split()[-1]
 
 
 def _default_scenario() -> str:
@@ -145,7 +143,7 @@ def _cmd_scenario_resolve(args: argparse.Namespace) -> int:
 
 # --------------------------------------------------------------------------- lazy dispatch
 def _dispatch(command: str) -> Callable[[argparse.Namespace], int]:
-    module_name, func_name = DISPATCH[command]
+    module_name, func_name = _handler_of(command)
 
     def handler(args: argparse.Namespace) -> int:
         try:

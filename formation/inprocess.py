@@ -17,29 +17,19 @@ seconds).
 
 from __future__ import annotations
 
-import dataclasses
 import time
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
-from agents.config import SimConfig
+from agents.config import with_duration
 from agents.harness import SimResult, simulate
 from bus.impairment import LinkImpairment
 from formation.chain_metrics import cut_at_divergence
 from formation.faults import FAULTS_CSV, planned_rows, write_faults_csv
 from formation.metrics import compute_metrics, error_series, with_error_columns
 from formation.rundir import RunDirectory, default_run_path
-from formation.scenario import Scenario, load_scenario
-
-
-def _with_duration(cfg: SimConfig, duration_s: float | None) -> SimConfig:
-    if duration_s is None:
-        return cfg
-    d = float(duration_s)
-    if not (d > 0 and d < float("inf")):
-        raise ValueError(f"duration_s must be finite and > 0, got {duration_s!r}")
-    return dataclasses.replace(cfg, timing=dataclasses.replace(cfg.timing, duration_s=d))
+from formation.scenario import Scenario, as_scenario
 
 
 def build_links(scenario: Scenario) -> dict[tuple[str, str], LinkImpairment]:
@@ -97,8 +87,8 @@ def run_inprocess(
     Path
         The run directory.
     """
-    scn = load_scenario(scenario) if isinstance(scenario, str | Path) else scenario
-    cfg = _with_duration(scn.to_sim_config(), duration_s)
+    scn = as_scenario(scenario)
+    cfg = with_duration(scn.to_sim_config(), duration_s)
     out = Path(out_dir) if out_dir is not None else default_run_path(scn.name)
     run = RunDirectory(out)
     if scn.source is not None:

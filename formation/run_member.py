@@ -7,11 +7,9 @@ the cars agree on both.
 
 from __future__ import annotations
 
-from dataclasses import replace
-
 import zenoh
 
-from agents.config import preroll_s
+from agents.config import preroll_s, with_duration
 from bus.session import StopFlag
 from formation.scenario import Scenario
 from formation.virtual_clock import ClockMode
@@ -47,8 +45,6 @@ class RunMember:
         self.session = session
         self.stop = stop
         self.supervised = supervised
-        sim = scenario.to_sim_config()
-        timing = sim.timing if duration_s is None else replace(sim.timing, duration_s=duration_s)
-        self.sim = replace(sim, timing=timing)
+        self.sim = with_duration(scenario.to_sim_config(), duration_s)
         self.duration_s = self.sim.timing.duration_s
         self.preroll_s = preroll_s(self.sim)

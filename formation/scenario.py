@@ -98,6 +98,7 @@ __all__ = [
     "ReconstructionSection",
     "ScenarioSection",
     "json_schema",
+    "as_scenario",
     "load_scenario",
     "parse_scenario",
     "packaged_scenario",
@@ -290,6 +291,11 @@ def parse_scenario(data: Mapping[str, Any], source: str | Path = "<scenario>") -
     if isinstance(source, Path):
         scn._source = source
     return scn
+
+
+def as_scenario(scenario: Scenario | str | Path) -> Scenario:
+    """``scenario`` itself, or the scenario file at that path (:func:`load_scenario`)."""
+    return load_scenario(scenario) if isinstance(scenario, str | Path) else scenario
 
 
 def load_scenario(path: str | Path) -> Scenario:

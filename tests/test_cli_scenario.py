@@ -151,7 +151,7 @@ def test_car_record_plot_compose_arguments(monkeypatch: pytest.MonkeyPatch) -> N
 
 def test_missing_module_is_a_clear_error(monkeypatch: pytest.MonkeyPatch,
                                          capsys: pytest.CaptureFixture[str]) -> None:
-    monkeypatch.setitem(cli.DISPATCH, "run", ("formation.no_such_module", "cli_run"))
+    monkeypatch.setitem(cli.DISPATCH, "run", "formation.no_such_module")
     assert cli.main(["run"]) == 1
     err = capsys.readouterr().err
     assert err == ("formation run: not available in this installation "
@@ -165,7 +165,7 @@ def test_broken_module_is_a_clear_error(monkeypatch: pytest.MonkeyPatch, tmp_pat
                                         capsys: pytest.CaptureFixture[str]) -> None:
     (tmp_path / "broken_formation_mod.py").write_text("import no_such_dependency_xyz\n")
     monkeypatch.syspath_prepend(str(tmp_path))
-    monkeypatch.setitem(cli.DISPATCH, "plot", ("broken_formation_mod", "cli_plot"))
+    monkeypatch.setitem(cli.DISPATCH, "plot", "broken_formation_mod")
     assert cli.main(["plot", "x"]) == 1
     err = capsys.readouterr().err
     assert err.startswith("formation plot: cannot import broken_formation_mod: ")
