@@ -10,6 +10,7 @@ times); `LivelinessWatcher.poll()` turns them into state without blocking.
 from __future__ import annotations
 
 import collections
+import math
 import threading
 import time
 from collections.abc import Callable, Iterable
@@ -186,3 +187,46 @@ class PredecessorWatch:
                 if not ev.alive:
                     self.lost_events += 1
                 self._on_change(ev.alive, ev)
+
+
+RECONNECT_GRACE_S = 2.0  # after a reconnection, how long tokens may take to be seen again, s
+DISCONNECTED_MAX_S = 30.0  # a process cut off from every router and peer this long gives up, s
+
+
+class BusLink:
+    """Whether this session reaches anything: a router or a peer (``session.info``; ~1 us).
+
+    A client whose router died sees every token vanish at once (DELETE for each). That says
+    nothing about the processes behind them: a supervised process must not take it for its
+    launcher's death, and a recorder must not take it for its cars' crash. `settled()` is False
+    while cut off and for ``RECONNECT_GRACE_S`` after the link returns (the liveliness history
+    comes back as PUTs); `gave_up()` is True once cut off for ``DISCONNECTED_MAX_S``.
+    """
+
+    def __init__(self, session: zenoh.Session) -> None:
+        self._info = session.info
+        self._down_since: float | None = None
+        self._up_since = -math.inf
+        self.losses = 0
+
+    def connected(self) -> bool:
+        """True while a router or a peer is connected (updates the timestamps)."""
+        up = bool(self._info.routers_zid()) or bool(self._info.peers_zid())
+        now = time.monotonic()
+        if not up and self._down_since is None:
+            self._down_since = now
+            self.losses += 1
+        elif up and self._down_since is not None:
+            self._down_since, self._up_since = None, now
+        return up
+
+    def settled(self) -> bool:
+        """Connected, and not just reconnected."""
+        return self.connected() and time.monotonic() - self._up_since > RECONNECT_GRACE_S
+
+    def gave_up(self) -> bool:
+        """Cut off for longer than DISCONNECTED_MAX_S."""
+        self.connected()
+        return (self._down_since is not None
+                and time.monotonic() - self._down_since > DISCONNECTED_MAX_S)
+

@@ -61,7 +61,13 @@ from bus.config import BusSettings
 from bus.encodings import CAR_REPORT, TABLE_CHUNK, encoding
 from bus.impairment import LinkImpairment
 from bus.keys import RunKeys
-from bus.liveliness import LivelinessEvent, LivelinessWatcher, PredecessorWatch, declare_car_token
+from bus.liveliness import (
+    BusLink,
+    LivelinessEvent,
+    LivelinessWatcher,
+    PredecessorWatch,
+    declare_car_token,
+)
 from bus.messages import Control, PoseSample, new_incarnation
 from bus.session import StopFlag, install_signal_handlers, open_session, undeclare_quietly
 from bus.subscription import (
@@ -206,6 +212,7 @@ class CarProcess(RunMember):
     def _declare(self) -> None:
         s, k = self.session, self.keys
         self.token = declare_car_token(s, k, self.car_id)
+        self.bus_link = BusLink(s)  # a lost router is not a lost launcher (bus/liveliness.py)
         self.control = MessageSubscriber(s, k.control(), Control, fifo_capacity=64)
         self.status_pub = s.declare_publisher(
             k.status(self.car_id), congestion_control=zenoh.CongestionControl.DROP,
@@ -334,6 +341,8 @@ class CarProcess(RunMember):
 
     def _flush(self, final: bool = False) -> None:
         t = self.tables
+        if not (final or self.bus_link.settled()):  # router lost: keep the rows until it is back
+            return
         if t.cars:
             self._put_chunk("cars", TELEMETRY_COLUMNS, t.cars)
             t.cars = []
@@ -413,6 +422,11 @@ class CarProcess(RunMember):
             return
         w.poll()
         if LAUNCHER_ID in w.alive:
+            return
+        if not self.bus_link.settled():  # our router is gone, not (known to be) the launcher
+            if self.bus_link.gave_up():
+                log.warning("car %s: cut off from the bus too long; stopping", self.car_id)
+                self.stop.set()
             return
         if w.last_event(LAUNCHER_ID, alive=False) is not None:
             log.warning("car %s: the launcher is gone; stopping", self.car_id)

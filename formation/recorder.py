@@ -32,7 +32,7 @@ import zenoh
 from bus.config import BusSettings
 from bus.encodings import CONTROL, encoding
 from bus.keys import RunKeys
-from bus.liveliness import LivelinessWatcher, declare_car_token
+from bus.liveliness import BusLink, LivelinessWatcher, declare_car_token
 from bus.messages import Control, encode
 from bus.session import StopFlag, install_signal_handlers, open_session, undeclare_quietly
 from formation.car_process import (
@@ -107,6 +107,7 @@ class Recorder(RunMember):
         self.status_sub = s.declare_subscriber(k.status_all(), zenoh.handlers.FifoChannel(4096))
         self.control_pub = s.declare_publisher(k.control(), encoding=encoding(CONTROL))
         self.watcher = LivelinessWatcher(s, k)
+        self.bus_link = BusLink(s)  # a lost router is not a lost car or launcher
 
     def _undeclare(self) -> None:
         undeclare_quietly(self.telemetry_sub, self.status_sub, self.control_pub, self.token)
@@ -218,6 +219,8 @@ class Recorder(RunMember):
         if self.orphaned_at is None:
             if LAUNCHER_ID in w.alive:
                 return
+            if not self.bus_link.settled() and not self.bus_link.gave_up():
+                return  # cut off from the router: tokens say nothing now
             gone = w.last_event(LAUNCHER_ID, alive=False) is not None
             if gone or now - self._t_created > SUPERVISOR_SEEN_S:
                 log.warning("recorder: the launcher is %s; recording the cars until they stop",
@@ -272,6 +275,9 @@ class Recorder(RunMember):
 
     def _done(self) -> bool:
         now = time.monotonic()
+        if not self.bus_link.settled() and not self.bus_link.gave_up():
+            self.gone_at.clear()  # cut off from the router: no car is known to be gone
+            return False
         for car in self.cars:
             if car in self.final:
                 if not self._complete(car) and now - self.final_at[car] < FINAL_GRACE_S:

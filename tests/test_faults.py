@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import csv
 import json
+import re
 import tomllib
 from pathlib import Path
 
@@ -16,7 +17,7 @@ from formation.inprocess import run_inprocess
 from formation.rundir import read_table
 from formation.scenario import ScenarioError
 from formation.scenario import parse_scenario as _parse
-from tests.e2e_util import ROOT, launch, stop_all
+from tests.e2e_util import ROOT, launch, stop_all, wait_for
 
 PAPER = (ROOT / "scenarios" / "paper.toml").read_text(encoding="utf-8")
 
@@ -235,3 +236,80 @@ def test_follower_restarted_distributed_rejoins(tmp_path):
     assert np.any(src >= t_restart)  # the new incarnation's samples reached F2 ...
     assert e2[-1] < 1e-3  # ... and F2 tracks it again
     assert float(F1["v_mps"].min()) >= 0.0 and float(F2["v_mps"][t2 >= 19.0].min()) >= 0.0
+
+
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def _start_router(port: int, log_path: Path):
+    import subprocess
+
+    from tests.e2e_util import PYTHON
+
+    proc = subprocess.Popen(
+        [str(PYTHON), "-m", "formation", "router", "--listen", f"tcp/127.0.0.1:{port}"],
+        cwd=ROOT, stdin=subprocess.DEVNULL, stdout=open(log_path, "ab"),  # noqa: SIM115
+        stderr=subprocess.STDOUT, start_new_session=True)
+    wait_for(lambda: "tcp/127.0.0.1" in log_path.read_text(errors="replace"), 30.0,
+             "the router to listen")
+    return proc
+
+
+@pytest.mark.slow
+@pytest.mark.integration
+def test_router_restart_in_client_mode_cars_rest_and_resume(tmp_path, monkeypatch):
+    # Every process a client of a `formation router` process; the router is killed (SIGKILL)
+    # at t ~ 12 s of the run and started again on the same port 3 s later.
+    import os
+    import signal
+    import time
+
+    port = _free_port()
+    router_log = tmp_path / "router.log"
+    router = _start_router(port, router_log)
+    monkeypatch.setenv("FORMATION_ZENOH_CONNECT", f"tcp/127.0.0.1:{port}")
+    monkeypatch.setenv("FORMATION_ZENOH_MODE", "client")
+    path = tmp_path / "scenario.toml"
+    path.write_text(with_faults("", 32.0), encoding="utf-8")
+    out = tmp_path / "run"
+    run = launch(path, out)
+    try:
+        wait_for(lambda: any(float(m) >= 12.0 for m in
+                             re.findall(r"t = +([0-9.]+) s", run.stdout())), 120.0, "t = 12 s")
+        t_kill = time.time()
+        os.killpg(router.pid, signal.SIGKILL)
+        router.wait(10)
+        time.sleep(3.0)
+        t_back = time.time()
+        router = _start_router(port, router_log)
+        rc = run.proc.wait(timeout=150.0)
+    finally:
+        stop_all(run)
+        os.killpg(router.pid, signal.SIGKILL)
+        router.wait(10)
+    metrics = json.loads((out / "metrics.json").read_text())
+    epoch = float(metrics["epoch_unix_s"])
+    t_kill, t_back = t_kill - epoch, t_back - epoch
+    F, L = read_table(out / "cars" / "F1.parquet"), read_table(out / "cars" / "L.parquet")
+    t, mode, v = F["t_s"], F["mode"], F["v_mps"]
+    e = np.hypot(F["x_m"] - np.interp(t - T_DELAY, L["t_s"], L["x_m"]),
+                 F["y_m"] - np.interp(t - T_DELAY, L["t_s"], L["y_m"]))
+    log_text = (out / "log" / "car-F1.log").read_text(encoding="utf-8")
+    rested = (t > t_kill) & (t < t_back + 0.5) & (mode == 2)
+    resumed = np.nonzero((t > t_back) & (mode == 0))[0]
+    print(f"\nrouter killed at t = {t_kill:.2f} s, back at {t_back:.2f} s: exit {rc}, F1 rows "
+          f"at rest {int(rested.sum())}, resumed at {t[resumed[0]] if resumed.size else None}"
+          f", final error {e[-1]:.2e} m, missing chunks {metrics.get('missing_chunks')}")
+    assert rc == 0 and metrics["missing_chunks"] == {}  # rows held while cut off, sent after
+    assert "predecessor L lost (token gone)" in log_text  # it noticed
+    i_det = int(np.nonzero((t > t_kill - 0.05) & (mode != 0))[0][0])
+    assert t[i_det] - t_kill < 0.2 and mode[i_det] == 2  # ... at once, resting
+    assert rested.sum() > 0  # ... and rested while the router was away
+    assert resumed.size and e[-1] < 1e-3  # ... and tracks again once it is back
+    assert float(v.min()) >= 0.0
+    assert metrics["cars"]["F1"]["t_end_s"] > 31.0 and metrics["cars"]["L"]["t_end_s"] > 31.0
