@@ -142,10 +142,12 @@ def apply_rt_options(env: Mapping[str, str], n_cars: int, rate_hz: float,
     """Apply ``FORMATION_RT_PRIORITY`` / ``FORMATION_RT_CPUS``; what was applied (for the log).
 
     ``n_cars``, ``rate_hz``: the run's, for the default (``auto``) priority. ``background``:
-    native ids of threads that stay time-shared under SCHED_FIFO (the telemetry sender: a FIFO
-    sender busy in a put would hold the core against the control thread, FIFO threads of equal
-    priority do not preempt each other; seen as 6-9 ms late ticks at the first two flushes of
-    both cars of the paper pair at once). Raises ValueError
+    native ids of threads that get SCHED_FIFO one below the others (the telemetry sender). At
+    equal priority a sender busy in a put held the core against the control thread (FIFO threads
+    of equal priority do not preempt each other: 6-9 ms late ticks at the first two flushes of
+    both cars of the paper pair at once); left time-shared it was preempted while holding the GIL
+    and the control thread waited for it (chain5: 1.4-2.2 % late ticks against 0.9-1.4 %).
+    Raises ValueError
     (naming the variable) on a malformed value; a refusal by the system (permissions) falls back
     to time-sharing, logged (a warning when the priority was asked for explicitly).
     """
@@ -182,7 +184,7 @@ def apply_rt_options(env: Mapping[str, str], n_cars: int, rate_hz: float,
     try:
         n = _fifo_all_threads(p, background)
         done.append(f"SCHED_FIFO {p} ({n} threads{', auto' if auto else ''}"
-                    f"{f', {len(background)} time-shared' if background else ''})")
+                    f"{f', {len(background)} at {max(1, p - 1)}' if background else ''})")
     except OSError as exc:
         (log.info if auto else log.warning)(
             "%s=%s: SCHED_FIFO refused by the system: %s (running time-shared)",
@@ -192,8 +194,8 @@ def apply_rt_options(env: Mapping[str, str], n_cars: int, rate_hz: float,
 
 
 def _fifo_all_threads(priority: int, background: tuple[int, ...] = ()) -> int:
-    """SCHED_FIFO for every thread of this process (Zenoh's I/O threads too) but the
-    ``background`` ones; how many.
+    """SCHED_FIFO for every thread of this process (Zenoh's I/O threads too), the
+    ``background`` ones at ``priority - 1`` (>= 1); how many threads.
 
     ``sched_setscheduler(0, ...)`` would change the calling thread only (Linux): a FIFO control
     loop whose session threads stay time-shared gets its samples late and loses some under load.
@@ -201,12 +203,11 @@ def _fifo_all_threads(priority: int, background: tuple[int, ...] = ()) -> int:
     tids = [int(t) for t in os.listdir("/proc/self/task")] if os.path.isdir("/proc/self/task") \
         else [0]
     param = os.sched_param(priority)
+    lower = os.sched_param(max(1, priority - 1))
     n = 0
     for tid in tids:
-        if tid in background:
-            continue
         try:
-            os.sched_setscheduler(tid, os.SCHED_FIFO, param)
+            os.sched_setscheduler(tid, os.SCHED_FIFO, lower if tid in background else param)
             n += 1
         except ProcessLookupError:  # a thread that has just ended
             continue

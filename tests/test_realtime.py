@@ -127,7 +127,7 @@ bg = threading.Thread(target=ev.wait)
 bg.start()
 print(apply_rt_options({}, 2, 1000.0, background=(bg.native_id,))[0])
 print(os.sched_getscheduler(0) == os.SCHED_FIFO)
-print(os.sched_getscheduler(bg.native_id) == os.SCHED_OTHER)
+print(os.sched_getscheduler(bg.native_id), os.sched_getparam(bg.native_id).sched_priority)
 ev.set()
 """
 
@@ -140,14 +140,15 @@ def test_default_scheduling_is_fifo_where_permitted_and_falls_back_cleanly(who: 
     res = subprocess.run([sys.executable, "-c", _PROBE, who], capture_output=True, text=True,
                          cwd=Path(__file__).resolve().parents[1], timeout=60)
     assert res.returncode == 0, res.stderr
-    applied, is_fifo, bg_shared = res.stdout.split("\n")[:3]
-    assert bg_shared == "True"  # the background thread (telemetry sender) stays time-shared
+    applied, is_fifo, bg_sched = res.stdout.split("\n")[:3]
     permitted = who == "as_is" and os.geteuid() == 0
     if permitted:
         assert applied.startswith("SCHED_FIFO 10") and "auto" in applied and is_fifo == "True"
-        assert "1 time-shared" in applied
+        # the background thread (telemetry sender): FIFO one below the control thread
+        assert "1 at 9" in applied and bg_sched == f"{os.SCHED_FIFO} 9"
     elif who == "drop" or os.geteuid() != 0:
         assert applied.startswith("time-shared (SCHED_FIFO refused") and is_fifo == "False"
+        assert bg_sched == f"{os.SCHED_OTHER} 0"
 
 
 def test_arrival_stamp_rule() -> None:
