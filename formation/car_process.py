@@ -194,6 +194,8 @@ class CarProcess(RunMember):
         self.frozen_skipped = 0  # ticks skipped after a freeze (formation/rt_loop.py)
         self._t_created = time.monotonic()
         self.scheduling = "time-shared"  # what apply_rt_options did (final report)
+        ids = list(scenario.car_ids)  # flushes staggered over the chunk period (rt_loop)
+        self.flush_phase = ids.index(car_id) / len(ids)
 
     # ------------------------------------------------------------------ bus objects
     def _declare(self) -> None:

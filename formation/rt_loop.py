@@ -106,6 +106,7 @@ class RealtimeCarProcess(CarLoopHost, Protocol):
 
     clock_offset_s: float
     clock_drift_ppm: float
+    flush_phase: float  # in [0, 1): where in the chunk period this car flushes (staggered)
 
     def receive(self, t_tick_s: float, t_arrival_s: float) -> None:
         """Take the bus's samples (stamped t_arrival_s) and insert those due at t_tick_s."""
@@ -307,6 +308,16 @@ def sleep_until(clock: RunClock, stop: StopFlag, t_run_s: float) -> None:
         time.sleep(delay)
 
 
+def tick_offset(phase: float, period_ticks: int) -> int:
+    """The offset (ticks) of a car's periodic work (flush, report) within its period.
+
+    Every car on the same grid flushing at the same tick made all of them late together (chain5:
+    2/3 of the late-tick bursts began at the flush tick or the 3 after it); with the cars'
+    phases spread over [0, 1) each flush finds the CPUs with one car's flush at most.
+    """
+    return int(phase * period_ticks) % period_ticks
+
+
 def arrival_stamp(t_now_s: float, t_tick_s: float, tol_s: float) -> float:
     """The arrival stamp of samples taken at t_now_s by the tick of time t_tick_s (s)."""
     return t_tick_s if t_now_s - t_tick_s <= tol_s else t_now_s
@@ -380,6 +391,9 @@ def _ticks(
     offset = proc.clock_offset_s
     next_pub = 0
     cars_rows, timing_rows = proc.tables.cars, proc.tables.timing
+    # staggered: k + 1 + off is a multiple of the period at this car's flush / report ticks
+    chunk_off = tick_offset(proc.flush_phase, ticks_per_chunk)
+    report_off = tick_offset(proc.flush_phase, ticks_per_report)
     perf, now, stop = time.perf_counter, clock.now, proc.stop
     receive, publish = proc.receive, proc.publish_pose
     k = -1
@@ -413,10 +427,10 @@ def _ticks(
         cars_rows.append(row)
         timing_rows.append((k, t_k, t_now - t_k, compute, t_applied - t_now, 0.0))
         proc.t_last = t_k
-        if (k + 1) % ticks_per_chunk == 0:
+        if (k + 1 + chunk_off) % ticks_per_chunk == 0:
             proc.flush_tables()
             cars_rows, timing_rows = proc.tables.cars, proc.tables.timing
-        if (k + 1) % ticks_per_report == 0:
+        if (k + 1 + report_off) % ticks_per_report == 0:
             proc.periodic("running", rec)
         if stop.is_set():
             break

@@ -34,6 +34,7 @@ from formation.rt_loop import (
     auto_fifo,
     freeze_startup,
     gc_freeze_enabled,
+    tick_offset,
     warm_up,
 )
 from tests.e2e_util import SCENARIOS, launch, wait_exit
@@ -232,3 +233,16 @@ def test_gc_pauses_are_recorded_per_generation() -> None:
         gc.collect(2)
     assert p.count[0] >= 1 and p.count[2] >= 1 and p.max_s[2] > 0.0
     assert p not in gc.callbacks and "gen2" in p.summary()
+
+
+def test_the_cars_flush_at_different_ticks() -> None:
+    from bus.session import StopFlag
+    from formation.car_process import CarProcess
+    from formation.scenario import load_scenario
+
+    scn = load_scenario(SCENARIOS / "chain5.toml")
+    phases = [CarProcess(scn, c, "r", None, StopFlag()).flush_phase  # type: ignore[arg-type]
+              for c in scn.car_ids]
+    offsets = sorted(tick_offset(p, 100) for p in phases)
+    assert len(set(offsets)) == len(scn.car_ids) == 6 and 0 <= offsets[0] and offsets[-1] < 100
+    assert min(b - a for a, b in zip(offsets, offsets[1:], strict=False)) >= 100 // 6
