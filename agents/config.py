@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import math
 import typing
-from dataclasses import MISSING, dataclass, field, fields
+from dataclasses import MISSING, dataclass, field, fields, replace
 from functools import cache
 from typing import Any, Literal
 
@@ -346,6 +346,20 @@ class TimingConfig:
     preroll_s: float | None = option(
         None, "straight drive before t = 0 (default: T_max + window + margin)", unit="s", ge=0.0)
 
+    def __post_init__(self) -> None:
+        check_options(self)
+        check_rates(self.publish_rate_hz, self.control_rate_hz)
+
+
+def check_rates(publish_rate_hz: float, control_rate_hz: float) -> None:
+    """A publish instant is served by a control tick: publish_rate_hz <= control_rate_hz (Hz).
+
+    The one rule for the car (``TimingConfig``) and ``formation scenario check``.
+    """
+    if publish_rate_hz > control_rate_hz:
+        raise ValueError(f"publish_rate_hz: {publish_rate_hz:g} Hz must be <= control_rate_hz "
+                         f"({control_rate_hz:g} Hz)")
+
 
 @dataclass(frozen=True, slots=True)
 class SimConfig:
@@ -359,6 +373,16 @@ class SimConfig:
 
 #: Margin added to the default pre-roll, s (see :func:`preroll_s`).
 PREROLL_MARGIN_S = 0.25
+
+
+def with_duration(cfg: SimConfig, duration_s: float | None) -> SimConfig:
+    """``cfg`` with its run length overridden (``--duration``, ``duration_s=``), s; None: as is.
+
+    The one place an override enters a run; ``TimingConfig`` checks the value.
+    """
+    if duration_s is None:
+        return cfg
+    return replace(cfg, timing=replace(cfg.timing, duration_s=float(duration_s)))
 
 
 def preroll_s(cfg: SimConfig) -> float:

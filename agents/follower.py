@@ -52,6 +52,13 @@ The mode is decided at the start of each tick from the ``DelayedReference`` of t
   outage): the
   law runs on the held point with reference rate 0 in v_hat (held, the point does not move
   between samples).
+- In mode 1 with the law running, its tangential acceleration is clipped at a <= 0 (the speed
+  never exceeds its value when the loss was noticed; the quadratic extrapolation of a circle
+  would add 0.15 %), except within the staleness the link has recently shown and recovered from
+  (late samples, remembered for ``LATE_MEMORY_S``) and on a slow link whose held reference still
+  advances.
+- The predecessor's liveliness token gone (``predecessor_lost``): not fresh whatever the
+  history holds; the safe stop is entered at once, directly in rest (mode 2).
 - Safe stop (``agents.outage.SafeStop``), entered once the reference is held and its newest sample
   has not advanced for half of ``max_extrapolation_s``, timed out, or absent: the law is disengaged
   and the car keeps its current path (heading and curvature at the entry), dead-reckoned from its
@@ -103,6 +110,7 @@ from agents.outage import REST_TAU_S, CatchUp, SafeStop
 
 __all__ = ["REST_TAU_S", "FollowerController"]
 _TINY_SPEED = 1e-12  # m/s: below this a velocity has no usable direction
+LATE_MEMORY_S = 5.0  # how long a recovered staleness counts as the link's lateness, s
 
 
 class FollowerController:
@@ -160,6 +168,21 @@ class FollowerController:
         self._b_prev = np.zeros(2)
         self._dir = (1.0, 0.0)  # unit direction of the last M (heading estimate)
         self._zero2 = np.zeros(2)
+        self._lost = False  # the predecessor's liveliness token is gone (predecessor_lost)
+        self._stale_peak = 0.0  # largest stale_for_s of the current stale episode, s
+        self._late_allow = 0.0  # largest staleness that ended fresh without a stop, s ...
+        self._t_late = 0.0  # ... at this tick time, s (it decays with LATE_MEMORY_S)
+
+    def predecessor_lost(self) -> None:
+        """The predecessor's process is gone (its liveliness token vanished): from the next
+        tick on the reference counts as not fresh and the car rests at once (no coast, no wait
+        for the stale timeout) until :meth:`predecessor_back`."""
+        self._lost = True
+
+    def predecessor_back(self) -> None:
+        """The predecessor's token is back: the usual freshness rules apply again (the old
+        incarnation's samples end before the gap, so only new samples make it fresh)."""
+        self._lost = False
 
     @property
     def started(self) -> bool:
@@ -190,6 +213,19 @@ class FollowerController:
         self._tc = float(t_s)
         self._t_prev = None
         self.mode = MODE_TRACK
+
+    def start_at_rest(self, t_s: float, heading_rad: float) -> None:
+        """Engage a restarted car standing still (``agents.car.Car.restart_at``): the safe stop
+        at speed 0 with the given heading; the first fresh reference resumes it through the
+        catch-up from rest (``_resume``), as after a long outage."""
+        if not (math.isfinite(t_s) and math.isfinite(heading_rad)):
+            raise ValueError("FollowerController.start_at_rest: t_s and heading must be finite")
+        self.observer.reset(np.zeros(2), np.zeros(2))
+        self._stop.enter(0.0, heading_rad)
+        self._dir = (math.cos(heading_rad), math.sin(heading_rad))
+        self._tc = float(t_s)
+        self._t_prev = None
+        self.mode = MODE_REST
 
     def _set_dir(self, vx: float, vy: float) -> None:
         s = math.hypot(vx, vy)
@@ -231,20 +267,30 @@ class FollowerController:
         self._t_prev = float(t_s)
         # 2. Mode (policy: module docstring and agents/outage.py).
         g = self.guards
-        fresh = ref.valid and not ref.stale
+        fresh = ref.valid and not ref.stale and not self._lost
         held = ref.stale and ref.stale_for_s > ref.extrapolated_s
         if fresh:
             self._newest = None
+            if self._stale_peak > 0.0 and not self._stop.active:
+                # that staleness ended fresh: lateness of the link, remembered for a while
+                allow = self._late_allow * math.exp(-(t_s - self._t_late) / LATE_MEMORY_S)
+                self._late_allow, self._t_late = max(allow, self._stale_peak), float(t_s)
+            self._stale_peak = 0.0
         else:
+            self._stale_peak = max(self._stale_peak, ref.stale_for_s)
             newest = ref.t_query_s - ref.stale_for_s
             if self._newest is None or newest > self._newest:
+                if self._newest is not None:  # samples still arrive: a slow link, no outage
+                    self._s_fresh = math.inf
                 self._newest = newest
                 self._t_advanced = float(t_s)
         if self._stop.active:
-            if not fresh:
+            # Resume only on a reference inside the samples: a query before the oldest sample
+            # (a restarted car's first samples) is a backward extrapolation, not fresh data.
+            if not fresh or ref.extrapolated_s > 0.0:
                 return self._stop_tick(y, ref, dt_s)
             self._resume(t_s, y, ref)
-        elif not fresh and (not ref.valid or ref.stale_for_s > self._timeout or (
+        elif not fresh and (self._lost or not ref.valid or ref.stale_for_s > self._timeout or (
                 held and t_s - self._t_advanced > 0.5 * self._horizon)):
             vx, vy = self._v_own  # the car's own velocity: its speed and heading
             s0 = math.hypot(vx, vy)
@@ -302,6 +348,17 @@ class FollowerController:
         ty = ay + fy
         u = u_from_flat(vx, vy, s, tx, ty)
         w = float(u[1])
+        if (not fresh and math.isfinite(self._s_fresh) and u[0] > 0.0
+                and ref.stale_for_s
+                > self._late_allow * math.exp(-(t_s - self._t_late) / LATE_MEMORY_S)):
+            # Outage, before the stop: never speed up on the extrapolated reference (the
+            # quadratic extrapolation of a circle would, by 0.15 %): a <= 0, so the true speed
+            # never exceeds its value when the loss was noticed; b is the flat acceleration
+            # applied. Staleness no longer than the link has shown and recovered from before
+            # (_late_allow: late samples, not a fault) still runs the law unclipped.
+            u[0] = 0.0
+            dx, dy = vx / s, vy / s
+            ax, ay = -s * w * dy, s * w * dx
         if not held:  # held, the observer's e2 is relative to a point that just stopped moving
             self._v_own = (e2x + rdpx, e2y + rdpy)  # own velocity: the reference's true rate
             self._stop.observe_command(s, w, dt_s)
@@ -341,7 +398,7 @@ class FollowerController:
     def _stop_tick(self, y: np.ndarray, ref: DelayedReference, dt_s: float) -> ControlOutput:
         """One tick of the safe stop: coast (mode 1) until the timeout, then rest (mode 2)."""
         stop = self._stop
-        resting = (not ref.valid) or ref.stale_for_s > self._timeout
+        resting = self._lost or (not ref.valid) or ref.stale_for_s > self._timeout
         if resting and self.mode != MODE_REST:
             self.guards.rest_entries += 1
         self.mode = MODE_REST if resting else MODE_STALE

@@ -111,9 +111,11 @@ class LinkQueue:
         self._latencies: list[float] | None = [] if keep_latencies else None
 
     def send(self, seq: int, t_source_s: float, x_m: float, y_m: float,
-             delays: Sequence[float]) -> int:
+             delays: Sequence[float], incarnation: int = 0) -> int:
         """Hand sample ``seq`` taken at ``t_source_s`` to the link, which decided ``delays`` (s;
-        empty = dropped); return the number of copies in flight. ValueError on a bad delay."""
+        empty = dropped); return the number of copies in flight. ValueError on a bad delay.
+        ``incarnation``: the publisher's (> 0 after a restart, ``agents/computer_faults.py``)."""
+        inc = (incarnation,) if incarnation else ()
         if not delays:
             self.log.add(seq, t_source_s, t_source_s, math.nan, dropped=True)
             return 0
@@ -125,7 +127,7 @@ class LinkQueue:
             due = t_source_s + d
             self._count += 1
             heapq.heappush(self._heap, (due, self._count,
-                                        PositionSample(seq, t_source_s, due, x_m, y_m), row))
+                                        PositionSample(seq, t_source_s, due, x_m, y_m, *inc), row))
         return len(delays)
 
     def deliver(self, t_s: float, car: Receiver) -> int:
@@ -140,6 +142,11 @@ class LinkQueue:
                 self._latencies.append(due - sample.t_source_s)
             n += 1
         return n
+
+    def clear(self) -> None:
+        """Drop the copies in flight (a restarted receiver subscribes anew; their rows stay
+        in the link table as sent, never received)."""
+        self._heap.clear()
 
     def take_latencies(self) -> list[float]:
         """Latencies (s) of the copies delivered since the last call (``keep_latencies``)."""

@@ -61,7 +61,7 @@ from bus.config import BusSettings
 from bus.encodings import CAR_REPORT, TABLE_CHUNK, encoding
 from bus.impairment import LinkImpairment
 from bus.keys import RunKeys
-from bus.liveliness import LivelinessWatcher, declare_car_token
+from bus.liveliness import LivelinessEvent, LivelinessWatcher, PredecessorWatch, declare_car_token
 from bus.messages import Control, PoseSample, new_incarnation
 from bus.session import StopFlag, install_signal_handlers, open_session, undeclare_quietly
 from bus.subscription import (
@@ -70,6 +70,7 @@ from bus.subscription import (
     PoseSubscriber,
     fifo_capacity_for,
 )
+from formation.restart import RESTART_SEQ_BASE, RestartArgs, StateFile
 from formation.rt_loop import (
     apply_rt_options,
     env_seconds,
@@ -164,6 +165,7 @@ class CarProcess(RunMember):
         duration_s: float | None = None,
         epoch_wait_s: float = EPOCH_WAIT_S,
         clock_mode: ClockMode = "real",
+        restart: RestartArgs | None = None,
     ) -> None:
         super().__init__(scenario, run_id, session, stop, supervised, duration_s, clock_mode)
         self.car_id = car_id
@@ -192,6 +194,11 @@ class CarProcess(RunMember):
         self.incarnation = new_incarnation()  # this process's run of the car (bus/messages.py)
         self.ignored_starts = 0
         self.frozen_skipped = 0  # ticks skipped after a freeze (formation/rt_loop.py)
+        self.epoch_unix_s = math.nan  # run-clock 0 (UNIX s), once the start message came
+        self.restart = restart or RestartArgs()  # formation/restart.py
+        self.state_file = StateFile(self.restart.state_file) if self.restart.state_file else None
+        if self.restart.number:
+            self.tables.seq = {k: self.restart.number * RESTART_SEQ_BASE for k in self.tables.seq}
         self._t_created = time.monotonic()
         self.scheduling = "time-shared"  # what apply_rt_options did (final report)
         ids = list(scenario.car_ids)  # flushes staggered over the chunk period (rt_loop)
@@ -214,7 +221,11 @@ class CarProcess(RunMember):
         # puts off the control thread (a blocked reliable put stalled the loop 6-30 ms)
         self.sender = TelemetrySender(self.telemetry_pub.put, name=f"telemetry-{self.car_id}")
         self.pose_sub: PoseSubscriber | None = None
-        self.watcher = LivelinessWatcher(s, k) if self.supervised else None
+        follower = self.cfg.role == "follower"
+        real = self.clock_mode == "real"
+        self.watcher = LivelinessWatcher(s, k) if self.supervised or (follower and real) else None
+        self.pred_watch = (PredecessorWatch(self.watcher, str(self.cfg.follows), self._pred_alive)
+                           if follower and real and self.watcher is not None else None)
         if self.clock_mode == "virtual":
             self._declare_virtual()
             return
@@ -258,7 +269,8 @@ class CarProcess(RunMember):
         """Undeclare whatever `_declare` got to (it may have failed half way)."""
         if getattr(self, "sender", None) is not None:
             self.sender.close()
-        for name in ("pose_sub", "inbox", "vpub", "control", "watcher", "pose_pub"):
+        for name in ("pose_sub", "inbox", "vpub", "control", "watcher", "pose_pub",
+                     "state_file"):
             obj = getattr(self, name, None)
             if obj is not None:
                 obj.close()
@@ -399,7 +411,7 @@ class CarProcess(RunMember):
 
     def _check_supervisor(self) -> None:
         w = self.watcher
-        if w is None:
+        if w is None or not self.supervised:
             return
         w.poll()
         if LAUNCHER_ID in w.alive:
@@ -418,15 +430,34 @@ class CarProcess(RunMember):
                 log.info("car %s: stop requested", self.car_id)
                 self.stop.set()
 
+    def _pred_alive(self, alive: bool, ev: LivelinessEvent) -> None:
+        """The predecessor's liveliness token vanished or came back (`PredecessorWatch`)."""
+        self.car.predecessor_alive(alive)
+        t_ev = ev.t_unix_s - self.epoch_unix_s if math.isfinite(self.epoch_unix_s) else math.nan
+        what = "back (token declared)" if alive else "lost (token gone): resting now"
+        (log.info if alive else log.warning)(
+            "car %s: predecessor %s %s; event at t = %.4f s, tick t = %.4f s", self.car_id,
+            self.cfg.follows, what, t_ev, self.t_last)
+
     def receive(self, t_tick_s: float, t_arrival_s: float) -> None:
         """Take the bus's samples (stamped t_arrival_s); insert the copies due at t_tick_s."""
         sub = self.pose_sub
         if sub is None:
+            self._write_state(t_tick_s)
             return
+        self.t_last = t_tick_s
+        if self.pred_watch is not None:
+            self.pred_watch.check()
+        self._write_state(t_tick_s)
         for r in sub.drain(t_tick_s, t_arrival_s):
             self.car.receive(PositionSample(r.seq, r.t_source_s, r.t_receive_s, r.x_m, r.y_m,
                                             r.pose.incarnation))
             self._latencies.append(r.t_receive_s - r.t_source_s)
+
+    def _write_state(self, t_tick_s: float) -> None:
+        """The car body's state, for a restart (formation/restart.py); every tick."""
+        if self.state_file is not None and self.car.started:
+            self.state_file.write(t_tick_s, self.car.plant.state.tolist())
 
     def publish_pose(self, t: float, y: np.ndarray) -> None:
         """Publish the measured position y (m) with source time t (s); never raises on the
@@ -444,6 +475,22 @@ class CarProcess(RunMember):
         self.pose_pub.put(sample)
         self._pose_seq += 1
 
+    def _finish(self) -> int:
+        self._flush(final=True)
+        self.sender.close()  # every chunk put (or counted as lost) before the final report
+        for _ in range(FINAL_REPORT_REPEATS):  # the recorder keeps the first it gets
+            self._report("stopped", final=True)
+            time.sleep(0.07)  # also lets the reliable telemetry queue drain before closing
+        return EXIT_OK
+
+    def _run_restarted(self) -> int:
+        """A restarted process: ``formation.restart.run_restarted``."""
+        from formation.restart import run_restarted
+
+        run_restarted(self, RunClock(float(self.restart.epoch_unix_s), self.clock_offset_s,
+                                     self.clock_drift_ppm))
+        return self._finish()
+
     def run(self) -> int:
         """Run the whole lifecycle; the exit code of the process."""
         try:
@@ -456,7 +503,11 @@ class CarProcess(RunMember):
             if self.clock_mode == "real":
                 warm_up(self.cfg, self.sim)
             freeze_startup(os.environ)
+            if self.restart.number:
+                return self._run_restarted()
             clock = self._wait_for_start()
+            if clock is not None:
+                self.epoch_unix_s = clock.epoch_unix_s
             if clock is None:
                 self._report("stopped", final=True, message="stopped before start")
                 return EXIT_OK
@@ -481,12 +532,7 @@ class CarProcess(RunMember):
                 log.info("car %s: %s", self.car_id, self.scheduling)
                 if preroll_realtime(self, clock) and not self.stop.is_set():
                     run_realtime(self, clock)
-            self._flush(final=True)
-            self.sender.close()  # every chunk put (or counted as lost) before the final report
-            for _ in range(FINAL_REPORT_REPEATS):  # the recorder keeps the first it gets
-                self._report("stopped", final=True)
-                time.sleep(0.07)  # also lets the reliable telemetry queue drain before closing
-            return EXIT_OK
+            return self._finish()
         except Exception as exc:
             log.exception("car %s failed", self.car_id)
             try:
@@ -514,6 +560,7 @@ def cli_car(args: argparse.Namespace) -> int:
     try:
         settings = bus_settings_for(scenario, getattr(args, "connect", None), car_id, args)
         duration = duration_override(getattr(args, "duration", None))
+        restart = RestartArgs.of(args)
         RunKeys(run_id)
     except ValueError as exc:
         print(f"formation car: {exc}")
@@ -528,6 +575,7 @@ def cli_car(args: argparse.Namespace) -> int:
             epoch_wait_s=(EPOCH_WAIT_S if getattr(args, "epoch_wait_s", None) is None
                           else float(args.epoch_wait_s)),
             clock_mode=getattr(args, "clock", None) or scenario.scenario.clock,
+            restart=restart,
         )
         try:
             return proc.run()

@@ -49,21 +49,19 @@ EXIT_INTERRUPTED = 130
 
 LOG_LEVELS = ("debug", "info", "warning", "error", "critical")
 
-#: subcommand -> (module, function) it is dispatched to.
-DISPATCH: dict[str, tuple[str, str]] = {
-    "run": ("formation.launcher", "cli_run"),
-    "car": ("formation.car_process", "cli_car"),
-    "record": ("formation.recorder", "cli_record"),
-    "plot": ("formation.plots", "cli_plot"),
-    "compose": ("formation.compose", "cli_compose"),
-    "router": ("formation.router", "cli_router"),
-    "pki": ("formation.secure", "cli_pki"),
-    "analyze": ("formation.analyze", "cli_analyze"),
-    "scenario chain": ("formation.chain_scenario", "cli_chain"),
-    "export": ("formation.export", "cli_export"),
-    "sweep": ("formation.sweep_cli", "cli_sweep"),
-    "echo": ("formation.echo", "cli_echo"),
+#: subcommand -> the module it is dispatched to (function ``cli_<last word>``, `_handler_of`).
+DISPATCH: dict[str, str] = {
+    "run": "formation.launcher", "car": "formation.car_process", "record": "formation.recorder",
+    "plot": "formation.plots", "compose": "formation.compose", "router": "formation.router",
+    "pki": "formation.secure", "analyze": "formation.analyze",
+    "scenario chain": "formation.chain_scenario", "export": "formation.export",
+    "sweep": "formation.sweep_cli", "echo": "formation.echo",
 }
+
+
+def _handler_of(command: str) -> tuple[str, str]:
+    """(module, function) of a subcommand: ``formation scenario chain`` -> ``cli_chain``."""
+    return DISPATCH[command], "cli_" + command.split()[-1]
 
 
 def _default_scenario() -> str:
@@ -145,7 +143,7 @@ def _cmd_scenario_resolve(args: argparse.Namespace) -> int:
 
 # --------------------------------------------------------------------------- lazy dispatch
 def _dispatch(command: str) -> Callable[[argparse.Namespace], int]:
-    module_name, func_name = DISPATCH[command]
+    module_name, func_name = _handler_of(command)
 
     def handler(args: argparse.Namespace) -> int:
         try:
@@ -207,7 +205,7 @@ def _clock_arg(p: argparse.ArgumentParser) -> None:
 def _process_parser(
     sub: Any, common: argparse.ArgumentParser, name: str, description: str,
     own: tuple[str, str, str], run_id_required: bool, wait: tuple[str, str, str],
-) -> None:
+) -> argparse.ArgumentParser:
     """A subcommand that runs one process of a distributed run (``car``, ``record``).
 
     ``own``: its required flag (flag, metavar, help); ``wait``: its start-up wait flag (flag,
@@ -226,6 +224,7 @@ def _process_parser(
     _connect_arg(p)
     _run_process_args(p)
     p.set_defaults(handler=_dispatch(name))
+    return p
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -268,10 +267,17 @@ def build_parser() -> argparse.ArgumentParser:
                    help="exit with 3 when a car did not hold real time (metrics.json: realtime)")
     p.set_defaults(handler=_dispatch("run"))
 
-    _process_parser(sub, common, "car", "Run one car of a scenario as its own process.",
+    p = _process_parser(sub, common, "car", "Run one car of a scenario as its own process.",
                     ("--car", "ID", "the car's id in [[cars]]"), run_id_required=False,
                     wait=("--epoch-wait-s", "the run's epoch",
                           "formation.car_process.EPOCH_WAIT_S"))
+    p.add_argument("--state-file", metavar="PATH", default=None,
+                   help="write the car's true state every tick (for a restart fault)")
+    p.add_argument("--restart", metavar="N", type=int, default=0,
+                   help="restart N of the car: start where --state-file says "
+                   "(formation/restart.py)")
+    p.add_argument("--epoch", metavar="UNIX_S", type=float, default=None,
+                   help="the run's epoch, for a restart (no start message is waited for)")
     _process_parser(sub, common, "record", "Record every car's telemetry of a run into a run "
                     "directory.", ("--out", "DIR", "run directory to write"), run_id_required=True,
                     wait=("--alive-timeout-s", "every car to be alive and waiting",
