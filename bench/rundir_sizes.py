@@ -66,10 +66,10 @@ def column_report(table: Path) -> list[str]:
         if name in info.get("same_as", {}):
             lines.append(f"    {name:18s} {0:10d}  {0:5.2f} B/row  same as {info['same_as'][name]}")
             continue
-        k = info.get("delta", {}).get(name)
+        k = info.get("delta", {}).get(name, 0)
         how = f"delta {k}" if k else ("float64 dictionary" if name in dictionary else "float64")
-        lines.append(f"    {name:18s} {sizes.get(name, 0):10d}  "
-                     f"{sizes.get(name, 0) / rows:5.2f} B/row  {how}")
+        size = sizes.get(codec.stored_name(name, k), sizes.get(name, 0))
+        lines.append(f"    {name:18s} {size:10d}  {size / rows:5.2f} B/row  {how}")
     return lines
 
 

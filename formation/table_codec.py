@@ -16,7 +16,9 @@ and restores the exact float64 bit patterns on reading:
   patterns is small (its high bytes are zero), which zstd then stores in ~2-4 bytes per value.
   k is the one whose differences compress smallest with a fast zstd level (tried for each k).
 
-The choices are recorded in the Parquet schema metadata key ``formation.codec`` (JSON: codec
+A delta column is stored under the name :func:`stored_name` gives it (``x_m`` as
+``x_m.bits_d2``), so that a tool reading the file directly never mistakes its integers for the
+signal. The choices are recorded in the Parquet schema metadata key ``formation.codec`` (JSON: codec
 version, the column order, ``same_as`` and ``delta``); a file without it (part files of a
 recording, runs of earlier versions) is plain float64 and read as it is. Readers go through
 :func:`decode` (``formation.rundir.read_arrow``), so every reader in the project sees the plain
@@ -43,6 +45,11 @@ _ZSTD = pa.Codec("zstd", compression_level=1)
 def plain_requested() -> bool:
     """True if ``FORMATION_PLAIN_TABLES=1`` asks for plain float64 tables."""
     return os.environ.get(ENV_PLAIN, "").strip() in ("1", "true", "yes")
+
+
+def stored_name(name: str, k: int) -> str:
+    """The stored column name of ``name`` under delta order ``k`` (``name`` itself for k = 0)."""
+    return f"{name}.bits_d{k}" if k else name
 
 
 def _bits(a: np.ndarray) -> np.ndarray:
@@ -114,18 +121,19 @@ def encode(table: pa.Table, plain: bool = False) -> tuple[pa.Table, list[str], l
             same_as[name] = seen[key]
             continue
         seen[key] = name
-        stored.append(name)
         if _integral(a):
+            stored.append(name)
             arrays.append(pa.array(a, type=pa.float64()))
             dictionary.append(name)
             continue
         k, d = _best_order(_bits(a))
+        stored.append(stored_name(name, k))
         if k == 0:
             arrays.append(pa.array(a, type=pa.float64()))
         else:
             delta[name] = k
             arrays.append(pa.array(d, type=pa.int64()))
-        split.append(name)
+        split.append(stored[-1])
     meta = {"version": CODEC_VERSION, "columns": names, "same_as": same_as, "delta": delta}
     out = pa.table(arrays, names=stored).replace_schema_metadata(
         {CODEC_KEY: json.dumps(meta, separators=(",", ":")).encode()})
@@ -159,10 +167,12 @@ def decode(table: pa.Table) -> pa.Table:
     for name in names:
         if name in same_as:
             continue
-        if name not in stored:
-            raise ValueError(f"stored table lacks column {name!r} named by its codec")
-        col = table[name]
         k = int(delta.get(name, 0))
+        # files written before stored_name() keep a delta column under its own name
+        column = stored_name(name, k) if stored_name(name, k) in stored else name
+        if column not in stored:
+            raise ValueError(f"stored table lacks column {name!r} named by its codec")
+        col = table[column]
         if k:
             bits = _undelta(np.asarray(col.to_numpy(), dtype=np.int64), k)
             cols[name] = pa.array(bits.view(np.float64), type=pa.float64())

@@ -59,6 +59,10 @@ def test_duplicates_are_stored_once_and_smooth_columns_as_differences(tmp_path: 
     assert "copy_of_smooth" not in raw.column_names
     assert info["delta"].get("smooth", 0) >= 2  # a sine sampled at 1 kHz is smooth
     assert "noise" not in info["delta"]  # white noise: differencing only adds bits
+    # a tool reading the file directly must not find integers under the signal's own name
+    k = info["delta"]["smooth"]
+    assert "smooth" not in raw.column_names and codec.stored_name("smooth", k) in raw.column_names
+    assert raw.schema.field(codec.stored_name("smooth", k)).type == "int64"
     # the point of it: a smooth column costs far less than plain BYTE_STREAM_SPLIT float64
     one = {"smooth": cols["smooth"]}
     rd.write_table(tmp_path / "c.parquet", one)
@@ -89,7 +93,8 @@ def test_plain_option_and_parquet_export_are_readable_without_the_codec(
 
 def test_codec_metadata_mismatch_is_an_error(tmp_path: Path) -> None:
     table, _, _ = codec.encode(rd.to_arrow({"a": np.linspace(0, 1, 50)}))
-    broken = table.drop_columns(["a"]).append_column("b", table["a"])
+    (stored,) = table.column_names
+    broken = table.drop_columns([stored]).append_column("b", table[stored])
     with pytest.raises(ValueError, match="lacks column 'a'"):
         codec.decode(broken)
     newer = table.replace_schema_metadata({codec.CODEC_KEY: b'{"version": 99}'})
