@@ -34,6 +34,7 @@ from typing import Protocol
 import numpy as np
 
 from agents.car import TELEMETRY_COLUMNS, Car
+from agents.computer_faults import ComputerFault, Computers
 from agents.config import CarConfig, SimConfig, preroll_s
 from agents.formation_graph import FormationGraph
 from agents.plant import sensor_rng
@@ -108,7 +109,8 @@ def default_preroll_s(cfg: SimConfig) -> float:
     return preroll_s(cfg)
 
 
-def simulate(cfg: SimConfig, links: Mapping[tuple[str, str], Link] | None = None) -> SimResult:
+def simulate(cfg: SimConfig, links: Mapping[tuple[str, str], Link] | None = None,
+             faults: Sequence[ComputerFault] = ()) -> SimResult:
     """Run a whole formation in simulated time.
 
     Parameters
@@ -117,6 +119,8 @@ def simulate(cfg: SimConfig, links: Mapping[tuple[str, str], Link] | None = None
         Cars, reference, timing and master seed.
     links : mapping (src_id, dst_id) -> Link, optional
         Link of each (predecessor, follower) pair; missing pairs get an :class:`IdealLink`.
+    faults : computer faults (kill, pause, restart; ``agents/computer_faults.py``). A car
+        whose computer is down has no telemetry rows for those ticks.
 
     Returns
     -------
@@ -152,6 +156,10 @@ def simulate(cfg: SimConfig, links: Mapping[tuple[str, str], Link] | None = None
             link_objs[(src, dst)] = links.get((src, dst), IdealLink())
             queues[(src, dst)] = incoming[dst] = LinkQueue()
     seqs = {car.car_id: 0 for car in cars}
+    computers = Computers(faults, followers_of, lambda cid: Car(
+        next(c for c in cfg.cars if c.car_id == cid), None, sensor_rng(cfg, cid))) if faults \
+        else None
+    incarnation = computers.incarnation if computers is not None else {}
 
     def publish(src: Car, t_src: float, y: np.ndarray) -> None:
         seq = seqs[src.car_id]
@@ -160,7 +168,8 @@ def simulate(cfg: SimConfig, links: Mapping[tuple[str, str], Link] | None = None
             key = (src.car_id, dst)
             try:
                 queues[key].send(seq, t_src, float(y[0]), float(y[1]),
-                                 list(link_objs[key].decide(t_src)))
+                                 list(link_objs[key].decide(t_src)),
+                                 incarnation.get(src.car_id, 0))
             except ValueError as exc:
                 raise ValueError(f"link {key}: {exc}") from None
 
@@ -180,8 +189,18 @@ def simulate(cfg: SimConfig, links: Mapping[tuple[str, str], Link] | None = None
     ncol = len(TELEMETRY_COLUMNS)
     rows = {car.car_id: np.empty((sched.n_ticks, ncol)) for car in cars}
     dt, substeps = sched.dt, int(tm.rk4_substeps)
+    kept = {car.car_id: np.ones(sched.n_ticks, dtype=bool) for car in cars}
     for k, t, next_pub in sched.ticks():
+        if computers is not None:
+            for cid in computers.update(t, cars):  # a restart: new computer, new sequence
+                seqs[cid] = 0
+                if cid in incoming:
+                    incoming[cid].clear()  # the new process subscribes anew
+                by_id[cid] = next(c for c in cars if c.car_id == cid)
         for car in cars:
+            if computers is not None and not computers.running(car.car_id):
+                kept[car.car_id][k] = False
+                continue
             deliver(car, t)
             rec = car.tick(t, dt, substeps)
             rows[car.car_id][k] = rec.row()
@@ -189,7 +208,7 @@ def simulate(cfg: SimConfig, links: Mapping[tuple[str, str], Link] | None = None
                 publish(car, t, rec.y_meas)
 
     telemetry = {
-        cid: {name: arr[:, i].copy() for i, name in enumerate(TELEMETRY_COLUMNS)}
+        cid: {name: arr[kept[cid], i] for i, name in enumerate(TELEMETRY_COLUMNS)}
         for cid, arr in rows.items()
     }
     for table in telemetry.values():

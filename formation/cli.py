@@ -205,7 +205,7 @@ def _clock_arg(p: argparse.ArgumentParser) -> None:
 def _process_parser(
     sub: Any, common: argparse.ArgumentParser, name: str, description: str,
     own: tuple[str, str, str], run_id_required: bool, wait: tuple[str, str, str],
-) -> None:
+) -> argparse.ArgumentParser:
     """A subcommand that runs one process of a distributed run (``car``, ``record``).
 
     ``own``: its required flag (flag, metavar, help); ``wait``: its start-up wait flag (flag,
@@ -224,6 +224,7 @@ def _process_parser(
     _connect_arg(p)
     _run_process_args(p)
     p.set_defaults(handler=_dispatch(name))
+    return p
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -266,10 +267,17 @@ def build_parser() -> argparse.ArgumentParser:
                    help="exit with 3 when a car did not hold real time (metrics.json: realtime)")
     p.set_defaults(handler=_dispatch("run"))
 
-    _process_parser(sub, common, "car", "Run one car of a scenario as its own process.",
+    p = _process_parser(sub, common, "car", "Run one car of a scenario as its own process.",
                     ("--car", "ID", "the car's id in [[cars]]"), run_id_required=False,
                     wait=("--epoch-wait-s", "the run's epoch",
                           "formation.car_process.EPOCH_WAIT_S"))
+    p.add_argument("--state-file", metavar="PATH", default=None,
+                   help="write the car's true state every tick (for a restart fault)")
+    p.add_argument("--restart", metavar="N", type=int, default=0,
+                   help="restart N of the car: start where --state-file says "
+                   "(formation/restart.py)")
+    p.add_argument("--epoch", metavar="UNIX_S", type=float, default=None,
+                   help="the run's epoch, for a restart (no start message is waited for)")
     _process_parser(sub, common, "record", "Record every car's telemetry of a run into a run "
                     "directory.", ("--out", "DIR", "run directory to write"), run_id_required=True,
                     wait=("--alive-timeout-s", "every car to be alive and waiting",
