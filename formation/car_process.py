@@ -207,6 +207,8 @@ class CarProcess(RunMember):
             self.tables.seq = {k: self.restart.number * RESTART_SEQ_BASE for k in self.tables.seq}
         self._t_created = time.monotonic()
         self.scheduling = "time-shared"  # what apply_rt_options did (final report)
+        ids = list(scenario.car_ids)  # flushes staggered over the chunk period (rt_loop)
+        self.flush_phase = ids.index(car_id) / len(ids)
 
     # ------------------------------------------------------------------ bus objects
     def _declare(self) -> None:

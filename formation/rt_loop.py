@@ -106,6 +106,7 @@ class RealtimeCarProcess(CarLoopHost, Protocol):
 
     clock_offset_s: float
     clock_drift_ppm: float
+    flush_phase: float  # in [0, 1): where in the chunk period this car flushes (staggered)
 
     def receive(self, t_tick_s: float, t_arrival_s: float) -> None:
         """Take the bus's samples (stamped t_arrival_s) and insert those due at t_tick_s."""
@@ -142,10 +143,12 @@ def apply_rt_options(env: Mapping[str, str], n_cars: int, rate_hz: float,
     """Apply ``FORMATION_RT_PRIORITY`` / ``FORMATION_RT_CPUS``; what was applied (for the log).
 
     ``n_cars``, ``rate_hz``: the run's, for the default (``auto``) priority. ``background``:
-    native ids of threads that stay time-shared under SCHED_FIFO (the telemetry sender: a FIFO
-    sender busy in a put would hold the core against the control thread, FIFO threads of equal
-    priority do not preempt each other; seen as 6-9 ms late ticks at the first two flushes of
-    both cars of the paper pair at once). Raises ValueError
+    native ids of threads that get SCHED_FIFO one below the others (the telemetry sender). At
+    equal priority a sender busy in a put held the core against the control thread (FIFO threads
+    of equal priority do not preempt each other: 6-9 ms late ticks at the first two flushes of
+    both cars of the paper pair at once); left time-shared it was preempted while holding the GIL
+    and the control thread waited for it (chain5: 1.4-2.2 % late ticks against 0.9-1.4 %).
+    Raises ValueError
     (naming the variable) on a malformed value; a refusal by the system (permissions) falls back
     to time-sharing, logged (a warning when the priority was asked for explicitly).
     """
@@ -182,7 +185,7 @@ def apply_rt_options(env: Mapping[str, str], n_cars: int, rate_hz: float,
     try:
         n = _fifo_all_threads(p, background)
         done.append(f"SCHED_FIFO {p} ({n} threads{', auto' if auto else ''}"
-                    f"{f', {len(background)} time-shared' if background else ''})")
+                    f"{f', {len(background)} at {max(1, p - 1)}' if background else ''})")
     except OSError as exc:
         (log.info if auto else log.warning)(
             "%s=%s: SCHED_FIFO refused by the system: %s (running time-shared)",
@@ -192,8 +195,8 @@ def apply_rt_options(env: Mapping[str, str], n_cars: int, rate_hz: float,
 
 
 def _fifo_all_threads(priority: int, background: tuple[int, ...] = ()) -> int:
-    """SCHED_FIFO for every thread of this process (Zenoh's I/O threads too) but the
-    ``background`` ones; how many.
+    """SCHED_FIFO for every thread of this process (Zenoh's I/O threads too), the
+    ``background`` ones at ``priority - 1`` (>= 1); how many threads.
 
     ``sched_setscheduler(0, ...)`` would change the calling thread only (Linux): a FIFO control
     loop whose session threads stay time-shared gets its samples late and loses some under load.
@@ -201,12 +204,11 @@ def _fifo_all_threads(priority: int, background: tuple[int, ...] = ()) -> int:
     tids = [int(t) for t in os.listdir("/proc/self/task")] if os.path.isdir("/proc/self/task") \
         else [0]
     param = os.sched_param(priority)
+    lower = os.sched_param(max(1, priority - 1))
     n = 0
     for tid in tids:
-        if tid in background:
-            continue
         try:
-            os.sched_setscheduler(tid, os.SCHED_FIFO, param)
+            os.sched_setscheduler(tid, os.SCHED_FIFO, lower if tid in background else param)
             n += 1
         except ProcessLookupError:  # a thread that has just ended
             continue
@@ -306,6 +308,16 @@ def sleep_until(clock: RunClock, stop: StopFlag, t_run_s: float) -> None:
         time.sleep(delay)
 
 
+def tick_offset(phase: float, period_ticks: int) -> int:
+    """The offset (ticks) of a car's periodic work (flush, report) within its period.
+
+    Every car on the same grid flushing at the same tick made all of them late together (chain5:
+    2/3 of the late-tick bursts began at the flush tick or the 3 after it); with the cars'
+    phases spread over [0, 1) each flush finds the CPUs with one car's flush at most.
+    """
+    return int(phase * period_ticks) % period_ticks
+
+
 def arrival_stamp(t_now_s: float, t_tick_s: float, tol_s: float) -> float:
     """The arrival stamp of samples taken at t_now_s by the tick of time t_tick_s (s)."""
     return t_tick_s if t_now_s - t_tick_s <= tol_s else t_now_s
@@ -380,6 +392,9 @@ def _ticks(
     offset = proc.clock_offset_s
     next_pub = 0
     cars_rows, timing_rows = proc.tables.cars, proc.tables.timing
+    # staggered: k + 1 + off is a multiple of the period at this car's flush / report ticks
+    chunk_off = tick_offset(proc.flush_phase, ticks_per_chunk)
+    report_off = tick_offset(proc.flush_phase, ticks_per_report)
     perf, now, stop = time.perf_counter, clock.now, proc.stop
     receive, publish = proc.receive, proc.publish_pose
     k = -1
@@ -413,10 +428,10 @@ def _ticks(
         cars_rows.append(row)
         timing_rows.append((k, t_k, t_now - t_k, compute, t_applied - t_now, 0.0))
         proc.t_last = t_k
-        if (k + 1) % ticks_per_chunk == 0:
+        if (k + 1 + chunk_off) % ticks_per_chunk == 0:
             proc.flush_tables()
             cars_rows, timing_rows = proc.tables.cars, proc.tables.timing
-        if (k + 1) % ticks_per_report == 0:
+        if (k + 1 + report_off) % ticks_per_report == 0:
             proc.periodic("running", rec)
         if stop.is_set():
             break

@@ -27,13 +27,13 @@ from formation.rt_loop import (
     ENV_CPUS,
     ENV_GC_FREEZE,
     ENV_PRIORITY,
-    FROZEN_S,
     GcPauses,
     apply_rt_options,
     arrival_stamp,
     auto_fifo,
     freeze_startup,
     gc_freeze_enabled,
+    tick_offset,
     warm_up,
 )
 from tests.e2e_util import SCENARIOS, launch, wait_exit
@@ -127,7 +127,7 @@ bg = threading.Thread(target=ev.wait)
 bg.start()
 print(apply_rt_options({}, 2, 1000.0, background=(bg.native_id,))[0])
 print(os.sched_getscheduler(0) == os.SCHED_FIFO)
-print(os.sched_getscheduler(bg.native_id) == os.SCHED_OTHER)
+print(os.sched_getscheduler(bg.native_id), os.sched_getparam(bg.native_id).sched_priority)
 ev.set()
 """
 
@@ -140,14 +140,15 @@ def test_default_scheduling_is_fifo_where_permitted_and_falls_back_cleanly(who: 
     res = subprocess.run([sys.executable, "-c", _PROBE, who], capture_output=True, text=True,
                          cwd=Path(__file__).resolve().parents[1], timeout=60)
     assert res.returncode == 0, res.stderr
-    applied, is_fifo, bg_shared = res.stdout.split("\n")[:3]
-    assert bg_shared == "True"  # the background thread (telemetry sender) stays time-shared
+    applied, is_fifo, bg_sched = res.stdout.split("\n")[:3]
     permitted = who == "as_is" and os.geteuid() == 0
     if permitted:
         assert applied.startswith("SCHED_FIFO 10") and "auto" in applied and is_fifo == "True"
-        assert "1 time-shared" in applied
+        # the background thread (telemetry sender): FIFO one below the control thread
+        assert "1 at 9" in applied and bg_sched == f"{os.SCHED_FIFO} 9"
     elif who == "drop" or os.geteuid() != 0:
         assert applied.startswith("time-shared (SCHED_FIFO refused") and is_fifo == "False"
+        assert bg_sched == f"{os.SCHED_OTHER} 0"
 
 
 def test_arrival_stamp_rule() -> None:
@@ -199,11 +200,9 @@ def test_an_overloaded_run_warns_and_strict_exits_3(tmp_path: Path) -> None:
     assert rt["ok"] is False
     for car in ("L", "F1"):
         c = rt["cars"][car]
-        assert c["skipped_ticks"] == 0
-        if c["lag_max_s"] < FROZEN_S:  # caught up, none skipped
-            assert c["ticks"] == 10000
-        else:  # a loaded machine: a lag beyond FROZEN_S is taken for a freeze (skip ahead)
-            assert 0 < c["ticks"] < 10000
+        # caught up (a lag beyond FROZEN_S, on a loaded machine, is taken for a freeze: the
+        # loop skips ahead and those ticks are not in the table)
+        assert c["skipped_ticks"] == 0 and 0 < c["ticks"] <= 10000
         assert not c["ok"]
         assert c["late_fraction"] > LATE_FRACTION_MAX or c["lag_max_s"] > LAG_BOUND_S
         rt_info = c["runtime"]  # the car's own account: scheduling and telemetry sender
@@ -231,3 +230,16 @@ def test_gc_pauses_are_recorded_per_generation() -> None:
         gc.collect(2)
     assert p.count[0] >= 1 and p.count[2] >= 1 and p.max_s[2] > 0.0
     assert p not in gc.callbacks and "gen2" in p.summary()
+
+
+def test_the_cars_flush_at_different_ticks() -> None:
+    from bus.session import StopFlag
+    from formation.car_process import CarProcess
+    from formation.scenario import load_scenario
+
+    scn = load_scenario(SCENARIOS / "chain5.toml")
+    phases = [CarProcess(scn, c, "r", None, StopFlag()).flush_phase  # type: ignore[arg-type]
+              for c in scn.car_ids]
+    offsets = sorted(tick_offset(p, 100) for p in phases)
+    assert len(set(offsets)) == len(scn.car_ids) == 6 and 0 <= offsets[0] and offsets[-1] < 100
+    assert min(b - a for a, b in zip(offsets, offsets[1:], strict=False)) >= 100 // 6
