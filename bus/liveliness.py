@@ -10,17 +10,20 @@ times); `LivelinessWatcher.poll()` turns them into state without blocking.
 from __future__ import annotations
 
 import collections
+import logging
 import math
 import threading
 import time
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
-from typing import Protocol
+from typing import Any, Protocol
 
 import zenoh
 
 from bus.closing import Closing
 from bus.session import undeclare_quietly, wait_until
+
+_log = logging.getLogger("formation.car")
 
 
 class LivelinessKeys(Protocol):
@@ -157,7 +160,7 @@ class PredecessorWatch:
     Shares a `LivelinessWatcher` (the supervisor check polls it too): it looks at the events
     appended since its last call, whoever polled them, in order. A DELETE of the predecessor
     (its process was killed, or this car lost its router: every token vanishes then) and a PUT
-    (it is back: restarted, or the router returned) are handed to `on_change(alive, event)`.
+    (it is back: restarted, or the router returned) go to the car (`predecessor_alive`), logged.
 
     Detection latency: Zenoh delivers a SIGKILLed peer's DELETE when the kernel closes its
     socket (1.5-3 ms on loopback, peer mode with a direct link); a hung process's only when its
@@ -165,11 +168,10 @@ class PredecessorWatch:
     at its next tick (+ one control period at most).
     """
 
-    def __init__(self, watcher: LivelinessWatcher, pred_id: str,
-                 on_change: Callable[[bool, LivelinessEvent], None]) -> None:
+    def __init__(self, watcher: LivelinessWatcher, pred_id: str, proc: Any) -> None:
         self._watcher = watcher
         self._pred = pred_id
-        self._on_change = on_change
+        self._proc = proc  # the car process: car, car_id, epoch_unix_s, t_last
         self._seen = len(watcher.events)
         self.lost_events = 0
 
@@ -188,6 +190,16 @@ class PredecessorWatch:
                     self.lost_events += 1
                 self._on_change(ev.alive, ev)
 
+    def _on_change(self, alive: bool, ev: LivelinessEvent) -> None:
+        """Tell the car (``Car.predecessor_alive``) and log the event with its run-clock time."""
+        p = self._proc
+        p.car.predecessor_alive(alive)
+        t_ev = ev.t_unix_s - p.epoch_unix_s if math.isfinite(p.epoch_unix_s) else math.nan
+        what = "back (token declared)" if alive else "lost (token gone): resting now"
+        (_log.info if alive else _log.warning)(
+            "car %s: predecessor %s %s; event at t = %.4f s, tick t = %.4f s", p.car_id,
+            self._pred, what, t_ev, p.t_last)
+
 
 RECONNECT_GRACE_S = 2.0  # after a reconnection, how long tokens may take to be seen again, s
 DISCONNECTED_MAX_S = 30.0  # a process cut off from every router and peer this long gives up, s
@@ -203,11 +215,25 @@ class BusLink:
     comes back as PUTs); `gave_up()` is True once cut off for ``DISCONNECTED_MAX_S``.
     """
 
-    def __init__(self, session: zenoh.Session) -> None:
+    def __init__(self, session: zenoh.Session, keep: int = 32) -> None:
         self._info = session.info
         self._down_since: float | None = None
         self._up_since = -math.inf
         self.losses = 0
+        self._recent: collections.deque[object] = collections.deque(maxlen=keep)
+        self._resent_losses = 0
+
+    def keep(self, item: object) -> None:
+        """Remember one of the last `keep` items sent (telemetry chunks): those sent in the
+        moment before a loss was noticed may be lost with the link."""
+        self._recent.append(item)
+
+    def take_resend(self) -> list[object]:
+        """After a loss (once per loss), the items to send again; empty otherwise."""
+        if self.losses == self._resent_losses:
+            return []
+        self._resent_losses = self.losses
+        return list(self._recent)
 
     def connected(self) -> bool:
         """True while a router or a peer is connected (updates the timestamps)."""

@@ -63,7 +63,6 @@ from bus.impairment import LinkImpairment
 from bus.keys import RunKeys
 from bus.liveliness import (
     BusLink,
-    LivelinessEvent,
     LivelinessWatcher,
     PredecessorWatch,
     declare_car_token,
@@ -231,7 +230,7 @@ class CarProcess(RunMember):
         follower = self.cfg.role == "follower"
         real = self.clock_mode == "real"
         self.watcher = LivelinessWatcher(s, k) if self.supervised or (follower and real) else None
-        self.pred_watch = (PredecessorWatch(self.watcher, str(self.cfg.follows), self._pred_alive)
+        self.pred_watch = (PredecessorWatch(self.watcher, str(self.cfg.follows), self)
                            if follower and real and self.watcher is not None else None)
         if self.clock_mode == "virtual":
             self._declare_virtual()
@@ -345,6 +344,8 @@ class CarProcess(RunMember):
         t = self.tables
         if not (final or self.bus_link.settled()):  # router lost: keep the rows until it is back
             return
+        for item in self.bus_link.take_resend():  # chunks put just before the loss, again
+            self.sender.submit(*item)  # type: ignore[misc]  (the recorder drops duplicates)
         if t.cars:
             self._put_chunk("cars", TELEMETRY_COLUMNS, t.cars)
             t.cars = []
@@ -378,6 +379,7 @@ class CarProcess(RunMember):
             np.asarray(rows, dtype=float),
         )
         self.sender.submit(table, self.tables.seq[table], payload)
+        self.bus_link.keep((table, self.tables.seq[table], payload))
         self.tables.seq[table] += 1
 
     # ------------------------------------------------------------------ phases
@@ -443,15 +445,6 @@ class CarProcess(RunMember):
             if msg.message.run_id == self.run_id and msg.message.kind == "stop":
                 log.info("car %s: stop requested", self.car_id)
                 self.stop.set()
-
-    def _pred_alive(self, alive: bool, ev: LivelinessEvent) -> None:
-        """The predecessor's liveliness token vanished or came back (`PredecessorWatch`)."""
-        self.car.predecessor_alive(alive)
-        t_ev = ev.t_unix_s - self.epoch_unix_s if math.isfinite(self.epoch_unix_s) else math.nan
-        what = "back (token declared)" if alive else "lost (token gone): resting now"
-        (log.info if alive else log.warning)(
-            "car %s: predecessor %s %s; event at t = %.4f s, tick t = %.4f s", self.car_id,
-            self.cfg.follows, what, t_ev, self.t_last)
 
     def receive(self, t_tick_s: float, t_arrival_s: float) -> None:
         """Take the bus's samples (stamped t_arrival_s); insert the copies due at t_tick_s."""
