@@ -30,8 +30,9 @@ Scheduling (environment of the car process, inherited from ``formation run``):
 
 - ``FORMATION_RT_PRIORITY`` unset or ``auto`` (the default): SCHED_FIFO at ``AUTO_PRIORITY``
   for every thread of the car process when the system permits it (root or CAP_SYS_NICE) *and*
-  the run's cars fit: n_cars * rate * ``AUTO_TICK_CPU_S`` <= ``AUTO_CPU_SHARE`` * CPUs (the paper
-  pair and chain5 at 1 kHz on 2 cores, chain20 up to ~250 Hz). Otherwise time-shared: FIFO cars
+  the run's cars fit: n_cars * rate * ``AUTO_TICK_CPU_S`` <= ``AUTO_CPU_SHARE`` * CPUs and at
+  most ``AUTO_CARS_PER_CPU`` cars per CPU (the paper pair and chain5 at 1 kHz on 2 cores; not
+  chain20, whose FIFO cars starved the router). Otherwise time-shared: FIFO cars
   that overload the cores would starve the router and the recorder (the kernel's RT throttling,
   ``sched_rt_runtime_us``, leaves them 5 %). Measured on the 2-core machine (issue 9 note):
   chain5 at 1 kHz 1.2-1.7 % late ticks with FIFO against 3.2-5.1 % time-shared; under load the
@@ -77,6 +78,7 @@ ENV_GC_FREEZE = "FORMATION_RT_GC_FREEZE"
 AUTO_PRIORITY = 10  # SCHED_FIFO priority of the default (auto) scheduling
 AUTO_TICK_CPU_S = 200e-6  # CPU per tick of a car process, all threads (bench_runtime --only tick)
 AUTO_CPU_SHARE = 0.75  # auto FIFO only while the cars need at most this share of the CPUs
+AUTO_CARS_PER_CPU = 4  # ... and there are at most this many cars per CPU (see auto_fifo)
 
 
 class CarLoopHost(Protocol):
@@ -130,12 +132,20 @@ def env_seconds(name: str, text: str) -> float:
 
 
 def auto_fifo(n_cars: int, rate_hz: float, cpus: int | None = None) -> tuple[bool, str]:
-    """Whether the default scheduling asks for SCHED_FIFO, and why (for the log)."""
+    """Whether the default scheduling asks for SCHED_FIFO, and why (for the log).
+
+    The car count is bounded too: chain20 (21 FIFO cars at 250 Hz, 1.05 of 2 CPUs by the CPU
+    estimate) starved the router so that every car lost the launcher's liveliness token at
+    t = 1.3 s and stopped; time-shared the same run completes.
+    """
     cpus = cpus or os.cpu_count() or 1
     need = n_cars * rate_hz * AUTO_TICK_CPU_S
-    fits = need <= AUTO_CPU_SHARE * cpus
+    few = n_cars <= AUTO_CARS_PER_CPU * cpus
+    fits = need <= AUTO_CPU_SHARE * cpus and few
     return fits, (f"{n_cars} cars at {rate_hz:g} Hz need about {need:.2f} of {cpus} CPUs "
-                  f"({'within' if fits else 'over'} {AUTO_CPU_SHARE:g} x)")
+                  f"({'within' if need <= AUTO_CPU_SHARE * cpus else 'over'} "
+                  f"{AUTO_CPU_SHARE:g} x; {'at most' if few else 'more than'} "
+                  f"{AUTO_CARS_PER_CPU} cars per CPU)")
 
 
 def apply_rt_options(env: Mapping[str, str], n_cars: int, rate_hz: float,

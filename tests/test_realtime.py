@@ -109,7 +109,8 @@ def test_auto_fifo_only_when_the_cars_fit_the_cpus() -> None:
     assert auto_fifo(2, 1000.0, cpus=2)[0]  # the paper pair
     assert auto_fifo(6, 1000.0, cpus=2)[0]  # chain5
     assert not auto_fifo(21, 1000.0, cpus=2)[0]  # chain20 at 1 kHz would starve the rest
-    assert auto_fifo(21, 250.0, cpus=2)[0]
+    assert not auto_fifo(21, 100.0, cpus=2)[0]  # 21 FIFO cars starved the router at 250 Hz
+    assert auto_fifo(21, 100.0, cpus=8)[0]
     fits, why = auto_fifo(21, 1000.0, cpus=2)
     assert "21 cars" in why and "over" in why
     before = os.sched_getscheduler(0)
