@@ -138,7 +138,7 @@ def auto_fifo(n_cars: int, rate_hz: float, cpus: int | None = None) -> tuple[boo
     estimate) starved the router so that every car lost the launcher's liveliness token at
     t = 1.3 s and stopped; time-shared the same run completes.
     """
-    cpus = cpus or os.cpu_count() or 1
+    cpus = cpus or len(os.sched_getaffinity(0)) or 1  # the CPUs this process may use
     need = n_cars * rate_hz * AUTO_TICK_CPU_S
     few = n_cars <= AUTO_CARS_PER_CPU * cpus
     fits = need <= AUTO_CPU_SHARE * cpus and few

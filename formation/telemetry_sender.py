@@ -94,7 +94,7 @@ class TelemetrySender:
 
     @property
     def native_id(self) -> int:
-        """The sender thread's kernel id (kept time-shared under SCHED_FIFO, rt_loop)."""
+        """The sender thread's kernel id (rt_loop runs it one FIFO priority below the loop)."""
         return int(self._thread.native_id or 0)
 
     def pending(self) -> int:

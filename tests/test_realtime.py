@@ -7,6 +7,8 @@ from __future__ import annotations
 
 import json
 import os
+import subprocess
+import sys
 import time
 from pathlib import Path
 
@@ -116,6 +118,15 @@ def test_auto_fifo_only_when_the_cars_fit_the_cpus() -> None:
     before = os.sched_getscheduler(0)
     done = apply_rt_options({}, 21, 1000.0)  # auto, does not fit: nothing changed
     assert done[0].startswith("time-shared (auto:") and os.sched_getscheduler(0) == before
+
+
+def test_auto_fifo_counts_only_the_cpus_the_process_may_use() -> None:
+    # FORMATION_RT_CPUS (or a cgroup cpuset) narrows the CPUs: chain5 at 1 kHz needs about
+    # 1.2 CPUs, so on one allowed CPU it must stay time-shared whatever the machine has.
+    code = ("import os; os.sched_setaffinity(0, {min(os.sched_getaffinity(0))}); "
+            "from formation.rt_loop import auto_fifo; print(auto_fifo(6, 1000.0)[0])")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "False"
 
 
 _PROBE = """
