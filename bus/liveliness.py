@@ -106,6 +106,8 @@ class LivelinessWatcher(Closing):
 
     def poll(self) -> list[LivelinessEvent]:
         """Apply the events received since the last call and return them (never blocks)."""
+        if not self._pending:  # the control loop's every tick: no lock, no list
+            return []
         out: list[LivelinessEvent] = []
         with self._lock:
             while self._pending:
