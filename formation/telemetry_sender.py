@@ -14,7 +14,9 @@ Nothing is dropped silently:
 - a put that raises is retried ``PUT_ATTEMPTS`` times (``PUT_RETRY_S`` apart), then the chunk
   is counted as lost per table (``lost``) and logged with its table and sequence number; the
   recorder independently reports every chunk it did not receive (``missing_chunks``);
-- ``close`` waits (bounded) for the queue to drain and counts what it could not send.
+- ``close`` waits (bounded) for the queue to drain and counts what it could not send; a put
+  still blocked after that is abandoned: its chunk counts as lost and its late outcome is
+  ignored, so the counters are final once ``close`` returns (the caller then closes the session).
 """
 
 from __future__ import annotations
@@ -26,12 +28,15 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
+from bus.session import wait_until
+
 log = logging.getLogger("formation.car")
 
 QUEUE_CHUNKS = 256  # chunks waiting at most (0.1 s chunks, 3 tables: ~8 s of a car's data)
 PUT_ATTEMPTS = 3
 PUT_RETRY_S = 0.05
 CLOSE_WAIT_S = 10.0  # close(): how long to wait for the queue to drain, s
+JOIN_WAIT_S = 1.0  # close(): how long the thread may take to end after the queue drained, s
 
 _STOP = object()
 
@@ -73,6 +78,9 @@ class TelemetrySender:
         self._q: queue.Queue[object] = queue.Queue(maxsize=capacity)
         self.counters = SenderCounters()
         self._closed = False
+        self._lock = threading.Lock()  # the thread's counting against close's abandoning
+        self._in_flight: str | None = None  # table of the chunk being put
+        self._abandoned = False  # close gave up on the thread: its outcomes are not counted
         self._thread = threading.Thread(target=self._run, name=name, daemon=True)
         self._thread.start()
 
@@ -103,22 +111,19 @@ class TelemetrySender:
 
     def drain(self, timeout_s: float) -> bool:
         """Wait until every submitted chunk was put (or given up); False on timeout."""
-        deadline = time.monotonic() + timeout_s
-        while self._q.unfinished_tasks:
-            if time.monotonic() >= deadline:
-                return False
-            time.sleep(0.005)
-        return True
+        return wait_until(lambda: self._q.unfinished_tasks == 0, timeout_s)
 
     def close(self, timeout_s: float = CLOSE_WAIT_S) -> int:
         """Send what is queued (waiting at most timeout_s), stop the thread; chunks not sent.
 
-        Chunks still queued at the timeout are counted as lost (per table) and logged.
+        Chunks still queued at the timeout are counted as lost (per table) and logged, and so is
+        a put that has not returned ``JOIN_WAIT_S`` later (the thread is abandoned: whatever that
+        put does afterwards is not counted). The counters are final when this returns.
         """
         if self._closed:
             return 0
-        drained = self.drain(timeout_s)
         self._closed = True
+        drained = self.drain(timeout_s)
         unsent = 0
         if not drained:
             while True:
@@ -127,15 +132,25 @@ class TelemetrySender:
                 except queue.Empty:
                     break
                 if item is not _STOP:
-                    table = item[0]  # type: ignore[index]
-                    self.counters.lost[table] = self.counters.lost.get(table, 0) + 1
+                    with self._lock:
+                        self._count_lost(item[0])  # type: ignore[index]
                     unsent += 1
                 self._q.task_done()
+        self._q.put(_STOP)  # the queue is empty now: never blocks
+        self._thread.join(timeout=JOIN_WAIT_S)
+        if self._thread.is_alive():
+            with self._lock:
+                self._abandoned = True
+                if self._in_flight is not None:
+                    self._count_lost(self._in_flight)
+                    unsent += 1
+        if unsent:
             log.error("telemetry: %d chunks not sent within %.1f s at close (lost: %s)",
                       unsent, timeout_s, self.counters.lost)
-        self._q.put(_STOP)
-        self._thread.join(timeout=1.0)
         return unsent
+
+    def _count_lost(self, table: str) -> None:
+        self.counters.lost[table] = self.counters.lost.get(table, 0) + 1
 
     def _run(self) -> None:
         while True:
@@ -151,15 +166,26 @@ class TelemetrySender:
     def _send(self, table: str, seq: int, payload: bytes) -> None:
         c = self.counters
         for attempt in range(1, PUT_ATTEMPTS + 1):
+            with self._lock:
+                if self._abandoned:
+                    return
+                self._in_flight = table
             try:
                 self._put(payload)
-                c.sent += 1
-                return
-            except Exception as exc:  # noqa: BLE001 - counted, logged, never kills the thread
+                ok, exc = True, None
+            except Exception as e:  # noqa: BLE001 - counted, logged, never kills the thread
+                ok, exc = False, e
+            with self._lock:
+                self._in_flight = None
+                if self._abandoned:  # close counted this chunk as lost already
+                    return
+                if ok:
+                    c.sent += 1
+                    return
                 if attempt == PUT_ATTEMPTS:
-                    c.lost[table] = c.lost.get(table, 0) + 1
+                    self._count_lost(table)
                     log.error("telemetry: chunk %s #%d lost after %d attempts: %s", table, seq,
                               attempt, exc)
                     return
                 c.retries += 1
-                time.sleep(PUT_RETRY_S)
+            time.sleep(PUT_RETRY_S)

@@ -71,7 +71,7 @@ def test_failed_puts_are_retried_then_counted_as_lost_per_table(monkeypatch) -> 
     assert c.as_dict()["lost_links"] == 1
 
 
-def test_close_counts_what_it_could_not_send() -> None:
+def test_close_counts_what_it_could_not_send_and_the_counts_are_final() -> None:
     release = threading.Event()
     s = TelemetrySender(lambda p: release.wait(), capacity=8)
     for i in range(5):
@@ -79,9 +79,22 @@ def test_close_counts_what_it_could_not_send() -> None:
     t0 = time.monotonic()
     unsent = s.close(timeout_s=0.2)
     assert time.monotonic() - t0 < 5.0
-    assert unsent == 4  # one is stuck in the put, four never left the queue
-    assert s.counters.lost == {"cars": 4}
-    release.set()
+    assert unsent == 5  # four never left the queue, one is stuck in a put that outlived close
+    assert s.counters.lost == {"cars": 5} and s.counters.sent == 0
+    release.set()  # the abandoned put returns now: close already counted it
+    s._thread.join(timeout=5.0)
+    assert not s._thread.is_alive()
+    assert s.counters.sent == 0 and s.counters.lost == {"cars": 5}
+
+
+def test_close_waits_for_a_slow_put_that_ends_in_time() -> None:
+    release = threading.Event()
+    s = TelemetrySender(lambda p: release.wait(), capacity=8)
+    s.submit("cars", 0, b"p")
+    threading.Timer(0.1, release.set).start()  # the put returns during close's drain
+    assert s.close(timeout_s=5.0) == 0
+    assert s.counters.sent == 1 and s.counters.lost == {}
+    assert not s._thread.is_alive()
 
 
 @pytest.mark.integration
