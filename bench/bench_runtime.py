@@ -123,13 +123,14 @@ def bench_floor(duration_s: float) -> None:
 # --------------------------------------------------------------------------- tick CPU
 def bench_tick(duration_s: float, work: Path, spy: bool) -> None:
     """CPU per tick of the paper pair's car processes vs the tight loop."""
+    from agents.config import with_duration
     from agents.harness import simulate
-    from formation.inprocess import _with_duration, build_links
+    from formation.inprocess import build_links
     from formation.rundir import table_exists
     from formation.scenario import load_scenario
 
     scn = load_scenario(SCENARIOS / "paper.toml")
-    cfg = _with_duration(scn.to_sim_config(), 10.0)
+    cfg = with_duration(scn.to_sim_config(), 10.0)
     c0 = time.process_time()
     simulate(cfg, build_links(scn))
     tight_us = (time.process_time() - c0) / (2 * 10_000) * 1e6
@@ -187,26 +188,43 @@ def _py_spy() -> str | None:
     return str(here) if here.exists() else shutil.which("py-spy")
 
 
+def _frame(fr: str) -> str:
+    """``function (path:line)`` of a py-spy frame as ``function (file)``."""
+    name, _, where = fr.partition(" (")
+    return f"{name} ({Path(where.rsplit(':', 1)[0]).name})" if where else name
+
+
 def _spy(pid: int, seconds: float) -> str:
+    """What the control thread's busy samples are in (py-spy, not pausing the process): the
+    loop's own steps (frames below ``_ticks``) and, inside ``Car.tick``, its parts."""
     with tempfile.NamedTemporaryFile(suffix=".txt") as f:
         subprocess.run([str(_py_spy()), "record", "-p", str(pid), "-d", str(int(seconds)),
-                        "-r", "250", "-f", "raw", "-o", f.name], capture_output=True)
+                        "-r", "250", "--nonblocking", "-f", "raw", "-o", f.name],
+                       capture_output=True)
         lines = Path(f.name).read_text().splitlines()
-    own: dict[str, int] = {}
+    loop: dict[str, int] = {}
+    tick: dict[str, int] = {}
     total = 0
     for line in lines:
         stack, _, n = line.rpartition(" ")
-        if "run_realtime" not in stack:
-            continue  # other threads (Zenoh's, idle)
-        total += int(n)
         frames = stack.split(";")
-        i = next(i for i, fr in enumerate(frames) if fr.startswith("run_realtime"))
-        key = frames[i + 1].split(" (")[0] if i + 1 < len(frames) else "run_realtime (self)"
-        if "sleep" in key or "wait" in key:
-            key = "sleeping until the next tick"
-        own[key] = own.get(key, 0) + int(n)
-    rows = sorted(own.items(), key=lambda kv: -kv[1])[:8]
-    return "\n".join(f"  {100 * n / max(total, 1):5.1f} %  {k}" for k, n in rows)
+        i = next((i for i, fr in enumerate(frames) if fr.startswith("_ticks ")), None)
+        if i is None:
+            continue  # other threads (Zenoh's, the sender), start-up
+        total += int(n)
+        key = _frame(frames[i + 1]) if i + 1 < len(frames) else "_ticks (self)"
+        if key.startswith(("sleep", "wait")):
+            key = "sleeping until the next tick (busy part)"
+        loop[key] = loop.get(key, 0) + int(n)
+        if key.startswith("tick (car.py)"):
+            sub = _frame(frames[i + 2]) if i + 2 < len(frames) else "tick (self)"
+            tick[sub] = tick.get(sub, 0) + int(n)
+    out = [f"  {100 * n / max(total, 1):5.1f} %  {k}"
+           for k, n in sorted(loop.items(), key=lambda kv: -kv[1])[:8]]
+    out.append("  inside Car.tick:")
+    out += [f"    {100 * n / max(total, 1):5.1f} %  {k}"
+            for k, n in sorted(tick.items(), key=lambda kv: -kv[1])[:8]]
+    return "\n".join(out) + f"\n  ({total} busy samples of the control thread)"
 
 
 # --------------------------------------------------------------------------- late ticks

@@ -534,7 +534,8 @@ class CarProcess(RunMember):
                 self.warm_up_telemetry()
                 applied = apply_rt_options(os.environ, len(self.sim.cars),
                                            self.sim.timing.control_rate_hz,
-                                           background=(self.sender.native_id,))
+                                           background=(self.sender.native_id,),
+                                           slot=list(self.scenario.car_ids).index(self.car_id))
                 self.scheduling = ", ".join(applied)
                 log.info("car %s: %s", self.car_id, self.scheduling)
                 if preroll_realtime(self, clock) and not self.stop.is_set():

@@ -41,6 +41,11 @@ Scheduling (environment of the car process, inherited from ``formation run``):
 - ``FORMATION_RT_PRIORITY=N`` (1..99): SCHED_FIFO at priority N whatever the load; ``0`` or
   ``off``: time-shared.
 - ``FORMATION_RT_CPUS=0,1``: CPU affinity of the car process.
+- ``FORMATION_RT_PIN=1`` (default 0): the control thread of car i (scenario order) alone on CPU
+  i mod n of the n CPUs the process may use; Zenoh's and the sender's threads on the other CPUs,
+  one FIFO priority below the control threads. For as many cars as CPUs (the paper pair);
+  with more cars it is worse (chain5: 1.3-3.2 % late ticks against 0.2-0.7 %, and pose samples
+  dropped), and not the default (see the issue 9a note for the paper pair's figures).
 - ``FORMATION_RT_GC_FREEZE=0``: no ``gc.freeze()`` (diagnostics: shows the collector's pauses,
   logged per generation at the end of every run either way).
 """
@@ -51,6 +56,7 @@ import gc
 import logging
 import math
 import os
+import threading
 import time
 from collections.abc import Mapping
 from typing import Any, Protocol
@@ -75,6 +81,7 @@ FROZEN_S = 0.5  # a tick later than this: the process was frozen; skip to the cu
 ENV_PRIORITY = "FORMATION_RT_PRIORITY"
 ENV_CPUS = "FORMATION_RT_CPUS"
 ENV_GC_FREEZE = "FORMATION_RT_GC_FREEZE"
+ENV_PIN = "FORMATION_RT_PIN"
 AUTO_PRIORITY = 10  # SCHED_FIFO priority of the default (auto) scheduling
 AUTO_TICK_CPU_S = 200e-6  # CPU per tick of a car process, all threads (bench_runtime --only tick)
 AUTO_CPU_SHARE = 0.75  # auto FIFO only while the cars need at most this share of the CPUs
@@ -149,7 +156,7 @@ def auto_fifo(n_cars: int, rate_hz: float, cpus: int | None = None) -> tuple[boo
 
 
 def apply_rt_options(env: Mapping[str, str], n_cars: int, rate_hz: float,
-                     background: tuple[int, ...] = ()) -> list[str]:
+                     background: tuple[int, ...] = (), slot: int | None = None) -> list[str]:
     """Apply ``FORMATION_RT_PRIORITY`` / ``FORMATION_RT_CPUS``; what was applied (for the log).
 
     ``n_cars``, ``rate_hz``: the run's, for the default (``auto``) priority. ``background``:
@@ -192,6 +199,10 @@ def apply_rt_options(env: Mapping[str, str], n_cars: int, rate_hz: float,
             raise ValueError(f"{ENV_PRIORITY}={prio!r}: expected auto, off or 1..99") from exc
         if not 1 <= p <= 99:
             raise ValueError(f"{ENV_PRIORITY}={prio!r}: expected auto, off or 1..99")
+    pin = pin_enabled(env) and slot is not None
+    if pin:  # every thread but this (the control) one one FIFO priority below it
+        me = threading.get_native_id()
+        background = tuple(t for t in _thread_ids() if t != me)
     try:
         n = _fifo_all_threads(p, background)
         done.append(f"SCHED_FIFO {p} ({n} threads{', auto' if auto else ''}"
@@ -201,7 +212,41 @@ def apply_rt_options(env: Mapping[str, str], n_cars: int, rate_hz: float,
             "%s=%s: SCHED_FIFO refused by the system: %s (running time-shared)",
             ENV_PRIORITY, prio, exc)
         done.append(f"time-shared (SCHED_FIFO refused: {exc.strerror or exc})")
+    if pin:
+        done.append(_pin_control_thread(int(slot)))  # type: ignore[arg-type]
     return done
+
+
+def pin_enabled(env: Mapping[str, str]) -> bool:
+    """``FORMATION_RT_PIN`` (default 0): 1 pins each car's control thread (module docstring)."""
+    text = env.get(ENV_PIN, "0").strip()
+    if text not in ("0", "1"):
+        raise ValueError(f"{ENV_PIN}={text!r}: expected 0 or 1")
+    return text == "1"
+
+
+def _thread_ids() -> list[int]:
+    return [int(t) for t in os.listdir("/proc/self/task")] if os.path.isdir("/proc/self/task") \
+        else []
+
+
+def _pin_control_thread(slot: int) -> str:
+    """The calling (control) thread on CPU ``slot % n`` of the n CPUs this process may use, every
+    other thread of the process on the other CPUs; what was done (for the log)."""
+    allowed = sorted(os.sched_getaffinity(0))
+    if len(allowed) < 2:
+        return f"{ENV_PIN}=1 ignored (one CPU)"
+    own = allowed[slot % len(allowed)]
+    me = threading.get_native_id()
+    for tid in _thread_ids():
+        try:
+            os.sched_setaffinity(tid, {own} if tid == me else set(allowed) - {own})
+        except ProcessLookupError:  # a thread that has just ended
+            continue
+        except OSError as exc:
+            log.warning("%s=1: affinity refused by the system: %s", ENV_PIN, exc)
+            return f"{ENV_PIN}=1 refused ({exc.strerror or exc})"
+    return f"control thread on CPU {own}, the other threads off it"
 
 
 def _fifo_all_threads(priority: int, background: tuple[int, ...] = ()) -> int:
@@ -211,8 +256,7 @@ def _fifo_all_threads(priority: int, background: tuple[int, ...] = ()) -> int:
     ``sched_setscheduler(0, ...)`` would change the calling thread only (Linux): a FIFO control
     loop whose session threads stay time-shared gets its samples late and loses some under load.
     """
-    tids = [int(t) for t in os.listdir("/proc/self/task")] if os.path.isdir("/proc/self/task") \
-        else [0]
+    tids = _thread_ids() or [0]
     param = os.sched_param(priority)
     lower = os.sched_param(max(1, priority - 1))
     n = 0
@@ -318,14 +362,25 @@ def sleep_until(clock: RunClock, stop: StopFlag, t_run_s: float) -> None:
         time.sleep(delay)
 
 
-def tick_offset(phase: float, period_ticks: int) -> int:
+def tick_offset(phase: float, period_ticks: int, pub_ticks: int = 0) -> int:
     """The offset (ticks) of a car's periodic work (flush, report) within its period.
 
-    Every car on the same grid flushing at the same tick made all of them late together (chain5:
-    2/3 of the late-tick bursts began at the flush tick or the 3 after it); with the cars'
-    phases spread over [0, 1) each flush finds the CPUs with one car's flush at most.
+    The work runs at the ticks k with (k + 1 + offset) % period_ticks == 0. Every car on the
+    same grid flushing at the same tick made all of them late together (chain5: 2/3 of the
+    late-tick bursts began at the flush tick or the 3 after it), so the cars' phases in [0, 1)
+    spread it. With ``pub_ticks`` (control ticks per publish period, >= 2, dividing the period)
+    the work also falls mid-way between two publish instants: a flush on the tick just before
+    one (the leader's k = 99 mod 100, F3's k = 49) made the next tick >= 1 ms late 8-12 % of the
+    time against 0-1 % elsewhere, as the flush's put met every car's publish and the followers'
+    receive (chain5, issue 9a note).
     """
-    return int(phase * period_ticks) % period_ticks
+    if pub_ticks < 2 or period_ticks % pub_ticks:
+        return int(phase * period_ticks) % period_ticks
+    slots = period_ticks // pub_ticks
+    pos = (phase % 1.0) * slots
+    j = int(pos) % slots
+    within = int(pub_ticks * (0.4 + 0.2 * (pos - int(pos))))  # 4..5 of 10: between publishes
+    return (-1 - (j * pub_ticks + within)) % period_ticks
 
 
 def arrival_stamp(t_now_s: float, t_tick_s: float, tol_s: float) -> float:
@@ -403,10 +458,14 @@ def _ticks(
     next_pub = 0
     cars_rows, timing_rows = proc.tables.cars, proc.tables.timing
     # staggered: k + 1 + off is a multiple of the period at this car's flush / report ticks
-    chunk_off = tick_offset(proc.flush_phase, ticks_per_chunk)
-    report_off = tick_offset(proc.flush_phase, ticks_per_report)
+    pub_ticks = int(round(tm.control_rate_hz / f_pub))
+    if abs(pub_ticks * f_pub - tm.control_rate_hz) > 1e-6 * tm.control_rate_hz:
+        pub_ticks = 0  # publish instants not on every n-th tick: spread without them
+    chunk_off = tick_offset(proc.flush_phase, ticks_per_chunk, pub_ticks)
+    report_off = tick_offset(proc.flush_phase, ticks_per_report, pub_ticks)
     perf, now, stop = time.perf_counter, clock.now, proc.stop
     receive, publish = proc.receive, proc.publish_pose
+    pub_tol = PUB_TOL_S  # a local: no module-global lookup per tick
     k = -1
     while k + 1 < n_ticks:
         k += 1
@@ -427,7 +486,7 @@ def _ticks(
         receive(t_k, t_k if t_now - t_k <= tol else t_now)
         rec = car.tick(t_k, dt, substeps)
         t_applied = now()
-        if next_pub / f_pub <= t_k + PUB_TOL_S:
+        if next_pub / f_pub <= t_k + pub_tol:
             publish(t_k, rec.y_meas)
             next_pub = next_publish_index(t_k, f_pub)
         compute = perf() - c0

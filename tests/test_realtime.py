@@ -35,6 +35,7 @@ from formation.rt_loop import (
     auto_fifo,
     freeze_startup,
     gc_freeze_enabled,
+    pin_enabled,
     tick_offset,
     warm_up,
 )
@@ -163,6 +164,42 @@ def test_default_scheduling_is_fifo_where_permitted_and_falls_back_cleanly(who: 
         assert bg_sched == f"{os.SCHED_OTHER} 0"
 
 
+_PIN_PROBE = """
+import os, threading
+from formation.rt_loop import apply_rt_options
+ev = threading.Event()
+bg = threading.Thread(target=ev.wait)
+bg.start()
+print(apply_rt_options({"FORMATION_RT_PIN": "1", "FORMATION_RT_PRIORITY": "20"}, 2, 1000.0,
+                       slot=1))
+print(sorted(os.sched_getaffinity(0)), sorted(os.sched_getaffinity(bg.native_id)))
+print(os.sched_getparam(0).sched_priority, os.sched_getparam(bg.native_id).sched_priority)
+ev.set()
+"""
+
+
+@pytest.mark.skipif(os.geteuid() != 0 or len(os.sched_getaffinity(0)) < 2,
+                    reason="needs SCHED_FIFO (root) and two CPUs")
+def test_pinning_puts_the_control_thread_alone_on_its_cpu_above_the_others() -> None:
+    import subprocess
+    import sys
+
+    res = subprocess.run([sys.executable, "-c", _PIN_PROBE], capture_output=True, text=True,
+                         cwd=Path(__file__).resolve().parents[1], timeout=60)
+    assert res.returncode == 0, res.stderr
+    applied, cpus, prios = res.stdout.split("\n")[:3]
+    allowed = sorted(os.sched_getaffinity(0))
+    own = allowed[1 % len(allowed)]
+    assert cpus == f"{[own]} {sorted(set(allowed) - {own})}"
+    assert prios == "20 19" and f"control thread on CPU {own}" in applied
+
+
+def test_a_malformed_pin_value_names_the_variable() -> None:
+    with pytest.raises(ValueError, match="FORMATION_RT_PIN"):
+        pin_enabled({"FORMATION_RT_PIN": "yes"})
+    assert not pin_enabled({}) and pin_enabled({"FORMATION_RT_PIN": "1"})
+
+
 def test_arrival_stamp_rule() -> None:
     assert arrival_stamp(1.0002, 1.0, 5e-4) == 1.0  # woke on time: arrived by the tick
     assert arrival_stamp(1.0070, 1.0, 5e-4) == 1.0070  # a late tick: stamped as it is
@@ -242,6 +279,16 @@ def test_gc_pauses_are_recorded_per_generation() -> None:
         gc.collect(2)
     assert p.count[0] >= 1 and p.count[2] >= 1 and p.max_s[2] > 0.0
     assert p not in gc.callbacks and "gen2" in p.summary()
+
+
+def test_the_flushes_fall_between_publish_instants() -> None:
+    # flush ticks k: (k + 1 + off) % 100 == 0; publish instants every 10th tick (k % 10 == 0)
+    for n in (2, 6, 21):
+        ks = [(-1 - tick_offset(i / n, 100, 10)) % 100 for i in range(n)]
+        assert all(3 <= k % 10 <= 6 for k in ks), ks  # never next to a publish instant
+        assert len(set(ks)) == min(n, 20)  # spread: distinct ticks as long as there is room
+    assert (-1 - tick_offset(0.0, 500, 10)) % 10 not in (9, 0, 1)  # the reports too
+    assert tick_offset(0.5, 100, 3) == tick_offset(0.5, 100)  # 3 does not divide 100: no slots
 
 
 def test_the_cars_flush_at_different_ticks() -> None:
