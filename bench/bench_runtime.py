@@ -195,11 +195,13 @@ def _frame(fr: str) -> str:
 
 
 def _spy(pid: int, seconds: float) -> str:
-    """What the control thread's busy samples are in (py-spy, not pausing the process): the
-    loop's own steps (frames below ``_ticks``) and, inside ``Car.tick``, its parts."""
+    """What the control thread's busy samples are in (py-spy; it pauses the process per sample,
+    so the spied run's late ticks are not a figure): the loop's own steps (frames below
+    ``_ticks``; ``_ticks`` itself includes its C calls, e.g. the wake-up from ``time.sleep``) and,
+    inside ``Car.tick``, its parts."""
     with tempfile.NamedTemporaryFile(suffix=".txt") as f:
         subprocess.run([str(_py_spy()), "record", "-p", str(pid), "-d", str(int(seconds)),
-                        "-r", "250", "--nonblocking", "-f", "raw", "-o", f.name],
+                        "-r", "250", "-f", "raw", "-o", f.name],
                        capture_output=True)
         lines = Path(f.name).read_text().splitlines()
     loop: dict[str, int] = {}
@@ -212,12 +214,12 @@ def _spy(pid: int, seconds: float) -> str:
         if i is None:
             continue  # other threads (Zenoh's, the sender), start-up
         total += int(n)
-        key = _frame(frames[i + 1]) if i + 1 < len(frames) else "_ticks (self)"
+        key = _frame(frames[i + 1]) if i + 1 < len(frames) else "_ticks itself (and C calls)"
         if key.startswith(("sleep", "wait")):
             key = "sleeping until the next tick (busy part)"
         loop[key] = loop.get(key, 0) + int(n)
-        if key.startswith("tick (car.py)"):
-            sub = _frame(frames[i + 2]) if i + 2 < len(frames) else "tick (self)"
+        if key.startswith("Car.tick ("):
+            sub = _frame(frames[i + 2]) if i + 2 < len(frames) else "Car.tick itself"
             tick[sub] = tick.get(sub, 0) + int(n)
     out = [f"  {100 * n / max(total, 1):5.1f} %  {k}"
            for k, n in sorted(loop.items(), key=lambda kv: -kv[1])[:8]]

@@ -41,6 +41,8 @@ Scheduling (environment of the car process, inherited from ``formation run``):
 - ``FORMATION_RT_PRIORITY=N`` (1..99): SCHED_FIFO at priority N whatever the load; ``0`` or
   ``off``: time-shared.
 - ``FORMATION_RT_CPUS=0,1``: CPU affinity of the car process.
+- ``FORMATION_RT_WAKE_ROTATE=0``: every car wakes at t_k (default 1: rotated wake order, see
+  `wake_offsets`).
 - ``FORMATION_RT_PIN=1`` (default 0): the control thread of car i (scenario order) alone on CPU
   i mod n of the n CPUs the process may use; Zenoh's and the sender's threads on the other CPUs,
   one FIFO priority below the control threads. For as many cars as CPUs (the paper pair);
@@ -82,6 +84,9 @@ ENV_PRIORITY = "FORMATION_RT_PRIORITY"
 ENV_CPUS = "FORMATION_RT_CPUS"
 ENV_GC_FREEZE = "FORMATION_RT_GC_FREEZE"
 ENV_PIN = "FORMATION_RT_PIN"
+ENV_WAKE = "FORMATION_RT_WAKE_ROTATE"
+WAKE_STEP_S = 20e-6  # wake_offsets: between two cars' wake-ups at one tick, s
+WAKE_SPREAD_S = 100e-6  # wake_offsets: the latest car's offset at most, s
 AUTO_PRIORITY = 10  # SCHED_FIFO priority of the default (auto) scheduling
 AUTO_TICK_CPU_S = 200e-6  # CPU per tick of a car process, all threads (bench_runtime --only tick)
 AUTO_CPU_SHARE = 0.75  # auto FIFO only while the cars need at most this share of the CPUs
@@ -383,6 +388,29 @@ def tick_offset(phase: float, period_ticks: int, pub_ticks: int = 0) -> int:
     return (-1 - (j * pub_ticks + within)) % period_ticks
 
 
+def wake_offsets(env: Mapping[str, str], n_cars: int, phase: float) -> tuple[float, ...]:
+    """Per tick k, ``offsets[k % len(offsets)]`` (s) is added to this car's wake-up time.
+
+    ``FORMATION_RT_WAKE_ROTATE`` (default 1): car i of n wakes ((i + k) mod n) x step after t_k
+    (step ``WAKE_STEP_S``, the whole spread at most ``WAKE_SPREAD_S``), so the car that a CPU runs
+    last at a tick's shared instant changes every tick. Equal-priority FIFO threads woken at the
+    same instant run one after the other, and the order was the same tick after tick (chain5:
+    the leader's median lateness 330-560 us against 70-400 us for the followers, minimum
+    lateness 1-20 us for every car; why the order is stable is not established). The tick's
+    time stays t_k (physics untouched); its lateness includes the offset. chain5, interleaved
+    runs: worst / best car 0.90 / 0.75 %, 2.92 / 2.54 %, 0.67 / 0.57 % rotated against 1.36 /
+    0.87 %, 0.41 / 0.17 %, 2.70 / 0.95 % (the leader) not (issue 9a note). 0: every car at t_k.
+    """
+    text = env.get(ENV_WAKE, "1").strip()
+    if text not in ("0", "1"):
+        raise ValueError(f"{ENV_WAKE}={text!r}: expected 0 or 1")
+    if text == "0" or n_cars < 2:
+        return (0.0,)
+    i = round(phase * n_cars) % n_cars
+    step = min(WAKE_STEP_S, WAKE_SPREAD_S / (n_cars - 1))
+    return tuple(((i + j) % n_cars) * step for j in range(n_cars))
+
+
 def arrival_stamp(t_now_s: float, t_tick_s: float, tol_s: float) -> float:
     """The arrival stamp of samples taken at t_now_s by the tick of time t_tick_s (s)."""
     return t_tick_s if t_now_s - t_tick_s <= tol_s else t_now_s
@@ -466,6 +494,8 @@ def _ticks(
     perf, now, stop = time.perf_counter, clock.now, proc.stop
     receive, publish = proc.receive, proc.publish_pose
     pub_tol = PUB_TOL_S  # a local: no module-global lookup per tick
+    wake = wake_offsets(os.environ, len(proc.sim.cars), proc.flush_phase)
+    n_wake = len(wake)
     k = -1
     while k + 1 < n_ticks:
         k += 1
@@ -476,6 +506,7 @@ def _ticks(
             proc.frozen_skipped += k_now - k
             k, t_k = k_now, k_now * dt  # Car.tick moves the plant over the gap, input held
             delay = clock.seconds_until(t_k)
+        delay += wake[k % n_wake]
         if delay > 0:
             if delay > LONG_SLEEP_S:
                 stop.wait(delay)
