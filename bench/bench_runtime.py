@@ -1,7 +1,7 @@
 """Runtime benchmarks of distributed runs (issue 9): real-time loop cost, late ticks, virtual clock.
 
     .venv/bin/python -m bench.bench_runtime [--only floor|tick|late|virtual] [--duration S]
-        [--chains 1,5,10,20] [--rates 1000,250] [--out DIR]
+        [--chains 1,5,10,20] [--rates 1000,250] [--repeat N] [--out DIR] [--merge DIR,DIR]
 
 - ``floor``: the machine's own floor: a bare loop that only sleeps to the 1 kHz grid (no bus, no
   car), time-shared and SCHED_FIFO (if permitted), one and two at once: its late-tick fraction
@@ -13,7 +13,12 @@
   reports, Zenoh's own threads). With ``--spy`` also what dominates (py-spy, if installed).
 - ``late``: the late-tick fraction (formation/realtime.py: ticks that ran a period or more after
   their deadline) and the largest lag against the chain length (followers 1, 5, 10, 20), at
-  1 kHz and 250 Hz, real time: a table and ``late_ticks.png``.
+  1 kHz and 250 Hz (``--rates``; the publish rate follows a control rate below it), real time,
+  ``--repeat`` runs each: a table, ``late.json`` and ``late_ticks.png``. Each line says the
+  cars' scheduling and the bus plan (`formation.crowded`); a run that broke (no metrics, a car
+  diverged, chunks or final reports missing, a failed exit) is flagged BROKE with what broke,
+  and is a cross in the figure, not a point of the line. ``--merge DIR,DIR`` makes one table
+  and figure from earlier ``--out`` directories (each timed run stays short).
 - ``virtual``: the virtual clock's speed factor (simulated s per wall s over the cars' run,
   from the launcher's progress) against the chain length, and ``virtual_speed.png``.
 
@@ -26,6 +31,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import re
 import shutil
@@ -35,14 +41,21 @@ import tempfile
 import time
 from pathlib import Path
 
+from agents.config import TimingConfig
+
 ROOT = Path(__file__).resolve().parents[1]
 SCENARIOS = ROOT / "scenarios"
 CLK_TCK = os.sysconf("SC_CLK_TCK")
+PUBLISH_RATE_HZ = TimingConfig().publish_rate_hz  # the option's default, Hz
 _SPEED = re.compile(r"sim t = +([-0-9.]+) s, +([0-9.]+) x real time")
 
 
 def chain_scenario(n: int, rate_hz: float, directory: Path) -> Path:
-    """A chain of n followers (chain5.toml's options) at ``rate_hz`` control, written to disk."""
+    """A chain of n followers (chain5.toml's options) at ``rate_hz`` control, written to disk.
+
+    The publish rate is the file's (default ``PUBLISH_RATE_HZ``), or ``rate_hz`` below it
+    (a publish instant needs a control tick), so any control rate can be measured.
+    """
     shipped = SCENARIOS / f"chain{n}.toml"
     if n == 1:
         text = (SCENARIOS / "paper.toml").read_text()
@@ -56,9 +69,11 @@ def chain_scenario(n: int, rate_hz: float, directory: Path) -> Path:
             f'[[cars]]\nid = "{ids[i]}"\nrole = "follower"\nfollows = "{ids[i - 1]}"\n\n'
             for i in range(1, n + 1)
         )
-    text = re.sub(r"(?m)^control_rate_hz = [0-9.]+", f"control_rate_hz = {rate_hz!r}", text)
-    if "control_rate_hz" not in text:
-        text = text.replace("[scenario]\n", f"[scenario]\ncontrol_rate_hz = {rate_hz!r}\n", 1)
+    given = re.search(r"(?m)^publish_rate_hz = ([0-9.]+)", text)
+    publish = min(rate_hz, float(given.group(1)) if given else PUBLISH_RATE_HZ)  # check_rates
+    text = re.sub(r"(?m)^(control|publish)_rate_hz = [0-9.]+.*\n", "", text)
+    text = text.replace("[scenario]\n", f"[scenario]\ncontrol_rate_hz = {rate_hz!r}\n"
+                        f"publish_rate_hz = {publish!r}\n", 1)
     path = directory / f"chain{n}_{int(rate_hz)}.toml"
     path.write_text(text)
     return path
@@ -210,31 +225,128 @@ def _spy(pid: int, seconds: float) -> str:
 
 
 # --------------------------------------------------------------------------- late ticks
-def bench_late(chains: list[int], rates: list[float], duration_s: float, work: Path) -> None:
-    """Late-tick fraction vs chain length, real time."""
-    print(_uptime())
-    results: dict[float, list[tuple[int, float, float, float, bool]]] = {}
+LATE_OK = 0.01  # the issue's bound: <= 1 % late ticks for every car
+
+
+def late_row(n: int, rate: float, out: Path, code: int) -> tuple[str, tuple[float, ...] | None]:
+    """One table line of a finished run, and its point (followers, worst %, mean %, lag ms,
+    1.0 if the run broke) for the figure, or None without timing figures.
+
+    A run whose figures are not results (no metrics, a car diverged, a car or chunks missing,
+    a non-zero exit other than the real-time verdict) is flagged with what broke instead of
+    printing its numbers as if they were.
+    """
+    try:
+        m = json.loads((out / "metrics.json").read_text())
+        rt = m["realtime"]
+    except (OSError, KeyError, ValueError):
+        return f"{n:>9} {rate:>9g}  BROKE: no metrics.json (exit {code})", None
+    cars = rt["cars"]
+    fr = [v["late_fraction"] for v in cars.values() if v.get("late_fraction") is not None]
+    lag = [v["lag_max_s"] for v in cars.values() if v.get("lag_max_s") is not None]
+    broke = [f"diverged {', '.join(c for c, v in m['cars'].items() if v.get('diverged'))}"
+             ] if any(v.get("diverged") for v in m["cars"].values()) else []
+    missing = sorted(c for c, k in (m.get("missing_chunks") or {}).items() if k)
+    if missing:
+        broke.append(f"chunks missing from {', '.join(missing)}")
+    finals = m.get("final_reports") or {}
+    if len(finals) < len(m["cars"]):
+        broke.append(f"final reports {len(finals)} of {len(m['cars'])}")
+    if len(fr) < len(m["cars"]):
+        broke.append(f"timing of {len(fr)} of {len(m['cars'])} cars")
+    if code not in (0, 3):
+        broke.append(f"exit {code}")
+    sched = sorted({str((v.get("runtime") or {}).get("scheduling", "?")).split(" (")[0]
+                    for v in cars.values()})
+    worst = max(fr) if fr else math.nan
+    verdict = "BROKE" if broke else ("holds" if worst <= LATE_OK else "late")
+    line = (f"{n:>9} {rate:>9g} {100 * worst:>12.2f} {100 * sum(fr) / max(len(fr), 1):>13.2f} "
+            f"{1e3 * max(lag, default=math.nan):>12.1f} {verdict:>6}  "
+            f"realtime.ok {'yes' if rt.get('ok') else 'no'}; cars {'/'.join(sched)}")
+    if broke:
+        line += "; " + "; ".join(broke)
+    if not fr:
+        return line, None
+    return line, (n, 100 * worst, 100 * sum(fr) / len(fr), 1e3 * max(lag, default=math.nan),
+                  float(bool(broke)))
+
+
+def bench_late(chains: list[int], rates: list[float], duration_s: float, work: Path,
+               repeat: int = 1) -> None:
+    """Late-tick fraction vs chain length, real time (``repeat`` runs of each)."""
+    from formation.crowded import bus_plan
+
+    uptime = _uptime()
+    print(uptime)
+    results: dict[float, list[tuple[float, ...]]] = {}
+    lines: list[str] = []
     print(f"{'followers':>9} {'rate [Hz]':>9} {'late max [%]':>12} {'late mean [%]':>13} "
-          f"{'lag max [ms]':>12} {'ok':>4}")
+          f"{'lag max [ms]':>12} {'result':>6}  scheduling; what broke")
     for rate in rates:
         for n in chains:
-            path = chain_scenario(n, rate, work)
-            out = work / f"late_{n}_{int(rate)}"
-            _formation("run", str(path), "--out", str(out), "--duration", str(duration_s),
-                       "--quiet")
-            try:
-                rt = json.loads((out / "metrics.json").read_text())["realtime"]
-            except (OSError, KeyError, ValueError):
-                print(f"{n:>9} {rate:>9g}  (no metrics.json: the run failed)")
-                continue
-            fr = [v["late_fraction"] or 0.0 for v in rt["cars"].values()]
-            lag = max(v["lag_max_s"] or 0.0 for v in rt["cars"].values())
-            row = (n, 100 * max(fr), 100 * sum(fr) / len(fr), 1e3 * lag, bool(rt["ok"]))
-            results.setdefault(rate, []).append(row)
-            print(f"{n:>9} {rate:>9g} {row[1]:>12.2f} {row[2]:>13.2f} {row[3]:>12.1f} "
-                  f"{'yes' if row[4] else 'NO':>4}", flush=True)
-    _plot(results, "followers", "late ticks, worst car [%]", work.parent / "late_ticks.png",
-          log=True)
+            plan = bus_plan(n + 1, "real", lease_named=False)
+            lines.append(f"  {n} followers, bus: {plan.why if plan.crowded else 'project lease'}")
+            print(lines[-1])
+            for r in range(repeat):
+                path = chain_scenario(n, rate, work)
+                out = work / f"late_{n}_{int(rate)}_{r}"
+                res = _formation("run", str(path), "--out", str(out), "--duration",
+                                 str(duration_s), "--quiet")
+                line, point = late_row(n, rate, out, res.returncode)
+                print(line, flush=True)
+                lines.append(line)
+                if point is not None:
+                    results.setdefault(rate, []).append(point)
+    (work.parent / "late.json").write_text(json.dumps(
+        {"uptime": uptime, "lines": lines, "points": {str(r): p for r, p in results.items()}}))
+    _plot_late(results, work.parent / "late_ticks.png")
+
+
+def merge_late(dirs: list[Path], out: Path) -> None:
+    """One table and one figure from the ``late.json`` of several ``--only late`` runs."""
+    results: dict[float, list[tuple[float, ...]]] = {}
+    for d in dirs:
+        data = json.loads((d / "late.json").read_text())
+        print(f"{d}: {data['uptime']}")
+        for line in data["lines"]:
+            print(line)
+        for rate, points in data["points"].items():
+            results.setdefault(float(rate), []).extend(tuple(p) for p in points)
+    _plot_late(results, out / "late_ticks.png")
+
+
+def _plot_late(results: dict[float, list[tuple[float, ...]]], path: Path) -> None:
+    """Worst car's late ticks against followers, one line per rate (worst run of each chain);
+    runs that broke (see the table) are crosses, not on the line."""
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        return
+    fig, ax = plt.subplots(figsize=(5.5, 3.8))
+    for rate, points in sorted(results.items(), reverse=True):
+        good = [p for p in points if not p[4]]
+        worst: dict[float, float] = {}
+        for p in good:
+            worst[p[0]] = max(worst.get(p[0], 0.0), p[1])
+        xs = sorted(worst)
+        line = ax.plot(xs, [max(worst[x], 1e-3) for x in xs], "o-", label=f"{rate:g} Hz")[0]
+        bad = [p for p in points if p[4]]
+        if bad:
+            ax.plot([p[0] for p in bad], [max(p[1], 1e-3) for p in bad], "x", ms=9,
+                    color=line.get_color(), label=f"{rate:g} Hz, run broke")
+    ax.axhline(100 * LATE_OK, color="grey", lw=0.8, ls="--", label="1 % bound")
+    ax.set_yscale("log")
+    ax.set_xlabel("followers")
+    ax.set_ylabel("late ticks, worst car [%]")
+    ax.grid(True, alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    print(f"figure: {path}")
 
 
 # --------------------------------------------------------------------------- virtual clock
@@ -261,7 +373,7 @@ def bench_virtual(chains: list[int], duration_s: float, work: Path) -> None:
           work.parent / "virtual_speed.png", log=False, one=True)
 
 
-def _plot(results: dict[float, list[tuple[int, float, float, float, bool]]], xlabel: str,
+def _plot(results: dict[float, list[tuple[float, ...]]], xlabel: str,
           ylabel: str, path: Path, log: bool, one: bool = False) -> None:
     try:
         import matplotlib
@@ -299,12 +411,18 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--rates", default="1000,250", help="control rates for --only late, Hz")
     ap.add_argument("--out", default=None, help="directory for runs and figures")
     ap.add_argument("--spy", action="store_true", help="py-spy the follower (tick)")
+    ap.add_argument("--repeat", type=int, default=1, help="runs per chain and rate (late)")
+    ap.add_argument("--merge", default=None,
+                    help="late: only merge the late.json of these --out directories (commas)")
     args = ap.parse_args(argv)
     chains = [int(c) for c in args.chains.split(",")]
     rates = [float(r) for r in args.rates.split(",")]
     base = Path(args.out) if args.out else Path(tempfile.mkdtemp(prefix="bench-runtime-"))
     work = base / "runs"
     work.mkdir(parents=True, exist_ok=True)
+    if args.merge:
+        merge_late([Path(d) for d in args.merge.split(",")], base)
+        return 0
     if args.only in (None, "floor"):
         print("===== the machine's floor: a bare 1 kHz sleep loop")
         bench_floor(args.duration)
@@ -313,7 +431,7 @@ def main(argv: list[str] | None = None) -> int:
         bench_tick(args.duration, work, args.spy)
     if args.only in (None, "late"):
         print("===== late ticks vs chain length (real time)")
-        bench_late(chains, rates, args.duration, work)
+        bench_late(chains, rates, args.duration, work, args.repeat)
     if args.only in (None, "virtual"):
         print("===== virtual clock speed vs chain length")
         bench_virtual(chains, args.duration, work)

@@ -20,8 +20,9 @@ the fields it names, and the result is validated once, after the last layer:
 
 1. the defaults of `BusSettings`;
 2. the scenario's ``[bus]`` table;
-3. the environment: ``FORMATION_ZENOH_MODE``, ``_CONNECT``, ``_LISTEN``, ``_CONNECT_TIMEOUT_MS``
-   and ``FORMATION_PKI``;
+3. the environment: ``FORMATION_ZENOH_MODE``, ``_CONNECT``, ``_LISTEN``, ``_CONNECT_TIMEOUT_MS``,
+   ``_LEASE_MS`` and ``FORMATION_PKI`` (``formation run`` sets ``_LEASE_MS`` for its children when
+   a real-time run has more cars than the CPUs carry: `formation.crowded`);
 4. command-line flags (``--mode``, ``--connect``, ``--pki``): flags win.
 
 If no layer names a mode and an endpoint to connect to is not on this host (not loopback), the
@@ -53,6 +54,8 @@ ENV_CONNECT = "FORMATION_ZENOH_CONNECT"
 ENV_MODE = "FORMATION_ZENOH_MODE"
 ENV_LISTEN = "FORMATION_ZENOH_LISTEN"
 ENV_CONNECT_TIMEOUT = "FORMATION_ZENOH_CONNECT_TIMEOUT_MS"
+ENV_LEASE = "FORMATION_ZENOH_LEASE_MS"
+LEASE_MS_MIN, LEASE_MS_MAX = 100, 600_000  # the accepted transport lease, ms
 ENV_PKI = "FORMATION_PKI"
 CLIENT_CONNECT_TIMEOUT_MS = 30_000  # a client waits this long for its router (containers start
 # in any order); Zenoh's own default makes a client fail at once when no router is up yet
@@ -171,7 +174,7 @@ class BusSettings(BaseModel):
     mode: Mode = "peer"
     connect: list[str] = Field(default_factory=list)
     listen: list[str] | None = None
-    lease_ms: int = Field(default=1000, ge=100, le=600_000)
+    lease_ms: int = Field(default=1000, ge=LEASE_MS_MIN, le=LEASE_MS_MAX)
     keep_alive: int = Field(default=4, ge=1, le=100)
     multicast_scouting: bool = False
     gossip: bool = True
@@ -301,7 +304,8 @@ class BusSettings(BaseModel):
 def env_layer(environ: Mapping[str, str]) -> dict[str, Any]:
     """The fields the ``FORMATION_ZENOH_*`` variables set (not validated together yet).
 
-    CONNECT and LISTEN are comma-separated endpoint lists; an empty LISTEN means no listener.
+    CONNECT and LISTEN are comma-separated endpoint lists; an empty LISTEN means no listener;
+    LEASE_MS is the transport lease (ms, ``LEASE_MS_MIN``..``LEASE_MS_MAX``).
     Raises ValueError naming the variable on bad input.
     """
     env = environ
@@ -321,6 +325,12 @@ def env_layer(environ: Mapping[str, str]) -> dict[str, Any]:
             raise ValueError(f"{ENV_CONNECT_TIMEOUT}: expected an integer >= -1 (ms), got "
                              f"{text!r}")
         update["connect_timeout_ms"] = int(text)
+    if env.get(ENV_LEASE, "").strip():
+        text = env[ENV_LEASE].strip()
+        if not text.isdigit() or not LEASE_MS_MIN <= int(text) <= LEASE_MS_MAX:
+            raise ValueError(f"{ENV_LEASE}: expected an integer from {LEASE_MS_MIN} to "
+                             f"{LEASE_MS_MAX} (ms), got {text!r}")
+        update["lease_ms"] = int(text)
     return update
 
 

@@ -47,6 +47,7 @@ from bus.session import (
     undeclare_quietly,
 )
 from formation.car_process import ENV_RUN_ID, LAUNCHER_ID
+from formation.crowded import bus_plan, raise_router_threads
 from formation.faults import FaultClock, FaultRunner, unsupported
 from formation.realtime import check_realtime
 from formation.recorder import EXIT_INCOMPLETE
@@ -251,9 +252,16 @@ class Launcher:
                 session = session_cm.__enter__()
                 connect, mode = list(settings.connect), settings.mode
             else:
-                router = EmbeddedRouter().start()
+                plan = bus_plan(len(self.scenario.car_ids), self.clock_mode,
+                                "lease_ms" in self.scenario.bus.model_fields_set)
+                router = EmbeddedRouter(plan.router_settings()).start()
                 session = router.session
                 connect, mode = [router.endpoint], "peer"
+                if plan.crowded:  # formation/crowded.py
+                    self.child_env = {**plan.env, **self.child_env}
+                    done = raise_router_threads(plan.router_priority)
+                    log.info("crowded run: %s; %s", plan.why, done)
+                    self._say(f"crowded run: {plan.why}; {done}")
             token = declare_car_token(session, self.keys, LAUNCHER_ID)
             status = session.declare_subscriber(
                 self.keys.status_all(), zenoh.handlers.FifoChannel(4096)

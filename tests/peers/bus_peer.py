@@ -44,12 +44,16 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--x-m", type=float, default=0.0, help="x of every published sample")
     parser.add_argument("--wait-subscriber-s", type=float, default=0.0)
     parser.add_argument("--progress-every", type=int, default=0, help="print PROGRESS <n>")
+    parser.add_argument("--env-settings", action="store_true",
+                        help="apply the FORMATION_ZENOH_* environment (e.g. the lease)")
     args = parser.parse_args(argv)
 
     stop = install_signal_handlers()
     keys = RunKeys(args.run_id)
     clock = RunClock(args.epoch)
     settings = BusSettings(mode="peer", connect=[args.connect])
+    if args.env_settings:
+        settings = BusSettings.from_env(settings)
     with open_session(settings) as session:
         token = None if args.role == "subscribe" else declare_car_token(session, keys, args.car)
         if args.role == "publish":

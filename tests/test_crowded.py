@@ -1,0 +1,104 @@
+"""formation.crowded: the plan of a real-time run of many cars, and its lease on real sessions.
+
+The integration test stalls a real peer process (SIGSTOP) for longer than the project's 1 s
+lease and checks that, with the crowded lease in its environment, its liveliness token stays;
+then that a SIGKILL is still seen at once (the kernel closes the socket, not the lease).
+"""
+
+from __future__ import annotations
+
+import signal
+import time
+
+import pytest
+
+from bus.config import ENV_LEASE, BusSettings, env_layer
+from bus.keys import RunKeys
+from bus.liveliness import LivelinessWatcher
+from bus.session import EmbeddedRouter, open_session
+from formation.crowded import (
+    CROWDED_LEASE_MS,
+    ROUTER_PRIORITY,
+    bus_plan,
+    is_crowded,
+    raise_router_threads,
+)
+from formation.rt_loop import AUTO_CARS_PER_CPU, ENV_PRIORITY
+from tests.test_bus_integration import SIGKILL_DETECT_BOUND_S, start_peer
+
+
+def test_crowded_means_more_cars_than_the_per_cpu_bound() -> None:
+    assert not is_crowded(AUTO_CARS_PER_CPU * 2, cpus=2)  # chain5 (6 cars) on 2 CPUs: no
+    assert is_crowded(AUTO_CARS_PER_CPU * 2 + 1, cpus=2)
+    assert is_crowded(21, cpus=2) and not is_crowded(21, cpus=8)
+
+
+def test_plan_of_chain20_sets_the_lease_in_every_process_and_raises_the_router() -> None:
+    plan = bus_plan(21, "real", lease_named=False, environ={}, cpus=2)
+    assert plan.crowded and plan.lease_ms == CROWDED_LEASE_MS
+    assert plan.env == {ENV_LEASE: str(CROWDED_LEASE_MS)}
+    assert plan.router_settings().lease_ms == CROWDED_LEASE_MS  # the router's side too
+    assert plan.router_settings().mode == "router"
+    assert plan.router_priority == ROUTER_PRIORITY
+    # the children read the same value back through the one environment layer
+    child = BusSettings.from_env(BusSettings(mode="peer"), environ=plan.env)
+    assert child.lease_ms == CROWDED_LEASE_MS
+    assert child.to_json()["transport"]["link"]["tx"]["lease"] == CROWDED_LEASE_MS
+
+
+@pytest.mark.parametrize("n_cars,clock", [(2, "real"), (6, "real"), (21, "virtual")])
+def test_runs_that_are_not_crowded_keep_the_project_settings(n_cars: int, clock: str) -> None:
+    plan = bus_plan(n_cars, clock, lease_named=False, environ={}, cpus=2)
+    assert not plan.crowded and plan.env == {} and plan.router_priority is None
+    assert plan.router_settings().lease_ms == BusSettings().lease_ms
+
+
+def test_a_lease_the_user_set_wins_and_time_shared_keeps_the_router_time_shared() -> None:
+    named = bus_plan(21, "real", lease_named=True, environ={}, cpus=2)
+    assert named.crowded and named.lease_ms is None and named.env == {}
+    env = bus_plan(21, "real", lease_named=False, environ={ENV_LEASE: "3000"}, cpus=2)
+    assert env.lease_ms is None and env.env == {}
+    off = bus_plan(21, "real", lease_named=False, environ={ENV_PRIORITY: "off"}, cpus=2)
+    assert off.router_priority is None and raise_router_threads(None) == "router time-shared"
+
+
+@pytest.mark.parametrize("text", ["abc", "-5", "99", "600001", "1.5"])
+def test_a_bad_lease_in_the_environment_names_the_variable(text: str) -> None:
+    with pytest.raises(ValueError, match=ENV_LEASE):
+        env_layer({ENV_LEASE: text})
+
+
+@pytest.mark.integration
+@pytest.mark.timeout(60)
+def test_crowded_lease_outlasts_a_stall_and_a_kill_is_still_seen_at_once(monkeypatch) -> None:
+    plan = bus_plan(21, "real", lease_named=False, environ={}, cpus=2)
+    stall_s = 2.5 * BusSettings().lease_ms / 1000  # a 1 s lease drops the peer after ~0.9 s
+    run_id, car = "itest-crowded", "car3"
+    for name, value in plan.env.items():
+        monkeypatch.setenv(name, value)  # the peer process's environment, as the launcher's
+    peers: list = []
+    with EmbeddedRouter(plan.router_settings()) as router, \
+            open_session(router.peer_settings(lease_ms=CROWDED_LEASE_MS)) as s:
+        watcher = LivelinessWatcher(s, RunKeys(run_id))
+        try:
+            peer = start_peer(peers, router, "token", run_id, car, time.time(), "--env-settings")
+            assert watcher.wait_for([car], timeout_s=10.0)
+            peer.signal(signal.SIGSTOP)
+            t_end = time.monotonic() + stall_s
+            try:
+                while time.monotonic() < t_end:
+                    watcher.poll()
+                    assert car in watcher.alive, "token lost during a stall shorter than the lease"
+                    time.sleep(0.01)
+            finally:
+                peer.signal(signal.SIGCONT)
+            t_kill = time.monotonic()
+            peer.signal(signal.SIGKILL)
+            assert watcher.wait_gone([car], timeout_s=SIGKILL_DETECT_BOUND_S + 2.0, poll_s=0.0005)
+            event = watcher.last_event(car, alive=False)
+            assert event is not None
+            assert 0.0 <= event.t_monotonic_s - t_kill < SIGKILL_DETECT_BOUND_S
+        finally:
+            for p in peers:
+                p.kill_group()
+            watcher.close()
