@@ -206,6 +206,7 @@ class CarProcess(RunMember):
             self.tables.seq = {k: self.restart.number * RESTART_SEQ_BASE for k in self.tables.seq}
         self._t_created = time.monotonic()
         self.scheduling = "time-shared"  # what apply_rt_options did (final report)
+        self.host_steal: dict[str, float] = {}  # set by rt_loop.run_realtime (final report)
         ids = list(scenario.car_ids)  # flushes staggered over the chunk period (rt_loop)
         self.flush_phase = ids.index(car_id) / len(ids)
 
@@ -321,7 +322,7 @@ class CarProcess(RunMember):
 
     def _runtime(self) -> dict[str, float | str]:
         """The final report's ``runtime``: scheduling applied and the telemetry sender's counts."""
-        d: dict[str, float | str] = {"scheduling": self.scheduling}
+        d: dict[str, float | str] = {"scheduling": self.scheduling, **self.host_steal}
         sender = getattr(self, "sender", None)
         if sender is not None:
             d.update({f"telemetry_{k}": v for k, v in sender.counters.as_dict().items()})

@@ -11,7 +11,8 @@ time when
 - its largest lag (max ``lateness_s``) stayed at or below ``LAG_BOUND_S``.
 
 ``realtime_metrics(timing, rates)`` gives ``{"ok": bool, "late_fraction_max": ...,
-"lag_bound_s": ..., "cars": {car: {...}}}`` for ``metrics.json["realtime"]``;
+"lag_bound_s": ..., "host_steal_fraction_max": ..., "cars": {car: {...}}}`` for
+``metrics.json["realtime"]`` (the steal: formation/host_steal.py);
 ``check_realtime`` prints the launcher's warning (naming the cars, with the words "real time")
 and turns the run's exit code into ``EXIT_NOT_REALTIME`` under ``--strict-realtime``.
 """
@@ -70,10 +71,15 @@ def realtime_metrics(
     for cid, info in (runtime or {}).items():
         if cid in cars and info:
             cars[cid]["runtime"] = dict(info)
+    steals = [c["runtime"]["host_steal_fraction"] for c in cars.values()
+              if "host_steal_fraction" in c.get("runtime", {})]
     return {
         "ok": all(c["ok"] for c in cars.values()),
         "late_fraction_max": LATE_FRACTION_MAX,
         "lag_bound_s": LAG_BOUND_S,
+        # the largest share of its machine that the hypervisor took during a car's loop
+        # (formation/host_steal.py); None where no car could measure it
+        "host_steal_fraction_max": max(steals) if steals else None,
         "cars": cars,
     }
 
@@ -99,7 +105,11 @@ def check_realtime(
             f"{c} ({'-' if frac is None else f'{100 * frac:.2f} %'} late ticks, max lag "
             f"{'-' if lag is None else f'{1e3 * lag:.1f} ms'})"
         )
+    steal = rt.get("host_steal_fraction_max")
+    host = ("" if steal is None else
+            f"; meanwhile the hypervisor took {100 * steal:.2f} % of the machine's CPU time "
+            "(steal)")
     warn(f"WARNING: cars did not hold real time: {', '.join(details)}; bound "
          f"{100 * LATE_FRACTION_MAX:g} % late ticks and {1e3 * LAG_BOUND_S:g} ms lag; their "
-         "figures include the machine's scheduling noise (try --clock virtual)")
+         f"figures include the machine's scheduling noise{host} (try --clock virtual)")
     return EXIT_NOT_REALTIME if strict else 0

@@ -73,6 +73,7 @@ from agents.references import make_reference
 from agents.schedule import PUB_TOL_S, next_publish_index
 from bus.clock import RunClock
 from bus.session import StopFlag
+from formation.host_steal import StealMeter
 
 log = logging.getLogger("formation.car")
 
@@ -121,6 +122,7 @@ class RealtimeCarProcess(CarLoopHost, Protocol):
     clock_offset_s: float
     clock_drift_ppm: float
     flush_phase: float  # in [0, 1): where in the chunk period this car flushes (staggered)
+    host_steal: dict[str, float]  # steal over the control loop (formation/host_steal.py)
 
     def receive(self, t_tick_s: float, t_arrival_s: float) -> None:
         """Take the bus's samples (stamped t_arrival_s) and insert those due at t_tick_s."""
@@ -465,8 +467,9 @@ def run_realtime(proc: RealtimeCarProcess, clock: RunClock) -> None:
     if not proc.car.started:  # a restarted car is already started (formation/restart.py)
         proc.car.start(0.0)
     proc.state = "running"
-    with GcPauses() as pauses:
+    with GcPauses() as pauses, StealMeter() as steal:  # the host's share (formation/host_steal.py)
         _ticks(proc, clock, n_ticks, dt, tol, substeps, ticks_per_chunk, ticks_per_report)
+    proc.host_steal = steal.as_dict()
     (log.warning if max(pauses.max_s) > GC_PAUSE_WARN_S else log.info)(
         "car %s: garbage collector pauses during the run (%d objects frozen): %s", proc.car_id,
         gc.get_freeze_count(), pauses.summary())

@@ -18,6 +18,7 @@ import pytest
 from bus.messages import PoseSample
 from bus.session import EmbeddedRouter, open_session
 from bus.subscription import PosePublisher, PoseSubscriber
+from formation.host_steal import read_steal_s
 from formation.realtime import (
     EXIT_NOT_REALTIME,
     LAG_BOUND_S,
@@ -257,6 +258,8 @@ def test_an_overloaded_run_warns_and_strict_exits_3(tmp_path: Path) -> None:
         assert c["late_fraction"] > LATE_FRACTION_MAX or c["lag_max_s"] > LAG_BOUND_S
         rt_info = c["runtime"]  # the car's own account: scheduling and telemetry sender
         assert rt_info["scheduling"] and rt_info["telemetry_sent"] >= 3  # warm-up + data
+        if read_steal_s() is not None:  # measured over the car's loop (formation/host_steal.py)
+            assert 0.0 <= rt_info["host_steal_fraction"] <= 1.0
         assert not any(k.startswith("telemetry_lost") for k in rt_info)
 
 
