@@ -205,6 +205,9 @@ class PredecessorWatch:
 
 RECONNECT_GRACE_S = 2.0  # after a reconnection, how long tokens may take to be seen again, s
 DISCONNECTED_MAX_S = 30.0  # a process cut off from every router and peer this long gives up, s
+RESEND_BEFORE_S = 2.0  # chunks put this long before a loss was noticed are sent again, s
+FINAL_SETTLE_S = 5.0  # a final flush after a loss waits this long at most for the link, s
+KEEP_MAX = 1024  # items remembered at most (a car holds its rows while cut off: few are put)
 
 
 class BusLink:
@@ -215,34 +218,53 @@ class BusLink:
     launcher's death, and a recorder must not take it for its cars' crash. `settled()` is False
     while cut off and for ``RECONNECT_GRACE_S`` after the link returns (the liveliness history
     comes back as PUTs); `gave_up()` is True once cut off for ``DISCONNECTED_MAX_S``.
+
+    Resend after a loss: `keep` is called when an item (a telemetry chunk) has been *put* (by the
+    sender thread, ``TelemetrySender(on_sent=...)``), not when it was queued: a chunk queued
+    before the loss may be put during it. `take_resend` returns, once per loss, every item put
+    from ``RESEND_BEFORE_S`` before the loss was noticed (a dead router's TCP link is seen at the
+    next `connected` call, a hung one's when the lease expires, ~0.9 s) until now.
     """
 
-    def __init__(self, session: zenoh.Session, keep: int = 32) -> None:
+    def __init__(self, session: zenoh.Session, mono_fn: Callable[[], float] = time.monotonic
+                 ) -> None:
         self._info = session.info
+        self._mono = mono_fn
         self._down_since: float | None = None
         self._up_since = -math.inf
         self.losses = 0
-        self._recent: collections.deque[object] = collections.deque(maxlen=keep)
+        self._recent: collections.deque[tuple[float, object]] = collections.deque(maxlen=KEEP_MAX)
+        self._lock = threading.Lock()  # keep() runs on the sender thread
         self._resent_losses = 0
+        self._resend_from = math.inf  # put time from which the pending resend starts, s
 
     def keep(self, item: object) -> None:
-        """Remember one of the last `keep` items sent (telemetry chunks): those sent in the
-        moment before a loss was noticed may be lost with the link."""
-        self._recent.append(item)
+        """Remember an item that has just been put (thread-safe): those put shortly before a
+        loss, or during it, may be lost with the link."""
+        now = self._mono()
+        with self._lock:
+            r = self._recent
+            r.append((now, item))
+            if self.losses == self._resent_losses:  # no resend pending: forget the old ones
+                while r and now - r[0][0] > RESEND_BEFORE_S:
+                    r.popleft()
 
     def take_resend(self) -> list[object]:
         """After a loss (once per loss), the items to send again; empty otherwise."""
         if self.losses == self._resent_losses:
             return []
         self._resent_losses = self.losses
-        return list(self._recent)
+        since, self._resend_from = self._resend_from, math.inf
+        with self._lock:
+            return [item for t, item in self._recent if t >= since]
 
     def connected(self) -> bool:
         """True while a router or a peer is connected (updates the timestamps)."""
         up = bool(self._info.routers_zid()) or bool(self._info.peers_zid())
-        now = time.monotonic()
+        now = self._mono()
         if not up and self._down_since is None:
             self._down_since = now
+            self._resend_from = min(self._resend_from, now - RESEND_BEFORE_S)
             self.losses += 1
         elif up and self._down_since is not None:
             self._down_since, self._up_since = None, now
@@ -250,11 +272,18 @@ class BusLink:
 
     def settled(self) -> bool:
         """Connected, and not just reconnected."""
-        return self.connected() and time.monotonic() - self._up_since > RECONNECT_GRACE_S
+        return self.connected() and self._mono() - self._up_since > RECONNECT_GRACE_S
+
+    def wait_settled(self, timeout_s: float = FINAL_SETTLE_S, poll_s: float = 0.02) -> bool:
+        """After a loss, wait (at most timeout_s, s) until `settled`; True if it is. A final
+        flush waits: its chunks would be lost on a link that is down or whose routes are not
+        back yet. A link never lost returns at once (True)."""
+        if not self.losses:
+            return True
+        return wait_until(self.settled, timeout_s, poll_s)
 
     def gave_up(self) -> bool:
         """Cut off for longer than DISCONNECTED_MAX_S."""
         self.connected()
         return (self._down_since is not None
-                and time.monotonic() - self._down_since > DISCONNECTED_MAX_S)
-
+                and self._mono() - self._down_since > DISCONNECTED_MAX_S)

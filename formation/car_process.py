@@ -225,7 +225,8 @@ class CarProcess(RunMember):
             reliability=zenoh.Reliability.RELIABLE, encoding=encoding(TABLE_CHUNK),
         )
         # puts off the control thread (a blocked reliable put stalled the loop 6-30 ms)
-        self.sender = TelemetrySender(self.telemetry_pub.put, name=f"telemetry-{self.car_id}")
+        self.sender = TelemetrySender(self.telemetry_pub.put, name=f"telemetry-{self.car_id}",
+                                      on_sent=self.bus_link.keep)  # resent after a router loss
         self.pose_sub: PoseSubscriber | None = None
         follower = self.cfg.role == "follower"
         real = self.clock_mode == "real"
@@ -379,7 +380,6 @@ class CarProcess(RunMember):
             np.asarray(rows, dtype=float),
         )
         self.sender.submit(table, self.tables.seq[table], payload)
-        self.bus_link.keep((table, self.tables.seq[table], payload))
         self.tables.seq[table] += 1
 
     # ------------------------------------------------------------------ phases
@@ -483,6 +483,7 @@ class CarProcess(RunMember):
         self._pose_seq += 1
 
     def _finish(self) -> int:
+        self.bus_link.wait_settled()  # not into a lost link (bus/liveliness.py)
         self._flush(final=True)
         self.sender.close()  # every chunk put (or counted as lost) before the final report
         for _ in range(FINAL_REPORT_REPEATS):  # the recorder keeps the first it gets

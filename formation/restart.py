@@ -64,11 +64,13 @@ class StateFile:
     def __init__(self, path: str | Path) -> None:
         self.path = Path(path)
         self._fd = os.open(self.path, os.O_WRONLY | os.O_CREAT, 0o644)
+        self._buf = bytearray(_FMT.size)  # packed in place every tick: no allocation per tick
 
     def write(self, t_s: float, state: Iterable[float]) -> None:
         """Store (t, x, y, theta, v) (s, m, m, rad, m/s)."""
         x, y, th, v = state
-        os.pwrite(self._fd, _FMT.pack(t_s, x, y, th, v, t_s + x + y + th + v), 0)
+        _FMT.pack_into(self._buf, 0, t_s, x, y, th, v, t_s + x + y + th + v)
+        os.pwrite(self._fd, self._buf, 0)
 
     def close(self) -> None:
         """Close the file (idempotent)."""
@@ -127,15 +129,16 @@ def run_restarted(proc: Any, clock: Any) -> None:
     proc.epoch_unix_s = clock.epoch_unix_s
     t_died, x, y, th, _ = read_state(r.state_file)
     f = proc.sim.timing.control_rate_hz
-    t0 = math.floor(clock.now() * f) / f
+    proc.warm_up_telemetry()
+    applied = apply_rt_options(os.environ, len(proc.sim.cars), f,
+                               background=(proc.sender.native_id,))
+    proc.scheduling = ", ".join(applied)
+    k0 = math.ceil(clock.now() * f)  # the next control tick: the loop starts there, on time
+    t0 = k0 / f
     if not 0.0 <= t0 < proc.sim.timing.duration_s:
         raise ValueError(f"car {proc.car_id}: restart at t = {t0:.3f} s is outside the run")
     proc.car.restart_at(t0, x, y, th)
     logging.getLogger("formation.car").warning(
         "car %s: restart %d at t = %.3f s from (%.4f, %.4f, %.4f rad), the state at t = %.4f s",
         proc.car_id, r.number, t0, x, y, th, t_died)
-    proc.warm_up_telemetry()
-    applied = apply_rt_options(os.environ, len(proc.sim.cars), f,
-                               background=(proc.sender.native_id,))
-    proc.scheduling = ", ".join(applied)
-    run_realtime(proc, clock)
+    run_realtime(proc, clock, first_tick=k0)

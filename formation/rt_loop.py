@@ -369,8 +369,11 @@ def preroll_realtime(proc: RealtimeCarProcess, clock: RunClock) -> bool:
     return True
 
 
-def run_realtime(proc: RealtimeCarProcess, clock: RunClock) -> None:
-    """The control loop on the nominal grid (module docstring); rows into ``proc.tables``."""
+def run_realtime(proc: RealtimeCarProcess, clock: RunClock, first_tick: int = 0) -> None:
+    """The control loop on the nominal grid (module docstring); rows into ``proc.tables``.
+
+    ``first_tick``: k of the first tick (a restarted car starts at its t0, formation/restart.py).
+    """
     tm = proc.sim.timing
     f_ctrl = tm.control_rate_hz
     dt = 1.0 / f_ctrl
@@ -383,7 +386,8 @@ def run_realtime(proc: RealtimeCarProcess, clock: RunClock) -> None:
         proc.car.start(0.0)
     proc.state = "running"
     with GcPauses() as pauses:
-        _ticks(proc, clock, n_ticks, dt, tol, substeps, ticks_per_chunk, ticks_per_report)
+        _ticks(proc, clock, n_ticks, dt, tol, substeps, ticks_per_chunk, ticks_per_report,
+               first_tick)
     (log.warning if max(pauses.max_s) > GC_PAUSE_WARN_S else log.info)(
         "car %s: garbage collector pauses during the run (%d objects frozen): %s", proc.car_id,
         gc.get_freeze_count(), pauses.summary())
@@ -391,23 +395,24 @@ def run_realtime(proc: RealtimeCarProcess, clock: RunClock) -> None:
 
 def _ticks(
     proc: RealtimeCarProcess, clock: RunClock, n_ticks: int, dt: float, tol: float,
-    substeps: int, ticks_per_chunk: int, ticks_per_report: int,
+    substeps: int, ticks_per_chunk: int, ticks_per_report: int, first_tick: int = 0,
 ) -> None:
-    """The tick loop proper (see `run_realtime`)."""
+    """The tick loop proper (see `run_realtime`), from tick ``first_tick``."""
     tm = proc.sim.timing
     f_pub = tm.publish_rate_hz
     car = proc.car
     skewed = proc.clock_offset_s != 0.0 or proc.clock_drift_ppm != 0.0
     rate = 1.0 + proc.clock_drift_ppm * 1e-6  # car clock seconds per run-clock second
     offset = proc.clock_offset_s
-    next_pub = 0
+    pub_tol = PUB_TOL_S  # a local: the loop's every tick
+    next_pub = math.ceil(first_tick * dt * f_pub - pub_tol)  # the first publish instant due
     cars_rows, timing_rows = proc.tables.cars, proc.tables.timing
     # staggered: k + 1 + off is a multiple of the period at this car's flush / report ticks
     chunk_off = tick_offset(proc.flush_phase, ticks_per_chunk)
     report_off = tick_offset(proc.flush_phase, ticks_per_report)
     perf, now, stop = time.perf_counter, clock.now, proc.stop
     receive, publish = proc.receive, proc.publish_pose
-    k = -1
+    k = first_tick - 1
     while k + 1 < n_ticks:
         k += 1
         t_k = k * dt
@@ -427,7 +432,7 @@ def _ticks(
         receive(t_k, t_k if t_now - t_k <= tol else t_now)
         rec = car.tick(t_k, dt, substeps)
         t_applied = now()
-        if next_pub / f_pub <= t_k + PUB_TOL_S:
+        if next_pub / f_pub <= t_k + pub_tol:
             publish(t_k, rec.y_meas)
             next_pub = next_publish_index(t_k, f_pub)
         compute = perf() - c0

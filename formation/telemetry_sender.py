@@ -63,13 +63,17 @@ class TelemetrySender:
     put : the publisher's put (may block; may raise).
     name : thread name (diagnostics).
     capacity : chunks the queue holds before ``submit`` waits.
+    on_sent : called on the sender thread with ``(table, seq, payload)`` after each successful
+        put (``bus.liveliness.BusLink.keep``: the chunks to resend after a router loss).
     """
 
     def __init__(self, put: Callable[[bytes], object], name: str = "telemetry",
-                 capacity: int = QUEUE_CHUNKS) -> None:
+                 capacity: int = QUEUE_CHUNKS,
+                 on_sent: Callable[[tuple[str, int, bytes]], object] | None = None) -> None:
         if capacity < 1:
             raise ValueError(f"TelemetrySender: capacity must be >= 1, got {capacity}")
         self._put = put
+        self._on_sent = on_sent
         self._q: queue.Queue[object] = queue.Queue(maxsize=capacity)
         self.counters = SenderCounters()
         self._closed = False
@@ -154,6 +158,8 @@ class TelemetrySender:
             try:
                 self._put(payload)
                 c.sent += 1
+                if self._on_sent is not None:
+                    self._on_sent((table, seq, payload))
                 return
             except Exception as exc:  # noqa: BLE001 - counted, logged, never kills the thread
                 if attempt == PUT_ATTEMPTS:
