@@ -19,7 +19,8 @@ Tick (``agents/leader.py`` gives the ordering; the follower uses the same one):
 Divergence (``agents.config.DivergenceOptions``): before step 3 the car checks that its state
 is finite and its speed |v| within ``max_speed_mps``; after step 3, in mode track, that the
 measured error to the reference the law tracked this tick (``ControlOutput.ref_p``: follower
-p_{k-1}(t_k - T), or its catch-up shift after a stop; leader p*(t_k)) is within
+p_{k-1}(t_k - T), or its catch-up shift after a stop; leader p*(t_k), plus its catch-up
+offset after a restart) is within
 ``max_error_m`` (a stopped or stale follower is not judged on its error: it is meant to fall
 behind). A law that fails on a runaway estimate (ValueError) counts as diverged too. From then
 on (``diverged_at_s``, ``diverged_reason``) the controller is no longer called and the car
@@ -166,6 +167,7 @@ class Car:
         self._t_meas = math.nan
         self._y_meas = np.zeros(2)
         self._u_held = np.zeros(2)
+        self._rest_heading: float | None = None  # a restarted leader's heading (restart_at)
 
     # ------------------------------------------------------------------------- pre-roll
     def preroll_position(self, t_s: float) -> np.ndarray:
@@ -191,10 +193,9 @@ class Car:
     def restart_at(self, t0_s: float, x_m: float, y_m: float, theta_rad: float) -> None:
         """Start a restarted car's new computer at t0_s (s) instead of :meth:`start`: the car
         stands where its old computer died, (x_m, y_m, theta_rad), at speed 0. A follower engages
-        at rest and rejoins through the catch-up (``FollowerController.start_at_rest``); a leader
-        is refused (its law has no catch-up from rest)."""
-        if not isinstance(self.controller, FollowerController):
-            raise ValueError(f"Car {self.car_id!r}: only a follower can be restarted")
+        at rest and rejoins through the catch-up (``FollowerController.start_at_rest``); a
+        leader engages at its first tick, on that tick's measurement, with the catch-up onto its
+        own reference (``LeaderController.start_at_rest``)."""
         if self._t0 is not None:
             raise ValueError("Car.restart_at after start")
         if not all(map(math.isfinite, (t0_s, x_m, y_m, theta_rad))):
@@ -203,8 +204,11 @@ class Car:
                            self.cfg.limits)
         self._t0 = self._t = float(t0_s)
         self._t_meas = math.nan
-        self.controller.start_at_rest(float(t0_s), float(theta_rad))
-        self._engaged = True
+        if isinstance(self.controller, FollowerController):
+            self.controller.start_at_rest(float(t0_s), float(theta_rad))
+            self._engaged = True
+        else:  # the leader engages at its first tick (_control), on its measurement
+            self._rest_heading = float(theta_rad)
 
     @property
     def started(self) -> bool:
@@ -275,7 +279,11 @@ class Car:
         if out is None:  # coasting before the first sample (the plant was advanced)
             return self._last_record
         if out.mode == MODE_TRACK:  # the error envelope, on the reference the law tracked
-            e = math.hypot(float(y[0]) - float(out.ref_p[0]), float(y[1]) - float(out.ref_p[1]))
+            rx, ry = float(out.ref_p[0]), float(out.ref_p[1])
+            if self.is_leader:  # p* in the telemetry; the law tracks p* + its restart catch-up
+                dx, dy = self.controller.catchup_offset  # type: ignore[union-attr]
+                rx, ry = rx + dx, ry + dy
+            e = math.hypot(float(y[0]) - rx, float(y[1]) - ry)
             if not (e <= self._max_err):
                 self._declare(t_s, f"tracking error {e:.3g} m > {self._max_err:g} m")
                 return self._stop_tick(t_s, dt_s, substeps, state, y, ref_now)
@@ -293,7 +301,10 @@ class Car:
         if self.is_leader:
             ctl = self.controller
             if not self._engaged:
-                ctl.start(t_s, y)  # type: ignore[call-arg]
+                if self._rest_heading is None:
+                    ctl.start(t_s, y)  # type: ignore[call-arg]
+                else:  # restarted: the catch-up from rest onto p*
+                    ctl.start_at_rest(t_s, y, self._rest_heading)  # type: ignore[union-attr]
                 self._engaged = True
             out = ctl.step(t_s, dt_s, y)  # type: ignore[call-arg]
         else:

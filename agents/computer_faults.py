@@ -15,7 +15,8 @@ The in-process equivalent of the ``[[faults]]`` the launcher applies to real pro
   ~0.9 s; the stale policy has acted before that. Not modelled here.)
 - ``restart``: killed at at_s as above; at until_s a new ``Car`` (a new computer: fresh
   controller, empty history, publish sequence from 0, incarnation + 1) starts where the old one
-  died, at speed 0 (``Car.restart_at``), and rejoins through the catch-up. Its followers are told
+  died, at speed 0 (``Car.restart_at``), and rejoins through the catch-up (a follower onto its
+  predecessor's delayed path, the leader onto its own reference). Its followers are told
   it is back (``predecessor_alive(True)``) and receive the new incarnation's samples.
 
 Pure (no clock, no I/O).

@@ -228,7 +228,8 @@ class FollowerOptions:
         2.0, "lateral acceleration bound while stopping along the path (agents/outage.py)",
         unit="m/s^2", gt=0.0)
     catchup_accel_mps2: float = option(
-        2.0, "bound on the catch-up offset's acceleration after a loss (agents/outage.py)",
+        2.0, "bound on the catch-up offset's acceleration after a loss, and after a restart "
+        "(the leader's too: its [cars.follower] table; agents/outage.py)",
         unit="m/s^2", gt=0.0)
     feedforward: Literal["none", "reference_acceleration"] = option(
         "none", "\"reference_acceleration\": add p''_{k-1}(t - T) of the reconstruction fit to "

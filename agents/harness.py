@@ -157,8 +157,8 @@ def simulate(cfg: SimConfig, links: Mapping[tuple[str, str], Link] | None = None
             queues[(src, dst)] = incoming[dst] = LinkQueue()
     seqs = {car.car_id: 0 for car in cars}
     computers = Computers(faults, followers_of, lambda cid: Car(
-        next(c for c in cfg.cars if c.car_id == cid), None, sensor_rng(cfg, cid))) if faults \
-        else None
+        (c := next(c for c in cfg.cars if c.car_id == cid)),
+        reference if c.role == "leader" else None, sensor_rng(cfg, cid))) if faults else None
     incarnation = computers.incarnation if computers is not None else {}
 
     def publish(src: Car, t_src: float, y: np.ndarray) -> None:

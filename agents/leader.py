@@ -37,6 +37,13 @@ points backwards along the reference (v_M . p*' < 0), i.e. the speed the law ass
 reversal of the car; it is counted and flagged only (the plant's speed floor, ActuatorLimits
 ``v_min_mps``, is what keeps the car from reversing).
 
+Restart (``start_at_rest``, a ``[[faults]] kind = "restart"`` of the leader): the new computer
+finds the car standing still where the old one died, and p*(t) has moved on. The law tracks
+r_c = p* + D, the catch-up offset of ``agents/outage.py`` (the follower's, with the same bound
+``follower.catchup_accel_mps2``), started with D''(t0) so that r_c leaves forward along the
+car's heading; feed-forward p*'' + D''. The telemetry's reference columns stay p*(t); the
+divergence check adds ``catchup_offset``.
+
 Per-tick ordering (the follower uses the same one; a sampled-data model must reproduce it)
 -----------------------------------------------------------------------------------------
 At tick k, time t_k, with measurement y_k (of the position at t_k):
@@ -74,6 +81,7 @@ from agents.control_output import (
 from agents.flatness import guard_speed_xy, u_from_flat
 from agents.gains import controller_gains, observer_gains
 from agents.observer import GPIObserver
+from agents.outage import CatchUp, start_accel
 from agents.references import Reference
 
 
@@ -114,6 +122,11 @@ class LeaderController:
         self._t_prev: float | None = None
         self._y_prev = np.zeros(2)
         self._b_prev = np.zeros(2)
+        # Restart (start_at_rest): the catch-up onto p* with the follower's bound (one option)
+        self._catchup_accel = float(cfg.follower.catchup_accel_mps2)
+        self._catchup: CatchUp | None = None
+        self.catchup_offset = (0.0, 0.0)  # (Dx, Dy) the law added to p* at the last tick, m
+        self._fallback = (1.0, 0.0)  # direction of a v_M of exactly zero (guard_speed_xy)
 
     @property
     def started(self) -> bool:
@@ -142,6 +155,38 @@ class LeaderController:
             self.observer.reset(y, ref.dp)
         self._t0 = float(t_s)
         self._t_prev = None
+
+    def start_at_rest(self, t_s: float, y_meas: np.ndarray, heading_rad: float) -> None:
+        """Engage a restarted leader standing still at y_meas (m) with heading_rad (rad) at
+        t0 = t_s: its reference p* has moved on while its computer was down. The law tracks
+        r_c = p* + D, the catch-up of ``agents.outage.CatchUp`` with D(t0) = y - p*(t0),
+        D'(t0) = -p*'(t0) (the car is at rest), D''(t0) such that r_c''(t0) points forward
+        along the heading (``agents.outage.start_accel``: a car at rest can only leave that
+        way), |D''| <= ``follower.catchup_accel_mps2`` (the same bound as a follower's
+        catch-up); feed-forward p*'' + D''. The observer starts
+        at zero error on r_c (e1 = 0, e2 = 0, z = 0; on the position: y, 0), the clutch at t0;
+        a velocity of exactly zero builds M along the heading. After the catch-up, r_c = p*.
+        """
+        y = np.asarray(y_meas, dtype=np.float64)
+        if y.shape != (2,) or not np.all(np.isfinite(y)):
+            raise ValueError("LeaderController.start_at_rest: y_meas must be finite, shape (2,)")
+        if not (math.isfinite(t_s) and math.isfinite(heading_rad)):
+            raise ValueError("LeaderController.start_at_rest: t_s and heading must be finite")
+        ref = self.reference.evaluate(t_s)
+        self._catchup = CatchUp.plan(t_s, y - ref.p, -np.asarray(ref.dp), self._catchup_accel,
+                                     start_accel(heading_rad, ref.ddp, self._catchup_accel))
+        if self._on_error:
+            self.observer.reset(np.zeros(2), 0.0)
+        else:
+            self.observer.reset(y, 0.0)
+        self._fallback = (math.cos(heading_rad), math.sin(heading_rad))
+        self._t0 = float(t_s)
+        self._t_prev = None
+
+    @property
+    def catchup(self) -> CatchUp | None:
+        """The restart's catch-up while it lasts (None otherwise)."""
+        return self._catchup
 
     def step(self, t_s: float, dt_s: float, y_meas: np.ndarray) -> ControlOutput:
         """One control tick (see the module docstring for the ordering).
@@ -173,6 +218,16 @@ class LeaderController:
         px, py = float(ref.p[0]), float(ref.p[1])
         dpx, dpy = float(ref.dp[0]), float(ref.dp[1])
         ddpx, ddpy = float(ref.ddp[0]), float(ref.ddp[1])
+        cu = self._catchup
+        if cu is not None:  # a restart's catch-up: track r_c = p* + D (start_at_rest)
+            if cu.done(t_s):
+                self._catchup, self.catchup_offset = None, (0.0, 0.0)
+            else:
+                dx, dy, ddx, ddy = cu.offset(t_s)
+                fx, fy = cu.accel(t_s)
+                px, py, dpx, dpy = px + dx, py + dy, dpx + ddx, dpy + ddy
+                ddpx, ddpy = ddpx + fx, ddpy + fy
+                self.catchup_offset = (dx, dy)
         yx, yy = float(y[0]), float(y[1])
         e2x, e2y = float(e2[0]), float(e2[1])
         if self._on_error:  # v_hat = e2_hat + p*'
@@ -190,7 +245,7 @@ class LeaderController:
             raise ValueError("LeaderController.step: non-finite velocity estimate")
         s_acted = s < self._s_min
         if s_acted:  # guard_speed: raise |v_M| to s_min keeping its direction
-            vgx, vgy = guard_speed_xy(vmx, vmy, s, self._s_min)
+            vgx, vgy = guard_speed_xy(vmx, vmy, s, self._s_min, self._fallback)
             s = math.hypot(vgx, vgy)
         else:
             vgx, vgy = vmx, vmy

@@ -41,12 +41,19 @@ Catch-up (``CatchUp``), started when the reference is fresh again
     (found by bisection over a grid of the quintic's basis; at least ``CATCHUP_MIN_S``), so the
     car's flat acceleration is r'' + D'' plus small feedback: bounded by the predecessor's own
     acceleration plus ``catchup_accel_mps2``. After t0 + duration the law tracks r itself.
+
+    The leader uses the same catch-up after a restart (``agents/leader.py``
+    ``start_at_rest``): r = p*(t), its own reference, which has moved on while its computer was
+    down; the car stands still at t0 (D'(t0) = -p*'(t0)), and the law's feed-forward is
+    p*'' + D'' (``CatchUp.accel``). The bound is the same option, ``catchup_accel_mps2``. A car
+    at rest can only leave along its heading, so this catch-up also sets D''(t0) (a third basis
+    function, ``start_accel``): r_c''(t0) points forward along the heading.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -55,18 +62,29 @@ CURVATURE_TAU_S = 0.05  # low-pass time constant of the curvature estimate kept 
 CATCHUP_MIN_S = 0.5  # shortest catch-up, s
 CATCHUP_MAX_S = 60.0  # longest catch-up, s (reached only for offsets of hundreds of metres)
 _GRID = np.linspace(0.0, 1.0, 65)
+START_ACCEL_FRAC = 0.25  # a restart from rest: forward acceleration, x the bound (at most), 1
+START_BOUND_FRAC = 0.9  # ... with |D''(t0)| within this share of the bound, 1
+
+
+def _quintic_dd(tau):  # type: ignore[no-untyped-def]  (float or np.ndarray)
+    """(h0'', h1'', h2'') of the quintic basis (:func:`_quintic`) at tau (derivatives in tau)."""
+    return (-60.0 * tau + 180.0 * tau**2 - 120.0 * tau**3,
+            -36.0 * tau + 96.0 * tau**2 - 60.0 * tau**3,
+            1.0 - 9.0 * tau + 18.0 * tau**2 - 10.0 * tau**3)
+
+
 # Quintic Hermite basis on tau in [0, 1] with end values 0: second derivatives of
-# h0 (value 1 at 0) and h1 (slope 1 at 0), per unit duration.
-_H0_DD = -60.0 * _GRID + 180.0 * _GRID**2 - 120.0 * _GRID**3
-_H1_DD = -36.0 * _GRID + 96.0 * _GRID**2 - 60.0 * _GRID**3
+# h0 (value 1 at 0), h1 (slope 1 at 0) and h2 (second derivative 1 at 0), per unit duration.
+_H0_DD, _H1_DD, _H2_DD = _quintic_dd(_GRID)
 
 
-def _quintic(tau: float) -> tuple[float, float, float, float]:
-    """(h0, h0', h1, h1') of the quintic basis at tau in [0, 1] (derivatives in tau).
+def _quintic(tau: float) -> tuple[float, float, float, float, float, float]:
+    """(h0, h0', h1, h1', h2, h2') of the quintic basis at tau in [0, 1] (derivatives in tau).
 
     h0 = 1 - 10 tau^3 + 15 tau^4 - 6 tau^5 (value 1 -> 0), h1 = tau - 6 tau^3 + 8 tau^4 - 3 tau^5
-    (slope 1 -> 0); both have zero second derivative at tau = 0 and zero value, slope and second
-    derivative at tau = 1.
+    (slope 1 -> 0), h2 = (tau^2 - 3 tau^3 + 3 tau^4 - tau^5) / 2 (second derivative 1 -> 0);
+    h0 and h1 have zero second derivative at tau = 0, h2 zero value and slope; all three have
+    zero value, slope and second derivative at tau = 1.
     """
     t2 = tau * tau
     t3 = t2 * tau
@@ -74,10 +92,13 @@ def _quintic(tau: float) -> tuple[float, float, float, float]:
     dh0 = -30.0 * t2 + 60.0 * t3 - 30.0 * t2 * t2
     h1 = tau - 6.0 * t3 + 8.0 * t3 * tau - 3.0 * t3 * t2
     dh1 = 1.0 - 18.0 * t2 + 32.0 * t3 - 15.0 * t2 * t2
-    return h0, dh0, h1, dh1
+    h2 = 0.5 * (t2 - 3.0 * t3 + 3.0 * t3 * tau - t3 * t2)
+    dh2 = tau - 4.5 * t2 + 6.0 * t3 - 2.5 * t2 * t2
+    return h0, dh0, h1, dh1, h2, dh2
 
 
-def catchup_duration(d0: np.ndarray, dd0: np.ndarray, accel_max_mps2: float) -> float:
+def catchup_duration(d0: np.ndarray, dd0: np.ndarray, accel_max_mps2: float,
+                     ddd0: np.ndarray | None = None) -> float:
     """Shortest duration (s) of the catch-up quintic with max_t |D''(t)| <= accel_max_mps2.
 
     Parameters
@@ -88,27 +109,33 @@ def catchup_duration(d0: np.ndarray, dd0: np.ndarray, accel_max_mps2: float) -> 
         Initial offset rate v_car - r'(t0), m/s.
     accel_max_mps2 : float
         Bound on |D''|, m/s^2 (> 0).
+    ddd0 : np.ndarray, shape (2,), or None
+        Initial offset acceleration D''(t0), m/s^2 (None: 0, the follower's catch-up); it must
+        be within the bound itself, or no duration is.
 
     Returns
     -------
     float
-        In [CATCHUP_MIN_S, CATCHUP_MAX_S]; the bound holds on the 65-point grid of the quintic.
+        In [CATCHUP_MIN_S, CATCHUP_MAX_S]; the bound holds on the 65-point grid of the quintic
+        (with ddd0 = 0 the peak decreases with the duration and this is the shortest; with a
+        ddd0 it is the bisection's feasible end). CATCHUP_MAX_S if nothing shorter holds.
     """
     if not (accel_max_mps2 > 0.0 and math.isfinite(accel_max_mps2)):
         raise ValueError(f"catchup_duration: accel_max_mps2 must be > 0, got {accel_max_mps2!r}")
     d0 = np.asarray(d0, dtype=np.float64)
     dd0 = np.asarray(dd0, dtype=np.float64)
+    a0 = np.zeros(2) if ddd0 is None else np.asarray(ddd0, dtype=np.float64)
 
     def peak(dur: float) -> float:
-        ddx = d0[0] * _H0_DD / dur**2 + dd0[0] * _H1_DD / dur
-        ddy = d0[1] * _H0_DD / dur**2 + dd0[1] * _H1_DD / dur
+        ddx = d0[0] * _H0_DD / dur**2 + dd0[0] * _H1_DD / dur + a0[0] * _H2_DD
+        ddy = d0[1] * _H0_DD / dur**2 + dd0[1] * _H1_DD / dur + a0[1] * _H2_DD
         return float(np.max(np.hypot(ddx, ddy)))
 
     if peak(CATCHUP_MIN_S) <= accel_max_mps2:
         return CATCHUP_MIN_S
     if peak(CATCHUP_MAX_S) > accel_max_mps2:
         return CATCHUP_MAX_S
-    lo, hi = CATCHUP_MIN_S, CATCHUP_MAX_S  # peak(dur) decreases with dur (1/dur, 1/dur^2 terms)
+    lo, hi = CATCHUP_MIN_S, CATCHUP_MAX_S  # hi stays feasible (see Returns)
     for _ in range(40):
         mid = 0.5 * (lo + hi)
         if peak(mid) > accel_max_mps2:
@@ -116,6 +143,31 @@ def catchup_duration(d0: np.ndarray, dd0: np.ndarray, accel_max_mps2: float) -> 
         else:
             hi = mid
     return hi
+
+
+def start_accel(heading_rad: float, ref_accel: np.ndarray, accel_max_mps2: float) -> np.ndarray:
+    """D''(t0) for a catch-up that starts a car from rest (a restarted leader), m/s^2.
+
+    Standing still, the car can only move along its heading d, so the shifted reference should
+    leave along d: r_c''(t0) = r''(t0) + D''(t0) = a0 d with a0 > 0 (r_c'(t0) = 0, so the
+    direction of r_c' just after t0 is that of r_c''(t0): the law's M is then built along the
+    heading, and the car accelerates forward, not backwards). a0 is START_ACCEL_FRAC x the
+    bound, or less where needed to keep |D''(t0)| <= START_BOUND_FRAC x the bound (the rest of
+    the bound is left to the offset's decay). When no a0 > 0 fits (a reference acceleration
+    against the heading close to the bound), a0 = 0 and D''(t0) = -r''(t0), scaled into the
+    bound if |r''(t0)| exceeds it: the start then has a backward push of the excess (never on
+    the paper's reference: |r''| <= 1.6 m/s^2 against the default bound 2 m/s^2).
+    """
+    d = np.array((math.cos(heading_rad), math.sin(heading_rad)))
+    r2 = np.asarray(ref_accel, dtype=np.float64)
+    cap = START_BOUND_FRAC * float(accel_max_mps2)
+    along = float(r2 @ d)
+    perp2 = max(0.0, float(r2 @ r2) - along * along)
+    a0_max = along + math.sqrt(cap * cap - perp2) if perp2 <= cap * cap else -math.inf
+    if a0_max > 0.0:
+        return min(START_ACCEL_FRAC * float(accel_max_mps2), a0_max) * d - r2
+    n = float(np.hypot(*r2))
+    return -r2 * (min(1.0, float(accel_max_mps2) / n) if n > 0.0 else 0.0)
 
 
 @dataclass(slots=True)
@@ -132,19 +184,25 @@ class CatchUp:
         D'(t0), m/s.
     duration_s : float
         Length of the catch-up, s.
+    ddd0 : np.ndarray, shape (2,)
+        D''(t0), m/s^2 (zero for a follower's catch-up; ``start_accel`` for a restart).
     """
 
     t0_s: float
     d0: np.ndarray
     dd0: np.ndarray
     duration_s: float
+    ddd0: np.ndarray = field(default_factory=lambda: np.zeros(2))
 
     @classmethod
-    def plan(cls, t0_s: float, d0: np.ndarray, dd0: np.ndarray, accel_max_mps2: float) -> CatchUp:
-        """The catch-up from offset d0 (m) and offset rate dd0 (m/s) with |D''| bounded."""
+    def plan(cls, t0_s: float, d0: np.ndarray, dd0: np.ndarray, accel_max_mps2: float,
+             ddd0: np.ndarray | None = None) -> CatchUp:
+        """The catch-up from offset d0 (m), offset rate dd0 (m/s) and offset acceleration ddd0
+        (m/s^2, default 0) with |D''| bounded."""
         d0 = np.array(d0, dtype=np.float64)
         dd0 = np.array(dd0, dtype=np.float64)
-        return cls(float(t0_s), d0, dd0, catchup_duration(d0, dd0, accel_max_mps2))
+        a0 = np.zeros(2) if ddd0 is None else np.array(ddd0, dtype=np.float64)
+        return cls(float(t0_s), d0, dd0, catchup_duration(d0, dd0, accel_max_mps2, a0), a0)
 
     def done(self, t_s: float) -> bool:
         """True once t_s is at or past the end of the catch-up."""
@@ -157,11 +215,28 @@ class CatchUp:
         if tau >= 1.0:
             return 0.0, 0.0, 0.0, 0.0
         tau = max(tau, 0.0)
-        h0, dh0, h1, dh1 = _quintic(tau)
+        h0, dh0, h1, dh1, h2, dh2 = _quintic(tau)
         d0x, d0y = self.d0.tolist()
         v0x, v0y = self.dd0.tolist()
-        return (d0x * h0 + v0x * dur * h1, d0y * h0 + v0y * dur * h1,
-                d0x * dh0 / dur + v0x * dh1, d0y * dh0 / dur + v0y * dh1)
+        a0x, a0y = self.ddd0.tolist()
+        d2 = dur * dur
+        return (d0x * h0 + v0x * dur * h1 + a0x * d2 * h2,
+                d0y * h0 + v0y * dur * h1 + a0y * d2 * h2,
+                d0x * dh0 / dur + v0x * dh1 + a0x * dur * dh2,
+                d0y * dh0 / dur + v0y * dh1 + a0y * dur * dh2)
+
+    def accel(self, t_s: float) -> tuple[float, float]:
+        """(Dx'', Dy'') at t_s, m/s^2 (zero after the end; |D''| <= the planned bound)."""
+        dur = self.duration_s
+        tau = (t_s - self.t0_s) / dur
+        if tau >= 1.0:
+            return 0.0, 0.0
+        h0, h1, h2 = _quintic_dd(max(tau, 0.0))
+        d2 = dur * dur
+        return (float(self.d0[0]) * h0 / d2 + float(self.dd0[0]) * h1 / dur
+                + float(self.ddd0[0]) * h2,
+                float(self.d0[1]) * h0 / d2 + float(self.dd0[1]) * h1 / dur
+                + float(self.ddd0[1]) * h2)
 
 
 class SafeStop:

@@ -25,8 +25,10 @@ What each kind means, and who applies it:
   input (zero-order hold) before it measures and controls again (its timing table counts the
   missed deadlines). Its followers notice through the stale policy.
 - ``restart``: SIGKILL at at_s; at until_s a new process of the car starts where the old one
-  died, at speed 0, with a new incarnation, and rejoins (followers only; the leader's law has no
-  catch-up from rest: refused).
+  died, at speed 0, with a new incarnation, and rejoins: a follower through its catch-up once
+  its reference is fresh, the leader through the same catch-up onto its own reference p*(t)
+  (``agents/leader.py`` ``start_at_rest``). The followers of a restarted car rest when its
+  token vanishes and reacquire the new incarnation.
 
 A killed predecessor is noticed by its followers from its liveliness token (``bus.liveliness.
 PredecessorWatch``): they rest at once instead of waiting for the stale timeout.
@@ -156,19 +158,6 @@ def with_partitions(impairments: Mapping[tuple[str, str], Any],
 def killed_cars(faults: Iterable[FaultSection]) -> frozenset[str]:
     """Cars whose process a declared fault kills (no final report is expected from them)."""
     return frozenset(f.car for f in faults if f.kind in ("kill", "restart"))
-
-
-def unsupported(faults: Iterable[FaultSection], inprocess: bool,
-                leader: str | None = None) -> list[str]:
-    """Human-readable reasons why a run cannot apply these faults (empty: it can). Every kind
-    applies in both modes; a restart of the leader is refused (its law has no catch-up from
-    rest: ``agents.car.Car.restart_at``)."""
-    out = []
-    for i, f in enumerate(faults):
-        if f.kind == "restart" and f.car == leader:
-            out.append(f"faults[{i}].car: a restart of the leader {f.car!r} is not supported "
-                       "(it has no catch-up from rest); restart a follower, or kill the leader")
-    return out
 
 
 def computer_faults(faults: Iterable[FaultSection]) -> list[Any]:

@@ -47,7 +47,7 @@ from bus.session import (
     undeclare_quietly,
 )
 from formation.car_process import ENV_RUN_ID, LAUNCHER_ID
-from formation.faults import FaultClock, FaultRunner, unsupported
+from formation.faults import FaultClock, FaultRunner
 from formation.realtime import check_realtime
 from formation.recorder import EXIT_INCOMPLETE
 from formation.rundir import RunDirectory, default_run_path, read_json, write_json
@@ -451,11 +451,6 @@ def cli_run(args: argparse.Namespace) -> int:
         print(exc, file=sys.stderr)
         return 2
     out = Path(args.out) if args.out else default_run_path(scenario.name)
-    bad_faults = unsupported(scenario.faults, bool(args.inprocess),  # formation/faults.py
-                             leader=scenario.chain_order()[0])
-    if bad_faults:
-        print("\n".join(f"{path}: {m}" for m in bad_faults), file=sys.stderr)
-        return 2
     from formation.recording import live_option
 
     if (rc := live_option(args)) is not None:

@@ -47,8 +47,9 @@ cars.<id>:  (a car without telemetry rows gets rows = 0 and null everywhere else
     chain_position       k, the car's depth in the chain (leader 0)
     history_outcomes     reference-history insert outcomes (followers), null if not given
     recoveries           followers: one entry per loss of the predecessor, {lost_s, returned_s,
-                         detected_s, resumed_s, time_to_1mm_s, max_error_m}
-                         (formation/recoveries.py); null for the leader
+                         detected_s, resumed_s, time_to_1mm_s, max_error_m}; the leader: one
+                         per outage of its own computer (restart, pause), same fields
+                         (formation/recoveries.py)
     final_speed_mps      speed of the last telemetry row, m/s
     loop                 per car loop:
         control_rate_hz         achieved: (ticks - 1) / (t_last - t_first) (timing table if

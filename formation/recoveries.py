@@ -1,4 +1,4 @@
-"""Loss and recovery events of each follower, and every car's final speed (``metrics.json``).
+"""Loss and recovery events of each car, and every car's final speed (``metrics.json``).
 
 Ground truth of a loss comes from the receive side: the follower's link table (one row per
 sample of its predecessor that reached its subscription, with ``t_source_s`` and ``dropped``).
@@ -17,6 +17,19 @@ restarted predecessor, a lost router). Per event (times in s, run clock):
   run); 0 if it never reached 1 mm after the return; null if it never came back below 1 mm or
   the predecessor never returned;
 - ``max_error_m``: the largest local error from ``lost_s`` to the end of the event's window.
+
+The leader has no predecessor; its loss events are the outages of its own computer: a gap
+longer than ``LOSS_GAP_S`` in its own telemetry (killed and restarted, or paused). Per event:
+
+- ``lost_s``: its last tick before the gap (the old computer's last row);
+- ``returned_s``, ``detected_s``, ``resumed_s``: its first tick after the gap. The new (or
+  thawed) computer knows at once that it starts again, and it tracks from that tick: its
+  reference p*(t) shifted by the restart's catch-up (``agents/leader.py`` ``start_at_rest``);
+- ``time_to_1mm_s``: from ``returned_s`` until |p_L(t) - p*(t)| stays below 1 mm, as above
+  (p* unshifted: the telemetry's reference columns);
+- ``max_error_m``: the largest |p_L - p*| from ``lost_s`` to the end of the event's window.
+
+A leader killed for good has no entry (its telemetry just ends there).
 
 ``final_speed_mps``: the speed of the car's last telemetry row (every car), m/s.
 ``loss_intervals(metrics, car)`` gives the [lost_s, end] intervals the time plot shades.
@@ -77,28 +90,54 @@ def recovery_events(tel: Table, error_m: np.ndarray, link: Table | None) -> list
             resumed = _first(t, (t > detected) & (t <= win_end) & (mode == 0))
         in_win = (t >= lost) & (t <= win_end) & np.isfinite(e)
         max_err = float(np.max(e[in_win])) if np.any(in_win) else None
-        t_1mm = None
-        if back is not None:
-            after = (t >= back) & (t <= win_end) & np.isfinite(e)
-            if np.any(after):
-                above = np.nonzero(after & (e >= ERROR_BOUND_M))[0]
-                if above.size == 0:
-                    t_1mm = 0.0
-                elif above[-1] + 1 < t.size and t[above[-1] + 1] <= win_end:
-                    t_1mm = float(t[above[-1] + 1] - back)
+        t_1mm = None if back is None else _time_to_bound(t, e, back, win_end)
         out.append({"lost_s": lost, "returned_s": back, "detected_s": detected,
                     "resumed_s": resumed, "time_to_1mm_s": t_1mm, "max_error_m": max_err})
     return out
 
 
+def _time_to_bound(t: np.ndarray, e: np.ndarray, back: float, win_end: float) -> float | None:
+    """From `back` until e stays below ERROR_BOUND_M to win_end, s (module docstring)."""
+    after = (t >= back) & (t <= win_end) & np.isfinite(e)
+    if not np.any(after):
+        return None
+    above = np.nonzero(after & (e >= ERROR_BOUND_M))[0]
+    if above.size == 0:
+        return 0.0
+    if above[-1] + 1 < t.size and t[above[-1] + 1] <= win_end:
+        return float(t[above[-1] + 1] - back)
+    return None
+
+
+def leader_outages(tel: Table, error_m: np.ndarray) -> list[dict[str, Any]]:
+    """The outages of the leader's own computer (module docstring), from its telemetry
+    (``t_s``) and its error series |p_L - p*| on it, m."""
+    t = np.asarray(tel["t_s"], dtype=np.float64)
+    e = np.asarray(error_m, dtype=np.float64)
+    if t.size < 2:
+        return []
+    gaps = np.nonzero(np.diff(t) > LOSS_GAP_S)[0]
+    out: list[dict[str, Any]] = []
+    for k, i in enumerate(gaps):
+        lost, back = float(t[i]), float(t[i + 1])
+        win_end = float(t[gaps[k + 1]]) if k + 1 < gaps.size else float(t[-1])
+        in_win = (t >= lost) & (t <= win_end) & np.isfinite(e)
+        out.append({"lost_s": lost, "returned_s": back, "detected_s": back, "resumed_s": back,
+                    "time_to_1mm_s": _time_to_bound(t, e, back, win_end),
+                    "max_error_m": float(np.max(e[in_win])) if np.any(in_win) else None})
+    return out
+
+
 def recovery_metrics(tel: Table, error_m: np.ndarray | None, link: Table | None,
                      follower: bool) -> dict[str, Any]:
-    """``{"recoveries": [...] or None (leader), "final_speed_mps": float or None}``."""
+    """``{"recoveries": [...] (None without an error series), "final_speed_mps": float or
+    None}``; a follower's losses of its predecessor, the leader's outages of its computer."""
     v = np.asarray(tel["v_mps"], dtype=np.float64) if "v_mps" in tel else np.zeros(0)
     final = float(v[-1]) if v.size else None
-    if not follower or error_m is None:
+    if error_m is None:
         return {"recoveries": None, "final_speed_mps": final}
-    return {"recoveries": recovery_events(tel, error_m, link), "final_speed_mps": final}
+    events = recovery_events(tel, error_m, link) if follower else leader_outages(tel, error_m)
+    return {"recoveries": events, "final_speed_mps": final}
 
 
 def loss_intervals(car_metrics: Mapping[str, Any], t_end_s: float) -> list[tuple[float, float]]:

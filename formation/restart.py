@@ -15,8 +15,10 @@ the next control tick, and runs the ordinary real-time loop from there. It publi
 incarnation (``bus.messages.new_incarnation``), so its followers accept its samples while the old
 incarnation's history is set aside (``agents.delayed_reference``), and numbers its telemetry
 chunks from ``N * RESTART_SEQ_BASE`` (the recorder counts gaps per process:
-``chunk_gaps``). It rejoins through the follower's catch-up from rest once its reference is
-fresh (T after its first received sample).
+``chunk_gaps``). A follower rejoins through its catch-up from rest once its reference is
+fresh (T after its first received sample); the leader at its first tick, through the same
+catch-up onto its own reference p*(t) (``agents/leader.py`` ``start_at_rest``). The loop starts
+at the first control tick after start-up (``run_realtime(first_tick=...)``), on time.
 
 Why not the recorder's telemetry: rows leave a car in 0.1 s chunks, so the last 0.1-0.2 s before
 a kill never reach it (20-40 cm at 2 m/s), and a car on another machine may not reach it at all.

@@ -9,9 +9,7 @@ import json
 import tomllib
 
 import numpy as np
-import pytest
 
-from formation.faults import unsupported
 from formation.inprocess import run_inprocess
 from formation.rundir import read_table
 from formation.scenario import parse_scenario
@@ -115,19 +113,3 @@ def test_follower_restarted_in_one_process_rejoins(tmp_path):
     assert t_1mm is not None and 0.0 < t_1mm <= 12.0
     assert t2_1mm is not None and t2_1mm <= 14.0
     assert float(e2[-1]) < 1e-3 and float(e1[-1]) < 1e-3
-
-
-def test_restart_of_the_leader_is_refused():
-    text = PAPER + '\n[[faults]]\ncar = "L"\nkind = "restart"\nat_s = 5.0\nuntil_s = 6.0\n'
-    scn = parse_scenario(tomllib.loads(text), "r.toml")
-    (msg,) = unsupported(scn.faults, inprocess=True, leader="L")
-    assert msg.startswith("faults[0].car: a restart of the leader 'L' is not supported")
-    assert unsupported(scn.faults, inprocess=True, leader="F1") == []
-
-
-@pytest.mark.parametrize("kind", ["kill", "pause"])
-def test_computer_faults_of_the_leader_no_longer_refused_inprocess(kind):
-    until = "" if kind == "kill" else "until_s = 6.0\n"
-    text = PAPER + f'\n[[faults]]\ncar = "L"\nkind = "{kind}"\nat_s = 5.0\n{until}'
-    scn = parse_scenario(tomllib.loads(text), "r.toml")
-    assert unsupported(scn.faults, inprocess=True, leader="L") == []

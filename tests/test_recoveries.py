@@ -20,7 +20,7 @@ def test_recoveries_of_a_3s_outage(tmp_path):
     run.write_scenario(text="# test\n")
     metrics = write_result(run, res)
     f1 = metrics["cars"]["F1"]
-    assert metrics["cars"]["L"]["recoveries"] is None
+    assert metrics["cars"]["L"]["recoveries"] == []  # its computer never stopped
     rec = f1["recoveries"]
     print(f"\nrecoveries {rec}, final speed {f1['final_speed_mps']}")
     assert len(rec) == 1
