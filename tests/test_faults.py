@@ -235,7 +235,9 @@ def test_follower_restarted_distributed_rejoins(tmp_path):
     assert t2[j] - t_kill <= 0.1  # F2 noticed F1's token vanish
     assert np.any(src >= t_restart)  # the new incarnation's samples reached F2 ...
     assert e2[-1] < 1e-3  # ... and F2 tracks it again
-    assert float(F1["v_mps"].min()) >= 0.0 and float(F2["v_mps"][t2 >= 19.0].min()) >= 0.0
+    # no reversal; round-off allowed: resuming from exactly 0 m/s, one run gave a = -5e-16
+    # m/s^2 at the first catch-up tick (a_vec = 0 up to round-off there), v = -5e-19 m/s
+    assert float(F1["v_mps"].min()) >= -1e-12 and float(F2["v_mps"][t2 >= 19.0].min()) >= 0.0
 
 
 def _free_port() -> int:
