@@ -231,6 +231,10 @@ class FollowerOptions:
         2.0, "bound on the catch-up offset's acceleration after a loss, and after a restart "
         "(the leader's too: its [cars.follower] table; agents/outage.py)",
         unit="m/s^2", gt=0.0)
+    catchup_speed_mps: float = option(
+        3.0, "bound on the catch-up offset's speed |D'| (or its speed at the resume, if larger): "
+        "the car's speed stays within its reference's plus this (agents/outage.py)",
+        unit="m/s", gt=0.0)
     feedforward: Literal["none", "reference_acceleration"] = option(
         "none", "\"reference_acceleration\": add p''_{k-1}(t - T) of the reconstruction fit to "
         "eq. (22) (scenarios/chain20.toml); \"none\": the paper's law")

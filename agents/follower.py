@@ -156,6 +156,7 @@ class FollowerController:
         self._timeout = float(cfg.reconstruction.stale_timeout_s)
         self._stop = SafeStop(opts.rest_decel_mps2, opts.rest_lat_accel_mps2)
         self._catchup_accel = float(opts.catchup_accel_mps2)
+        self._catchup_speed = float(opts.catchup_speed_mps)
         self._catchup: CatchUp | None = None
         self._v_own = (0.0, 0.0)  # the law's own-velocity estimate e2_hat + r' (last tick), m/s
         self._s_fresh = math.inf  # |v_own| at the last fresh tick: the stop's speed cap, m/s
@@ -389,7 +390,8 @@ class FollowerController:
         self._stop.leave()
         d0 = y - ref.p
         dd0 = np.array((vx, vy)) - ref.dp
-        self._catchup = CatchUp.plan(t_s, d0, dd0, self._catchup_accel)
+        self._catchup = CatchUp.plan(t_s, d0, dd0, self._catchup_accel,
+                                     speed_max_mps=self._catchup_speed)
         self.observer.reset(np.zeros(2), np.zeros(2))  # e = y - (r + D) = 0, e2 = 0, z = 0
         self._tc = float(t_s)
         self.guards.resumes += 1

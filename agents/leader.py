@@ -124,6 +124,7 @@ class LeaderController:
         self._b_prev = np.zeros(2)
         # Restart (start_at_rest): the catch-up onto p* with the follower's bound (one option)
         self._catchup_accel = float(cfg.follower.catchup_accel_mps2)
+        self._catchup_speed = float(cfg.follower.catchup_speed_mps)
         self._catchup: CatchUp | None = None
         self.catchup_offset = (0.0, 0.0)  # (Dx, Dy) the law added to p* at the last tick, m
         self._fallback = (1.0, 0.0)  # direction of a v_M of exactly zero (guard_speed_xy)
@@ -162,8 +163,8 @@ class LeaderController:
         r_c = p* + D, the catch-up of ``agents.outage.CatchUp`` with D(t0) = y - p*(t0),
         D'(t0) = -p*'(t0) (the car is at rest), D''(t0) such that r_c''(t0) points forward
         along the heading (``agents.outage.start_accel``: a car at rest can only leave that
-        way), |D''| <= ``follower.catchup_accel_mps2`` (the same bound as a follower's
-        catch-up); feed-forward p*'' + D''. The observer starts
+        way), |D''| <= ``follower.catchup_accel_mps2`` and |D'| <= ``follower.catchup_speed_mps``
+        (the same bounds as a follower's catch-up); feed-forward p*'' + D''. The observer starts
         at zero error on r_c (e1 = 0, e2 = 0, z = 0; on the position: y, 0), the clutch at t0;
         a velocity of exactly zero builds M along the heading. After the catch-up, r_c = p*.
         """
@@ -174,7 +175,8 @@ class LeaderController:
             raise ValueError("LeaderController.start_at_rest: t_s and heading must be finite")
         ref = self.reference.evaluate(t_s)
         self._catchup = CatchUp.plan(t_s, y - ref.p, -np.asarray(ref.dp), self._catchup_accel,
-                                     start_accel(heading_rad, ref.ddp, self._catchup_accel))
+                                     start_accel(heading_rad, ref.ddp, self._catchup_accel),
+                                     speed_max_mps=self._catchup_speed)
         if self._on_error:
             self.observer.reset(np.zeros(2), 0.0)
         else:

@@ -38,9 +38,11 @@ Catch-up (``CatchUp``), started when the reference is fresh again
     t0 + duration. At t0 the shifted reference sits exactly on the car (position and velocity),
     so the observer is re-initialised there with zero error (e1 = y - r_c, e2 = 0, z = 0). The
     duration is the shortest that keeps the offset's acceleration |D''| <= catchup_accel_mps2
-    (found by bisection over a grid of the quintic's basis; at least ``CATCHUP_MIN_S``), so the
-    car's flat acceleration is r'' + D'' plus small feedback: bounded by the predecessor's own
-    acceleration plus ``catchup_accel_mps2``. After t0 + duration the law tracks r itself.
+    and its speed |D'| <= catchup_speed_mps (or |D'(t0)| if larger; see ``catchup_duration``),
+    at least ``CATCHUP_MIN_S``; so the car's flat acceleration is r'' + D'' plus small feedback,
+    bounded by the predecessor's own acceleration plus ``catchup_accel_mps2``, and its speed by
+    the predecessor's plus ``catchup_speed_mps``: an outage of any length gives a longer
+    catch-up, not a faster one. After t0 + duration the law tracks r itself.
 
     The leader uses the same catch-up after a restart (``agents/leader.py``
     ``start_at_rest``): r = p*(t), its own reference, which has moved on while its computer was
@@ -89,17 +91,44 @@ def _quintic(tau: float) -> tuple[float, float, float, float, float, float]:
     t2 = tau * tau
     t3 = t2 * tau
     h0 = 1.0 - 10.0 * t3 + 15.0 * t3 * tau - 6.0 * t3 * t2
-    dh0 = -30.0 * t2 + 60.0 * t3 - 30.0 * t2 * t2
     h1 = tau - 6.0 * t3 + 8.0 * t3 * tau - 3.0 * t3 * t2
-    dh1 = 1.0 - 18.0 * t2 + 32.0 * t3 - 15.0 * t2 * t2
     h2 = 0.5 * (t2 - 3.0 * t3 + 3.0 * t3 * tau - t3 * t2)
-    dh2 = tau - 4.5 * t2 + 6.0 * t3 - 2.5 * t2 * t2
+    dh0, dh1, dh2 = _quintic_d(tau)
     return h0, dh0, h1, dh1, h2, dh2
 
 
+def _quintic_d(tau):  # type: ignore[no-untyped-def]  (float or np.ndarray)
+    """(h0', h1', h2') of the quintic basis (:func:`_quintic`) at tau (derivatives in tau)."""
+    t2 = tau * tau
+    t3 = t2 * tau
+    return (-30.0 * t2 + 60.0 * t3 - 30.0 * t2 * t2,
+            1.0 - 18.0 * t2 + 32.0 * t3 - 15.0 * t2 * t2,
+            tau - 4.5 * t2 + 6.0 * t3 - 2.5 * t2 * t2)
+
+
+_H0_D, _H1_D, _H2_D = _quintic_d(_GRID)
+_DURATIONS = np.geomspace(CATCHUP_MIN_S, CATCHUP_MAX_S, 241)  # scanned (non-monotone peaks)
+
+
+def catchup_peaks(d0: np.ndarray, dd0: np.ndarray, ddd0: np.ndarray,
+                  duration_s: float) -> tuple[float, float]:
+    """(max |D'| m/s, max |D''| m/s^2) of the catch-up quintic over the 65-point grid.
+
+    With tau = (t - t0) / dur: D = d0 h0 + dd0 dur h1 + ddd0 dur^2 h2, so
+    D' = d0 h0'/dur + dd0 h1' + ddd0 dur h2' and D'' = d0 h0''/dur^2 + dd0 h1''/dur + ddd0 h2''.
+    """
+    dur = float(duration_s)
+    vx = d0[0] * _H0_D / dur + dd0[0] * _H1_D + ddd0[0] * dur * _H2_D
+    vy = d0[1] * _H0_D / dur + dd0[1] * _H1_D + ddd0[1] * dur * _H2_D
+    ax = d0[0] * _H0_DD / dur**2 + dd0[0] * _H1_DD / dur + ddd0[0] * _H2_DD
+    ay = d0[1] * _H0_DD / dur**2 + dd0[1] * _H1_DD / dur + ddd0[1] * _H2_DD
+    return float(np.max(np.hypot(vx, vy))), float(np.max(np.hypot(ax, ay)))
+
+
 def catchup_duration(d0: np.ndarray, dd0: np.ndarray, accel_max_mps2: float,
-                     ddd0: np.ndarray | None = None) -> float:
-    """Shortest duration (s) of the catch-up quintic with max_t |D''(t)| <= accel_max_mps2.
+                     ddd0: np.ndarray | None = None,
+                     speed_max_mps: float = math.inf) -> float:
+    """Shortest duration (s) of the catch-up quintic within both bounds.
 
     Parameters
     ----------
@@ -112,37 +141,45 @@ def catchup_duration(d0: np.ndarray, dd0: np.ndarray, accel_max_mps2: float,
     ddd0 : np.ndarray, shape (2,), or None
         Initial offset acceleration D''(t0), m/s^2 (None: 0, the follower's catch-up); it must
         be within the bound itself, or no duration is.
+    speed_max_mps : float
+        Bound on |D'|, m/s (> 0; inf: none), raised to |dd0| where that is larger: D'(t0) = dd0
+        whatever the duration. The car's speed is then at most |r'| + this bound, so a long
+        outage (a large offset) gives a longer catch-up, never a runaway speed.
 
     Returns
     -------
     float
-        In [CATCHUP_MIN_S, CATCHUP_MAX_S]; the bound holds on the 65-point grid of the quintic
-        (with ddd0 = 0 the peak decreases with the duration and this is the shortest; with a
-        ddd0 it is the bisection's feasible end). CATCHUP_MAX_S if nothing shorter holds.
+        In [CATCHUP_MIN_S, CATCHUP_MAX_S]; both bounds hold on the 65-point grid of the quintic.
+        The peaks need not be monotone in the duration (the ddd0 term of D' grows with it), so
+        241 durations spaced geometrically are scanned and the first feasible one is refined
+        by bisection against the one before it. If none is feasible, the duration of the
+        smallest excess over the bounds (a bound that cannot hold is then exceeded least).
     """
     if not (accel_max_mps2 > 0.0 and math.isfinite(accel_max_mps2)):
         raise ValueError(f"catchup_duration: accel_max_mps2 must be > 0, got {accel_max_mps2!r}")
+    if not speed_max_mps > 0.0:
+        raise ValueError(f"catchup_duration: speed_max_mps must be > 0, got {speed_max_mps!r}")
     d0 = np.asarray(d0, dtype=np.float64)
     dd0 = np.asarray(dd0, dtype=np.float64)
     a0 = np.zeros(2) if ddd0 is None else np.asarray(ddd0, dtype=np.float64)
+    v_cap = max(float(speed_max_mps), float(np.hypot(*dd0)) * (1.0 + 1e-12))
 
-    def peak(dur: float) -> float:
-        ddx = d0[0] * _H0_DD / dur**2 + dd0[0] * _H1_DD / dur + a0[0] * _H2_DD
-        ddy = d0[1] * _H0_DD / dur**2 + dd0[1] * _H1_DD / dur + a0[1] * _H2_DD
-        return float(np.max(np.hypot(ddx, ddy)))
+    def excess(dur: float) -> float:
+        v, a = catchup_peaks(d0, dd0, a0, dur)
+        return max(v / v_cap, a / accel_max_mps2)  # <= 1: within both bounds
 
-    if peak(CATCHUP_MIN_S) <= accel_max_mps2:
-        return CATCHUP_MIN_S
-    if peak(CATCHUP_MAX_S) > accel_max_mps2:
-        return CATCHUP_MAX_S
-    lo, hi = CATCHUP_MIN_S, CATCHUP_MAX_S  # hi stays feasible (see Returns)
-    for _ in range(40):
-        mid = 0.5 * (lo + hi)
-        if peak(mid) > accel_max_mps2:
-            lo = mid
-        else:
-            hi = mid
-    return hi
+    prev = None
+    for dur in _DURATIONS:
+        if excess(float(dur)) <= 1.0:
+            if prev is None:
+                return float(dur)
+            lo, hi = prev, float(dur)  # hi feasible, lo not
+            for _ in range(40):
+                mid = 0.5 * (lo + hi)
+                lo, hi = (lo, mid) if excess(mid) <= 1.0 else (mid, hi)
+            return hi
+        prev = float(dur)
+    return float(min(_DURATIONS, key=lambda d: excess(float(d))))
 
 
 def start_accel(heading_rad: float, ref_accel: np.ndarray, accel_max_mps2: float) -> np.ndarray:
@@ -196,24 +233,25 @@ class CatchUp:
 
     @classmethod
     def plan(cls, t0_s: float, d0: np.ndarray, dd0: np.ndarray, accel_max_mps2: float,
-             ddd0: np.ndarray | None = None) -> CatchUp:
+             ddd0: np.ndarray | None = None, speed_max_mps: float = math.inf) -> CatchUp:
         """The catch-up from offset d0 (m), offset rate dd0 (m/s) and offset acceleration ddd0
-        (m/s^2, default 0) with |D''| bounded."""
+        (m/s^2, default 0) with |D''| and |D'| bounded (:func:`catchup_duration`)."""
         d0 = np.array(d0, dtype=np.float64)
         dd0 = np.array(dd0, dtype=np.float64)
         a0 = np.zeros(2) if ddd0 is None else np.array(ddd0, dtype=np.float64)
-        return cls(float(t0_s), d0, dd0, catchup_duration(d0, dd0, accel_max_mps2, a0), a0)
+        dur = catchup_duration(d0, dd0, accel_max_mps2, a0, speed_max_mps)
+        return cls(float(t0_s), d0, dd0, dur, a0)
 
     def done(self, t_s: float) -> bool:
         """True once t_s is at or past the end of the catch-up."""
         return t_s >= self.t0_s + self.duration_s
 
     def offset(self, t_s: float) -> tuple[float, float, float, float]:
-        """(Dx, Dy, Dx', Dy') at t_s, m and m/s (zero after the end)."""
+        """(Dx, Dy, Dx', Dy') at t_s, m and m/s (zero from the end on, as :meth:`done`)."""
         dur = self.duration_s
-        tau = (t_s - self.t0_s) / dur
-        if tau >= 1.0:
+        if t_s >= self.t0_s + dur:
             return 0.0, 0.0, 0.0, 0.0
+        tau = (t_s - self.t0_s) / dur
         tau = max(tau, 0.0)
         h0, dh0, h1, dh1, h2, dh2 = _quintic(tau)
         d0x, d0y = self.d0.tolist()
@@ -228,10 +266,9 @@ class CatchUp:
     def accel(self, t_s: float) -> tuple[float, float]:
         """(Dx'', Dy'') at t_s, m/s^2 (zero after the end; |D''| <= the planned bound)."""
         dur = self.duration_s
-        tau = (t_s - self.t0_s) / dur
-        if tau >= 1.0:
+        if t_s >= self.t0_s + dur:
             return 0.0, 0.0
-        h0, h1, h2 = _quintic_dd(max(tau, 0.0))
+        h0, h1, h2 = _quintic_dd(max((t_s - self.t0_s) / dur, 0.0))
         d2 = dur * dur
         return (float(self.d0[0]) * h0 / d2 + float(self.dd0[0]) * h1 / dur
                 + float(self.ddd0[0]) * h2,

@@ -123,6 +123,30 @@ def test_catchup_quintic_boundary_conditions_and_bound():
         catchup_duration(d0, dd0, 0.0)
 
 
+def test_catchup_speed_is_bounded_after_an_outage_of_any_length():
+    # A 30 s outage on a straight road at 2 m/s: the car stood still, the reference is 60 m on.
+    # The acceleration bound alone lets |D'| reach 1.875 x 60 m / 13 s = 8.5 m/s (the car's
+    # speed 10.5 m/s, past the divergence threshold); the speed bound stretches the catch-up.
+    d0, dd0 = np.array([-60.0, 0.0]), np.array([-2.0, 0.0])
+    fast = CatchUp.plan(0.0, d0, dd0, accel_max_mps2=2.0)
+    slow = CatchUp.plan(0.0, d0, dd0, accel_max_mps2=2.0, speed_max_mps=3.0)
+
+    def peak_speed(cu):
+        ts = np.linspace(0.0, cu.duration_s, 20001)
+        return float(np.max([np.hypot(*cu.offset(t)[2:]) for t in ts]))
+
+    assert peak_speed(fast) > 8.0  # the defect this bound fixes
+    assert peak_speed(slow) <= 3.0 * 1.001 and slow.duration_s > fast.duration_s
+    # tight: a 5 % shorter catch-up would be faster than the bound
+    assert peak_speed(CatchUp(0.0, d0, dd0, 0.95 * slow.duration_s)) > 3.0
+    # the speed at the resume is kept (D'(t0) = dd0 whatever the duration): the bound is raised
+    # to it instead of making every duration infeasible
+    quick = CatchUp.plan(0.0, np.zeros(2), np.array([0.0, -4.0]), 2.0, speed_max_mps=3.0)
+    assert peak_speed(quick) <= 4.0 * 1.001
+    with pytest.raises(ValueError):
+        catchup_duration(d0, dd0, 2.0, speed_max_mps=0.0)
+
+
 def test_safe_stop_bounds_and_dead_reckoning():
     stop = SafeStop(rest_decel_mps2=0.5, rest_lat_accel_mps2=1.0)
     with pytest.raises(ValueError):
