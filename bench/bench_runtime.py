@@ -22,9 +22,11 @@
 - ``virtual``: the virtual clock's speed factor (simulated s per wall s over the cars' run,
   from the launcher's progress) against the chain length, and ``virtual_speed.png``.
 
-Chains are chain5.toml's options with n followers (scenarios/chain<n>.toml is used when it
-exists). Every figure depends on the machine's load: the output starts with ``uptime``; take
-figures under ``flock /tmp/formation-timing.lock`` and say what else ran.
+Chains are scenarios/chain<n>.toml when it exists (chain5, chain20), else chain20.toml's
+options (the ones that scale: chain5's law is not string stable, its F10 diverges even in one
+process) with n followers; one follower is the paper pair. Every figure depends on the
+machine's load: the output starts with ``uptime``; take figures under
+``flock /tmp/formation-timing.lock`` and say what else ran.
 """
 
 from __future__ import annotations
@@ -62,10 +64,10 @@ def chain_scenario(n: int, rate_hz: float, directory: Path) -> Path:
     elif shipped.exists():
         text = shipped.read_text()
     else:
-        text = (SCENARIOS / "chain5.toml").read_text()
+        text = (SCENARIOS / "chain20.toml").read_text()  # the options that scale
         head = text.split('[[cars]]\nid = "F1"')[0]
         ids = ["L"] + [f"F{i}" for i in range(1, n + 1)]
-        text = head.replace('name = "chain5"', f'name = "chain{n}"') + "".join(
+        text = head.replace('name = "chain20"', f'name = "chain{n}"') + "".join(
             f'[[cars]]\nid = "{ids[i]}"\nrole = "follower"\nfollows = "{ids[i - 1]}"\n\n'
             for i in range(1, n + 1)
         )
