@@ -15,8 +15,10 @@ the next control tick, and runs the ordinary real-time loop from there. It publi
 incarnation (``bus.messages.new_incarnation``), so its followers accept its samples while the old
 incarnation's history is set aside (``agents.delayed_reference``), and numbers its telemetry
 chunks from ``N * RESTART_SEQ_BASE`` (the recorder counts gaps per process:
-``chunk_gaps``). It rejoins through the follower's catch-up from rest once its reference is
-fresh (T after its first received sample).
+``chunk_gaps``). A follower rejoins through its catch-up from rest once its reference is
+fresh (T after its first received sample); the leader at its first tick, through the same
+catch-up onto its own reference p*(t) (``agents/leader.py`` ``start_at_rest``). The loop starts
+at the first control tick after start-up (``run_realtime(first_tick=...)``), on time.
 
 Why not the recorder's telemetry: rows leave a car in 0.1 s chunks, so the last 0.1-0.2 s before
 a kill never reach it (20-40 cm at 2 m/s), and a car on another machine may not reach it at all.
@@ -64,11 +66,13 @@ class StateFile:
     def __init__(self, path: str | Path) -> None:
         self.path = Path(path)
         self._fd = os.open(self.path, os.O_WRONLY | os.O_CREAT, 0o644)
+        self._buf = bytearray(_FMT.size)  # packed in place every tick: no allocation per tick
 
     def write(self, t_s: float, state: Iterable[float]) -> None:
         """Store (t, x, y, theta, v) (s, m, m, rad, m/s)."""
         x, y, th, v = state
-        os.pwrite(self._fd, _FMT.pack(t_s, x, y, th, v, t_s + x + y + th + v), 0)
+        _FMT.pack_into(self._buf, 0, t_s, x, y, th, v, t_s + x + y + th + v)
+        os.pwrite(self._fd, self._buf, 0)
 
     def close(self) -> None:
         """Close the file (idempotent)."""
@@ -127,15 +131,16 @@ def run_restarted(proc: Any, clock: Any) -> None:
     proc.epoch_unix_s = clock.epoch_unix_s
     t_died, x, y, th, _ = read_state(r.state_file)
     f = proc.sim.timing.control_rate_hz
-    t0 = math.floor(clock.now() * f) / f
+    proc.warm_up_telemetry()
+    applied = apply_rt_options(os.environ, len(proc.sim.cars), f,
+                               background=(proc.sender.native_id,))
+    proc.scheduling = ", ".join(applied)
+    k0 = math.ceil(clock.now() * f)  # the next control tick: the loop starts there, on time
+    t0 = k0 / f
     if not 0.0 <= t0 < proc.sim.timing.duration_s:
         raise ValueError(f"car {proc.car_id}: restart at t = {t0:.3f} s is outside the run")
     proc.car.restart_at(t0, x, y, th)
     logging.getLogger("formation.car").warning(
         "car %s: restart %d at t = %.3f s from (%.4f, %.4f, %.4f rad), the state at t = %.4f s",
         proc.car_id, r.number, t0, x, y, th, t_died)
-    proc.warm_up_telemetry()
-    applied = apply_rt_options(os.environ, len(proc.sim.cars), f,
-                               background=(proc.sender.native_id,))
-    proc.scheduling = ", ".join(applied)
-    run_realtime(proc, clock)
+    run_realtime(proc, clock, first_tick=k0)

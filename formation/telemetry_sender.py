@@ -68,13 +68,17 @@ class TelemetrySender:
     put : the publisher's put (may block; may raise).
     name : thread name (diagnostics).
     capacity : chunks the queue holds before ``submit`` waits.
+    on_sent : called on the sender thread with ``(table, seq, payload)`` after each successful
+        put (``bus.liveliness.BusLink.keep``: the chunks to resend after a router loss).
     """
 
     def __init__(self, put: Callable[[bytes], object], name: str = "telemetry",
-                 capacity: int = QUEUE_CHUNKS) -> None:
+                 capacity: int = QUEUE_CHUNKS,
+                 on_sent: Callable[[tuple[str, int, bytes]], object] | None = None) -> None:
         if capacity < 1:
             raise ValueError(f"TelemetrySender: capacity must be >= 1, got {capacity}")
         self._put = put
+        self._on_sent = on_sent
         self._q: queue.Queue[object] = queue.Queue(maxsize=capacity)
         self.counters = SenderCounters()
         self._closed = False
@@ -181,7 +185,11 @@ class TelemetrySender:
                     return
                 if ok:
                     c.sent += 1
-                    return
+            if ok:
+                if self._on_sent is not None:  # outside the lock (BusLink.keep takes its own)
+                    self._on_sent((table, seq, payload))
+                return
+            with self._lock:
                 if attempt == PUT_ATTEMPTS:
                     self._count_lost(table)
                     log.error("telemetry: chunk %s #%d lost after %d attempts: %s", table, seq,
