@@ -306,7 +306,7 @@ def bench_late(chains: list[int], rates: list[float], duration_s: float, work: P
           f"{'lag max [ms]':>12} {'result':>6}  scheduling; what broke")
     for rate in rates:
         for n in chains:
-            plan = bus_plan(n + 1, "real", lease_named=False)
+            plan = bus_plan(n + 1, rate, "real", lease_named=False)
             lines.append(f"  {n} followers, bus: {plan.why if plan.crowded else 'project lease'}")
             print(lines[-1])
             for r in range(repeat):

@@ -1,9 +1,10 @@
 """Real-time runs of more cars than the CPUs carry ("crowded"): bus topology, lease, router.
 
-A run is *crowded* when it has more than ``AUTO_CARS_PER_CPU`` cars per usable CPU
-(`formation.rt_loop`: the same bound that keeps such cars time-shared), e.g. chain20 (21 cars)
-or a 10-follower chain on 2 CPUs; the paper pair and chain5 are not. For a crowded real-time run
-on the launcher's embedded router, `bus_plan` changes two things, and only these:
+A run is *crowded* when its cars do not fit the CPUs they may use: exactly when
+`formation.rt_loop.auto_fifo` keeps them time-shared (more than ``AUTO_CARS_PER_CPU`` cars per
+CPU, or a CPU need above ``AUTO_CPU_SHARE`` of them), e.g. chain20 (21 cars), a 10-follower chain
+on 2 CPUs, or 8 cars at 1 kHz; the paper pair and chain5 at 1 kHz are not. For a crowded
+real-time run on the launcher's embedded router, `bus_plan` changes two things, and only these:
 
 1. **The lease is ``CROWDED_LEASE_MS`` (10 s, Zenoh's own default) in every process of the run**
    (``FORMATION_ZENOH_LEASE_MS`` in the children's environment, the same for the router).
@@ -20,14 +21,22 @@ on the launcher's embedded router, `bus_plan` changes two things, and only these
    closes its sockets (tens of ms, helper 10's detection), and a router killed in client mode
    closes its sockets too. A *frozen* (SIGSTOP) car is seen by liveliness only after the lease
    (about 8.6 s instead of 0.9 s); its followers notice it first through the stale policy.
-2. **The router's threads run at SCHED_FIFO ``ROUTER_PRIORITY``** (one above the cars' auto
-   priority; the cars of a crowded run are time-shared anyway) where the system permits it, so
+2. **The router's threads run at SCHED_FIFO one above the cars' priority** (`router_priority`:
+   the auto priority + 1, or an explicit ``FORMATION_RT_PRIORITY`` + 1, so that cars a user put
+   at FIFO never starve the router) where the system permits it, so
    the launcher's liveliness token, the cars' status and the rendezvous of a restarted car are
    never queued behind a car's tick. The launcher's own Python thread stays time-shared.
    ``FORMATION_RT_PRIORITY=0`` (or ``off``) keeps the router time-shared too.
 
-A scenario ``[bus] lease_ms`` or ``FORMATION_ZENOH_LEASE_MS`` set by the user wins over (1).
-Runs that are not crowded, the virtual clock, and runs on external routers are unchanged.
+3. **A virtual-clock run gets the same lease** (any number of cars; the router is unchanged).
+   It runs as fast as the CPUs allow, so it is always saturated, and with the 1 s lease a
+   starved client lost its link: chain20 under the virtual clock failed when F19 missed 58 of
+   F18's samples and F20 61 of F19's at the same moment ("a lost or repeated sample cannot be
+   replayed deterministically", issue 9b note). Its bad stops do not use the lease: a dead car's
+   sockets close, and a hung predecessor fails the run after ``HORIZON_WAIT_S``.
+
+A scenario ``[bus] lease_ms`` or ``FORMATION_ZENOH_LEASE_MS`` set by the user wins over (1), (3).
+Runs that are not crowded and runs on external routers are unchanged.
 
 Not changed, measured: making the cars clients of the router instead of a peer mesh (n (n - 1) / 2
 links with gossip). chain20 at 50 Hz, 20 s, idle (issue 9b note): the whole run 157 % of one CPU
@@ -46,22 +55,32 @@ from dataclasses import dataclass, field
 
 from bus.config import ENV_LEASE, BusSettings
 from bus.session import router_settings
-from formation.rt_loop import AUTO_CARS_PER_CPU, AUTO_PRIORITY, ENV_PRIORITY
+from formation.rt_loop import (
+    AUTO_PRIORITY,
+    auto_fifo,
+    requested_priority,
+    rt_cpu_ids,
+)
 
 log = logging.getLogger("formation.launcher")
 
-CROWDED_LEASE_MS = 10_000  # transport lease of every process of a crowded run, ms (see 2.)
-ROUTER_PRIORITY = AUTO_PRIORITY + 1  # SCHED_FIFO priority of the router's threads (see 3.)
+CROWDED_LEASE_MS = 10_000  # transport lease of every process of a crowded or virtual run, ms
 
 
-def usable_cpus() -> int:
-    """The CPUs this process may run on (affinity, cpusets), at least 1."""
-    return len(os.sched_getaffinity(0)) or 1
+def usable_cpus(environ: Mapping[str, str] | None = None) -> int:
+    """The CPUs the cars may run on, at least 1: ``FORMATION_RT_CPUS`` where it is set (each
+    car narrows its affinity to it, `formation.rt_loop.apply_rt_options`), else this
+    process's affinity (cpusets), which the cars inherit."""
+    ids = rt_cpu_ids(os.environ if environ is None else environ)
+    return len(ids) if ids is not None else (len(os.sched_getaffinity(0)) or 1)
 
 
-def is_crowded(n_cars: int, cpus: int | None = None) -> bool:
-    """More than ``AUTO_CARS_PER_CPU`` cars per usable CPU."""
-    return n_cars > AUTO_CARS_PER_CPU * (cpus or usable_cpus())
+def is_crowded(n_cars: int, rate_hz: float, cpus: int | None = None) -> bool:
+    """The cars do not fit the CPUs: exactly when `formation.rt_loop.auto_fifo` keeps them
+    time-shared (more than ``AUTO_CARS_PER_CPU`` per CPU, or more CPU than ``AUTO_CPU_SHARE``
+    of them at ``rate_hz``), so that a run of too many cars and one of too fast cars get the
+    same protection."""
+    return not auto_fifo(n_cars, rate_hz, cpus or usable_cpus())[0]
 
 
 @dataclass(frozen=True)
@@ -89,24 +108,35 @@ class BusPlan:
             lease_ms=self.lease_ms)
 
 
-def bus_plan(n_cars: int, clock: str, lease_named: bool,
+def bus_plan(n_cars: int, rate_hz: float, clock: str, lease_named: bool,
              environ: Mapping[str, str] | None = None, cpus: int | None = None) -> BusPlan:
-    """The plan of a run of ``n_cars`` cars on the embedded router (module docstring).
+    """The plan of a run of ``n_cars`` cars at ``rate_hz`` on the embedded router (module
+    docstring).
 
     ``clock``: "real" or "virtual"; ``lease_named``: the scenario's ``[bus]`` names lease_ms.
     """
     env = os.environ if environ is None else environ
-    cpus = cpus or usable_cpus()
-    if clock != "real" or not is_crowded(n_cars, cpus):
-        return BusPlan(crowded=False)
     lease = None if lease_named or env.get(ENV_LEASE, "").strip() else CROWDED_LEASE_MS
-    fifo = env.get(ENV_PRIORITY, "auto").strip().lower() not in ("0", "off")
-    prio = ROUTER_PRIORITY if fifo else None
-    why = (f"{n_cars} cars on {cpus} CPUs (more than {AUTO_CARS_PER_CPU} per CPU): lease "
-           f"{'as configured' if lease is None else f'{lease / 1000:g} s'}, router "
+    lease_text = "as configured" if lease is None else f"{lease / 1000:g} s"
+    lease_env = {} if lease is None else {ENV_LEASE: str(lease)}
+    if clock == "virtual":  # 3. every virtual run saturates the CPUs
+        return BusPlan(crowded=False, lease_ms=lease, why=f"virtual clock: lease {lease_text}",
+                       env=lease_env)
+    cpus = cpus or usable_cpus(env)
+    if clock != "real" or not is_crowded(n_cars, rate_hz, cpus):
+        return BusPlan(crowded=False)
+    asked = requested_priority(env)
+    prio = None if asked == "off" else router_priority(asked)
+    why = (f"{n_cars} cars at {rate_hz:g} Hz do not fit {cpus} CPUs "
+           f"({auto_fifo(n_cars, rate_hz, cpus)[1]}): lease {lease_text}, router "
            f"{f'SCHED_FIFO {prio} where permitted' if prio else 'time-shared'}")
-    return BusPlan(crowded=True, lease_ms=lease, router_priority=prio,
-                   why=why, env={} if lease is None else {ENV_LEASE: str(lease)})
+    return BusPlan(crowded=True, lease_ms=lease, router_priority=prio, why=why, env=lease_env)
+
+
+def router_priority(cars: int | str) -> int:
+    """The router's SCHED_FIFO priority: one above the cars' (``cars``: their explicit
+    ``FORMATION_RT_PRIORITY``, or "auto" for ``AUTO_PRIORITY``), at most 99."""
+    return min(99, (AUTO_PRIORITY if cars == "auto" else int(cars)) + 1)
 
 
 def raise_router_threads(priority: int | None) -> str:

@@ -252,16 +252,17 @@ class Launcher:
                 session = session_cm.__enter__()
                 connect, mode = list(settings.connect), settings.mode
             else:
-                plan = bus_plan(len(self.scenario.car_ids), self.clock_mode,
-                                "lease_ms" in self.scenario.bus.model_fields_set)
+                plan = bus_plan(len(self.scenario.car_ids),
+                                self.scenario.to_sim_config().timing.control_rate_hz,
+                                self.clock_mode, "lease_ms" in self.scenario.bus.model_fields_set)
                 router = EmbeddedRouter(plan.router_settings()).start()
                 session = router.session
                 connect, mode = [router.endpoint], "peer"
-                if plan.crowded:  # formation/crowded.py
+                if plan.why:  # crowded or virtual (formation/crowded.py)
                     self.child_env = {**plan.env, **self.child_env}
                     done = raise_router_threads(plan.router_priority)
-                    log.info("crowded run: %s; %s", plan.why, done)
-                    self._say(f"crowded run: {plan.why}; {done}")
+                    log.info("bus plan: %s; %s", plan.why, done)
+                    self._say(f"{'crowded run' if plan.crowded else 'bus'}: {plan.why}; {done}")
             token = declare_car_token(session, self.keys, LAUNCHER_ID)
             status = session.declare_subscriber(
                 self.keys.status_all(), zenoh.handlers.FifoChannel(4096)

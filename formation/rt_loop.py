@@ -61,7 +61,7 @@ import os
 import threading
 import time
 from collections.abc import Mapping
-from typing import Any, Protocol
+from typing import Any, Literal, Protocol
 
 import numpy as np
 
@@ -160,6 +160,42 @@ def auto_fifo(n_cars: int, rate_hz: float, cpus: int | None = None) -> tuple[boo
                   f"{AUTO_CARS_PER_CPU} cars per CPU)")
 
 
+def requested_priority(env: Mapping[str, str]) -> int | Literal["auto", "off"]:
+    """``FORMATION_RT_PRIORITY``: "auto" (unset, the default), "off" (0 or off) or 1..99.
+
+    Raises ValueError naming the variable on any other value.
+    """
+    prio = env.get(ENV_PRIORITY, "auto").strip().lower() or "auto"
+    if prio in ("auto", "off"):
+        return prio  # type: ignore[return-value]
+    if prio == "0":
+        return "off"
+    try:
+        p = int(prio)
+    except ValueError as exc:
+        raise ValueError(f"{ENV_PRIORITY}={prio!r}: expected auto, off or 1..99") from exc
+    if not 1 <= p <= 99:
+        raise ValueError(f"{ENV_PRIORITY}={prio!r}: expected auto, off or 1..99")
+    return p
+
+
+def rt_cpu_ids(env: Mapping[str, str]) -> set[int] | None:
+    """The CPUs ``FORMATION_RT_CPUS`` gives the cars (e.g. "0,1"); None when it is not set.
+
+    Raises ValueError naming the variable on a malformed value.
+    """
+    cpus = env.get(ENV_CPUS, "").strip()
+    if not cpus:
+        return None
+    try:
+        ids = {int(c) for c in cpus.split(",") if c.strip()}
+    except ValueError as exc:
+        raise ValueError(f"{ENV_CPUS}={cpus!r}: expected CPU numbers such as 0,1") from exc
+    if not ids or min(ids) < 0:
+        raise ValueError(f"{ENV_CPUS}={cpus!r}: expected CPU numbers such as 0,1")
+    return ids
+
+
 def apply_rt_options(env: Mapping[str, str], n_cars: int, rate_hz: float,
                      background: tuple[int, ...] = (), slot: int | None = None) -> list[str]:
     """Apply ``FORMATION_RT_PRIORITY`` / ``FORMATION_RT_CPUS``; what was applied (for the log).
@@ -175,35 +211,25 @@ def apply_rt_options(env: Mapping[str, str], n_cars: int, rate_hz: float,
     to time-sharing, logged (a warning when the priority was asked for explicitly).
     """
     done: list[str] = []
-    cpus = env.get(ENV_CPUS, "").strip()
-    if cpus:
-        try:
-            ids = {int(c) for c in cpus.split(",") if c.strip()}
-        except ValueError as exc:
-            raise ValueError(f"{ENV_CPUS}={cpus!r}: expected CPU numbers such as 0,1") from exc
-        if not ids or min(ids) < 0:
-            raise ValueError(f"{ENV_CPUS}={cpus!r}: expected CPU numbers such as 0,1")
+    ids = rt_cpu_ids(env)
+    if ids is not None:
+        cpus = env[ENV_CPUS]
         try:
             os.sched_setaffinity(0, ids)
             done.append(f"affinity {sorted(ids)}")
         except OSError as exc:
             log.warning("%s=%s refused by the system: %s", ENV_CPUS, cpus, exc)
-    prio = env.get(ENV_PRIORITY, "auto").strip().lower() or "auto"
+    prio = requested_priority(env)
     auto = prio == "auto"
     if auto:
         fits, why = auto_fifo(n_cars, rate_hz)
         if not fits:
             return [*done, f"time-shared (auto: {why})"]
         p = AUTO_PRIORITY
-    elif prio in ("0", "off"):
-        return [*done, f"time-shared ({ENV_PRIORITY}={prio})"]
+    elif prio == "off":
+        return [*done, f"time-shared ({ENV_PRIORITY}={env[ENV_PRIORITY].strip()})"]
     else:
-        try:
-            p = int(prio)
-        except ValueError as exc:
-            raise ValueError(f"{ENV_PRIORITY}={prio!r}: expected auto, off or 1..99") from exc
-        if not 1 <= p <= 99:
-            raise ValueError(f"{ENV_PRIORITY}={prio!r}: expected auto, off or 1..99")
+        p = int(prio)
     pin = pin_enabled(env) and slot is not None
     if pin:  # every thread but this (the control) one one FIFO priority below it
         me = threading.get_native_id()

@@ -18,47 +18,88 @@ from bus.liveliness import LivelinessWatcher
 from bus.session import EmbeddedRouter, open_session
 from formation.crowded import (
     CROWDED_LEASE_MS,
-    ROUTER_PRIORITY,
     bus_plan,
     is_crowded,
     raise_router_threads,
+    router_priority,
+    usable_cpus,
 )
-from formation.rt_loop import AUTO_CARS_PER_CPU, ENV_PRIORITY
+from formation.rt_loop import (
+    AUTO_CARS_PER_CPU,
+    AUTO_CPU_SHARE,
+    AUTO_PRIORITY,
+    AUTO_TICK_CPU_S,
+    ENV_CPUS,
+    ENV_PRIORITY,
+)
 from tests.test_bus_integration import SIGKILL_DETECT_BOUND_S, start_peer
 
 
 def test_crowded_means_more_cars_than_the_per_cpu_bound() -> None:
-    assert not is_crowded(AUTO_CARS_PER_CPU * 2, cpus=2)  # chain5 (6 cars) on 2 CPUs: no
-    assert is_crowded(AUTO_CARS_PER_CPU * 2 + 1, cpus=2)
-    assert is_crowded(21, cpus=2) and not is_crowded(21, cpus=8)
+    slow = 10.0  # Hz: the CPU need is negligible, only the count matters
+    assert not is_crowded(AUTO_CARS_PER_CPU * 2, slow, cpus=2)  # chain5 (6 cars) on 2 CPUs: no
+    assert is_crowded(AUTO_CARS_PER_CPU * 2 + 1, slow, cpus=2)
+    assert is_crowded(21, slow, cpus=2) and not is_crowded(21, slow, cpus=8)
+
+
+def test_crowded_means_too_much_cpu_too() -> None:
+    # 8 cars at 1 kHz on 2 CPUs: few enough per CPU, but they need more than the CPU share,
+    # so they run time-shared and overloaded: the same protection as too many cars
+    need = 8 * 1000.0 * AUTO_TICK_CPU_S
+    assert 8 <= AUTO_CARS_PER_CPU * 2 and need > AUTO_CPU_SHARE * 2
+    assert is_crowded(8, 1000.0, cpus=2) and not is_crowded(8, 100.0, cpus=2)
+    assert not is_crowded(6, 1000.0, cpus=2)  # chain5 at 1 kHz fits (its cars are FIFO)
+
+
+def test_the_cars_cpu_list_counts_not_the_launchers() -> None:
+    assert usable_cpus({ENV_CPUS: "1"}) == 1  # each car narrows its affinity to it
+    plan = bus_plan(6, 1000.0, "real", lease_named=False, environ={ENV_CPUS: "1"})
+    assert plan.crowded  # six 1 kHz cars on one CPU
+
+
+def test_the_router_runs_above_cars_the_user_raised() -> None:
+    plan = bus_plan(21, 100.0, "real", lease_named=False, environ={ENV_PRIORITY: "50"}, cpus=2)
+    assert plan.router_priority == 51 and router_priority("auto") == AUTO_PRIORITY + 1
+    assert router_priority(99) == 99
+
+
+def test_a_virtual_run_gets_the_long_lease_whatever_its_size() -> None:
+    for n in (2, 21):
+        plan = bus_plan(n, 1000.0, "virtual", lease_named=False, environ={}, cpus=2)
+        assert plan.lease_ms == CROWDED_LEASE_MS and plan.env == {ENV_LEASE: str(CROWDED_LEASE_MS)}
+        assert not plan.crowded and plan.router_priority is None and "virtual" in plan.why
+    named = bus_plan(21, 1000.0, "virtual", lease_named=True, environ={}, cpus=2)
+    assert named.lease_ms is None and named.env == {}
 
 
 def test_plan_of_chain20_sets_the_lease_in_every_process_and_raises_the_router() -> None:
-    plan = bus_plan(21, "real", lease_named=False, environ={}, cpus=2)
+    plan = bus_plan(21, 100.0, "real", lease_named=False, environ={}, cpus=2)
     assert plan.crowded and plan.lease_ms == CROWDED_LEASE_MS
     assert plan.env == {ENV_LEASE: str(CROWDED_LEASE_MS)}
     assert plan.router_settings().lease_ms == CROWDED_LEASE_MS  # the router's side too
     assert plan.router_settings().mode == "router"
-    assert plan.router_priority == ROUTER_PRIORITY
+    assert plan.router_priority == AUTO_PRIORITY + 1
     # the children read the same value back through the one environment layer
     child = BusSettings.from_env(BusSettings(mode="peer"), environ=plan.env)
     assert child.lease_ms == CROWDED_LEASE_MS
     assert child.to_json()["transport"]["link"]["tx"]["lease"] == CROWDED_LEASE_MS
 
 
-@pytest.mark.parametrize("n_cars,clock", [(2, "real"), (6, "real"), (21, "virtual")])
-def test_runs_that_are_not_crowded_keep_the_project_settings(n_cars: int, clock: str) -> None:
-    plan = bus_plan(n_cars, clock, lease_named=False, environ={}, cpus=2)
+@pytest.mark.parametrize("n_cars", [2, 6])
+def test_runs_that_are_not_crowded_keep_the_project_settings(n_cars: int) -> None:
+    plan = bus_plan(n_cars, 1000.0, "real", lease_named=False, environ={}, cpus=2)
     assert not plan.crowded and plan.env == {} and plan.router_priority is None
     assert plan.router_settings().lease_ms == BusSettings().lease_ms
 
 
 def test_a_lease_the_user_set_wins_and_time_shared_keeps_the_router_time_shared() -> None:
-    named = bus_plan(21, "real", lease_named=True, environ={}, cpus=2)
+    named = bus_plan(21, 100.0, "real", lease_named=True, environ={}, cpus=2)
     assert named.crowded and named.lease_ms is None and named.env == {}
-    env = bus_plan(21, "real", lease_named=False, environ={ENV_LEASE: "3000"}, cpus=2)
+    env = bus_plan(21, 100.0, "real", lease_named=False, environ={ENV_LEASE: "3000"},
+                   cpus=2)
     assert env.lease_ms is None and env.env == {}
-    off = bus_plan(21, "real", lease_named=False, environ={ENV_PRIORITY: "off"}, cpus=2)
+    off = bus_plan(21, 100.0, "real", lease_named=False, environ={ENV_PRIORITY: "off"},
+                   cpus=2)
     assert off.router_priority is None and raise_router_threads(None) == "router time-shared"
 
 
@@ -71,7 +112,7 @@ def test_a_bad_lease_in_the_environment_names_the_variable(text: str) -> None:
 @pytest.mark.integration
 @pytest.mark.timeout(60)
 def test_crowded_lease_outlasts_a_stall_and_a_kill_is_still_seen_at_once(monkeypatch) -> None:
-    plan = bus_plan(21, "real", lease_named=False, environ={}, cpus=2)
+    plan = bus_plan(21, 100.0, "real", lease_named=False, environ={}, cpus=2)
     stall_s = 2.5 * BusSettings().lease_ms / 1000  # a 1 s lease drops the peer after ~0.9 s
     run_id, car = "itest-crowded", "car3"
     for name, value in plan.env.items():
