@@ -77,7 +77,7 @@ from bus.subscription import (
 )
 from formation.restart import RESTART_SEQ_BASE, RestartArgs, StateFile
 from formation.rt_loop import (
-    apply_rt_options,
+    apply_car_scheduling,
     env_seconds,
     freeze_startup,
     preroll_realtime,
@@ -208,7 +208,8 @@ class CarProcess(RunMember):
         self.scheduling = "time-shared"  # what apply_rt_options did (final report)
         self.host_steal: dict[str, float] = {}  # set by rt_loop.run_realtime (final report)
         ids = list(scenario.car_ids)  # flushes staggered over the chunk period (rt_loop)
-        self.flush_phase = ids.index(car_id) / len(ids)
+        self.car_index = ids.index(car_id)
+        self.flush_phase = self.car_index / len(ids)
 
     # ------------------------------------------------------------------ bus objects
     def _declare(self) -> None:
@@ -534,12 +535,7 @@ class CarProcess(RunMember):
             else:
                 self.state = "preroll"
                 self.warm_up_telemetry()
-                applied = apply_rt_options(os.environ, len(self.sim.cars),
-                                           self.sim.timing.control_rate_hz,
-                                           background=(self.sender.native_id,),
-                                           slot=list(self.scenario.car_ids).index(self.car_id))
-                self.scheduling = ", ".join(applied)
-                log.info("car %s: %s", self.car_id, self.scheduling)
+                apply_car_scheduling(self)
                 if preroll_realtime(self, clock) and not self.stop.is_set():
                     run_realtime(self, clock)
             return self._finish()

@@ -125,16 +125,14 @@ def run_restarted(proc: Any, clock: Any) -> None:
     from the next control tick (module docstring)."""
     import logging
 
-    from formation.rt_loop import apply_rt_options, run_realtime
+    from formation.rt_loop import apply_car_scheduling, run_realtime
 
     r = proc.restart
     proc.epoch_unix_s = clock.epoch_unix_s
     t_died, x, y, th, _ = read_state(r.state_file)
     f = proc.sim.timing.control_rate_hz
     proc.warm_up_telemetry()
-    applied = apply_rt_options(os.environ, len(proc.sim.cars), f,
-                               background=(proc.sender.native_id,))
-    proc.scheduling = ", ".join(applied)
+    apply_car_scheduling(proc)  # as a first start (pinning included)
     k0 = math.ceil(clock.now() * f)  # the next control tick: the loop starts there, on time
     t0 = k0 / f
     if not 0.0 <= t0 < proc.sim.timing.duration_s:

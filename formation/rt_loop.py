@@ -121,6 +121,7 @@ class RealtimeCarProcess(CarLoopHost, Protocol):
 
     clock_offset_s: float
     clock_drift_ppm: float
+    car_index: int  # the car's place in the scenario's car list (wake order, pinning)
     flush_phase: float  # in [0, 1): where in the chunk period this car flushes (staggered)
     host_steal: dict[str, float]  # steal over the control loop (formation/host_steal.py)
 
@@ -250,12 +251,19 @@ def apply_rt_options(env: Mapping[str, str], n_cars: int, rate_hz: float,
     return done
 
 
+def apply_car_scheduling(proc: Any) -> None:
+    """`apply_rt_options` for a car process (a first start and a restart alike): its run's car
+    count and rate, its telemetry sender one FIFO priority below, its own slot for pinning;
+    what was applied goes to ``proc.scheduling`` (final report) and the log."""
+    applied = apply_rt_options(os.environ, len(proc.sim.cars), proc.sim.timing.control_rate_hz,
+                               background=(proc.sender.native_id,), slot=proc.car_index)
+    proc.scheduling = ", ".join(applied)
+    log.info("car %s: %s", proc.car_id, proc.scheduling)
+
+
 def pin_enabled(env: Mapping[str, str]) -> bool:
     """``FORMATION_RT_PIN`` (default 0): 1 pins each car's control thread (module docstring)."""
-    text = env.get(ENV_PIN, "0").strip()
-    if text not in ("0", "1"):
-        raise ValueError(f"{ENV_PIN}={text!r}: expected 0 or 1")
-    return text == "1"
+    return env_flag(env, ENV_PIN, False)
 
 
 def _thread_ids() -> list[int]:
@@ -341,9 +349,14 @@ class GcPauses:
 
 def gc_freeze_enabled(env: Mapping[str, str]) -> bool:
     """``FORMATION_RT_GC_FREEZE`` (default 1): 0 leaves the collector as it is (diagnostics)."""
-    text = env.get(ENV_GC_FREEZE, "1").strip()
+    return env_flag(env, ENV_GC_FREEZE, True)
+
+
+def env_flag(env: Mapping[str, str], name: str, default: bool) -> bool:
+    """A 0/1 variable of the environment (``default`` when unset); ValueError naming it."""
+    text = env.get(name, "1" if default else "0").strip()
     if text not in ("0", "1"):
-        raise ValueError(f"{ENV_GC_FREEZE}={text!r}: expected 0 or 1")
+        raise ValueError(f"{name}={text!r}: expected 0 or 1")
     return text == "1"
 
 
@@ -416,12 +429,13 @@ def tick_offset(phase: float, period_ticks: int, pub_ticks: int = 0) -> int:
     return (-1 - (j * pub_ticks + within)) % period_ticks
 
 
-def wake_offsets(env: Mapping[str, str], n_cars: int, phase: float) -> tuple[float, ...]:
+def wake_offsets(env: Mapping[str, str], n_cars: int, index: int) -> tuple[float, ...]:
     """Per tick k, ``offsets[k % len(offsets)]`` (s) is added to this car's wake-up time.
 
-    ``FORMATION_RT_WAKE_ROTATE`` (default 1): car i of n wakes ((i + k) mod n) x step after t_k
-    (step ``WAKE_STEP_S``, the whole spread at most ``WAKE_SPREAD_S``), so the car that a CPU runs
-    last at a tick's shared instant changes every tick. Equal-priority FIFO threads woken at the
+    ``FORMATION_RT_WAKE_ROTATE`` (default 1): car i (``index``, scenario order) of n wakes
+    ((i + k) mod n) x step after t_k (step ``WAKE_STEP_S``, the whole spread at most
+    ``WAKE_SPREAD_S``), so the car that a CPU runs last at a tick's shared instant changes
+    every tick. Equal-priority FIFO threads woken at the
     same instant run one after the other, and the order was the same tick after tick (chain5:
     the leader's median lateness 330-560 us against 70-400 us for the followers, minimum
     lateness 1-20 us for every car; why the order is stable is not established). The tick's
@@ -429,12 +443,9 @@ def wake_offsets(env: Mapping[str, str], n_cars: int, phase: float) -> tuple[flo
     runs: worst / best car 0.90 / 0.75 %, 2.92 / 2.54 %, 0.67 / 0.57 % rotated against 1.36 /
     0.87 %, 0.41 / 0.17 %, 2.70 / 0.95 % (the leader) not (issue 9a note). 0: every car at t_k.
     """
-    text = env.get(ENV_WAKE, "1").strip()
-    if text not in ("0", "1"):
-        raise ValueError(f"{ENV_WAKE}={text!r}: expected 0 or 1")
-    if text == "0" or n_cars < 2:
+    if not env_flag(env, ENV_WAKE, True) or n_cars < 2:
         return (0.0,)
-    i = round(phase * n_cars) % n_cars
+    i = index % n_cars
     step = min(WAKE_STEP_S, WAKE_SPREAD_S / (n_cars - 1))
     return tuple(((i + j) % n_cars) * step for j in range(n_cars))
 
@@ -526,8 +537,8 @@ def _ticks(
     chunk_off = tick_offset(proc.flush_phase, ticks_per_chunk, pub_ticks)
     report_off = tick_offset(proc.flush_phase, ticks_per_report, pub_ticks)
     perf, now, stop = time.perf_counter, clock.now, proc.stop
-    receive, publish = proc.receive, proc.publish_pose
-    wake = wake_offsets(os.environ, len(proc.sim.cars), proc.flush_phase)
+    receive, publish, stamp = proc.receive, proc.publish_pose, arrival_stamp
+    wake = wake_offsets(os.environ, len(proc.sim.cars), proc.car_index)
     n_wake = len(wake)
     k = first_tick - 1
     while k + 1 < n_ticks:
@@ -547,7 +558,7 @@ def _ticks(
                 time.sleep(delay)
         t_now = now()
         c0 = perf()
-        receive(t_k, t_k if t_now - t_k <= tol else t_now)
+        receive(t_k, stamp(t_now, t_k, tol))
         rec = car.tick(t_k, dt, substeps)
         t_applied = now()
         if next_pub / f_pub <= t_k + pub_tol:

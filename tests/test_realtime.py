@@ -297,17 +297,17 @@ def test_the_flushes_fall_between_publish_instants() -> None:
 
 def test_rotated_wake_ups_give_every_car_every_rank() -> None:
     env = {"FORMATION_RT_WAKE_ROTATE": "1"}
-    table = [wake_offsets(env, 6, i / 6) for i in range(6)]
+    table = [wake_offsets(env, 6, i) for i in range(6)]
     for k in range(6):  # at every tick the six cars wake at six distinct offsets
         assert sorted(t[k] for t in table) == pytest.approx([j * 20e-6 for j in range(6)])
     for t in table:  # and every car is last once in six ticks, never more than 100 us late
         assert max(t) == pytest.approx(100e-6) and sorted(t) == sorted(table[0])
-    assert max(wake_offsets(env, 21, 0.0)) == pytest.approx(100e-6)  # spread capped
-    assert wake_offsets({}, 6, 0.0) == wake_offsets(env, 6, 0.0)  # the default
-    assert wake_offsets({"FORMATION_RT_WAKE_ROTATE": "0"}, 6, 0.0) == (0.0,)
-    assert wake_offsets(env, 1, 0.0) == (0.0,)
+    assert max(wake_offsets(env, 21, 0)) == pytest.approx(100e-6)  # spread capped
+    assert wake_offsets({}, 6, 0) == wake_offsets(env, 6, 0)  # the default
+    assert wake_offsets({"FORMATION_RT_WAKE_ROTATE": "0"}, 6, 0) == (0.0,)
+    assert wake_offsets(env, 1, 0) == (0.0,)
     with pytest.raises(ValueError, match="FORMATION_RT_WAKE_ROTATE"):
-        wake_offsets({"FORMATION_RT_WAKE_ROTATE": "on"}, 6, 0.0)
+        wake_offsets({"FORMATION_RT_WAKE_ROTATE": "on"}, 6, 0)
 
 
 def test_the_cars_flush_at_different_ticks() -> None:

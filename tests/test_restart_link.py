@@ -115,7 +115,7 @@ def _host(tmp_path, t_epoch_ago_s: float, duration_s: float):
         sim=sim, car=Car(cfg, None, np.random.default_rng(0)), car_id="F1", preroll_s=1.0,
         chunk_s=0.1, report_s=0.5, stop=StopFlag(), tables=tables, state="waiting",
         t_last=math.nan, stale_ticks=0, frozen_skipped=0, clock_offset_s=0.0,
-        clock_drift_ppm=0.0, flush_phase=0.0, scheduling="",
+        clock_drift_ppm=0.0, car_index=1, flush_phase=0.5, scheduling="",
         restart=RestartArgs(str(state), 1, epoch), epoch_unix_s=math.nan,
         sender=SimpleNamespace(native_id=0), warm_up_telemetry=lambda: None,
         receive=lambda t, ta: None, publish_pose=lambda t, y: None,
