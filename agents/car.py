@@ -6,8 +6,11 @@ arguments: the tick time, the hold interval, the received samples. It never read
 
 Tick (``agents/leader.py`` gives the ordering; the follower uses the same one):
 
-1. If t_s is later than the time the plant has reached (a late tick), the plant is first
-   advanced with the input still held (the zero-order hold lasts until a new input is applied).
+1. If t_s is later than the time the plant has reached (a late tick: the computer was frozen),
+   the plant is first advanced with the input still held (the zero-order hold lasts until a new
+   input is applied), and the controller re-engages from the car's odometry (speed and
+   heading) through the catch-up, instead of from estimates that are stale by the gap
+   (``LeaderController.resync``, ``FollowerController.resync``).
 2. Measure y_k = sensor(true position at t_k).
 3. Leader: u_k = LeaderController.step(t_k, dt, y_k). Follower: ref = history.evaluate(t_k - T),
    u_k = FollowerController.step(t_k, dt, y_k, ref). The first tick after :meth:`Car.start` also
@@ -168,6 +171,7 @@ class Car:
         self._y_meas = np.zeros(2)
         self._u_held = np.zeros(2)
         self._rest_heading: float | None = None  # a restarted leader's heading (restart_at)
+        self.resyncs = 0  # re-engagements after a frozen computer (_resync)
 
     # ------------------------------------------------------------------------- pre-roll
     def preroll_position(self, t_s: float) -> np.ndarray:
@@ -258,6 +262,7 @@ class Car:
         gap = t_s - self._t
         if gap < -_TIME_TOL_S:
             raise ValueError(f"Car.tick: t_s = {t_s} precedes the plant time {self._t}")
+        frozen = gap > _TIME_TOL_S and self._engaged
         if gap > _TIME_TOL_S:  # late tick: the previous input is still held
             self.plant.advance(self._u_held, gap, substeps)
         state = self.plant.state
@@ -267,6 +272,8 @@ class Car:
         stale = False
         ref_now = None if self.is_leader else self.history.evaluate(  # type: ignore[union-attr]
             t_s - self._delay)
+        if frozen and self.diverged_at_s is None:
+            self._resync(t_s, state, y, ref_now)
         if self.diverged_at_s is None:
             self._check_state(t_s, state, y)
         if self.diverged_at_s is not None:
@@ -291,6 +298,20 @@ class Car:
         self._u_held = self.plant.last_applied
         self._t = float(t_s) + float(dt_s)
         return TickRecord(t_s, state, y, out, self._u_held, stale, saturated)
+
+    def _resync(self, t_s: float, state: np.ndarray, y: np.ndarray,
+                ref: DelayedReference | None) -> None:
+        """The computer ran again after a gap (frozen: SIGSTOP, a ``[[faults]]`` pause): its
+        controller re-engages from the car's odometry, its speed and heading (what a restart
+        reads from the state file), instead of from estimates that are stale by the gap."""
+        th, v = float(state[2]), float(state[3])
+        vel = np.array((v * math.cos(th), v * math.sin(th)))
+        self.resyncs += 1
+        if self.is_leader:
+            self.controller.resync(t_s, y, vel, th)  # type: ignore[union-attr]
+        else:
+            assert ref is not None
+            self.controller.resync(t_s, y, vel, ref)  # type: ignore[union-attr,arg-type]
 
     def _control(
         self, t_s: float, dt_s: float, substeps: int, y: np.ndarray,

@@ -228,6 +228,31 @@ class FollowerController:
         self._t_prev = None
         self.mode = MODE_REST
 
+    def resync(self, t_s: float, y_meas: np.ndarray, velocity: np.ndarray,
+               ref: DelayedReference) -> None:
+        """Re-engage after the car's computer was frozen (``agents.car.Car.tick``): its
+        estimates are stale, the car kept driving under the held input. The observer does not
+        integrate over the gap; the car's velocity (m/s, shape (2,), its odometry) replaces the
+        law's own estimate. Stopping: the stop goes on from that speed. Tracking a fresh
+        reference: the catch-up from the car's state onto it (as :meth:`_resume`, with
+        D'(t0) = velocity - r'(t0)). Otherwise the next :meth:`step` applies the stale policy."""
+        y = np.asarray(y_meas, dtype=np.float64)
+        vx, vy = (float(c) for c in np.asarray(velocity, dtype=np.float64))
+        if y.shape != (2,) or not all(map(math.isfinite, (vx, vy, *y.tolist()))):
+            raise ValueError("FollowerController.resync: y_meas and velocity must be finite")
+        self._t_prev = None
+        self._v_own = (vx, vy)
+        self._set_dir(vx, vy)
+        s = math.hypot(vx, vy)
+        if self._stop.active:
+            self._stop.enter(s, math.atan2(self._dir[1], self._dir[0]))
+        elif ref.valid and not ref.stale and not self._lost and ref.extrapolated_s == 0.0:
+            self._catchup = CatchUp.plan(t_s, y - ref.p, np.array((vx, vy)) - ref.dp,
+                                         self._catchup_accel, speed_max_mps=self._catchup_speed)
+            self.observer.reset(np.zeros(2), np.zeros(2))  # e = y - (r + D) = 0, e2 = 0, z = 0
+            self._tc = float(t_s)
+            self.mode = MODE_TRACK
+
     def _set_dir(self, vx: float, vy: float) -> None:
         s = math.hypot(vx, vy)
         if s > _TINY_SPEED and math.isfinite(s):

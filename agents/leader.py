@@ -157,6 +157,30 @@ class LeaderController:
         self._t0 = float(t_s)
         self._t_prev = None
 
+    def resync(self, t_s: float, y_meas: np.ndarray, velocity: np.ndarray,
+               heading_rad: float) -> None:
+        """Re-engage after the car's computer was frozen (``agents.car.Car.tick``): the car kept
+        driving under the held input, so its estimates are stale and it may be far from p*.
+        As :meth:`start_at_rest`, but from the car's velocity (m/s, shape (2,), its odometry):
+        the law tracks r_c = p* + D with D(t0) = y - p*(t0), D'(t0) = velocity - p*'(t0),
+        D''(t0) = 0, within the catch-up bounds; the observer restarts at zero error on r_c
+        and the clutch at t0."""
+        y = np.asarray(y_meas, dtype=np.float64)
+        v = np.asarray(velocity, dtype=np.float64)
+        if y.shape != (2,) or v.shape != (2,) or not (np.all(np.isfinite(y))
+                                                      and np.all(np.isfinite(v))):
+            raise ValueError("LeaderController.resync: y_meas and velocity must be finite (2,)")
+        ref = self.reference.evaluate(t_s)
+        self._catchup = CatchUp.plan(t_s, y - ref.p, v - np.asarray(ref.dp), self._catchup_accel,
+                                     speed_max_mps=self._catchup_speed)
+        if self._on_error:
+            self.observer.reset(np.zeros(2), 0.0)
+        else:
+            self.observer.reset(y, v)
+        self._fallback = (math.cos(heading_rad), math.sin(heading_rad))
+        self._t0 = float(t_s)
+        self._t_prev = None
+
     def start_at_rest(self, t_s: float, y_meas: np.ndarray, heading_rad: float) -> None:
         """Engage a restarted leader standing still at y_meas (m) with heading_rad (rad) at
         t0 = t_s: its reference p* has moved on while its computer was down. The law tracks

@@ -113,3 +113,41 @@ def test_follower_restarted_in_one_process_rejoins(tmp_path):
     assert t_1mm is not None and 0.0 < t_1mm <= 12.0
     assert t2_1mm is not None and t2_1mm <= 14.0
     assert float(e2[-1]) < 1e-3 and float(e1[-1]) < 1e-3
+
+
+def test_leader_paused_10s_in_one_process_resyncs_and_every_car_recovers(tmp_path):
+    # Frozen 10 s on the circle: the body drove on under the held input and ends metres off
+    # p*. Re-engaging on estimates stale by 10 s reversed the leader at -9 m/s and diverged it;
+    # the resync re-engages from the car's odometry through the catch-up.
+    out, rows, tel = _run(tmp_path, '[[faults]]\ncar = "L"\nkind = "pause"\nat_s = 24.0\n'
+                          'until_s = 34.0\n', 50.0)
+    m = json.loads((out / "metrics.json").read_text())
+    L = tel["L"]
+    i = int(np.searchsorted(L["t_s"], 34.0))
+    e_l = np.hypot(L["x_m"] - L["ref_x_m"], L["y_m"] - L["ref_y_m"])
+    assert e_l[i] > 1.0  # it really came back far from its reference ...
+    assert not m["cars"]["L"]["diverged"] and not m["cars"]["F1"]["diverged"]
+    assert float(L["v_mps"].min()) >= 0.0 and float(tel["F1"]["v_mps"].min()) >= 0.0
+    after = L["t_s"] >= 34.0  # ... and is back within 1 mm of p* within 10 s
+    late = L["t_s"][after][np.nonzero(e_l[after] >= 1e-3)[0][-1]]
+    t, e = _local_error(tel, "F1", "L")
+    t_1mm = _time_to_1mm(t, e, 34.0)
+    print(f"\nleader paused 10 s in one process: L within 1 mm {late - 34.0:.2f} s after, F1 "
+          f"{t_1mm} s")
+    assert late - 34.0 <= 10.0 and t_1mm is not None and t_1mm <= 10.0
+    assert m["recovery"] == {"ok": True, "not_recovered": {}}
+
+
+def test_follower_paused_10s_in_one_process_is_judged_and_recovers(tmp_path):
+    out, rows, tel = _run(tmp_path, '[[faults]]\ncar = "F1"\nkind = "pause"\nat_s = 24.0\n'
+                          'until_s = 34.0\n', 50.0, chain=True)
+    m = json.loads((out / "metrics.json").read_text())
+    (r1,) = m["cars"]["F1"]["recoveries"]  # its own outage is an event (its samples waited)
+    assert abs(r1["lost_s"] - 24.0) < 2e-3 and abs(r1["returned_s"] - 34.0) < 2e-3
+    for car, pred in (("F1", "L"), ("F2", "F1")):
+        t, e = _local_error(tel, car, pred)
+        t_1mm = _time_to_1mm(t, e, 34.0)
+        assert t_1mm is not None and t_1mm <= 10.0, car
+        v = tel[car]["v_mps"][tel[car]["t_s"] >= 10.0]
+        assert float(v.min()) >= 0.0, car
+    assert m["recovery"]["ok"]
