@@ -8,11 +8,11 @@
 =========  =========================================================================================
 car C      put its own ``pose``, ``horizon`` (virtual clock), ``status``, ``telemetry``; declare
            its own liveliness token ``alive/C``; subscribe to the pose and horizon of the car it
-           follows and to ``control``; watch liveliness (a supervised car notices its launcher
-           vanish)
+           follows, to ``control`` and to its own ``receipt``; watch liveliness (a supervised car
+           notices its launcher vanish)
 recorder   subscribe to every car's ``telemetry`` and ``status``; put on ``control`` (it conducts
-           the start: the epoch; a hand-started run has no launcher); its own token; watch
-           liveliness (which cars are alive)
+           the start: the epoch; a hand-started run has no launcher) and on every car's
+           ``receipt``; its own token; watch liveliness (which cars are alive)
 launcher   put on ``control`` (stop); subscribe to ``status`` (progress); its own token
 =========  =========================================================================================
 
@@ -109,7 +109,8 @@ def access_control(
         if pred is not None and pred not in follows:
             raise ValueError(f"access control: car {car!r} follows {pred!r}, which is not a car")
         rid = f"car-{car}"
-        listen = [k.control()] + ([k.pose(pred), k.horizon(pred)] if pred is not None else [])
+        listen = [k.control(), k.receipt(car)] + (
+            [k.pose(pred), k.horizon(pred)] if pred is not None else [])
         add(rid, car, [
             *_publisher(rid, [k.pose(car), k.horizon(car), k.status(car), k.telemetry(car)],
                         [k.status_all(), k.telemetry_all()]),
@@ -119,7 +120,7 @@ def access_control(
         ])
     add("recorder", recorder, [
         *_subscriber("recorder", [k.telemetry_all(), k.status_all()]),
-        *_publisher("recorder", [k.control()]),
+        *_publisher("recorder", [k.control(), k.receipt_all()]),
         *_token("recorder", k.liveliness(recorder_token)),
         *_watcher("recorder", k.liveliness_all()),
     ])

@@ -8,6 +8,7 @@ picks the decoder by the schema:
     formation.Control      bus/messages.py, the control key
     formation.CarReport    formation/telemetry.py, the status key
     formation.TableChunk   formation/telemetry.py, the telemetry key
+    formation.Receipt      formation/telemetry.py, the receipt key (recorder -> car)
     formation.Horizon      formation/virtual_clock.py, the virtual clock's horizon key
 
 The payload carries its own schema version; the encoding names the message only.
@@ -24,7 +25,8 @@ CONTROL = "formation.Control"
 CAR_REPORT = "formation.CarReport"
 TABLE_CHUNK = "formation.TableChunk"
 HORIZON = "formation.Horizon"
-SCHEMAS = (POSE, CONTROL, CAR_REPORT, TABLE_CHUNK, HORIZON)
+RECEIPT = "formation.Receipt"
+SCHEMAS = (POSE, CONTROL, CAR_REPORT, TABLE_CHUNK, HORIZON, RECEIPT)
 
 
 def encoding(schema: str) -> zenoh.Encoding:

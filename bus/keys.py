@@ -9,6 +9,7 @@ matches another's keys::
     <prefix>/<run_id>/car/<car_id>/status      formation.telemetry.CarReport (progress, summary)
     <prefix>/<run_id>/car/<car_id>/telemetry   formation.telemetry.TableChunk (recorded tables)
     <prefix>/<run_id>/car/<car_id>/horizon     virtual clock: how far the car has published
+    <prefix>/<run_id>/car/<car_id>/receipt     formation.telemetry.Receipt (recorder -> car)
     <prefix>/<run_id>/alive/<car_id>           liveliness token of a car process
 
 Ids (run ids, car ids, prefix segments) are non-empty strings of ``[A-Za-z0-9_-]`` (at most 64
@@ -111,6 +112,14 @@ class RunKeys:
     def horizon(self, car_id: str) -> str:
         """Virtual-clock horizon (null messages) of ``car_id`` (formation/virtual_clock.py)."""
         return self._car(car_id, "horizon")
+
+    def receipt(self, car_id: str) -> str:
+        """The recorder's receipts of ``car_id``'s telemetry (``formation.telemetry.Receipt``)."""
+        return self._car(car_id, "receipt")
+
+    def receipt_all(self) -> str:
+        """Pattern matching every car's receipt key."""
+        return f"{self.root}/car/*/receipt"
 
     def control(self) -> str:
         """Control messages of the run (start, stop)."""

@@ -203,82 +203,104 @@ class PredecessorWatch:
             self._pred, what, t_ev, p.t_last)
 
 
-RECONNECT_GRACE_S = 2.0  # after a reconnection, how long tokens may take to be seen again, s
+RECONNECT_GRACE_S = 2.0  # after a disturbance, how long tokens may take to be seen again, s
 DISCONNECTED_MAX_S = 30.0  # a process cut off from every router and peer this long gives up, s
-RESEND_BEFORE_S = 2.0  # chunks put this long before a loss was noticed are sent again, s
 FINAL_SETTLE_S = 5.0  # a final flush after a loss waits this long at most for the link, s
-KEEP_MAX = 1024  # items remembered at most (a car holds its rows while cut off: few are put)
+GAP_LEASE_SHARE = 0.75  # checks further apart than this share of the lease: an execution gap
 
 
 class BusLink:
-    """Whether this session reaches anything: a router or a peer (``session.info``; ~1 us).
+    """Whether this session reaches anything (a router or a peer), and whether it was disturbed.
 
     A client whose router died sees every token vanish at once (DELETE for each). That says
     nothing about the processes behind them: a supervised process must not take it for its
-    launcher's death, and a recorder must not take it for its cars' crash. `settled()` is False
-    while cut off and for ``RECONNECT_GRACE_S`` after the link returns (the liveliness history
-    comes back as PUTs); `gave_up()` is True once cut off for ``DISCONNECTED_MAX_S``.
+    launcher's death, and a recorder must not take it for its cars' crash.
 
-    Resend after a loss: `keep` is called when an item (a telemetry chunk) has been *put* (by the
-    sender thread, ``TelemetrySender(on_sent=...)``), not when it was queued: a chunk queued
-    before the loss may be put during it. `take_resend` returns, once per loss, every item put
-    from ``RESEND_BEFORE_S`` before the loss was noticed (a dead router's TCP link is seen at the
-    next `connected` call, a hung one's when the lease expires, ~0.9 s) until now.
+    A *disturbance* is anything after which the liveliness tokens this session sees may be wrong
+    for a while:
+
+    - a transport of this session closed (Zenoh's transport events, recorded on Zenoh's thread
+      as they happen, so a link lost and re-established between two checks is still seen), and
+      the transport that opens after it;
+    - a gap in this process's own execution: two checks more than ``GAP_LEASE_SHARE`` of the
+      transport lease apart (the process was frozen, SIGSTOP, or starved of CPU: a peer that
+      heard its last keep-alive a quarter lease before the gap closes the link at the lease).
+
+    `settled()` is True when the session is connected and nothing disturbed it for
+    ``RECONNECT_GRACE_S`` (the liveliness history comes back as PUTs within it); `gave_up()` is
+    True once cut off for ``DISCONNECTED_MAX_S``. `disturbed_at` is the monotonic time (s) of the
+    newest disturbance. (What a lost link took with it is put again by whoever needs it
+    delivered: telemetry through the recorder's receipts, `formation.delivery`.)
+
+    Parameters
+    ----------
+    session : an open Zenoh session (``session.info`` is all this uses).
+    lease_s : the session's transport lease (``bus.config.BusSettings.lease_ms`` / 1000), s.
+    mono_fn : the monotonic clock, s.
     """
 
-    def __init__(self, session: zenoh.Session, mono_fn: Callable[[], float] = time.monotonic
-                 ) -> None:
+    def __init__(self, session: zenoh.Session, lease_s: float = 1.0,
+                 mono_fn: Callable[[], float] = time.monotonic) -> None:
         self._info = session.info
         self._mono = mono_fn
+        self._gap_s = GAP_LEASE_SHARE * float(lease_s)
         self._down_since: float | None = None
         self._up_since = -math.inf
-        self.losses = 0
-        self._recent: collections.deque[tuple[float, object]] = collections.deque(maxlen=KEEP_MAX)
-        self._lock = threading.Lock()  # keep() runs on the sender thread
-        self._resent_losses = 0
-        self._resend_from = math.inf  # put time from which the pending resend starts, s
+        self.losses = 0  # times the session was seen cut off or a transport of it closed
+        self.gaps = 0  # gaps in this process's own execution longer than gap_s
+        self.disturbed_at = -math.inf
+        self._last_check: float | None = None
+        self._transport_events: collections.deque[tuple[bool, float]] = collections.deque()
+        events, mono = self._transport_events, mono_fn
 
-    def keep(self, item: object) -> None:
-        """Remember an item that has just been put (thread-safe): those put shortly before a
-        loss, or during it, may be lost with the link."""
+        def _on_transport(event: Any) -> None:
+            # No work on Zenoh's thread: record and return.
+            events.append((event.kind == zenoh.SampleKind.PUT, mono()))
+
+        declare = getattr(self._info, "declare_transport_events_listener", None)
+        self._listener = declare(_on_transport, history=False) if declare is not None else None
+
+    def _check(self) -> float:
+        """Apply the transport events and the execution gap since the last check; now (s)."""
         now = self._mono()
-        with self._lock:
-            r = self._recent
-            r.append((now, item))
-            if self.losses == self._resent_losses:  # no resend pending: forget the old ones
-                while r and now - r[0][0] > RESEND_BEFORE_S:
-                    r.popleft()
-
-    def take_resend(self) -> list[object]:
-        """After a loss (once per loss), the items to send again; empty otherwise."""
-        if self.losses == self._resent_losses:
-            return []
-        self._resent_losses = self.losses
-        since, self._resend_from = self._resend_from, math.inf
-        with self._lock:
-            return [item for t, item in self._recent if t >= since]
+        last, self._last_check = self._last_check, now
+        if last is not None and now - last > self._gap_s:
+            self.gaps += 1
+            self.disturbed_at = max(self.disturbed_at, now)
+        events = self._transport_events
+        while events:
+            opened, t = events.popleft()
+            if not opened:
+                self.losses += 1
+                self.disturbed_at = max(self.disturbed_at, t)
+            elif t - self.disturbed_at < DISCONNECTED_MAX_S:  # a reconnection: grace from here
+                self.disturbed_at = max(self.disturbed_at, t)
+        return now
 
     def connected(self) -> bool:
-        """True while a router or a peer is connected (updates the timestamps)."""
+        """True while a router or a peer is connected (applies the disturbances seen)."""
+        now = self._check()
         up = bool(self._info.routers_zid()) or bool(self._info.peers_zid())
-        now = self._mono()
         if not up and self._down_since is None:
             self._down_since = now
-            self._resend_from = min(self._resend_from, now - RESEND_BEFORE_S)
             self.losses += 1
+            self.disturbed_at = max(self.disturbed_at, now)
         elif up and self._down_since is not None:
             self._down_since, self._up_since = None, now
         return up
 
     def settled(self) -> bool:
-        """Connected, and not just reconnected."""
-        return self.connected() and self._mono() - self._up_since > RECONNECT_GRACE_S
+        """Connected, and not disturbed for ``RECONNECT_GRACE_S``."""
+        if not self.connected():
+            return False
+        return self._mono() - max(self._up_since, self.disturbed_at) > RECONNECT_GRACE_S
 
     def wait_settled(self, timeout_s: float = FINAL_SETTLE_S, poll_s: float = 0.02) -> bool:
-        """After a loss, wait (at most timeout_s, s) until `settled`; True if it is. A final
-        flush waits: its chunks would be lost on a link that is down or whose routes are not
-        back yet. A link never lost returns at once (True)."""
-        if not self.losses:
+        """After a disturbance, wait (at most timeout_s, s) until `settled`; True if it is. A
+        final flush waits: its chunks would be lost on a link that is down or whose routes are
+        not back yet. A link never disturbed returns at once (True)."""
+        self._check()
+        if self.disturbed_at == -math.inf:
             return True
         return wait_until(self.settled, timeout_s, poll_s)
 
@@ -287,3 +309,56 @@ class BusLink:
         self.connected()
         return (self._down_since is not None
                 and self._mono() - self._down_since > DISCONNECTED_MAX_S)
+
+    def close(self) -> None:
+        """Undeclare the transport events listener. Idempotent."""
+        listener, self._listener = self._listener, None
+        undeclare_quietly(listener)
+
+
+class SupervisorWatch:
+    """Whether a supervised process's launcher is gone, judged robustly after disturbances.
+
+    A launcher's token can vanish from this session's view without the launcher dying: this
+    session's link was lost (the router died, or this process was frozen or starved for longer
+    than its lease, and the link closed on either side). So the launcher counts as *gone* only
+    when all of these hold:
+
+    - its token is absent now and its DELETE was seen;
+    - the session is `BusLink.settled`: connected and undisturbed for ``RECONNECT_GRACE_S``
+      (a reconnection brings the token back as a PUT well within that);
+    - the token has stayed absent for ``grace_s`` since its DELETE.
+
+    A launcher never seen at all counts as gone ``seen_timeout_s`` after this watch was made;
+    a session cut off from every router and peer for ``DISCONNECTED_MAX_S`` gives up too.
+    """
+
+    def __init__(self, watcher: LivelinessWatcher, link: BusLink, launcher_id: str,
+                 seen_timeout_s: float, grace_s: float = RECONNECT_GRACE_S,
+                 mono_fn: Callable[[], float] = time.monotonic) -> None:
+        self._watcher = watcher
+        self._link = link
+        self._id = launcher_id
+        self._seen_timeout_s = float(seen_timeout_s)
+        self._grace_s = float(grace_s)
+        self._mono = mono_fn
+        self._t_created = mono_fn()
+
+    def verdict(self) -> str | None:
+        """None while the launcher is (or may still be) there; else why it counts as gone:
+        ``"gone"``, ``"never seen"`` or ``"cut off"``."""
+        w = self._watcher
+        w.poll()
+        if self._id in w.alive:
+            return None
+        link = self._link
+        if not link.settled():
+            return "cut off" if link.gave_up() else None
+        now = self._mono()
+        lost = w.last_event(self._id, alive=False)
+        if lost is not None:
+            return "gone" if now - lost.t_monotonic_s > self._grace_s else None
+        if w.last_event(self._id, alive=True) is None and (
+                now - self._t_created > self._seen_timeout_s):
+            return "never seen"
+        return None

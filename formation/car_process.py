@@ -27,9 +27,9 @@ Recorded data never goes to a local file: rows are batched (`formation.telemetry
 ``CHUNK_S`` and published reliably on the car's telemetry key for the recorder, so a car on another
 machine is recorded like a local one. Loop timing per tick: ``lateness_s`` (sampling time minus
 deadline), ``compute_s`` (CPU wall time of the tick's work), ``sample_to_actuation_s`` (from the
-sampling time to the input being applied), ``missed`` (always 0 now: late ticks are caught up,
-not skipped; kept for old run directories). ``formation/realtime.py`` judges from these columns
-whether the car held real time.
+sampling time to the input being applied), ``skipped`` (ticks jumped over just before this one
+after the computer was frozen; late ticks are caught up, never skipped). ``formation/realtime.py``
+judges from these columns whether the car held real time.
 
 Unsynchronised clocks (``[cars.clock] offset_s, drift_ppm``): the car runs and stamps its pose
 samples on its own clock, t_car = (1 + drift_ppm 1e-6) t + offset_s, as a real car would; its
@@ -65,6 +65,7 @@ from bus.liveliness import (
     BusLink,
     LivelinessWatcher,
     PredecessorWatch,
+    SupervisorWatch,
     declare_car_token,
 )
 from bus.messages import Control, PoseSample, new_incarnation
@@ -75,6 +76,7 @@ from bus.subscription import (
     PoseSubscriber,
     fifo_capacity_for,
 )
+from formation.delivery import FINAL_CONFIRM_S, STOP_CONFIRM_S, DeliveryLedger
 from formation.restart import RESTART_SEQ_BASE, RestartArgs, StateFile
 from formation.rt_loop import (
     apply_car_scheduling,
@@ -88,7 +90,7 @@ from formation.rt_loop import (
 from formation.run_member import RunMember
 from formation.rundir import TIMING_COLUMNS
 from formation.scenario import Scenario, ScenarioError, load_scenario
-from formation.telemetry import CarReport, encode_chunk, encode_report
+from formation.telemetry import CarReport, decode_receipt, encode_chunk, encode_report
 from formation.telemetry_sender import TelemetrySender
 from formation.virtual_clock import (
     ClockMode,
@@ -111,7 +113,7 @@ EPOCH_WAIT_S = 60.0  # how long a car waits for the run's start message (--epoch
 MAX_START_LEAD_S = 60.0  # a start epoch further ahead than pre-roll + this is refused, s
 SUPERVISOR_SEEN_S = 10.0  # a supervised process that never sees its launcher stops, s
 WARM_UP_WAIT_S = 0.5  # warm_up_telemetry: how long to wait for the warm-up puts, s
-FINAL_REPORT_REPEATS = 3  # the final report goes out on a lossy key: send it more than once
+FINAL_REPORT_S = 0.2  # the final report is repeated this often until the recorder confirms it, s
 ENV_RUN_ID = "FORMATION_RUN_ID"
 ENV_DURATION = "FORMATION_DURATION_S"
 EXIT_OK, EXIT_USAGE, EXIT_NO_START, EXIT_LATE, EXIT_FAILED = 0, 2, 3, 4, 1
@@ -171,8 +173,10 @@ class CarProcess(RunMember):
         epoch_wait_s: float = EPOCH_WAIT_S,
         clock_mode: ClockMode = "real",
         restart: RestartArgs | None = None,
+        lease_s: float = 1.0,
     ) -> None:
-        super().__init__(scenario, run_id, session, stop, supervised, duration_s, clock_mode)
+        super().__init__(scenario, run_id, session, stop, supervised, duration_s, clock_mode,
+                         lease_s)
         self.car_id = car_id
         self.epoch_wait_s = float(epoch_wait_s)
         self.cfg = next(c for c in self.sim.cars if c.car_id == car_id)
@@ -184,7 +188,6 @@ class CarProcess(RunMember):
         self.keys = RunKeys(run_id)
         self.tables = _Tables(cars=[], timing=[], seq={"cars": 0, "links": 0, "timing": 0})
         self.state = "waiting"
-        self.deadline_misses = 0
         self.stale_ticks = 0
         self._latencies: list[float] = []
         self._last_error = math.nan
@@ -198,13 +201,12 @@ class CarProcess(RunMember):
         self._pose_seq = 0
         self.incarnation = new_incarnation()  # this process's run of the car (bus/messages.py)
         self.ignored_starts = 0
-        self.frozen_skipped = 0  # ticks skipped after a freeze (formation/rt_loop.py)
+        self.rejected_receipts = 0  # receipts that failed validation (formation/delivery.py)
         self.epoch_unix_s = math.nan  # run-clock 0 (UNIX s), once the start message came
         self.restart = restart or RestartArgs()  # formation/restart.py
         self.state_file = StateFile(self.restart.state_file) if self.restart.state_file else None
         if self.restart.number:
             self.tables.seq = {k: self.restart.number * RESTART_SEQ_BASE for k in self.tables.seq}
-        self._t_created = time.monotonic()
         self.scheduling = "time-shared"  # what apply_rt_options did (final report)
         self.host_steal: dict[str, float] = {}  # set by rt_loop.run_realtime (final report)
         ids = list(scenario.car_ids)  # flushes staggered over the chunk period (rt_loop)
@@ -215,7 +217,7 @@ class CarProcess(RunMember):
     def _declare(self) -> None:
         s, k = self.session, self.keys
         self.token = declare_car_token(s, k, self.car_id)
-        self.bus_link = BusLink(s)  # a lost router is not a lost launcher (bus/liveliness.py)
+        self.bus_link = BusLink(s, self.lease_s)  # a lost link is not a lost launcher
         self.control = MessageSubscriber(s, k.control(), Control, fifo_capacity=64)
         self.status_pub = s.declare_publisher(
             k.status(self.car_id), congestion_control=zenoh.CongestionControl.DROP,
@@ -226,15 +228,22 @@ class CarProcess(RunMember):
             congestion_control=zenoh.CongestionControl.BLOCK,
             reliability=zenoh.Reliability.RELIABLE, encoding=encoding(TABLE_CHUNK),
         )
+        # every chunk held until the recorder's receipt names it (formation/delivery.py)
+        self.ledger = DeliveryLedger()
+        self.receipts = s.declare_subscriber(k.receipt(self.car_id),
+                                             zenoh.handlers.RingChannel(4))  # the newest counts
         # puts off the control thread (a blocked reliable put stalled the loop 6-30 ms)
         self.sender = TelemetrySender(self.telemetry_pub.put, name=f"telemetry-{self.car_id}",
-                                      on_sent=self.bus_link.keep)  # resent after a router loss
+                                      on_sent=self.ledger.put)
         self.pose_sub: PoseSubscriber | None = None
         follower = self.cfg.role == "follower"
         real = self.clock_mode == "real"
         self.watcher = LivelinessWatcher(s, k) if self.supervised or (follower and real) else None
         self.pred_watch = (PredecessorWatch(self.watcher, str(self.cfg.follows), self)
                            if follower and real and self.watcher is not None else None)
+        self.supervisor = (SupervisorWatch(self.watcher, self.bus_link, LAUNCHER_ID,
+                                           SUPERVISOR_SEEN_S)
+                           if self.supervised and self.watcher is not None else None)
         if self.clock_mode == "virtual":
             self._declare_virtual()
             return
@@ -279,12 +288,12 @@ class CarProcess(RunMember):
         if getattr(self, "sender", None) is not None:
             self.sender.close()
         for name in ("pose_sub", "inbox", "vpub", "control", "watcher", "pose_pub",
-                     "state_file"):
+                     "state_file", "bus_link"):
             obj = getattr(self, name, None)
             if obj is not None:
                 obj.close()
         undeclare_quietly(*(getattr(self, n, None) for n in ("status_pub", "telemetry_pub",
-                                                             "token")))
+                                                             "receipts", "token")))
 
     # ------------------------------------------------------------------ reporting
     def _report(self, state: str, final: bool = False, message: str = "") -> None:
@@ -309,7 +318,6 @@ class CarProcess(RunMember):
             rejected=dict(rejected),
             latency_p50_s=float(np.median(lat)) if lat else math.nan,
             stale_s=self.stale_ticks / self.sim.timing.control_rate_hz,
-            deadline_misses=self.deadline_misses,
             guards=self.car.guards() if final else {},
             history_outcomes=self.car.history_outcomes() if final else {},
             chunks=dict(self.tables.seq) if final else {},
@@ -328,6 +336,9 @@ class CarProcess(RunMember):
         sender = getattr(self, "sender", None)
         if sender is not None:
             d.update({f"telemetry_{k}": v for k, v in sender.counters.as_dict().items()})
+        ledger = getattr(self, "ledger", None)
+        if ledger is not None:
+            d.update(ledger.counters())
         return d
 
     def warm_up_telemetry(self) -> None:
@@ -345,10 +356,9 @@ class CarProcess(RunMember):
 
     def _flush(self, final: bool = False) -> None:
         t = self.tables
-        if not (final or self.bus_link.settled()):  # router lost: keep the rows until it is back
+        if not (final or self.bus_link.settled()):  # link lost: keep the rows until it is back
             return
-        for item in self.bus_link.take_resend():  # chunks put just before the loss, again
-            self.sender.submit(*item)  # type: ignore[misc]  (the recorder drops duplicates)
+        self._resend()
         if t.cars:
             self._put_chunk("cars", TELEMETRY_COLUMNS, t.cars)
             t.cars = []
@@ -360,6 +370,46 @@ class CarProcess(RunMember):
             if link is not None and len(link["seq"]):
                 rows = np.column_stack([np.asarray(link[c], dtype=float) for c in LINK_COLUMNS])
                 self._put_chunk("links", LINK_COLUMNS, rows)
+
+    def _resend(self) -> None:
+        """Apply the newest receipt; put again the chunks it still lacks (formation/delivery.py;
+        the recorder drops duplicates)."""
+        newest = None
+        while (sample := self.receipts.try_recv()) is not None:
+            newest = sample
+        if newest is not None:
+            receipt = decode_receipt(newest.payload.to_bytes())
+            if isinstance(receipt, str) or receipt.car != self.car_id:
+                self.rejected_receipts += 1
+                if self.rejected_receipts == 1:  # counted always, logged once
+                    log.warning("car %s: rejected a receipt (%s)", self.car_id,
+                                receipt if isinstance(receipt, str) else f"for {receipt.car}")
+            else:
+                self.ledger.receive(receipt.tables, receipt.final)
+        for item in self.ledger.due():
+            self.sender.submit(*item)
+
+    def _confirm_delivery(self) -> bool:
+        """Repeat the final report until a receipt confirms it and every chunk this process
+        made (`formation.delivery`); at most FINAL_CONFIRM_S (STOP_CONFIRM_S after a stop
+        request). True when confirmed."""
+        limit = STOP_CONFIRM_S if self.stop.is_set() else FINAL_CONFIRM_S
+        deadline = time.monotonic() + limit
+        base = self.restart.number * RESTART_SEQ_BASE
+        next_report = 0.0
+        while True:
+            self._resend()
+            if self.ledger.confirmed(self.tables.seq, base):
+                return True
+            now = time.monotonic()
+            if now >= deadline:
+                log.warning("car %s: the recorder did not confirm every chunk within %.0f s "
+                            "(%d unconfirmed)", self.car_id, limit, self.ledger.held)
+                return False
+            if now >= next_report:
+                self._report("stopped", final=True)
+                next_report = now + FINAL_REPORT_S
+            time.sleep(0.01)
 
     def flush_tables(self) -> None:
         """Send the buffered rows as telemetry chunks (virtual clock)."""
@@ -423,23 +473,14 @@ class CarProcess(RunMember):
         return None
 
     def _check_supervisor(self) -> None:
-        w = self.watcher
-        if w is None or not self.supervised:
+        """Stop when the launcher is gone (`bus.liveliness.SupervisorWatch` says how that is
+        told apart from this process's own lost link, freeze or starvation)."""
+        if self.supervisor is None:
             return
-        w.poll()
-        if LAUNCHER_ID in w.alive:
-            return
-        if not self.bus_link.settled():  # our router is gone, not (known to be) the launcher
-            if self.bus_link.gave_up():
-                log.warning("car %s: cut off from the bus too long; stopping", self.car_id)
-                self.stop.set()
-            return
-        if w.last_event(LAUNCHER_ID, alive=False) is not None:
-            log.warning("car %s: the launcher is gone; stopping", self.car_id)
-            self.stop.set()
-        elif time.monotonic() - self._t_created > SUPERVISOR_SEEN_S:
-            log.warning("car %s: supervised, but no launcher seen in %.0f s; stopping",
-                        self.car_id, SUPERVISOR_SEEN_S)
+        why = self.supervisor.verdict()
+        if why is not None:
+            log.warning("car %s: the launcher is %s; stopping", self.car_id,
+                        "cut off from the bus too long" if why == "cut off" else why)
             self.stop.set()
 
     def _check_control(self) -> None:
@@ -487,10 +528,9 @@ class CarProcess(RunMember):
     def _finish(self) -> int:
         self.bus_link.wait_settled()  # not into a lost link (bus/liveliness.py)
         self._flush(final=True)
-        self.sender.close()  # every chunk put (or counted as lost) before the final report
-        for _ in range(FINAL_REPORT_REPEATS):  # the recorder keeps the first it gets
-            self._report("stopped", final=True)
-            time.sleep(0.07)  # also lets the reliable telemetry queue drain before closing
+        self.sender.drain(FINAL_CONFIRM_S)  # every chunk put before the final report
+        self._confirm_delivery()
+        self.sender.close()
         return EXIT_OK
 
     def _run_restarted(self) -> int:
@@ -581,7 +621,7 @@ def cli_car(args: argparse.Namespace) -> int:
             epoch_wait_s=(EPOCH_WAIT_S if getattr(args, "epoch_wait_s", None) is None
                           else float(args.epoch_wait_s)),
             clock_mode=getattr(args, "clock", None) or scenario.scenario.clock,
-            restart=restart,
+            restart=restart, lease_s=settings.lease_ms / 1000.0,
         )
         try:
             return proc.run()

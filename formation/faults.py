@@ -23,7 +23,7 @@ What each kind means, and who applies it:
   keeps moving under the last input: the car process's next tick after SIGCONT is a late tick,
   and ``agents.car.Car.tick`` first integrates the plant over the frozen interval with the held
   input (zero-order hold) before it measures and controls again (its timing table counts the
-  missed deadlines). Its followers notice through the stale policy.
+  ticks jumped over, ``skipped``). Its followers notice through the stale policy.
 - ``restart``: SIGKILL at at_s; at until_s a new process of the car starts where the old one
   died, at speed 0, with a new incarnation, and rejoins: a follower through its catch-up once
   its reference is fresh, the leader through the same catch-up onto its own reference p*(t)
@@ -158,6 +158,12 @@ def with_partitions(impairments: Mapping[tuple[str, str], Any],
 def killed_cars(faults: Iterable[FaultSection]) -> frozenset[str]:
     """Cars whose process a declared fault kills (no final report is expected from them)."""
     return frozenset(f.car for f in faults if f.kind in ("kill", "restart"))
+
+
+def killed_for_good(faults: Iterable[FaultSection]) -> frozenset[str]:
+    """Cars a declared fault kills and nothing restarts (their telemetry ends there)."""
+    restarted = {f.car for f in faults if f.kind == "restart"}
+    return frozenset(f.car for f in faults if f.kind == "kill" and f.car not in restarted)
 
 
 def computer_faults(faults: Iterable[FaultSection]) -> list[Any]:

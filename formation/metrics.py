@@ -51,15 +51,10 @@ cars.<id>:  (a car without telemetry rows gets rows = 0 and null everywhere else
                          per outage of its own computer (restart, pause), same fields
                          (formation/recoveries.py)
     final_speed_mps      speed of the last telemetry row, m/s
-    loop                 per car loop:
-        control_rate_hz         achieved: (ticks - 1) / (t_last - t_first) (timing table if
-                                present, else telemetry), Hz
-        tick_period_p50_s       median gap between consecutive telemetry rows, s
-        tick_period_max_s       largest gap, s
-        tick_lateness_p99_s     99th percentile of timing ``lateness_s`` (distributed only), s
-        tick_lateness_max_s     max of the same, s
-        deadline_misses         sum of timing ``missed`` (distributed only)
-        tick_compute_p50_s      median of timing ``compute_s`` (distributed only), s
+    loop                 the real-time loop's costs, from the car's timing table (null without
+                         one: the harness and the virtual clock); its lateness, late and
+                         skipped ticks are ``realtime.cars.<id>`` (formation/realtime.py):
+        tick_compute_p50_s      median of timing ``compute_s``, s
         tick_compute_p99_s      99th percentile of the same, s
         sample_to_actuation_p50_s  median of timing ``sample_to_actuation_s``, s
         sample_to_actuation_p99_s  99th percentile of the same, s
@@ -136,38 +131,24 @@ def _max(v: np.ndarray) -> float | None:
     return float(np.max(v)) if v.size else None
 
 
-def _loop_metrics(tel: Table, timing: Table | None) -> dict[str, Any]:
-    t = np.asarray(tel["t_s"], dtype=np.float64)
-    gaps = np.diff(t)
-    src_t = np.asarray(timing["t_s"], dtype=np.float64) if timing is not None else t
-    span = float(src_t[-1] - src_t[0]) if src_t.size > 1 else 0.0
-    out: dict[str, Any] = {
-        "control_rate_hz": (src_t.size - 1) / span if span > 0 else None,
-        "tick_period_p50_s": _pct(gaps, 50),
-        "tick_period_max_s": _max(gaps),
-        "tick_lateness_p99_s": None,
-        "tick_lateness_max_s": None,
-        "deadline_misses": None,
-        "tick_compute_p50_s": None,
-        "tick_compute_p99_s": None,
-        "sample_to_actuation_p50_s": None,
-        "sample_to_actuation_p99_s": None,
-    }
-    if timing is not None:
-        def col(name: str) -> np.ndarray:
-            if name not in timing:
-                raise ValueError(f"timing table lacks column {name!r}")
-            return np.asarray(timing[name], dtype=np.float64)
+def _loop_metrics(timing: Table | None) -> dict[str, Any] | None:
+    """The loop's own costs from its timing table; None without one (harness, virtual clock).
+    Lateness, late and skipped ticks are ``realtime.cars.<id>`` (formation/realtime.py)."""
+    if timing is None:
+        return None
 
-        out["tick_lateness_p99_s"] = _pct(col("lateness_s"), 99)
-        out["tick_lateness_max_s"] = _max(col("lateness_s"))
-        missed = col("missed")
-        out["deadline_misses"] = int(np.nansum(missed)) if missed.size else 0
-        out["tick_compute_p50_s"] = _pct(col("compute_s"), 50)
-        out["tick_compute_p99_s"] = _pct(col("compute_s"), 99)
-        out["sample_to_actuation_p50_s"] = _pct(col("sample_to_actuation_s"), 50)
-        out["sample_to_actuation_p99_s"] = _pct(col("sample_to_actuation_s"), 99)
-    return out
+    def col(name: str) -> np.ndarray:
+        if name not in timing:
+            raise ValueError(f"timing table lacks column {name!r}")
+        return np.asarray(timing[name], dtype=np.float64)
+
+    compute, s2a = col("compute_s"), col("sample_to_actuation_s")
+    return {
+        "tick_compute_p50_s": _pct(compute, 50),
+        "tick_compute_p99_s": _pct(compute, 99),
+        "sample_to_actuation_p50_s": _pct(s2a, 50),
+        "sample_to_actuation_p99_s": _pct(s2a, 99),
+    }
 
 
 def stale_time(tel: Table) -> float:
@@ -359,7 +340,7 @@ def compute_metrics(
                 if history_outcomes is not None and cid in history_outcomes
                 else None
             ),
-            "loop": _loop_metrics(tel, (timing or {}).get(cid)),
+            "loop": _loop_metrics((timing or {}).get(cid)),
             **car_fields(tel, depth[cid]),
         }
         link = (links or {}).get((str(info.follows), cid)) if info.follows else None

@@ -3,8 +3,9 @@
 A car process ticks on the nominal grid t_k = k / f and catches up when late
 (``formation/car_process.py``); its timing table has, per tick, ``lateness_s`` = the time the
 tick actually ran minus t_k. A tick is *late* when it ran a whole control period or more after its
-deadline (its input reached the emulated plant after the next tick's deadline); a deadline a
-loop skipped (``missed``) counts as a late tick too. A car held real
+deadline (its input reached the emulated plant after the next tick's deadline); a tick the loop
+skipped after its computer was frozen (``skipped``, formation/rt_loop.py) counts as a late tick
+too. A car held real
 time when
 
 - at most ``LATE_FRACTION_MAX`` of its ticks were late, and
@@ -33,8 +34,8 @@ def car_realtime(timing: Mapping[str, np.ndarray], rate_hz: float) -> dict[str, 
     """Per-car figures from one timing table (``formation.rundir.TIMING_COLUMNS``)."""
     lateness = np.asarray(timing.get("lateness_s", np.zeros(0)), dtype=np.float64)
     t = np.asarray(timing.get("t_s", np.zeros(0)), dtype=np.float64)
-    missed = np.asarray(timing.get("missed", np.zeros(0)), dtype=np.float64)
-    skipped = int(np.nansum(missed)) if missed.size else 0  # deadlines a loop skipped
+    jumped = np.asarray(timing.get("skipped", np.zeros(0)), dtype=np.float64)
+    skipped = int(np.nansum(jumped)) if jumped.size else 0  # ticks a frozen loop never ran
     n = int(lateness.size) + skipped
     dt = 1.0 / float(rate_hz)
     late = int(np.count_nonzero(lateness >= dt)) + skipped if n else 0
@@ -101,8 +102,10 @@ def check_realtime(
         v = rt["cars"][c]
         frac = v.get("late_fraction")
         lag = v.get("lag_max_s")
+        skipped = v.get("skipped_ticks") or 0
         details.append(
-            f"{c} ({'-' if frac is None else f'{100 * frac:.2f} %'} late ticks, max lag "
+            f"{c} ({'-' if frac is None else f'{100 * frac:.2f} %'} late ticks"
+            f"{f', {skipped} of them skipped while frozen' if skipped else ''}, max lag "
             f"{'-' if lag is None else f'{1e3 * lag:.1f} ms'})"
         )
     steal = rt.get("host_steal_fraction_max")

@@ -30,9 +30,9 @@ from typing import Any
 import zenoh
 
 from bus.config import BusSettings
-from bus.encodings import CONTROL, encoding
+from bus.encodings import CONTROL, RECEIPT, encoding
 from bus.keys import RunKeys
-from bus.liveliness import BusLink, LivelinessWatcher, declare_car_token
+from bus.liveliness import BusLink, LivelinessWatcher, SupervisorWatch, declare_car_token
 from bus.messages import Control, encode
 from bus.session import StopFlag, install_signal_handlers, open_session, undeclare_quietly
 from formation.car_process import (
@@ -42,13 +42,21 @@ from formation.car_process import (
     bus_settings_for,
     duration_override,
 )
+from formation.delivery import RECEIPT_FINAL_S, RECEIPT_S, SeqRanges
 from formation.faults import killed_cars
 from formation.pki import RECORDER as RECORDER_IDENTITY
 from formation.restart import chunk_gaps
 from formation.run_member import RunMember
 from formation.rundir import RunDirectory, TableWriter
 from formation.scenario import Scenario, ScenarioError, load_scenario
-from formation.telemetry import CarReport, TableChunk, decode_chunk, decode_report
+from formation.telemetry import (
+    CarReport,
+    Receipt,
+    TableChunk,
+    decode_chunk,
+    decode_report,
+    encode_receipt,
+)
 from formation.virtual_clock import ClockMode
 
 log = logging.getLogger("formation.recorder")
@@ -57,7 +65,7 @@ RECORDER_ID = "__recorder__"
 START_LEAD_S = 1.0  # from sending the start message to the first pre-roll instant, s
 START_REPEAT_S = 0.2
 CRASH_GRACE_S = 1.0  # after a car's token disappears without a final report, s
-FINAL_GRACE_S = 3.0  # after a final report, for chunks still in flight, s
+FINAL_GRACE_S = 10.0  # after a final report, for chunks still in flight or resent, s
 ORPHAN_GRACE_S = 5.0  # after the supervising launcher disappeared, s
 EXIT_INCOMPLETE = 4  # every car finished, but some announced telemetry never arrived
 FLUSH_AFTER_S = 1.0  # longest time received rows wait in memory before a part file, s
@@ -79,14 +87,18 @@ class Recorder(RunMember):
         duration_s: float | None = None,
         alive_timeout_s: float = ALIVE_TIMEOUT_S,
         clock_mode: ClockMode = "real",
+        lease_s: float = 1.0,
     ) -> None:
-        super().__init__(scenario, run_id, session, stop, supervised, duration_s, clock_mode)
+        super().__init__(scenario, run_id, session, stop, supervised, duration_s, clock_mode,
+                         lease_s)
         self.alive_timeout_s = alive_timeout_s
         self.keys = RunKeys(run_id)
         self.cars = list(scenario.car_ids)
         self.rundir = RunDirectory(out)
         self.writers: dict[tuple[str, str], TableWriter] = {}
-        self.chunks_seen: dict[tuple[str, str], set[int]] = {}
+        self.chunks_seen: dict[tuple[str, str], SeqRanges] = {}
+        self._receipt_due: set[str] = set()  # cars with chunks or a report since their receipt
+        self._receipt_at: dict[str, float] = {}  # when each car's last receipt went out
         self.reports: dict[str, CarReport] = {}
         self.final: dict[str, CarReport] = {}
         self.final_at: dict[str, float] = {}
@@ -94,7 +106,6 @@ class Recorder(RunMember):
         self.rejected_chunks = 0
         self.epoch_unix_s: float | None = None
         self.orphaned_at: float | None = None
-        self._t_created = time.monotonic()
         self.recording = _open_recording(scenario, self.rundir, self.duration_s)
 
     # ------------------------------------------------------------------ bus
@@ -106,12 +117,20 @@ class Recorder(RunMember):
         )
         self.status_sub = s.declare_subscriber(k.status_all(), zenoh.handlers.FifoChannel(4096))
         self.control_pub = s.declare_publisher(k.control(), encoding=encoding(CONTROL))
+        self.receipt_pubs = {
+            car: s.declare_publisher(k.receipt(car), encoding=encoding(RECEIPT),
+                                     congestion_control=zenoh.CongestionControl.DROP)
+            for car in self.cars}
         self.watcher = LivelinessWatcher(s, k)
-        self.bus_link = BusLink(s)  # a lost router is not a lost car or launcher
+        self.bus_link = BusLink(s, self.lease_s)  # a lost link is not a lost car or launcher
+        self.supervisor = SupervisorWatch(self.watcher, self.bus_link, LAUNCHER_ID,
+                                          SUPERVISOR_SEEN_S)
 
     def _undeclare(self) -> None:
-        undeclare_quietly(self.telemetry_sub, self.status_sub, self.control_pub, self.token)
+        undeclare_quietly(self.telemetry_sub, self.status_sub, self.control_pub, self.token,
+                          *self.receipt_pubs.values())
         self.watcher.close()
+        self.bus_link.close()
 
     # ------------------------------------------------------------------ draining
     def _drain_status(self) -> None:
@@ -127,6 +146,7 @@ class Recorder(RunMember):
             if report.state in ("stopped", "failed") and report.car not in self.final:
                 self.final[report.car] = report
                 self.final_at[report.car] = time.monotonic()
+                self._receipt_due.add(report.car)
 
     def _drain_telemetry(self) -> int:
         n = 0
@@ -163,7 +183,7 @@ class Recorder(RunMember):
                 w.close()
                 return None
             self.writers[key] = w
-            self.chunks_seen[key] = set()
+            self.chunks_seen[key] = SeqRanges()
         return w
 
     def _write_chunk(self, chunk: TableChunk) -> None:
@@ -174,10 +194,9 @@ class Recorder(RunMember):
         if tuple(chunk.cols) != w.columns:
             self.rejected_chunks += 1
             return
-        seen = self.chunks_seen[(chunk.car, chunk.table)]
-        if chunk.seq in seen:
-            return
-        seen.add(chunk.seq)
+        if not self.chunks_seen[(chunk.car, chunk.table)].add(chunk.seq):
+            return  # a duplicate (a resend)
+        self._receipt_due.add(chunk.car)
         rows = chunk.to_array()
         w.append_rows(rows)
         self._record_mcap(chunk, rows)
@@ -205,6 +224,26 @@ class Recorder(RunMember):
             except Exception:  # noqa: BLE001
                 log.exception("recorder: closing recording.mcap failed")
 
+    def _send_receipts(self, force: bool = False) -> None:
+        """Tell each car what has arrived (`formation.delivery`): when something new came, at
+        most every RECEIPT_S; every RECEIPT_FINAL_S once its final report is in; now if
+        `force`."""
+        now = time.monotonic()
+        for car in self.cars:
+            final = car in self.final
+            wait = RECEIPT_FINAL_S if final else RECEIPT_S
+            due = force or car in self._receipt_due or final
+            if not due or (not force and now - self._receipt_at.get(car, -wait) < wait):
+                continue
+            tables = {t: r.ranges() for (c, t), r in self.chunks_seen.items() if c == car}
+            receipt = Receipt(car=car, tables=tables, final=final)  # type: ignore[arg-type]
+            try:
+                self.receipt_pubs[car].put(encode_receipt(receipt))
+            except Exception as exc:  # noqa: BLE001 - receipts are repeated; recording goes on
+                log.warning("recorder: receipt for %s not sent: %s", car, exc)
+            self._receipt_at[car] = now
+            self._receipt_due.discard(car)
+
     # ------------------------------------------------------------------ phases
     def _check_supervisor(self) -> None:
         """The launcher gone: its cars stop on their own; record them until they have, then end.
@@ -214,17 +253,12 @@ class Recorder(RunMember):
         """
         if not self.supervised:
             return
-        w = self.watcher
         now = time.monotonic()
         if self.orphaned_at is None:
-            if LAUNCHER_ID in w.alive:
-                return
-            if not self.bus_link.settled() and not self.bus_link.gave_up():
-                return  # cut off from the router: tokens say nothing now
-            gone = w.last_event(LAUNCHER_ID, alive=False) is not None
-            if gone or now - self._t_created > SUPERVISOR_SEEN_S:
+            why = self.supervisor.verdict()
+            if why is not None:
                 log.warning("recorder: the launcher is %s; recording the cars until they stop",
-                            "gone" if gone else "not to be seen")
+                            why)
                 self.orphaned_at = now
         elif now - self.orphaned_at > ORPHAN_GRACE_S:
             log.warning("recorder: cars still not done %.0f s after the launcher went; ending",
@@ -304,8 +338,10 @@ class Recorder(RunMember):
             self.watcher.poll()
             self._drain_status()
             got = self._drain_telemetry()
+            self._send_receipts()
             self._check_supervisor()
             if self._done():
+                self._send_receipts(force=True)  # so that every car may close now
                 return
             if not got:
                 for w in self.writers.values():
@@ -325,6 +361,7 @@ class Recorder(RunMember):
                 self._drain_status()
                 if not self._drain_telemetry():
                     time.sleep(0.02)
+                self._send_receipts()
             if self.stop.is_set():
                 stop = encode(Control(kind="stop", run_id=self.run_id))
                 self.control_pub.put(stop)
@@ -363,7 +400,7 @@ class Recorder(RunMember):
             "final_reports": {c: r.model_dump() for c, r in self.final.items()},
         }
         try:
-            finalize_run(self.rundir, self.scenario, self.final, extra)
+            finalize_run(self.rundir, self.scenario, self.final, extra, self.duration_s)
         except Exception:  # noqa: BLE001 - the tables on disk stay valid whatever happens here
             log.exception("recorder: metrics or figures failed; the tables are kept")
 
@@ -403,8 +440,11 @@ def finalize_run(
     scenario: Scenario,
     reports: dict[str, CarReport],
     extra: dict[str, Any] | None = None,
+    duration_s: float | None = None,
 ) -> dict[str, Any] | None:
-    """Compute ``metrics.json`` and the figures from the tables on disk; return the metrics."""
+    """Compute ``metrics.json`` and the figures from the tables on disk; return the metrics.
+
+    ``duration_s``: the run's duration when it overrode the scenario's, s."""
     from formation.chain_metrics import cut_at_divergence
     from formation.metrics import compute_metrics, error_series, with_error_columns
     from formation.plots import plot_run
@@ -432,6 +472,12 @@ def finalize_run(
     )
     if extra:
         metrics.update(extra)
+    from formation.faults import killed_for_good
+    from formation.recoveries import recovery_verdict
+
+    end = sim.timing.duration_s if duration_s is None else float(duration_s)
+    metrics["recovery"] = recovery_verdict(metrics["cars"], end,
+                                           killed_for_good(scenario.faults))
     if (extra or {}).get("clock", "real") == "real":
         from formation.realtime import realtime_metrics
 
@@ -470,6 +516,7 @@ def cli_record(args: argparse.Namespace) -> int:
             supervised=bool(getattr(args, "supervised", False)), duration_s=duration,
             alive_timeout_s=float(getattr(args, "alive_timeout_s", None) or ALIVE_TIMEOUT_S),
             clock_mode=getattr(args, "clock", None) or scenario.scenario.clock,
+            lease_s=settings.lease_ms / 1000.0,
         )
         if not (out / "scenario.toml").exists() and scenario.source is not None:
             rec.rundir.write_scenario(source=scenario.source)

@@ -11,7 +11,8 @@ system whatever the wall clock does:
   to back until the loop is on time again (catch-up). Except after a freeze: a tick more than
   ``FROZEN_S`` late (the process was stopped, e.g. a ``[[faults]]`` pause) jumps to the current
   tick; ``Car.tick`` first moves the plant over the frozen interval under the held input, as a real
-  car's would while its computer is frozen (counted in ``frozen_skipped``). ``lateness_s`` in the
+  car's would while its computer is frozen (counted in the timing table's ``skipped``: the ticks
+  jumped over just before this one). ``lateness_s`` in the
   timing table (the wall time the tick ran minus t_k) says how far behind the loop was;
 - arrivals are stamped: a sample taken from the bus within ``ARRIVAL_TOL`` periods of a tick's
   time counts as arrived by that time (it came during the wake-up latency, or before); one taken
@@ -545,9 +546,10 @@ def _ticks(
         k += 1
         t_k = k * dt
         delay = clock.seconds_until(t_k)
+        skipped = 0
         if delay < -FROZEN_S:  # the computer was frozen (SIGSTOP, [[faults]] pause): skip ahead
             k_now = min(n_ticks - 1, int(math.floor(-delay / dt)) + k)
-            proc.frozen_skipped += k_now - k
+            skipped = k_now - k
             k, t_k = k_now, k_now * dt  # Car.tick moves the plant over the gap, input held
             delay = clock.seconds_until(t_k)
         delay += wake[k % n_wake]
@@ -570,7 +572,7 @@ def _ticks(
         if skewed:  # the table's time is the true run clock (ground truth for analysis)
             row = ((row[0] - offset) / rate, *row[1:])
         cars_rows.append(row)
-        timing_rows.append((k, t_k, t_now - t_k, compute, t_applied - t_now, 0.0))
+        timing_rows.append((k, t_k, t_now - t_k, compute, t_applied - t_now, skipped))
         proc.t_last = t_k
         if (k + 1 + chunk_off) % ticks_per_chunk == 0:
             proc.flush_tables()

@@ -27,6 +27,7 @@ class RunMember:
     supervised : stop when the launcher's liveliness token disappears.
     duration_s : overrides the scenario's duration when given, s.
     clock_mode : ``"real"`` or ``"virtual"``.
+    lease_s : the session's transport lease, s (``bus.liveliness.BusLink``: execution gaps).
     """
 
     def __init__(
@@ -38,6 +39,7 @@ class RunMember:
         supervised: bool,
         duration_s: float | None,
         clock_mode: ClockMode,
+        lease_s: float = 1.0,
     ) -> None:
         self.scenario = scenario
         self.clock_mode = clock_mode
@@ -45,6 +47,7 @@ class RunMember:
         self.session = session
         self.stop = stop
         self.supervised = supervised
+        self.lease_s = float(lease_s)
         self.sim = with_duration(scenario.to_sim_config(), duration_s)
         self.duration_s = self.sim.timing.duration_s
         self.preroll_s = preroll_s(self.sim)

@@ -67,7 +67,7 @@ ERROR_COLUMNS: tuple[str, ...] = ("err_local_m", "err_global_m")
 leader: |p_L - p*| and NaN; follower: local |p_k(t) - p_{k-1}(t - T)| and global
 |p_k(t) - p_L(t - D_k)| (``formation/metrics.py``), m."""
 TIMING_COLUMNS: tuple[str, ...] = (
-    "tick", "t_s", "lateness_s", "compute_s", "sample_to_actuation_s", "missed",
+    "tick", "t_s", "lateness_s", "compute_s", "sample_to_actuation_s", "skipped",
 )  # fmt: skip
 
 SCENARIO_FILE = "scenario.toml"

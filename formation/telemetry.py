@@ -11,10 +11,13 @@ Wire format (msgpack map, short keys, schema version 1)::
     TableChunk  {"v": 1, "car": str, "table": "cars" | "links" | "timing", "seq": int,
                  "cols": [str, ...], "n": int, "data": bytes}   # float64, row-major, n x len(cols)
     CarReport   {"v": 1, "car": str, "state": str, "t_s": float, ...}   # see the model
+    Receipt     {"v": 1, "car": str, "tables": {table: [[a, b], ...]}, "final": bool}
+                # recorder -> car: the chunk seqs received, as ascending half-open ranges
 
 ``seq`` counts the chunks of one (car, table) from 0, so the recorder detects a missing chunk.
 Telemetry is published reliably with blocking congestion control: losing recorded data is worse
-than slowing a publisher by a few microseconds.
+than slowing a publisher by a few microseconds. The recorder confirms what it received with
+receipts on the car's receipt key (`formation.delivery`: a car holds each chunk until then).
 """
 
 from __future__ import annotations
@@ -24,7 +27,7 @@ from typing import Literal
 
 import msgpack
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
 from bus.messages import SCHEMA_VERSION  # one schema version for everything on the bus
 
@@ -70,12 +73,54 @@ class CarReport(BaseModel):
     rejected: dict[str, int] = Field(default_factory=dict)
     latency_p50_s: float = math.nan  # over the last report interval
     stale_s: float = 0.0
-    deadline_misses: int = 0
     guards: dict[str, int] = Field(default_factory=dict)
     history_outcomes: dict[str, int] = Field(default_factory=dict)
     chunks: dict[str, int] = Field(default_factory=dict)  # chunks sent per table (final report)
     runtime: dict[str, float | str] = Field(default_factory=dict)  # scheduling, sender counts
     message: str = ""
+
+
+MAX_RECEIPT_RANGES = 4096  # ranges per table in one receipt (a receipt with more is rejected)
+
+
+class Receipt(BaseModel):
+    """What the recorder has received of one car (`formation.delivery`)."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    v: Literal[1] = SCHEMA_VERSION
+    car: str = Field(min_length=1, max_length=64)
+    tables: dict[TableName, list[tuple[int, int]]] = Field(default_factory=dict)
+    final: bool = False  # the recorder has the car's final report
+
+    @field_validator("tables")
+    @classmethod
+    def _ranges(cls, v: dict[str, list[tuple[int, int]]]) -> dict[str, list[tuple[int, int]]]:
+        for table, ranges in v.items():
+            if len(ranges) > MAX_RECEIPT_RANGES:
+                raise ValueError(f"{table}: more than {MAX_RECEIPT_RANGES} ranges")
+            end = -1
+            for a, b in ranges:
+                if not (0 <= a < b) or a <= end:
+                    raise ValueError(f"{table}: ranges must be ascending and disjoint")
+                end = b
+        return v
+
+
+def encode_receipt(receipt: Receipt) -> bytes:
+    """Pack a Receipt."""
+    return msgpack.packb(receipt.model_dump(), use_bin_type=True)
+
+
+def decode_receipt(payload: bytes) -> Receipt | str:
+    """The receipt, or the reason it was rejected (never raises)."""
+    if len(payload) > 1024 * 1024:
+        return "too_large"
+    try:
+        return Receipt.model_validate(msgpack.unpackb(payload, raw=False))
+    except (ValueError, TypeError, msgpack.ExtraData, msgpack.FormatError,
+            msgpack.StackError, ValidationError):
+        return "malformed"
 
 
 def encode_chunk(car: str, table: TableName, seq: int, cols: list[str], rows: np.ndarray) -> bytes:

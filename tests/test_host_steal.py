@@ -59,7 +59,7 @@ def test_the_real_proc_stat_is_read() -> None:
 def _timing(lateness: np.ndarray) -> dict[str, np.ndarray]:
     n = lateness.size
     return {"tick": np.arange(n, dtype=float), "t_s": np.arange(n) / 1e3,
-            "lateness_s": lateness, "missed": np.zeros(n)}
+            "lateness_s": lateness, "skipped": np.zeros(n)}
 
 
 def test_the_verdict_reports_the_largest_steal_and_the_warning_says_it() -> None:

@@ -49,7 +49,7 @@ def _timing(lateness: np.ndarray, rate_hz: float = 1000.0) -> dict[str, np.ndarr
     t = np.arange(n) / rate_hz
     return {"tick": np.arange(n, dtype=float), "t_s": t, "lateness_s": lateness,
             "compute_s": np.full(n, 5e-5), "sample_to_actuation_s": np.full(n, 1e-5),
-            "missed": np.zeros(n)}
+            "skipped": np.zeros(n)}
 
 
 # --------------------------------------------------------------------------- verdict
@@ -74,9 +74,9 @@ def test_too_many_late_ticks_or_one_long_lag_fail() -> None:
     assert rt["cars"]["A"]["late_fraction"] > LATE_FRACTION_MAX
 
 
-def test_skipped_deadlines_of_old_run_directories_count_as_late() -> None:
+def test_ticks_skipped_after_a_freeze_count_as_late() -> None:
     table = _timing(np.zeros(1000))
-    table["missed"][10] = 50.0  # the old loop skipped 50 deadlines before tick 10
+    table["skipped"][10] = 50.0  # the loop jumped over 50 ticks before tick 10 (frozen)
     car = realtime_metrics({"L": table}, {"L": 1000.0})["cars"]["L"]
     assert car["late_ticks"] == 50 and car["ticks"] == 1050 and not car["ok"]
 
@@ -251,9 +251,9 @@ def test_an_overloaded_run_warns_and_strict_exits_3(tmp_path: Path) -> None:
     assert rt["ok"] is False
     for car in ("L", "F1"):
         c = rt["cars"][car]
-        # caught up (a lag beyond FROZEN_S, on a loaded machine, is taken for a freeze: the
-        # loop skips ahead and those ticks are not in the table)
-        assert c["skipped_ticks"] == 0 and 0 < c["ticks"] <= 10000
+        # every tick of the 0.5 s either ran (caught up) or, behind by more than FROZEN_S (taken
+        # for a freeze), was skipped and counted as such: none goes unaccounted
+        assert c["ticks"] == 10000 and 0 <= c["skipped_ticks"] < 10000
         assert not c["ok"]
         assert c["late_fraction"] > LATE_FRACTION_MAX or c["lag_max_s"] > LAG_BOUND_S
         rt_info = c["runtime"]  # the car's own account: scheduling and telemetry sender

@@ -1,4 +1,4 @@
-"""The restart state file, a restarted process's clock, and the resend after a router loss.
+"""The restart state file, a restarted process's clock, and the link state after a router loss.
 
 Pure logic (no bus): `BusLink` gets a fake ``session.info`` and a fake monotonic clock; the
 restarted real-time loop runs a real `Car` against the real clock with no-op bus hooks.
@@ -16,7 +16,7 @@ import pytest
 
 from agents.car import Car
 from agents.config import with_duration
-from bus.liveliness import RESEND_BEFORE_S, BusLink
+from bus.liveliness import BusLink
 from bus.session import StopFlag
 from formation.restart import RestartArgs, StateFile, read_state, run_restarted
 from formation.scenario import parse_scenario
@@ -68,26 +68,19 @@ def _link() -> tuple[BusLink, _Info, _Clock]:
     return BusLink(SimpleNamespace(info=info), mono_fn=clock), info, clock
 
 
-def test_resend_is_every_chunk_put_around_the_loss_not_the_last_queued():
+def test_link_down_and_back_is_settled_only_after_the_grace():
     link, info, clock = _link()
-    link.keep("old")  # put long before the loss: delivered, not resent
-    clock.t += 10.0
-    link.keep("just before")  # put in the moment before the loss was noticed
-    clock.t += 0.5 * RESEND_BEFORE_S
     info.up = False
     assert not link.connected() and link.losses == 1
-    # a backlog the sender puts while the link is down: all of it is lost with the link
-    during = [f"during {i}" for i in range(100)]
-    for item in during:
-        clock.t += 0.001
-        link.keep(item)
     info.up = True
-    clock.t += 1.0
+    for _ in range(10):  # the process runs on, checking its link
+        clock.t += 0.1
+        link.connected()
     assert link.connected() and not link.settled()  # just reconnected: the grace runs
-    clock.t += 2.5
+    for _ in range(25):
+        clock.t += 0.1
+        link.connected()
     assert link.settled()
-    assert link.take_resend() == ["just before", *during]
-    assert link.take_resend() == []  # once per loss
 
 
 def test_final_flush_waits_for_the_link_only_after_a_loss():
@@ -114,7 +107,7 @@ def _host(tmp_path, t_epoch_ago_s: float, duration_s: float):
     proc = SimpleNamespace(
         sim=sim, car=Car(cfg, None, np.random.default_rng(0)), car_id="F1", preroll_s=1.0,
         chunk_s=0.1, report_s=0.5, stop=StopFlag(), tables=tables, state="waiting",
-        t_last=math.nan, stale_ticks=0, frozen_skipped=0, clock_offset_s=0.0,
+        t_last=math.nan, stale_ticks=0, clock_offset_s=0.0,
         clock_drift_ppm=0.0, car_index=1, flush_phase=0.5, scheduling="",
         restart=RestartArgs(str(state), 1, epoch), epoch_unix_s=math.nan,
         sender=SimpleNamespace(native_id=0), warm_up_telemetry=lambda: None,
@@ -126,7 +119,8 @@ def _host(tmp_path, t_epoch_ago_s: float, duration_s: float):
 def test_restarted_loop_starts_at_its_t0_not_through_the_freeze_skip(tmp_path, monkeypatch):
     # A restart at t = 0.3 s (before FROZEN_S = 0.5 s) used to start the loop at tick 0 and
     # fail ("t_s precedes the plant time"); later ones went through the freeze-skip path
-    # (frozen_skipped ~ t0 f). Now the loop starts at the next tick after the clock's reading.
+    # (the timing table's skipped ~ t0 f). Now the loop starts at the next tick after the
+    # clock's reading.
     monkeypatch.setenv("FORMATION_RT_PRIORITY", "off")
     from bus.clock import RunClock
 
@@ -135,7 +129,7 @@ def test_restarted_loop_starts_at_its_t0_not_through_the_freeze_skip(tmp_path, m
     rows = np.asarray(proc.tables.cars)
     t = rows[:, 0]
     f = proc.sim.timing.control_rate_hz
-    assert proc.frozen_skipped == 0
+    assert not np.asarray(proc.tables.timing)[:, 5].any()  # no tick skipped
     assert 0.3 <= t[0] < 0.5 and abs(t[0] * f - round(t[0] * f)) < 1e-6
     assert np.allclose(np.diff(t), 1.0 / f)  # every tick from t0 on, none skipped
     assert t[-1] == pytest.approx(0.8 - 1.0 / f)

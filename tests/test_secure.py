@@ -87,13 +87,16 @@ def test_access_control_follows_the_graph_and_the_key_names() -> None:
         assert keys(sid, "ingress", "put") == {k.pose(car), k.horizon(car), k.status(car),
                                                k.telemetry(car)}
         assert keys(sid, "ingress", "liveliness_token") == {k.liveliness(car)}
-        expect = {k.control()} | ({k.pose(pred), k.horizon(pred)} if pred else set())
+        expect = {k.control(), k.receipt(car)} | (
+            {k.pose(pred), k.horizon(pred)} if pred else set())
         assert keys(sid, "ingress", "declare_subscriber") == expect
         assert keys(sid, "egress", "put") == expect
     assert keys("recorder", "ingress", "declare_subscriber") == {k.telemetry_all(),
                                                                  k.status_all()}
     putters = {s for s in by_subject if k.control() in keys(s, "ingress", "put")}
     assert putters == {"launcher", "recorder"}  # the recorder conducts the start
+    assert {s for s in by_subject if keys(s, "ingress", "put") & {k.receipt_all()}} == {
+        "recorder"}  # only the recorder confirms telemetry
     subjects = {s["id"]: s["cert_common_names"] for s in acl["subjects"]}
     assert subjects["car-F1"] == ["F1"] and subjects["launcher"] == ["launcher"]
     with pytest.raises(ValueError, match="not a car"):
