@@ -61,11 +61,12 @@ def main(argv: list[str] | None = None) -> int:
                   f"{_mm(one['cars'][cid][key]):>14}")
     print("loop timing (distributed):")
     for cid in dist["chain"]:
-        lp = dist["cars"][cid]["loop"]
-        print(f"  {cid}: rate {lp['control_rate_hz']:.1f} Hz, lateness p99 "
-              f"{_mm(lp['tick_lateness_p99_s'])} ms, misses {lp['deadline_misses']}, compute p50 "
-              f"{1e6 * (lp['tick_compute_p50_s'] or 0):.1f} us, sample-to-actuation p99 "
-              f"{1e6 * (lp['sample_to_actuation_p99_s'] or 0):.1f} us")
+        lp = dist["cars"][cid]["loop"] or {}
+        rt = (dist.get("realtime") or {}).get("cars", {}).get(cid) or {}
+        print(f"  {cid}: lag p99 {_mm(rt.get('lag_p99_s'))} ms, late ticks "
+              f"{rt.get('late_ticks')}, compute p50 "
+              f"{1e6 * (lp.get('tick_compute_p50_s') or 0):.1f} us, sample-to-actuation p99 "
+              f"{1e6 * (lp.get('sample_to_actuation_p99_s') or 0):.1f} us")
     print("links (distributed):")
     for name, lk in dist["links"].items():
         print(f"  {name}: samples {lk['samples']}, lost {lk['lost']}, latency p50/p99/max "

@@ -25,6 +25,7 @@ from typing import Any
 import numpy as np
 
 from agents.control_output import MODE_DIVERGED
+from formation.error_series import LAST_WINDOW_S
 
 #: The per-car fields this module adds to metrics.json (see :func:`car_fields`).
 CHAIN_CAR_FIELDS: tuple[str, ...] = ("diverged", "diverged_at_s", "chain_position")
@@ -71,6 +72,20 @@ def diverged_cars(metrics: Mapping[str, Any]) -> list[tuple[str, float]]:
             if (cars.get(cid) or {}).get("diverged")]
 
 
+def _last_window_disturbed(car: Mapping[str, Any]) -> bool:
+    """A loss event (``recoveries``) overlaps the car's last LAST_WINDOW_S seconds: from its loss to
+    the time it was back within 1 mm (to the end when it never was)."""
+    t_end = car.get("t_end_s")
+    if t_end is None:
+        return False
+    for r in car.get("recoveries") or []:
+        back, t1mm = r.get("returned_s"), r.get("time_to_1mm_s")
+        until = float(t_end) if back is None or t1mm is None else float(back) + float(t1mm)
+        if until > float(t_end) - LAST_WINDOW_S:
+            return True
+    return False
+
+
 def summary_lines(metrics: Mapping[str, Any]) -> list[str]:
     """The chain table (k, peak, ratio, steady local/global, divergence) and divergence lines."""
     cars = metrics.get("cars") or {}
@@ -80,16 +95,23 @@ def summary_lines(metrics: Mapping[str, Any]) -> list[str]:
 
     lines = [f"{'car':<8}{'k':>4}{'peak [mm]':>11}{'ratio':>8}{'steady local [m]':>18}"
              f"{'steady global [m]':>19}  diverged"]
+    unsteady = []
     for cid in metrics.get("chain", []):
         c = cars.get(cid) or {}
         div = c.get("diverged")
+        mark = "*" if _last_window_disturbed(c) else " "
+        if mark == "*":
+            unsteady.append(cid)
         lines.append(
             f"{cid:<8}{f(c.get('chain_position'), 1, '{:.0f}'):>4}"
             f"{f(c.get('max_error_m'), 1e3):>11}{f(c.get('peak_error_ratio'), 1, '{:.3f}'):>8}"
-            f"{f(c.get('rms_error_last10s_m'), 1, '{:.3e}'):>18}"
+            f"{f(c.get('rms_error_last10s_m'), 1, '{:.3e}'):>17}{mark}"
             f"{f(c.get('global_rms_error_last10s_m'), 1, '{:.3e}'):>19}  "
             + (f"at {c['diverged_at_s']:.3f} s" if div else "no")
         )
+    if unsteady:
+        lines.append(f"(*) {', '.join(unsteady)}: the last {LAST_WINDOW_S:g} s include a loss "
+                     "or its recovery, so the steady errors above are not a steady state")
     for cid, t in diverged_cars(metrics):
         lines.append(f"DIVERGED: {cid} left its envelope at t = {t:.3f} s and was braked to "
                      "rest; its errors are reported up to that time only")

@@ -39,6 +39,8 @@ import numpy as np
 from agents.config import CarConfig
 from agents.formation_graph import FormationGraph
 
+LAST_WINDOW_S = 10.0  # the "last 10 s" of the steady errors (rms_error_last10s_m), s
+
 Table = Mapping[str, np.ndarray]
 
 

@@ -26,8 +26,15 @@ from agents.config import with_duration
 from agents.harness import SimResult, simulate
 from bus.impairment import LinkImpairment
 from formation.chain_metrics import cut_at_divergence
-from formation.faults import FAULTS_CSV, computer_faults, inprocess_rows, write_faults_csv
+from formation.faults import (
+    FAULTS_CSV,
+    computer_faults,
+    inprocess_rows,
+    killed_for_good,
+    write_faults_csv,
+)
 from formation.metrics import compute_metrics, error_series, with_error_columns
+from formation.recoveries import recovery_verdict
 from formation.rundir import RunDirectory, default_run_path
 from formation.scenario import Scenario, as_scenario
 
@@ -45,8 +52,11 @@ def write_result(
     run: RunDirectory,
     result: SimResult,
     rejected: Mapping[tuple[str, str], Mapping[str, int]] | None = None,
+    killed: frozenset[str] = frozenset(),
 ) -> dict[str, Any]:
-    """Write a SimResult's tables (with the error columns) and metrics.json; return the metrics."""
+    """Write a SimResult's tables (with the error columns) and metrics.json; return the metrics.
+
+    ``killed``: cars a declared fault kills for good (``formation.faults.killed_for_good``)."""
     series = cut_at_divergence(error_series(result.telemetry, result.config.cars),
                                result.telemetry)
     metrics = compute_metrics(
@@ -59,6 +69,8 @@ def write_result(
         history_outcomes=result.history_outcomes,
         series=series,
     )
+    metrics["recovery"] = recovery_verdict(metrics["cars"], result.config.timing.duration_s,
+                                           killed)
     for cid, table in result.telemetry.items():
         run.write_telemetry(cid, with_error_columns(table, series[cid]))
     for (src, dst), table in result.links.items():
@@ -107,7 +119,7 @@ def run_inprocess(
     t0 = time.perf_counter()
     result = simulate(cfg, build_links(scn), computer_faults(scn.faults))
     t1 = time.perf_counter()
-    metrics = write_result(run, result)
+    metrics = write_result(run, result, killed=killed_for_good(scn.faults))
     from formation.recording import record_tables
 
     record_tables(scn, run.recording_path, result.telemetry, result.links, cfg.timing.duration_s)

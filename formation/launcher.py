@@ -51,6 +51,7 @@ from formation.crowded import bus_plan, raise_router_threads
 from formation.faults import FaultClock, FaultRunner
 from formation.realtime import check_realtime
 from formation.recorder import EXIT_INCOMPLETE
+from formation.recoveries import check_recovery
 from formation.rundir import RunDirectory, default_run_path, read_json, write_json
 from formation.scenario import Scenario, ScenarioError, load_scenario, packaged_scenario
 from formation.telemetry import CarReport, decode_report
@@ -300,6 +301,8 @@ class Launcher:
             if router is not None:
                 router.close()
         metrics = self._summary()
+        if code == 0:
+            code = check_recovery(metrics, self._error)
         if code == 0 and self.clock_mode == "real":
             code = check_realtime(metrics, self.strict_realtime, self._error)
         return code
@@ -395,21 +398,19 @@ def summary_table(metrics: dict[str, Any]) -> str:
     lines = [
         f"{'car':<8}{'role':<9}{'follows':<8}{'rms [mm]':>10}{'max [mm]':>10}"
         f"{'last10 [mm]':>12}{'global [mm]':>12}{'blend max':>10}"
-        f"{'rate [Hz]':>10}{'lag p99 [ms]':>13}{'late [%]':>9}",
+        f"{'lag p99 [ms]':>13}{'late [%]':>9}",
     ]
     rt_cars = (metrics.get("realtime") or {}).get("cars") or {}
     for cid in metrics.get("chain", []):
         c = metrics["cars"][cid]
-        loop = c.get("loop") or {}
-        late = (rt_cars.get(cid) or {}).get("late_fraction")
+        rt = rt_cars.get(cid) or {}
         lines.append(
             f"{cid:<8}{c['role']:<9}{(c['follows'] or '-'):<8}"
             f"{f(c['rms_error_m'], 1e3):>10}{f(c['max_error_m'], 1e3):>10}"
             f"{f(c['rms_error_last10s_m'], 1e3):>12}{f(c['global_rms_error_m'], 1e3):>12}"
             f"{f(c['max_error_blend_m'], 1e3):>10}"
-            f"{f(loop.get('control_rate_hz'), 1, '{:.1f}'):>10}"
-            f"{f(loop.get('tick_lateness_p99_s'), 1e3):>13}"
-            f"{f(late, 100, '{:.2f}'):>9}"
+            f"{f(rt.get('lag_p99_s'), 1e3):>13}"
+            f"{f(rt.get('late_fraction'), 100, '{:.2f}'):>9}"
         )
     links = metrics.get("links") or {}
     if links:
@@ -471,7 +472,8 @@ def cli_run(args: argparse.Namespace) -> int:
         metrics = read_json(Path(run_dir) / "metrics.json")
         print(summary_table(metrics))
         print(f"run directory: {run_dir}")
-        return 0
+        return check_recovery(metrics, lambda text: print(f"formation run: {text}",
+                                                          file=sys.stderr))
     launcher = Launcher(
         scenario, path, out, args.duration, bool(args.quiet),
         clock_mode=getattr(args, "clock", None),

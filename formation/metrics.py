@@ -92,6 +92,7 @@ from agents.control_output import MODE_NAMES
 from agents.formation_graph import FormationGraph
 from formation.chain_metrics import CHAIN_CAR_FIELDS, car_fields, cut_at_divergence
 from formation.error_series import (
+    LAST_WINDOW_S,
     Cars,
     ChainCar,
     ErrorSeries,
@@ -118,7 +119,6 @@ __all__ = [
 
 SCHEMA_VERSION = 1
 BLEND_WINDOW_S: tuple[float, float] = (15.0, 20.0)
-LAST_WINDOW_S = 10.0
 
 
 def _pct(v: np.ndarray, q: float) -> float | None:

@@ -29,23 +29,43 @@ longer than ``LOSS_GAP_S`` in its own telemetry (killed and restarted, or paused
   (p* unshifted: the telemetry's reference columns);
 - ``max_error_m``: the largest |p_L - p*| from ``lost_s`` to the end of the event's window.
 
-A leader killed for good has no entry (its telemetry just ends there).
+A leader killed for good has no entry (its telemetry just ends there). A follower's own
+computer outages are entries too, unless a loss of its predecessor's samples covers them
+already (distributed, a frozen follower receives nothing; in one process its samples wait).
 
 ``final_speed_mps``: the speed of the car's last telemetry row (every car), m/s.
 ``loss_intervals(metrics, car)`` gives the [lost_s, end] intervals the time plot shades.
+
+Verdict (``recovery_verdict``, ``metrics.json["recovery"]``): a car *did not recover* when
+
+- it diverged (``formation/chain_metrics.py``) after the run's first loss event, or
+- its telemetry ends more than ``STOP_TOL_S`` before the run's end and no declared kill explains
+  it (it stopped itself or crashed), or
+- after a loss whose predecessor came back, it never got back below 1 mm before the next loss or
+  the end of the run (``time_to_1mm_s`` null), or
+- its predecessor never came back and it is not at rest at the end (final speed over
+  ``REST_SPEED_MPS``).
+
+A run whose verdict is not ok says so (the launcher's warning) and ends with
+``ExitCode.NOT_RECOVERED``.
 """
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+import math
+from collections.abc import Callable, Mapping
 from typing import Any
 
 import numpy as np
+
+from formation.exit_codes import ExitCode
 
 RECOVERY_FIELDS: tuple[str, ...] = ("recoveries", "final_speed_mps")  # metrics.json per car
 LOSS_GAP_S = 0.5  # delivered samples further apart than this: a loss event, s (start-up
 # stalls of a loaded machine reach 0.2-0.4 s; a follower with T = 0.5 s rides those out)
 ERROR_BOUND_M = 1e-3  # the "1 mm" of time_to_1mm_s, m
+STOP_TOL_S = 0.5  # telemetry ending this long before the run's end: the car stopped early, s
+REST_SPEED_MPS = 0.05  # a car this slow at the end is at rest, m/s
 
 Table = Mapping[str, np.ndarray]
 
@@ -98,9 +118,10 @@ def recovery_events(tel: Table, error_m: np.ndarray, link: Table | None) -> list
 
 def _time_to_bound(t: np.ndarray, e: np.ndarray, back: float, win_end: float) -> float | None:
     """From `back` until e stays below ERROR_BOUND_M to win_end, s (module docstring)."""
-    after = (t >= back) & (t <= win_end) & np.isfinite(e)
-    if not np.any(after):
+    win = np.nonzero((t >= back) & (t <= win_end))[0]
+    if win.size == 0 or not np.isfinite(e[win[-1]]):  # no error known at the end (diverged)
         return None
+    after = (t >= back) & (t <= win_end) & np.isfinite(e)
     above = np.nonzero(after & (e >= ERROR_BOUND_M))[0]
     if above.size == 0:
         return 0.0
@@ -136,7 +157,16 @@ def recovery_metrics(tel: Table, error_m: np.ndarray | None, link: Table | None,
     final = float(v[-1]) if v.size else None
     if error_m is None:
         return {"recoveries": None, "final_speed_mps": final}
-    events = recovery_events(tel, error_m, link) if follower else leader_outages(tel, error_m)
+    own = leader_outages(tel, error_m)  # outages of the car's own computer
+    if not follower:
+        return {"recoveries": own, "final_speed_mps": final}
+    events = recovery_events(tel, error_m, link)
+    for o in own:  # a frozen follower: in one process its samples wait, so no link gap shows
+        end = o["returned_s"]
+        if not any(e["lost_s"] <= end and (e["returned_s"] or math.inf) >= o["lost_s"]
+                   for e in events):
+            events.append(o)
+    events.sort(key=lambda e: e["lost_s"])
     return {"recoveries": events, "final_speed_mps": final}
 
 
@@ -147,3 +177,56 @@ def loss_intervals(car_metrics: Mapping[str, Any], t_end_s: float) -> list[tuple
         end = r.get("resumed_s") or r.get("returned_s") or t_end_s
         out.append((float(r["lost_s"]), float(end)))
     return out
+
+
+def recovery_verdict(cars: Mapping[str, Mapping[str, Any]], duration_s: float,
+                     killed: set[str] | frozenset[str] = frozenset()) -> dict[str, Any]:
+    """``{"ok": bool, "not_recovered": {car: reason}}`` (module docstring).
+
+    Parameters
+    ----------
+    cars : ``metrics.json["cars"]`` (``t_end_s``, ``recoveries``, ``final_speed_mps``).
+    duration_s : the run's duration, s.
+    killed : cars with a declared kill fault (their telemetry ends by design).
+    """
+    out: dict[str, str] = {}
+    losses = [float(r["lost_s"]) for c in cars.values() for r in c.get("recoveries") or []]
+    first_loss = min(losses, default=math.inf)
+    for cid, c in cars.items():
+        if cid in killed:
+            continue
+        t_end = c.get("t_end_s")
+        if t_end is None:
+            out[cid] = "no telemetry at all"
+            continue
+        if c.get("diverged") and float(c["diverged_at_s"]) >= first_loss:
+            out[cid] = f"diverged at t = {float(c['diverged_at_s']):.3f} s, after a loss"
+            continue
+        if duration_s - float(t_end) > STOP_TOL_S:
+            out[cid] = (f"stopped at t = {float(t_end):.3f} s, before the end of the run "
+                        f"({duration_s:g} s)")
+            continue
+        for r in c.get("recoveries") or []:
+            if r.get("returned_s") is None:
+                v = c.get("final_speed_mps")
+                if v is not None and abs(float(v)) > REST_SPEED_MPS:
+                    out[cid] = (f"its predecessor never came back after t = {r['lost_s']:.2f} s"
+                                f" and it is not at rest ({float(v):.3f} m/s at the end)")
+            elif r.get("time_to_1mm_s") is None:
+                out[cid] = (f"not back within {1e3 * ERROR_BOUND_M:g} mm after the loss at "
+                            f"t = {r['lost_s']:.2f} s (its reference returned at "
+                            f"{r['returned_s']:.2f} s)")
+            if cid in out:
+                break
+    return {"ok": not out, "not_recovered": out}
+
+
+def check_recovery(metrics: Mapping[str, Any] | None, warn: Callable[[str], None]) -> int:
+    """Warn, naming each car and why, when a car did not recover from a fault; the exit code
+    (``ExitCode.NOT_RECOVERED`` then, else 0)."""
+    verdict = (metrics or {}).get("recovery") or {}
+    bad = verdict.get("not_recovered") or {}
+    if verdict.get("ok", True) or not bad:
+        return ExitCode.OK
+    warn("WARNING: cars did not recover: " + "; ".join(f"{c}: {why}" for c, why in bad.items()))
+    return ExitCode.NOT_RECOVERED

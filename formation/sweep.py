@@ -60,7 +60,7 @@ CLOCKS = ("inprocess", "virtual", "real")
 PARALLEL_CLOCKS = ("inprocess", "virtual")
 RESULT_CAR_FIELDS = ("rms_error_m", "max_error_m", "rms_error_last10s_m", "max_error_blend_m",
                      "global_rms_error_m")
-RESULT_LOOP_FIELDS = ("control_rate_hz", "tick_lateness_p99_s", "deadline_misses")
+RESULT_REALTIME_FIELDS = ("late_fraction", "lag_p99_s", "lag_max_s")  # real-time sweeps only
 RESULT_LINK_FIELDS = ("samples", "lost", "loss_ratio", "latency_p50_s", "latency_p99_s",
                       "stale_s")
 EXIT_INVALID = 2

@@ -58,7 +58,7 @@ def _key(v: Any) -> str:
 def _cars(columns: Sequence[str]) -> list[str]:
     out = []
     for c in columns:
-        if c.startswith("cars.") and c.endswith("." + MAIN_METRIC) and ".loop." not in c:
+        if c.startswith("cars.") and c.endswith("." + MAIN_METRIC):
             out.append(c[len("cars."):-len("." + MAIN_METRIC)])
     return out
 

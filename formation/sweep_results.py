@@ -5,8 +5,8 @@ decoded from file names):
 
 - ``job`` (str), ``seed`` (int), then every swept path (its values as given), ``exit_code``
   (int; -1: never run or no ``job.json``), ``wall_s`` (s);
-- per car ``cars.<id>.<field>`` for ``RESULT_CAR_FIELDS`` and ``cars.<id>.loop.<field>`` for
-  ``RESULT_LOOP_FIELDS`` (null in a one-process run);
+- per car ``cars.<id>.<field>`` for ``RESULT_CAR_FIELDS`` and, in a real-time sweep only,
+  ``realtime.<id>.<field>`` for ``RESULT_REALTIME_FIELDS``;
 - per link ``links.<src>-><dst>.<field>`` for ``RESULT_LINK_FIELDS``.
 
 A job without ``metrics.json`` (failed early) has nulls in its metric columns; the names are
@@ -27,7 +27,7 @@ from formation.rundir import METRICS_FILE, read_json
 from formation.sweep import (
     RESULT_CAR_FIELDS,
     RESULT_LINK_FIELDS,
-    RESULT_LOOP_FIELDS,
+    RESULT_REALTIME_FIELDS,
     Sweep,
 )
 
@@ -54,9 +54,9 @@ def job_row(sweep: Sweep, out: Path, job: Any) -> dict[str, Any]:
     for cid, car in (metrics.get("cars") or {}).items():
         for f in RESULT_CAR_FIELDS:
             row[f"cars.{cid}.{f}"] = _num((car or {}).get(f))
-        loop = (car or {}).get("loop") or {}
-        for f in RESULT_LOOP_FIELDS:
-            row[f"cars.{cid}.loop.{f}"] = _num(loop.get(f))
+    for cid, rt in ((metrics.get("realtime") or {}).get("cars") or {}).items():
+        for f in RESULT_REALTIME_FIELDS:  # present for --clock real only
+            row[f"realtime.{cid}.{f}"] = _num((rt or {}).get(f))
     for name, link in (metrics.get("links") or {}).items():
         for f in RESULT_LINK_FIELDS:
             row[f"links.{name}.{f}"] = _num((link or {}).get(f))
@@ -73,7 +73,7 @@ def collect(sweep: Sweep, out: str | Path) -> pa.Table:
     arrays = []
     for c in cols:
         vals = data[c]
-        if c.startswith(("cars.", "links.")) or c == "wall_s":
+        if c.startswith(("cars.", "links.", "realtime.")) or c == "wall_s":
             arrays.append(pa.array(vals, type=pa.float64()))
         else:
             arrays.append(pa.array(vals))

@@ -138,11 +138,10 @@ def _print_comparison(
                   (d.rms_eps_m, h.rms_eps_m), (d.max_eps_m, h.max_eps_m),
                   (d.max_post_clutch_m, h.max_post_clutch_m), (d.max_late_m, h.max_late_m))))
     for cid in metrics["chain"]:
-        loop = metrics["cars"][cid]["loop"] or {}
-        print(f"{cid}: loop {loop.get('control_rate_hz', math.nan):.1f} Hz, "
-              f"lateness p99 {1e3 * (loop.get('tick_lateness_p99_s') or math.nan):.3f} ms, "
-              f"deadline misses {loop.get('deadline_misses')}, "
-              f"tick period max {1e3 * (loop.get('tick_period_max_s') or math.nan):.1f} ms")
+        rt = (metrics.get("realtime") or {}).get("cars", {}).get(cid) or {}
+        print(f"{cid}: lag p99 {1e3 * (rt.get('lag_p99_s') or math.nan):.3f} ms, "
+              f"late ticks {rt.get('late_ticks')}, skipped {rt.get('skipped_ticks')}, "
+              f"tick period max {1e3 * (rt.get('tick_period_max_s') or math.nan):.1f} ms")
     for lname, lk in (metrics.get("links") or {}).items():
         print(f"{lname}: samples {lk['samples']} lost {lk['lost']} "
               f"latency p50 {1e3 * lk['latency_p50_s']:.2f} ms p99 "

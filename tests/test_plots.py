@@ -288,7 +288,7 @@ def test_run_inprocess_paper_8s(tmp_path: Path, monkeypatch: pytest.MonkeyPatch)
         assert mc["rms_error_m"] == pytest.approx(math.sqrt(np.mean(e[sel] ** 2)), rel=1e-9)
         assert mc["max_error_m"] == pytest.approx(np.max(e[sel]), rel=1e-9)
         assert mc["guards"]["s_min"] == int(np.sum(tab["guard_s_min"] != 0))
-        assert mc["loop"]["control_rate_hz"] == pytest.approx(rate)
+        assert mc["loop"] is None  # no real-time loop in one process
         assert mc["rms_error_last10s_m"] is None and mc["max_error_blend_m"] is None  # 8 s run
         assert math.isfinite(mc["interp_error_bound_m"])
         # the error panel of time.png draws this error

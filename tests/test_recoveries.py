@@ -64,3 +64,27 @@ def test_a_predecessor_that_never_returns():
     assert math.isclose(events[0]["returned_s"], 11.0)
     assert events[0]["detected_s"] is None  # the follower never left track in [10, 20]
     assert events[0]["time_to_1mm_s"] == 0.0  # never above 1 mm after the return
+
+
+def test_recovery_verdict_names_each_car_that_did_not_recover():
+    from formation.recoveries import recovery_verdict
+
+    def car(t_end=40.0, rec=(), v=2.0, div=None):
+        return {"t_end_s": t_end, "recoveries": list(rec), "final_speed_mps": v,
+                "diverged": div is not None, "diverged_at_s": div}
+
+    back = {"lost_s": 20.0, "returned_s": 23.0, "time_to_1mm_s": 6.3}
+    never = {"lost_s": 20.0, "returned_s": 23.0, "time_to_1mm_s": None}
+    gone = {"lost_s": 20.0, "returned_s": None, "time_to_1mm_s": None}
+    ok = recovery_verdict({"L": car(), "F1": car(rec=[back])}, 40.0)
+    assert ok == {"ok": True, "not_recovered": {}}
+    bad = recovery_verdict({"L": car(t_end=23.004), "F1": car(rec=[never]),
+                            "F2": car(rec=[gone], v=1.5), "F3": car(rec=[gone], v=0.0),
+                            "F4": car(div=25.0), "F5": car(div=5.0)}, 40.0)
+    why = bad["not_recovered"]
+    assert not bad["ok"] and set(why) == {"L", "F1", "F2", "F4"}
+    assert "stopped at t = 23.004 s" in why["L"] and "not back within 1 mm" in why["F1"]
+    assert "not at rest" in why["F2"] and "diverged" in why["F4"]
+    # a declared kill ends its telemetry by design; F5 diverged before any loss (not a fault's)
+    assert recovery_verdict({"L": car(t_end=20.0), "F1": car(rec=[gone], v=0.0)}, 40.0,
+                            killed=frozenset({"L"}))["ok"]
