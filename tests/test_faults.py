@@ -198,6 +198,75 @@ def test_leader_paused_3s_distributed(tmp_path):
 F2_CAR = '\n[[cars]]\nid = "F2"\nrole = "follower"\nfollows = "F1"\ndelay_s = 0.5\n'
 
 
+def _pauses(car: str, windows: list[tuple[float, float]]) -> str:
+    return "".join(f'[[faults]]\ncar = "{car}"\nkind = "pause"\nat_s = {a}\nuntil_s = {b}\n'
+                   for a, b in windows)
+
+
+def _assert_no_self_stop(out: Path) -> None:
+    """No process took its own frozen link for a dead launcher."""
+    for log_file in (out / "log").glob("*.log"):
+        text = log_file.read_text(encoding="utf-8", errors="replace")
+        assert "the launcher is" not in text, f"{log_file.name}: {text[-2000:]}"
+
+
+def _time_to_1mm(out: Path, pred: str, car: str, t_back: float, t_until: float) -> float:
+    """From t_back until |p_car(t) - p_pred(t - T)| stays under 1 mm up to t_until, s, from the
+    true states in both cars' telemetry (no metrics.json figure)."""
+    P, C = read_table(out / "cars" / f"{pred}.parquet"), read_table(out / "cars" / f"{car}.parquet")
+    t = C["t_s"]
+    e = np.hypot(C["x_m"] - np.interp(t - T_DELAY, P["t_s"], P["x_m"]),
+                 C["y_m"] - np.interp(t - T_DELAY, P["t_s"], P["y_m"]))
+    win = (t >= t_back) & (t <= t_until)
+    above = np.nonzero(win & (e >= 1e-3))[0]
+    assert e[np.nonzero(win)[0][-1]] < 1e-3, f"{car}: not within 1 mm by t = {t_until} s"
+    return float(t[above[-1] + 1] - t_back) if above.size else 0.0
+
+
+@pytest.mark.slow
+@pytest.mark.integration
+def test_leader_paused_1s_then_10s_distributed(tmp_path):
+    # Frozen for longer than the 1 s lease both times: every link of the leader closes.
+    windows = [(10.0, 11.0), (24.0, 34.0)]
+    rc, out, text = _distributed(tmp_path, _pauses("L", windows), duration_s=50.0)
+    assert rc == 0, text[-3000:]
+    _assert_no_self_stop(out)
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["recovery"]["ok"] and metrics["missing_chunks"] == {}
+    for a, b in windows:
+        g = _ground_truth_recovery(out, a - 0.05)
+        print(f"\nleader paused {b - a:.0f} s distributed: {g}")
+        assert b <= g["t_back"] < b + 0.5  # its samples resume once it runs again
+        assert g["v_min"] >= 0.0 and 0.0 < g["t_1mm"] <= 10.0
+    assert all(r["time_to_1mm_s"] is not None for r in metrics["cars"]["L"]["recoveries"])
+    assert metrics["cars"]["L"]["t_end_s"] > 49.9  # the leader ran to the end
+
+
+@pytest.mark.slow
+@pytest.mark.integration
+def test_follower_paused_3s_then_10s_distributed(tmp_path):
+    # L -> F1 -> F2 with F1 frozen twice: F1 rejoins L, F2 rejoins F1.
+    windows = [(10.0, 13.0), (24.0, 34.0)]
+    rc, out, text = _distributed(tmp_path, F2_CAR + _pauses("F1", windows), duration_s=50.0)
+    assert rc == 0, text[-3000:]
+    _assert_no_self_stop(out)
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["recovery"]["ok"] and metrics["missing_chunks"] == {}
+    for car in ("L", "F1", "F2"):
+        assert metrics["cars"][car]["t_end_s"] > 49.9, car
+    for (a, b), until in zip(windows, [windows[1][0], 50.0], strict=True):
+        t1 = _time_to_1mm(out, "L", "F1", b, until)
+        t2 = _time_to_1mm(out, "F1", "F2", b, until)
+        print(f"\nF1 paused {b - a:.0f} s: F1 within 1 mm of L after {t1:.2f} s, F2 of F1 "
+              f"after {t2:.2f} s")
+        assert t1 <= 10.0 and t2 <= 10.0
+    for car in ("F1", "F2"):  # no reversal from the faults on (F2's start-up is not at issue)
+        tel = read_table(out / "cars" / f"{car}.parquet")
+        assert float(np.min(tel["v_mps"][tel["t_s"] >= 9.0])) >= -1e-12, car
+        for r in metrics["cars"][car]["recoveries"]:
+            assert r["time_to_1mm_s"] is not None and r["time_to_1mm_s"] <= 12.0, (car, r)
+
+
 @pytest.mark.slow
 @pytest.mark.integration
 def test_follower_restarted_distributed_rejoins(tmp_path):
@@ -315,3 +384,40 @@ def test_router_restart_in_client_mode_cars_rest_and_resume(tmp_path, monkeypatc
     assert resumed.size and e[-1] < 1e-3  # ... and tracks again once it is back
     assert float(v.min()) >= 0.0
     assert metrics["cars"]["F1"]["t_end_s"] > 31.0 and metrics["cars"]["L"]["t_end_s"] > 31.0
+
+
+@pytest.mark.slow
+@pytest.mark.integration
+def test_recorder_frozen_mid_run_loses_no_telemetry(tmp_path):
+    # The recorder stopped (SIGSTOP) for 3 s: longer than its 1 s lease, so its links close and
+    # the chunks put meanwhile never reach it. The cars hold every chunk until the recorder's
+    # receipt names it (formation/delivery.py) and put the missing ones again.
+    import os
+    import signal
+    import time
+
+    path = tmp_path / "scenario.toml"
+    path.write_text(with_faults("", 20.0), encoding="utf-8")
+    out = tmp_path / "run"
+    run = launch(path, out)
+    try:
+        wait_for(lambda: any(float(m) >= 8.0 for m in
+                             re.findall(r"t = +([0-9.]+) s", run.stdout())), 120.0, "t = 8 s")
+        pid = run.pids()["recorder"]
+        os.kill(pid, signal.SIGSTOP)
+        time.sleep(3.0)
+        os.kill(pid, signal.SIGCONT)
+        rc = run.proc.wait(timeout=120.0)
+    finally:
+        stop_all(run)
+    metrics = json.loads((out / "metrics.json").read_text())
+    resent = {c: r["runtime"].get("delivery_resent") for c, r in metrics["final_reports"].items()}
+    print(f"\nrecorder frozen 3 s: exit {rc}, chunks resent {resent}, missing "
+          f"{metrics['missing_chunks']}")
+    assert rc == 0, run.stdout()[-2000:] + run.stderr()[-2000:]
+    assert metrics["missing_chunks"] == {}
+    assert sum(resent.values()) > 0  # chunks were lost with the links and put again
+    _assert_no_self_stop(out)
+    for car in ("L", "F1"):
+        t = read_table(out / "cars" / f"{car}.parquet")["t_s"]
+        assert t.size == 20_000 and np.all(np.diff(t) > 0), car  # every tick, once

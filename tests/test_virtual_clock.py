@@ -164,10 +164,12 @@ def _generated_chain(tmp_path: Path, n: int) -> Path:
 def test_virtual_chain20_equals_inprocess(tmp_path: Path) -> None:
     shipped = SCENARIOS / "chain20.toml"
     scenario = shipped if shipped.exists() else _generated_chain(tmp_path, 20)
-    run = launch(scenario, tmp_path / "virtual", "--clock", "virtual", "--duration", "2")
-    rc = wait_exit(run, 300)
+    # the whole 40 s: the end of a long run under 21 saturating processes is where a final
+    # chunk was lost (before the recorder's receipts, formation/delivery.py)
+    run = launch(scenario, tmp_path / "virtual", "--clock", "virtual")
+    rc = wait_exit(run, 600)
     assert rc == 0, f"{run.stdout()[-2000:]}\n{run.stderr()[-2000:]}"
-    inproc = run_inprocess(scenario, tmp_path / "inproc", duration_s=2.0, plots=False)
+    inproc = run_inprocess(scenario, tmp_path / "inproc", plots=False)
     cars = json.loads((tmp_path / "virtual" / "metrics.json").read_text())["chain"]
     assert len(cars) == 21
     _assert_equal_runs(tmp_path / "virtual", inproc, cars)
