@@ -1,6 +1,6 @@
 """One whole car without a clock: plant, sensor, controller and (followers) reference history.
 
-The same object runs inside a car process (``formation/car_process.py``, which owns the clock)
+The same object runs inside a car process (``formation/process/car.py``, which owns the clock)
 and in the one-process harness (``agents/harness.py``). Everything it needs comes in as
 arguments: the tick time, the hold interval, the received samples. It never reads a clock.
 

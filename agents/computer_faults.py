@@ -1,7 +1,7 @@
 """A car's computer failing in one process: kill, pause and restart in `agents.harness.simulate`.
 
 The in-process equivalent of the ``[[faults]]`` the launcher applies to real processes
-(``formation/faults.py``), applied at the first control tick t_k >= the fault's time:
+(``formation/scenario/faults.py``), applied at the first control tick t_k >= the fault's time:
 
 - ``kill`` at at_s: the car's computer stops. It no longer ticks, publishes or receives, and its
   telemetry ends there (a killed process records nothing more either). Its followers are told at

@@ -1,14 +1,14 @@
 """Plain, frozen configuration of one car and of a one-process simulation.
 
 This module is the contract between the scenario files (validated by pydantic in
-``formation.scenario``) and the pure control core: the scenario layer converts a validated
+``formation.scenario.document``) and the pure control core: the scenario layer converts a validated
 file into these dataclasses, and everything in ``agents/`` reads only these. Units are SI
 and are carried in the field names (``_s``, ``_m``, ``_rad``, ``_mps``, ``_radps``, ``_hz``).
 
 Only this module owns a car option: every option is declared once, with :func:`option`, giving
 its default, its range, its unit and its documentation. The dataclasses check their values
 against that declaration when they are built (so a car rejects an out-of-range value with a
-message naming the field), and the scenario models of ``formation.scenario_models`` are derived
+message naming the field), and the scenario models of ``formation.scenario.models`` are derived
 from the same declaration (see :func:`options_of`), so ``formation scenario check`` accepts
 exactly what a car accepts.
 

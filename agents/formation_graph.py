@@ -8,9 +8,9 @@ comes after the car it follows. Initial states not given explicitly come from th
 notes' offset rule (``agents.plant.offset_rule_initial``) applied to the predecessor's resolved
 initial state, with the car's depth as k.
 
-Used by the scenario validator (``formation/scenario.py``: its messages are
+Used by the scenario validator (``formation/scenario/document.py``: its messages are
 :func:`graph_problems`), the harness (``agents/harness.py``), the metrics
-(``formation/metrics.py``) and, through the resolved scenario, every car process.
+(``formation/analysis/metrics.py``) and, through the resolved scenario, every car process.
 """
 
 from __future__ import annotations

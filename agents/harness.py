@@ -35,7 +35,7 @@ import numpy as np
 
 from agents.car import TELEMETRY_COLUMNS, Car
 from agents.computer_faults import ComputerFault, Computers
-from agents.config import CarConfig, SimConfig, preroll_s
+from agents.config import CarConfig, InitialState, SimConfig, TimingConfig, preroll_s
 from agents.formation_graph import FormationGraph
 from agents.plant import sensor_rng
 from agents.references import make_reference
@@ -233,7 +233,6 @@ def default_paper_config(**timing: float) -> SimConfig:
     **timing
         ``TimingConfig`` overrides (e.g. ``duration_s=20.0``).
     """
-    from agents.config import InitialState, TimingConfig
 
     leader = CarConfig(
         car_id="leader", role="leader",

@@ -20,7 +20,7 @@ balanced matrix (state j scaled by r^j, r = l_0^(1/N) ~ the pole magnitude), so 
 from 50 Hz to 2 kHz although the gains span six decades. Matrices are cached per dt quantised to
 1 ns in a bounded LRU (64 entries): every caller in this tool steps by the constant nominal period
 (the harness, the virtual clock, and the real-time loop, which ticks on the nominal grid and
-catches up when late: formation/rt_loop.py), so Phi is computed once per run and every later
+catches up when late: formation/process/rt_loop.py), so Phi is computed once per run and every later
 step is a cache hit; a caller stepping by measured elapsed times would miss on nearly every step.
 """
 

@@ -1,5 +1,6 @@
 """The event schedule of a simulated run and its links: one owner for the harness and the
-virtual clock (``agents/harness.py``, ``formation/virtual_clock.py``), which must agree bit for bit.
+virtual clock (``agents/harness.py``, ``formation/process/virtual_clock.py``), which must agree bit
+for bit.
 
 Schedule (control period dt = 1 / control_rate_hz, ticks t_k = k dt, k = 0..N-1,
 N = round(duration_s * control_rate_hz)):

@@ -18,7 +18,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from formation.rundir import read_json
+from formation.rundir.directory import read_json
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -16,9 +16,9 @@ from pathlib import Path
 
 import numpy as np
 
-from formation import metrics as fm
-from formation import plots
-from formation import rundir as rd
+from formation.analysis import metrics as fm
+from formation.analysis import plots
+from formation.rundir import directory as rd
 
 
 def _tables(duration_s: float = 40.0, rate_hz: float = 1000.0) -> dict[str, dict]:
@@ -104,8 +104,8 @@ def main() -> None:
     print(f"  plot_run (4 figures)        {_stats(res['plots'])}")
     print(f"  one 1000-row chunk (1 s of one car) {_stats(chunk_times)}")
     if args.inprocess:
-        from formation.inprocess import run_inprocess
-        from formation.scenario import packaged_scenario
+        from formation.launch.inprocess import run_inprocess
+        from formation.scenario.document import packaged_scenario
 
         with tempfile.TemporaryDirectory() as tmp:
             out = run_inprocess(packaged_scenario("paper"), Path(tmp) / "run")

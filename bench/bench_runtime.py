@@ -11,12 +11,12 @@
   tight loop (``agents.harness.simulate``, process CPU time per car-tick). The car process's
   figure holds everything it does per tick (bus drain, tick, telemetry rows and chunks, status
   reports, Zenoh's own threads). With ``--spy`` also what dominates (py-spy, if installed).
-- ``late``: the late-tick fraction (formation/realtime.py: ticks that ran a period or more after
-  their deadline) and the largest lag against the chain length (followers 1, 5, 10, 20), at
-  1 kHz and 250 Hz (``--rates``; the publish rate follows a control rate below it), real time,
+- ``late``: the late-tick fraction (formation/analysis/realtime.py: ticks that ran a period or
+  more after their deadline) and the largest lag against the chain length (followers 1, 5, 10, 20),
+  at 1 kHz and 250 Hz (``--rates``; the publish rate follows a control rate below it), real time,
   ``--repeat`` runs each: a table, ``late.json`` and ``late_ticks.png``. Each line says the
-  cars' scheduling and the bus plan (`formation.crowded`); a run that broke (no metrics, a car
-  diverged, chunks or final reports missing, a failed exit) is flagged BROKE with what broke,
+  cars' scheduling and the bus plan (`formation.launch.crowded`); a run that broke (no metrics, a
+  car diverged, chunks or final reports missing, a failed exit) is flagged BROKE with what broke,
   and is a cross in the figure, not a point of the line. ``--merge DIR,DIR`` makes one table
   and figure from earlier ``--out`` directories (each timed run stays short).
 - ``virtual``: the virtual clock's speed factor (simulated s per wall s over the cars' run,
@@ -142,9 +142,9 @@ def bench_tick(duration_s: float, work: Path, spy: bool) -> None:
     """CPU per tick of the paper pair's car processes vs the tight loop."""
     from agents.config import with_duration
     from agents.harness import simulate
-    from formation.inprocess import build_links
-    from formation.rundir import table_exists
-    from formation.scenario import load_scenario
+    from formation.launch.inprocess import build_links
+    from formation.rundir.directory import table_exists
+    from formation.scenario.document import load_scenario
 
     scn = load_scenario(SCENARIOS / "paper.toml")
     cfg = with_duration(scn.to_sim_config(), 10.0)
@@ -296,7 +296,7 @@ def late_row(n: int, rate: float, out: Path, code: int) -> tuple[str, tuple[floa
 def bench_late(chains: list[int], rates: list[float], duration_s: float, work: Path,
                repeat: int = 1) -> None:
     """Late-tick fraction vs chain length, real time (``repeat`` runs of each)."""
-    from formation.crowded import bus_plan
+    from formation.launch.crowded import bus_plan
 
     uptime = _uptime()
     print(uptime)

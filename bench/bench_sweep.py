@@ -17,8 +17,8 @@ from pathlib import Path
 
 import pyarrow.parquet as pq
 
-from formation.cli import main as formation_main
-from formation.scenario import packaged_scenario
+from formation.cli.app import main as formation_main
+from formation.scenario.document import packaged_scenario
 
 
 def main() -> None:

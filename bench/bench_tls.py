@@ -54,7 +54,7 @@ RUN_ID = "bench-tls"
 def _settings(endpoint: str, pki: str | None, name: str) -> BusSettings:
     tls = None
     if pki:
-        from formation.secure import tls_files
+        from formation.secure.profile import tls_files
 
         tls = tls_files(pki, name)
     return BusSettings(mode="client", connect=[endpoint], tls=tls)
@@ -168,7 +168,7 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     if args.node:
         return node(args)
-    from formation.pki import init_pki
+    from formation.secure.pki import init_pki
 
     profiles = ("plain", "tls", "tls-nolog")
     results: dict[str, list[dict[str, float]]] = {p: [] for p in profiles}

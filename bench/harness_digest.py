@@ -35,9 +35,9 @@ def digest(path: Path, duration_s: float | None) -> dict[str, str | float]:
     """The digests of one scenario's harness output (and the wall time it took, s)."""
     from agents.config import with_duration
     from agents.harness import simulate
-    from formation.faults import computer_faults
-    from formation.inprocess import build_links
-    from formation.scenario import as_scenario
+    from formation.launch.inprocess import build_links
+    from formation.scenario.document import as_scenario
+    from formation.scenario.faults import computer_faults
 
     scn = as_scenario(path)
     cfg = with_duration(scn.to_sim_config(), duration_s)

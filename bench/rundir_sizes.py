@@ -6,7 +6,7 @@ same tables written as CSV by ``formation export RUN --csv`` (into a temporary d
 the ratio of the whole run directory to its CSV form (the tables as CSV, recording.mcap left
 out: the CSV run directories of issue 12 had no recording), also without the recording.
 ``--columns``: per table, per column the compressed bytes on disk (Parquet column-chunk
-metadata) and how the codec stored it (``formation/table_codec.py``).
+metadata) and how the codec stored it (``formation/rundir/table_codec.py``).
 """
 
 from __future__ import annotations
@@ -16,9 +16,9 @@ from pathlib import Path
 
 import pyarrow.parquet as pq
 
-from formation import table_codec as codec
-from formation.export import export_csv
-from formation.rundir import RECORDING_FILE, RunDirectory
+from formation.rundir import table_codec as codec
+from formation.rundir.directory import RECORDING_FILE, RunDirectory
+from formation.rundir.export import export_csv
 
 _PARTS = ("cars", "links", "timing", RECORDING_FILE, "figures", "log")
 _EXPORTS = ("csv", "parquet")  # export directories inside a run: not part of the run

@@ -25,7 +25,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def _tables(run: Path) -> dict[str, dict[str, np.ndarray]]:
-    from formation.rundir import read_table
+    from formation.rundir.directory import read_table
 
     out = {}
     for sub in ("cars", "links"):

@@ -35,7 +35,7 @@ from __future__ import annotations
 from collections.abc import Mapping, Sequence
 from typing import Any
 
-from bus.keys import AnyRunKeys
+from bus.keys import LAUNCHER_ID, RECORDER_ID, AnyRunKeys
 
 WATCH = ["declare_liveliness_subscriber", "liveliness_query"]
 """Messages of a liveliness watcher (subscriber with history)."""
@@ -73,8 +73,8 @@ def access_control(
     *,
     recorder: str = "recorder",
     launcher: str = "launcher",
-    recorder_token: str = "__recorder__",
-    launcher_token: str = "__launcher__",
+    recorder_token: str = RECORDER_ID,
+    launcher_token: str = LAUNCHER_ID,
     prefix: str = "formation",
 ) -> dict[str, Any]:
     """The router's ``access_control`` block for a run's follow graph.

@@ -22,7 +22,7 @@ the fields it names, and the result is validated once, after the last layer:
 2. the scenario's ``[bus]`` table;
 3. the environment: ``FORMATION_ZENOH_MODE``, ``_CONNECT``, ``_LISTEN``, ``_CONNECT_TIMEOUT_MS``,
    ``_LEASE_MS`` and ``FORMATION_PKI`` (``formation run`` sets ``_LEASE_MS`` for its children when
-   a real-time run has more cars than the CPUs carry: `formation.crowded`);
+   a real-time run has more cars than the CPUs carry: `formation.launch.crowded`);
 4. command-line flags (``--mode``, ``--connect``, ``--pki``): flags win.
 
 If no layer names a mode and an endpoint to connect to is not on this host (not loopback), the

@@ -6,10 +6,10 @@ picks the decoder by the schema:
 
     formation.PoseSample   bus/messages.py, the pose key
     formation.Control      bus/messages.py, the control key
-    formation.CarReport    formation/telemetry.py, the status key
-    formation.TableChunk   formation/telemetry.py, the telemetry key
-    formation.Receipt      formation/telemetry.py, the receipt key (recorder -> car)
-    formation.Horizon      formation/virtual_clock.py, the virtual clock's horizon key
+    formation.CarReport    formation/process/telemetry.py, the status key
+    formation.TableChunk   formation/process/telemetry.py, the telemetry key
+    formation.Receipt      formation/process/telemetry.py, the receipt key (recorder -> car)
+    formation.Horizon      formation/process/virtual_clock.py, the virtual clock's horizon key
 
 The payload carries its own schema version; the encoding names the message only.
 """

@@ -6,11 +6,15 @@ matches another's keys::
 
     <prefix>/<run_id>/control                  Control messages (launcher -> cars)
     <prefix>/<run_id>/car/<car_id>/pose        PoseSample, at the publish rate
-    <prefix>/<run_id>/car/<car_id>/status      formation.telemetry.CarReport (progress, summary)
-    <prefix>/<run_id>/car/<car_id>/telemetry   formation.telemetry.TableChunk (recorded tables)
+    <prefix>/<run_id>/car/<car_id>/status      CarReport (progress, summary)
+    <prefix>/<run_id>/car/<car_id>/telemetry   TableChunk (recorded tables)
     <prefix>/<run_id>/car/<car_id>/horizon     virtual clock: how far the car has published
-    <prefix>/<run_id>/car/<car_id>/receipt     formation.telemetry.Receipt (recorder -> car)
-    <prefix>/<run_id>/alive/<car_id>           liveliness token of a car process
+    <prefix>/<run_id>/car/<car_id>/receipt     Receipt (recorder -> car)
+    <prefix>/<run_id>/alive/<car_id>           liveliness token of a car process (and of the
+                                               launcher, LAUNCHER_ID, and recorder, RECORDER_ID)
+
+CarReport, TableChunk and Receipt are `formation.process.telemetry`'s; PoseSample and Control
+`bus.messages`'.
 
 Ids (run ids, car ids, prefix segments) are non-empty strings of ``[A-Za-z0-9_-]`` (at most 64
 characters); Zenoh key-expression characters (``* $ # / ? @`` and whitespace) are refused.
@@ -24,10 +28,17 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 
-__all__ = ["ID_MAX_LEN", "ID_PATTERN", "AnyRunKeys", "RunKeys", "new_run_id", "validate_id"]
+__all__ = ["ID_MAX_LEN", "ID_PATTERN", "LAUNCHER_ID", "RECORDER_ID", "RESERVED_IDS", "AnyRunKeys",
+           "RunKeys", "new_run_id", "validate_id"]
 
 ID_MAX_LEN = 64
 ID_PATTERN = re.compile(r"[A-Za-z0-9_-]{1,64}")
+LAUNCHER_ID = "__launcher__"
+"""Liveliness id of the launcher that supervises a run (``alive/__launcher__``)."""
+RECORDER_ID = "__recorder__"
+"""Liveliness id of a run's recorder (``alive/__recorder__``)."""
+RESERVED_IDS = (LAUNCHER_ID, RECORDER_ID)
+"""Liveliness ids that are not cars: no car may be named so."""
 
 
 def validate_id(value: object, what: str = "id") -> str:
@@ -102,19 +113,19 @@ class RunKeys:
         return self._car(car_id, "pose")
 
     def status(self, car_id: str) -> str:
-        """Progress and summary reports of ``car_id`` (``formation.telemetry.CarReport``)."""
+        """Progress and summary reports of ``car_id`` (formation.process.telemetry.CarReport)."""
         return self._car(car_id, "status")
 
     def telemetry(self, car_id: str) -> str:
-        """Recorded table chunks of ``car_id`` (``formation.telemetry.TableChunk``)."""
+        """Recorded table chunks of ``car_id`` (``formation.process.telemetry.TableChunk``)."""
         return self._car(car_id, "telemetry")
 
     def horizon(self, car_id: str) -> str:
-        """Virtual-clock horizon (null messages) of ``car_id`` (formation/virtual_clock.py)."""
+        """Virtual-clock horizon (null messages) of ``car_id`` (formation.process.virtual_clock)."""
         return self._car(car_id, "horizon")
 
     def receipt(self, car_id: str) -> str:
-        """The recorder's receipts of ``car_id``'s telemetry (``formation.telemetry.Receipt``)."""
+        """The recorder's receipts of ``car_id``'s telemetry (formation.process.telemetry)."""
         return self._car(car_id, "receipt")
 
     def receipt_all(self) -> str:

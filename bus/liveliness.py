@@ -230,7 +230,7 @@ class BusLink:
     ``RECONNECT_GRACE_S`` (the liveliness history comes back as PUTs within it); `gave_up()` is
     True once cut off for ``DISCONNECTED_MAX_S``. `disturbed_at` is the monotonic time (s) of the
     newest disturbance. (What a lost link took with it is put again by whoever needs it
-    delivered: telemetry through the recorder's receipts, `formation.delivery`.)
+    delivered: telemetry through the recorder's receipts, `formation.process.delivery`.)
 
     Parameters
     ----------

@@ -2,7 +2,7 @@
 
 Only this file owns the wire format of the bus's own messages: pose samples and control. What a
 car reports on its status and telemetry keys (progress reports, recorded table chunks) is
-owned by `formation.telemetry`, which shares this file's ``SCHEMA_VERSION``.
+owned by `formation.process.telemetry`, which shares this file's ``SCHEMA_VERSION``.
 
 Wire format (schema version 1; pose samples version 2)
 ------------------------------------------------------
@@ -72,7 +72,7 @@ __all__ = [
     "new_incarnation",
 ]
 
-SCHEMA_VERSION = 1  # control, and formation.telemetry's status and telemetry
+SCHEMA_VERSION = 1  # control, and formation.process.telemetry's status and telemetry
 POSE_SCHEMA_VERSION = 2  # pose samples (2: with the incarnation)
 POSE_SCHEMA_VERSIONS = (1, 2)  # pose versions the decoders accept
 MAX_PAYLOAD_BYTES = 1024  # larger payloads are rejected unparsed ("too_large")

@@ -11,7 +11,7 @@ line stays quick to start::
 
 from typing import Any
 
-__version__ = "0.1.0"
+from formation.version import VERSION as __version__
 
 _API = ("load_scenario", "run", "open_run", "load_run", "open_sweep", "Run", "RunResult",
         "SweepResult")
@@ -20,6 +20,7 @@ __all__ = ["__version__", *_API]
 
 def __getattr__(name: str) -> Any:
     if name in _API:
+        # lazy: `import formation` stays light; the API loads on first use
         from formation import api
 
         return getattr(api, name)

@@ -1,6 +1,6 @@
 """`python -m formation ...`: the same as the `formation` command."""
 
-from formation.cli import main
+from formation.cli.app import main
 
 if __name__ == "__main__":
     raise SystemExit(main())

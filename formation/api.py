@@ -12,8 +12,8 @@
 The shape follows xarray's ``open_dataset``/``load_dataset``: the path comes first, options are
 keyword-only, the lazy :func:`open_run` is also a context manager, the eager :func:`load_run`
 reads every table at once, and the objects have a short, informative repr. Overrides use the
-dotted paths of ``formation sweep --set`` (``formation/overrides.py``); in a keyword argument, a
-double underscore stands for the dot (``cars__F1__delay_s=0.3``).
+dotted paths of ``formation sweep --set`` (``formation/scenario/overrides.py``); in a keyword
+argument, a double underscore stands for the dot (``cars__F1__delay_s=0.3``).
 """
 
 from __future__ import annotations
@@ -29,11 +29,14 @@ from typing import Any
 import pyarrow as pa
 
 from bus.closing import Closing
-from formation.overrides import scenario_with
-from formation.rundir import RunDirectory, read_arrow
-from formation.scenario import Scenario, as_scenario
-from formation.scenario import load_scenario as _load_file
-from formation.toml_out import dumps_toml
+from formation.launch.inprocess import run_inprocess
+from formation.rundir.directory import RunDirectory, default_run_path, read_arrow
+from formation.scenario.document import Scenario, as_scenario
+from formation.scenario.document import load_scenario as _load_file
+from formation.scenario.overrides import scenario_with
+from formation.scenario.toml_out import dumps_toml
+from formation.sweep.results import read_results
+from formation.sweep.spec import load_spec
 
 CLOCKS = ("inprocess", "real", "virtual")
 
@@ -43,7 +46,7 @@ def load_scenario(path: str | Path, /, **overrides: Any) -> Scenario:
 
     ``load_scenario("s.toml", scenario__duration_s=8)`` or
     ``load_scenario("s.toml", **{"links.0.impairment.loss.p": 0.05})``. Raises
-    ``formation.scenario.ScenarioError`` naming the file, the path and the problem.
+    ``formation.scenario.document.ScenarioError`` naming the file, the path and the problem.
     """
     if not overrides:
         return _load_file(path)
@@ -83,8 +86,9 @@ def run(
 ) -> RunResult:
     """Run a scenario and return its :class:`RunResult`.
 
-    ``scenario``, ``duration_s`` and ``plots`` as for :func:`formation.inprocess.run_inprocess`
-    (``plots``: in-process runs only; distributed runs always draw the figures).
+    ``scenario``, ``duration_s`` and ``plots`` as for
+    :func:`formation.launch.inprocess.run_inprocess` (``plots``: in-process runs only; distributed
+    runs always draw the figures).
 
     Parameters
     ----------
@@ -96,19 +100,12 @@ def run(
     if clock not in CLOCKS:
         raise ValueError(f"clock must be one of {', '.join(CLOCKS)}, got {clock!r}")
     scn = as_scenario(scenario)
-    from formation.rundir import default_run_path
 
     target = Path(out) if out is not None else default_run_path(scn.name)
     if clock == "inprocess":
-        from formation.inprocess import run_inprocess
 
         path = run_inprocess(scn, target, duration_s=duration_s, plots=plots)
         return RunResult(Path(path), 0, RunDirectory(path).read_metrics())
-    if clock == "virtual":
-        from formation.sweep import _clock_supported
-
-        if not _clock_supported():
-            raise ValueError("clock='virtual': this installation has no virtual clock yet")
     with tempfile.TemporaryDirectory(prefix="formation-run-") as tmp:
         if scn.source is not None:
             file = Path(scn.source)
@@ -116,12 +113,8 @@ def run(
             file = Path(tmp) / f"{scn.name}.toml"
             file.write_text(dumps_toml(scn.resolved_dict(), ["written by formation.run()"]),
                             encoding="utf-8")
-        cmd = [sys.executable, "-m", "formation.cli", "run", str(file), "--out", str(target),
-               "--quiet"]
-        from formation.sweep import _clock_supported
-
-        if _clock_supported():
-            cmd += ["--clock", clock]
+        cmd = [sys.executable, "-m", "formation", "run", str(file), "--out", str(target),
+               "--quiet", "--clock", clock]
         if duration_s is not None:
             cmd += ["--duration", repr(float(duration_s))]
         rc = subprocess.run(cmd, stdin=subprocess.DEVNULL, check=False).returncode
@@ -262,8 +255,6 @@ class SweepResult:
 
 def open_sweep(path: str | Path, /) -> SweepResult:
     """A sweep directory written by ``formation sweep`` (its ``results.parquet``)."""
-    from formation.sweep import load_spec
-    from formation.sweep_results import read_results
 
     p = Path(path)
     return SweepResult(p, dict(load_spec(p)), read_results(p))

@@ -134,7 +134,7 @@ def stop_all(run: LaunchedRun) -> None:
 
 def last_time_s(table: Path) -> float:
     """t_s of the last row recorded so far of a growing table (its part files), NaN if none."""
-    from formation.rundir import read_table
+    from formation.rundir.directory import read_table
 
     try:
         t = read_table(table)["t_s"]
@@ -195,8 +195,8 @@ def time_rms(t_s: np.ndarray, e: np.ndarray, t_a: float, t_b: float) -> float:
 def error_stats(
     telemetry: dict[str, Any], cars: Any, eps_s: dict[str, float], end_s: float, late_s: float,
 ) -> dict[str, CarErrors]:
-    """Per car error statistics (leader e_L, follower local e_k) with formation.metrics."""
-    from formation.metrics import chain_from_json, chain_info, error_series, window_stats
+    """Per car error statistics (leader e_L, follower local e_k) with formation.analysis.metrics."""
+    from formation.analysis.metrics import chain_from_json, chain_info, error_series, window_stats
 
     chain = chain_info(cars) if isinstance(cars, tuple) else chain_from_json(cars)
     series = error_series(telemetry, chain)
@@ -218,9 +218,9 @@ def harness_errors(
 ) -> tuple[dict[str, CarErrors], dict[str, Any]]:
     """Run the one-process harness on ``scenario`` for ``duration_s``; error stats and links."""
     from agents.harness import simulate
-    from formation.inprocess import build_links
-    from formation.metrics import compute_metrics
-    from formation.scenario import load_scenario
+    from formation.analysis.metrics import compute_metrics
+    from formation.launch.inprocess import build_links
+    from formation.scenario.document import load_scenario
 
     scn = load_scenario(scenario)
     cfg = scn.to_sim_config()
@@ -235,8 +235,8 @@ def harness_errors(
 
 def run_errors(out: Path, end_s: float, late_s: float) -> dict[str, CarErrors]:
     """Error statistics of a distributed run directory (same windows as the harness)."""
-    from formation.rundir import RunDirectory
-    from formation.scenario import load_scenario
+    from formation.rundir.directory import RunDirectory
+    from formation.scenario.document import load_scenario
 
     run = RunDirectory(out, create=False)
     cfg = load_scenario(run.scenario_path).to_sim_config()

@@ -23,7 +23,7 @@ from bus.config import BusSettings, TlsFiles
 from bus.keys import RunKeys
 from bus.messages import Control, PoseSample, encode
 from bus.session import close_quietly
-from formation.router import READY_PREFIX
+from formation.process.router import READY_PREFIX
 
 FORMATION = [sys.executable, "-m", "formation"]
 

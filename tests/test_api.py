@@ -10,8 +10,8 @@ import pyarrow as pa
 import pytest
 
 import formation
-from formation.rundir import read_table
-from formation.scenario import ScenarioError, packaged_scenario
+from formation.rundir.directory import read_table
+from formation.scenario.document import ScenarioError, packaged_scenario
 
 JL = packaged_scenario("jitter_loss")
 
@@ -59,7 +59,7 @@ def test_run_and_open_run(tmp_path: Path) -> None:
 
 
 def test_open_sweep(tmp_path: Path) -> None:
-    from formation.cli import main
+    from formation.cli.app import main
 
     out = tmp_path / "sw"
     assert main(["sweep", str(JL), "--set", "cars.F1.delay_s=0.3,0.5", "--duration", "3",

@@ -16,7 +16,7 @@ from bus.keys import RunKeys
 from bus.liveliness import LivelinessWatcher
 from bus.messages import Control, encode
 from bus.session import EmbeddedRouter
-from formation.telemetry import CarReport, decode_report
+from formation.process.telemetry import CarReport, decode_report
 from tests.e2e_util import PYTHON, ROOT, SCENARIOS, wait_for
 
 pytestmark = pytest.mark.integration

@@ -10,8 +10,8 @@ from pathlib import Path
 
 import pytest
 
-from formation import cli
-from formation.scenario import DEFAULT_SCENARIO, SCENARIO_DIR, json_schema, load_scenario
+from formation.cli import app as cli
+from formation.scenario.document import DEFAULT_SCENARIO, SCENARIO_DIR, json_schema, load_scenario
 
 BAD = """[scenario]
 name = "bad"
@@ -106,7 +106,10 @@ def test_usage_errors_exit_2(capsys: pytest.CaptureFixture[str]) -> None:
 
 def _fake_module(monkeypatch: pytest.MonkeyPatch, name: str, func: str, rc: int) -> list:
     calls: list = []
-    module = types.ModuleType(name)
+    module = sys.modules.get(name)
+    if not getattr(module, "_fake", False):  # one fake module may stand for several handlers
+        module = types.ModuleType(name)
+        module._fake = True  # type: ignore[attr-defined]
 
     def handler(args):  # noqa: ANN001, ANN202 - stands for the real cli_* function
         calls.append(args)
@@ -118,7 +121,7 @@ def _fake_module(monkeypatch: pytest.MonkeyPatch, name: str, func: str, rc: int)
 
 
 def test_run_dispatches_lazily_with_the_packaged_default(monkeypatch: pytest.MonkeyPatch) -> None:
-    calls = _fake_module(monkeypatch, "formation.launcher", "cli_run", 0)
+    calls = _fake_module(monkeypatch, "formation.cli.run", "cli_run", 0)
     assert cli.main(["run", "--inprocess", "--duration", "2.5", "--quiet"]) == 0
     (args,) = calls
     assert Path(args.scenario) == DEFAULT_SCENARIO and Path(args.scenario).is_file()
@@ -129,10 +132,10 @@ def test_run_dispatches_lazily_with_the_packaged_default(monkeypatch: pytest.Mon
 
 
 def test_car_record_plot_compose_arguments(monkeypatch: pytest.MonkeyPatch) -> None:
-    car = _fake_module(monkeypatch, "formation.car_process", "cli_car", 3)
-    rec = _fake_module(monkeypatch, "formation.recorder", "cli_record", 0)
-    plot = _fake_module(monkeypatch, "formation.plots", "cli_plot", 0)
-    comp = _fake_module(monkeypatch, "formation.compose", "cli_compose", 0)
+    car = _fake_module(monkeypatch, "formation.cli.processes", "cli_car", 3)
+    rec = _fake_module(monkeypatch, "formation.cli.processes", "cli_record", 0)
+    plot = _fake_module(monkeypatch, "formation.cli.tools", "cli_plot", 0)
+    comp = _fake_module(monkeypatch, "formation.cli.tools", "cli_compose", 0)
     argv = ["car", "--scenario", "s.toml", "--car", "F1", "--run-id", "r1", "--connect",
             "tcp/127.0.0.1:1", "tcp/127.0.0.1:2", "--connect", "tcp/127.0.0.1:3",
             "--epoch-wait-s", "4", "--log-level", "debug"]
@@ -156,9 +159,10 @@ def test_missing_module_is_a_clear_error(monkeypatch: pytest.MonkeyPatch,
     err = capsys.readouterr().err
     assert err == ("formation run: not available in this installation "
                    "(module formation.no_such_module does not exist yet)\n")
-    _fake_module(monkeypatch, "formation.plots", "something_else", 0)
+    monkeypatch.delitem(sys.modules, "formation.cli.tools", raising=False)
+    _fake_module(monkeypatch, "formation.cli.tools", "something_else", 0)
     assert cli.main(["plot", "x"]) == 1
-    assert "formation.plots has no cli_plot(args)" in capsys.readouterr().err
+    assert "formation.cli.tools has no cli_plot(args)" in capsys.readouterr().err
 
 
 def test_broken_module_is_a_clear_error(monkeypatch: pytest.MonkeyPatch, tmp_path: Path,

@@ -30,7 +30,7 @@ from typing import Any
 
 import pytest
 
-from formation.compose import (
+from formation.deploy.compose import (
     ROUTER_ENDPOINT,
     compose_for,
     compose_model,
@@ -57,7 +57,7 @@ def _scalar(text: str, where: int) -> Any:
 
 
 def read_yaml(text: str) -> dict[str, Any]:
-    """Read the YAML subset `formation.compose.render_yaml` writes (see the module docstring)."""
+    """Read the YAML subset `formation.deploy.compose.render_yaml` writes (its module docstring)."""
     lines = [
         (n, raw) for n, raw in enumerate(text.splitlines(), 1)
         if raw.strip() and not raw.lstrip().startswith("#")
@@ -180,7 +180,7 @@ def test_router_service_is_the_pinned_official_image() -> None:
 
 
 def test_yaml_text_reads_back_as_the_model() -> None:
-    from formation.scenario import load_scenario
+    from formation.scenario.document import load_scenario
 
     path = SCENARIOS / "chain5.toml"
     model = compose_model(load_scenario(path), path.name)

@@ -22,8 +22,8 @@ from typing import Any
 
 import pytest
 
-from formation.compose import SECURE_ENDPOINT, SECURE_LISTEN, compose_for
-from formation.pki import init_pki
+from formation.deploy.compose import SECURE_ENDPOINT, SECURE_LISTEN, compose_for
+from formation.secure.pki import init_pki
 from tests.test_compose import (
     FORMATION,
     ROOT,

@@ -10,9 +10,9 @@ import tomllib
 
 import numpy as np
 
-from formation.inprocess import run_inprocess
-from formation.rundir import read_table
-from formation.scenario import parse_scenario
+from formation.launch.inprocess import run_inprocess
+from formation.rundir.directory import read_table
+from formation.scenario.document import parse_scenario
 from tests.e2e_util import ROOT
 
 PAPER = (ROOT / "scenarios" / "paper.toml").read_text(encoding="utf-8")

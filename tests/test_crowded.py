@@ -1,4 +1,5 @@
-"""formation.crowded: the plan of a real-time run of many cars, and its lease on real sessions.
+"""formation.launch.crowded: the plan of a real-time run of many cars, and its lease on real
+sessions.
 
 The integration test stalls a real peer process (SIGSTOP) for longer than the project's 1 s
 lease and checks that, with the crowded lease in its environment, its liveliness token stays;
@@ -16,7 +17,7 @@ from bus.config import ENV_LEASE, BusSettings, env_layer
 from bus.keys import RunKeys
 from bus.liveliness import LivelinessWatcher
 from bus.session import EmbeddedRouter, open_session
-from formation.crowded import (
+from formation.launch.crowded import (
     CROWDED_LEASE_MS,
     bus_plan,
     is_crowded,
@@ -24,7 +25,7 @@ from formation.crowded import (
     router_priority,
     usable_cpus,
 )
-from formation.rt_loop import (
+from formation.process.rt_loop import (
     AUTO_CARS_PER_CPU,
     AUTO_CPU_SHARE,
     AUTO_PRIORITY,

@@ -1,5 +1,5 @@
-"""Confirmed telemetry delivery (formation/delivery.py): the range set, the car's ledger and the
-receipt codec. Pure logic; the end-to-end proof is the recorder frozen mid-run
+"""Confirmed telemetry delivery (formation/process/delivery.py): the range set, the car's ledger and
+the receipt codec. Pure logic; the end-to-end proof is the recorder frozen mid-run
 (tests/test_faults.py) and the virtual-clock chain (tests/test_virtual_clock.py)."""
 
 from __future__ import annotations
@@ -9,8 +9,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from formation.delivery import RESEND_AFTER_S, DeliveryLedger, SeqRanges
-from formation.telemetry import Receipt, decode_receipt, encode_receipt
+from formation.process.delivery import RESEND_AFTER_S, DeliveryLedger, SeqRanges
+from formation.process.telemetry import Receipt, decode_receipt, encode_receipt
 
 
 @settings(max_examples=300, deadline=None)

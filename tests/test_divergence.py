@@ -16,10 +16,10 @@ from agents.control_output import MODE_DIVERGED
 from agents.harness import simulate
 from agents.string_stability import analyze
 from bus.messages import PoseSample
-from formation.chain_scenario import chain_text
-from formation.inprocess import run_inprocess
-from formation.launcher import summary_table
-from formation.scenario import load_scenario, parse_scenario
+from formation.analysis.summary import summary_table
+from formation.launch.inprocess import run_inprocess
+from formation.scenario.chain import chain_text
+from formation.scenario.document import load_scenario, parse_scenario
 
 ROOT = Path(__file__).resolve().parents[1]
 LEAD = InitialState(2.3, -0.3, math.pi / 2 - 0.3, 0.4)
@@ -65,7 +65,7 @@ def test_divergence_options_are_validated() -> None:
 
 
 def test_the_publish_path_never_raises_on_the_cars_own_state() -> None:
-    from formation.car_process import CarProcess
+    from formation.process.car import CarProcess
 
     class _Pub:
         def __init__(self) -> None:
@@ -100,7 +100,7 @@ def run_paper_chain(n: int, duration_s: float, tmp_path: Path) -> tuple[dict, di
     scn = load_scenario(path)
     run = run_inprocess(scn, tmp_path / "run", duration_s=duration_s, plots=False)
     metrics = json.loads((Path(run) / "metrics.json").read_text())
-    from formation.rundir import RunDirectory
+    from formation.rundir.directory import RunDirectory
 
     tel = RunDirectory.open(run).read_telemetry()
     return metrics, tel, summary_table(metrics)

@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from formation.rundir import read_json, read_table
+from formation.rundir.directory import read_json, read_table
 from tests.e2e_util import launch, stop_all, wait_exit
 
 pytestmark = pytest.mark.integration

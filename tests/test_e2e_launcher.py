@@ -44,8 +44,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from formation.rundir import read_json, read_table
-from formation.scenario import load_scenario
+from formation.rundir.directory import read_json, read_table
+from formation.scenario.document import load_scenario
 from tests.e2e_util import (
     SCENARIOS,
     CarErrors,
@@ -333,7 +333,8 @@ def test_crashed_car_ends_the_run_with_exit_1(tmp_path: Path) -> None:
         _assert_all_gone(run)
         metrics = _assert_readable(run.out, ["L", "F1"])
         assert metrics["cars"]["L"]["t_end_s"] < LONG_S - 1.0  # the leader was stopped too
-        # `--quiet` means "print only errors" (formation/cli.py): which car crashed is an error.
+        # `--quiet` means "print only errors" (formation/cli/app.py): which car crashed is an
+        # error.
         output = run.stdout() + run.stderr()
         assert "car-F1" in output and "exited with code" in output, (
             "a quiet run must still say which car crashed (found missing at first: the message "

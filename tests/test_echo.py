@@ -16,8 +16,8 @@ from bus.keys import RunKeys
 from bus.messages import Control, PoseSample, encode
 from bus.session import EmbeddedRouter, open_session
 from bus.subscription import PosePublisher
-from formation.echo import decode_sample
-from formation.telemetry import encode_chunk
+from formation.process.echo import decode_sample
+from formation.process.telemetry import encode_chunk
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -56,7 +56,7 @@ def test_echo_prints_live_samples_with_their_encoding() -> None:
     keys = RunKeys("echo-test")
     with EmbeddedRouter() as router:
         endpoint = router.endpoint
-        cmd = [sys.executable, "-m", "formation.cli", "echo", "--connect", endpoint,
+        cmd = [sys.executable, "-m", "formation.cli.app", "echo", "--connect", endpoint,
                "--run", "echo-test", "car/*/pose", "--json", "--count", "3", "--timeout", "30"]
         proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                                 start_new_session=True)
@@ -92,7 +92,7 @@ def test_echo_prints_live_samples_with_their_encoding() -> None:
 
 
 def test_echo_bad_input_exits_2(tmp_path: Path) -> None:
-    from formation.cli import main
+    from formation.cli.app import main
 
     (tmp_path / "notarun").mkdir()
     assert main(["echo", "--run", str(tmp_path / "notarun"), "car/*/pose"]) == 2

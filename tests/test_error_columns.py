@@ -7,9 +7,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from formation.inprocess import run_inprocess
-from formation.rundir import ERROR_COLUMNS, TELEMETRY_COLUMNS, read_json, read_table
-from formation.scenario import packaged_scenario
+from formation.launch.inprocess import run_inprocess
+from formation.rundir.directory import ERROR_COLUMNS, TELEMETRY_COLUMNS, read_json, read_table
+from formation.scenario.document import packaged_scenario
 
 
 @pytest.fixture(scope="module")

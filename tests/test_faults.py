@@ -1,5 +1,5 @@
-"""[[faults]] (formation/faults.py): validation, partitions in one process, and real processes
-killed and paused by the launcher (slow, integration)."""
+"""[[faults]] (formation/scenario/faults.py): validation, partitions in one process, and real
+processes killed and paused by the launcher (slow, integration)."""
 
 from __future__ import annotations
 
@@ -12,11 +12,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from formation.faults import with_partitions
-from formation.inprocess import run_inprocess
-from formation.rundir import read_table
-from formation.scenario import ScenarioError
-from formation.scenario import parse_scenario as _parse
+from formation.launch.inprocess import run_inprocess
+from formation.rundir.directory import read_table
+from formation.scenario.document import ScenarioError
+from formation.scenario.document import parse_scenario as _parse
+from formation.scenario.faults import with_partitions
 from tests.e2e_util import ROOT, launch, stop_all, wait_for
 
 PAPER = (ROOT / "scenarios" / "paper.toml").read_text(encoding="utf-8")
@@ -391,7 +391,7 @@ def test_router_restart_in_client_mode_cars_rest_and_resume(tmp_path, monkeypatc
 def test_recorder_frozen_mid_run_loses_no_telemetry(tmp_path):
     # The recorder stopped (SIGSTOP) for 3 s: longer than its 1 s lease, so its links close and
     # the chunks put meanwhile never reach it. The cars hold every chunk until the recorder's
-    # receipt names it (formation/delivery.py) and put the missing ones again.
+    # receipt names it (formation/process/delivery.py) and put the missing ones again.
     import os
     import signal
     import time

@@ -14,9 +14,9 @@ import pytest
 from agents.config import CarConfig, FollowerOptions, ReconstructionOptions
 from agents.delayed_reference import PositionSample, ReferenceHistory
 from agents.follower import FollowerController
-from formation.chain_scenario import chain_text
-from formation.inprocess import run_inprocess
-from formation.scenario import load_scenario
+from formation.launch.inprocess import run_inprocess
+from formation.scenario.chain import chain_text
+from formation.scenario.document import load_scenario
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -101,7 +101,7 @@ def test_chain_of_6_from_chain20_converges_without_growth(tmp_path: Path) -> Non
 def test_chain_of_50_from_chain20(tmp_path: Path) -> None:
     import time
 
-    from formation.chain_metrics import summary_lines
+    from formation.analysis.chain_metrics import summary_lines
 
     t0 = time.monotonic()
     m = chain_from_chain20(50, 40.0, tmp_path)

@@ -13,8 +13,8 @@ from agents.config import CarConfig, InitialState, SimConfig
 from agents.formation_graph import FormationError, FormationGraph, graph_problems
 from agents.harness import resolve_initial_states
 from agents.plant import preroll_state
-from formation.cli import main
-from formation.scenario import load_scenario
+from formation.cli.app import main
+from formation.scenario.document import load_scenario
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -1,5 +1,5 @@
-"""The hypervisor's steal over a car's loop (formation/host_steal.py) and where it is reported
-(``metrics.json["realtime"]``, the real-time warning)."""
+"""The hypervisor's steal over a car's loop (formation/process/host_steal.py) and where it is
+reported (``metrics.json["realtime"]``, the real-time warning)."""
 
 from __future__ import annotations
 
@@ -10,8 +10,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from formation.host_steal import STAT_PATH, StealMeter, read_steal_s
-from formation.realtime import check_realtime, realtime_metrics
+from formation.analysis.realtime import check_realtime, realtime_metrics
+from formation.process.host_steal import STAT_PATH, StealMeter, read_steal_s
 
 TCK = os.sysconf("SC_CLK_TCK")
 

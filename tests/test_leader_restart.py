@@ -22,9 +22,9 @@ import pytest
 
 from agents.outage import CatchUp, start_accel
 from agents.references import make_reference
-from formation.inprocess import run_inprocess
-from formation.rundir import read_table
-from formation.scenario import parse_scenario
+from formation.launch.inprocess import run_inprocess
+from formation.rundir.directory import read_table
+from formation.scenario.document import parse_scenario
 from tests.e2e_util import ROOT, launch, stop_all
 
 PAPER = (ROOT / "scenarios" / "paper.toml").read_text(encoding="utf-8")

@@ -29,7 +29,7 @@ from pathlib import Path
 
 import pytest
 
-from formation.rundir import read_json
+from formation.rundir.directory import read_json
 from tests.netns_util import Hosts, unavailable_reason
 
 pytestmark = [pytest.mark.integration, pytest.mark.slow]

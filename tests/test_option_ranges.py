@@ -18,8 +18,8 @@ import pytest
 
 from agents import config as ac
 from agents.harness import simulate
-from formation.cli import main
-from formation.scenario import load_scenario
+from formation.cli.app import main
+from formation.scenario.document import load_scenario
 
 BASE = """
 [scenario]

@@ -21,7 +21,7 @@ from agents.control_output import MODE_REST, MODE_STALE, MODE_TRACK
 from agents.harness import simulate
 from agents.outage import CATCHUP_MIN_S, CatchUp, SafeStop, catchup_duration
 from bus.impairment import ImpairmentConfig, LinkImpairment
-from formation.scenario import load_scenario
+from formation.scenario.document import load_scenario
 
 PAPER = Path(__file__).resolve().parents[1] / "scenarios" / "paper.toml"
 T_LOST = 25.0

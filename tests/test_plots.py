@@ -10,9 +10,10 @@ import numpy as np
 import pytest
 from matplotlib.figure import Figure
 
-from formation import metrics as fm
-from formation import plots
-from formation import rundir as rd
+from formation.analysis import metrics as fm
+from formation.analysis import plots
+from formation.cli.tools import cli_plot
+from formation.rundir import directory as rd
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 ROOT = Path(__file__).resolve().parents[1]
@@ -205,16 +206,16 @@ def test_plot_run_with_a_car_that_never_ticked(
 
 def test_cli_plot_on_a_non_run_directory(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
     (tmp_path / "empty").mkdir()
-    assert plots.cli_plot(argparse.Namespace(run=str(tmp_path / "empty"))) == 2
+    assert cli_plot(argparse.Namespace(run=str(tmp_path / "empty"))) == 2
     err = capsys.readouterr().err
     assert "not a run directory" in err and "cars/" in err
-    assert plots.cli_plot(argparse.Namespace(run=str(tmp_path / "missing"))) == 2
+    assert cli_plot(argparse.Namespace(run=str(tmp_path / "missing"))) == 2
     assert "no such directory" in capsys.readouterr().err
 
 
 def test_cli_plot_ok(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
     run = _synthetic_run(tmp_path / "run")
-    assert plots.cli_plot(argparse.Namespace(run=str(run.path))) == 0
+    assert cli_plot(argparse.Namespace(run=str(run.path))) == 0
     printed = capsys.readouterr().out.split()
     assert str(run.figures_dir / "xy.png") in printed
 
@@ -239,8 +240,8 @@ def test_run_inprocess_paper_8s(tmp_path: Path, monkeypatch: pytest.MonkeyPatch)
     """The one-process run directory: its tables have the run's grid and the reference, its
     metrics agree with errors recomputed here from those tables, its figures draw them."""
     from agents.references import make_reference
-    from formation.inprocess import run_inprocess
-    from formation.scenario import load_scenario
+    from formation.launch.inprocess import run_inprocess
+    from formation.scenario.document import load_scenario
 
     src = ROOT / "scenarios" / "paper.toml"
     figs = _capture(monkeypatch)

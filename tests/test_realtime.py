@@ -1,6 +1,6 @@
-"""Overload is never silent (formation/realtime.py) and the real-time loop's input rule
-(formation/rt_loop.py, bus/subscription.py): a follower uses only the samples that had arrived
-by its tick's own time.
+"""Overload is never silent (formation/analysis/realtime.py) and the real-time loop's input rule
+(formation/process/rt_loop.py, bus/subscription.py): a follower uses only the samples that had
+arrived by its tick's own time.
 """
 
 from __future__ import annotations
@@ -18,15 +18,15 @@ import pytest
 from bus.messages import PoseSample
 from bus.session import EmbeddedRouter, open_session
 from bus.subscription import PosePublisher, PoseSubscriber
-from formation.host_steal import read_steal_s
-from formation.realtime import (
-    EXIT_NOT_REALTIME,
+from formation.analysis.realtime import (
     LAG_BOUND_S,
     LATE_FRACTION_MAX,
     check_realtime,
     realtime_metrics,
 )
-from formation.rt_loop import (
+from formation.exit_codes import ExitCode
+from formation.process.host_steal import read_steal_s
+from formation.process.rt_loop import (
     ENV_CPUS,
     ENV_GC_FREEZE,
     ENV_PRIORITY,
@@ -91,12 +91,12 @@ def test_the_warning_names_the_cars_and_strict_exits_3() -> None:
                           {"L": 1e3, "F2": 1e3})
     said: list[str] = []
     assert check_realtime({"realtime": rt}, False, said.append) == 0
-    assert check_realtime({"realtime": rt}, True, said.append) == EXIT_NOT_REALTIME
+    assert check_realtime({"realtime": rt}, True, said.append) == ExitCode.NOT_REALTIME
     assert "real time" in said[0] and "F2" in said[0] and "L (" not in said[0]
     quiet: list[str] = []
     ok = realtime_metrics({"L": _timing(np.zeros(100))}, {"L": 1e3})
     assert check_realtime({"realtime": ok}, True, quiet.append) == 0 and not quiet
-    assert check_realtime({}, True, quiet.append) == EXIT_NOT_REALTIME and quiet
+    assert check_realtime({}, True, quiet.append) == ExitCode.NOT_REALTIME and quiet
 
 
 def test_rt_options_are_validated() -> None:
@@ -127,14 +127,14 @@ def test_auto_fifo_counts_only_the_cpus_the_process_may_use() -> None:
     # FORMATION_RT_CPUS (or a cgroup cpuset) narrows the CPUs: chain5 at 1 kHz needs about
     # 1.2 CPUs, so on one allowed CPU it must stay time-shared whatever the machine has.
     code = ("import os; os.sched_setaffinity(0, {min(os.sched_getaffinity(0))}); "
-            "from formation.rt_loop import auto_fifo; print(auto_fifo(6, 1000.0)[0])")
+            "from formation.process.rt_loop import auto_fifo; print(auto_fifo(6, 1000.0)[0])")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "False"
 
 
 _PROBE = """
 import os, sys, threading
-from formation.rt_loop import apply_rt_options
+from formation.process.rt_loop import apply_rt_options
 if sys.argv[1] == "drop" and os.geteuid() == 0:
     os.setgid(65534); os.setuid(65534)  # an unprivileged process: FIFO is refused
 ev = threading.Event()
@@ -168,7 +168,7 @@ def test_default_scheduling_is_fifo_where_permitted_and_falls_back_cleanly(who: 
 
 _PIN_PROBE = """
 import os, threading
-from formation.rt_loop import apply_rt_options
+from formation.process.rt_loop import apply_rt_options
 ev = threading.Event()
 bg = threading.Thread(target=ev.wait)
 bg.start()
@@ -244,7 +244,7 @@ def test_an_overloaded_run_warns_and_strict_exits_3(tmp_path: Path) -> None:
     run = launch(path, tmp_path / "run", "--duration", "0.5", "--strict-realtime")
     rc = wait_exit(run, 120)
     err = run.stderr()
-    assert rc == EXIT_NOT_REALTIME, f"{rc}\n{run.stdout()[-2000:]}\n{err[-2000:]}"
+    assert rc == ExitCode.NOT_REALTIME, f"{rc}\n{run.stdout()[-2000:]}\n{err[-2000:]}"
     assert "real time" in err and "L (" in err and "F1 (" in err
     metrics = json.loads((tmp_path / "run" / "metrics.json").read_text())
     rt = metrics["realtime"]
@@ -258,13 +258,13 @@ def test_an_overloaded_run_warns_and_strict_exits_3(tmp_path: Path) -> None:
         assert c["late_fraction"] > LATE_FRACTION_MAX or c["lag_max_s"] > LAG_BOUND_S
         rt_info = c["runtime"]  # the car's own account: scheduling and telemetry sender
         assert rt_info["scheduling"] and rt_info["telemetry_sent"] >= 3  # warm-up + data
-        if read_steal_s() is not None:  # measured over the car's loop (formation/host_steal.py)
+        if read_steal_s() is not None:  # measured over the car's loop (process/host_steal.py)
             assert 0.0 <= rt_info["host_steal_fraction"] <= 1.0
         assert not any(k.startswith("telemetry_lost") for k in rt_info)
 
 
 def test_warm_up_leaves_the_real_car_untouched() -> None:
-    from formation.scenario import load_scenario
+    from formation.scenario.document import load_scenario
 
     sim = load_scenario(SCENARIOS / "paper.toml").to_sim_config()
     for cfg in sim.cars:
@@ -312,8 +312,8 @@ def test_rotated_wake_ups_give_every_car_every_rank() -> None:
 
 def test_the_cars_flush_at_different_ticks() -> None:
     from bus.session import StopFlag
-    from formation.car_process import CarProcess
-    from formation.scenario import load_scenario
+    from formation.process.car import CarProcess
+    from formation.scenario.document import load_scenario
 
     scn = load_scenario(SCENARIOS / "chain5.toml")
     phases = [CarProcess(scn, c, "r", None, StopFlag()).flush_phase  # type: ignore[arg-type]

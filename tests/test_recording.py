@@ -16,10 +16,10 @@ import numpy as np
 import pytest
 from mcap.reader import make_reader
 
-from formation.inprocess import run_inprocess
-from formation.recording import RECORD_RATE_HZ, SCENE_RATE_HZ
-from formation.rundir import read_table
-from formation.scenario import packaged_scenario
+from formation.launch.inprocess import run_inprocess
+from formation.rundir.directory import read_table
+from formation.rundir.recording import RECORD_RATE_HZ, SCENE_RATE_HZ
+from formation.scenario.document import packaged_scenario
 
 JL = packaged_scenario("jitter_loss")
 ROOT = Path(__file__).resolve().parents[1]
@@ -156,7 +156,7 @@ async def _watch_live(live_json: Path, topics: list[str], deadline: float) -> di
 @pytest.mark.integration
 def test_live_view_and_distributed_recording(tmp_path: Path) -> None:
     out = tmp_path / "run"
-    cmd = [sys.executable, "-m", "formation.cli", "run", str(JL), "--duration", "4",
+    cmd = [sys.executable, "-m", "formation.cli.app", "run", str(JL), "--duration", "4",
            "--live", "0", "--quiet", "--out", str(out)]
     proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
                             start_new_session=True)

@@ -1,5 +1,5 @@
-"""metrics.json ``recoveries`` and ``final_speed_mps`` (formation/recoveries.py), and the shaded
-loss intervals of the time plot."""
+"""metrics.json ``recoveries`` and ``final_speed_mps`` (formation/analysis/recoveries.py), and the
+shaded loss intervals of the time plot."""
 
 from __future__ import annotations
 
@@ -7,10 +7,10 @@ import math
 
 import numpy as np
 
-from formation.inprocess import write_result
-from formation.plots import plot_run
-from formation.recoveries import loss_intervals, recovery_events
-from formation.rundir import RunDirectory
+from formation.analysis.plots import plot_run
+from formation.analysis.recoveries import loss_intervals, recovery_events
+from formation.launch.inprocess import write_result
+from formation.rundir.directory import RunDirectory
 from tests.test_outage import T_LOST, T, local_error, run_outage
 
 
@@ -67,7 +67,7 @@ def test_a_predecessor_that_never_returns():
 
 
 def test_recovery_verdict_names_each_car_that_did_not_recover():
-    from formation.recoveries import recovery_verdict
+    from formation.analysis.recoveries import recovery_verdict
 
     def car(t_end=40.0, rec=(), v=2.0, div=None):
         return {"t_end_s": t_end, "recoveries": list(rec), "final_speed_mps": v,

@@ -18,8 +18,8 @@ from agents.car import Car
 from agents.config import with_duration
 from bus.liveliness import BusLink
 from bus.session import StopFlag
-from formation.restart import RestartArgs, StateFile, read_state, run_restarted
-from formation.scenario import parse_scenario
+from formation.process.restart import RestartArgs, StateFile, read_state, run_restarted
+from formation.scenario.document import parse_scenario
 from tests.e2e_util import ROOT
 
 PAPER = (ROOT / "scenarios" / "paper.toml").read_text(encoding="utf-8")

@@ -16,8 +16,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from formation import metrics as fm
-from formation import rundir as rd
+from formation.analysis import metrics as fm
+from formation.rundir import directory as rd
 
 DT = 1e-3
 W = 0.5  # rad/s
@@ -175,7 +175,7 @@ def test_empty_table_and_leftover_parts(tmp_path: Path) -> None:
 
 _WRITER = """
 import sys, numpy as np
-from formation.rundir import TableWriter
+from formation.rundir.directory import TableWriter
 w = TableWriter(sys.argv[1], ("t_s", "a", "b"), flush_every=7)
 i = 0
 while True:
@@ -218,8 +218,8 @@ def test_killed_writer_leaves_a_readable_table(tmp_path: Path) -> None:
 
 
 def test_export_csv(tmp_path: Path) -> None:
-    from formation.cli import main
-    from formation.export import export_csv
+    from formation.cli.app import main
+    from formation.rundir.export import export_csv
 
     run = rd.RunDirectory(tmp_path / "r")
     x = np.array([4.0, 4.0 + 1.3e-13, np.nan])
@@ -501,7 +501,7 @@ def test_every_metrics_field_is_documented() -> None:
 
 def test_tables_keep_round_off_level_differences(tmp_path: Path) -> None:
     """A leader at 4 m tracking p* to 1e-13 m must not read back as 0 or 1e-8 m of error."""
-    from formation.rundir import read_table, write_table
+    from formation.rundir.directory import read_table, write_table
 
     x = np.array([4.0, 4.0 + 1.3e-13, -3.999999999999871])
     ref = np.array([4.0, 4.0, -4.0])

@@ -12,7 +12,7 @@ import pytest
 from agents import config as ac
 from agents.gains import controller_gains, observer_gains
 from bus.impairment import ImpairmentConfig
-from formation.scenario import (
+from formation.scenario.document import (
     DEFAULT_SCENARIO,
     SCENARIO_DIR,
     Scenario,
@@ -397,3 +397,17 @@ def test_parse_scenario_validates_dicts() -> None:
                               "not 0"
     scn = parse_scenario(load_scenario(DEFAULT_SCENARIO).resolved_dict())
     assert isinstance(scn, Scenario) and scn.source is None
+
+
+def test_a_car_may_not_take_a_reserved_liveliness_id():
+    import tomllib
+
+    from bus.keys import LAUNCHER_ID
+    from formation.scenario.document import ScenarioError, parse_scenario
+    from tests.e2e_util import ROOT
+
+    text = (ROOT / "scenarios" / "paper.toml").read_text().replace('id = "F1"',
+                                                                   f'id = "{LAUNCHER_ID}"')
+    text = text.replace('follows = "F1"', f'follows = "{LAUNCHER_ID}"')
+    with pytest.raises(ScenarioError, match=r"cars\[1\]\.id: '__launcher__' is reserved"):
+        parse_scenario(tomllib.loads(text), "reserved.toml")

@@ -28,9 +28,9 @@ from bus.acl import access_control
 from bus.config import BusSettings, TlsFiles
 from bus.keys import AnyRunKeys, RunKeys
 from bus.session import close_quietly
-from formation import cli
-from formation.pki import CertificateAuthority, init_pki
-from formation.secure import tls_files
+from formation.cli import app as cli
+from formation.secure.pki import CertificateAuthority, init_pki
+from formation.secure.profile import tls_files
 from tests.secure_util import (
     Spoofer,
     client_settings,

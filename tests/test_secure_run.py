@@ -34,8 +34,8 @@ import zenoh
 from bus.config import BusSettings
 from bus.keys import RunKeys
 from bus.session import close_quietly
-from formation.rundir import read_json
-from formation.secure import tls_files
+from formation.rundir.directory import read_json
+from formation.secure.profile import tls_files
 from tests.e2e_util import (
     SCENARIOS,
     alive_children,

@@ -15,8 +15,8 @@ import numpy as np
 from agents import harness
 from agents.car import Car
 from bus.session import StopFlag
-from formation.car_process import CarProcess
-from formation.scenario import load_scenario
+from formation.process.car import CarProcess
+from formation.scenario.document import load_scenario
 
 SCENARIO = """
 [scenario]

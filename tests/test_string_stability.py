@@ -221,7 +221,7 @@ def test_formation_analyze_cli(tmp_path, capsys) -> None:
     import json
     from pathlib import Path
 
-    from formation.cli import main
+    from formation.cli.app import main
 
     root = Path(__file__).resolve().parents[1]
     png, js = tmp_path / "h.png", tmp_path / "h.json"

@@ -11,10 +11,10 @@ from pathlib import Path
 import pyarrow.parquet as pq
 import pytest
 
-from formation import overrides as ov
-from formation.cli import main
-from formation.scenario import ScenarioError, packaged_scenario
-from formation.toml_out import dumps_toml
+from formation.cli.app import main
+from formation.scenario import overrides as ov
+from formation.scenario.document import ScenarioError, packaged_scenario
+from formation.scenario.toml_out import dumps_toml
 
 JL = packaged_scenario("jitter_loss")
 JIT = "links.0.impairment.jitter.high_s"
@@ -130,7 +130,7 @@ def test_two_by_two_jitter_loss_sweep(tmp_path: Path, capsys: pytest.CaptureFixt
 
 
 def test_sweep_figures_show_the_worst_cars_in_chain_order() -> None:
-    from formation.sweep_plots import MAIN_METRIC, worst_cars
+    from formation.sweep.plots import MAIN_METRIC, worst_cars
 
     cars = [f"F{i}" for i in range(1, 9)]
     err = {"F1": 1e-5, "F2": 3e-3, "F3": 2e-5, "F4": 5e-2, "F5": 1e-4, "F6": 9e-3,

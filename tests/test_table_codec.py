@@ -1,4 +1,5 @@
-"""The compact lossless table storage (formation/table_codec.py) through the run directory."""
+"""The compact lossless table storage (formation/rundir/table_codec.py) through the run
+directory."""
 
 from __future__ import annotations
 
@@ -8,8 +9,8 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
-from formation import rundir as rd
-from formation import table_codec as codec
+from formation.rundir import directory as rd
+from formation.rundir import table_codec as codec
 
 
 def _bits(a: np.ndarray) -> bytes:
@@ -75,7 +76,7 @@ def test_duplicates_are_stored_once_and_smooth_columns_as_differences(tmp_path: 
 def test_plain_option_and_parquet_export_are_readable_without_the_codec(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    from formation.cli import main
+    from formation.cli.app import main
 
     cols = _hostile(300)
     run = rd.RunDirectory(tmp_path / "r")
@@ -107,9 +108,9 @@ def test_harness_run_reads_back_as_the_cars_computed_it(tmp_path: Path) -> None:
     import dataclasses
 
     from agents.harness import simulate
-    from formation.inprocess import build_links, write_result
-    from formation.metrics import error_series
-    from formation.scenario import load_scenario, packaged_scenario
+    from formation.analysis.metrics import error_series
+    from formation.launch.inprocess import build_links, write_result
+    from formation.scenario.document import load_scenario, packaged_scenario
 
     scn = load_scenario(packaged_scenario("paper"))
     cfg = scn.to_sim_config()

@@ -10,9 +10,9 @@ import zenoh
 
 from bus.keys import RunKeys
 from bus.session import EmbeddedRouter, StopFlag, open_session
-from formation import telemetry_sender as ts
-from formation.telemetry import decode_chunk
-from formation.telemetry_sender import TelemetrySender
+from formation.process import telemetry_sender as ts
+from formation.process.telemetry import decode_chunk
+from formation.process.telemetry_sender import TelemetrySender
 
 
 def test_every_chunk_is_put_in_order_and_a_full_queue_waits_instead_of_dropping() -> None:
@@ -99,8 +99,8 @@ def test_close_waits_for_a_slow_put_that_ends_in_time() -> None:
 
 @pytest.mark.integration
 def test_a_car_warms_its_telemetry_path_with_an_empty_chunk_per_table() -> None:
-    from formation.car_process import CarProcess
-    from formation.scenario import load_scenario
+    from formation.process.car import CarProcess
+    from formation.scenario.document import load_scenario
     from tests.e2e_util import SCENARIOS
 
     scn = load_scenario(SCENARIOS / "paper.toml")

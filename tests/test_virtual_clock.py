@@ -1,5 +1,5 @@
-"""The virtual clock (formation/virtual_clock.py): real car processes on a real Zenoh bus, in
-simulated time, must give exactly the one-process harness's result, and never deadlock.
+"""The virtual clock (formation/process/virtual_clock.py): real car processes on a real Zenoh bus,
+in simulated time, must give exactly the one-process harness's result, and never deadlock.
 
 Equality is checked on what each side recorded: every column of ``cars/<id>.parquet`` (the
 error columns too) and every link table must be identical; every car's error figures in
@@ -21,15 +21,15 @@ import numpy as np
 import pytest
 
 from agents.schedule import Schedule
-from formation.inprocess import run_inprocess
-from formation.rundir import ERROR_COLUMNS, read_table, table_exists
-from formation.virtual_clock import (
+from formation.launch.inprocess import run_inprocess
+from formation.process.virtual_clock import (
     ENV_WAIT,
     decode_horizon,
     encode_horizon,
     horizon_wait_s,
     next_publish_lower_bound,
 )
+from formation.rundir.directory import ERROR_COLUMNS, read_table, table_exists
 from tests.e2e_util import SCENARIOS, alive_children, launch, stop_all, wait_exit, wait_for
 
 REL_TOL = 1e-9
@@ -165,7 +165,7 @@ def test_virtual_chain20_equals_inprocess(tmp_path: Path) -> None:
     shipped = SCENARIOS / "chain20.toml"
     scenario = shipped if shipped.exists() else _generated_chain(tmp_path, 20)
     # the whole 40 s: the end of a long run under 21 saturating processes is where a final
-    # chunk was lost (before the recorder's receipts, formation/delivery.py)
+    # chunk was lost (before the recorder's receipts, formation/process/delivery.py)
     run = launch(scenario, tmp_path / "virtual", "--clock", "virtual")
     rc = wait_exit(run, 600)
     assert rc == 0, f"{run.stdout()[-2000:]}\n{run.stderr()[-2000:]}"

@@ -1,0 +1,155 @@
+"""The processes of a distributed run, each its own ``formation`` command: ``car``,
+``record`` and ``router``."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import os
+import sys
+from pathlib import Path
+
+from bus.config import BusSettings
+from bus.keys import RunKeys
+from bus.session import StopFlag, install_signal_handlers, open_session
+from formation.exit_codes import ExitCode
+from formation.process.car import EPOCH_WAIT_S, CarProcess
+from formation.process.member import ENV_RUN_ID, bus_settings_for, duration_override
+from formation.process.recorder import ALIVE_TIMEOUT_S, Recorder
+from formation.process.restart import RestartArgs
+from formation.process.router import serve
+from formation.scenario.document import ScenarioError, load_scenario
+from formation.secure.acl_log import DenialCounter
+from formation.secure.pki import RECORDER as RECORDER_IDENTITY
+from formation.secure.profile import pki_dir_from, secure_router_settings
+
+
+def cli_car(args: argparse.Namespace) -> int:
+    """``formation car``: run one car process. Exit 0 on a normal end or a requested stop."""
+    try:
+        scenario = load_scenario(args.scenario)
+    except ScenarioError as exc:
+        print(exc)
+        return ExitCode.INVALID
+    car_id = args.car
+    if car_id not in scenario.car_ids:
+        print(f"{args.scenario}: no car {car_id!r}; cars: {', '.join(scenario.car_ids)}")
+        return ExitCode.INVALID
+    run_id = getattr(args, "run_id", None) or os.environ.get(ENV_RUN_ID) or "default"
+    try:
+        settings = bus_settings_for(scenario, getattr(args, "connect", None), car_id, args)
+        duration = duration_override(getattr(args, "duration", None))
+        restart = RestartArgs.of(args)
+        RunKeys(run_id)
+    except ValueError as exc:
+        print(f"formation car: {exc}")
+        return ExitCode.INVALID
+    stop = StopFlag()
+    install_signal_handlers(stop)
+    with open_session(settings) as session:
+        proc = CarProcess(
+            scenario, car_id, run_id, session, stop,
+            supervised=bool(getattr(args, "supervised", False)),
+            duration_s=duration,
+            epoch_wait_s=(EPOCH_WAIT_S if getattr(args, "epoch_wait_s", None) is None
+                          else float(args.epoch_wait_s)),
+            clock_mode=getattr(args, "clock", None) or scenario.scenario.clock,
+            restart=restart, lease_s=settings.lease_ms / 1000.0,
+        )
+        try:
+            return proc.run()
+        except TimeoutError as exc:
+            print(exc)
+            return ExitCode.NOT_STARTED
+        except Exception:  # noqa: BLE001 - logged in run(); exit code says it
+            return ExitCode.FAILED
+
+
+def cli_record(args: argparse.Namespace) -> int:
+    """``formation record``: conduct and record one run; exit 0 when every car finished."""
+    try:
+        scenario = load_scenario(args.scenario)
+    except ScenarioError as exc:
+        print(exc)
+        return 2
+    run_id = getattr(args, "run_id", None) or os.environ.get(ENV_RUN_ID) or "default"
+    try:
+        settings: BusSettings = bus_settings_for(scenario, getattr(args, "connect", None),
+                                                 RECORDER_IDENTITY, args)
+        duration = duration_override(getattr(args, "duration", None))
+        RunKeys(run_id)
+    except ValueError as exc:
+        print(f"formation record: {exc}")
+        return 2
+    out = Path(args.out)
+    stop = StopFlag()
+    install_signal_handlers(stop)
+    with open_session(settings) as session:
+        rec = Recorder(
+            scenario, run_id, out, session, stop,
+            supervised=bool(getattr(args, "supervised", False)), duration_s=duration,
+            alive_timeout_s=float(getattr(args, "alive_timeout_s", None) or ALIVE_TIMEOUT_S),
+            clock_mode=getattr(args, "clock", None) or scenario.scenario.clock,
+            lease_s=settings.lease_ms / 1000.0,
+        )
+        if not (out / "scenario.toml").exists() and scenario.source is not None:
+            rec.rundir.write_scenario(source=scenario.source)
+            resolved = scenario.resolved_dict()
+            if duration is not None:  # what the cars actually ran
+                resolved["scenario"]["duration_s"] = float(duration)
+            rec.rundir.write_resolved(resolved)
+        try:
+            return rec.run()
+        except TimeoutError as exc:
+            print(exc)
+            return 3
+
+
+def cli_router(args: argparse.Namespace) -> int:
+    """Entry of ``formation router --listen EP [--listen EP ...]``.
+
+    Parameters
+    ----------
+    args : ``listen`` (list of endpoints, or one string), ``log_level`` (optional, e.g. "info").
+
+    Returns
+    -------
+    int
+        0 after a SIGINT or SIGTERM closed the router; 2 on invalid endpoints.
+    """
+    level = str(getattr(args, "log_level", None) or "warning").upper()
+    logging.basicConfig(level=getattr(logging, level, logging.WARNING),
+                        format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    listen = args.listen
+    if isinstance(listen, str):
+        listen = [listen]
+    listen = list(listen or [])
+    settings = None
+    pki = getattr(args, "pki", None)
+
+    pki = pki_dir_from(pki)
+    if pki:
+
+        if not getattr(args, "scenario", None):
+            print("formation router: --pki needs --scenario FILE (the access control follows "
+                  "its cars)", file=sys.stderr)
+            return 2
+        try:
+            settings = secure_router_settings(listen, pki, load_scenario(args.scenario))
+        except (ScenarioError, ValueError) as exc:
+            print(f"formation router: {exc}", file=sys.stderr)
+            return 2
+    stop = install_signal_handlers()
+    denials = None
+    if settings is not None and getattr(args, "log_denials", True):
+
+        denials = DenialCounter().start()
+    try:
+        serve(listen, stop, settings=settings)
+    except ValueError as exc:
+        print(f"formation router: {exc}", file=sys.stderr)
+        return 2
+    finally:
+        if denials is not None:
+            denials.close()
+    return 0

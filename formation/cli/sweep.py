@@ -1,0 +1,89 @@
+"""The ``formation sweep`` command line (kept apart from ``formation/sweep/runner.py`` so that
+building the parser imports nothing heavy). See ``formation/sweep/runner.py`` for what a sweep
+is and writes."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+from typing import Any
+
+from formation.exit_codes import ExitCode
+from formation.scenario.document import ScenarioError
+from formation.scenario.overrides import OverrideError
+from formation.sweep.plots import plot_sweep
+from formation.sweep.runner import run_sweep
+from formation.sweep.spec import plan
+
+
+def cli_sweep(args: argparse.Namespace) -> int:
+    """``formation sweep``: exit 0 if every job finished, 1 if some failed, 2 on bad input."""
+
+    if args.plot is not None:
+
+        try:
+            figs = plot_sweep(Path(args.plot))
+        except (OSError, ValueError) as exc:
+            print(f"formation sweep --plot: {exc}", file=sys.stderr)
+            return ExitCode.INVALID
+        print(f"wrote {len(figs)} figure(s) in {Path(args.plot) / 'figures'}")
+        return 0
+    if args.scenario is None or args.out is None:
+        print("formation sweep: SCENARIO and --out DIR are required (or --plot DIR)",
+              file=sys.stderr)
+        return ExitCode.INVALID
+    clock = "inprocess" if args.inprocess else (args.clock or "real")
+    if args.inprocess and args.clock not in (None, "inprocess"):
+        print("formation sweep: --inprocess and --clock exclude each other", file=sys.stderr)
+        return ExitCode.INVALID
+    try:
+        sweep = plan(args.scenario, args.set or [], args.seeds, clock, args.duration)
+        if args.jobs < 1:
+            raise ValueError(f"--jobs must be >= 1, got {args.jobs}")
+    except (ScenarioError, OverrideError, ValueError) as exc:
+        print(f"formation sweep: {exc}" if not isinstance(exc, ScenarioError) else str(exc),
+              file=sys.stderr)
+        return ExitCode.INVALID
+    try:
+        summary = run_sweep(sweep, args.out, args.jobs, bool(args.quiet))
+    except ValueError as exc:
+        print(f"formation sweep: {exc}", file=sys.stderr)
+        return ExitCode.INVALID
+    except KeyboardInterrupt:
+        print("formation sweep: interrupted (finished jobs are kept; run again to resume)",
+              file=sys.stderr)
+        return ExitCode.INTERRUPTED
+    out = Path(args.out)
+    print(f"results: {out / 'results.parquet'} ({summary['jobs']} job(s), "
+          f"{summary['ran']} run now); figures: {len(summary['figures'])} in {out / 'figures'}")
+    if summary["failed"]:
+        print(f"failed jobs: {', '.join(summary['failed'])} (see {out / 'logs'})",
+              file=sys.stderr)
+        return 1
+    return 0
+
+
+def add_parser(sub: Any, common: argparse.ArgumentParser, handler: Any) -> None:
+    """The ``sweep`` subcommand's options (hooked into ``formation/cli/app.py``)."""
+    p = sub.add_parser("sweep", parents=[common], help="sweep scenario parameters over seeds",
+                       description="Run a scenario over the cartesian product of --set values "
+                                   "times seeds; write one results table and figures.")
+    p.add_argument("scenario", nargs="?", default=None, metavar="SCENARIO", help="scenario file")
+    p.add_argument("--set", metavar="PATH=V1,V2", action="append",
+                   help="a dotted path into the scenario file and its values (repeatable), "
+                        "e.g. links.0.impairment.loss.p=0,0.05 or cars.F1.delay_s=0.3,0.5")
+    p.add_argument("--seeds", metavar="N", type=int, default=1,
+                   help="repetitions per point: scenario.seed = file's seed + 0..N-1")
+    p.add_argument("--jobs", metavar="J", type=int, default=1,
+                   help="jobs at a time (one-process and virtual-clock runs only)")
+    p.add_argument("--inprocess", action="store_true", help="one-process runs (simulated time)")
+    p.add_argument("--clock", choices=("virtual", "real"), default=None,
+                   help="distributed runs on the virtual or the real clock (default real)")
+    p.add_argument("--duration", metavar="S", type=float, default=None,
+                   help="override [scenario] duration_s (s)")
+    p.add_argument("--out", metavar="DIR", default=None, help="the sweep directory")
+    p.add_argument("--plot", metavar="DIR", default=None,
+                   help="only redraw the figures of an existing sweep directory")
+    p.add_argument("--quiet", action="store_true", help="print only the result and errors")
+    p.set_defaults(handler=handler)

@@ -1,0 +1,1 @@
+"""Deployment files: a docker-compose file per scenario."""

@@ -1,0 +1,167 @@
+"""Real-time runs of more cars than the CPUs carry ("crowded"): bus topology, lease, router.
+
+A run is *crowded* when its cars do not fit the CPUs they may use: exactly when
+`formation.process.rt_loop.auto_fifo` keeps them time-shared (more than ``AUTO_CARS_PER_CPU`` cars
+per CPU, or a CPU need above ``AUTO_CPU_SHARE`` of them), e.g. chain20 (21 cars), a 10-follower
+chain on 2 CPUs, or 8 cars at 1 kHz; the paper pair and chain5 at 1 kHz are not. For a crowded
+real-time run on the launcher's embedded router, `bus_plan` changes two things, and only these:
+
+1. **The lease is ``CROWDED_LEASE_MS`` (10 s, Zenoh's own default) in every process of the run**
+   (``FORMATION_ZENOH_LEASE_MS`` in the children's environment, the same for the router).
+   A session starved of CPU for a whole lease loses its links: its liveliness tokens vanish
+   (followers rest, cars stop with "the launcher is gone") and reliable data in flight on the
+   link is lost. With the project's 1 s lease (`bus.config`) that is what ended chain20 at 100
+   and 250 Hz (last round: lags up to 0.6 s, every car stopping at t = 1.3 s or F1 losing L at
+   25.9 s). Derivation: the lease must exceed the longest stall a time-shared session can see in
+   a run still worth finishing; the real-time verdict (`formation.analysis.realtime`) already fails
+   a run whose lag exceeds ``LAG_BOUND_S`` (50 ms), and the stalls measured in overloaded chain20
+   runs stayed under 0.6 s, so 10 s keeps a factor > 10 over them while a run whose cars truly stop
+   still ends (the launcher's overdue check).
+   What the longer lease does not change: a killed process's token vanishes when the kernel
+   closes its sockets (tens of ms, helper 10's detection), and a router killed in client mode
+   closes its sockets too. A *frozen* (SIGSTOP) car is seen by liveliness only after the lease
+   (about 8.6 s instead of 0.9 s); its followers notice it first through the stale policy.
+2. **The router's threads run at SCHED_FIFO one above the cars' priority** (`router_priority`:
+   the auto priority + 1, or an explicit ``FORMATION_RT_PRIORITY`` + 1, so that cars a user put
+   at FIFO never starve the router) where the system permits it, so
+   the launcher's liveliness token, the cars' status and the rendezvous of a restarted car are
+   never queued behind a car's tick. The launcher's own Python thread stays time-shared.
+   ``FORMATION_RT_PRIORITY=0`` (or ``off``) keeps the router time-shared too.
+
+3. **A virtual-clock run gets the same lease** (any number of cars; the router is unchanged).
+   It runs as fast as the CPUs allow, so it is always saturated, and with the 1 s lease a
+   starved client lost its link: chain20 under the virtual clock failed when F19 missed 58 of
+   F18's samples and F20 61 of F19's at the same moment ("a lost or repeated sample cannot be
+   replayed deterministically", issue 9b note). Its bad stops do not use the lease: a dead car's
+   sockets close, and a hung predecessor fails the run after ``HORIZON_WAIT_S``.
+
+A scenario ``[bus] lease_ms`` or ``FORMATION_ZENOH_LEASE_MS`` set by the user wins over (1), (3).
+Runs that are not crowded and runs on external routers are unchanged.
+
+Not changed, measured: making the cars clients of the router instead of a peer mesh (n (n - 1) / 2
+links with gossip). chain20 at 50 Hz, 20 s, idle (issue 9b note): the whole run 157 % of one CPU
+as clients against 155 % as peers (the router's process 2.7 % -> 18.5 %: it then relays every
+sample), worst car 0.60 against 0.50 % late; and a client run would lose its whole bus with the
+launcher, so the cars could no longer tell a dead launcher from a lost router (`bus.liveliness`).
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import threading
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+
+from bus.config import ENV_LEASE, BusSettings
+from bus.session import router_settings
+from formation.process.rt_loop import (
+    AUTO_PRIORITY,
+    auto_fifo,
+    requested_priority,
+    rt_cpu_ids,
+)
+
+log = logging.getLogger("formation.launch.launcher")
+
+CROWDED_LEASE_MS = 10_000  # transport lease of every process of a crowded or virtual run, ms
+
+
+def usable_cpus(environ: Mapping[str, str] | None = None) -> int:
+    """The CPUs the cars may run on, at least 1: ``FORMATION_RT_CPUS`` where it is set (each
+    car narrows its affinity to it, `formation.process.rt_loop.apply_rt_options`), else this
+    process's affinity (cpusets), which the cars inherit."""
+    ids = rt_cpu_ids(os.environ if environ is None else environ)
+    return len(ids) if ids is not None else (len(os.sched_getaffinity(0)) or 1)
+
+
+def is_crowded(n_cars: int, rate_hz: float, cpus: int | None = None) -> bool:
+    """The cars do not fit the CPUs: exactly when `formation.process.rt_loop.auto_fifo` keeps them
+    time-shared (more than ``AUTO_CARS_PER_CPU`` per CPU, or more CPU than ``AUTO_CPU_SHARE``
+    of them at ``rate_hz``), so that a run of too many cars and one of too fast cars get the
+    same protection."""
+    return not auto_fifo(n_cars, rate_hz, cpus or usable_cpus())[0]
+
+
+@dataclass(frozen=True)
+class BusPlan:
+    """How the launcher's embedded bus is set up for one run (module docstring).
+
+    Attributes
+    ----------
+    crowded : the run is crowded (the two changes apply).
+    lease_ms : the lease set in every process; None: each process's own settings.
+    router_priority : SCHED_FIFO priority asked for the router's threads; None: time-shared.
+    why : one line for the launcher's output.
+    env : what the children's environment gets (``FORMATION_ZENOH_LEASE_MS``).
+    """
+
+    crowded: bool
+    lease_ms: int | None = None
+    router_priority: int | None = None
+    why: str = ""
+    env: dict[str, str] = field(default_factory=dict)
+
+    def router_settings(self) -> BusSettings:
+        """The embedded router's settings (its lease is the cars' lease)."""
+        return router_settings() if self.lease_ms is None else router_settings(
+            lease_ms=self.lease_ms)
+
+
+def bus_plan(n_cars: int, rate_hz: float, clock: str, lease_named: bool,
+             environ: Mapping[str, str] | None = None, cpus: int | None = None) -> BusPlan:
+    """The plan of a run of ``n_cars`` cars at ``rate_hz`` on the embedded router (module
+    docstring).
+
+    ``clock``: "real" or "virtual"; ``lease_named``: the scenario's ``[bus]`` names lease_ms.
+    """
+    env = os.environ if environ is None else environ
+    lease = None if lease_named or env.get(ENV_LEASE, "").strip() else CROWDED_LEASE_MS
+    lease_text = "as configured" if lease is None else f"{lease / 1000:g} s"
+    lease_env = {} if lease is None else {ENV_LEASE: str(lease)}
+    if clock == "virtual":  # 3. every virtual run saturates the CPUs
+        return BusPlan(crowded=False, lease_ms=lease, why=f"virtual clock: lease {lease_text}",
+                       env=lease_env)
+    cpus = cpus or usable_cpus(env)
+    if clock != "real" or not is_crowded(n_cars, rate_hz, cpus):
+        return BusPlan(crowded=False)
+    asked = requested_priority(env)
+    prio = None if asked == "off" else router_priority(asked)
+    why = (f"{n_cars} cars at {rate_hz:g} Hz do not fit {cpus} CPUs "
+           f"({auto_fifo(n_cars, rate_hz, cpus)[1]}): lease {lease_text}, router "
+           f"{f'SCHED_FIFO {prio} where permitted' if prio else 'time-shared'}")
+    return BusPlan(crowded=True, lease_ms=lease, router_priority=prio, why=why, env=lease_env)
+
+
+def router_priority(cars: int | str) -> int:
+    """The router's SCHED_FIFO priority: one above the cars' (``cars``: their explicit
+    ``FORMATION_RT_PRIORITY``, or "auto" for ``AUTO_PRIORITY``), at most 99."""
+    return min(99, (AUTO_PRIORITY if cars == "auto" else int(cars)) + 1)
+
+
+def raise_router_threads(priority: int | None) -> str:
+    """SCHED_FIFO ``priority`` for every thread of this process but the calling one; what happened.
+
+    Called by the launcher right after its router session opened: the other threads are the
+    router's (Zenoh's runtime), and the ones they start later inherit the policy. A refusal by
+    the system leaves them time-shared (logged, not an error).
+    """
+    if priority is None:
+        return "router time-shared"
+    me = threading.get_native_id()
+    param = os.sched_param(priority)
+    raised = 0
+    try:
+        for name in os.listdir("/proc/self/task"):
+            tid = int(name)
+            if tid == me:
+                continue
+            try:
+                os.sched_setscheduler(tid, os.SCHED_FIFO, param)
+                raised += 1
+            except ProcessLookupError:  # a thread that has just ended
+                continue
+    except OSError as exc:
+        log.info("router threads: SCHED_FIFO refused by the system: %s (time-shared)", exc)
+        return f"router time-shared (SCHED_FIFO refused: {exc.strerror or exc})"
+    return f"router SCHED_FIFO {priority} ({raised} threads)"

@@ -1,0 +1,2 @@
+"""The run directory: its layout, its tables and JSON files, exports and ``recording.mcap``.
+"""

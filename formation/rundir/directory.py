@@ -1,0 +1,583 @@
+"""The run directory: layout, Parquet tables written as they arrive, and atomic JSON.
+
+Only this module owns the on-disk layout of a run (``docs/architecture.md``, "Run directory"); the
+one-process harness (``formation/launch/inprocess.py``) and the distributed run (launcher, recorder)
+both write through it, and every reader (``formation/analysis/metrics.py``,
+``formation/analysis/plots.py``, the Python API ``formation/api.py``, sweeps, tests, benchmarks)
+reads through it::
+
+    <run>/scenario.toml              the scenario file as given
+    <run>/scenario.resolved.json     every field resolved
+    <run>/cars/<car_id>.parquet      telemetry, one row per control tick (TELEMETRY_COLUMNS)
+    <run>/links/<src>__<dst>.parquet per-link sample log (LINK_COLUMNS)
+    <run>/timing/<car_id>.parquet    loop timing, distributed runs only (TIMING_COLUMNS)
+    <run>/metrics.json               see formation/analysis/metrics.py
+    <run>/recording.mcap             see formation/rundir/recording.py
+    <run>/figures/                   see formation/analysis/plots.py
+    <run>/log/                       launcher and per-car logs
+
+Table format: Apache Parquet, zstd level ``ZSTD_LEVEL``; every column is float64 as read
+(integer-valued ones such as ``seq``, ``mode`` and flags hold integral values), stored in the
+lossless compact form of ``formation/rundir/table_codec.py`` (duplicate columns once, smooth columns
+as integer differences of their bit patterns; exact float64 restored by :func:`read_arrow`; part
+files plain). float64 kept: a leader tracks its reference to ~1e-13 m. ``formation export RUN
+--csv|--parquet`` writes CSV or plain Parquet copies (``formation/rundir/export.py``).
+
+Crash safety (choice: per-chunk part files merged at the end). A :class:`TableWriter` writes what
+it has buffered (at most ``flush_every`` rows or ``flush_after_s`` seconds of arrivals) as a
+complete Parquet file ``<table>.parts/<NNNNNN>.parquet`` (written to a ``.tmp`` name, then
+renamed), and :meth:`TableWriter.close` merges the parts into ``<table>.parquet`` (atomically)
+and removes them. A process killed at any moment therefore leaves only complete part files (it
+loses what was not yet flushed); :func:`read_table` reads the merged file if it exists, else the
+parts in order, so an interrupted or running recording is always readable, and
+:meth:`RunDirectory.consolidate` merges leftover parts later. A single Parquet file per table
+written with one row group per chunk would be unreadable after a SIGKILL (no footer). Files are
+not fsync'ed (a killed process loses nothing the kernel has; a power cut may); JSON files are
+(:func:`write_json`).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import re
+import shutil
+import tempfile
+import time
+from collections.abc import Mapping, Sequence
+from datetime import datetime
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from agents.car import TELEMETRY_COLUMNS
+from bus.closing import Closing
+from formation.rundir import table_codec as codec
+from linklog import LINK_COLUMNS
+
+Table = dict[str, np.ndarray]
+
+# The tables' columns are owned by their writers: the car (agents/car.py) and the harness's and
+# the bus's link logs (agents/harness.py, bus/subscription.py: equal, checked by a test).
+ERROR_COLUMNS: tuple[str, ...] = ("err_local_m", "err_global_m")
+"""Appended to ``cars/<id>.parquet`` when a run is finalised (errors need every car's true path):
+leader: |p_L - p*| and NaN; follower: local |p_k(t) - p_{k-1}(t - T)| and global
+|p_k(t) - p_L(t - D_k)| (``formation/analysis/metrics.py``), m."""
+TIMING_COLUMNS: tuple[str, ...] = (
+    "tick", "t_s", "lateness_s", "compute_s", "sample_to_actuation_s", "skipped",
+)  # fmt: skip
+
+SCENARIO_FILE = "scenario.toml"
+RESOLVED_FILE = "scenario.resolved.json"
+METRICS_FILE = "metrics.json"
+RECORDING_FILE = "recording.mcap"
+SUBDIRS: tuple[str, ...] = ("cars", "links", "timing", "figures", "log")
+TABLE_SUFFIX = ".parquet"
+PARTS_SUFFIX = ".parts"  # directory of the part files of a table still being recorded
+ZSTD_LEVEL = 12  # measured: 0.1 s per 40 000 x 27 table, within 2 % of level 19's size
+
+_NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]*$")
+
+
+def validate_id(car_id: str) -> str:
+    """Return ``car_id`` if it is a safe file-name component, else raise ValueError.
+
+    Allowed: letters, digits, ``_ . -``, not starting with a punctuation mark, and no ``__``
+    (the separator of link file names ``<src>__<dst>.parquet``).
+    """
+    if not isinstance(car_id, str) or not _NAME_RE.match(car_id) or "__" in car_id:
+        raise ValueError(
+            f"invalid car id {car_id!r}: use letters, digits, '_', '.', '-' (no '__', no '/')"
+        )
+    return car_id
+
+
+# ------------------------------------------------------------------------------ Parquet I/O
+def _check_columns(columns: Sequence[str]) -> tuple[str, ...]:
+    cols = tuple(columns)
+    if not cols:
+        raise ValueError("a table needs at least one column")
+    if len(set(cols)) != len(cols):
+        raise ValueError(f"duplicate column names in {cols}")
+    for c in cols:
+        if not isinstance(c, str) or not c or any(ch in c for ch in ",\n\r\""):
+            raise ValueError(f"invalid column name {c!r}")
+    return cols
+
+
+def to_arrow(table: Mapping[str, np.ndarray], columns: Sequence[str] | None = None) -> pa.Table:
+    """An Arrow table of float64 columns (``columns`` order, default: the mapping's order)."""
+    cols = _check_columns(tuple(table.keys()) if columns is None else columns)
+    missing = [c for c in cols if c not in table]
+    if missing:
+        raise ValueError(f"table lacks columns {missing}")
+    arrays = [np.asarray(table[c], dtype=np.float64).reshape(-1) for c in cols]
+    if len({a.size for a in arrays}) > 1:
+        raise ValueError(f"columns of unequal lengths {sorted({a.size for a in arrays})}")
+    return pa.table([pa.array(a, type=pa.float64()) for a in arrays], names=list(cols))
+
+
+def _write_parquet(path: Path, table: pa.Table, level: int = ZSTD_LEVEL,
+                   compact: bool = True) -> None:
+    """Write ``table`` to ``path`` atomically (a ``.tmp`` file in the same directory, renamed),
+    in the lossless compact form of ``formation/rundir/table_codec.py`` (plain: ``compact``
+    False)."""
+    table, dictionary, split = codec.encode(table, plain=not compact or codec.plain_requested())
+    tmp = path.with_name(path.name + ".tmp")
+    try:
+        pq.write_table(
+            table, tmp, compression="zstd", compression_level=level,
+            use_dictionary=dictionary or False, use_byte_stream_split=split or False,
+        )
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+
+
+def write_plain_parquet(path: str | Path, table: pa.Table) -> None:
+    """Write an Arrow table as plain float64 Parquet (no codec), atomically."""
+    _write_parquet(Path(path), table, compact=False)
+
+
+def parts_dir(path: str | Path) -> Path:
+    """The directory of the part files of the table ``path`` (``x.parquet`` -> ``x.parts``)."""
+    p = Path(path)
+    return p.with_name(p.name.removesuffix(TABLE_SUFFIX) + PARTS_SUFFIX)
+
+
+def _part_files(path: Path) -> list[Path]:
+    d = parts_dir(path)
+    return sorted(d.glob(f"*{TABLE_SUFFIX}")) if d.is_dir() else []
+
+
+def table_exists(path: str | Path) -> bool:
+    """True if the table ``path`` has rows on disk: the merged file, or at least one part."""
+    return Path(path).is_file() or bool(_part_files(Path(path)))
+
+
+def write_table(
+    path: str | Path, table: Mapping[str, np.ndarray], columns: Sequence[str] | None = None
+) -> None:
+    """Write a whole table (``columns`` order, default: the table's own order), atomically.
+
+    A whole table supersedes any part files of the same table (they are removed).
+    """
+    p = Path(path)
+    _write_parquet(p, to_arrow(table, columns))
+    shutil.rmtree(parts_dir(p), ignore_errors=True)
+
+
+def read_arrow(path: str | Path) -> pa.Table:
+    """A table as Arrow: the merged file if it exists, else its part files in order.
+
+    Raises FileNotFoundError if neither exists, ValueError if a file is not a readable table.
+    """
+    p = Path(path)
+    try:
+        if p.is_file():
+            return codec.decode(pq.read_table(p))
+        parts = _part_files(p)
+        if not parts:
+            if parts_dir(p).is_dir():
+                raise ValueError(f"{p}: recording started, no rows written yet")
+            raise FileNotFoundError(f"{p}: no such table")
+        return pa.concat_tables([codec.decode(pq.read_table(f)) for f in parts])
+    except (pa.ArrowInvalid, OSError) as exc:
+        if isinstance(exc, FileNotFoundError):
+            raise
+        raise ValueError(f"{p}: not a readable Parquet table: {exc}") from exc
+
+
+def read_table(path: str | Path) -> Table:
+    """A table as float64 numpy columns (file order); see :func:`read_arrow`.
+
+    Integer columns (``seq``, ``mode``, flags) come back as float64 with integral values.
+    """
+    t = read_arrow(path)
+    return {
+        n: np.ascontiguousarray(t[n].to_numpy(), dtype=np.float64) for n in t.column_names
+    }
+
+
+def consolidate(path: str | Path, columns: Sequence[str] | None = None) -> bool:
+    """Merge the part files of ``path`` into it and remove them; True if anything was merged.
+
+    A merged file that already exists wins (the parts are leftovers of an interrupted merge);
+    with no parts and no file, an empty table of ``columns`` is written if they are given.
+    """
+    p = Path(path)
+    parts = _part_files(p)
+    if not p.is_file():
+        if parts:
+            _write_parquet(p, pa.concat_tables([codec.decode(pq.read_table(f)) for f in parts]))
+        elif columns is not None:
+            _write_parquet(p, to_arrow({c: np.empty(0) for c in columns}, columns))
+    existed = parts_dir(p).is_dir()
+    shutil.rmtree(parts_dir(p), ignore_errors=True)
+    return existed
+
+
+class TableWriter(Closing):
+    """Incremental, crash-safe writer of one table (see the module docstring).
+
+    Parameters
+    ----------
+    path : str or Path
+        The table (``<name>.parquet``); its parent directory must exist. An existing table and
+        its parts are replaced.
+    columns : sequence of str
+        Column names, in file order.
+    flush_every : int
+        Rows buffered in memory before a part file is written (>= 1).
+    flush_after_s : float or None
+        Also write a part when rows have been buffered this long (s, by ``time.monotonic``,
+        checked on every append and by :meth:`flush_if_due`). A crash loses at most the rows
+        buffered.
+
+    Use as a context manager, or call :meth:`close` (which merges the parts).
+    """
+
+    def __init__(
+        self,
+        path: str | Path,
+        columns: Sequence[str],
+        flush_every: int = 1000,
+        flush_after_s: float | None = None,
+    ) -> None:
+        self.columns = _check_columns(columns)
+        if int(flush_every) < 1:
+            raise ValueError(f"flush_every must be >= 1, got {flush_every}")
+        self.path = Path(path)
+        self.flush_every = int(flush_every)
+        self.flush_after_s = flush_after_s
+        self._pending: list[np.ndarray] = []  # each (rows, ncols)
+        self._n_pending = 0
+        self._t_first_pending = 0.0
+        self._parts = 0
+        self._closed = False
+        self.rows_written = 0
+        self.path.unlink(missing_ok=True)
+        shutil.rmtree(parts_dir(self.path), ignore_errors=True)
+        parts_dir(self.path).mkdir()
+
+    # -- writing -------------------------------------------------------------------------
+    def append_row(self, row: Sequence[float] | Mapping[str, float]) -> None:
+        """Append one row: a sequence in column order, or a mapping with every column."""
+        if isinstance(row, Mapping):
+            missing = [c for c in self.columns if c not in row]
+            if missing:
+                raise ValueError(f"row lacks columns {missing}")
+            values = [row[c] for c in self.columns]
+        else:
+            values = list(row)
+            if len(values) != len(self.columns):
+                raise ValueError(f"row has {len(values)} values, table has {len(self.columns)}")
+        self._add(np.asarray(values, dtype=np.float64).reshape(1, -1))
+
+    def append_rows(self, rows: np.ndarray) -> None:
+        """Append a (rows, columns) array in column order."""
+        arr = np.asarray(rows, dtype=np.float64)
+        if arr.ndim != 2 or arr.shape[1] != len(self.columns):
+            raise ValueError(f"expected shape (n, {len(self.columns)}), got {arr.shape}")
+        self._add(arr)
+
+    def append_columns(self, chunk: Mapping[str, np.ndarray]) -> None:
+        """Append a chunk given as equal-length columns (every column of the table)."""
+        missing = [c for c in self.columns if c not in chunk]
+        if missing:
+            raise ValueError(f"chunk lacks columns {missing}")
+        cols = [np.asarray(chunk[c], dtype=np.float64).reshape(-1) for c in self.columns]
+        n = {len(c) for c in cols}
+        if len(n) != 1:
+            raise ValueError(f"columns of unequal lengths {sorted(n)}")
+        self._add(np.column_stack(cols) if cols[0].size else np.empty((0, len(cols))))
+
+    def flush(self) -> None:
+        """Write every buffered row as one complete part file."""
+        if self._closed:
+            raise ValueError(f"{self.path}: writer is closed")
+        if not self._pending:
+            return
+        data = self._pending[0] if len(self._pending) == 1 else np.vstack(self._pending)
+        self._pending.clear()
+        self._n_pending = 0
+        table = pa.table([pa.array(data[:, i]) for i in range(data.shape[1])],
+                         names=list(self.columns))
+        _write_parquet(parts_dir(self.path) / f"{self._parts:06d}{TABLE_SUFFIX}", table, 1,
+                       compact=False)
+        self._parts += 1
+        self.rows_written += data.shape[0]
+
+    def flush_if_due(self) -> None:
+        """Flush if rows have waited ``flush_after_s`` (call it when nothing is appended)."""
+        if (self._pending and self.flush_after_s is not None
+                and time.monotonic() - self._t_first_pending >= self.flush_after_s):
+            self.flush()
+
+    def close(self) -> None:
+        """Flush, merge the parts into the table and remove them (idempotent)."""
+        if self._closed:
+            return
+        try:
+            self.flush()
+        finally:
+            self._closed = True
+            consolidate(self.path, self.columns)
+
+    @property
+    def closed(self) -> bool:
+        """True once :meth:`close` has run."""
+        return self._closed
+
+    # -- internals -----------------------------------------------------------------------
+    def _add(self, arr: np.ndarray) -> None:
+        if self._closed:
+            raise ValueError(f"{self.path}: writer is closed")
+        if arr.shape[0] == 0:
+            return
+        if not self._pending:
+            self._t_first_pending = time.monotonic()
+        self._pending.append(arr)
+        self._n_pending += arr.shape[0]
+        if self._n_pending >= self.flush_every:
+            self.flush()
+        else:
+            self.flush_if_due()
+
+
+# ------------------------------------------------------------------------------ JSON
+def _jsonable(obj: Any) -> Any:
+    """Plain JSON types; numpy scalars and arrays converted; NaN and inf become null."""
+    if isinstance(obj, Mapping):
+        return {str(k): _jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, (str, bool)) or obj is None:
+        return obj
+    if isinstance(obj, (int, np.integer)):
+        return int(obj)
+    if isinstance(obj, (float, np.floating)):
+        f = float(obj)
+        return f if math.isfinite(f) else None
+    if isinstance(obj, np.bool_):
+        return bool(obj)
+    if isinstance(obj, np.ndarray):
+        return _jsonable(obj.tolist())
+    if isinstance(obj, (list, tuple)):
+        return [_jsonable(v) for v in obj]
+    if isinstance(obj, Path):
+        return str(obj)
+    raise ValueError(f"cannot write {type(obj).__name__} to JSON: {obj!r}")
+
+
+def write_json(path: str | Path, obj: Any) -> None:
+    """Write ``obj`` as JSON atomically: a temporary file in the same directory, fsync, rename.
+
+    Readers see either the previous file or the complete new one, never a partial one. numpy
+    scalars and arrays are converted; non-finite floats (NaN, inf) are written as ``null``.
+    """
+    p = Path(path)
+    text = json.dumps(_jsonable(obj), indent=2, sort_keys=False, allow_nan=False) + "\n"
+    fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", suffix=".tmp", dir=p.parent)
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8") as fh:
+            fh.write(text)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, p)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except FileNotFoundError:
+            pass
+        raise
+
+
+def read_json(path: str | Path) -> Any:
+    """Read a JSON file."""
+    return json.loads(Path(path).read_text(encoding="utf-8"))
+
+
+def default_run_path(
+    scenario_name: str, root: str | Path = "runs", now: datetime | None = None
+) -> Path:
+    """``<root>/<scenario_name>-<YYYYmmdd-HHMMSS>``, with ``-2``, ``-3``, ... if it exists.
+
+    The name is reduced to safe file-name characters. The path is not created.
+    """
+    name = re.sub(r"[^A-Za-z0-9_.-]+", "_", str(scenario_name)).strip("._") or "run"
+    stamp = (now or datetime.now()).strftime("%Y%m%d-%H%M%S")
+    base = Path(root) / f"{name}-{stamp}"
+    candidate, k = base, 2
+    while candidate.exists():
+        candidate = base.with_name(f"{base.name}-{k}")
+        k += 1
+    return candidate
+
+
+def _entry(name: str) -> property:
+    """A read-only attribute: the path of the run directory's entry ``name``."""
+
+    def path(self: RunDirectory) -> Path:
+        return self.path / name
+
+    return property(path, doc=f"<run directory>/{name}")
+
+
+class RunDirectory:
+    """A run directory: creates the layout and names every file in it.
+
+    Parameters
+    ----------
+    path : str or Path
+        The run directory.
+    create : bool
+        True (default): create it and its subdirectories (``cars``, ``links``, ``timing``,
+        ``figures``, ``log``) if missing. False: open an existing run directory; raise
+        ValueError (with what is missing) if ``path`` is not one.
+    """
+
+    def __init__(self, path: str | Path, create: bool = True) -> None:
+        self.path = Path(path)
+        if create:
+            self.path.mkdir(parents=True, exist_ok=True)
+            for sub in SUBDIRS:
+                (self.path / sub).mkdir(exist_ok=True)
+        else:
+            problem = self.problem(self.path)
+            if problem is not None:
+                raise ValueError(f"{self.path} is not a run directory: {problem}")
+
+    @staticmethod
+    def problem(path: str | Path) -> str | None:
+        """Why ``path`` is not a readable run directory, or None if it is one."""
+        p = Path(path)
+        if not p.is_dir():
+            return "no such directory"
+        if not (p / "cars").is_dir():
+            return "it has no cars/ subdirectory"
+        if not _table_names(p / "cars"):
+            if any((p / "cars").glob("*.csv")):
+                return ("cars/ holds CSV tables of an older version; this one reads Parquet "
+                        "(*.parquet)")
+            return f"cars/ holds no telemetry (*{TABLE_SUFFIX})"
+        return None
+
+    @classmethod
+    def open(cls, path: str | Path) -> RunDirectory:
+        """Open an existing run directory (ValueError if it is not one)."""
+        return cls(path, create=False)
+
+    # -- paths ---------------------------------------------------------------------------
+    scenario_path = _entry(SCENARIO_FILE)
+    resolved_path = _entry(RESOLVED_FILE)
+    metrics_path = _entry(METRICS_FILE)
+    recording_path = _entry(RECORDING_FILE)
+    figures_dir = _entry("figures")
+    log_dir = _entry("log")
+
+    def car_path(self, car_id: str) -> Path:
+        return self.path / "cars" / f"{validate_id(car_id)}{TABLE_SUFFIX}"
+
+    def link_path(self, src: str, dst: str) -> Path:
+        return self.path / "links" / f"{validate_id(src)}__{validate_id(dst)}{TABLE_SUFFIX}"
+
+    def timing_path(self, car_id: str) -> Path:
+        return self.path / "timing" / f"{validate_id(car_id)}{TABLE_SUFFIX}"
+
+    def table_paths(self) -> list[Path]:
+        """Every table of the run (merged or still in parts), as ``<name>.parquet`` paths."""
+        return [self.path / sub / f"{name}{TABLE_SUFFIX}"
+                for sub in ("cars", "links", "timing") for name in _table_names(self.path / sub)]
+
+    # -- writing -------------------------------------------------------------------------
+    def write_scenario(self, source: str | Path | None = None, text: str | None = None) -> None:
+        """Copy the scenario file as given (``source``), or write its ``text``."""
+        if (source is None) == (text is None):
+            raise ValueError("give exactly one of source (a file) or text")
+        if source is not None:
+            shutil.copyfile(source, self.scenario_path)
+        else:
+            tmp = self.scenario_path.with_suffix(".toml.tmp")
+            tmp.write_text(str(text), encoding="utf-8")
+            os.replace(tmp, self.scenario_path)
+
+    def write_resolved(self, resolved: Mapping[str, Any]) -> None:
+        """Write ``scenario.resolved.json`` (atomically)."""
+        write_json(self.resolved_path, resolved)
+
+    def write_metrics(self, metrics: Mapping[str, Any]) -> None:
+        """Write ``metrics.json`` (atomically)."""
+        write_json(self.metrics_path, metrics)
+
+    def car_writer(self, car_id: str, flush_every: int = 1000,
+                   flush_after_s: float | None = None) -> TableWriter:
+        """Incremental writer of ``cars/<car_id>.parquet`` (TELEMETRY_COLUMNS)."""
+        return TableWriter(self.car_path(car_id), TELEMETRY_COLUMNS, flush_every, flush_after_s)
+
+    def link_writer(self, src: str, dst: str, flush_every: int = 1000,
+                    flush_after_s: float | None = None) -> TableWriter:
+        """Incremental writer of ``links/<src>__<dst>.parquet`` (LINK_COLUMNS)."""
+        return TableWriter(self.link_path(src, dst), LINK_COLUMNS, flush_every, flush_after_s)
+
+    def timing_writer(self, car_id: str, flush_every: int = 1000,
+                      flush_after_s: float | None = None) -> TableWriter:
+        """Incremental writer of ``timing/<car_id>.parquet`` (TIMING_COLUMNS)."""
+        return TableWriter(self.timing_path(car_id), TIMING_COLUMNS, flush_every, flush_after_s)
+
+    def write_telemetry(self, car_id: str, table: Mapping[str, np.ndarray]) -> None:
+        """Write a whole telemetry table (TELEMETRY_COLUMNS, then ERROR_COLUMNS if present;
+        other columns ignored). Atomic: a reader sees the old table or the new one."""
+        cols = TELEMETRY_COLUMNS + tuple(c for c in ERROR_COLUMNS if c in table)
+        write_table(self.car_path(car_id), table, cols)
+
+    def write_link(self, src: str, dst: str, table: Mapping[str, np.ndarray]) -> None:
+        """Write a whole per-link sample log (LINK_COLUMNS)."""
+        write_table(self.link_path(src, dst), table, LINK_COLUMNS)
+
+    def consolidate(self) -> int:
+        """Merge the part files left by an interrupted recording; the number of tables merged."""
+        return sum(consolidate(p) for p in self.table_paths())
+
+    # -- reading -------------------------------------------------------------------------
+    def car_ids(self) -> list[str]:
+        """Car ids with a telemetry table, sorted."""
+        return _table_names(self.path / "cars")
+
+    def read_telemetry(self) -> dict[str, Table]:
+        """Every ``cars/<id>.parquet``, keyed by car id."""
+        return {cid: read_table(self.car_path(cid)) for cid in self.car_ids()}
+
+    def read_links(self) -> dict[tuple[str, str], Table]:
+        """Every ``links/<src>__<dst>.parquet``, keyed by (src, dst)."""
+        out: dict[tuple[str, str], Table] = {}
+        for name in _table_names(self.path / "links"):
+            src, sep, dst = name.partition("__")
+            if sep and src and dst:
+                out[(src, dst)] = read_table(self.link_path(src, dst))
+        return out
+
+    def read_timing(self) -> dict[str, Table]:
+        """Every ``timing/<id>.parquet``, keyed by car id (empty for a one-process run)."""
+        return {c: read_table(self.timing_path(c)) for c in _table_names(self.path / "timing")}
+
+    def read_resolved(self) -> dict[str, Any] | None:
+        """``scenario.resolved.json``, or None if absent."""
+        return read_json(self.resolved_path) if self.resolved_path.exists() else None
+
+    def read_metrics(self) -> dict[str, Any] | None:
+        """``metrics.json``, or None if absent."""
+        return read_json(self.metrics_path) if self.metrics_path.exists() else None
+
+
+def _table_names(directory: Path) -> list[str]:
+    """Names of the tables in ``directory``: merged files and tables with parts, sorted."""
+    if not directory.is_dir():
+        return []
+    names = {p.name.removesuffix(TABLE_SUFFIX) for p in directory.glob(f"*{TABLE_SUFFIX}")}
+    names |= {p.name.removesuffix(PARTS_SUFFIX) for p in directory.glob(f"*{PARTS_SUFFIX}")
+              if p.is_dir() and any(p.glob(f"*{TABLE_SUFFIX}"))}
+    return sorted(names)

@@ -1,0 +1,357 @@
+"""The pydantic models of a scenario file, one per table (see `formation.scenario.document`).
+
+Every car option is declared once, in `agents.config` (:func:`agents.config.option`: default,
+range, unit, doc). The models of the car tables and ``[defaults.car]`` are derived from those
+declarations here (:func:`section_model`), so a scenario file is checked against exactly the
+ranges a car checks when it is built. Only the table structure, the identity fields (id, role,
+follows, seed), the observer's ``poles`` and the cross-field checks are written here.
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import fields
+from typing import Annotated, Any, ClassVar, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, create_model, field_validator, model_validator
+
+from agents import config as ac
+from agents.gains import observer_poles  # the same check the controller applies
+from agents.plant import check_initial_speed  # the check the car's plant applies
+from agents.references import (
+    POSITIVE_PARAMETERS,
+    make_reference,  # the same checks the run applies
+    reference_parameters,
+)
+from bus.impairment import ImpairmentConfig
+
+_ID_RE = re.compile(r"^[A-Za-z0-9_-]+$")
+_NAME_RE = re.compile(r"^[A-Za-z0-9_.-]+$")
+
+
+def _matching(v: str, what: str, pattern: re.Pattern[str]) -> str:
+    """``v`` when it matches ``pattern`` (anchored), else ValueError naming ``what``."""
+    if not pattern.match(v):
+        raise ValueError(f"{what} {v!r} must match {pattern.pattern[1:-1]}")
+    return v
+
+PosFloat = Annotated[float, Field(gt=0.0, allow_inf_nan=False)]
+FiniteFloat = Annotated[float, Field(allow_inf_nan=False)]
+
+
+class _Model(BaseModel):
+    """Base of every section: unknown fields are errors; no str -> number coercion."""
+
+    model_config = ConfigDict(extra="forbid", strict=True, frozen=True, populate_by_name=True)
+
+
+# --------------------------------------------------------------------------- derivation
+def option_annotation(spec: ac.OptionSpec) -> Any:
+    """The pydantic annotation of a declared option (its type and bounds; floats finite)."""
+    base = spec.base
+    inner: Any
+    if base is float:
+        inner = Annotated[float, Field(allow_inf_nan=False, **spec.bounds)]
+    elif base is int:
+        inner = Annotated[int, Field(**spec.bounds)]
+    else:  # a Literal or bool: no bounds
+        inner = base
+    return inner | None if spec.optional else inner
+
+
+def option_field(spec: ac.OptionSpec, *, optional: bool = False) -> tuple[Any, Any]:
+    """(annotation, FieldInfo) of a declared option; ``optional``: every value may be absent."""
+    ann = option_annotation(spec)
+    if optional:
+        return ann | None, Field(default=None, description=spec.description)
+    if spec.default is ac.MISSING:
+        return ann, Field(description=spec.description)
+    return ann, Field(default=spec.default, description=spec.description)
+
+
+class _Section(_Model):
+    """A table derived from an `agents.config` dataclass; `to_config` builds that dataclass."""
+
+    config_class: ClassVar[type]
+
+    def to_config(self) -> Any:
+        """The `agents.config` dataclass of this table (its declared options)."""
+        opts = ac.options_of(self.config_class)
+        return self.config_class(**{name: getattr(self, name) for name in opts})
+
+
+def section_model(cls: type) -> type[_Section]:
+    """A base model with one field per declared option of dataclass ``cls``, in order."""
+    specs = ac.options_of(cls)
+    model = create_model(  # type: ignore[call-overload]
+        f"_{cls.__name__}Fields",
+        __base__=_Section,
+        **{name: option_field(spec) for name, spec in specs.items()},
+    )
+    model.config_class = cls
+    return model  # type: ignore[no-any-return]
+
+
+# --------------------------------------------------------------------------- [scenario]
+class ScenarioSection(section_model(ac.TimingConfig)):  # type: ignore[misc]
+    """Run-wide settings: duration, master seed, rates (Hz), plant integration."""
+
+    name: str = Field(description="run name, [A-Za-z0-9_.-]+ (used in the run directory name)")
+    description: str = ""
+    seed: Annotated[int, Field(ge=0)] = 0
+    clock: Literal["real", "virtual"] = Field(
+        default="real",
+        description="run clock of a distributed run (formation/process/virtual_clock.py)",
+    )
+
+    _check_name = field_validator("name")(lambda v: _matching(v, "name", _NAME_RE))
+
+    @model_validator(mode="after")
+    def _check_rates(self) -> ScenarioSection:
+        ac.check_rates(self.publish_rate_hz, self.control_rate_hz)  # the car's own rule
+        return self
+
+
+# --------------------------------------------------------------------------- [reference]
+class _RefBase(_Model):
+    def params(self) -> tuple[tuple[str, float], ...]:
+        """(name, value) pairs of `agents.config.ReferenceConfig.params`, in declared order."""
+        return tuple(
+            (name, float(getattr(self, name))) for name in type(self).model_fields if name != "kind"
+        )
+
+
+class _CheckedRef(_RefBase):
+    @model_validator(mode="after")
+    def _check_buildable(self) -> _CheckedRef:
+        make_reference(ac.ReferenceConfig(kind=self.kind, params=self.params()))  # type: ignore
+        return self
+
+
+def _ref_model(kind: str) -> type[_CheckedRef]:
+    """The fields of a [reference] kind, from `agents.references` (its one declaration)."""
+
+    fields: dict[str, Any] = {"kind": (Literal[kind], ...)}
+    for name, default in reference_parameters(kind).items():
+        fields[name] = (PosFloat if name in POSITIVE_PARAMETERS else FiniteFloat, default)
+    return create_model(f"_{kind}Fields", __base__=_CheckedRef, **fields)  # type: ignore
+
+
+class PaperBlendRef(_ref_model("paper_blend")):  # type: ignore[misc]
+    """The paper's section IV: x* = a(t) cos(w t), y* = b(t) sin(w t); a, b blend from
+    (a_start_m, b_start_m) to (a_end_m, b_end_m) over [blend_start_s, blend_end_s]."""
+
+
+class CircleRef(_ref_model("circle")):  # type: ignore[misc]
+    """p*(t) = center + radius (cos(w t + phase), sin(w t + phase)); w > 0 counter-clockwise."""
+
+
+class FigureEightRef(_ref_model("figure_eight")):  # type: ignore[misc]
+    """Lemniscate of Gerono: p*(t) = center + (A sin q, (B / 2) sin 2q), q = w t + phase."""
+
+
+class LineRef(_ref_model("line")):  # type: ignore[misc]
+    """Straight line at constant velocity: p*(t) = (x0, y0) + (vx, vy) t."""
+
+
+ReferenceSection = Annotated[
+    PaperBlendRef | CircleRef | FigureEightRef | LineRef, Field(discriminator="kind")
+]
+
+
+# --------------------------------------------------------------------------- car sub-tables
+def _to_pole(q: Any, i: int) -> complex:
+    if isinstance(q, bool):
+        raise ValueError(f"pole {i}: expected a number or [re, im], got {q!r}")
+    if isinstance(q, int | float):
+        return complex(float(q), 0.0)
+    if isinstance(q, complex):
+        return q
+    if isinstance(q, list | tuple) and len(q) == 2 and all(
+        isinstance(x, int | float) and not isinstance(x, bool) for x in q
+    ):
+        return complex(float(q[0]), float(q[1]))
+    raise ValueError(f"pole {i}: expected a number or [re, im], got {q!r}")
+
+
+class ObserverSection(section_model(ac.ObserverDesign)):  # type: ignore[misc]
+    """GPI observer design, eq. (7), (27): either ``poles`` or (zeta, wn_radps, p_radps).
+
+    ``poles``: rad/s, n + p = 2 + disturbance_order of them, each a real number or [re, im]
+    (complex poles in conjugate pairs, all in the open left half plane).
+    """
+
+    poles: list[Any] | None = None
+
+    @field_validator("poles", mode="after")
+    @classmethod
+    def _check_poles(cls, v: list[Any] | None) -> list[Any] | None:
+        if v is None:
+            return None
+        return [_to_pole(q, i) for i, q in enumerate(v)]
+
+    @model_validator(mode="after")
+    def _check_design(self) -> ObserverSection:
+        factors = {"zeta", "wn_radps", "p_radps"} & self.model_fields_set
+        if self.poles is not None and factors:
+            raise ValueError(
+                f"poles: give either poles or zeta/wn_radps/p_radps, not both (also set: "
+                f"{', '.join(sorted(factors))})"
+            )
+
+        observer_poles(self.to_config())
+        return self
+
+    def to_config(self) -> ac.ObserverDesign:
+        """The `agents.config.ObserverDesign` (with the poles as a tuple)."""
+        poles = None if self.poles is None else tuple(self.poles)
+        return ac.ObserverDesign(
+            **{name: getattr(self, name) for name in ac.options_of(ac.ObserverDesign)},
+            poles=poles,
+        )
+
+
+class ControllerSection(section_model(ac.ControllerDesign)):  # type: ignore[misc]
+    """Feedback gains from s^2 + 2 zeta_c wn_c s + wn_c^2 (k1 = 2 zeta_c wn_c, k0 = wn_c^2)."""
+
+
+class LeaderSection(section_model(ac.LeaderOptions)):  # type: ignore[misc]
+    """Interpretation choices of the leader law, eq. (13)-(15)."""
+
+
+class FollowerSection(section_model(ac.FollowerOptions)):  # type: ignore[misc]
+    """Interpretation choices of the follower law, eq. (22)-(25), (28)-(29)."""
+
+
+class ReconstructionSection(section_model(ac.ReconstructionOptions)):  # type: ignore[misc]
+    """Delayed-reference reconstruction: local least-squares fit around t - T."""
+
+
+class InitialSection(section_model(ac.InitialState)):  # type: ignore[misc]
+    """State (x, y, theta, v) at t = 0, the end of the car's straight pre-roll."""
+
+
+class LimitsSection(section_model(ac.ActuatorLimits)):  # type: ignore[misc]
+    """Actuator and speed limits (absent = unlimited)."""
+
+    @model_validator(mode="after")
+    def _check_range(self) -> LimitsSection:
+        try:
+            self.to_config()  # v_min_mps < v_max_mps: the check ActuatorLimits applies
+        except ValueError as exc:
+            why = str(exc).removeprefix("ActuatorLimits.v_min_mps ")
+            raise ValueError(f"v_min_mps: {why}") from None
+        return self
+
+
+class DivergenceSection(section_model(ac.DivergenceOptions)):  # type: ignore[misc]
+    """The envelope of a plausible car; outside it the car is declared diverged and brought to
+    rest (``agents.config.DivergenceOptions``)."""
+
+
+class ClockSection(_Model):
+    """The car's run clock relative to the shared epoch (to study unsynchronised clocks).
+
+    The car reads t_car = (1 + drift_ppm 1e-6) t + offset_s (see `bus.clock.RunClock`).
+    """
+
+    offset_s: Annotated[float, Field(ge=-60.0, le=60.0)] = 0.0
+    drift_ppm: Annotated[float, Field(ge=-1e4, le=1e4)] = 0.0
+
+
+#: The model of each car sub-table, by CarConfig field (plus the scenario-only [cars.clock]).
+CAR_SECTIONS: dict[str, type[_Model]] = {
+    "observer": ObserverSection,
+    "controller": ControllerSection,
+    "leader": LeaderSection,
+    "follower": FollowerSection,
+    "reconstruction": ReconstructionSection,
+    "limits": LimitsSection,
+    "divergence": DivergenceSection,
+    "clock": ClockSection,
+}
+if set(CAR_SECTIONS) - {"clock"} != set(ac.CAR_TABLES):  # pragma: no cover - a coding error
+    raise RuntimeError("CAR_SECTIONS must name every agents.config.CAR_TABLES entry")
+
+#: CarSection fields that [defaults.car] cannot set (they identify one car).
+CAR_FIELDS_NOT_IN_DEFAULTS = frozenset({"id", "role", "follows", "initial", "seed"})
+
+
+def _shared_car_fields(optional: bool) -> dict[str, tuple[Any, Any]]:
+    """The car fields [defaults.car] may set, in CarConfig order: options and sub-tables."""
+    specs = ac.options_of(ac.CarConfig)
+    out: dict[str, tuple[Any, Any]] = {}
+    for f in fields(ac.CarConfig):
+        if f.name in specs:
+            out[f.name] = option_field(specs[f.name], optional=optional)
+        elif f.name in CAR_SECTIONS:
+            section = CAR_SECTIONS[f.name]
+            out[f.name] = ((section | None, None) if optional
+                           else (section, Field(default_factory=section)))
+    out["clock"] = ((ClockSection | None, None) if optional
+                    else (ClockSection, Field(default_factory=ClockSection)))
+    return out
+
+
+class CarSection(create_model(  # type: ignore[misc]
+    "_CarFields",
+    __base__=_Model,
+    id=(str, Field(description="car id, [A-Za-z0-9_-]+, unique")),
+    role=(Literal["leader", "follower"], ...),
+    follows=(str | None, Field(default=None, description="predecessor's id (followers only)")),
+    **_shared_car_fields(optional=False),
+    initial=(InitialSection | None, Field(
+        default=None, description="absent for a follower: the design notes' offset rule")),
+    seed=(Annotated[int, Field(ge=0)] | None, Field(
+        default=None, description="noise seed (default: the car's index in [[cars]])")),
+)):
+    """One [[cars]] entry (after [defaults.car] has been merged in)."""
+
+    _check_id = field_validator("id")(lambda v: _matching(v, "id", _ID_RE))
+
+    @model_validator(mode="after")
+    def _check_role(self) -> CarSection:
+        if self.role == "leader":
+            if self.follows is not None:
+                raise ValueError("follows: a leader follows no car; remove it or use role = "
+                                 "\"follower\"")
+            if self.initial is None:
+                raise ValueError("initial: the leader needs [cars.initial] (x_m, y_m, theta_rad, "
+                                 "v_mps); only followers default to the offset rule")
+        elif self.follows is None:
+            raise ValueError("follows: a follower needs the id of the car it follows")
+        ac.check_role_options(self.role, self.observer.to_config(), self.follower.to_config())
+        if self.initial is not None:
+
+            try:
+                check_initial_speed(self.initial.to_config(), self.limits.to_config())
+            except ValueError as exc:
+                raise ValueError(f"initial: {exc}") from None
+        return self
+
+
+class CarDefaults(create_model(  # type: ignore[misc]
+    "_CarDefaultFields", __base__=_Model, **_shared_car_fields(optional=True)
+)):
+    """[defaults.car]: the car fields shared by every car (applied before each car's table).
+
+    Validated on its own so a bad value is reported once, at ``defaults.car.<field>``.
+    """
+
+
+class DefaultsSection(_Model):
+    """[defaults]: only ``car`` for now."""
+
+    car: CarDefaults = Field(default_factory=CarDefaults)
+
+
+# --------------------------------------------------------------------------- [[links]]
+class LinkSection(_Model):
+    """One [[links]] entry: receive-side impairment of the samples ``from`` -> ``to``."""
+
+    from_: str = Field(alias="from", description="the predecessor's id (publisher)")
+    to: str = Field(description="the follower's id (receiver)")
+    impairment: ImpairmentConfig = Field(default_factory=ImpairmentConfig)
+    seed: Annotated[int, Field(ge=0)] | None = Field(
+        default=None, description="impairment seed (default: derived from [scenario] seed)"
+    )
