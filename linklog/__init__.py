@@ -2,7 +2,7 @@
 
 A leaf package (standard library and numpy only) so that both the one-process harness
 (``agents/``) and the receiving side of the bus (``bus/``) write the same table, which the run
-directory stores as ``links/<src>__<dst>`` (``formation.rundir``). One row per copy of a
+directory stores as ``links/<src>__<dst>`` (``formation.rundir.directory``). One row per copy of a
 sample that reached the receiver's impairment stage:
 
     seq               the sample's sequence number
