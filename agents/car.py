@@ -40,6 +40,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import cast
 
 import numpy as np
 
@@ -176,7 +177,7 @@ class Car:
     # ------------------------------------------------------------------------- pre-roll
     def preroll_position(self, t_s: float) -> np.ndarray:
         """True position on the straight pre-roll at t_s <= 0, m, shape (2,)."""
-        return preroll_state(self.cfg.initial, t_s)[:2]  # type: ignore[arg-type]
+        return preroll_state(cast(InitialState, self.cfg.initial), t_s)[:2]  # resolved: __init__
 
     # ------------------------------------------------------------------------ lifecycle
     def start(self, t0_s: float = 0.0) -> None:
@@ -270,7 +271,7 @@ class Car:
         self._t_meas = float(t_s)
         self._y_meas = y
         stale = False
-        ref_now = None if self.is_leader else self.history.evaluate(  # type: ignore[union-attr]
+        ref_now = None if self.is_leader else cast(ReferenceHistory, self.history).evaluate(
             t_s - self._delay)
         if frozen and self.diverged_at_s is None:
             self._resync(t_s, state, y, ref_now)
@@ -284,11 +285,11 @@ class Car:
             self._declare(t_s, f"controller: {str(exc).splitlines()[0]}")
             return self._stop_tick(t_s, dt_s, substeps, state, y, ref_now)
         if out is None:  # coasting before the first sample (the plant was advanced)
-            return self._last_record
+            return cast(TickRecord, self._last_record)  # _control set it
         if out.mode == MODE_TRACK:  # the error envelope, on the reference the law tracked
             rx, ry = float(out.ref_p[0]), float(out.ref_p[1])
             if self.is_leader:  # p* in the telemetry; the law tracks p* + its restart catch-up
-                dx, dy = self.controller.catchup_offset  # type: ignore[union-attr]
+                dx, dy = cast(LeaderController, self.controller).catchup_offset
                 rx, ry = rx + dx, ry + dy
             e = math.hypot(float(y[0]) - rx, float(y[1]) - ry)
             if not (e <= self._max_err):
@@ -308,10 +309,10 @@ class Car:
         vel = np.array((v * math.cos(th), v * math.sin(th)))
         self.resyncs += 1
         if self.is_leader:
-            self.controller.resync(t_s, y, vel, th)  # type: ignore[union-attr]
+            cast(LeaderController, self.controller).resync(t_s, y, vel, th)
         else:
-            assert ref is not None
-            self.controller.resync(t_s, y, vel, ref)  # type: ignore[union-attr,arg-type]
+            assert ref is not None  # a follower always evaluates its reference
+            cast(FollowerController, self.controller).resync(t_s, y, vel, ref)
 
     def _control(
         self, t_s: float, dt_s: float, substeps: int, y: np.ndarray,
@@ -320,22 +321,22 @@ class Car:
         """Step 3 of the tick: (the controller's output, stale); (None, True) while coasting."""
         stale = False
         if self.is_leader:
-            ctl = self.controller
+            lead = cast(LeaderController, self.controller)
             if not self._engaged:
                 if self._rest_heading is None:
-                    ctl.start(t_s, y)  # type: ignore[call-arg]
+                    lead.start(t_s, y)
                 else:  # restarted: the catch-up from rest onto p*
-                    ctl.start_at_rest(t_s, y, self._rest_heading)  # type: ignore[union-attr]
+                    lead.start_at_rest(t_s, y, self._rest_heading)
                 self._engaged = True
-            out = ctl.step(t_s, dt_s, y)  # type: ignore[call-arg]
+            out = lead.step(t_s, dt_s, y)
         else:
-            assert ref is not None
-            ctl = self.controller
+            assert ref is not None  # a follower always evaluates its reference
+            ctl = cast(FollowerController, self.controller)
             if not self._engaged and not ref.valid:
                 # No sample of the predecessor yet (a link slower than the pre-roll, a late
                 # predecessor): keep driving the pre-roll line, input held at zero, flagged
                 # stale and counted, and engage at the first tick that has a reference.
-                ctl.guards.stale_ticks += 1  # type: ignore[union-attr]
+                ctl.guards.stale_ticks += 1
                 out = self._coast_output(ref)
                 state = self.plant.state
                 saturated = self.plant.advance(out.u, dt_s, substeps)
@@ -344,14 +345,14 @@ class Car:
                 self._last_record = TickRecord(t_s, state, y, out, self._u_held, True, saturated)
                 return None, True
             if not self._engaged:
-                ctl.start(t_s, y, ref)  # type: ignore[call-arg]
+                ctl.start(t_s, y, ref)
                 self._engaged = True
             acc = None
             if self._ff and ref.valid and not ref.stale and ref.extrapolated_s == 0.0:
                 # the held input's mean over [t_k, t_k + dt] is p''(t_k + dt/2 - T) (ZOH-exact)
-                acc = self.history.acceleration_at(  # type: ignore[union-attr]
+                acc = cast(ReferenceHistory, self.history).acceleration_at(
                     ref.t_query_s + 0.5 * dt_s)
-            out = ctl.step(t_s, dt_s, y, ref, acc)  # type: ignore[call-arg]
+            out = ctl.step(t_s, dt_s, y, ref, acc)
             stale = ref.stale
         return out, stale
 

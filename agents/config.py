@@ -22,7 +22,7 @@ import math
 import typing
 from dataclasses import MISSING, dataclass, field, fields, replace
 from functools import cache
-from typing import Any, Literal
+from typing import Any, Literal, cast
 
 Role = Literal["leader", "follower"]
 
@@ -130,7 +130,7 @@ def options_of(cls: type) -> dict[str, OptionSpec]:
 def check_options(obj: Any) -> None:
     """Raise ValueError naming the field when an option of ``obj`` is out of its declared range."""
     name = type(obj).__name__
-    for spec in options_of(type(obj)).values():
+    for spec in options_of(cast(type, type(obj))).values():
         why = spec.problem(getattr(obj, spec.name))
         if why is not None:
             raise ValueError(f"{name}.{spec.name} {why}")
@@ -139,7 +139,7 @@ def check_options(obj: Any) -> None:
 def _checked(cls: type) -> type:
     """Class decorator: check the declared options after ``__init__`` (frozen dataclasses)."""
     if "__post_init__" not in cls.__dict__:
-        cls.__post_init__ = check_options  # type: ignore[attr-defined]
+        cls.__post_init__ = check_options  # type: ignore[attr-defined]  # added to the class
     return cls
 
 

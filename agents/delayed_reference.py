@@ -216,8 +216,8 @@ class ReferenceHistory:
         self._t: list[float] = []
         self._x: list[float] = []
         self._y: list[float] = []
-        self._seq: list[int] = []
-        self._seqs: set[int] = set()
+        self._seq: list[tuple[int, int]] = []  # (incarnation, seq) per sample
+        self._seqs: set[tuple[int, int]] = set()
         self._counts: dict[str, int] = {o.value: 0 for o in InsertOutcome}
         self._inc: int | None = None  # incarnation followed (the newest seen)
         self._bounds: list[float] = []  # first source time of each newer incarnation (sorted)
@@ -375,7 +375,7 @@ class ReferenceHistory:
             # samples within [first, last] can only grow: (first, last, count) names the set.
             self._cache_fit = fit_samples(ts, self._x, self._y, i0, i1, deg, self._h)
             self._cache_key = key
-        return self._cache_fit  # type: ignore[return-value]
+        return self._cache_fit  # type: ignore[return-value]  # None only when nothing was fitted
 
     def _edge_window(self, newest: bool, i_end: int | None = None) -> tuple[int, int, int]:
         """Index range and degree of the extrapolation fit at the newest (or oldest) end.

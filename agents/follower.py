@@ -335,7 +335,7 @@ class FollowerController:
         rdx, rdy = (0.0, 0.0) if held else ref.dp.tolist()
         xi = obs.xi
         # 3. Law, eq. (22), (23).
-        c = clutch(t_s - self._tc, self._eps)
+        c = clutch(t_s - self._tc, self._eps)  # type: ignore[operator]  # started: step_input
         xl = xi.tolist()
         e2x, e2y = xl[1]
         z1x, z1y = xl[2] if self._use_z else (0.0, 0.0)

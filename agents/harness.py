@@ -29,7 +29,7 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, replace
-from typing import Protocol
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -147,7 +147,7 @@ def simulate(cfg: SimConfig, links: Mapping[tuple[str, str], Link] | None = None
     followers_of: dict[str, list[str]] = {car.car_id: [] for car in cars}
     for car in cars:
         if not car.is_leader:
-            followers_of[car.cfg.follows].append(car.car_id)  # type: ignore[index]
+            followers_of[str(car.cfg.follows)].append(car.car_id)  # a follower's is set
     link_objs: dict[tuple[str, str], Link] = {}
     queues: dict[tuple[str, str], LinkQueue] = {}
     incoming: dict[str, LinkQueue] = {}  # each follower has one predecessor, so one link in
@@ -224,7 +224,7 @@ def simulate(cfg: SimConfig, links: Mapping[tuple[str, str], Link] | None = None
     )
 
 
-def default_paper_config(**timing: float) -> SimConfig:
+def default_paper_config(**timing: Any) -> SimConfig:
     """The paper's scenario (design notes): paper_blend, leader (2.3, -0.3, pi/2 - 0.3, 0.4),
     one follower by the offset rule, T = 0.5 s, 40 s, 1 kHz control, 100 Hz publish.
 

@@ -238,7 +238,7 @@ class LeaderController:
             obs.step(elapsed_s("LeaderController", self._t_prev, t_s), self._y_prev, self._b_prev)
         # 2. Reference, clutch, estimates xi_k.
         ref = self.reference.evaluate(t_s)
-        c = clutch(t_s - self._t0, self._eps)
+        c = clutch(t_s - self._t0, self._eps)  # type: ignore[operator]  # started: step_input
         e1, e2, z1 = obs.estimates()
         # Scalar arithmetic per axis (cheaper than numpy on shape-(2,) arrays).
         px, py = float(ref.p[0]), float(ref.p[1])

@@ -82,7 +82,8 @@ def _copy_of(attr: str, doc: str) -> property:
     """A read-only matrix attribute: a copy of ``self.<attr>`` (callers cannot alter the model)."""
 
     def copy(self: GPIObserver) -> np.ndarray:
-        return getattr(self, attr).copy()
+        matrix: np.ndarray = getattr(self, attr)
+        return matrix.copy()
 
     return property(copy, doc=doc)
 
@@ -245,18 +246,21 @@ class GPIObserver:
     @property
     def e_hat(self) -> np.ndarray:
         """Row e1, shape (axes,), a copy."""
-        return self._w[0].copy()
+        row: np.ndarray = self._w[0]
+        return row.copy()
 
     @property
     def e2_hat(self) -> np.ndarray:
         """Row e2, shape (axes,), a copy (requires n >= 2)."""
         if self.n < 2:
             raise ValueError("GPIObserver: e2_hat needs n >= 2")
-        return self._w[1].copy()
+        row: np.ndarray = self._w[1]
+        return row.copy()
 
     @property
     def z1(self) -> np.ndarray:
         """Row z1 (the disturbance estimate), shape (axes,), a copy (requires p >= 1)."""
         if self.p < 1:
             raise ValueError("GPIObserver: z1 needs p >= 1")
-        return self._w[self.n].copy()
+        row: np.ndarray = self._w[self.n]
+        return row.copy()

@@ -56,6 +56,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import TypeVar
 
 import numpy as np
 
@@ -68,7 +69,10 @@ START_ACCEL_FRAC = 0.25  # a restart from rest: forward acceleration, x the boun
 START_BOUND_FRAC = 0.9  # ... with |D''(t0)| within this share of the bound, 1
 
 
-def _quintic_dd(tau):  # type: ignore[no-untyped-def]  (float or np.ndarray)
+_Tau = TypeVar("_Tau", float, np.ndarray)  # the quintic basis works on a float or an array
+
+
+def _quintic_dd(tau: _Tau) -> tuple[_Tau, _Tau, _Tau]:
     """(h0'', h1'', h2'') of the quintic basis (:func:`_quintic`) at tau (derivatives in tau)."""
     return (-60.0 * tau + 180.0 * tau**2 - 120.0 * tau**3,
             -36.0 * tau + 96.0 * tau**2 - 60.0 * tau**3,
@@ -97,7 +101,7 @@ def _quintic(tau: float) -> tuple[float, float, float, float, float, float]:
     return h0, dh0, h1, dh1, h2, dh2
 
 
-def _quintic_d(tau):  # type: ignore[no-untyped-def]  (float or np.ndarray)
+def _quintic_d(tau: _Tau) -> tuple[_Tau, _Tau, _Tau]:
     """(h0', h1', h2') of the quintic basis (:func:`_quintic`) at tau (derivatives in tau)."""
     t2 = tau * tau
     t3 = t2 * tau

@@ -14,7 +14,8 @@ _RANK_TOL = 1e-12  # Cholesky pivot below this fraction of the diagonal: rank de
 Fit = tuple[float, float, list[float], list[float], float, float]  # c, inv_s, ax, ay, x0, y0
 
 
-def _cholesky_solve_4(S: list[float], bx: list[float], by: list[float]):
+def _cholesky_solve_4(S: list[float], bx: list[float], by: list[float]
+                      ) -> tuple[list[float], list[float]] | None:
     """:func:`_cholesky_solve` for degree 3 (4 x 4), unrolled on scalars (the default, hot path)."""
     s0, s1, s2, s3, s4, s5, s6 = S
     tol = _RANK_TOL
@@ -53,7 +54,8 @@ def _cholesky_solve_4(S: list[float], bx: list[float], by: list[float]):
     return out[0], out[1]
 
 
-def _cholesky_solve(S: list[float], bx: list[float], by: list[float], deg: int):
+def _cholesky_solve(S: list[float], bx: list[float], by: list[float], deg: int
+                    ) -> tuple[list[float], list[float]] | None:
     """Solve the Hankel normal equations G a = b (G[i][j] = S[i + j]) for two right-hand sides.
 
     Returns (ax, ay) or None when G is numerically rank deficient.

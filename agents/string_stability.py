@@ -182,7 +182,8 @@ class FollowerLoop:
         res = 1.0 / (z[:, None] - lam[None, :])
         Gr = res @ (cv * (Vi @ Br))
         Ga = res @ (cv * (Vi @ Ba))
-        return D0 * Gr + (D2 * Ga if self.feedforward else 0.0)
+        h: np.ndarray = D0 * Gr + (D2 * Ga if self.feedforward else 0.0)
+        return h
 
 
 def frequency_grid(nyquist_radps: float) -> np.ndarray:
