@@ -522,7 +522,9 @@ class LinkImpairment:
                 if x == x and x > latest:
                     latest = x
         by_reason = {r: int(np.count_nonzero(c["reason"] == r)) for r in DROP_REASONS}
-        stat = (lambda f: float(f(delays))) if delays.size else (lambda f: math.nan)
+        def stat(f: Callable[[np.ndarray], Any]) -> float:
+            return float(f(delays)) if delays.size else math.nan
+
         return ImpairmentSummary(
             n=n,
             delivered=n - int(dropped.sum()),

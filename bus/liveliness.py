@@ -152,7 +152,7 @@ class LivelinessWatcher(Closing):
 
     def close(self) -> None:
         """Undeclare the liveliness subscriber. Idempotent."""
-        sub, self._subscriber = self._subscriber, None
+        sub, self._subscriber = self._subscriber, None  # type: ignore[assignment]  # closed
         undeclare_quietly(sub)
 
 

@@ -47,7 +47,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from enum import StrEnum
 from functools import lru_cache
-from typing import Any, Literal, TypeVar
+from typing import Any, Final, Literal, TypeVar
 
 import msgpack
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
@@ -72,8 +72,8 @@ __all__ = [
     "new_incarnation",
 ]
 
-SCHEMA_VERSION = 1  # control, and formation.process.telemetry's status and telemetry
-POSE_SCHEMA_VERSION = 2  # pose samples (2: with the incarnation)
+SCHEMA_VERSION: Final = 1  # control, and formation.process.telemetry's status and telemetry
+POSE_SCHEMA_VERSION: Final = 2  # pose samples (2: with the incarnation)
 POSE_SCHEMA_VERSIONS = (1, 2)  # pose versions the decoders accept
 MAX_PAYLOAD_BYTES = 1024  # larger payloads are rejected unparsed ("too_large")
 POS_LIMIT_M = 1e6  # |x_m|, |y_m| bound
@@ -257,12 +257,14 @@ def encode(message: BaseModel) -> bytes:
         raise ValueError(f"no wire format for {cls.__name__}")
     if cls is PoseSample:
         m: Any = message
-        return msgpack.packb(
+        pose: bytes = msgpack.packb(
             ["P", POSE_SCHEMA_VERSION, m.car_id, int(m.incarnation), int(m.seq),
              float(m.t_source_s), float(m.x_m), float(m.y_m)]
         )
+        return pose
     values = [getattr(message, f) for f in WIRE_FIELDS[cls]]
-    return msgpack.packb([tag, SCHEMA_VERSION, *values])
+    packed: bytes = msgpack.packb([tag, SCHEMA_VERSION, *values])
+    return packed
 
 
 # --------------------------------------------------------------------------- decoding
@@ -489,14 +491,14 @@ def decode(payload: bytes, model: type[M], max_bytes: int = MAX_PAYLOAD_BYTES) -
     max_bytes
         Size limit; larger payloads are rejected unparsed (``too_large``).
     """
-    tag = TAGS.get(model)  # type: ignore[arg-type]
+    tag = TAGS.get(model)
     if tag is None:
         return _rej(RejectReason.WRONG_MESSAGE, f"no wire format for {model!r}")
     obj = _unpack(payload, max_bytes)
     if type(obj) is Rejection:
         return obj
     bad = _header(obj, tag, _POSE_COUNTS if model is PoseSample
-                  else len(WIRE_FIELDS[model]))  # type: ignore[index]
+                  else len(WIRE_FIELDS[model]))
     if bad is not None:
         return bad
     res = _validated(obj, model)

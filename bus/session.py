@@ -62,7 +62,7 @@ def close_quietly(session: zenoh.Session) -> None:
     """Close `session` if it is open; never raises (used on error paths)."""
     try:
         if not session.is_closed():
-            session.close()
+            session.close()  # type: ignore[no-untyped-call]  # zenoh's stub leaves it untyped
     except Exception:  # noqa: BLE001 - closing on an error path must not mask the error
         pass
 

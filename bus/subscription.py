@@ -223,7 +223,7 @@ class PoseSubscriber(Closing):
             result = decode_pose(
                 sample.payload.to_bytes(), self.expected_car_id, t_min, t_max
             )
-            if type(result) is Rejection:
+            if isinstance(result, Rejection):
                 reason = str(result.reason)
                 c.rejected[reason] = c.rejected.get(reason, 0) + 1
                 self.rejections.add(result)
@@ -309,7 +309,7 @@ class PoseSubscriber(Closing):
 
     def close(self) -> None:
         """Undeclare the subscriber (the session stays open). Idempotent."""
-        sub, self._subscriber = self._subscriber, None
+        sub, self._subscriber = self._subscriber, None  # type: ignore[assignment]  # closed
         undeclare_quietly(sub)
 
 
@@ -338,7 +338,8 @@ class PosePublisher(Closing):
 
     def has_subscribers(self) -> bool:
         """True when at least one matching subscriber is known."""
-        return bool(self._publisher.matching_status.matching)
+        # zenoh's stub types matching_status as bool; it returns a MatchingStatus
+        return bool(self._publisher.matching_status.matching)  # type: ignore[attr-defined]
 
     def wait_for_subscribers(self, timeout_s: float, poll_s: float = 0.005) -> bool:
         """Wait up to `timeout_s` (s) for a matching subscriber; True when one is there.
@@ -349,7 +350,7 @@ class PosePublisher(Closing):
 
     def close(self) -> None:
         """Undeclare the publisher. Idempotent."""
-        pub, self._publisher = self._publisher, None
+        pub, self._publisher = self._publisher, None  # type: ignore[assignment]  # closed
         undeclare_quietly(pub)
 
 
@@ -399,7 +400,7 @@ class MessageSubscriber(Generic[M]):
                 break
             self.received += 1
             msg = decode(sample.payload.to_bytes(), self.model)
-            if type(msg) is Rejection:
+            if isinstance(msg, Rejection):
                 self.rejections.add(msg)
                 continue
             out.append(Received(str(sample.key_expr), msg))
@@ -417,6 +418,6 @@ class MessageSubscriber(Generic[M]):
 
     def close(self) -> None:
         """Undeclare the subscriber. Idempotent."""
-        sub, self._subscriber = self._subscriber, None
+        sub, self._subscriber = self._subscriber, None  # type: ignore[assignment]  # closed
         undeclare_quietly(sub)
 
