@@ -1,10 +1,10 @@
 """Multi-host runs on real network interfaces: three network namespaces joined by a bridge.
 
 Host A (``10.211.0.1``) runs the router and the recorder, hosts B and C one car each, started with
-*exactly* the commands of the README's "Across machines" section: the test reads them from the
-README's ``multihost:plain`` and ``multihost:secure`` blocks, runs each in the namespace its
+*exactly* the commands of docs/deployment.md's "Several machines" section: the test reads them
+from its ``multihost:plain`` and ``multihost:secure`` blocks, runs each in the namespace its
 ``# host X`` comment names, in a scratch directory that links ``scenarios/``, and changes only
-the README's example address (10.0.0.1 -> host A's) and the duration (``FORMATION_DURATION_S``,
+the document's example address (10.0.0.1 -> host A's) and the duration (``FORMATION_DURATION_S``,
 a documented override). A run must end with every process exiting 0 and a follower that
 received the leader's poses over the bridge and converges.
 
@@ -35,7 +35,7 @@ from tests.netns_util import Hosts, unavailable_reason
 pytestmark = [pytest.mark.integration, pytest.mark.slow]
 
 ROOT = Path(__file__).resolve().parents[1]
-README = ROOT / "README.md"
+DOC = ROOT / "docs" / "deployment.md"
 EXAMPLE_ADDRESS = "10.0.0.1"
 DURATION_S = 4.0
 READY = "formation router listening on "
@@ -53,10 +53,10 @@ class Step:
 
 
 def readme_steps(block: str) -> list[Step]:
-    """The commands of the README block after ``<!-- multihost:<block> -->``."""
-    text = README.read_text()
+    """The commands of docs/deployment.md's block after ``<!-- multihost:<block> -->``."""
+    text = DOC.read_text()
     marker = f"<!-- multihost:{block} -->"
-    assert marker in text, f"README.md has no {marker} block"
+    assert marker in text, f"docs/deployment.md has no {marker} block"
     body = text.split(marker, 1)[1].split("```sh", 1)[1].split("```", 1)[0]
     steps, host = [], None
     for line in body.splitlines():
@@ -69,9 +69,9 @@ def readme_steps(block: str) -> list[Step]:
             continue
         if line.startswith("#"):
             continue
-        assert host is not None, f"README {block}: command before a '# host' line: {line}"
+        assert host is not None, f"{DOC.name} {block}: command before a '# host' line: {line}"
         steps.append(Step(host, shlex.split(line)))
-    assert steps, f"README {block}: no commands"
+    assert steps, f"{DOC.name} {block}: no commands"
     return steps
 
 
@@ -83,7 +83,7 @@ def _env(extra: dict[str, str] | None = None) -> dict[str, str]:
 
 
 class Deployment:
-    """Runs README steps in namespaces; every process it starts is ended by PID."""
+    """Runs the documented steps in namespaces; every process it starts is ended by PID."""
 
     def __init__(self, hosts: Hosts, work: Path, env: dict[str, str]) -> None:
         self.hosts, self.work, self.env = hosts, work, env
