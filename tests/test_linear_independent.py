@@ -164,7 +164,7 @@ def test_linear_model_z0_equals_the_independent_construction(rate_hz):
 
 
 def test_independent_values_and_the_structure_they_pin():
-    # Values of the review (docs/review-control-core.md, W2, D2), for the record: they are what
+    # Values of the control-core review (its sampled-data tables), for the record: they are what
     # the construction gives, and the construction is independent of agents/.
     assert abs(follower_error(None) / 4.037858177627e-5 - 1.0) < 1e-8
     assert abs(follower_error(1e-3) / 1.922044328173e-5 - 1.0) < 1e-8
