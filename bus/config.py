@@ -276,7 +276,11 @@ class BusSettings(BaseModel):
             "listen": {"endpoints": self.listen_endpoints},
             "scouting": scouting,
             "timestamping": {"enabled": self.timestamping},
-            "transport": {"link": link},
+            # Zenoh 1.10 moves messages over 3 KB through a shared-memory pool by default; with
+            # 21 starved processes (chain20 on the virtual clock) telemetry chunks came out
+            # corrupted (undecodable msgpack, a float of 2e-304 in a position column). Copies
+            # over loopback cost little at these rates.
+            "transport": {"link": link, "shared_memory": {"enabled": False}},
             "adminspace": {"enabled": self.adminspace},
         }
         if self.access_control is not None:
