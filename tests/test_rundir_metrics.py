@@ -557,3 +557,23 @@ def test_chain_from_json_defaults_nothing(records, msg: str) -> None:
     """A follower's delay or predecessor missing from run JSON is an error, never 0 or None."""
     with pytest.raises(ValueError, match=msg):
         fm.chain_from_json(records)
+
+
+def test_chunks_arriving_out_of_order_are_merged_in_chunk_order(tmp_path):
+    # A lost chunk is put again later (formation.process.delivery): the table keeps chunk order.
+    from formation.rundir.directory import ORDER_COLUMN, TableWriter, read_arrow, read_table
+
+    path = tmp_path / "t.parquet"
+    w = TableWriter(path, ("t_s", "v"), flush_every=1, chunk_ordered=True)
+    chunks = {0: [[0.0, 1.0], [0.1, 2.0]], 1: [[0.2, 3.0], [0.3, 4.0]], 2: [[0.4, 5.0]]}
+    for seq in (0, 2, 1):  # chunk 1 lost at first, resent after chunk 2
+        w.append_rows(np.array(chunks[seq]), seq)
+    parts = read_arrow(path)  # a recording still running: read from its part files
+    assert ORDER_COLUMN not in parts.column_names
+    assert parts["t_s"].to_pylist() == [0.0, 0.1, 0.2, 0.3, 0.4]
+    w.close()
+    t = read_table(path)
+    assert list(t) == ["t_s", "v"] and t["v"].tolist() == [1.0, 2.0, 3.0, 4.0, 5.0]
+    with pytest.raises(ValueError, match="chunk number"):
+        TableWriter(tmp_path / "u.parquet", ("a",), chunk_ordered=True).append_rows(
+            np.zeros((1, 1)))

@@ -161,6 +161,7 @@ def _generated_chain(tmp_path: Path, n: int) -> Path:
 
 @pytest.mark.slow
 @pytest.mark.integration
+@pytest.mark.timeout(900)
 def test_virtual_chain20_equals_inprocess(tmp_path: Path) -> None:
     shipped = SCENARIOS / "chain20.toml"
     scenario = shipped if shipped.exists() else _generated_chain(tmp_path, 20)

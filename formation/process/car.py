@@ -370,20 +370,24 @@ class CarProcess(RunMember):
 
     def _confirm_delivery(self) -> bool:
         """Repeat the final report until a receipt confirms it and every chunk this process
-        made (`formation.process.delivery`); at most FINAL_CONFIRM_S (STOP_CONFIRM_S after a stop
-        request). True when confirmed."""
+        made (`formation.process.delivery`). Gives up after FINAL_CONFIRM_S (STOP_CONFIRM_S
+        after a stop request) without progress: a recorder that still confirms chunks, however
+        far behind, is waited for. True when confirmed."""
         limit = STOP_CONFIRM_S if self.stop.is_set() else FINAL_CONFIRM_S
         deadline = time.monotonic() + limit
         base = self.restart.number * RESTART_SEQ_BASE
         next_report = 0.0
+        held = self.ledger.held
         while True:
             self._resend()
             if self.ledger.confirmed(self.tables.seq, base):
                 return True
             now = time.monotonic()
+            if self.ledger.held < held:  # the recorder is catching up: wait on
+                held, deadline = self.ledger.held, now + limit
             if now >= deadline:
-                log.warning("car %s: the recorder did not confirm every chunk within %.0f s "
-                            "(%d unconfirmed)", self.car_id, limit, self.ledger.held)
+                log.warning("car %s: the recorder confirmed nothing more for %.0f s; %d chunks "
+                            "unconfirmed", self.car_id, limit, self.ledger.held)
                 return False
             if now >= next_report:
                 self._report("stopped", final=True)

@@ -12,8 +12,9 @@ end:
 - the car's `DeliveryLedger` holds each chunk from the moment it was put until a receipt names
   it. A chunk that a receipt arriving ``RESEND_AFTER_S`` or more after its put still lacks is
   put again (at most once per ``RESEND_AFTER_S``); the recorder drops duplicates;
-- at the end the car waits (at most ``FINAL_CONFIRM_S``, ``STOP_CONFIRM_S`` after a stop request)
-  until a receipt confirms every chunk it made and its final report, then closes its session.
+- at the end the car waits until a receipt confirms every chunk it made and its final report,
+  then closes its session; it gives up after ``FINAL_CONFIRM_S`` (``STOP_CONFIRM_S`` after a stop
+  request) in which the receipts confirmed nothing more.
 
 The ledger is bounded (``LEDGER_MAX_BYTES``): with no recorder confirming anything the oldest
 chunks are given up, counted in ``unconfirmed_dropped`` (and the recorder reports them missing).
@@ -30,7 +31,7 @@ from collections.abc import Callable, Iterable, Iterator, Mapping
 RECEIPT_S = 0.5  # the recorder's receipts for a car at most this often while it runs, s
 RECEIPT_FINAL_S = 0.25  # ... and this often once its final report is in, s
 RESEND_AFTER_S = 2.0  # a chunk a receipt this much newer still lacks is put again, s
-FINAL_CONFIRM_S = 15.0  # a car waits at most this long for its final confirmation, s
+FINAL_CONFIRM_S = 15.0  # a car gives up its final confirmation after this long without progress, s
 STOP_CONFIRM_S = 2.0  # ... after a stop request (signal, stop message, lost launcher), s
 LEDGER_MAX_BYTES = 64 * 1024 * 1024  # unconfirmed chunks a car holds at most, bytes
 

@@ -63,10 +63,11 @@ log = logging.getLogger("formation.process.recorder")
 START_LEAD_S = 1.0  # from sending the start message to the first pre-roll instant, s
 START_REPEAT_S = 0.2
 CRASH_GRACE_S = 1.0  # after a car's token disappears without a final report, s
-FINAL_GRACE_S = 10.0  # after a final report, for chunks still in flight or resent, s
+FINAL_GRACE_S = 10.0  # after a final report (or its car's latest chunk since), for the rest, s
 ORPHAN_GRACE_S = 5.0  # after the supervising launcher disappeared, s
 FLUSH_AFTER_S = 1.0  # longest time received rows wait in memory before a part file, s
 FLUSH_ROWS = 20_000  # or this many rows of one table
+DRAIN_BATCH = 64  # telemetry chunks taken per pass of the recording loop
 ALIVE_TIMEOUT_S = 60.0  # default wait for every car to be alive and waiting, s
 
 
@@ -145,9 +146,13 @@ class Recorder(RunMember):
                 self.final_at[report.car] = time.monotonic()
                 self._receipt_due.add(report.car)
 
-    def _drain_telemetry(self) -> int:
+    def _drain_telemetry(self, max_chunks: int = DRAIN_BATCH) -> int:
+        """Write up to `max_chunks` received chunks; the number taken. Bounded, so that a
+        stream that never pauses (many cars, the virtual clock) still leaves the loop time for
+        receipts, status and supervision."""
         n = 0
-        while (sample := self.telemetry_sub.try_recv()) is not None:
+        while n < max_chunks and (sample := self.telemetry_sub.try_recv()) is not None:
+            n += 1
             chunk = decode_chunk(sample.payload.to_bytes())
             if isinstance(chunk, str):
                 self.rejected_chunks += 1
@@ -158,7 +163,6 @@ class Recorder(RunMember):
                 log.warning("telemetry chunk for an unknown or mismatched car %r", chunk.car)
                 continue
             self._write_chunk(chunk)
-            n += 1
         return n
 
     def _writer(self, chunk: TableChunk) -> TableWriter | None:
@@ -166,15 +170,15 @@ class Recorder(RunMember):
         w = self.writers.get(key)
         if w is None:
             if chunk.table == "cars":
-                w = self.rundir.car_writer(chunk.car, FLUSH_ROWS, FLUSH_AFTER_S)
+                w = self.rundir.car_writer(chunk.car, FLUSH_ROWS, FLUSH_AFTER_S, True)
             elif chunk.table == "timing":
-                w = self.rundir.timing_writer(chunk.car, FLUSH_ROWS, FLUSH_AFTER_S)
+                w = self.rundir.timing_writer(chunk.car, FLUSH_ROWS, FLUSH_AFTER_S, True)
             else:
                 pred = self.scenario.car(chunk.car).follows
                 if pred is None:
                     log.warning("link table from leader %r ignored", chunk.car)
                     return None
-                w = self.rundir.link_writer(pred, chunk.car, FLUSH_ROWS, FLUSH_AFTER_S)
+                w = self.rundir.link_writer(pred, chunk.car, FLUSH_ROWS, FLUSH_AFTER_S, True)
             if tuple(chunk.cols) != w.columns:
                 log.error("chunk columns of %s/%s differ from the table's", *key)
                 w.close()
@@ -194,8 +198,10 @@ class Recorder(RunMember):
         if not self.chunks_seen[(chunk.car, chunk.table)].add(chunk.seq):
             return  # a duplicate (a resend)
         self._receipt_due.add(chunk.car)
+        if chunk.car in self.final_at:  # still arriving after the final report: wait on
+            self.final_at[chunk.car] = time.monotonic()
         rows = chunk.to_array()
-        w.append_rows(rows)
+        w.append_rows(rows, chunk.seq)  # merged in chunk order: a resent chunk comes late
         self._record_mcap(chunk, rows)
 
     def _record_mcap(self, chunk: TableChunk, rows: Any) -> None:

@@ -52,6 +52,7 @@ from typing import Any
 
 import numpy as np
 import pyarrow as pa
+import pyarrow.compute  # noqa: F401  (pa.compute: sorting the merged parts)
 import pyarrow.parquet as pq
 
 from agents.car import TELEMETRY_COLUMNS
@@ -150,6 +151,21 @@ def parts_dir(path: str | Path) -> Path:
     return p.with_name(p.name.removesuffix(TABLE_SUFFIX) + PARTS_SUFFIX)
 
 
+ORDER_COLUMN = "_chunk"
+"""Part files of a recorded table only: the sequence number of the telemetry chunk each row came
+in. Chunks can arrive out of order (a lost chunk is put again later, formation.process.delivery);
+merging sorts the rows by it (stable: a chunk's rows keep their order) and drops it."""
+
+
+def _merge_parts(parts: list[Path]) -> pa.Table:
+    """The rows of a table's part files, in chunk order where they carry ORDER_COLUMN."""
+    t = pa.concat_tables([codec.decode(pq.read_table(f)) for f in parts])
+    if ORDER_COLUMN in t.column_names:
+        order = pa.compute.sort_indices(t, sort_keys=[(ORDER_COLUMN, "ascending")])
+        t = t.take(order).drop_columns([ORDER_COLUMN])
+    return t
+
+
 def _part_files(path: Path) -> list[Path]:
     d = parts_dir(path)
     return sorted(d.glob(f"*{TABLE_SUFFIX}")) if d.is_dir() else []
@@ -186,7 +202,7 @@ def read_arrow(path: str | Path) -> pa.Table:
             if parts_dir(p).is_dir():
                 raise ValueError(f"{p}: recording started, no rows written yet")
             raise FileNotFoundError(f"{p}: no such table")
-        return pa.concat_tables([codec.decode(pq.read_table(f)) for f in parts])
+        return _merge_parts(parts)
     except (pa.ArrowInvalid, OSError) as exc:
         if isinstance(exc, FileNotFoundError):
             raise
@@ -214,7 +230,7 @@ def consolidate(path: str | Path, columns: Sequence[str] | None = None) -> bool:
     parts = _part_files(p)
     if not p.is_file():
         if parts:
-            _write_parquet(p, pa.concat_tables([codec.decode(pq.read_table(f)) for f in parts]))
+            _write_parquet(p, _merge_parts(parts))
         elif columns is not None:
             _write_parquet(p, to_arrow({c: np.empty(0) for c in columns}, columns))
     existed = parts_dir(p).is_dir()
@@ -238,6 +254,9 @@ class TableWriter(Closing):
         Also write a part when rows have been buffered this long (s, by ``time.monotonic``,
         checked on every append and by :meth:`flush_if_due`). A crash loses at most the rows
         buffered.
+    chunk_ordered : bool
+        Rows come in numbered chunks that may arrive out of order (``append_rows(rows, chunk)``);
+        the merged table has them in chunk order (``ORDER_COLUMN``).
 
     Use as a context manager, or call :meth:`close` (which merges the parts).
     """
@@ -248,8 +267,10 @@ class TableWriter(Closing):
         columns: Sequence[str],
         flush_every: int = 1000,
         flush_after_s: float | None = None,
+        chunk_ordered: bool = False,
     ) -> None:
         self.columns = _check_columns(columns)
+        self.chunk_ordered = bool(chunk_ordered)
         if int(flush_every) < 1:
             raise ValueError(f"flush_every must be >= 1, got {flush_every}")
         self.path = Path(path)
@@ -279,11 +300,17 @@ class TableWriter(Closing):
                 raise ValueError(f"row has {len(values)} values, table has {len(self.columns)}")
         self._add(np.asarray(values, dtype=np.float64).reshape(1, -1))
 
-    def append_rows(self, rows: np.ndarray) -> None:
-        """Append a (rows, columns) array in column order."""
+    def append_rows(self, rows: np.ndarray, chunk: int | None = None) -> None:
+        """Append a (rows, columns) array in column order; ``chunk``: its chunk's sequence
+        number, required by a ``chunk_ordered`` writer (and refused by another)."""
         arr = np.asarray(rows, dtype=np.float64)
         if arr.ndim != 2 or arr.shape[1] != len(self.columns):
             raise ValueError(f"expected shape (n, {len(self.columns)}), got {arr.shape}")
+        if (chunk is None) == self.chunk_ordered:
+            raise ValueError(f"{self.path}: a chunk number is required exactly when the writer "
+                             f"is chunk_ordered (it is {self.chunk_ordered})")
+        if chunk is not None:
+            arr = np.column_stack((arr, np.full(arr.shape[0], float(chunk))))
         self._add(arr)
 
     def append_columns(self, chunk: Mapping[str, np.ndarray]) -> None:
@@ -306,8 +333,8 @@ class TableWriter(Closing):
         data = self._pending[0] if len(self._pending) == 1 else np.vstack(self._pending)
         self._pending.clear()
         self._n_pending = 0
-        table = pa.table([pa.array(data[:, i]) for i in range(data.shape[1])],
-                         names=list(self.columns))
+        names = [*self.columns, ORDER_COLUMN] if self.chunk_ordered else list(self.columns)
+        table = pa.table([pa.array(data[:, i]) for i in range(data.shape[1])], names=names)
         _write_parquet(parts_dir(self.path) / f"{self._parts:06d}{TABLE_SUFFIX}", table, 1,
                        compact=False)
         self._parts += 1
@@ -514,19 +541,25 @@ class RunDirectory:
         write_json(self.metrics_path, metrics)
 
     def car_writer(self, car_id: str, flush_every: int = 1000,
-                   flush_after_s: float | None = None) -> TableWriter:
+                   flush_after_s: float | None = None, chunk_ordered: bool = False
+                   ) -> TableWriter:
         """Incremental writer of ``cars/<car_id>.parquet`` (TELEMETRY_COLUMNS)."""
-        return TableWriter(self.car_path(car_id), TELEMETRY_COLUMNS, flush_every, flush_after_s)
+        return TableWriter(self.car_path(car_id), TELEMETRY_COLUMNS, flush_every, flush_after_s,
+                           chunk_ordered)
 
     def link_writer(self, src: str, dst: str, flush_every: int = 1000,
-                    flush_after_s: float | None = None) -> TableWriter:
+                    flush_after_s: float | None = None, chunk_ordered: bool = False
+                    ) -> TableWriter:
         """Incremental writer of ``links/<src>__<dst>.parquet`` (LINK_COLUMNS)."""
-        return TableWriter(self.link_path(src, dst), LINK_COLUMNS, flush_every, flush_after_s)
+        return TableWriter(self.link_path(src, dst), LINK_COLUMNS, flush_every, flush_after_s,
+                           chunk_ordered)
 
     def timing_writer(self, car_id: str, flush_every: int = 1000,
-                      flush_after_s: float | None = None) -> TableWriter:
+                      flush_after_s: float | None = None, chunk_ordered: bool = False
+                      ) -> TableWriter:
         """Incremental writer of ``timing/<car_id>.parquet`` (TIMING_COLUMNS)."""
-        return TableWriter(self.timing_path(car_id), TIMING_COLUMNS, flush_every, flush_after_s)
+        return TableWriter(self.timing_path(car_id), TIMING_COLUMNS, flush_every, flush_after_s,
+                           chunk_ordered)
 
     def write_telemetry(self, car_id: str, table: Mapping[str, np.ndarray]) -> None:
         """Write a whole telemetry table (TELEMETRY_COLUMNS, then ERROR_COLUMNS if present;
