@@ -32,6 +32,10 @@ services:
       - "transport/link/tx/lease:1000"
       - "--cfg"
       - "transport/link/tx/keep_alive:4"
+      - "--cfg"
+      - "transport/link/tx/queue/size/real_time:16"
+      - "--cfg"
+      - "transport/shared_memory/enabled:false"
   car-l:
     image: "formation:0.1.0"
     build:

@@ -56,6 +56,7 @@ ENV_LISTEN = "FORMATION_ZENOH_LISTEN"
 ENV_CONNECT_TIMEOUT = "FORMATION_ZENOH_CONNECT_TIMEOUT_MS"
 ENV_LEASE = "FORMATION_ZENOH_LEASE_MS"
 LEASE_MS_MIN, LEASE_MS_MAX = 100, 600_000  # the accepted transport lease, ms
+REAL_TIME_QUEUE_BATCHES = 16  # TX queue depth of the real-time priority (poses), batches
 ENV_PKI = "FORMATION_PKI"
 CLIENT_CONNECT_TIMEOUT_MS = 30_000  # a client waits this long for its router (containers start
 # in any order); Zenoh's own default makes a client fail at once when no router is up yet
@@ -257,7 +258,13 @@ class BusSettings(BaseModel):
         }
         if self.scouting_delay_ms is not None:
             scouting["delay"] = self.scouting_delay_ms
-        link: dict[str, Any] = {"tx": {"lease": self.lease_ms, "keep_alive": self.keep_alive}}
+        link: dict[str, Any] = {"tx": {
+            "lease": self.lease_ms, "keep_alive": self.keep_alive,
+            # Poses go out at real-time priority with DROP congestion control: a queue of
+            # Zenoh's default 2 batches dropped 8 poses in a row whenever its TX thread stalled
+            # 80 ms on a loaded machine; this depth rides such stalls out (late, not lost).
+            "queue": {"size": {"real_time": REAL_TIME_QUEUE_BATCHES}},
+        }}
         if self.tls is not None:
             link["protocols"] = ["tls"]
             tls: dict[str, Any] = {

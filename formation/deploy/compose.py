@@ -38,6 +38,7 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any, Protocol
 
+from bus.config import REAL_TIME_QUEUE_BATCHES
 from formation.scenario.document import load_scenario
 from formation.version import VERSION
 
@@ -190,6 +191,8 @@ def compose_model(scenario: _ScenarioLike, scenario_file: str,
                 "-l", ROUTER_LISTEN,
                 "--cfg", f"transport/link/tx/lease:{lease_ms}",
                 "--cfg", f"transport/link/tx/keep_alive:{keep_alive}",
+                "--cfg", f"transport/link/tx/queue/size/real_time:{REAL_TIME_QUEUE_BATCHES}",
+                "--cfg", "transport/shared_memory/enabled:false",
             ],
         }
     }
