@@ -1,0 +1,94 @@
+"""The runtime settings model (formation/settings.py): one typed owner of every FORMATION_*
+variable.
+
+What is checked: values parse in one grammar (blank is unset); a bad value names the variable and
+what it takes; a FORMATION_* variable that is no setting is refused; what a launcher passes to its
+children through their environment is read back unchanged.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from formation.settings import SettingsError, load_settings
+
+
+def test_values_parse_in_one_grammar_and_blank_is_unset() -> None:
+    s = load_settings({
+        "FORMATION_RT_PRIORITY": " Auto ", "FORMATION_RT_CPUS": "3,1, 1", "FORMATION_RT_PIN": "on",
+        "FORMATION_RT_GC_FREEZE": "No", "FORMATION_ZENOH_LEASE_MS": "", "FORMATION_PKI": "pki",
+        "FORMATION_ZENOH_CONNECT": "tcp/10.0.0.1:7447,tcp/router:7447",
+        "FORMATION_ZENOH_LISTEN": "", "FORMATION_DURATION_S": "2.5",
+    })
+    assert s.rt_priority == "auto" and s.rt_cpus == (1, 3) and s.rt_pin is True
+    assert s.rt_gc_freeze is False and s.rt_wake_rotate is True  # unset: the default
+    assert s.zenoh_lease_ms is None and "zenoh_lease_ms" not in s.model_fields_set
+    assert s.zenoh_connect == ["tcp/10.0.0.1:7447", "tcp/router:7447"]
+    assert s.zenoh_listen == []  # empty: no listener, not the default
+    assert s.pki == Path("pki") and s.duration_s == 2.5
+    assert load_settings({"FORMATION_UID": "1000", "FORMATION_GID": "x"}) == load_settings({})
+
+
+@pytest.mark.parametrize("name, value, says", [
+    ("FORMATION_RT_PRIORITY", "high", "auto, off"),
+    ("FORMATION_RT_PRIORITY", "100", "1..99"),
+    ("FORMATION_RT_CPUS", "0;1", "CPU numbers"),
+    ("FORMATION_RT_WAKE_ROTATE", "2", "boolean"),
+    ("FORMATION_PLAIN_TABLES", "sometimes", "boolean"),
+    ("FORMATION_ZENOH_MODE", "server", "peer"),
+    ("FORMATION_ZENOH_LISTEN", "tcp/0.0.0.0", "host>:<port"),
+    ("FORMATION_ZENOH_LEASE_MS", "50", "greater than or equal to 100"),
+    ("FORMATION_ZENOH_CONNECT_TIMEOUT_MS", "-2", "greater than or equal to -1"),
+    ("FORMATION_DURATION_S", "0", "greater than 0"),
+    ("FORMATION_VIRTUAL_WAIT_S", "inf", "finite"),
+])
+def test_a_bad_value_names_the_variable_and_what_it_takes(name: str, value: str,
+                                                          says: str) -> None:
+    with pytest.raises(SettingsError) as err:
+        load_settings({name: value, "FORMATION_RT_PIN": "1"})
+    (problem,) = err.value.problems  # FORMATION_RT_PIN=1 is fine
+    assert problem.startswith(f"{name}={value!r}: ") and says in problem
+
+
+def test_a_formation_variable_that_is_no_setting_is_refused() -> None:
+    with pytest.raises(SettingsError) as err:
+        load_settings({"FORMATION_RT_PRIORTY": "20", "FORMATION_RUN_ID": "r1", "PATH": "/bin"})
+    problems = err.value.problems
+    assert len(problems) == 2
+    assert problems[0].startswith("FORMATION_RT_PRIORTY")
+    assert "did you mean FORMATION_RT_PRIORITY?" in problems[0]
+    assert problems[1].startswith("FORMATION_RUN_ID") and "--run-id" in problems[1]
+
+
+VALID = {
+    "FORMATION_RT_PRIORITY": st.sampled_from(["auto", "off", "0", "1", "42", "99"]),
+    "FORMATION_RT_CPUS": st.lists(st.integers(0, 63), min_size=1, max_size=4).map(
+        lambda c: ",".join(map(str, c))),
+    "FORMATION_RT_PIN": st.sampled_from(["0", "1", "yes", "off"]),
+    "FORMATION_ZENOH_MODE": st.sampled_from(["peer", "client", "router"]),
+    "FORMATION_ZENOH_CONNECT": st.lists(st.sampled_from(
+        ["tcp/127.0.0.1:7447", "tcp/router:7447", "tls/[::1]:1"]), max_size=2).map(",".join),
+    "FORMATION_ZENOH_LEASE_MS": st.integers(100, 600_000).map(str),
+    "FORMATION_ZENOH_CONNECT_TIMEOUT_MS": st.integers(-1, 10**6).map(str),
+    "FORMATION_DURATION_S": st.floats(1e-6, 1e6).map(repr),
+    "FORMATION_VIRTUAL_WAIT_S": st.floats(1e-3, 1e4).map(str),
+    "FORMATION_PKI": st.sampled_from(["pki", "/run/secrets"]),
+}
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.fixed_dictionaries({}, optional=VALID))
+def test_what_a_child_is_given_is_read_back_unchanged(environ: dict[str, str]) -> None:
+    parent = load_settings(environ)
+    inherited = {"PATH": "/bin", "FORMATION_RT_PIN": "1", "FORMATION_UID": "5"}
+    child_env = parent.child_environ(inherited)
+    assert child_env["PATH"] == "/bin" and "FORMATION_UID" not in child_env
+    child = load_settings(child_env)
+    assert child == parent and child.model_fields_set == parent.model_fields_set
+    lease = parent.updated(zenoh_lease_ms=10_000)
+    assert load_settings(lease.child_environ({})).zenoh_lease_ms == 10_000
+    assert lease.model_fields_set == parent.model_fields_set | {"zenoh_lease_ms"}
