@@ -1,9 +1,9 @@
-"""The runtime settings model (formation/settings.py): one typed owner of every FORMATION_*
-variable.
+"""The runtime settings (formation/settings.py): one typed owner of every FORMATION_* variable.
 
-What is checked: values parse in one grammar (blank is unset); a bad value names the variable and
-what it takes; a FORMATION_* variable that is no setting is refused; what a launcher passes to its
-children through their environment is read back unchanged.
+What is checked: docs/settings.md is the generator's output; values parse in one grammar (blank
+is unset); a bad value names the variable and what it takes; a FORMATION_* variable that is no
+setting is refused; what a launcher passes to its children through their environment is read back
+unchanged; ``formation settings`` says where each value comes from.
 """
 
 from __future__ import annotations
@@ -14,7 +14,26 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from formation.settings import SettingsError, load_settings
+from formation.cli.app import main
+from formation.cli.settings import settings_markdown
+from formation.settings import (
+    COMPOSE_VARIABLES,
+    Settings,
+    SettingsError,
+    env_name,
+    load_settings,
+)
+
+ROOT = Path(__file__).resolve().parents[1]
+SETTINGS_DOC = ROOT / "docs" / "settings.md"
+VARIABLES = {env_name(f) for f in Settings.model_fields}
+
+
+def test_the_reference_is_generated_from_the_model() -> None:
+    assert SETTINGS_DOC.read_text(encoding="utf-8") == settings_markdown(), (
+        "docs/settings.md is stale: run `formation settings --markdown > docs/settings.md`")
+    for name in VARIABLES | set(COMPOSE_VARIABLES):
+        assert f"`{name}`" in SETTINGS_DOC.read_text(encoding="utf-8"), name
 
 
 def test_values_parse_in_one_grammar_and_blank_is_unset() -> None:
@@ -92,3 +111,15 @@ def test_what_a_child_is_given_is_read_back_unchanged(environ: dict[str, str]) -
     lease = parent.updated(zenoh_lease_ms=10_000)
     assert load_settings(lease.child_environ({})).zenoh_lease_ms == 10_000
     assert lease.model_fields_set == parent.model_fields_set | {"zenoh_lease_ms"}
+
+
+def test_the_current_values_say_where_they_come_from(
+        monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]) -> None:
+    for name in VARIABLES:
+        monkeypatch.delenv(name, raising=False)
+    monkeypatch.setenv("FORMATION_RT_PIN", "yes")
+    assert main(["settings"]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert "FORMATION_RT_PIN=true  (environment)" in lines
+    assert "FORMATION_VIRTUAL_WAIT_S=30.0  (default)" in lines
+    assert len(lines) == len(VARIABLES)

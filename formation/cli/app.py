@@ -12,6 +12,7 @@ Subcommands::
     formation sweep SCENARIO --set PATH=V1,V2 [...] --out DIR   (formation/cli/sweep.py)
     formation compose SCENARIO [-o FILE]
     formation router --listen EP [--listen EP ...]
+    formation settings [--markdown]                                   (formation/cli/settings.py)
     formation scenario check FILE...
     formation scenario schema [-o FILE]
     formation scenario resolve FILE [-o FILE]
@@ -56,7 +57,7 @@ DISPATCH: dict[str, str] = {
     "pki": "formation.cli.tools", "analyze": "formation.cli.tools",
     "scenario check": "formation.cli.scenario", "scenario schema": "formation.cli.scenario",
     "scenario resolve": "formation.cli.scenario", "scenario chain": "formation.cli.scenario",
-    "sweep": "formation.cli.sweep",
+    "sweep": "formation.cli.sweep", "settings": "formation.cli.settings",
 }
 
 
@@ -275,6 +276,14 @@ def build_parser() -> argparse.ArgumentParser:
                         " 127.0.0.1 and localhost are always included)")
     q.add_argument("--days", metavar="N", type=int, default=90, help="validity (days)")
     q.set_defaults(handler=_dispatch("pki"))
+
+    p = sub.add_parser("settings", parents=[common], help="the FORMATION_* runtime settings",
+                       description="Print every FORMATION_* setting and the value this "
+                                   "environment gives it (exit 2 when one is invalid), or the "
+                                   "reference docs/settings.md.")
+    p.add_argument("--markdown", action="store_true",
+                   help="print the reference docs/settings.md, generated from the settings model")
+    p.set_defaults(handler=_dispatch("settings"))
 
     p = sub.add_parser("scenario", parents=[common], help="check scenario files, export schema",
                        description="Scenario files: validate them, export the JSON schema, "
