@@ -74,7 +74,6 @@ services:
       FORMATION_ZENOH_MODE: "client"
       FORMATION_ZENOH_CONNECT: "tcp/router:7447"
       FORMATION_ZENOH_LISTEN: ""
-      FORMATION_FOLLOWS: "L"
     depends_on: ["router"]
     labels:
       formation.car: "F1"

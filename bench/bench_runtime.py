@@ -297,6 +297,9 @@ def bench_late(chains: list[int], rates: list[float], duration_s: float, work: P
                repeat: int = 1) -> None:
     """Late-tick fraction vs chain length, real time (``repeat`` runs of each)."""
     from formation.launch.crowded import bus_plan
+    from formation.settings import load_settings
+
+    settings = load_settings()
 
     uptime = _uptime()
     print(uptime)
@@ -306,7 +309,7 @@ def bench_late(chains: list[int], rates: list[float], duration_s: float, work: P
           f"{'lag max [ms]':>12} {'result':>6}  scheduling; what broke")
     for rate in rates:
         for n in chains:
-            plan = bus_plan(n + 1, rate, "real", lease_named=False)
+            plan = bus_plan(n + 1, rate, "real", lease_named=False, settings=settings)
             lines.append(f"  {n} followers, bus: {plan.why if plan.crowded else 'project lease'}")
             print(lines[-1])
             for r in range(repeat):

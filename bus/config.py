@@ -15,20 +15,9 @@ chosen for one host and a real-time control loop (see /work/shared/design/zenoh-
 - ``scouting_delay_ms = 0``: a peer's ``open()`` returns at once (instead of waiting 0.5 s) and
   connects in the background; callers wait for matching subscribers or liveliness instead.
 
-Where settings come from (`resolve_settings`), lowest to highest precedence; every layer sets only
-the fields it names, and the result is validated once, after the last layer:
-
-1. the defaults of `BusSettings`;
-2. the scenario's ``[bus]`` table;
-3. the environment: ``FORMATION_ZENOH_MODE``, ``_CONNECT``, ``_LISTEN``, ``_CONNECT_TIMEOUT_MS``,
-   ``_LEASE_MS`` and ``FORMATION_PKI`` (``formation run`` sets ``_LEASE_MS`` for its children when
-   a real-time run has more cars than the CPUs carry: `formation.launch.crowded`);
-4. command-line flags (``--mode``, ``--connect``, ``--pki``): flags win.
-
-If no layer names a mode and an endpoint to connect to is not on this host (not loopback), the
-session is a *client* of that router: a peer listening on loopback only could not be reached from
-the other hosts, and the router does not relay between peers, so nothing would ever flow. A peer
-named explicitly in that situation is refused at once with what to do instead.
+`BusSettings` is a plain model: it reads no environment. The product builds it from its layers
+(defaults, the scenario's ``[bus]``, its environment, command-line flags) in
+``formation/settings.py``.
 
 Secure profile (`TlsFiles`): every link is ``tls/`` with mutual TLS; the process presents its own
 certificate (CN = its identity) and trusts only the run's CA; the router also enforces the
@@ -40,9 +29,7 @@ from __future__ import annotations
 
 import ipaddress
 import json
-import os
 import re
-from collections.abc import Mapping
 from typing import Any, Literal
 
 import zenoh
@@ -50,13 +37,7 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator, model_valida
 
 Mode = Literal["peer", "client", "router"]
 
-ENV_CONNECT = "FORMATION_ZENOH_CONNECT"
-ENV_MODE = "FORMATION_ZENOH_MODE"
-ENV_LISTEN = "FORMATION_ZENOH_LISTEN"
-ENV_CONNECT_TIMEOUT = "FORMATION_ZENOH_CONNECT_TIMEOUT_MS"
-ENV_LEASE = "FORMATION_ZENOH_LEASE_MS"
 LEASE_MS_MIN, LEASE_MS_MAX = 100, 600_000  # the accepted transport lease, ms
-ENV_PKI = "FORMATION_PKI"
 CLIENT_CONNECT_TIMEOUT_MS = 30_000  # a client waits this long for its router (containers start
 # in any order); Zenoh's own default makes a client fail at once when no router is up yet
 
@@ -120,7 +101,7 @@ def endpoint_is_local(endpoint: str) -> bool:
 
 
 def split_endpoints(text: str, field_name: str) -> list[str]:
-    """Split a comma-separated endpoint list (an environment variable) and validate each."""
+    """Split a comma-separated endpoint list and validate each (`field_name` in errors)."""
     parts = [p.strip() for p in text.split(",") if p.strip()]
     return [validate_endpoint(p, field_name) for p in parts]
 
@@ -287,108 +268,8 @@ class BusSettings(BaseModel):
         """Build the `zenoh.Config` (unset keys keep Zenoh's defaults)."""
         return zenoh.Config.from_json5(json.dumps(self.to_json()))
 
-    @classmethod
-    def from_env(
-        cls, base: BusSettings | None = None, environ: Mapping[str, str] | None = None
-    ) -> BusSettings:
-        """`resolve_settings` without flags (the base, then the environment)."""
-        return resolve_settings(base, environ)
-
     def with_connect(self, endpoints: list[str]) -> BusSettings:
         """A copy connecting to `endpoints` (validated)."""
         data = self.model_dump()
         data["connect"] = list(endpoints)
         return type(self).model_validate(data)
-
-
-def env_layer(environ: Mapping[str, str]) -> dict[str, Any]:
-    """The fields the ``FORMATION_ZENOH_*`` variables set (not validated together yet).
-
-    CONNECT and LISTEN are comma-separated endpoint lists; an empty LISTEN means no listener;
-    LEASE_MS is the transport lease (ms, ``LEASE_MS_MIN``..``LEASE_MS_MAX``).
-    Raises ValueError naming the variable on bad input.
-    """
-    env = environ
-    update: dict[str, Any] = {}
-    if ENV_CONNECT in env:
-        update["connect"] = split_endpoints(env[ENV_CONNECT], ENV_CONNECT)
-    if ENV_MODE in env:
-        mode = env[ENV_MODE].strip()
-        if mode not in ("peer", "client", "router"):
-            raise ValueError(f"{ENV_MODE}: expected peer, client or router, got {mode!r}")
-        update["mode"] = mode
-    if ENV_LISTEN in env:
-        update["listen"] = split_endpoints(env[ENV_LISTEN], ENV_LISTEN)
-    if env.get(ENV_CONNECT_TIMEOUT, "").strip():
-        text = env[ENV_CONNECT_TIMEOUT].strip()
-        if not text.lstrip("-").isdigit() or int(text) < -1:
-            raise ValueError(f"{ENV_CONNECT_TIMEOUT}: expected an integer >= -1 (ms), got "
-                             f"{text!r}")
-        update["connect_timeout_ms"] = int(text)
-    if env.get(ENV_LEASE, "").strip():
-        text = env[ENV_LEASE].strip()
-        if not text.isdigit() or not LEASE_MS_MIN <= int(text) <= LEASE_MS_MAX:
-            raise ValueError(f"{ENV_LEASE}: expected an integer from {LEASE_MS_MIN} to "
-                             f"{LEASE_MS_MAX} (ms), got {text!r}")
-        update["lease_ms"] = int(text)
-    return update
-
-
-def resolve_settings(
-    base: BusSettings | None = None,
-    environ: Mapping[str, str] | None = None,
-    *,
-    mode: str | None = None,
-    connect: list[str] | None = None,
-    tls: TlsFiles | None = None,
-) -> BusSettings:
-    """Merge the layers of the module docstring: defaults < `base` < `environ` < flags.
-
-    Parameters
-    ----------
-    base : the scenario's ``[bus]`` (only the fields it set count as set).
-    environ : the environment (default `os.environ`).
-    mode, connect, tls : command-line flags (None: not given). ``FORMATION_PKI`` in the
-        environment is turned into `tls` by the caller, which knows the process's identity.
-
-    Raises
-    ------
-    ValueError
-        Naming the variable, flag or field at fault (pydantic's ValidationError is a ValueError).
-    """
-    env = os.environ if environ is None else environ
-    base = BusSettings() if base is None else base
-    data = base.model_dump()
-    named = set(base.model_fields_set)
-    layer = env_layer(env)
-    data.update(layer)
-    named |= set(layer)
-    flags: dict[str, Any] = {}
-    if mode is not None:
-        if mode not in ("peer", "client", "router"):
-            raise ValueError(f"--mode: expected peer, client or router, got {mode!r}")
-        flags["mode"] = mode
-    if connect:
-        flags["connect"] = [validate_endpoint(e, "--connect") for e in connect]
-    if tls is not None:
-        flags["tls"] = tls.model_dump()
-    data.update(flags)
-    named |= set(flags)
-    remote = [e for e in data["connect"] if not endpoint_is_local(e)]
-    if data["mode"] == "peer" and (remote or data.get("tls")):
-        listen = data.get("listen")
-        local_only = listen is None or all(endpoint_is_local(e) for e in listen)
-        if "mode" not in named and (local_only or data.get("tls")):
-            data["mode"] = "client"  # the module docstring's rule
-            if listen is not None and "listen" not in named:
-                data["listen"] = None
-        elif remote and local_only and not data.get("tls"):
-            raise ValueError(
-                f"mode: a peer listening on loopback only cannot be reached from other hosts, "
-                f"so nothing would flow through the router at {remote[0]}: run as a client "
-                f"({ENV_MODE}=client or --mode client), or listen on an address the other "
-                f"hosts reach ({ENV_LISTEN}=tcp/<this host's address>:0)"
-            )
-    if data["mode"] == "client" and "listen" not in named:
-        data["listen"] = None
-    return BusSettings.model_validate(data)

@@ -51,8 +51,10 @@ class LaunchedRun:
         return read_pids(self.out)
 
 
-def launch(scenario: Path, out: Path, *extra: str) -> LaunchedRun:
-    """Start ``python -m formation run SCENARIO --out OUT [extra]`` from the project root."""
+def launch(scenario: Path, out: Path, *extra: str,
+           env: dict[str, str] | None = None) -> LaunchedRun:
+    """Start ``python -m formation run SCENARIO --out OUT [extra]`` from the project root, with
+    this process's environment and `env` (e.g. ``FORMATION_*`` settings) added."""
     tag = out.name
     stdout_path = out.parent / f"{tag}.stdout"
     stderr_path = out.parent / f"{tag}.stderr"
@@ -60,7 +62,7 @@ def launch(scenario: Path, out: Path, *extra: str) -> LaunchedRun:
         proc = subprocess.Popen(
             [str(PYTHON), "-m", "formation", "run", str(scenario), "--out", str(out), *extra],
             cwd=ROOT, stdin=subprocess.DEVNULL, stdout=so, stderr=se, start_new_session=True,
-            env={**os.environ, "PYTHONUNBUFFERED": "1"},
+            env={**os.environ, "PYTHONUNBUFFERED": "1", **(env or {})},
         )
     return LaunchedRun(proc, out, stdout_path, stderr_path)
 

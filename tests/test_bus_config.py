@@ -1,19 +1,23 @@
-"""BusSettings: loopback defaults, validation naming the field, environment overrides."""
+"""BusSettings: loopback defaults, validation naming the field, and the layers a process's session
+is merged from (defaults < scenario [bus] < environment < flags, `formation.settings`)."""
 
 from __future__ import annotations
 
 import pydantic
 import pytest
 
-from bus.config import (
-    CLIENT_CONNECT_TIMEOUT_MS,
-    ENV_CONNECT,
-    ENV_CONNECT_TIMEOUT,
-    ENV_LISTEN,
-    ENV_MODE,
-    BusSettings,
-    validate_endpoint,
-)
+from bus.config import CLIENT_CONNECT_TIMEOUT_MS, BusSettings, validate_endpoint
+from formation.settings import SettingsError, load_settings
+
+ENV_CONNECT = "FORMATION_ZENOH_CONNECT"
+ENV_CONNECT_TIMEOUT = "FORMATION_ZENOH_CONNECT_TIMEOUT_MS"
+ENV_LISTEN = "FORMATION_ZENOH_LISTEN"
+ENV_MODE = "FORMATION_ZENOH_MODE"
+
+
+def resolve_settings(base: BusSettings | None, environ: dict[str, str], **flags) -> BusSettings:
+    """A session's settings from `environ` (read as a process reads its own) and flags."""
+    return load_settings(environ).bus_settings(base, **flags)
 
 
 def test_peer_defaults_listen_on_loopback_only_with_a_short_lease() -> None:
@@ -31,20 +35,28 @@ def test_client_waits_for_its_router_by_default_and_the_timeout_can_be_set() -> 
     assert client.to_json()["connect"]["timeout_ms"] == CLIENT_CONNECT_TIMEOUT_MS
     assert client.to_json()["listen"]["endpoints"] == []
     env = {ENV_CONNECT_TIMEOUT: "2500"}
-    assert BusSettings.from_env(client, env).to_json()["connect"]["timeout_ms"] == 2500
-    with pytest.raises(ValueError, match=ENV_CONNECT_TIMEOUT):
-        BusSettings.from_env(client, {ENV_CONNECT_TIMEOUT: "soon"})
+    assert resolve_settings(client, env).to_json()["connect"]["timeout_ms"] == 2500
+    with pytest.raises(SettingsError, match=ENV_CONNECT_TIMEOUT):
+        resolve_settings(client, {ENV_CONNECT_TIMEOUT: "soon"})
+    with pytest.raises(SettingsError, match=ENV_CONNECT_TIMEOUT):
+        resolve_settings(client, {ENV_CONNECT_TIMEOUT: "-2"})
 
 
 def test_environment_overrides_name_the_variable_on_bad_input() -> None:
     env = {ENV_CONNECT: "tcp/127.0.0.1:7447, tcp/router:7447", ENV_MODE: "client",
            ENV_LISTEN: ""}
-    s = BusSettings.from_env(None, env)
+    s = resolve_settings(None, env)
     assert s.mode == "client" and s.connect == ["tcp/127.0.0.1:7447", "tcp/router:7447"]
-    with pytest.raises(ValueError, match=ENV_MODE):
-        BusSettings.from_env(None, {ENV_MODE: "server"})
-    with pytest.raises(ValueError, match=ENV_CONNECT):
-        BusSettings.from_env(None, {ENV_CONNECT: "tcp/127.0.0.1"})
+    with pytest.raises(SettingsError, match=ENV_MODE):
+        resolve_settings(None, {ENV_MODE: "server"})
+    with pytest.raises(SettingsError, match=ENV_CONNECT):
+        resolve_settings(None, {ENV_CONNECT: "tcp/127.0.0.1"})
+
+
+def test_an_empty_listen_means_no_listener_and_an_unset_one_the_default() -> None:
+    scenario = BusSettings(listen=["tcp/127.0.0.1:7500"])
+    assert resolve_settings(scenario, {ENV_LISTEN: " "}).listen_endpoints == []
+    assert resolve_settings(scenario, {}).listen_endpoints == ["tcp/127.0.0.1:7500"]
 
 
 @pytest.mark.parametrize("bad", ["127.0.0.1:7447", "ftp/host:1", "tcp/host:99999", "tcp/:7447",
@@ -68,8 +80,6 @@ def test_a_client_needs_a_router_and_does_not_listen() -> None:
 
 
 def test_layers_merge_defaults_scenario_environment_flags_and_flags_win() -> None:
-    from bus.config import resolve_settings
-
     # the issue's defect: the environment's client mode and the flag's router, validated once
     s = resolve_settings(None, {ENV_MODE: "client"}, connect=["tcp/10.0.0.1:7447"])
     assert s.mode == "client" and s.connect == ["tcp/10.0.0.1:7447"]
@@ -85,8 +95,6 @@ def test_layers_merge_defaults_scenario_environment_flags_and_flags_win() -> Non
 
 def test_a_remote_router_without_a_mode_makes_a_client_and_an_unreachable_peer_is_refused(
 ) -> None:
-    from bus.config import resolve_settings
-
     s = resolve_settings(None, {}, connect=["tcp/10.211.0.1:7447"])
     assert s.mode == "client" and s.listen_endpoints == []
     s = resolve_settings(None, {ENV_LISTEN: "tcp/0.0.0.0:0"}, connect=["tcp/10.211.0.1:7447"])

@@ -36,6 +36,7 @@ from formation.deploy.compose import (
     compose_model,
     render_yaml,
 )
+from formation.settings import load_settings
 
 ROOT = Path(__file__).resolve().parent.parent
 SCENARIOS = ROOT / "scenarios"
@@ -140,18 +141,18 @@ def test_chain5_one_service_per_car_plus_router_and_recorder() -> None:
         assert svc["depends_on"] == ["router"]
         assert svc["labels"]["formation.car"] == car["id"]
         assert svc["labels"]["formation.role"] == car["role"]
+        # every variable a service gets is a setting formation reads (a label says the rest)
+        assert set(env) <= set(load_settings(env).to_environ()), env
         if car["role"] == "leader":
             assert "follows" not in car
-            assert "FORMATION_FOLLOWS" not in env
             assert "formation.follows" not in svc["labels"]
         else:
-            assert env["FORMATION_FOLLOWS"] == car["follows"]
             assert svc["labels"]["formation.follows"] == car["follows"]
 
     # The wiring is a chain: every follower follows a car of the file, one leader at the root,
     # no car followed twice.
     follows = {
-        s["labels"]["formation.car"]: s["environment"].get("FORMATION_FOLLOWS")
+        s["labels"]["formation.car"]: s["labels"].get("formation.follows")
         for name, s in services.items() if name.startswith("car-")
     }
     assert sorted(follows.values(), key=str).count(None) == 1

@@ -13,7 +13,7 @@ import time
 
 import pytest
 
-from bus.config import ENV_LEASE, BusSettings, env_layer
+from bus.config import BusSettings
 from bus.keys import RunKeys
 from bus.liveliness import LivelinessWatcher
 from bus.session import EmbeddedRouter, open_session
@@ -30,10 +30,23 @@ from formation.process.rt_loop import (
     AUTO_CPU_SHARE,
     AUTO_PRIORITY,
     AUTO_TICK_CPU_S,
-    ENV_CPUS,
-    ENV_PRIORITY,
 )
+from formation.settings import Settings, SettingsError, default_settings, load_settings
 from tests.test_bus_integration import SIGKILL_DETECT_BOUND_S, start_peer
+
+ENV_LEASE = "FORMATION_ZENOH_LEASE_MS"
+NONE = default_settings()
+
+
+def env(**variables: str) -> Settings:
+    """The settings of an environment of ``FORMATION_<NAME>`` variables (the one parser)."""
+    return load_settings({f"FORMATION_{k.upper()}": v for k, v in variables.items()})
+
+
+def child(plan_lease_ms: int | None) -> Settings:
+    """A child's settings as the launcher gives them: through its environment, read back."""
+    parent = NONE if plan_lease_ms is None else NONE.updated(zenoh_lease_ms=plan_lease_ms)
+    return load_settings(parent.child_environ({}))
 
 
 def test_crowded_means_more_cars_than_the_per_cpu_bound() -> None:
@@ -53,70 +66,69 @@ def test_crowded_means_too_much_cpu_too() -> None:
 
 
 def test_the_cars_cpu_list_counts_not_the_launchers() -> None:
-    assert usable_cpus({ENV_CPUS: "1"}) == 1  # each car narrows its affinity to it
-    plan = bus_plan(6, 1000.0, "real", lease_named=False, environ={ENV_CPUS: "1"})
+    assert usable_cpus(env(rt_cpus="1")) == 1  # each car narrows its affinity to it
+    plan = bus_plan(6, 1000.0, "real", lease_named=False, settings=env(rt_cpus="1"))
     assert plan.crowded  # six 1 kHz cars on one CPU
 
 
 def test_the_router_runs_above_cars_the_user_raised() -> None:
-    plan = bus_plan(21, 100.0, "real", lease_named=False, environ={ENV_PRIORITY: "50"}, cpus=2)
+    plan = bus_plan(21, 100.0, "real", lease_named=False, settings=env(rt_priority="50"), cpus=2)
     assert plan.router_priority == 51 and router_priority("auto") == AUTO_PRIORITY + 1
     assert router_priority(99) == 99
 
 
 def test_a_virtual_run_gets_the_long_lease_whatever_its_size() -> None:
     for n in (2, 21):
-        plan = bus_plan(n, 1000.0, "virtual", lease_named=False, environ={}, cpus=2)
-        assert plan.lease_ms == CROWDED_LEASE_MS and plan.env == {ENV_LEASE: str(CROWDED_LEASE_MS)}
+        plan = bus_plan(n, 1000.0, "virtual", lease_named=False, settings=NONE, cpus=2)
+        assert plan.lease_ms == CROWDED_LEASE_MS
         assert not plan.crowded and plan.router_priority is None and "virtual" in plan.why
-    named = bus_plan(21, 1000.0, "virtual", lease_named=True, environ={}, cpus=2)
-    assert named.lease_ms is None and named.env == {}
+    named = bus_plan(21, 1000.0, "virtual", lease_named=True, settings=NONE, cpus=2)
+    assert named.lease_ms is None
 
 
 def test_plan_of_chain20_sets_the_lease_in_every_process_and_raises_the_router() -> None:
-    plan = bus_plan(21, 100.0, "real", lease_named=False, environ={}, cpus=2)
+    plan = bus_plan(21, 100.0, "real", lease_named=False, settings=NONE, cpus=2)
     assert plan.crowded and plan.lease_ms == CROWDED_LEASE_MS
-    assert plan.env == {ENV_LEASE: str(CROWDED_LEASE_MS)}
     assert plan.router_settings().lease_ms == CROWDED_LEASE_MS  # the router's side too
     assert plan.router_settings().mode == "router"
     assert plan.router_priority == AUTO_PRIORITY + 1
-    # the children read the same value back through the one environment layer
-    child = BusSettings.from_env(BusSettings(mode="peer"), environ=plan.env)
-    assert child.lease_ms == CROWDED_LEASE_MS
-    assert child.to_json()["transport"]["link"]["tx"]["lease"] == CROWDED_LEASE_MS
+    # the children read the same value back from the environment the launcher builds
+    session = child(plan.lease_ms).bus_settings(BusSettings(mode="peer"))
+    assert session.lease_ms == CROWDED_LEASE_MS
+    assert session.to_json()["transport"]["link"]["tx"]["lease"] == CROWDED_LEASE_MS
 
 
 @pytest.mark.parametrize("n_cars", [2, 6])
 def test_runs_that_are_not_crowded_keep_the_project_settings(n_cars: int) -> None:
-    plan = bus_plan(n_cars, 1000.0, "real", lease_named=False, environ={}, cpus=2)
-    assert not plan.crowded and plan.env == {} and plan.router_priority is None
+    plan = bus_plan(n_cars, 1000.0, "real", lease_named=False, settings=NONE, cpus=2)
+    assert not plan.crowded and plan.lease_ms is None and plan.router_priority is None
     assert plan.router_settings().lease_ms == BusSettings().lease_ms
 
 
 def test_a_lease_the_user_set_wins_and_time_shared_keeps_the_router_time_shared() -> None:
-    named = bus_plan(21, 100.0, "real", lease_named=True, environ={}, cpus=2)
-    assert named.crowded and named.lease_ms is None and named.env == {}
-    env = bus_plan(21, 100.0, "real", lease_named=False, environ={ENV_LEASE: "3000"},
-                   cpus=2)
-    assert env.lease_ms is None and env.env == {}
-    off = bus_plan(21, 100.0, "real", lease_named=False, environ={ENV_PRIORITY: "off"},
+    named = bus_plan(21, 100.0, "real", lease_named=True, settings=NONE, cpus=2)
+    assert named.crowded and named.lease_ms is None
+    user = bus_plan(21, 100.0, "real", lease_named=False, settings=env(zenoh_lease_ms="3000"),
+                    cpus=2)
+    assert user.lease_ms is None
+    off = bus_plan(21, 100.0, "real", lease_named=False, settings=env(rt_priority="off"),
                    cpus=2)
     assert off.router_priority is None and raise_router_threads(None) == "router time-shared"
 
 
 @pytest.mark.parametrize("text", ["abc", "-5", "99", "600001", "1.5"])
 def test_a_bad_lease_in_the_environment_names_the_variable(text: str) -> None:
-    with pytest.raises(ValueError, match=ENV_LEASE):
-        env_layer({ENV_LEASE: text})
+    with pytest.raises(SettingsError, match=ENV_LEASE):
+        load_settings({ENV_LEASE: text})
 
 
 @pytest.mark.integration
 @pytest.mark.timeout(60)
 def test_crowded_lease_outlasts_a_stall_and_a_kill_is_still_seen_at_once(monkeypatch) -> None:
-    plan = bus_plan(21, 100.0, "real", lease_named=False, environ={}, cpus=2)
+    plan = bus_plan(21, 100.0, "real", lease_named=False, settings=NONE, cpus=2)
     stall_s = 2.5 * BusSettings().lease_ms / 1000  # a 1 s lease drops the peer after ~0.9 s
     run_id, car = "itest-crowded", "car3"
-    for name, value in plan.env.items():
+    for name, value in child(plan.lease_ms).to_environ().items():
         monkeypatch.setenv(name, value)  # the peer process's environment, as the launcher's
     peers: list = []
     with EmbeddedRouter(plan.router_settings()) as router, \

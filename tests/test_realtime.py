@@ -27,21 +27,21 @@ from formation.analysis.realtime import (
 from formation.exit_codes import ExitCode
 from formation.process.host_steal import read_steal_s
 from formation.process.rt_loop import (
-    ENV_CPUS,
-    ENV_GC_FREEZE,
     ENV_PRIORITY,
     GcPauses,
     apply_rt_options,
     arrival_stamp,
     auto_fifo,
     freeze_startup,
-    gc_freeze_enabled,
-    pin_enabled,
     tick_offset,
     wake_offsets,
     warm_up,
 )
+from formation.settings import SettingsError, load_settings
 from tests.e2e_util import SCENARIOS, launch, wait_exit
+
+ENV_CPUS, ENV_PIN = "FORMATION_RT_CPUS", "FORMATION_RT_PIN"
+ENV_GC_FREEZE, ENV_WAKE = "FORMATION_RT_GC_FREEZE", "FORMATION_RT_WAKE_ROTATE"
 
 
 def _timing(lateness: np.ndarray, rate_hz: float = 1000.0) -> dict[str, np.ndarray]:
@@ -101,13 +101,16 @@ def test_the_warning_names_the_cars_and_strict_exits_3() -> None:
 
 def test_rt_options_are_validated() -> None:
     # never the default (auto) here: it could make this test process SCHED_FIFO
-    assert apply_rt_options({ENV_PRIORITY: "off"}, 2, 1e3) == [
-        f"time-shared ({ENV_PRIORITY}=off)"]
-    assert apply_rt_options({ENV_PRIORITY: "0"}, 2, 1e3)[0].startswith("time-shared")
+    off = f"time-shared ({ENV_PRIORITY}=off)"
+    assert apply_rt_options(load_settings({ENV_PRIORITY: "off"}), 2, 1e3) == [off]
+    assert apply_rt_options(load_settings({ENV_PRIORITY: " OFF "}), 2, 1e3) == [off]
+    assert apply_rt_options(load_settings({ENV_PRIORITY: "0"}), 2, 1e3) == [off]
+    assert load_settings({ENV_PRIORITY: "99"}).rt_priority == 99
+    assert load_settings({ENV_CPUS: "1, 0,1"}).rt_cpus == (0, 1)
     for env in ({ENV_PRIORITY: "x"}, {ENV_PRIORITY: "-1"}, {ENV_PRIORITY: "100"},
-                {ENV_CPUS: "a,b"}, {ENV_CPUS: "-1"}):
-        with pytest.raises(ValueError, match=next(iter(env))):
-            apply_rt_options(env, 2, 1e3)
+                {ENV_CPUS: "a,b"}, {ENV_CPUS: "-1"}, {ENV_CPUS: ","}):
+        with pytest.raises(SettingsError, match=next(iter(env))):
+            load_settings(env)
 
 
 def test_auto_fifo_only_when_the_cars_fit_the_cpus() -> None:
@@ -119,7 +122,7 @@ def test_auto_fifo_only_when_the_cars_fit_the_cpus() -> None:
     fits, why = auto_fifo(21, 1000.0, cpus=2)
     assert "21 cars" in why and "over" in why
     before = os.sched_getscheduler(0)
-    done = apply_rt_options({}, 21, 1000.0)  # auto, does not fit: nothing changed
+    done = apply_rt_options(load_settings({}), 21, 1000.0)  # auto, does not fit: unchanged
     assert done[0].startswith("time-shared (auto:") and os.sched_getscheduler(0) == before
 
 
@@ -135,12 +138,13 @@ def test_auto_fifo_counts_only_the_cpus_the_process_may_use() -> None:
 _PROBE = """
 import os, sys, threading
 from formation.process.rt_loop import apply_rt_options
+from formation.settings import default_settings
 if sys.argv[1] == "drop" and os.geteuid() == 0:
     os.setgid(65534); os.setuid(65534)  # an unprivileged process: FIFO is refused
 ev = threading.Event()
 bg = threading.Thread(target=ev.wait)
 bg.start()
-print(apply_rt_options({}, 2, 1000.0, background=(bg.native_id,))[0])
+print(apply_rt_options(default_settings(), 2, 1000.0, background=(bg.native_id,))[0])
 print(os.sched_getscheduler(0) == os.SCHED_FIFO)
 print(os.sched_getscheduler(bg.native_id), os.sched_getparam(bg.native_id).sched_priority)
 ev.set()
@@ -169,11 +173,12 @@ def test_default_scheduling_is_fifo_where_permitted_and_falls_back_cleanly(who: 
 _PIN_PROBE = """
 import os, threading
 from formation.process.rt_loop import apply_rt_options
+from formation.settings import load_settings
 ev = threading.Event()
 bg = threading.Thread(target=ev.wait)
 bg.start()
-print(apply_rt_options({"FORMATION_RT_PIN": "1", "FORMATION_RT_PRIORITY": "20"}, 2, 1000.0,
-                       slot=1))
+print(apply_rt_options(load_settings({"FORMATION_RT_PIN": "1", "FORMATION_RT_PRIORITY": "20"}),
+                       2, 1000.0, slot=1))
 print(sorted(os.sched_getaffinity(0)), sorted(os.sched_getaffinity(bg.native_id)))
 print(os.sched_getparam(0).sched_priority, os.sched_getparam(bg.native_id).sched_priority)
 ev.set()
@@ -196,10 +201,17 @@ def test_pinning_puts_the_control_thread_alone_on_its_cpu_above_the_others() -> 
     assert prios == "20 19" and f"control thread on CPU {own}" in applied
 
 
-def test_a_malformed_pin_value_names_the_variable() -> None:
-    with pytest.raises(ValueError, match="FORMATION_RT_PIN"):
-        pin_enabled({"FORMATION_RT_PIN": "yes"})
-    assert not pin_enabled({}) and pin_enabled({"FORMATION_RT_PIN": "1"})
+@pytest.mark.parametrize("name", [ENV_PIN, ENV_GC_FREEZE, ENV_WAKE])
+def test_the_switches_read_one_boolean_grammar_and_a_bad_value_names_the_variable(
+        name: str) -> None:
+    field = name.removeprefix("FORMATION_").lower()
+    for text, value in (("1", True), ("yes", True), ("On", True), ("true", True),
+                        ("0", False), ("no", False), ("OFF", False), ("false", False)):
+        assert getattr(load_settings({name: text}), field) is value, text
+    for bad in ("2", "maybe", "-1"):
+        with pytest.raises(SettingsError, match=name):
+            load_settings({name: bad})
+    assert not load_settings({}).rt_pin
 
 
 def test_arrival_stamp_rule() -> None:
@@ -269,10 +281,8 @@ def test_warm_up_leaves_the_real_car_untouched() -> None:
     sim = load_scenario(SCENARIOS / "paper.toml").to_sim_config()
     for cfg in sim.cars:
         warm_up(cfg, sim, ticks=5)  # leader and follower paths (the follower engages)
-    assert gc_freeze_enabled({}) and not gc_freeze_enabled({ENV_GC_FREEZE: "0"})
-    with pytest.raises(ValueError, match=ENV_GC_FREEZE):
-        gc_freeze_enabled({ENV_GC_FREEZE: "yes"})
-    assert freeze_startup({ENV_GC_FREEZE: "0"}) is False
+    assert load_settings({}).rt_gc_freeze and not load_settings({ENV_GC_FREEZE: "0"}).rt_gc_freeze
+    assert freeze_startup(False) is False
 
 
 def test_gc_pauses_are_recorded_per_generation() -> None:
@@ -296,18 +306,15 @@ def test_the_flushes_fall_between_publish_instants() -> None:
 
 
 def test_rotated_wake_ups_give_every_car_every_rank() -> None:
-    env = {"FORMATION_RT_WAKE_ROTATE": "1"}
-    table = [wake_offsets(env, 6, i) for i in range(6)]
+    table = [wake_offsets(True, 6, i) for i in range(6)]
     for k in range(6):  # at every tick the six cars wake at six distinct offsets
         assert sorted(t[k] for t in table) == pytest.approx([j * 20e-6 for j in range(6)])
     for t in table:  # and every car is last once in six ticks, never more than 100 us late
         assert max(t) == pytest.approx(100e-6) and sorted(t) == sorted(table[0])
-    assert max(wake_offsets(env, 21, 0)) == pytest.approx(100e-6)  # spread capped
-    assert wake_offsets({}, 6, 0) == wake_offsets(env, 6, 0)  # the default
-    assert wake_offsets({"FORMATION_RT_WAKE_ROTATE": "0"}, 6, 0) == (0.0,)
-    assert wake_offsets(env, 1, 0) == (0.0,)
-    with pytest.raises(ValueError, match="FORMATION_RT_WAKE_ROTATE"):
-        wake_offsets({"FORMATION_RT_WAKE_ROTATE": "on"}, 6, 0)
+    assert max(wake_offsets(True, 21, 0)) == pytest.approx(100e-6)  # spread capped
+    assert load_settings({}).rt_wake_rotate is True  # the default
+    assert wake_offsets(False, 6, 0) == (0.0,)
+    assert wake_offsets(True, 1, 0) == (0.0,)
 
 
 def test_the_cars_flush_at_different_ticks() -> None:

@@ -20,6 +20,7 @@ from bus.liveliness import BusLink
 from bus.session import StopFlag
 from formation.process.restart import RestartArgs, StateFile, read_state, run_restarted
 from formation.scenario.document import parse_scenario
+from formation.settings import load_settings
 from tests.e2e_util import ROOT
 
 PAPER = (ROOT / "scenarios" / "paper.toml").read_text(encoding="utf-8")
@@ -105,7 +106,8 @@ def _host(tmp_path, t_epoch_ago_s: float, duration_s: float):
     epoch = time.time() - t_epoch_ago_s
     tables = SimpleNamespace(cars=[], timing=[])
     proc = SimpleNamespace(
-        sim=sim, car=Car(cfg, None, np.random.default_rng(0)), car_id="F1", preroll_s=1.0,
+        sim=sim, settings=load_settings({"FORMATION_RT_PRIORITY": "off"}),
+        car=Car(cfg, None, np.random.default_rng(0)), car_id="F1", preroll_s=1.0,
         chunk_s=0.1, report_s=0.5, stop=StopFlag(), tables=tables, state="waiting",
         t_last=math.nan, stale_ticks=0, clock_offset_s=0.0,
         clock_drift_ppm=0.0, car_index=1, flush_phase=0.5, scheduling="",
@@ -116,12 +118,11 @@ def _host(tmp_path, t_epoch_ago_s: float, duration_s: float):
     return proc, epoch
 
 
-def test_restarted_loop_starts_at_its_t0_not_through_the_freeze_skip(tmp_path, monkeypatch):
+def test_restarted_loop_starts_at_its_t0_not_through_the_freeze_skip(tmp_path):
     # A restart at t = 0.3 s (before FROZEN_S = 0.5 s) used to start the loop at tick 0 and
     # fail ("t_s precedes the plant time"); later ones went through the freeze-skip path
     # (the timing table's skipped ~ t0 f). Now the loop starts at the next tick after the
     # clock's reading.
-    monkeypatch.setenv("FORMATION_RT_PRIORITY", "off")
     from bus.clock import RunClock
 
     proc, epoch = _host(tmp_path, 0.3, 0.8)

@@ -1,13 +1,17 @@
 """The runtime settings (formation/settings.py): one typed owner of every FORMATION_* variable.
 
-What is checked: docs/settings.md is the generator's output; values parse in one grammar (blank
-is unset); a bad value names the variable and what it takes; a FORMATION_* variable that is no
+What is checked: docs/settings.md is the generator's output; every FORMATION_* name the product's
+code mentions is a setting (or one docker compose reads); values parse in one grammar (blank is
+unset); a bad value names the variable and what it takes; a FORMATION_* variable that is no
 setting is refused; what a launcher passes to its children through their environment is read back
-unchanged; ``formation settings`` says where each value comes from.
+unchanged; a bad value stops a command with exit code 2, without a traceback.
 """
 
 from __future__ import annotations
 
+import re
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -16,8 +20,11 @@ from hypothesis import strategies as st
 
 from formation.cli.app import main
 from formation.cli.settings import settings_markdown
+from formation.launch.launcher import Launcher
+from formation.scenario.document import load_scenario
 from formation.settings import (
     COMPOSE_VARIABLES,
+    INSTEAD,
     Settings,
     SettingsError,
     env_name,
@@ -25,7 +32,10 @@ from formation.settings import (
 )
 
 ROOT = Path(__file__).resolve().parents[1]
+PAPER = ROOT / "scenarios" / "paper.toml"
 SETTINGS_DOC = ROOT / "docs" / "settings.md"
+PRODUCT = [p for pkg in ("formation", "bus", "agents", "linklog")
+           for p in sorted((ROOT / pkg).rglob("*.py"))]
 VARIABLES = {env_name(f) for f in Settings.model_fields}
 
 
@@ -34,6 +44,15 @@ def test_the_reference_is_generated_from_the_model() -> None:
         "docs/settings.md is stale: run `formation settings --markdown > docs/settings.md`")
     for name in VARIABLES | set(COMPOSE_VARIABLES):
         assert f"`{name}`" in SETTINGS_DOC.read_text(encoding="utf-8"), name
+
+
+def test_every_variable_the_code_names_is_a_setting() -> None:
+    pattern = re.compile(r"(FORMATION_[A-Z0-9_]*[A-Z0-9])(_?\*)?")  # FORMATION_ZENOH_*: a group
+    named = {m[0] for p in PRODUCT for m in pattern.findall(p.read_text(encoding="utf-8"))
+             if not m[1]}
+    assert "FORMATION_RT_PIN" in named, "the scan misses what it looks for"
+    unknown = named - VARIABLES - set(COMPOSE_VARIABLES) - set(INSTEAD)
+    assert not unknown, f"mentioned in the code but no setting: {sorted(unknown)}"
 
 
 def test_values_parse_in_one_grammar_and_blank_is_unset() -> None:
@@ -111,6 +130,46 @@ def test_what_a_child_is_given_is_read_back_unchanged(environ: dict[str, str]) -
     lease = parent.updated(zenoh_lease_ms=10_000)
     assert load_settings(lease.child_environ({})).zenoh_lease_ms == 10_000
     assert lease.model_fields_set == parent.model_fields_set | {"zenoh_lease_ms"}
+
+
+def test_the_launcher_gives_its_children_the_run_bus_and_keeps_the_users_settings(
+        tmp_path: Path) -> None:
+    user = load_settings({"FORMATION_RT_PRIORITY": "off", "FORMATION_ZENOH_LEASE_MS": "2000"})
+    launcher = Launcher(load_scenario(PAPER), PAPER, tmp_path / "run", user, clock_mode="virtual")
+    launcher.child_changes["pki"] = tmp_path / "pki"
+    env = launcher.child_settings(["tcp/127.0.0.1:7001"], "peer").child_environ({"HOME": "/h"})
+    assert env == {
+        "HOME": "/h", "FORMATION_RT_PRIORITY": "off", "FORMATION_ZENOH_LEASE_MS": "2000",
+        "FORMATION_ZENOH_CONNECT": "tcp/127.0.0.1:7001",
+        "FORMATION_ZENOH_MODE": "client",  # a virtual-clock run: clients of the router
+        "FORMATION_PKI": str(tmp_path / "pki"),
+    }
+
+
+def test_a_command_with_a_bad_variable_exits_2_and_starts_nothing(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+        capsys: pytest.CaptureFixture[str]) -> None:
+    monkeypatch.setenv("FORMATION_RT_PIN", "maybe")
+    for argv in (["car", "--scenario", str(PAPER), "--car", "L"],
+                 ["record", "--scenario", str(PAPER), "--run-id", "r", "--out",
+                  str(tmp_path / "rec")],
+                 ["run", str(PAPER), "--out", str(tmp_path / "run")],
+                 ["router", "--listen", "tcp/127.0.0.1:0"], ["settings"]):
+        assert main(argv) == 2, argv
+        out = capsys.readouterr()
+        assert f"formation {argv[0]}: FORMATION_RT_PIN='maybe'" in out.err and not out.out
+    assert not (tmp_path / "rec").exists() and not (tmp_path / "run").exists()
+    assert main(["settings", "--markdown"]) == 0  # the reference needs no valid environment
+    assert capsys.readouterr().out == settings_markdown()
+
+
+def test_the_process_exit_is_clean(tmp_path: Path) -> None:
+    env = {"PATH": "/usr/bin:/bin", "FORMATION_ZENOH_LEASE_MS": "10"}
+    res = subprocess.run([sys.executable, "-m", "formation", "run", str(PAPER), "--out",
+                          str(tmp_path / "run")], capture_output=True, text=True, env=env,
+                         cwd=ROOT, timeout=120)
+    assert res.returncode == 2
+    assert "FORMATION_ZENOH_LEASE_MS='10'" in res.stderr and "Traceback" not in res.stderr
 
 
 def test_the_current_values_say_where_they_come_from(

@@ -23,16 +23,17 @@ import pytest
 from agents.schedule import Schedule
 from formation.launch.inprocess import run_inprocess
 from formation.process.virtual_clock import (
-    ENV_WAIT,
+    HORIZON_WAIT_S,
     decode_horizon,
     encode_horizon,
-    horizon_wait_s,
     next_publish_lower_bound,
 )
 from formation.rundir.directory import ERROR_COLUMNS, read_table, table_exists
+from formation.settings import SettingsError, load_settings
 from tests.e2e_util import SCENARIOS, alive_children, launch, stop_all, wait_exit, wait_for
 
 REL_TOL = 1e-9
+ENV_WAIT = "FORMATION_VIRTUAL_WAIT_S"
 ERROR_FIGURES = (
     "rms_error_m", "max_error_m", "rms_error_last10s_m", "global_rms_error_m",
     "global_max_error_m",
@@ -84,11 +85,12 @@ def test_horizon_is_a_lower_bound_of_the_harness_publish_tick() -> None:
 
 
 def test_wait_override_is_validated() -> None:
-    assert horizon_wait_s({}) == 30.0
-    assert horizon_wait_s({ENV_WAIT: "2.5"}) == 2.5
-    for bad in ("x", "0", "-1", "nan"):
-        with pytest.raises(ValueError, match=ENV_WAIT):
-            horizon_wait_s({ENV_WAIT: bad})
+    assert load_settings({}).virtual_wait_s == HORIZON_WAIT_S == 30.0
+    assert load_settings({ENV_WAIT: "2.5"}).virtual_wait_s == 2.5
+    assert load_settings({ENV_WAIT: ""}).virtual_wait_s == HORIZON_WAIT_S  # empty: unset
+    for bad in ("x", "0", "-1", "nan", "inf"):
+        with pytest.raises(SettingsError, match=ENV_WAIT):
+            load_settings({ENV_WAIT: bad})
 
 
 # --------------------------------------------------------------------------- system
@@ -196,12 +198,8 @@ def test_virtual_run_stops_when_a_car_dies(tmp_path: Path) -> None:
 
 @pytest.mark.integration
 def test_virtual_run_stops_when_a_car_hangs(tmp_path: Path) -> None:
-    os.environ[ENV_WAIT] = "2"  # inherited by the launcher and its cars
-    try:
-        run = launch(SCENARIOS / "paper.toml", tmp_path / "run", "--clock", "virtual",
-                     "--duration", "3000")
-    finally:
-        del os.environ[ENV_WAIT]
+    run = launch(SCENARIOS / "paper.toml", tmp_path / "run", "--clock", "virtual",
+                 "--duration", "3000", env={ENV_WAIT: "2"})  # the launcher's, so its cars'
     try:
         pids = wait_for(lambda: (p := run.pids()) and "car-F1" in p and p, 60, "processes")
         wait_for(lambda: table_exists(tmp_path / "run" / "cars" / "F1.parquet"), 60,

@@ -5,7 +5,7 @@ Subcommands::
     formation run [SCENARIO] [--out DIR] [--inprocess] [--duration S] [--quiet]
                   [--clock real|virtual] [--strict-realtime]
     formation car --scenario FILE --car ID [--run-id ID] [--connect EP ...] [--epoch-wait-s S]
-    formation record --scenario FILE --run-id ID --out DIR [--connect EP ...]
+    formation record --scenario FILE --run-id ID --out DIR [--connect EP ...] [--live PORT]
     formation plot RUN
     formation export RUN --csv|--parquet [--out DIR]
     formation echo [--run ID|RUN_DIR] [--json] KEYEXPR                (formation/process/echo.py)
@@ -133,6 +133,12 @@ def _run_process_args(p: argparse.ArgumentParser) -> None:
     _clock_arg(p)
 
 
+def _live_arg(p: argparse.ArgumentParser, help_: str, const: int | None) -> None:
+    """``--live [PORT]`` (``const``: the port when none is given; None: PORT required)."""
+    p.add_argument("--live", metavar="PORT", nargs=None if const is None else "?", type=int,
+                   const=const, default=None, help=help_)
+
+
 def _clock_arg(p: argparse.ArgumentParser) -> None:
     p.add_argument("--clock", choices=("real", "virtual"), default=None,
                    help="run clock: real time, or virtual (simulated time, deterministic, "
@@ -186,9 +192,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="scenario file (default: the shipped scenarios/paper.toml)")
     p.add_argument("--out", metavar="DIR", default=None,
                    help="run directory (default: runs/<scenario>-<YYYYmmdd-HHMMSS>)")
-    p.add_argument("--live", metavar="PORT", nargs="?", type=int, const=8765, default=None,
-                   help="serve the run live to Foxglove on ws://127.0.0.1:PORT (default 8765; "
-                        "0: any free port, written to RUN/log/live.json)")
+    _live_arg(p, "serve the run live to Foxglove on ws://127.0.0.1:PORT (default 8765; 0: any "
+                 "free port, written to RUN/log/live.json)", const=8765)
     p.add_argument("--inprocess", action="store_true",
                    help="simulate every car in this process (the harness; simulated time)")
     p.add_argument("--duration", metavar="S", type=float, default=None,
@@ -215,10 +220,13 @@ def build_parser() -> argparse.ArgumentParser:
                    "(formation/process/restart.py)")
     p.add_argument("--epoch", metavar="UNIX_S", type=float, default=None,
                    help="the run's epoch, for a restart (no start message is waited for)")
-    _process_parser(sub, common, "record", "Record every car's telemetry of a run into a run "
-                    "directory.", ("--out", "DIR", "run directory to write"), run_id_required=True,
-                    wait=("--alive-timeout-s", "every car to be alive and waiting",
-                          "formation.process.recorder.ALIVE_TIMEOUT_S"))
+    p = _process_parser(sub, common, "record", "Record every car's telemetry of a run into a "
+                        "run directory.", ("--out", "DIR", "run directory to write"),
+                        run_id_required=True,
+                        wait=("--alive-timeout-s", "every car to be alive and waiting",
+                              "formation.process.recorder.ALIVE_TIMEOUT_S"))
+    _live_arg(p, "serve the run live to Foxglove on ws://127.0.0.1:PORT (0: any free port, "
+                 "written to RUN/log/live.json)", const=None)
 
     p = sub.add_parser("plot", parents=[common], help="draw the figures of a run directory",
                        description="Write figures/*.png of a run directory.")

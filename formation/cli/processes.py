@@ -1,20 +1,20 @@
 """The processes of a distributed run, each its own ``formation`` command: ``car``,
-``record`` and ``router``."""
+``record`` and ``router``. Each reads its settings once, when it starts (`with_settings`)."""
 
 from __future__ import annotations
 
 import argparse
 import logging
-import os
 import sys
 from pathlib import Path
 
 from bus.config import BusSettings
 from bus.keys import RunKeys
 from bus.session import StopFlag, install_signal_handlers, open_session
+from formation.cli.settings import with_settings
 from formation.exit_codes import ExitCode
 from formation.process.car import EPOCH_WAIT_S, CarProcess
-from formation.process.member import ENV_RUN_ID, bus_settings_for, duration_override
+from formation.process.member import bus_settings_for, duration_override
 from formation.process.recorder import ALIVE_TIMEOUT_S, Recorder
 from formation.process.restart import RestartArgs
 from formation.process.router import serve
@@ -22,9 +22,13 @@ from formation.scenario.document import ScenarioError, load_scenario
 from formation.secure.acl_log import DenialCounter
 from formation.secure.pki import RECORDER as RECORDER_IDENTITY
 from formation.secure.profile import pki_dir_from, secure_router_settings
+from formation.settings import Settings
+
+DEFAULT_RUN_ID = "default"  # ``formation car`` without --run-id
 
 
-def cli_car(args: argparse.Namespace) -> int:
+@with_settings
+def cli_car(args: argparse.Namespace, settings: Settings) -> int:
     """``formation car``: run one car process. Exit 0 on a normal end or a requested stop."""
     try:
         scenario = load_scenario(args.scenario)
@@ -35,10 +39,10 @@ def cli_car(args: argparse.Namespace) -> int:
     if car_id not in scenario.car_ids:
         print(f"{args.scenario}: no car {car_id!r}; cars: {', '.join(scenario.car_ids)}")
         return ExitCode.INVALID
-    run_id = getattr(args, "run_id", None) or os.environ.get(ENV_RUN_ID) or "default"
+    run_id = getattr(args, "run_id", None) or DEFAULT_RUN_ID
     try:
-        settings = bus_settings_for(scenario, getattr(args, "connect", None), car_id, args)
-        duration = duration_override(getattr(args, "duration", None))
+        bus = bus_settings_for(scenario, settings, car_id, args)
+        duration = duration_override(getattr(args, "duration", None), settings)
         restart = RestartArgs.of(args)
         RunKeys(run_id)
     except ValueError as exc:
@@ -46,7 +50,7 @@ def cli_car(args: argparse.Namespace) -> int:
         return ExitCode.INVALID
     stop = StopFlag()
     install_signal_handlers(stop)
-    with open_session(settings) as session:
+    with open_session(bus) as session:
         proc = CarProcess(
             scenario, car_id, run_id, session, stop,
             supervised=bool(getattr(args, "supervised", False)),
@@ -54,7 +58,7 @@ def cli_car(args: argparse.Namespace) -> int:
             epoch_wait_s=(EPOCH_WAIT_S if getattr(args, "epoch_wait_s", None) is None
                           else float(args.epoch_wait_s)),
             clock_mode=getattr(args, "clock", None) or scenario.scenario.clock,
-            restart=restart, lease_s=settings.lease_ms / 1000.0,
+            restart=restart, lease_s=bus.lease_ms / 1000.0, settings=settings,
         )
         try:
             return proc.run()
@@ -65,32 +69,34 @@ def cli_car(args: argparse.Namespace) -> int:
             return ExitCode.FAILED
 
 
-def cli_record(args: argparse.Namespace) -> int:
+@with_settings
+def cli_record(args: argparse.Namespace, settings: Settings) -> int:
     """``formation record``: conduct and record one run; exit 0 when every car finished."""
     try:
         scenario = load_scenario(args.scenario)
     except ScenarioError as exc:
         print(exc)
         return 2
-    run_id = getattr(args, "run_id", None) or os.environ.get(ENV_RUN_ID) or "default"
+    run_id = args.run_id
+    live_port = getattr(args, "live", None)
     try:
-        settings: BusSettings = bus_settings_for(scenario, getattr(args, "connect", None),
-                                                 RECORDER_IDENTITY, args)
-        duration = duration_override(getattr(args, "duration", None))
+        bus: BusSettings = bus_settings_for(scenario, settings, RECORDER_IDENTITY, args)
+        duration = duration_override(getattr(args, "duration", None), settings)
         RunKeys(run_id)
+        check_live_port(live_port)
     except ValueError as exc:
         print(f"formation record: {exc}")
         return 2
     out = Path(args.out)
     stop = StopFlag()
     install_signal_handlers(stop)
-    with open_session(settings) as session:
+    with open_session(bus) as session:
         rec = Recorder(
             scenario, run_id, out, session, stop,
             supervised=bool(getattr(args, "supervised", False)), duration_s=duration,
             alive_timeout_s=float(getattr(args, "alive_timeout_s", None) or ALIVE_TIMEOUT_S),
             clock_mode=getattr(args, "clock", None) or scenario.scenario.clock,
-            lease_s=settings.lease_ms / 1000.0,
+            lease_s=bus.lease_ms / 1000.0, settings=settings, live_port=live_port,
         )
         if not (out / "scenario.toml").exists() and scenario.source is not None:
             rec.rundir.write_scenario(source=scenario.source)
@@ -105,7 +111,14 @@ def cli_record(args: argparse.Namespace) -> int:
             return 3
 
 
-def cli_router(args: argparse.Namespace) -> int:
+def check_live_port(port: int | None) -> None:
+    """``--live PORT``: None (no live view) or 0..65535; ValueError naming the flag."""
+    if port is not None and not 0 <= int(port) <= 65535:
+        raise ValueError(f"--live: the port must be in 0..65535, got {port}")
+
+
+@with_settings
+def cli_router(args: argparse.Namespace, settings: Settings) -> int:
     """Entry of ``formation router --listen EP [--listen EP ...]``.
 
     Parameters
@@ -124,28 +137,24 @@ def cli_router(args: argparse.Namespace) -> int:
     if isinstance(listen, str):
         listen = [listen]
     listen = list(listen or [])
-    settings = None
-    pki = getattr(args, "pki", None)
-
-    pki = pki_dir_from(pki)
+    bus = None
+    pki = pki_dir_from(getattr(args, "pki", None), settings)
     if pki:
-
         if not getattr(args, "scenario", None):
             print("formation router: --pki needs --scenario FILE (the access control follows "
                   "its cars)", file=sys.stderr)
             return 2
         try:
-            settings = secure_router_settings(listen, pki, load_scenario(args.scenario))
+            bus = secure_router_settings(listen, pki, load_scenario(args.scenario))
         except (ScenarioError, ValueError) as exc:
             print(f"formation router: {exc}", file=sys.stderr)
             return 2
     stop = install_signal_handlers()
     denials = None
-    if settings is not None and getattr(args, "log_denials", True):
-
+    if bus is not None and getattr(args, "log_denials", True):
         denials = DenialCounter().start()
     try:
-        serve(listen, stop, settings=settings)
+        serve(listen, stop, settings=bus)
     except ValueError as exc:
         print(f"formation router: {exc}", file=sys.stderr)
         return 2

@@ -3,22 +3,23 @@
 from __future__ import annotations
 
 import argparse
-import os
 import sys
 from pathlib import Path
 from typing import Any
 
 from formation.analysis.recoveries import check_recovery
 from formation.analysis.summary import summary_table
+from formation.cli.settings import with_settings
 from formation.exit_codes import ExitCode
 from formation.launch.inprocess import run_inprocess
 from formation.launch.launcher import Launcher
 from formation.rundir.directory import default_run_path, read_json
-from formation.rundir.recording import ENV_LIVE_PORT
 from formation.scenario.document import ScenarioError, load_scenario, packaged_scenario
+from formation.settings import Settings
 
 
-def cli_run(args: argparse.Namespace) -> int:
+@with_settings
+def cli_run(args: argparse.Namespace, settings: Settings) -> int:
     """``formation run [SCENARIO]``: the product's main job."""
     path = Path(args.scenario) if args.scenario else packaged_scenario("paper")
     try:
@@ -27,8 +28,11 @@ def cli_run(args: argparse.Namespace) -> int:
         print(exc, file=sys.stderr)
         return ExitCode.INVALID
     out = Path(args.out) if args.out else default_run_path(scenario.name)
-    if (rc := live_option(args)) is not None:
-        return rc
+    try:
+        live_port = live_option(args)
+    except ValueError as exc:
+        print(f"formation run: {exc}", file=sys.stderr)
+        return ExitCode.INVALID
     if args.inprocess:
         run_dir = run_inprocess(scenario, out, duration_s=args.duration)
         metrics = read_json(Path(run_dir) / "metrics.json")
@@ -37,9 +41,9 @@ def cli_run(args: argparse.Namespace) -> int:
         return check_recovery(metrics, lambda text: print(f"formation run: {text}",
                                                           file=sys.stderr))
     launcher = Launcher(
-        scenario, path, out, args.duration, bool(args.quiet),
+        scenario, path, out, settings, args.duration, bool(args.quiet),
         clock_mode=getattr(args, "clock", None),
-        strict_realtime=bool(getattr(args, "strict_realtime", False)),
+        strict_realtime=bool(getattr(args, "strict_realtime", False)), live_port=live_port,
     )
     if getattr(args, "secure", False):
         launcher.secure_pki = Path(args.pki) if args.pki else out / "pki"
@@ -53,19 +57,16 @@ def cli_run(args: argparse.Namespace) -> int:
 
 
 def live_option(args: Any) -> int | None:
-    """``formation run --live [PORT]``: set the recorder's live port; an exit code if invalid."""
+    """``formation run --live [PORT]``: the port the recorder serves the run on (None: no live
+    view), said on stdout unless ``--quiet``; ValueError naming the flag when it cannot be."""
     port = getattr(args, "live", None)
     if port is None:
         return None
     if getattr(args, "inprocess", False):
-        print("formation run: --live needs a distributed run (real or virtual clock), "
-              "not --inprocess", file=sys.stderr)
-        return ExitCode.INVALID
+        raise ValueError("--live needs a distributed run (real or virtual clock), not --inprocess")
     if not 0 <= int(port) <= 65535:
-        print(f"formation run: --live port must be in 0..65535, got {port}", file=sys.stderr)
-        return ExitCode.INVALID
-    os.environ[ENV_LIVE_PORT] = str(int(port))
+        raise ValueError(f"--live port must be in 0..65535, got {port}")
     if not getattr(args, "quiet", False):
         where = f"ws://127.0.0.1:{port}" if port else "a free port (see RUN/log/live.json)"
         print(f"live view on {where}: in Foxglove, Open connection -> Foxglove WebSocket")
-    return None
+    return int(port)

@@ -16,11 +16,13 @@ from bus.config import BusSettings
 from bus.session import open_session, undeclare_quietly
 from formation.analysis.plots import plot_run
 from formation.analysis.string_stability import analysis_dict, plot_magnitude
+from formation.cli.settings import with_settings
 from formation.deploy.compose import compose_for
 from formation.process.echo import decode_sample, plain_value, recv_within, resolve_target
 from formation.rundir.export import export_csv, export_parquet
 from formation.scenario.document import ScenarioError, load_scenario
 from formation.secure import pki as pkimod
+from formation.settings import Settings
 
 
 def cli_plot(args: Any) -> int:
@@ -111,11 +113,12 @@ def cli_pki(args: argparse.Namespace) -> int:
     return 0
 
 
-def cli_echo(args: argparse.Namespace) -> int:
+@with_settings
+def cli_echo(args: argparse.Namespace, env: Settings) -> int:
     """``formation echo``: exit 0 on Ctrl-C or after ``--count`` samples, 2 on bad input."""
     try:
         key, connect = resolve_target(args)
-        settings = BusSettings.from_env()
+        settings = env.bus_settings()
         if connect:
             settings = settings.with_connect(connect).model_copy(update={"mode": "client"})
             settings = BusSettings.model_validate(settings.model_dump())

@@ -9,8 +9,8 @@ Layout (one compose project per scenario):
 - ``car-<id>`` (the id in lowercase), one per car: the project image built from
   ``./Dockerfile`` (entrypoint ``formation``), running
   ``formation car --scenario /app/scenarios/<file> --car <id> --run-id RID`` as a Zenoh client
-  of ``tcp/router:7447``. The follow wiring comes from the scenario file; it is repeated in
-  labels (``formation.follows``) and in ``FORMATION_FOLLOWS`` for the reader only.
+  of ``tcp/router:7447``. The follow wiring comes from the scenario file; it is repeated in the
+  labels (``formation.follows``) for the reader only.
 - ``recorder``: ``formation record ... --out /app/runs/<name>-compose`` with ``./runs`` mounted on
   ``/app/runs``, so the run directory lands in the checkout's ``runs/``.
 
@@ -39,6 +39,7 @@ from pathlib import Path
 from typing import Any, Protocol
 
 from formation.scenario.document import load_scenario
+from formation.settings import COMPOSE_VARIABLES, env_name
 from formation.version import VERSION
 
 ROUTER_IMAGE_REPO = "eclipse/zenoh"
@@ -56,6 +57,7 @@ HOST_RUNS = "./runs"
 ENTRYPOINT = "formation"
 RUN_ID = "${RUN_ID:-compose}"
 """Compose interpolates it: ``RUN_ID=r1 docker compose up`` names the run ``r1``."""
+UID_VARIABLE, GID_VARIABLE = COMPOSE_VARIABLES  # the recorder's user, interpolated on the host
 LEASE_MS = 1000
 KEEP_ALIVE = 4
 """The router's lease when the scenario has no [bus] section (the cars' default, bus.config)."""
@@ -126,9 +128,9 @@ def _project_name(scenario_name: str) -> str:
 def _bus_environment(secure: bool = False) -> dict[str, str]:
     # An empty LISTEN: a client has no listener, whatever the scenario's [bus] says.
     return {
-        "FORMATION_ZENOH_MODE": "client",
-        "FORMATION_ZENOH_CONNECT": SECURE_ENDPOINT if secure else ROUTER_ENDPOINT,
-        "FORMATION_ZENOH_LISTEN": "",
+        env_name("zenoh_mode"): "client",
+        env_name("zenoh_connect"): SECURE_ENDPOINT if secure else ROUTER_ENDPOINT,
+        env_name("zenoh_listen"): "",
     }
 
 
@@ -212,7 +214,6 @@ def compose_model(scenario: _ScenarioLike, scenario_file: str,
         env = _bus_environment(secure)
         labels = {"formation.car": car_id, "formation.role": str(car.role)}
         if follows is not None:
-            env["FORMATION_FOLLOWS"] = follows
             labels["formation.follows"] = follows
         service = _formation_service(
             ["car", "--scenario", container_scenario, "--car", car_id, "--run-id", RUN_ID], env
@@ -232,7 +233,7 @@ def compose_model(scenario: _ScenarioLike, scenario_file: str,
         ],
         _bus_environment(secure),
     )
-    recorder["user"] = "${FORMATION_UID:-1000}:${FORMATION_GID:-1000}"
+    recorder["user"] = f"${{{UID_VARIABLE}:-1000}}:${{{GID_VARIABLE}:-1000}}"
     recorder["volumes"] = [f"{HOST_RUNS}:{CONTAINER_RUNS}"]
     if secure:
         _secure(recorder, RECORDER)
@@ -263,7 +264,7 @@ def _header(scenario_path: str, scenario: _ScenarioLike) -> list[str]:
         "#",
         "# Run (Docker Compose v2.20 or later; from the checkout's top directory):",
         "#   mkdir -p runs",
-        "#   export RUN_ID=demo FORMATION_UID=$(id -u) FORMATION_GID=$(id -g)",
+        f"#   export RUN_ID=demo {UID_VARIABLE}=$(id -u) {GID_VARIABLE}=$(id -g)",
         "#   docker compose build",
         f"#   docker compose up --detach {ROUTER_SERVICE}   # first: a client car that finds no",
         "#                                       # router at start exits with an error",

@@ -50,37 +50,32 @@ from __future__ import annotations
 import logging
 import os
 import threading
-from collections.abc import Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
-from bus.config import ENV_LEASE, BusSettings
+from bus.config import BusSettings
 from bus.session import router_settings
-from formation.process.rt_loop import (
-    AUTO_PRIORITY,
-    auto_fifo,
-    requested_priority,
-    rt_cpu_ids,
-)
+from formation.process.rt_loop import AUTO_PRIORITY, auto_fifo
+from formation.settings import Settings
 
 log = logging.getLogger("formation.launch.launcher")
 
 CROWDED_LEASE_MS = 10_000  # transport lease of every process of a crowded or virtual run, ms
 
 
-def usable_cpus(environ: Mapping[str, str] | None = None) -> int:
+def usable_cpus(settings: Settings) -> int:
     """The CPUs the cars may run on, at least 1: ``FORMATION_RT_CPUS`` where it is set (each
     car narrows its affinity to it, `formation.process.rt_loop.apply_rt_options`), else this
     process's affinity (cpusets), which the cars inherit."""
-    ids = rt_cpu_ids(os.environ if environ is None else environ)
+    ids = settings.rt_cpus
     return len(ids) if ids is not None else (len(os.sched_getaffinity(0)) or 1)
 
 
-def is_crowded(n_cars: int, rate_hz: float, cpus: int | None = None) -> bool:
-    """The cars do not fit the CPUs: exactly when `formation.process.rt_loop.auto_fifo` keeps them
-    time-shared (more than ``AUTO_CARS_PER_CPU`` per CPU, or more CPU than ``AUTO_CPU_SHARE``
-    of them at ``rate_hz``), so that a run of too many cars and one of too fast cars get the
-    same protection."""
-    return not auto_fifo(n_cars, rate_hz, cpus or usable_cpus())[0]
+def is_crowded(n_cars: int, rate_hz: float, cpus: int) -> bool:
+    """The cars do not fit `cpus` CPUs: exactly when `formation.process.rt_loop.auto_fifo` keeps
+    them time-shared (more than ``AUTO_CARS_PER_CPU`` per CPU, or more CPU than
+    ``AUTO_CPU_SHARE`` of them at ``rate_hz``), so that a run of too many cars and one of too fast
+    cars get the same protection."""
+    return not auto_fifo(n_cars, rate_hz, cpus)[0]
 
 
 @dataclass(frozen=True)
@@ -93,14 +88,12 @@ class BusPlan:
     lease_ms : the lease set in every process; None: each process's own settings.
     router_priority : SCHED_FIFO priority asked for the router's threads; None: time-shared.
     why : one line for the launcher's output.
-    env : what the children's environment gets (``FORMATION_ZENOH_LEASE_MS``).
     """
 
     crowded: bool
     lease_ms: int | None = None
     router_priority: int | None = None
     why: str = ""
-    env: dict[str, str] = field(default_factory=dict)
 
     def router_settings(self) -> BusSettings:
         """The embedded router's settings (its lease is the cars' lease)."""
@@ -108,29 +101,30 @@ class BusPlan:
             lease_ms=self.lease_ms)
 
 
-def bus_plan(n_cars: int, rate_hz: float, clock: str, lease_named: bool,
-             environ: Mapping[str, str] | None = None, cpus: int | None = None) -> BusPlan:
+def bus_plan(n_cars: int, rate_hz: float, clock: str, lease_named: bool, settings: Settings,
+             cpus: int | None = None) -> BusPlan:
     """The plan of a run of ``n_cars`` cars at ``rate_hz`` on the embedded router (module
     docstring).
 
-    ``clock``: "real" or "virtual"; ``lease_named``: the scenario's ``[bus]`` names lease_ms.
+    ``clock``: "real" or "virtual"; ``lease_named``: the scenario's ``[bus]`` names lease_ms;
+    ``settings``: the launcher's (the lease, priority and CPUs its user set); ``cpus``: the CPUs
+    the cars may use (default `usable_cpus`). The launcher gives `BusPlan.lease_ms`, when set, to
+    every child as its ``FORMATION_ZENOH_LEASE_MS``.
     """
-    env = os.environ if environ is None else environ
-    lease = None if lease_named or env.get(ENV_LEASE, "").strip() else CROWDED_LEASE_MS
+    named = lease_named or settings.zenoh_lease_ms is not None
+    lease = None if named else CROWDED_LEASE_MS
     lease_text = "as configured" if lease is None else f"{lease / 1000:g} s"
-    lease_env = {} if lease is None else {ENV_LEASE: str(lease)}
     if clock == "virtual":  # 3. every virtual run saturates the CPUs
-        return BusPlan(crowded=False, lease_ms=lease, why=f"virtual clock: lease {lease_text}",
-                       env=lease_env)
-    cpus = cpus or usable_cpus(env)
+        return BusPlan(crowded=False, lease_ms=lease, why=f"virtual clock: lease {lease_text}")
+    cpus = cpus or usable_cpus(settings)
     if clock != "real" or not is_crowded(n_cars, rate_hz, cpus):
         return BusPlan(crowded=False)
-    asked = requested_priority(env)
+    asked = settings.rt_priority
     prio = None if asked == "off" else router_priority(asked)
     why = (f"{n_cars} cars at {rate_hz:g} Hz do not fit {cpus} CPUs "
            f"({auto_fifo(n_cars, rate_hz, cpus)[1]}): lease {lease_text}, router "
            f"{f'SCHED_FIFO {prio} where permitted' if prio else 'time-shared'}")
-    return BusPlan(crowded=True, lease_ms=lease, router_priority=prio, why=why, env=lease_env)
+    return BusPlan(crowded=True, lease_ms=lease, router_priority=prio, why=why)
 
 
 def router_priority(cars: int | str) -> int:

@@ -6,8 +6,12 @@ It hosts the Zenoh router of the run in its own process (`bus.session.EmbeddedRo
 ephemeral port) unless the scenario or ``FORMATION_ZENOH_CONNECT`` names external routers, starts
 the recorder and one ``formation car`` process per car (each in its own session and process group,
 output in ``<run>/log/``), declares its own liveliness token, shows progress, and at the end
-prints a summary table from ``metrics.json``. ``<run>/log/processes.json`` names the PID of the
-launcher and of every child, for whoever needs to check that nothing keeps running.
+prints a summary table from ``metrics.json``. What a child is told comes as flags (scenario, run
+id, clock, duration, the recorder's live port) and as its settings: the environment it is started
+with is the launcher's own settings with the run's bus (endpoints, mode, lease, PKI) set in them
+(`formation.settings.Settings.child_environ`), the rest of the launcher's environment inherited.
+``<run>/log/processes.json`` names the PID of the launcher and of every child, for whoever needs
+to check that nothing keeps running.
 
 - Normal end: the cars stop at ``duration_s``; the recorder writes metrics and figures and exits.
 - A car crashes (non-zero exit): a ``stop`` message goes to every car, the others are ended
@@ -34,7 +38,6 @@ from typing import IO, Any
 import zenoh
 
 from agents.config import preroll_s
-from bus.config import ENV_CONNECT, ENV_MODE, BusSettings
 from bus.encodings import CONTROL, encoding
 from bus.keys import LAUNCHER_ID, RunKeys, new_run_id
 from bus.liveliness import declare_car_token
@@ -52,11 +55,11 @@ from formation.analysis.summary import summary_table
 from formation.exit_codes import ExitCode, interrupted_by
 from formation.launch.crowded import bus_plan, raise_router_threads
 from formation.launch.faults import FaultClock, FaultRunner
-from formation.process.member import ENV_RUN_ID
 from formation.process.telemetry import CarReport, decode_report
 from formation.process.virtual_clock import VIRTUAL_SLOWDOWN_ALLOWANCE, virtual_progress
 from formation.rundir.directory import RunDirectory, read_json, write_json
 from formation.scenario.document import Scenario
+from formation.settings import Settings
 
 log = logging.getLogger("formation.launch.launcher")
 
@@ -85,14 +88,29 @@ def _python_cmd(*args: str) -> list[str]:
 
 
 class Launcher:
-    """Runs a scenario as separate processes (see the module docstring)."""
+    """Runs a scenario as separate processes (see the module docstring).
+
+    Parameters
+    ----------
+    scenario, scenario_path : the validated scenario and its file (the children read it).
+    out : the run directory.
+    settings : the launcher's settings (its environment); its children's are derived from them.
+    duration_s : override of the scenario's duration, s.
+    quiet : print only errors.
+    clock_mode : "real" or "virtual"; None: the scenario's.
+    strict_realtime : exit with ``ExitCode.NOT_REALTIME`` when a car did not hold real time.
+    live_port : serve the run live on this port (0: any free one); None: no live view.
+    """
 
     def __init__(
-        self, scenario: Scenario, scenario_path: Path, out: Path,
+        self, scenario: Scenario, scenario_path: Path, out: Path, settings: Settings,
         duration_s: float | None = None, quiet: bool = False,
         clock_mode: str | None = None, strict_realtime: bool = False,
+        live_port: int | None = None,
     ) -> None:
         self.scenario = scenario
+        self.settings = settings
+        self.live_port = live_port
         self.clock_mode = clock_mode or scenario.scenario.clock
         self.strict_realtime = strict_realtime
         # virtual clock: wall time of the first report past waiting and of the last final one
@@ -108,7 +126,7 @@ class Launcher:
         self._faults: FaultRunner | None = None
         self._fault_clock: FaultClock | None = None
         self.secure_pki: Path | None = None  # secure profile (formation.secure.profile): its PKI
-        self.child_env: dict[str, str] = {}
+        self.child_changes: dict[str, Any] = {}  # Settings fields the run's bus sets in children
 
     # ------------------------------------------------------------------ children
     def _spawn(self, name: str, args: list[str], env: dict[str, str]) -> Child:
@@ -123,20 +141,23 @@ class Launcher:
                    {"launcher": os.getpid(), **{c.name: c.pid for c in self.children}})
         return child
 
+    def child_settings(self, connect: list[str], mode: str) -> Settings:
+        """The settings every child gets: the launcher's, with the run's bus in them."""
+        mode = "client" if self.clock_mode == "virtual" and mode == "peer" else mode
+        return self.settings.updated(zenoh_connect=list(connect), zenoh_mode=mode,
+                                     **self.child_changes)
+
     def _start_children(self, connect: list[str], mode: str) -> None:
-        env = dict(os.environ)
-        env[ENV_CONNECT] = ",".join(connect)
-        env[ENV_MODE] = "client" if self.clock_mode == "virtual" and mode == "peer" else mode
-        env[ENV_RUN_ID] = self.run_id
+        env = self.child_settings(connect, mode).child_environ()
         write_json(self.rundir.log_dir / "bus.json",  # for `formation echo --run RUN_DIR`
                    {"run_id": self.run_id, "connect": list(connect)})
         env.setdefault("PYTHONUNBUFFERED", "1")
-        env.update(self.child_env)
         common = ["--scenario", str(self.scenario_path), "--run-id", self.run_id, "--supervised",
                   "--clock", self.clock_mode]
         if self.duration_s is not None:
             common += ["--duration", repr(float(self.duration_s))]
-        self._spawn("recorder", ["record", *common, "--out", str(self.rundir.path)], env)
+        live = [] if self.live_port is None else ["--live", str(int(self.live_port))]
+        self._spawn("recorder", ["record", *common, "--out", str(self.rundir.path), *live], env)
         self._car_args = (common, env)  # for a restart (formation/process/restart.py)
         for car in self.scenario.chain_order():
             self._spawn(f"car-{car}", ["car", *common, "--car", car, *self._state_args(car)], env)
@@ -232,7 +253,7 @@ class Launcher:
         self.rundir.write_resolved(resolved)
         stop = StopFlag()
         install_signal_handlers(stop)
-        external = BusSettings.from_env(self.scenario.bus).connect
+        external = self.settings.bus_settings(self.scenario.bus).connect
         router: EmbeddedRouter | None = None
         session_cm = None
         session: zenoh.Session | None = None
@@ -243,24 +264,26 @@ class Launcher:
                 from formation.launch.secure_bus import SecureBus
 
                 session_cm = SecureBus(self.scenario_path, self.scenario, self.secure_pki,
-                                       self.rundir.log_dir)
+                                       self.rundir.log_dir, self.settings)
                 session = session_cm.__enter__()
                 connect, mode = [session_cm.endpoint], "client"
-                self.child_env = session_cm.child_env
+                self.child_changes["pki"] = self.secure_pki  # identities: the children's names
             elif external:
-                settings = BusSettings.from_env(self.scenario.bus)
+                settings = self.settings.bus_settings(self.scenario.bus)
                 session_cm = open_session(settings)
                 session = session_cm.__enter__()
                 connect, mode = list(settings.connect), settings.mode
             else:
                 plan = bus_plan(len(self.scenario.car_ids),
                                 self.scenario.to_sim_config().timing.control_rate_hz,
-                                self.clock_mode, "lease_ms" in self.scenario.bus.model_fields_set)
+                                self.clock_mode, "lease_ms" in self.scenario.bus.model_fields_set,
+                                self.settings)
                 router = EmbeddedRouter(plan.router_settings()).start()
                 session = router.session
                 connect, mode = [router.endpoint], "peer"
+                if plan.lease_ms is not None:  # every process of the run has the router's lease
+                    self.child_changes["zenoh_lease_ms"] = plan.lease_ms
                 if plan.why:  # crowded or virtual (formation/launch/crowded.py)
-                    self.child_env = {**plan.env, **self.child_env}
                     done = raise_router_threads(plan.router_priority)
                     log.info("bus plan: %s; %s", plan.why, done)
                     self._say(f"{'crowded run' if plan.crowded else 'bus'}: {plan.why}; {done}")

@@ -3,7 +3,6 @@ client session (the secure profile, `formation.secure.profile`)."""
 
 from __future__ import annotations
 
-import os
 import subprocess
 import sys
 import time
@@ -13,11 +12,12 @@ from typing import IO, Any
 import zenoh
 
 from bus.closing import Closing
-from bus.config import ENV_PKI, BusSettings
+from bus.config import BusSettings
 from bus.session import close_quietly
 from formation.process.router import READY_PREFIX
 from formation.secure import pki as pkimod
 from formation.secure.profile import tls_files
+from formation.settings import Settings
 
 SECURE_LISTEN = "tls/127.0.0.1:0"
 ROUTER_READY_TIMEOUT_S = 20.0
@@ -32,9 +32,12 @@ class SecureBus(Closing):
     scenario : the loaded scenario.
     pki_dir : where the PKI is; created fresh if it holds none.
     log_dir : the router's output goes to ``log_dir/router.log``.
+    settings : the launcher's settings; the router process is started with them.
     """
 
-    def __init__(self, scenario_path: Path, scenario: Any, pki_dir: Path, log_dir: Path) -> None:
+    def __init__(self, scenario_path: Path, scenario: Any, pki_dir: Path, log_dir: Path,
+                 settings: Settings) -> None:
+        self.settings = settings
         self.scenario_path = scenario_path
         self.scenario = scenario
         self.pki_dir = pki_dir
@@ -51,11 +54,6 @@ class SecureBus(Closing):
             self.close()
             raise
 
-    @property
-    def child_env(self) -> dict[str, str]:
-        """What the launcher's children need: the PKI (their identities are their names)."""
-        return {ENV_PKI: str(self.pki_dir)}
-
     def _start(self) -> zenoh.Session:
         if not pkimod.ca_certificate(self.pki_dir).exists():
             pkimod.init_pki(self.pki_dir, self.scenario.car_ids)
@@ -64,7 +62,8 @@ class SecureBus(Closing):
             [sys.executable, "-m", "formation", "router", "--listen", SECURE_LISTEN,
              "--pki", str(self.pki_dir), "--scenario", str(self.scenario_path)],
             stdin=subprocess.DEVNULL, stdout=self._log, stderr=subprocess.STDOUT,
-            start_new_session=True, env={**os.environ, "PYTHONUNBUFFERED": "1"},
+            start_new_session=True,
+            env={**self.settings.child_environ(), "PYTHONUNBUFFERED": "1"},
         )
         deadline = time.monotonic() + ROUTER_READY_TIMEOUT_S
         while not self.endpoint:

@@ -45,7 +45,6 @@ from __future__ import annotations
 
 import logging
 import math
-import os
 import time
 from dataclasses import dataclass
 
@@ -96,11 +95,11 @@ from formation.process.virtual_clock import (
     ClockMode,
     VirtualInbox,
     VirtualPublisher,
-    horizon_wait_s,
     run_virtual,
 )
 from formation.rundir.directory import TIMING_COLUMNS
 from formation.scenario.document import Scenario
+from formation.settings import Settings
 from linklog import LINK_COLUMNS
 
 log = logging.getLogger("formation.car")
@@ -138,6 +137,8 @@ class CarProcess(RunMember):
     supervised : stop when the launcher's liveliness token disappears.
     duration_s : overrides the scenario's duration when given.
     epoch_wait_s : how long to wait for the start message, s.
+    settings : the process's settings (scheduling, garbage collector, virtual-clock wait); None:
+        every default.
     """
 
     def __init__(
@@ -153,9 +154,10 @@ class CarProcess(RunMember):
         clock_mode: ClockMode = "real",
         restart: RestartArgs | None = None,
         lease_s: float = 1.0,
+        settings: Settings | None = None,
     ) -> None:
         super().__init__(scenario, run_id, session, stop, supervised, duration_s, clock_mode,
-                         lease_s)
+                         lease_s, settings)
         self.car_id = car_id
         self.epoch_wait_s = float(epoch_wait_s)
         self.cfg = next(c for c in self.sim.cars if c.car_id == car_id)
@@ -249,7 +251,7 @@ class CarProcess(RunMember):
             seed = int(self.scenario.link_seeds()[(pred, self.car_id)])
             self.inbox = VirtualInbox(
                 s, k.horizon(pred), pred, LinkImpairment(imp_cfg, seed, record=False),
-                float(imp_cfg.delay_s), alive=self._alive, wait_s=horizon_wait_s(os.environ),
+                float(imp_cfg.delay_s), alive=self._alive, wait_s=self.settings.virtual_wait_s,
             )
 
     def _alive(self) -> bool:
@@ -530,7 +532,7 @@ class CarProcess(RunMember):
         try:
             if self.clock_mode == "real":
                 warm_up(self.cfg, self.sim)
-            freeze_startup(os.environ)
+            freeze_startup(self.settings.rt_gc_freeze)
             if self.restart.number:
                 return self._run_restarted()
             clock = self._wait_for_start()

@@ -8,38 +8,32 @@ the cars agree on both.
 from __future__ import annotations
 
 import argparse
-import os
 
 import zenoh
 
 from agents.config import preroll_s, with_duration
 from bus.config import BusSettings
 from bus.session import StopFlag
-from formation.process.rt_loop import env_seconds
 from formation.process.virtual_clock import ClockMode
 from formation.scenario.document import Scenario
 from formation.secure.profile import bus_settings
+from formation.settings import Settings, default_settings
 
 SUPERVISOR_SEEN_S = 10.0  # a supervised process that never sees its launcher stops, s
-ENV_RUN_ID = "FORMATION_RUN_ID"
-ENV_DURATION = "FORMATION_DURATION_S"
 
 
-def bus_settings_for(scenario: Scenario, connect: list[str] | None, identity: str = "",
+def bus_settings_for(scenario: Scenario, settings: Settings, identity: str = "",
                      args: argparse.Namespace | None = None) -> BusSettings:
-    """Defaults < the scenario's [bus] < the environment < flags (``--connect``, ``--mode``,
-    ``--pki`` in `args`); `identity` is the certificate name
+    """Defaults < the scenario's [bus] < the environment (`settings`) < flags (``--connect``,
+    ``--mode``, ``--pki`` in `args`); `identity` is the certificate name
     (`formation.secure.profile.bus_settings`)."""
-    return bus_settings(scenario.bus, identity, connect=connect,
+    return bus_settings(scenario.bus, identity, settings, connect=getattr(args, "connect", None),
                         mode=getattr(args, "mode", None), pki=getattr(args, "pki", None))
 
 
-def duration_override(value: float | None) -> float | None:
-    """``--duration`` or ``FORMATION_DURATION_S`` (s), if given."""
-    if value is not None:
-        return float(value)
-    text = os.environ.get(ENV_DURATION)
-    return env_seconds(ENV_DURATION, text) if text else None
+def duration_override(flag: float | None, settings: Settings) -> float | None:
+    """``--duration`` if given, else ``FORMATION_DURATION_S`` (s), else None."""
+    return float(flag) if flag is not None else settings.duration_s
 
 
 class RunMember:
@@ -55,6 +49,7 @@ class RunMember:
     duration_s : overrides the scenario's duration when given, s.
     clock_mode : ``"real"`` or ``"virtual"``.
     lease_s : the session's transport lease, s (``bus.liveliness.BusLink``: execution gaps).
+    settings : the process's settings (its environment); None: every default.
     """
 
     def __init__(
@@ -67,7 +62,9 @@ class RunMember:
         duration_s: float | None,
         clock_mode: ClockMode,
         lease_s: float = 1.0,
+        settings: Settings | None = None,
     ) -> None:
+        self.settings = default_settings() if settings is None else settings
         self.scenario = scenario
         self.clock_mode = clock_mode
         self.run_id = run_id

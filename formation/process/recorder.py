@@ -22,7 +22,6 @@ the ``recorder`` service of a compose file):
 from __future__ import annotations
 
 import logging
-import os
 import time
 from pathlib import Path
 from typing import Any
@@ -57,6 +56,7 @@ from formation.process.virtual_clock import ClockMode
 from formation.rundir.directory import RunDirectory, TableWriter, write_json
 from formation.scenario.document import Scenario
 from formation.scenario.faults import killed_cars, killed_for_good
+from formation.settings import Settings
 
 log = logging.getLogger("formation.process.recorder")
 
@@ -71,7 +71,12 @@ ALIVE_TIMEOUT_S = 60.0  # default wait for every car to be alive and waiting, s
 
 
 class Recorder(RunMember):
-    """Conducts one run and records it (see the module docstring)."""
+    """Conducts one run and records it (see the module docstring).
+
+    Parameters (besides `RunMember`'s): ``out`` the run directory; ``alive_timeout_s`` how long
+    to wait for every car to be alive and waiting, s; ``live_port`` the live view's port (0: any
+    free one; None: no live view).
+    """
 
     def __init__(
         self,
@@ -85,9 +90,11 @@ class Recorder(RunMember):
         alive_timeout_s: float = ALIVE_TIMEOUT_S,
         clock_mode: ClockMode = "real",
         lease_s: float = 1.0,
+        settings: Settings | None = None,
+        live_port: int | None = None,
     ) -> None:
         super().__init__(scenario, run_id, session, stop, supervised, duration_s, clock_mode,
-                         lease_s)
+                         lease_s, settings)
         self.alive_timeout_s = alive_timeout_s
         self.keys = RunKeys(run_id)
         self.cars = list(scenario.car_ids)
@@ -103,7 +110,7 @@ class Recorder(RunMember):
         self.rejected_chunks = 0
         self.epoch_unix_s: float | None = None
         self.orphaned_at: float | None = None
-        self.recording = _open_recording(scenario, self.rundir, self.duration_s)
+        self.recording = _open_recording(scenario, self.rundir, self.duration_s, live_port)
 
     # ------------------------------------------------------------------ bus
     def _declare(self) -> None:
@@ -412,16 +419,15 @@ class Recorder(RunMember):
         return gaps
 
 
-def _open_recording(scenario: Scenario, run: RunDirectory, duration_s: float) -> Any:
-    """The run's Recording (recording.mcap, and the live view if FORMATION_LIVE_PORT is set),
-    or None if it cannot be opened (the run goes on without it, said in the log)."""
+def _open_recording(scenario: Scenario, run: RunDirectory, duration_s: float,
+                    live_port: int | None) -> Any:
+    """The run's Recording (recording.mcap, and the live view on `live_port` when given: 0 any
+    free port), or None if it cannot be opened (the run goes on without it, said in the log)."""
     # lazy: foxglove-sdk only where recording.mcap is written
-    from formation.rundir.recording import ENV_LIVE_PORT, for_scenario
+    from formation.rundir.recording import for_scenario
 
-    port = os.environ.get(ENV_LIVE_PORT)
     try:
-        rec = for_scenario(scenario, run.recording_path,
-                           int(port) if port not in (None, "") else None, duration_s)
+        rec = for_scenario(scenario, run.recording_path, live_port, duration_s)
     except Exception:  # noqa: BLE001 - e.g. the live port is taken: record the tables anyway
         log.exception("recorder: recording.mcap / live view could not be opened")
         return None

@@ -61,8 +61,7 @@ import math
 import os
 import threading
 import time
-from collections.abc import Mapping
-from typing import Any, Literal, Protocol
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -75,6 +74,7 @@ from agents.schedule import PUB_TOL_S, next_publish_index
 from bus.clock import RunClock
 from bus.session import StopFlag
 from formation.process.host_steal import StealMeter
+from formation.settings import Settings, env_name
 
 log = logging.getLogger("formation.car")
 
@@ -82,11 +82,7 @@ ARRIVAL_TOL = 0.5  # of a control period: a sample taken this soon after t_k arr
 LONG_SLEEP_S = 0.05  # sleeps longer than this wait on the stop flag (interruptible), s
 GC_PAUSE_WARN_S = 0.002  # a longer collector pause is logged as a warning, s
 FROZEN_S = 0.5  # a tick later than this: the process was frozen; skip to the current tick, s
-ENV_PRIORITY = "FORMATION_RT_PRIORITY"
-ENV_CPUS = "FORMATION_RT_CPUS"
-ENV_GC_FREEZE = "FORMATION_RT_GC_FREEZE"
-ENV_PIN = "FORMATION_RT_PIN"
-ENV_WAKE = "FORMATION_RT_WAKE_ROTATE"
+ENV_PRIORITY, ENV_CPUS, ENV_PIN = (env_name(f) for f in ("rt_priority", "rt_cpus", "rt_pin"))
 WAKE_STEP_S = 20e-6  # wake_offsets: between two cars' wake-ups at one tick, s
 WAKE_SPREAD_S = 100e-6  # wake_offsets: the latest car's offset at most, s
 AUTO_PRIORITY = 10  # SCHED_FIFO priority of the default (auto) scheduling
@@ -99,6 +95,7 @@ class CarLoopHost(Protocol):
     """What a car loop, real-time or virtual, needs from ``formation.process.car.CarProcess``."""
 
     sim: SimConfig
+    settings: Settings  # the process's settings (scheduling, wake order, garbage collector)
     car: Car
     car_id: str
     preroll_s: float
@@ -133,20 +130,6 @@ class RealtimeCarProcess(CarLoopHost, Protocol):
         """Publish a measured position with source time t_s."""
 
 
-def env_seconds(name: str, text: str) -> float:
-    """The value of environment variable ``name`` as a duration (s, finite, > 0).
-
-    Raises ValueError naming the variable; the one parser of every ``FORMATION_*_S`` variable.
-    """
-    try:
-        v = float(text)
-    except ValueError as exc:
-        raise ValueError(f"{name}={text!r} is not a number of seconds") from exc
-    if not (math.isfinite(v) and v > 0):
-        raise ValueError(f"{name}={text!r} must be > 0 s")
-    return v
-
-
 def auto_fifo(n_cars: int, rate_hz: float, cpus: int | None = None) -> tuple[bool, str]:
     """Whether the default scheduling asks for SCHED_FIFO, and why (for the log).
 
@@ -164,45 +147,10 @@ def auto_fifo(n_cars: int, rate_hz: float, cpus: int | None = None) -> tuple[boo
                   f"{AUTO_CARS_PER_CPU} cars per CPU)")
 
 
-def requested_priority(env: Mapping[str, str]) -> int | Literal["auto", "off"]:
-    """``FORMATION_RT_PRIORITY``: "auto" (unset, the default), "off" (0 or off) or 1..99.
-
-    Raises ValueError naming the variable on any other value.
-    """
-    prio = env.get(ENV_PRIORITY, "auto").strip().lower() or "auto"
-    if prio in ("auto", "off"):
-        return prio  # type: ignore[return-value]
-    if prio == "0":
-        return "off"
-    try:
-        p = int(prio)
-    except ValueError as exc:
-        raise ValueError(f"{ENV_PRIORITY}={prio!r}: expected auto, off or 1..99") from exc
-    if not 1 <= p <= 99:
-        raise ValueError(f"{ENV_PRIORITY}={prio!r}: expected auto, off or 1..99")
-    return p
-
-
-def rt_cpu_ids(env: Mapping[str, str]) -> set[int] | None:
-    """The CPUs ``FORMATION_RT_CPUS`` gives the cars (e.g. "0,1"); None when it is not set.
-
-    Raises ValueError naming the variable on a malformed value.
-    """
-    cpus = env.get(ENV_CPUS, "").strip()
-    if not cpus:
-        return None
-    try:
-        ids = {int(c) for c in cpus.split(",") if c.strip()}
-    except ValueError as exc:
-        raise ValueError(f"{ENV_CPUS}={cpus!r}: expected CPU numbers such as 0,1") from exc
-    if not ids or min(ids) < 0:
-        raise ValueError(f"{ENV_CPUS}={cpus!r}: expected CPU numbers such as 0,1")
-    return ids
-
-
-def apply_rt_options(env: Mapping[str, str], n_cars: int, rate_hz: float,
+def apply_rt_options(rt: Settings, n_cars: int, rate_hz: float,
                      background: tuple[int, ...] = (), slot: int | None = None) -> list[str]:
-    """Apply ``FORMATION_RT_PRIORITY`` / ``FORMATION_RT_CPUS``; what was applied (for the log).
+    """Apply ``rt``'s ``FORMATION_RT_PRIORITY`` / ``FORMATION_RT_CPUS``; what was applied (for the
+    log).
 
     ``n_cars``, ``rate_hz``: the run's, for the default (``auto``) priority. ``background``:
     native ids of threads that get SCHED_FIFO one below the others (the telemetry sender). At
@@ -210,20 +158,18 @@ def apply_rt_options(env: Mapping[str, str], n_cars: int, rate_hz: float,
     of equal priority do not preempt each other: 6-9 ms late ticks at the first two flushes of
     both cars of the paper pair at once); left time-shared it was preempted while holding the GIL
     and the control thread waited for it (chain5: 1.4-2.2 % late ticks against 0.9-1.4 %).
-    Raises ValueError
-    (naming the variable) on a malformed value; a refusal by the system (permissions) falls back
-    to time-sharing, logged (a warning when the priority was asked for explicitly).
+    A refusal by the system (permissions) falls back to time-sharing, logged (a warning when the
+    priority was asked for explicitly).
     """
     done: list[str] = []
-    ids = rt_cpu_ids(env)
-    if ids is not None:
-        cpus = env[ENV_CPUS]
+    if rt.rt_cpus is not None:
         try:
-            os.sched_setaffinity(0, ids)
-            done.append(f"affinity {sorted(ids)}")
+            os.sched_setaffinity(0, set(rt.rt_cpus))
+            done.append(f"affinity {list(rt.rt_cpus)}")
         except OSError as exc:
-            log.warning("%s=%s refused by the system: %s", ENV_CPUS, cpus, exc)
-    prio = requested_priority(env)
+            log.warning("%s=%s refused by the system: %s", ENV_CPUS,
+                        ",".join(map(str, rt.rt_cpus)), exc)
+    prio = rt.rt_priority
     auto = prio == "auto"
     if auto:
         fits, why = auto_fifo(n_cars, rate_hz)
@@ -231,10 +177,10 @@ def apply_rt_options(env: Mapping[str, str], n_cars: int, rate_hz: float,
             return [*done, f"time-shared (auto: {why})"]
         p = AUTO_PRIORITY
     elif prio == "off":
-        return [*done, f"time-shared ({ENV_PRIORITY}={env[ENV_PRIORITY].strip()})"]
+        return [*done, f"time-shared ({ENV_PRIORITY}=off)"]
     else:
         p = int(prio)
-    pin = pin_enabled(env) and slot is not None
+    pin = rt.rt_pin and slot is not None
     if pin:  # every thread but this (the control) one one FIFO priority below it
         me = threading.get_native_id()
         background = tuple(t for t in _thread_ids() if t != me)
@@ -256,15 +202,11 @@ def apply_car_scheduling(proc: Any) -> None:
     """`apply_rt_options` for a car process (a first start and a restart alike): its run's car
     count and rate, its telemetry sender one FIFO priority below, its own slot for pinning;
     what was applied goes to ``proc.scheduling`` (final report) and the log."""
-    applied = apply_rt_options(os.environ, len(proc.sim.cars), proc.sim.timing.control_rate_hz,
+    applied = apply_rt_options(proc.settings, len(proc.sim.cars),
+                               proc.sim.timing.control_rate_hz,
                                background=(proc.sender.native_id,), slot=proc.car_index)
     proc.scheduling = ", ".join(applied)
     log.info("car %s: %s", proc.car_id, proc.scheduling)
-
-
-def pin_enabled(env: Mapping[str, str]) -> bool:
-    """``FORMATION_RT_PIN`` (default 0): 1 pins each car's control thread (module docstring)."""
-    return env_flag(env, ENV_PIN, False)
 
 
 def _thread_ids() -> list[int]:
@@ -348,19 +290,6 @@ class GcPauses:
                          for g in range(3))
 
 
-def gc_freeze_enabled(env: Mapping[str, str]) -> bool:
-    """``FORMATION_RT_GC_FREEZE`` (default 1): 0 leaves the collector as it is (diagnostics)."""
-    return env_flag(env, ENV_GC_FREEZE, True)
-
-
-def env_flag(env: Mapping[str, str], name: str, default: bool) -> bool:
-    """A 0/1 variable of the environment (``default`` when unset); ValueError naming it."""
-    text = env.get(name, "1" if default else "0").strip()
-    if text not in ("0", "1"):
-        raise ValueError(f"{name}={text!r}: expected 0 or 1")
-    return text == "1"
-
-
 def warm_up(cfg: CarConfig, sim: SimConfig, ticks: int = 20) -> None:
     """Run a throw-away copy of the car for a few ticks during start-up (before the start).
 
@@ -383,13 +312,14 @@ def warm_up(cfg: CarConfig, sim: SimConfig, ticks: int = 20) -> None:
         car.tick(k * dt, dt, int(sim.timing.rk4_substeps)).row()
 
 
-def freeze_startup(env: Mapping[str, str]) -> bool:
-    """``gc.collect(); gc.freeze()`` once start-up is done, before the start message; True if done.
+def freeze_startup(enabled: bool) -> bool:
+    """``gc.collect(); gc.freeze()`` once start-up is done, before the start message, when
+    `enabled` (``FORMATION_RT_GC_FREEZE``); True if done.
 
     Not at t = 0: a full collection costs 10-30 ms per process, and every car reaching t = 0 at
     the same instant made all of them late together (21 cars on 2 cores: 300 ms).
     """
-    if not gc_freeze_enabled(env):
+    if not enabled:
         return False
     gc.collect()
     gc.freeze()  # start-up objects: never scanned again (no 10-30 ms full collections)
@@ -430,11 +360,11 @@ def tick_offset(phase: float, period_ticks: int, pub_ticks: int = 0) -> int:
     return (-1 - (j * pub_ticks + within)) % period_ticks
 
 
-def wake_offsets(env: Mapping[str, str], n_cars: int, index: int) -> tuple[float, ...]:
+def wake_offsets(rotate: bool, n_cars: int, index: int) -> tuple[float, ...]:
     """Per tick k, ``offsets[k % len(offsets)]`` (s) is added to this car's wake-up time.
 
-    ``FORMATION_RT_WAKE_ROTATE`` (default 1): car i (``index``, scenario order) of n wakes
-    ((i + k) mod n) x step after t_k (step ``WAKE_STEP_S``, the whole spread at most
+    `rotate` (``FORMATION_RT_WAKE_ROTATE``, default on): car i (``index``, scenario order) of n
+    wakes ((i + k) mod n) x step after t_k (step ``WAKE_STEP_S``, the whole spread at most
     ``WAKE_SPREAD_S``), so the car that a CPU runs last at a tick's shared instant changes
     every tick. Equal-priority FIFO threads woken at the
     same instant run one after the other, and the order was the same tick after tick (chain5:
@@ -442,9 +372,9 @@ def wake_offsets(env: Mapping[str, str], n_cars: int, index: int) -> tuple[float
     lateness 1-20 us for every car; why the order is stable is not established). The tick's
     time stays t_k (physics untouched); its lateness includes the offset. chain5, interleaved
     runs: worst / best car 0.90 / 0.75 %, 2.92 / 2.54 %, 0.67 / 0.57 % rotated against 1.36 /
-    0.87 %, 0.41 / 0.17 %, 2.70 / 0.95 % (the leader) not (issue 9a note). 0: every car at t_k.
+    0.87 %, 0.41 / 0.17 %, 2.70 / 0.95 % (the leader) not (issue 9a note). Off: every car at t_k.
     """
-    if not env_flag(env, ENV_WAKE, True) or n_cars < 2:
+    if not rotate or n_cars < 2:
         return (0.0,)
     i = index % n_cars
     step = min(WAKE_STEP_S, WAKE_SPREAD_S / (n_cars - 1))
@@ -541,7 +471,7 @@ def _ticks(
     report_off = tick_offset(proc.flush_phase, ticks_per_report, pub_ticks)
     perf, now, stop = time.perf_counter, clock.now, proc.stop
     receive, publish, stamp = proc.receive, proc.publish_pose, arrival_stamp
-    wake = wake_offsets(os.environ, len(proc.sim.cars), proc.car_index)
+    wake = wake_offsets(proc.settings.rt_wake_rotate, len(proc.sim.cars), proc.car_index)
     n_wake = len(wake)
     k = first_tick - 1
     while k + 1 < n_ticks:

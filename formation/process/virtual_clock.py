@@ -38,9 +38,10 @@ in this mode (a star: no peer mesh forming while the run goes, which lost messag
 test). A gap in the sequence numbers cannot be replayed and is an error (`VirtualClockError`),
 never a silent difference. The usual `PoseSample` still goes on the pose key for observers.
 
-Bad stops: a follower that gets no progress from its predecessor for ``HORIZON_WAIT_S`` of wall
-time raises `VirtualClockError` naming both cars and its simulated time (a hung or dead
-predecessor; a dead one is also seen by the launcher at once), so a run never deadlocks.
+Bad stops: a follower that gets no progress from its predecessor for ``FORMATION_VIRTUAL_WAIT_S``
+(default ``HORIZON_WAIT_S``) of wall time raises `VirtualClockError` naming both cars and its
+simulated time (a hung or dead predecessor; a dead one is also seen by the launcher at once), so a
+run never deadlocks.
 """
 
 from __future__ import annotations
@@ -51,7 +52,7 @@ import struct
 import threading
 import time
 from collections import deque
-from collections.abc import Callable, Mapping
+from collections.abc import Callable
 from typing import Literal, Protocol
 
 import numpy as np
@@ -64,19 +65,13 @@ from bus.encodings import HORIZON, POSE, encoding
 from bus.impairment import LinkImpairment
 from bus.messages import PoseSample, encode
 from bus.session import undeclare_quietly
-from formation.process.rt_loop import CarLoopHost, env_seconds
+from formation.process.rt_loop import CarLoopHost
+from formation.settings import DEFAULT_VIRTUAL_WAIT_S
 
 ClockMode = Literal["real", "virtual"]
 CLOCK_MODES: tuple[str, ...] = ("real", "virtual")
 HORIZON_MARGIN_S = 2e-9  # h = next publish instant - this: a lower bound of its tick time, s
-HORIZON_WAIT_S = 30.0  # wall time without progress from the predecessor before failing, s
-ENV_WAIT = "FORMATION_VIRTUAL_WAIT_S"  # overrides HORIZON_WAIT_S (s), e.g. for tests
-
-
-def horizon_wait_s(env: Mapping[str, str]) -> float:
-    """HORIZON_WAIT_S, or ``FORMATION_VIRTUAL_WAIT_S`` when set (s, > 0)."""
-    text = env.get(ENV_WAIT)
-    return env_seconds(ENV_WAIT, text) if text else HORIZON_WAIT_S
+HORIZON_WAIT_S = DEFAULT_VIRTUAL_WAIT_S  # wall time without progress before failing, s
 _ALIVE_S = 0.2  # a waiting car reports and checks for stop messages this often, s
 log = logging.getLogger("formation.process.virtual_clock")
 _HORIZON = struct.Struct("<4sqdqddd")
@@ -349,7 +344,7 @@ def virtual_progress(t_sim_s: float, advanced_s: float, wall_s: float) -> str:
 
 
 __all__ = [
-    "CLOCK_MODES", "ClockMode", "ENV_WAIT", "HORIZON_WAIT_S", "VIRTUAL_SLOWDOWN_ALLOWANCE",
+    "CLOCK_MODES", "ClockMode", "HORIZON_WAIT_S", "VIRTUAL_SLOWDOWN_ALLOWANCE",
     "VirtualClockError", "VirtualInbox", "VirtualPublisher", "decode_horizon", "encode_horizon",
-    "horizon_wait_s", "next_publish_lower_bound", "run_virtual", "virtual_progress",
+    "next_publish_lower_bound", "run_virtual", "virtual_progress",
 ]

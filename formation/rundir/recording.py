@@ -42,7 +42,6 @@ from agents.control_output import MODE_NAMES
 from agents.references import make_reference
 from bus.closing import Closing
 
-ENV_LIVE_PORT = "FORMATION_LIVE_PORT"  # set by `formation run --live`: the recorder serves there
 RECORD_RATE_HZ = 50.0
 SCENE_RATE_HZ = 10.0
 REFERENCE_EVERY_S = 1.0

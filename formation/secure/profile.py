@@ -21,14 +21,14 @@ reach a car without passing the router, which this profile refuses (`bus.config`
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 from typing import Any
 
 from bus.acl import access_control
-from bus.config import ENV_PKI, BusSettings, TlsFiles, resolve_settings, split_endpoints
+from bus.config import BusSettings, TlsFiles, split_endpoints
 from bus.keys import LAUNCHER_ID, RECORDER_ID
 from formation.secure import pki as pkimod
+from formation.settings import Settings
 
 
 def tls_files(pki_dir: Path | str, name: str) -> TlsFiles:
@@ -45,32 +45,31 @@ def tls_files(pki_dir: Path | str, name: str) -> TlsFiles:
                     private_key=str(ident.private_key.resolve()))
 
 
-def pki_dir_from(flag: str | None, environ: dict[str, str] | None = None) -> str | None:
+def pki_dir_from(flag: str | None, settings: Settings) -> str | None:
     """``--pki`` if given, else ``FORMATION_PKI`` (flags win), else None."""
-    env = os.environ if environ is None else environ
     if flag:
         return flag
-    value = env.get(ENV_PKI, "").strip()
-    return value or None
+    return None if settings.pki is None else str(settings.pki)
 
 
 def bus_settings(
-    base: BusSettings, identity: str, *, connect: list[str] | None = None,
+    base: BusSettings, identity: str, settings: Settings, *, connect: list[str] | None = None,
     mode: str | None = None, pki: str | None = None,
-    environ: dict[str, str] | None = None,
 ) -> BusSettings:
-    """A process's settings: defaults < scenario [bus] < environment < flags (`bus.config`).
+    """A process's session: defaults < scenario [bus] < environment < flags
+    (`formation.settings`).
 
     Parameters
     ----------
     identity : the certificate name this process presents in the secure profile.
+    settings : the process's settings (its environment).
     connect : ``--connect`` values (each may be a comma-separated list).
     mode, pki : ``--mode`` and ``--pki`` (``FORMATION_PKI`` when `pki` is None).
     """
     endpoints = [e for c in connect or [] for e in split_endpoints(c, "--connect")]
-    directory = pki_dir_from(pki, environ)
+    directory = pki_dir_from(pki, settings)
     tls = tls_files(directory, identity) if directory else None
-    return resolve_settings(base, environ, mode=mode, connect=endpoints or None, tls=tls)
+    return settings.bus_settings(base, mode=mode, connect=endpoints or None, tls=tls)
 
 
 def router_access_control(scenario: Any) -> dict[str, Any]:

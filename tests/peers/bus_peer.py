@@ -24,6 +24,7 @@ from bus.liveliness import LivelinessWatcher, declare_car_token
 from bus.messages import PoseSample
 from bus.session import install_signal_handlers, open_session
 from bus.subscription import PosePublisher, PoseSubscriber
+from formation.settings import load_settings
 
 
 def _say(line: str) -> None:
@@ -45,7 +46,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--wait-subscriber-s", type=float, default=0.0)
     parser.add_argument("--progress-every", type=int, default=0, help="print PROGRESS <n>")
     parser.add_argument("--env-settings", action="store_true",
-                        help="apply the FORMATION_ZENOH_* environment (e.g. the lease)")
+                        help="apply the FORMATION_ZENOH_* environment (formation.settings)")
     args = parser.parse_args(argv)
 
     stop = install_signal_handlers()
@@ -53,7 +54,7 @@ def main(argv: list[str] | None = None) -> int:
     clock = RunClock(args.epoch)
     settings = BusSettings(mode="peer", connect=[args.connect])
     if args.env_settings:
-        settings = BusSettings.from_env(settings)
+        settings = load_settings().bus_settings(settings)
     with open_session(settings) as session:
         token = None if args.role == "subscribe" else declare_car_token(session, keys, args.car)
         if args.role == "publish":
