@@ -35,6 +35,7 @@ from formation.scenario.document import Scenario, as_scenario
 from formation.scenario.document import load_scenario as _load_file
 from formation.scenario.overrides import scenario_with
 from formation.scenario.toml_out import dumps_toml
+from formation.settings import load_settings
 from formation.sweep.results import read_results
 from formation.sweep.spec import load_spec
 
@@ -96,6 +97,10 @@ def run(
         ``"real"`` (``formation run``: one process per car on Zenoh, real time) or
         ``"virtual"`` (one process per car on a virtual clock, where available)
     out : the run directory (default ``runs/<name>-<YYYYmmdd-HHMMSS>``)
+
+    An in-process run reads this process's ``FORMATION_*`` environment (`formation.settings`; a
+    bad value raises ``formation.settings.SettingsError``); a distributed run's processes read
+    theirs.
     """
     if clock not in CLOCKS:
         raise ValueError(f"clock must be one of {', '.join(CLOCKS)}, got {clock!r}")
@@ -104,7 +109,8 @@ def run(
     target = Path(out) if out is not None else default_run_path(scn.name)
     if clock == "inprocess":
 
-        path = run_inprocess(scn, target, duration_s=duration_s, plots=plots)
+        path = run_inprocess(scn, target, duration_s=duration_s, plots=plots,
+                             plain_tables=load_settings().plain_tables)
         return RunResult(Path(path), 0, RunDirectory(path).read_metrics())
     with tempfile.TemporaryDirectory(prefix="formation-run-") as tmp:
         if scn.source is not None:

@@ -1,10 +1,10 @@
 """The runtime settings (formation/settings.py): one typed owner of every FORMATION_* variable.
 
 What is checked: docs/settings.md is the generator's output; every FORMATION_* name the product's
-code mentions is a setting (or one docker compose reads); values parse in one grammar (blank is
-unset); a bad value names the variable and what it takes; a FORMATION_* variable that is no
-setting is refused; what a launcher passes to its children through their environment is read back
-unchanged; a bad value stops a command with exit code 2, without a traceback.
+code mentions is a setting (or one docker compose reads); no product module but the settings
+reads or writes the environment; values parse in one grammar, and what a launcher passes to its
+children through their environment is read back unchanged; a bad value names the variable and
+stops a command with exit code 2, without a traceback.
 """
 
 from __future__ import annotations
@@ -53,6 +53,12 @@ def test_every_variable_the_code_names_is_a_setting() -> None:
     assert "FORMATION_RT_PIN" in named, "the scan misses what it looks for"
     unknown = named - VARIABLES - set(COMPOSE_VARIABLES) - set(INSTEAD)
     assert not unknown, f"mentioned in the code but no setting: {sorted(unknown)}"
+
+
+def test_only_the_settings_module_touches_the_environment() -> None:
+    reads = re.compile(r"os\.environ|os\.getenv|os\.putenv|os\.unsetenv")
+    touching = [str(p.relative_to(ROOT)) for p in PRODUCT if reads.search(p.read_text())]
+    assert touching == ["formation/settings.py"]
 
 
 def test_values_parse_in_one_grammar_and_blank_is_unset() -> None:

@@ -12,6 +12,8 @@ import pytest
 from formation.rundir import directory as rd
 from formation.rundir import table_codec as codec
 
+PAPER = Path(__file__).resolve().parents[1] / "scenarios" / "paper.toml"
+
 
 def _bits(a: np.ndarray) -> bytes:
     return np.ascontiguousarray(a, dtype=np.float64).view(np.int64).tobytes()
@@ -36,6 +38,12 @@ def _hostile(n: int) -> dict[str, np.ndarray]:
         "copy_of_smooth": smooth.copy(), "flag": (rng.random(n) < 0.1).astype(float),
         "const": np.full(n, 2.5), "payload_nan": payload, "copy_of_t": t.copy(),
     }
+
+
+def _telemetry(n: int) -> dict[str, np.ndarray]:
+    """Smooth telemetry columns (one table of a car), n rows."""
+    t = np.arange(n) * 1e-3
+    return {c: np.sin(t + i) for i, c in enumerate(rd.TELEMETRY_COLUMNS)}
 
 
 @pytest.mark.parametrize("n", [0, 1, 2, 3, 4, 5000])
@@ -73,9 +81,7 @@ def test_duplicates_are_stored_once_and_smooth_columns_as_differences(tmp_path: 
     assert compact < 0.6 * plain, (compact, plain)
 
 
-def test_plain_option_and_parquet_export_are_readable_without_the_codec(
-    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
-) -> None:
+def test_plain_option_and_parquet_export_are_readable_without_the_codec(tmp_path: Path) -> None:
     from formation.cli.app import main
 
     cols = _hostile(300)
@@ -87,9 +93,29 @@ def test_plain_option_and_parquet_export_are_readable_without_the_codec(
     for c, a in cols.items():
         assert _bits(plain[c].to_numpy()) == _bits(a), c
     assert main(["export", str(run.path), "--parquet", "--csv"]) == 2
-    monkeypatch.setenv(codec.ENV_PLAIN, "1")
-    rd.write_table(tmp_path / "e.parquet", cols)
-    assert codec.codec_info(pq.read_table(tmp_path / "e.parquet")) is None
+    plain_run = rd.RunDirectory(tmp_path / "plain", plain=True)  # FORMATION_PLAIN_TABLES
+    plain_run.write_link("a", "b", {c: np.zeros(3) for c in rd.LINK_COLUMNS})
+    with plain_run.car_writer("a") as w:  # what a recorder writes: parts, then the merge
+        w.append_columns(_telemetry(50))
+    for path in (plain_run.link_path("a", "b"), plain_run.car_path("a")):
+        assert codec.codec_info(pq.read_table(path)) is None, path
+    assert codec.codec_info(pq.read_table(run.path / "cars" / "a.parquet")) is not None
+
+
+def test_plain_tables_setting_reaches_the_tables_of_a_run(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from formation.cli.app import main
+
+    monkeypatch.setenv("FORMATION_PLAIN_TABLES", "yes")
+    out = tmp_path / "run"
+    assert main(["run", "--inprocess", str(PAPER), "--duration", "0.3", "--out", str(out),
+                 "--quiet"]) == 0
+    for path in rd.RunDirectory.open(out).table_paths():
+        assert codec.codec_info(pq.read_table(path)) is None, path
+    monkeypatch.setenv("FORMATION_PLAIN_TABLES", "sometimes")
+    assert main(["run", "--inprocess", str(PAPER), "--out", str(tmp_path / "bad")]) == 2
+    assert not (tmp_path / "bad").exists()  # nothing started
 
 
 def test_codec_metadata_mismatch_is_an_error(tmp_path: Path) -> None:

@@ -85,6 +85,7 @@ def run_inprocess(
     out_dir: str | Path | None = None,
     duration_s: float | None = None,
     plots: bool = True,
+    plain_tables: bool = False,
 ) -> Path:
     """Simulate a scenario in this process and write its run directory.
 
@@ -94,6 +95,7 @@ def run_inprocess(
     out_dir : the run directory; None: ``runs/<name>-<YYYYmmdd-HHMMSS>`` (unique)
     duration_s : override of ``[scenario] duration_s``, s (also in scenario.resolved.json)
     plots : draw the figures (``formation/analysis/plots.py``)
+    plain_tables : write the tables as plain float64 Parquet (``FORMATION_PLAIN_TABLES``)
 
     Returns
     -------
@@ -103,7 +105,7 @@ def run_inprocess(
     scn = as_scenario(scenario)
     cfg = with_duration(scn.to_sim_config(), duration_s)
     out = Path(out_dir) if out_dir is not None else default_run_path(scn.name)
-    run = RunDirectory(out)
+    run = RunDirectory(out, plain=plain_tables)
     if scn.source is not None:
         run.write_scenario(scn.source)
     else:

@@ -98,7 +98,7 @@ class Recorder(RunMember):
         self.alive_timeout_s = alive_timeout_s
         self.keys = RunKeys(run_id)
         self.cars = list(scenario.car_ids)
-        self.rundir = RunDirectory(out)
+        self.rundir = RunDirectory(out, plain=self.settings.plain_tables)
         self.writers: dict[tuple[str, str], TableWriter] = {}
         self.chunks_seen: dict[tuple[str, str], SeqRanges] = {}
         self._receipt_due: set[str] = set()  # cars with chunks or a report since their receipt

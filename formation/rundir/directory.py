@@ -126,7 +126,7 @@ def _write_parquet(path: Path, table: pa.Table, level: int = ZSTD_LEVEL,
     """Write ``table`` to ``path`` atomically (a ``.tmp`` file in the same directory, renamed),
     in the lossless compact form of ``formation/rundir/table_codec.py`` (plain: ``compact``
     False)."""
-    table, dictionary, split = codec.encode(table, plain=not compact or codec.plain_requested())
+    table, dictionary, split = codec.encode(table, plain=not compact)
     tmp = path.with_name(path.name + ".tmp")
     try:
         pq.write_table(
@@ -161,14 +161,16 @@ def table_exists(path: str | Path) -> bool:
 
 
 def write_table(
-    path: str | Path, table: Mapping[str, np.ndarray], columns: Sequence[str] | None = None
+    path: str | Path, table: Mapping[str, np.ndarray], columns: Sequence[str] | None = None,
+    compact: bool = True,
 ) -> None:
-    """Write a whole table (``columns`` order, default: the table's own order), atomically.
+    """Write a whole table (``columns`` order, default: the table's own order), atomically, in
+    the compact form (plain float64: ``compact`` False).
 
     A whole table supersedes any part files of the same table (they are removed).
     """
     p = Path(path)
-    _write_parquet(p, to_arrow(table, columns))
+    _write_parquet(p, to_arrow(table, columns), compact=compact)
     shutil.rmtree(parts_dir(p), ignore_errors=True)
 
 
@@ -204,19 +206,23 @@ def read_table(path: str | Path) -> Table:
     }
 
 
-def consolidate(path: str | Path, columns: Sequence[str] | None = None) -> bool:
+def consolidate(path: str | Path, columns: Sequence[str] | None = None,
+                compact: bool = True) -> bool:
     """Merge the part files of ``path`` into it and remove them; True if anything was merged.
 
     A merged file that already exists wins (the parts are leftovers of an interrupted merge);
-    with no parts and no file, an empty table of ``columns`` is written if they are given.
+    with no parts and no file, an empty table of ``columns`` is written if they are given. The
+    merged table is compact (plain float64: ``compact`` False).
     """
     p = Path(path)
     parts = _part_files(p)
     if not p.is_file():
         if parts:
-            _write_parquet(p, pa.concat_tables([codec.decode(pq.read_table(f)) for f in parts]))
+            _write_parquet(p, pa.concat_tables([codec.decode(pq.read_table(f)) for f in parts]),
+                           compact=compact)
         elif columns is not None:
-            _write_parquet(p, to_arrow({c: np.empty(0) for c in columns}, columns))
+            _write_parquet(p, to_arrow({c: np.empty(0) for c in columns}, columns),
+                           compact=compact)
     existed = parts_dir(p).is_dir()
     shutil.rmtree(parts_dir(p), ignore_errors=True)
     return existed
@@ -238,6 +244,8 @@ class TableWriter(Closing):
         Also write a part when rows have been buffered this long (s, by ``time.monotonic``,
         checked on every append and by :meth:`flush_if_due`). A crash loses at most the rows
         buffered.
+    compact : bool
+        The merged table in the compact form (default); False: plain float64.
 
     Use as a context manager, or call :meth:`close` (which merges the parts).
     """
@@ -248,8 +256,10 @@ class TableWriter(Closing):
         columns: Sequence[str],
         flush_every: int = 1000,
         flush_after_s: float | None = None,
+        compact: bool = True,
     ) -> None:
         self.columns = _check_columns(columns)
+        self.compact = compact
         if int(flush_every) < 1:
             raise ValueError(f"flush_every must be >= 1, got {flush_every}")
         self.path = Path(path)
@@ -327,7 +337,7 @@ class TableWriter(Closing):
             self.flush()
         finally:
             self._closed = True
-            consolidate(self.path, self.columns)
+            consolidate(self.path, self.columns, self.compact)
 
     @property
     def closed(self) -> bool:
@@ -438,10 +448,14 @@ class RunDirectory:
         True (default): create it and its subdirectories (``cars``, ``links``, ``timing``,
         ``figures``, ``log``) if missing. False: open an existing run directory; raise
         ValueError (with what is missing) if ``path`` is not one.
+    plain : bool
+        Write its tables as plain float64 Parquet instead of the compact form
+        (``FORMATION_PLAIN_TABLES``).
     """
 
-    def __init__(self, path: str | Path, create: bool = True) -> None:
+    def __init__(self, path: str | Path, create: bool = True, plain: bool = False) -> None:
         self.path = Path(path)
+        self.plain = plain
         if create:
             self.path.mkdir(parents=True, exist_ok=True)
             for sub in SUBDIRS:
@@ -516,31 +530,34 @@ class RunDirectory:
     def car_writer(self, car_id: str, flush_every: int = 1000,
                    flush_after_s: float | None = None) -> TableWriter:
         """Incremental writer of ``cars/<car_id>.parquet`` (TELEMETRY_COLUMNS)."""
-        return TableWriter(self.car_path(car_id), TELEMETRY_COLUMNS, flush_every, flush_after_s)
+        return TableWriter(self.car_path(car_id), TELEMETRY_COLUMNS, flush_every, flush_after_s,
+                           compact=not self.plain)
 
     def link_writer(self, src: str, dst: str, flush_every: int = 1000,
                     flush_after_s: float | None = None) -> TableWriter:
         """Incremental writer of ``links/<src>__<dst>.parquet`` (LINK_COLUMNS)."""
-        return TableWriter(self.link_path(src, dst), LINK_COLUMNS, flush_every, flush_after_s)
+        return TableWriter(self.link_path(src, dst), LINK_COLUMNS, flush_every, flush_after_s,
+                           compact=not self.plain)
 
     def timing_writer(self, car_id: str, flush_every: int = 1000,
                       flush_after_s: float | None = None) -> TableWriter:
         """Incremental writer of ``timing/<car_id>.parquet`` (TIMING_COLUMNS)."""
-        return TableWriter(self.timing_path(car_id), TIMING_COLUMNS, flush_every, flush_after_s)
+        return TableWriter(self.timing_path(car_id), TIMING_COLUMNS, flush_every, flush_after_s,
+                           compact=not self.plain)
 
     def write_telemetry(self, car_id: str, table: Mapping[str, np.ndarray]) -> None:
         """Write a whole telemetry table (TELEMETRY_COLUMNS, then ERROR_COLUMNS if present;
         other columns ignored). Atomic: a reader sees the old table or the new one."""
         cols = TELEMETRY_COLUMNS + tuple(c for c in ERROR_COLUMNS if c in table)
-        write_table(self.car_path(car_id), table, cols)
+        write_table(self.car_path(car_id), table, cols, compact=not self.plain)
 
     def write_link(self, src: str, dst: str, table: Mapping[str, np.ndarray]) -> None:
         """Write a whole per-link sample log (LINK_COLUMNS)."""
-        write_table(self.link_path(src, dst), table, LINK_COLUMNS)
+        write_table(self.link_path(src, dst), table, LINK_COLUMNS, compact=not self.plain)
 
     def consolidate(self) -> int:
         """Merge the part files left by an interrupted recording; the number of tables merged."""
-        return sum(consolidate(p) for p in self.table_paths())
+        return sum(consolidate(p, compact=not self.plain) for p in self.table_paths())
 
     # -- reading -------------------------------------------------------------------------
     def car_ids(self) -> list[str]:

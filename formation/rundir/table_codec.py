@@ -23,13 +23,13 @@ version, the column order, ``same_as`` and ``delta``); a file without it (part f
 recording, runs of earlier versions) is plain float64 and read as it is. Readers go through
 :func:`decode` (``formation.rundir.directory.read_arrow``), so every reader in the project sees the
 plain float64 table; other tools can read a plain copy written by ``formation export RUN --parquet``
-(or CSV, ``--csv``). :data:`ENV_PLAIN` = 1 writes plain tables instead.
+(or CSV, ``--csv``), and ``FORMATION_PLAIN_TABLES`` makes a run write plain tables instead
+(``formation.rundir.directory.RunDirectory(plain=True)``).
 """
 
 from __future__ import annotations
 
 import json
-import os
 from typing import Any
 
 import numpy as np
@@ -38,13 +38,7 @@ import pyarrow as pa
 CODEC_KEY = b"formation.codec"
 CODEC_VERSION = 1
 MAX_DELTA_ORDER = 3
-ENV_PLAIN = "FORMATION_PLAIN_TABLES"  # "1": write plain float64 tables (no codec)
 _ZSTD = pa.Codec("zstd", compression_level=1)
-
-
-def plain_requested() -> bool:
-    """True if ``FORMATION_PLAIN_TABLES=1`` asks for plain float64 tables."""
-    return os.environ.get(ENV_PLAIN, "").strip() in ("1", "true", "yes")
 
 
 def stored_name(name: str, k: int) -> str:
