@@ -188,3 +188,12 @@ def test_the_current_values_say_where_they_come_from(
     assert "FORMATION_RT_PIN=true  (environment)" in lines
     assert "FORMATION_VIRTUAL_WAIT_S=30.0  (default)" in lines
     assert len(lines) == len(VARIABLES)
+
+
+def test_a_car_reports_its_errors_on_stderr(capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["car", "--scenario", str(PAPER), "--car", "nobody"]) == 2
+    out = capsys.readouterr()
+    assert "no car 'nobody'" in out.err and not out.out
+    assert main(["record", "--scenario", str(PAPER), "--run-id", "bad id", "--out", "x"]) == 2
+    out = capsys.readouterr()
+    assert "formation record:" in out.err and not out.out

@@ -1,5 +1,6 @@
 """The processes of a distributed run, each its own ``formation`` command: ``car``,
-``record`` and ``router``. Each reads its settings once, when it starts (`with_settings`)."""
+``record`` and ``router``. Each reads its settings once, when it starts (`with_settings`), and
+reports what stops it on stderr."""
 
 from __future__ import annotations
 
@@ -27,17 +28,21 @@ from formation.settings import Settings
 DEFAULT_RUN_ID = "default"  # ``formation car`` without --run-id
 
 
+def _error(command: str, text: object) -> None:
+    print(f"formation {command}: {text}", file=sys.stderr)
+
+
 @with_settings
 def cli_car(args: argparse.Namespace, settings: Settings) -> int:
     """``formation car``: run one car process. Exit 0 on a normal end or a requested stop."""
     try:
         scenario = load_scenario(args.scenario)
     except ScenarioError as exc:
-        print(exc)
+        print(exc, file=sys.stderr)
         return ExitCode.INVALID
     car_id = args.car
     if car_id not in scenario.car_ids:
-        print(f"{args.scenario}: no car {car_id!r}; cars: {', '.join(scenario.car_ids)}")
+        _error("car", f"{args.scenario}: no car {car_id!r}; cars: {', '.join(scenario.car_ids)}")
         return ExitCode.INVALID
     run_id = getattr(args, "run_id", None) or DEFAULT_RUN_ID
     try:
@@ -46,7 +51,7 @@ def cli_car(args: argparse.Namespace, settings: Settings) -> int:
         restart = RestartArgs.of(args)
         RunKeys(run_id)
     except ValueError as exc:
-        print(f"formation car: {exc}")
+        _error("car", exc)
         return ExitCode.INVALID
     stop = StopFlag()
     install_signal_handlers(stop)
@@ -63,7 +68,7 @@ def cli_car(args: argparse.Namespace, settings: Settings) -> int:
         try:
             return proc.run()
         except TimeoutError as exc:
-            print(exc)
+            _error("car", exc)
             return ExitCode.NOT_STARTED
         except Exception:  # noqa: BLE001 - logged in run(); exit code says it
             return ExitCode.FAILED
@@ -75,8 +80,8 @@ def cli_record(args: argparse.Namespace, settings: Settings) -> int:
     try:
         scenario = load_scenario(args.scenario)
     except ScenarioError as exc:
-        print(exc)
-        return 2
+        print(exc, file=sys.stderr)
+        return ExitCode.INVALID
     run_id = args.run_id
     live_port = getattr(args, "live", None)
     try:
@@ -85,8 +90,8 @@ def cli_record(args: argparse.Namespace, settings: Settings) -> int:
         RunKeys(run_id)
         check_live_port(live_port)
     except ValueError as exc:
-        print(f"formation record: {exc}")
-        return 2
+        _error("record", exc)
+        return ExitCode.INVALID
     out = Path(args.out)
     stop = StopFlag()
     install_signal_handlers(stop)
@@ -107,7 +112,7 @@ def cli_record(args: argparse.Namespace, settings: Settings) -> int:
         try:
             return rec.run()
         except TimeoutError as exc:
-            print(exc)
+            _error("record", exc)
             return 3
 
 
