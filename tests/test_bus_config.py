@@ -80,7 +80,7 @@ def test_a_client_needs_a_router_and_does_not_listen() -> None:
 
 
 def test_layers_merge_defaults_scenario_environment_flags_and_flags_win() -> None:
-    # the defect: the environment's client mode and the flag's router, validated once
+    # the environment's client mode with the flag's router: validated once, after every layer
     s = resolve_settings(None, {ENV_MODE: "client"}, connect=["tcp/10.0.0.1:7447"])
     assert s.mode == "client" and s.connect == ["tcp/10.0.0.1:7447"]
     scenario = BusSettings(connect=["tcp/127.0.0.1:7000"], lease_ms=2000)

@@ -119,10 +119,9 @@ def _host(tmp_path, t_epoch_ago_s: float, duration_s: float):
 
 
 def test_restarted_loop_starts_at_its_t0_not_through_the_freeze_skip(tmp_path):
-    # A restart at t = 0.3 s (before FROZEN_S = 0.5 s) used to start the loop at tick 0 and
-    # fail ("t_s precedes the plant time"); later ones went through the freeze-skip path
-    # (the timing table's skipped ~ t0 f). Now the loop starts at the next tick after the
-    # clock's reading.
+    # A restart at t = 0.3 s (before FROZEN_S = 0.5 s) starts the loop at the next tick after
+    # the clock's reading: not at tick 0 (the plant is already past it), and not through the
+    # freeze-skip path (the timing table's skipped would be about t0 f).
     from bus.clock import RunClock
 
     proc, epoch = _host(tmp_path, 0.3, 0.8)

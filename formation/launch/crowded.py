@@ -7,42 +7,38 @@ chain on 2 CPUs, or 8 cars at 1 kHz; the paper pair and chain5 at 1 kHz are not.
 real-time run on the launcher's embedded router, `bus_plan` changes two things, and only these:
 
 1. **The lease is ``CROWDED_LEASE_MS`` (10 s, Zenoh's own default) in every process of the run**
-   (``FORMATION_ZENOH_LEASE_MS`` in the children's environment, the same for the router).
-   A session starved of CPU for a whole lease loses its links: its liveliness tokens vanish
-   (followers rest, cars stop with "the launcher is gone") and reliable data in flight on the
-   link is lost. With the project's 1 s lease (`bus.config`) that is what ended chain20 at 100
-   and 250 Hz (last round: lags up to 0.6 s, every car stopping at t = 1.3 s or F1 losing L at
-   25.9 s). Derivation: the lease must exceed the longest stall a time-shared session can see in
-   a run still worth finishing; the real-time verdict (`formation.analysis.realtime`) already fails
-   a run whose lag exceeds ``LAG_BOUND_S`` (50 ms), and the stalls measured in overloaded chain20
-   runs stayed under 0.6 s, so 10 s keeps a factor > 10 over them while a run whose cars truly stop
-   still ends (the launcher's overdue check).
+   (the children's ``FORMATION_ZENOH_LEASE_MS``, the same for the router). A session starved of
+   CPU for a whole lease loses its links: its liveliness tokens vanish (followers rest, cars stop
+   with "the launcher is gone") and reliable data in flight on the link is lost. The lease must
+   therefore exceed the longest stall a time-shared session can see in a run still worth
+   finishing. The real-time verdict (`formation.analysis.realtime`) already fails a run whose
+   lag exceeds ``LAG_BOUND_S`` (50 ms), and the stalls of an overloaded chain20 stay well below
+   a second, so 10 s keeps a wide margin over them while a run whose cars truly stop still ends
+   (the launcher's overdue check).
    What the longer lease does not change: a killed process's token vanishes when the kernel
-   closes its sockets (tens of ms, helper 10's detection), and a router killed in client mode
-   closes its sockets too. A *frozen* (SIGSTOP) car is seen by liveliness only after the lease
-   (about 8.6 s instead of 0.9 s); its followers notice it first through the stale policy.
+   closes its sockets (tens of ms), and a router killed in client mode closes its sockets too.
+   A *frozen* (SIGSTOP) car is seen by liveliness only after the lease (about 8.6 s instead of
+   0.9 s); its followers notice it first through the stale policy.
 2. **The router's threads run at SCHED_FIFO one above the cars' priority** (`router_priority`:
    the auto priority + 1, or an explicit ``FORMATION_RT_PRIORITY`` + 1, so that cars a user put
-   at FIFO never starve the router) where the system permits it, so
-   the launcher's liveliness token, the cars' status and the rendezvous of a restarted car are
-   never queued behind a car's tick. The launcher's own Python thread stays time-shared.
-   ``FORMATION_RT_PRIORITY=0`` (or ``off``) keeps the router time-shared too.
+   at FIFO never starve the router) where the system permits it, so the launcher's liveliness
+   token, the cars' status and the rendezvous of a restarted car are never queued behind a car's
+   tick. The launcher's own Python thread stays time-shared. ``FORMATION_RT_PRIORITY=off`` keeps
+   the router time-shared too.
 
 3. **A virtual-clock run gets the same lease** (any number of cars; the router is unchanged).
-   It runs as fast as the CPUs allow, so it is always saturated, and with the 1 s lease a
-   starved client lost its link: chain20 under the virtual clock failed when F19 missed 58 of
-   F18's samples and F20 61 of F19's at the same moment ("a lost or repeated sample cannot be
-   replayed deterministically", issue 9b note). Its bad stops do not use the lease: a dead car's
-   sockets close, and a hung predecessor fails the run after ``HORIZON_WAIT_S``.
+   It runs as fast as the CPUs allow, so it is always saturated, and with the 1 s lease a starved
+   client would lose its link and with it samples, which the virtual clock cannot replay
+   deterministically. Its bad stops do not use the lease: a dead car's sockets close, and a hung
+   predecessor fails the run after ``FORMATION_VIRTUAL_WAIT_S``.
 
 A scenario ``[bus] lease_ms`` or ``FORMATION_ZENOH_LEASE_MS`` set by the user wins over (1), (3).
 Runs that are not crowded and runs on external routers are unchanged.
 
-Not changed, measured: making the cars clients of the router instead of a peer mesh (n (n - 1) / 2
-links with gossip). chain20 at 50 Hz, 20 s, idle (issue 9b note): the whole run 157 % of one CPU
-as clients against 155 % as peers (the router's process 2.7 % -> 18.5 %: it then relays every
-sample), worst car 0.60 against 0.50 % late; and a client run would lose its whole bus with the
-launcher, so the cars could no longer tell a dead launcher from a lost router (`bus.liveliness`).
+The cars stay peers of one another (gossip through the router), not clients of the router: as
+clients the router would relay every sample, costing about as much CPU in all, and the cars would
+lose their whole bus with the launcher, so they could no longer tell a dead launcher from a lost
+router (`bus.liveliness`).
 """
 
 from __future__ import annotations

@@ -213,7 +213,7 @@ class CarProcess(RunMember):
         self.ledger = DeliveryLedger()
         self.receipts = s.declare_subscriber(k.receipt(self.car_id),
                                              zenoh.handlers.RingChannel(4))  # the newest counts
-        # puts off the control thread (a blocked reliable put stalled the loop 6-30 ms)
+        # puts off the control thread: a reliable put that blocks would stall the loop
         self.sender = TelemetrySender(self.telemetry_pub.put, name=f"telemetry-{self.car_id}",
                                       on_sent=self.ledger.put)
         self.pose_sub: PoseSubscriber | None = None
@@ -323,8 +323,8 @@ class CarProcess(RunMember):
         return d
 
     def warm_up_telemetry(self) -> None:
-        """One empty chunk per table before t = 0 (first-use costs of the put path, e.g. the
-        route of a new key, cost 60-90 ms per car in chain20 when they came at the first flush).
+        """One empty chunk per table before t = 0, so that the first-use costs of the put path
+        (e.g. the route of a new key, tens of milliseconds) are not paid at the first flush.
 
         Sent after the start message (the recorder is subscribed), as chunk 0 of each table.
         """

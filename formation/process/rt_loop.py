@@ -27,30 +27,29 @@ system whatever the wall clock does:
 Whether the loop held real time is judged afterwards from the timing table
 (``formation/analysis/realtime.py``: late ticks and the largest lag, with documented bounds).
 
-Scheduling (environment of the car process, inherited from ``formation run``):
+Scheduling, from the car process's settings (`formation.settings.Settings`: the environment
+``formation run`` starts it with; ``docs/settings.md``):
 
-- ``FORMATION_RT_PRIORITY`` unset or ``auto`` (the default): SCHED_FIFO at ``AUTO_PRIORITY``
-  for every thread of the car process when the system permits it (root or CAP_SYS_NICE) *and*
-  the run's cars fit: n_cars * rate * ``AUTO_TICK_CPU_S`` <= ``AUTO_CPU_SHARE`` * CPUs and at
-  most ``AUTO_CARS_PER_CPU`` cars per CPU (the paper pair and chain5 at 1 kHz on 2 cores; not
-  chain20, whose FIFO cars starved the router). Otherwise time-shared: FIFO cars
-  that overload the cores would starve the router and the recorder (the kernel's RT throttling,
-  ``sched_rt_runtime_us``, leaves them 5 %). Measured on the 2-core machine (issue 9 note):
-  chain5 at 1 kHz 1.2-1.7 % late ticks with FIFO against 3.2-5.1 % time-shared; under load the
-  gap is larger. A refusal falls back to time-sharing; what was applied is in the car's log and
+- ``FORMATION_RT_PRIORITY=auto`` (the default): SCHED_FIFO at ``AUTO_PRIORITY`` for every thread
+  of the car process when the system permits it (root or CAP_SYS_NICE) *and* the run's cars fit
+  the CPUs: n_cars * rate * ``AUTO_TICK_CPU_S`` <= ``AUTO_CPU_SHARE`` * CPUs and at most
+  ``AUTO_CARS_PER_CPU`` cars per CPU (`auto_fifo`; on 2 CPUs the paper pair and chain5 at 1 kHz
+  fit, chain20 does not). Otherwise time-shared: FIFO cars that overload the cores would starve
+  the router and the recorder, which the kernel's RT throttling (``sched_rt_runtime_us``) leaves
+  5 % of the time. A refusal falls back to time-sharing; what was applied is in the car's log and
   in ``metrics.json["realtime"]["cars"][car]["runtime"]["scheduling"]``.
-- ``FORMATION_RT_PRIORITY=N`` (1..99): SCHED_FIFO at priority N whatever the load; ``0`` or
-  ``off``: time-shared.
+- ``FORMATION_RT_PRIORITY=N`` (1..99): SCHED_FIFO at priority N whatever the load; ``off`` (or
+  ``0``): time-shared.
 - ``FORMATION_RT_CPUS=0,1``: CPU affinity of the car process.
-- ``FORMATION_RT_WAKE_ROTATE=0``: every car wakes at t_k (default 1: rotated wake order, see
-  `wake_offsets`).
-- ``FORMATION_RT_PIN=1`` (default 0): the control thread of car i (scenario order) alone on CPU
+- ``FORMATION_RT_WAKE_ROTATE`` (default on): the cars' wake order rotates from tick to tick
+  (`wake_offsets`); off: every car wakes at t_k.
+- ``FORMATION_RT_PIN`` (default off): the control thread of car i (scenario order) alone on CPU
   i mod n of the n CPUs the process may use; Zenoh's and the sender's threads on the other CPUs,
-  one FIFO priority below the control threads. For as many cars as CPUs (the paper pair);
-  with more cars it is worse (chain5: 1.3-3.2 % late ticks against 0.2-0.7 %, and pose samples
-  dropped), and not the default (see the issue 9a note for the paper pair's figures).
-- ``FORMATION_RT_GC_FREEZE=0``: no ``gc.freeze()`` (diagnostics: shows the collector's pauses,
-  logged per generation at the end of every run either way).
+  one FIFO priority below the control threads. Meant for as many cars as CPUs (the paper pair on
+  2 CPUs): with more cars it makes the loops later and drops pose samples, so it is not the
+  default.
+- ``FORMATION_RT_GC_FREEZE`` (default on): off: no ``gc.freeze()`` (diagnostics: shows the
+  collector's pauses, logged per generation at the end of every run either way).
 """
 
 from __future__ import annotations
@@ -133,9 +132,9 @@ class RealtimeCarProcess(CarLoopHost, Protocol):
 def auto_fifo(n_cars: int, rate_hz: float, cpus: int | None = None) -> tuple[bool, str]:
     """Whether the default scheduling asks for SCHED_FIFO, and why (for the log).
 
-    The car count is bounded too: chain20 (21 FIFO cars at 250 Hz, 1.05 of 2 CPUs by the CPU
-    estimate) starved the router so that every car lost the launcher's liveliness token at
-    t = 1.3 s and stopped; time-shared the same run completes.
+    The car count is bounded as well as the CPU estimate: many FIFO cars, each cheap, still keep
+    the router's threads from running often enough to renew the liveliness tokens, and the cars
+    would take the launcher for gone and stop.
     """
     cpus = cpus or len(os.sched_getaffinity(0)) or 1  # the CPUs this process may use
     need = n_cars * rate_hz * AUTO_TICK_CPU_S
@@ -149,17 +148,16 @@ def auto_fifo(n_cars: int, rate_hz: float, cpus: int | None = None) -> tuple[boo
 
 def apply_rt_options(rt: Settings, n_cars: int, rate_hz: float,
                      background: tuple[int, ...] = (), slot: int | None = None) -> list[str]:
-    """Apply ``rt``'s ``FORMATION_RT_PRIORITY`` / ``FORMATION_RT_CPUS``; what was applied (for the
-    log).
+    """Apply ``rt``'s CPU affinity, priority and pinning (module docstring); what was applied
+    (for the log).
 
     ``n_cars``, ``rate_hz``: the run's, for the default (``auto``) priority. ``background``:
-    native ids of threads that get SCHED_FIFO one below the others (the telemetry sender). At
-    equal priority a sender busy in a put held the core against the control thread (FIFO threads
-    of equal priority do not preempt each other: 6-9 ms late ticks at the first two flushes of
-    both cars of the paper pair at once); left time-shared it was preempted while holding the GIL
-    and the control thread waited for it (chain5: 1.4-2.2 % late ticks against 0.9-1.4 %).
-    A refusal by the system (permissions) falls back to time-sharing, logged (a warning when the
-    priority was asked for explicitly).
+    native ids of threads that get SCHED_FIFO one below the others (the telemetry sender): FIFO
+    threads of equal priority do not preempt each other, so a sender busy in a put would hold the
+    core against the control thread, and a time-shared one would be preempted while holding the
+    GIL, the control thread waiting for it. ``slot``: the car's place for pinning. A refusal by the
+    system (permissions) falls back to time-sharing, logged (a warning when the priority was asked
+    for explicitly).
     """
     done: list[str] = []
     if rt.rt_cpus is not None:
@@ -256,9 +254,9 @@ def _fifo_all_threads(priority: int, background: tuple[int, ...] = ()) -> int:
 class GcPauses:
     """Garbage-collector pauses of this process, per generation (``gc.callbacks``; cheap).
 
-    A full (generation 2) collection of a car process's ~40 000 start-up objects takes 10-30 ms;
-    without ``gc.freeze()`` one comes every few seconds and stalls the loop (issue 9's 10 ms
-    latency cluster). The loop logs ``summary()`` at its end.
+    A full (generation 2) collection of a car process's start-up objects takes tens of
+    milliseconds; without ``gc.freeze()`` one comes every few seconds and stalls the loop. The
+    loop logs ``summary()`` at its end.
     """
 
     def __init__(self) -> None:
@@ -294,7 +292,8 @@ def warm_up(cfg: CarConfig, sim: SimConfig, ticks: int = 20) -> None:
     """Run a throw-away copy of the car for a few ticks during start-up (before the start).
 
     First calls are slow (numpy/LAPACK paths, the observer's matrix exponential, lazily built
-    caches): done by every car at t = 0 together they made all of them late at once. The copy
+    caches): done by every car at t = 0 together, they would make all of them late at once. The
+    copy
     (a follower fed its own pre-roll line as the predecessor's samples) shares nothing with the
     real car: its own plant, sensor (noise from a separate generator) and controller.
     """
@@ -316,13 +315,13 @@ def freeze_startup(enabled: bool) -> bool:
     """``gc.collect(); gc.freeze()`` once start-up is done, before the start message, when
     `enabled` (``FORMATION_RT_GC_FREEZE``); True if done.
 
-    Not at t = 0: a full collection costs 10-30 ms per process, and every car reaching t = 0 at
-    the same instant made all of them late together (21 cars on 2 cores: 300 ms).
+    Not at t = 0: a full collection costs tens of milliseconds per process, and every car
+    collecting at the same instant would make all of them late together.
     """
     if not enabled:
         return False
     gc.collect()
-    gc.freeze()  # start-up objects: never scanned again (no 10-30 ms full collections)
+    gc.freeze()  # start-up objects: never scanned again (no full collections of them)
     return True
 
 
@@ -343,13 +342,10 @@ def tick_offset(phase: float, period_ticks: int, pub_ticks: int = 0) -> int:
     """The offset (ticks) of a car's periodic work (flush, report) within its period.
 
     The work runs at the ticks k with (k + 1 + offset) % period_ticks == 0. Every car on the
-    same grid flushing at the same tick made all of them late together (chain5: 2/3 of the
-    late-tick bursts began at the flush tick or the 3 after it), so the cars' phases in [0, 1)
-    spread it. With ``pub_ticks`` (control ticks per publish period, >= 2, dividing the period)
-    the work also falls mid-way between two publish instants: a flush on the tick just before
-    one (the leader's k = 99 mod 100, F3's k = 49) made the next tick >= 1 ms late 8-12 % of the
-    time against 0-1 % elsewhere, as the flush's put met every car's publish and the followers'
-    receive (chain5, issue 9a note).
+    same grid flushing at the same tick would make all of them late together, so the cars'
+    phases in [0, 1) spread it. With ``pub_ticks`` (control ticks per publish period, >= 2,
+    dividing the period) the work also falls mid-way between two publish instants, away from
+    every car's publish and the followers' receive, which a flush's put would otherwise meet.
     """
     if pub_ticks < 2 or period_ticks % pub_ticks:
         return int(phase * period_ticks) % period_ticks
@@ -363,16 +359,13 @@ def tick_offset(phase: float, period_ticks: int, pub_ticks: int = 0) -> int:
 def wake_offsets(rotate: bool, n_cars: int, index: int) -> tuple[float, ...]:
     """Per tick k, ``offsets[k % len(offsets)]`` (s) is added to this car's wake-up time.
 
-    `rotate` (``FORMATION_RT_WAKE_ROTATE``, default on): car i (``index``, scenario order) of n
-    wakes ((i + k) mod n) x step after t_k (step ``WAKE_STEP_S``, the whole spread at most
-    ``WAKE_SPREAD_S``), so the car that a CPU runs last at a tick's shared instant changes
-    every tick. Equal-priority FIFO threads woken at the
-    same instant run one after the other, and the order was the same tick after tick (chain5:
-    the leader's median lateness 330-560 us against 70-400 us for the followers, minimum
-    lateness 1-20 us for every car; why the order is stable is not established). The tick's
-    time stays t_k (physics untouched); its lateness includes the offset. chain5, interleaved
-    runs: worst / best car 0.90 / 0.75 %, 2.92 / 2.54 %, 0.67 / 0.57 % rotated against 1.36 /
-    0.87 %, 0.41 / 0.17 %, 2.70 / 0.95 % (the leader) not (issue 9a note). Off: every car at t_k.
+    With `rotate` (``FORMATION_RT_WAKE_ROTATE``, the default) car i (``index``, scenario order)
+    of n wakes ((i + k) mod n) x step after t_k (step ``WAKE_STEP_S``, the whole spread at most
+    ``WAKE_SPREAD_S``), so the car that a CPU runs last at a tick's shared instant changes every
+    tick: equal-priority FIFO threads woken at the same instant run one after the other, in an
+    order that can stay the same tick after tick, and one car would always be the latest. The
+    tick's time stays t_k (physics untouched); its lateness includes the offset. Without
+    `rotate`: every car at t_k.
     """
     if not rotate or n_cars < 2:
         return (0.0,)
@@ -389,9 +382,9 @@ def arrival_stamp(t_now_s: float, t_tick_s: float, tol_s: float) -> float:
 def preroll_realtime(proc: RealtimeCarProcess, clock: RunClock) -> bool:
     """Drive the straight pre-roll until t = 0 on the control grid; False when stopped early.
 
-    The bus is drained every control period (not only at publish instants: polling at the
-    publish rate quantised every pre-roll sample's arrival to the 10 ms publish period, the
-    "10 ms latency cluster" of about 1-2 % of a run's samples); the measured pre-roll position
+    The bus is drained every control period (polling only at the publish instants would
+    quantise every pre-roll sample's arrival to the publish period); the measured pre-roll
+    position
     is published at the publish instants j / f_pub (served by the first control instant at or
     after each, source time that instant, as in the run).
     """
