@@ -105,13 +105,14 @@ def _cpus(value: Any) -> tuple[int, ...] | None:
     """Comma-separated CPU numbers (>= 0), sorted, each once."""
     if value is None:
         return None
+    problem = "expected CPU numbers such as 0,1"
     items = value.split(",") if isinstance(value, str) else list(value)
     try:
         ids = sorted({int(str(c).strip()) for c in items if str(c).strip()})
-    except ValueError:
-        ids = [-1]
+    except ValueError as exc:
+        raise ValueError(problem) from exc
     if not ids or ids[0] < 0:
-        raise ValueError("expected CPU numbers such as 0,1")
+        raise ValueError(problem)
     return tuple(ids)
 
 
