@@ -27,30 +27,29 @@ system whatever the wall clock does:
 Whether the loop held real time is judged afterwards from the timing table
 (``formation/analysis/realtime.py``: late ticks and the largest lag, with documented bounds).
 
-Scheduling (environment of the car process, inherited from ``formation run``):
+Scheduling, from the car process's settings (`formation.settings.Settings`: the environment
+``formation run`` starts it with; ``docs/settings.md``):
 
-- ``FORMATION_RT_PRIORITY`` unset or ``auto`` (the default): SCHED_FIFO at ``AUTO_PRIORITY``
-  for every thread of the car process when the system permits it (root or CAP_SYS_NICE) *and*
-  the run's cars fit: n_cars * rate * ``AUTO_TICK_CPU_S`` <= ``AUTO_CPU_SHARE`` * CPUs and at
-  most ``AUTO_CARS_PER_CPU`` cars per CPU (the paper pair and chain5 at 1 kHz on 2 cores; not
-  chain20, whose FIFO cars starved the router). Otherwise time-shared: FIFO cars
-  that overload the cores would starve the router and the recorder (the kernel's RT throttling,
-  ``sched_rt_runtime_us``, leaves them 5 %). Measured on the 2-core machine (issue 9 note):
-  chain5 at 1 kHz 1.2-1.7 % late ticks with FIFO against 3.2-5.1 % time-shared; under load the
-  gap is larger. A refusal falls back to time-sharing; what was applied is in the car's log and
+- ``FORMATION_RT_PRIORITY=auto`` (the default): SCHED_FIFO at ``AUTO_PRIORITY`` for every thread
+  of the car process when the system permits it (root or CAP_SYS_NICE) *and* the run's cars fit
+  the CPUs: n_cars * rate * ``AUTO_TICK_CPU_S`` <= ``AUTO_CPU_SHARE`` * CPUs and at most
+  ``AUTO_CARS_PER_CPU`` cars per CPU (`auto_fifo`; on 2 CPUs the paper pair and chain5 at 1 kHz
+  fit, chain20 does not). Otherwise time-shared: FIFO cars that overload the cores would starve
+  the router and the recorder, which the kernel's RT throttling (``sched_rt_runtime_us``) leaves
+  5 % of the time. A refusal falls back to time-sharing; what was applied is in the car's log and
   in ``metrics.json["realtime"]["cars"][car]["runtime"]["scheduling"]``.
-- ``FORMATION_RT_PRIORITY=N`` (1..99): SCHED_FIFO at priority N whatever the load; ``0`` or
-  ``off``: time-shared.
+- ``FORMATION_RT_PRIORITY=N`` (1..99): SCHED_FIFO at priority N whatever the load; ``off`` (or
+  ``0``): time-shared.
 - ``FORMATION_RT_CPUS=0,1``: CPU affinity of the car process.
-- ``FORMATION_RT_WAKE_ROTATE=0``: every car wakes at t_k (default 1: rotated wake order, see
-  `wake_offsets`).
-- ``FORMATION_RT_PIN=1`` (default 0): the control thread of car i (scenario order) alone on CPU
+- ``FORMATION_RT_WAKE_ROTATE`` (default on): the cars' wake order rotates from tick to tick
+  (`wake_offsets`); off: every car wakes at t_k.
+- ``FORMATION_RT_PIN`` (default off): the control thread of car i (scenario order) alone on CPU
   i mod n of the n CPUs the process may use; Zenoh's and the sender's threads on the other CPUs,
-  one FIFO priority below the control threads. For as many cars as CPUs (the paper pair);
-  with more cars it is worse (chain5: 1.3-3.2 % late ticks against 0.2-0.7 %, and pose samples
-  dropped), and not the default (see the issue 9a note for the paper pair's figures).
-- ``FORMATION_RT_GC_FREEZE=0``: no ``gc.freeze()`` (diagnostics: shows the collector's pauses,
-  logged per generation at the end of every run either way).
+  one FIFO priority below the control threads. Meant for as many cars as CPUs (the paper pair on
+  2 CPUs): with more cars it makes the loops later and drops pose samples, so it is not the
+  default.
+- ``FORMATION_RT_GC_FREEZE`` (default on): off: no ``gc.freeze()`` (diagnostics: shows the
+  collector's pauses, logged per generation at the end of every run either way).
 """
 
 from __future__ import annotations
@@ -61,8 +60,7 @@ import math
 import os
 import threading
 import time
-from collections.abc import Mapping
-from typing import Any, Literal, Protocol
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -75,6 +73,7 @@ from agents.schedule import PUB_TOL_S, next_publish_index
 from bus.clock import RunClock
 from bus.session import StopFlag
 from formation.process.host_steal import StealMeter
+from formation.settings import Settings, env_name
 
 log = logging.getLogger("formation.car")
 
@@ -82,11 +81,7 @@ ARRIVAL_TOL = 0.5  # of a control period: a sample taken this soon after t_k arr
 LONG_SLEEP_S = 0.05  # sleeps longer than this wait on the stop flag (interruptible), s
 GC_PAUSE_WARN_S = 0.002  # a longer collector pause is logged as a warning, s
 FROZEN_S = 0.5  # a tick later than this: the process was frozen; skip to the current tick, s
-ENV_PRIORITY = "FORMATION_RT_PRIORITY"
-ENV_CPUS = "FORMATION_RT_CPUS"
-ENV_GC_FREEZE = "FORMATION_RT_GC_FREEZE"
-ENV_PIN = "FORMATION_RT_PIN"
-ENV_WAKE = "FORMATION_RT_WAKE_ROTATE"
+ENV_PRIORITY, ENV_CPUS, ENV_PIN = (env_name(f) for f in ("rt_priority", "rt_cpus", "rt_pin"))
 WAKE_STEP_S = 20e-6  # wake_offsets: between two cars' wake-ups at one tick, s
 WAKE_SPREAD_S = 100e-6  # wake_offsets: the latest car's offset at most, s
 AUTO_PRIORITY = 10  # SCHED_FIFO priority of the default (auto) scheduling
@@ -99,6 +94,7 @@ class CarLoopHost(Protocol):
     """What a car loop, real-time or virtual, needs from ``formation.process.car.CarProcess``."""
 
     sim: SimConfig
+    settings: Settings  # the process's settings (scheduling, wake order, garbage collector)
     car: Car
     car_id: str
     preroll_s: float
@@ -133,26 +129,12 @@ class RealtimeCarProcess(CarLoopHost, Protocol):
         """Publish a measured position with source time t_s."""
 
 
-def env_seconds(name: str, text: str) -> float:
-    """The value of environment variable ``name`` as a duration (s, finite, > 0).
-
-    Raises ValueError naming the variable; the one parser of every ``FORMATION_*_S`` variable.
-    """
-    try:
-        v = float(text)
-    except ValueError as exc:
-        raise ValueError(f"{name}={text!r} is not a number of seconds") from exc
-    if not (math.isfinite(v) and v > 0):
-        raise ValueError(f"{name}={text!r} must be > 0 s")
-    return v
-
-
 def auto_fifo(n_cars: int, rate_hz: float, cpus: int | None = None) -> tuple[bool, str]:
     """Whether the default scheduling asks for SCHED_FIFO, and why (for the log).
 
-    The car count is bounded too: chain20 (21 FIFO cars at 250 Hz, 1.05 of 2 CPUs by the CPU
-    estimate) starved the router so that every car lost the launcher's liveliness token at
-    t = 1.3 s and stopped; time-shared the same run completes.
+    The car count is bounded as well as the CPU estimate: many FIFO cars, each cheap, still keep
+    the router's threads from running often enough to renew the liveliness tokens, and the cars
+    would take the launcher for gone and stop.
     """
     cpus = cpus or len(os.sched_getaffinity(0)) or 1  # the CPUs this process may use
     need = n_cars * rate_hz * AUTO_TICK_CPU_S
@@ -164,66 +146,28 @@ def auto_fifo(n_cars: int, rate_hz: float, cpus: int | None = None) -> tuple[boo
                   f"{AUTO_CARS_PER_CPU} cars per CPU)")
 
 
-def requested_priority(env: Mapping[str, str]) -> int | Literal["auto", "off"]:
-    """``FORMATION_RT_PRIORITY``: "auto" (unset, the default), "off" (0 or off) or 1..99.
-
-    Raises ValueError naming the variable on any other value.
-    """
-    prio = env.get(ENV_PRIORITY, "auto").strip().lower() or "auto"
-    if prio in ("auto", "off"):
-        return prio  # type: ignore[return-value]
-    if prio == "0":
-        return "off"
-    try:
-        p = int(prio)
-    except ValueError as exc:
-        raise ValueError(f"{ENV_PRIORITY}={prio!r}: expected auto, off or 1..99") from exc
-    if not 1 <= p <= 99:
-        raise ValueError(f"{ENV_PRIORITY}={prio!r}: expected auto, off or 1..99")
-    return p
-
-
-def rt_cpu_ids(env: Mapping[str, str]) -> set[int] | None:
-    """The CPUs ``FORMATION_RT_CPUS`` gives the cars (e.g. "0,1"); None when it is not set.
-
-    Raises ValueError naming the variable on a malformed value.
-    """
-    cpus = env.get(ENV_CPUS, "").strip()
-    if not cpus:
-        return None
-    try:
-        ids = {int(c) for c in cpus.split(",") if c.strip()}
-    except ValueError as exc:
-        raise ValueError(f"{ENV_CPUS}={cpus!r}: expected CPU numbers such as 0,1") from exc
-    if not ids or min(ids) < 0:
-        raise ValueError(f"{ENV_CPUS}={cpus!r}: expected CPU numbers such as 0,1")
-    return ids
-
-
-def apply_rt_options(env: Mapping[str, str], n_cars: int, rate_hz: float,
+def apply_rt_options(rt: Settings, n_cars: int, rate_hz: float,
                      background: tuple[int, ...] = (), slot: int | None = None) -> list[str]:
-    """Apply ``FORMATION_RT_PRIORITY`` / ``FORMATION_RT_CPUS``; what was applied (for the log).
+    """Apply ``rt``'s CPU affinity, priority and pinning (module docstring); what was applied
+    (for the log).
 
     ``n_cars``, ``rate_hz``: the run's, for the default (``auto``) priority. ``background``:
-    native ids of threads that get SCHED_FIFO one below the others (the telemetry sender). At
-    equal priority a sender busy in a put held the core against the control thread (FIFO threads
-    of equal priority do not preempt each other: 6-9 ms late ticks at the first two flushes of
-    both cars of the paper pair at once); left time-shared it was preempted while holding the GIL
-    and the control thread waited for it (chain5: 1.4-2.2 % late ticks against 0.9-1.4 %).
-    Raises ValueError
-    (naming the variable) on a malformed value; a refusal by the system (permissions) falls back
-    to time-sharing, logged (a warning when the priority was asked for explicitly).
+    native ids of threads that get SCHED_FIFO one below the others (the telemetry sender): FIFO
+    threads of equal priority do not preempt each other, so a sender busy in a put would hold the
+    core against the control thread, and a time-shared one would be preempted while holding the
+    GIL, the control thread waiting for it. ``slot``: the car's place for pinning. A refusal by the
+    system (permissions) falls back to time-sharing, logged (a warning when the priority was asked
+    for explicitly).
     """
     done: list[str] = []
-    ids = rt_cpu_ids(env)
-    if ids is not None:
-        cpus = env[ENV_CPUS]
+    if rt.rt_cpus is not None:
         try:
-            os.sched_setaffinity(0, ids)
-            done.append(f"affinity {sorted(ids)}")
+            os.sched_setaffinity(0, set(rt.rt_cpus))
+            done.append(f"affinity {list(rt.rt_cpus)}")
         except OSError as exc:
-            log.warning("%s=%s refused by the system: %s", ENV_CPUS, cpus, exc)
-    prio = requested_priority(env)
+            log.warning("%s=%s refused by the system: %s", ENV_CPUS,
+                        ",".join(map(str, rt.rt_cpus)), exc)
+    prio = rt.rt_priority
     auto = prio == "auto"
     if auto:
         fits, why = auto_fifo(n_cars, rate_hz)
@@ -231,10 +175,10 @@ def apply_rt_options(env: Mapping[str, str], n_cars: int, rate_hz: float,
             return [*done, f"time-shared (auto: {why})"]
         p = AUTO_PRIORITY
     elif prio == "off":
-        return [*done, f"time-shared ({ENV_PRIORITY}={env[ENV_PRIORITY].strip()})"]
+        return [*done, f"time-shared ({ENV_PRIORITY}=off)"]
     else:
         p = int(prio)
-    pin = pin_enabled(env) and slot is not None
+    pin = rt.rt_pin and slot is not None
     if pin:  # every thread but this (the control) one one FIFO priority below it
         me = threading.get_native_id()
         background = tuple(t for t in _thread_ids() if t != me)
@@ -256,15 +200,11 @@ def apply_car_scheduling(proc: Any) -> None:
     """`apply_rt_options` for a car process (a first start and a restart alike): its run's car
     count and rate, its telemetry sender one FIFO priority below, its own slot for pinning;
     what was applied goes to ``proc.scheduling`` (final report) and the log."""
-    applied = apply_rt_options(os.environ, len(proc.sim.cars), proc.sim.timing.control_rate_hz,
+    applied = apply_rt_options(proc.settings, len(proc.sim.cars),
+                               proc.sim.timing.control_rate_hz,
                                background=(proc.sender.native_id,), slot=proc.car_index)
     proc.scheduling = ", ".join(applied)
     log.info("car %s: %s", proc.car_id, proc.scheduling)
-
-
-def pin_enabled(env: Mapping[str, str]) -> bool:
-    """``FORMATION_RT_PIN`` (default 0): 1 pins each car's control thread (module docstring)."""
-    return env_flag(env, ENV_PIN, False)
 
 
 def _thread_ids() -> list[int]:
@@ -314,9 +254,9 @@ def _fifo_all_threads(priority: int, background: tuple[int, ...] = ()) -> int:
 class GcPauses:
     """Garbage-collector pauses of this process, per generation (``gc.callbacks``; cheap).
 
-    A full (generation 2) collection of a car process's ~40 000 start-up objects takes 10-30 ms;
-    without ``gc.freeze()`` one comes every few seconds and stalls the loop (issue 9's 10 ms
-    latency cluster). The loop logs ``summary()`` at its end.
+    A full (generation 2) collection of a car process's start-up objects takes tens of
+    milliseconds; without ``gc.freeze()`` one comes every few seconds and stalls the loop. The
+    loop logs ``summary()`` at its end.
     """
 
     def __init__(self) -> None:
@@ -348,24 +288,12 @@ class GcPauses:
                          for g in range(3))
 
 
-def gc_freeze_enabled(env: Mapping[str, str]) -> bool:
-    """``FORMATION_RT_GC_FREEZE`` (default 1): 0 leaves the collector as it is (diagnostics)."""
-    return env_flag(env, ENV_GC_FREEZE, True)
-
-
-def env_flag(env: Mapping[str, str], name: str, default: bool) -> bool:
-    """A 0/1 variable of the environment (``default`` when unset); ValueError naming it."""
-    text = env.get(name, "1" if default else "0").strip()
-    if text not in ("0", "1"):
-        raise ValueError(f"{name}={text!r}: expected 0 or 1")
-    return text == "1"
-
-
 def warm_up(cfg: CarConfig, sim: SimConfig, ticks: int = 20) -> None:
     """Run a throw-away copy of the car for a few ticks during start-up (before the start).
 
     First calls are slow (numpy/LAPACK paths, the observer's matrix exponential, lazily built
-    caches): done by every car at t = 0 together they made all of them late at once. The copy
+    caches): done by every car at t = 0 together, they would make all of them late at once. The
+    copy
     (a follower fed its own pre-roll line as the predecessor's samples) shares nothing with the
     real car: its own plant, sensor (noise from a separate generator) and controller.
     """
@@ -383,16 +311,17 @@ def warm_up(cfg: CarConfig, sim: SimConfig, ticks: int = 20) -> None:
         car.tick(k * dt, dt, int(sim.timing.rk4_substeps)).row()
 
 
-def freeze_startup(env: Mapping[str, str]) -> bool:
-    """``gc.collect(); gc.freeze()`` once start-up is done, before the start message; True if done.
+def freeze_startup(enabled: bool) -> bool:
+    """``gc.collect(); gc.freeze()`` once start-up is done, before the start message, when
+    `enabled` (``FORMATION_RT_GC_FREEZE``); True if done.
 
-    Not at t = 0: a full collection costs 10-30 ms per process, and every car reaching t = 0 at
-    the same instant made all of them late together (21 cars on 2 cores: 300 ms).
+    Not at t = 0: a full collection costs tens of milliseconds per process, and every car
+    collecting at the same instant would make all of them late together.
     """
-    if not gc_freeze_enabled(env):
+    if not enabled:
         return False
     gc.collect()
-    gc.freeze()  # start-up objects: never scanned again (no 10-30 ms full collections)
+    gc.freeze()  # start-up objects: never scanned again (no full collections of them)
     return True
 
 
@@ -413,13 +342,10 @@ def tick_offset(phase: float, period_ticks: int, pub_ticks: int = 0) -> int:
     """The offset (ticks) of a car's periodic work (flush, report) within its period.
 
     The work runs at the ticks k with (k + 1 + offset) % period_ticks == 0. Every car on the
-    same grid flushing at the same tick made all of them late together (chain5: 2/3 of the
-    late-tick bursts began at the flush tick or the 3 after it), so the cars' phases in [0, 1)
-    spread it. With ``pub_ticks`` (control ticks per publish period, >= 2, dividing the period)
-    the work also falls mid-way between two publish instants: a flush on the tick just before
-    one (the leader's k = 99 mod 100, F3's k = 49) made the next tick >= 1 ms late 8-12 % of the
-    time against 0-1 % elsewhere, as the flush's put met every car's publish and the followers'
-    receive (chain5, issue 9a note).
+    same grid flushing at the same tick would make all of them late together, so the cars'
+    phases in [0, 1) spread it. With ``pub_ticks`` (control ticks per publish period, >= 2,
+    dividing the period) the work also falls mid-way between two publish instants, away from
+    every car's publish and the followers' receive, which a flush's put would otherwise meet.
     """
     if pub_ticks < 2 or period_ticks % pub_ticks:
         return int(phase * period_ticks) % period_ticks
@@ -430,21 +356,18 @@ def tick_offset(phase: float, period_ticks: int, pub_ticks: int = 0) -> int:
     return (-1 - (j * pub_ticks + within)) % period_ticks
 
 
-def wake_offsets(env: Mapping[str, str], n_cars: int, index: int) -> tuple[float, ...]:
+def wake_offsets(rotate: bool, n_cars: int, index: int) -> tuple[float, ...]:
     """Per tick k, ``offsets[k % len(offsets)]`` (s) is added to this car's wake-up time.
 
-    ``FORMATION_RT_WAKE_ROTATE`` (default 1): car i (``index``, scenario order) of n wakes
-    ((i + k) mod n) x step after t_k (step ``WAKE_STEP_S``, the whole spread at most
-    ``WAKE_SPREAD_S``), so the car that a CPU runs last at a tick's shared instant changes
-    every tick. Equal-priority FIFO threads woken at the
-    same instant run one after the other, and the order was the same tick after tick (chain5:
-    the leader's median lateness 330-560 us against 70-400 us for the followers, minimum
-    lateness 1-20 us for every car; why the order is stable is not established). The tick's
-    time stays t_k (physics untouched); its lateness includes the offset. chain5, interleaved
-    runs: worst / best car 0.90 / 0.75 %, 2.92 / 2.54 %, 0.67 / 0.57 % rotated against 1.36 /
-    0.87 %, 0.41 / 0.17 %, 2.70 / 0.95 % (the leader) not (issue 9a note). 0: every car at t_k.
+    With `rotate` (``FORMATION_RT_WAKE_ROTATE``, the default) car i (``index``, scenario order)
+    of n wakes ((i + k) mod n) x step after t_k (step ``WAKE_STEP_S``, the whole spread at most
+    ``WAKE_SPREAD_S``), so the car that a CPU runs last at a tick's shared instant changes every
+    tick: equal-priority FIFO threads woken at the same instant run one after the other, in an
+    order that can stay the same tick after tick, and one car would always be the latest. The
+    tick's time stays t_k (physics untouched); its lateness includes the offset. Without
+    `rotate`: every car at t_k.
     """
-    if not env_flag(env, ENV_WAKE, True) or n_cars < 2:
+    if not rotate or n_cars < 2:
         return (0.0,)
     i = index % n_cars
     step = min(WAKE_STEP_S, WAKE_SPREAD_S / (n_cars - 1))
@@ -459,9 +382,9 @@ def arrival_stamp(t_now_s: float, t_tick_s: float, tol_s: float) -> float:
 def preroll_realtime(proc: RealtimeCarProcess, clock: RunClock) -> bool:
     """Drive the straight pre-roll until t = 0 on the control grid; False when stopped early.
 
-    The bus is drained every control period (not only at publish instants: polling at the
-    publish rate quantised every pre-roll sample's arrival to the 10 ms publish period, the
-    "10 ms latency cluster" of about 1-2 % of a run's samples); the measured pre-roll position
+    The bus is drained every control period (polling only at the publish instants would
+    quantise every pre-roll sample's arrival to the publish period); the measured pre-roll
+    position
     is published at the publish instants j / f_pub (served by the first control instant at or
     after each, source time that instant, as in the run).
     """
@@ -541,7 +464,7 @@ def _ticks(
     report_off = tick_offset(proc.flush_phase, ticks_per_report, pub_ticks)
     perf, now, stop = time.perf_counter, clock.now, proc.stop
     receive, publish, stamp = proc.receive, proc.publish_pose, arrival_stamp
-    wake = wake_offsets(os.environ, len(proc.sim.cars), proc.car_index)
+    wake = wake_offsets(proc.settings.rt_wake_rotate, len(proc.sim.cars), proc.car_index)
     n_wake = len(wake)
     k = first_tick - 1
     while k + 1 < n_ticks:

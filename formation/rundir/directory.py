@@ -127,7 +127,7 @@ def _write_parquet(path: Path, table: pa.Table, level: int = ZSTD_LEVEL,
     """Write ``table`` to ``path`` atomically (a ``.tmp`` file in the same directory, renamed),
     in the lossless compact form of ``formation/rundir/table_codec.py`` (plain: ``compact``
     False)."""
-    table, dictionary, split = codec.encode(table, plain=not compact or codec.plain_requested())
+    table, dictionary, split = codec.encode(table, plain=not compact)
     tmp = path.with_name(path.name + ".tmp")
     try:
         pq.write_table(
@@ -177,14 +177,16 @@ def table_exists(path: str | Path) -> bool:
 
 
 def write_table(
-    path: str | Path, table: Mapping[str, np.ndarray], columns: Sequence[str] | None = None
+    path: str | Path, table: Mapping[str, np.ndarray], columns: Sequence[str] | None = None,
+    compact: bool = True,
 ) -> None:
-    """Write a whole table (``columns`` order, default: the table's own order), atomically.
+    """Write a whole table (``columns`` order, default: the table's own order), atomically, in
+    the compact form (plain float64: ``compact`` False).
 
     A whole table supersedes any part files of the same table (they are removed).
     """
     p = Path(path)
-    _write_parquet(p, to_arrow(table, columns))
+    _write_parquet(p, to_arrow(table, columns), compact=compact)
     shutil.rmtree(parts_dir(p), ignore_errors=True)
 
 
@@ -220,19 +222,22 @@ def read_table(path: str | Path) -> Table:
     }
 
 
-def consolidate(path: str | Path, columns: Sequence[str] | None = None) -> bool:
+def consolidate(path: str | Path, columns: Sequence[str] | None = None,
+                compact: bool = True) -> bool:
     """Merge the part files of ``path`` into it and remove them; True if anything was merged.
 
     A merged file that already exists wins (the parts are leftovers of an interrupted merge);
-    with no parts and no file, an empty table of ``columns`` is written if they are given.
+    with no parts and no file, an empty table of ``columns`` is written if they are given. The
+    merged table is compact (plain float64: ``compact`` False).
     """
     p = Path(path)
     parts = _part_files(p)
     if not p.is_file():
         if parts:
-            _write_parquet(p, _merge_parts(parts))
+            _write_parquet(p, _merge_parts(parts), compact=compact)
         elif columns is not None:
-            _write_parquet(p, to_arrow({c: np.empty(0) for c in columns}, columns))
+            _write_parquet(p, to_arrow({c: np.empty(0) for c in columns}, columns),
+                           compact=compact)
     existed = parts_dir(p).is_dir()
     shutil.rmtree(parts_dir(p), ignore_errors=True)
     return existed
@@ -254,6 +259,8 @@ class TableWriter(Closing):
         Also write a part when rows have been buffered this long (s, by ``time.monotonic``,
         checked on every append and by :meth:`flush_if_due`). A crash loses at most the rows
         buffered.
+    compact : bool
+        The merged table in the compact form (default); False: plain float64.
     chunk_ordered : bool
         Rows come in numbered chunks that may arrive out of order (``append_rows(rows, chunk)``);
         the merged table has them in chunk order (``ORDER_COLUMN``).
@@ -267,9 +274,11 @@ class TableWriter(Closing):
         columns: Sequence[str],
         flush_every: int = 1000,
         flush_after_s: float | None = None,
+        compact: bool = True,
         chunk_ordered: bool = False,
     ) -> None:
         self.columns = _check_columns(columns)
+        self.compact = compact
         self.chunk_ordered = bool(chunk_ordered)
         if int(flush_every) < 1:
             raise ValueError(f"flush_every must be >= 1, got {flush_every}")
@@ -354,7 +363,7 @@ class TableWriter(Closing):
             self.flush()
         finally:
             self._closed = True
-            consolidate(self.path, self.columns)
+            consolidate(self.path, self.columns, self.compact)
 
     @property
     def closed(self) -> bool:
@@ -465,10 +474,14 @@ class RunDirectory:
         True (default): create it and its subdirectories (``cars``, ``links``, ``timing``,
         ``figures``, ``log``) if missing. False: open an existing run directory; raise
         ValueError (with what is missing) if ``path`` is not one.
+    plain : bool
+        Write its tables as plain float64 Parquet instead of the compact form
+        (``FORMATION_PLAIN_TABLES``).
     """
 
-    def __init__(self, path: str | Path, create: bool = True) -> None:
+    def __init__(self, path: str | Path, create: bool = True, plain: bool = False) -> None:
         self.path = Path(path)
+        self.plain = plain
         if create:
             self.path.mkdir(parents=True, exist_ok=True)
             for sub in SUBDIRS:
@@ -545,35 +558,35 @@ class RunDirectory:
                    ) -> TableWriter:
         """Incremental writer of ``cars/<car_id>.parquet`` (TELEMETRY_COLUMNS)."""
         return TableWriter(self.car_path(car_id), TELEMETRY_COLUMNS, flush_every, flush_after_s,
-                           chunk_ordered)
+                           compact=not self.plain, chunk_ordered=chunk_ordered)
 
     def link_writer(self, src: str, dst: str, flush_every: int = 1000,
                     flush_after_s: float | None = None, chunk_ordered: bool = False
                     ) -> TableWriter:
         """Incremental writer of ``links/<src>__<dst>.parquet`` (LINK_COLUMNS)."""
         return TableWriter(self.link_path(src, dst), LINK_COLUMNS, flush_every, flush_after_s,
-                           chunk_ordered)
+                           compact=not self.plain, chunk_ordered=chunk_ordered)
 
     def timing_writer(self, car_id: str, flush_every: int = 1000,
                       flush_after_s: float | None = None, chunk_ordered: bool = False
                       ) -> TableWriter:
         """Incremental writer of ``timing/<car_id>.parquet`` (TIMING_COLUMNS)."""
         return TableWriter(self.timing_path(car_id), TIMING_COLUMNS, flush_every, flush_after_s,
-                           chunk_ordered)
+                           compact=not self.plain, chunk_ordered=chunk_ordered)
 
     def write_telemetry(self, car_id: str, table: Mapping[str, np.ndarray]) -> None:
         """Write a whole telemetry table (TELEMETRY_COLUMNS, then ERROR_COLUMNS if present;
         other columns ignored). Atomic: a reader sees the old table or the new one."""
         cols = TELEMETRY_COLUMNS + tuple(c for c in ERROR_COLUMNS if c in table)
-        write_table(self.car_path(car_id), table, cols)
+        write_table(self.car_path(car_id), table, cols, compact=not self.plain)
 
     def write_link(self, src: str, dst: str, table: Mapping[str, np.ndarray]) -> None:
         """Write a whole per-link sample log (LINK_COLUMNS)."""
-        write_table(self.link_path(src, dst), table, LINK_COLUMNS)
+        write_table(self.link_path(src, dst), table, LINK_COLUMNS, compact=not self.plain)
 
     def consolidate(self) -> int:
         """Merge the part files left by an interrupted recording; the number of tables merged."""
-        return sum(consolidate(p) for p in self.table_paths())
+        return sum(consolidate(p, compact=not self.plain) for p in self.table_paths())
 
     # -- reading -------------------------------------------------------------------------
     def car_ids(self) -> list[str]:
