@@ -1,7 +1,7 @@
 """The exit codes of every ``formation`` command: one enum, one meaning per code.
 
-Only this module numbers them; the README's table and ``formation --help`` are generated from
-`ExitCode` and `describe`.
+Only this module numbers them; ``formation --help`` prints `describe`, and tests/test_docs.py
+checks the README's table against `ExitCode` and `MEANINGS`.
 """
 
 from __future__ import annotations

@@ -153,7 +153,8 @@ def plot_chain_errors(metrics: Mapping[str, Any], path: Path) -> bool:
     ax.set_xlabel("chain position k")
     ax.set_ylabel("error [m]")
     ax.grid(True, which="both", alpha=0.3)
-    ax.legend(fontsize=8)
+    if ax.get_legend_handles_labels()[1]:  # nothing plotted when every error is zero or NaN
+        ax.legend(fontsize=8)
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=110)

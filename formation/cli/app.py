@@ -1,31 +1,11 @@
 """`formation`: the command-line entry point (``[project.scripts] formation = formation.cli:main``).
 
-Subcommands::
-
-    formation run [SCENARIO] [--out DIR] [--inprocess] [--duration S] [--quiet]
-                  [--clock real|virtual] [--strict-realtime]
-    formation car --scenario FILE --car ID [--run-id ID] [--connect EP ...] [--epoch-wait-s S]
-    formation record --scenario FILE --run-id ID --out DIR [--connect EP ...] [--live PORT]
-    formation plot RUN
-    formation export RUN --csv|--parquet [--out DIR]
-    formation echo [--run ID|RUN_DIR] [--json] KEYEXPR                (formation/process/echo.py)
-    formation sweep SCENARIO --set PATH=V1,V2 [...] --out DIR   (formation/cli/sweep.py)
-    formation compose SCENARIO [-o FILE]
-    formation router --listen EP [--listen EP ...]
-    formation settings [--markdown]                                   (formation/cli/settings.py)
-    formation scenario check FILE...
-    formation scenario schema [-o FILE]
-    formation scenario resolve FILE [-o FILE]
-    formation scenario chain N --base FILE [-o FILE]
-    formation analyze SCENARIO [--plot FILE] [--json FILE]
-
-Only this module parses the command line. ``scenario`` is implemented here; every other
-subcommand is dispatched lazily (imported when used) to ``<module>.cli_<name>(args)``, which
-takes the argparse Namespace and returns the exit code, so a module that is missing or broken
-gives a one-line error instead of a traceback, and ``formation --help`` stays fast.
-
-Exit codes: 0 success, 1 failure (including a subcommand that is not available), 2 invalid
-input (bad arguments, an invalid scenario file), 130 interrupted.
+Only this module parses the command line (`build_parser`: every subcommand and its options;
+``formation --help`` lists them, and the exit codes of `formation.exit_codes`). Each subcommand
+is dispatched lazily (imported when used) to ``cli_<name>(args)`` of a module in this package
+(`DISPATCH`), which takes the argparse Namespace and returns the exit code, so a module that is
+missing or broken gives a one-line error instead of a traceback, and ``formation --help`` stays
+fast.
 """
 
 from __future__ import annotations
@@ -40,6 +20,7 @@ from typing import Any
 from formation.cli.echo import add_parser as add_echo_parser
 from formation.cli.sweep import add_parser as add_sweep_parser
 from formation.exit_codes import ExitCode
+from formation.exit_codes import describe as describe_exit_codes
 from formation.scenario.document import DEFAULT_SCENARIO
 from formation.version import VERSION as __version__
 
@@ -180,6 +161,8 @@ def build_parser() -> argparse.ArgumentParser:
         prog="formation",
         description="Distributed leader-follower formation control of non-holonomic cars "
                     "(GPI observers), one OS process per car on Eclipse Zenoh.",
+        epilog="exit codes:\n" + describe_exit_codes(),
+        formatter_class=argparse.RawDescriptionHelpFormatter,
         parents=[common],
     )
     parser.add_argument("--version", action="version", version=f"formation {__version__}")

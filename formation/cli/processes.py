@@ -113,7 +113,7 @@ def cli_record(args: argparse.Namespace, settings: Settings) -> int:
             return rec.run()
         except TimeoutError as exc:
             _error("record", exc)
-            return 3
+            return ExitCode.NOT_STARTED
 
 
 def check_live_port(port: int | None) -> None:
@@ -148,12 +148,12 @@ def cli_router(args: argparse.Namespace, settings: Settings) -> int:
         if not getattr(args, "scenario", None):
             print("formation router: --pki needs --scenario FILE (the access control follows "
                   "its cars)", file=sys.stderr)
-            return 2
+            return ExitCode.INVALID
         try:
             bus = secure_router_settings(listen, pki, load_scenario(args.scenario))
         except (ScenarioError, ValueError) as exc:
             print(f"formation router: {exc}", file=sys.stderr)
-            return 2
+            return ExitCode.INVALID
     stop = install_signal_handlers()
     denials = None
     if bus is not None and getattr(args, "log_denials", True):
@@ -162,8 +162,8 @@ def cli_router(args: argparse.Namespace, settings: Settings) -> int:
         serve(listen, stop, settings=bus)
     except ValueError as exc:
         print(f"formation router: {exc}", file=sys.stderr)
-        return 2
+        return ExitCode.INVALID
     finally:
         if denials is not None:
             denials.close()
-    return 0
+    return ExitCode.OK

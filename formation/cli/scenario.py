@@ -96,16 +96,16 @@ def cli_chain(args: argparse.Namespace) -> int:
         parse_scenario(tomllib.loads(text), "<generated chain>").to_sim_config()
     except ScenarioError as exc:
         print(str(exc), file=sys.stderr)
-        return 2
+        return ExitCode.INVALID
     except (ValueError, OSError, tomllib.TOMLDecodeError) as exc:
         print(f"formation scenario chain: {exc}", file=sys.stderr)
-        return 2
+        return ExitCode.INVALID
     if args.output is None:
         sys.stdout.write(text)
-        return 0
+        return ExitCode.OK
     try:
         Path(args.output).write_text(text, encoding="utf-8")
     except OSError as exc:
         print(f"formation scenario chain: {exc}", file=sys.stderr)
-        return 1
-    return 0
+        return ExitCode.FAILED
+    return ExitCode.OK

@@ -28,7 +28,7 @@ def cli_sweep(args: argparse.Namespace) -> int:
             print(f"formation sweep --plot: {exc}", file=sys.stderr)
             return ExitCode.INVALID
         print(f"wrote {len(figs)} figure(s) in {Path(args.plot) / 'figures'}")
-        return 0
+        return ExitCode.OK
     if args.scenario is None or args.out is None:
         print("formation sweep: SCENARIO and --out DIR are required (or --plot DIR)",
               file=sys.stderr)
@@ -60,8 +60,8 @@ def cli_sweep(args: argparse.Namespace) -> int:
     if summary["failed"]:
         print(f"failed jobs: {', '.join(summary['failed'])} (see {out / 'logs'})",
               file=sys.stderr)
-        return 1
-    return 0
+        return ExitCode.FAILED
+    return ExitCode.OK
 
 
 def add_parser(sub: Any, common: argparse.ArgumentParser, handler: Any) -> None:

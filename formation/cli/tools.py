@@ -18,6 +18,7 @@ from formation.analysis.plots import plot_run
 from formation.analysis.string_stability import analysis_dict, plot_magnitude
 from formation.cli.settings import with_settings
 from formation.deploy.compose import compose_for
+from formation.exit_codes import ExitCode
 from formation.process.echo import decode_sample, plain_value, recv_within, resolve_target
 from formation.rundir.export import export_csv, export_parquet
 from formation.scenario.document import ScenarioError, load_scenario
@@ -31,10 +32,10 @@ def cli_plot(args: Any) -> int:
         paths = plot_run(args.run)
     except ValueError as exc:
         print(f"formation plot: error: {exc}", file=sys.stderr)
-        return 2
+        return ExitCode.INVALID
     for p in paths:
         print(p)
-    return 0
+    return ExitCode.OK
 
 
 def cli_export(args: argparse.Namespace) -> int:
@@ -42,15 +43,15 @@ def cli_export(args: argparse.Namespace) -> int:
     fmt = [f for f in ("csv", "parquet") if getattr(args, f, False)]
     if len(fmt) != 1:
         print("formation export: choose one format (--csv or --parquet)", file=sys.stderr)
-        return 2
+        return ExitCode.INVALID
     try:
         files = (export_csv if fmt[0] == "csv" else export_parquet)(args.run, args.out)
     except ValueError as exc:
         print(f"formation export: {exc}", file=sys.stderr)
-        return 2
+        return ExitCode.INVALID
     print(f"wrote {len(files)} {fmt[0].upper()} table(s) under "
           f"{Path(args.out) if args.out else Path(args.run) / fmt[0]}")
-    return 0
+    return ExitCode.OK
 
 
 def cli_analyze(args: argparse.Namespace) -> int:
@@ -61,7 +62,7 @@ def cli_analyze(args: argparse.Namespace) -> int:
         sim = scn.to_sim_config()
     except (ScenarioError, ValueError) as exc:
         print(str(exc), file=sys.stderr)
-        return 2
+        return ExitCode.INVALID
     result = analyze(sim)
     print(f"{scn.name}: linearised sampled-data transfer predecessor path -> follower path, "
           f"{sim.timing.control_rate_hz:g} Hz control, {sim.timing.publish_rate_hz:g} Hz poses")
@@ -76,8 +77,8 @@ def cli_analyze(args: argparse.Namespace) -> int:
                                        encoding="utf-8")
     except OSError as exc:
         print(f"formation analyze: {exc}", file=sys.stderr)
-        return 1
-    return 0
+        return ExitCode.FAILED
+    return ExitCode.OK
 
 
 def cli_compose(args: argparse.Namespace) -> int:
@@ -86,13 +87,13 @@ def cli_compose(args: argparse.Namespace) -> int:
         text = compose_for(args.scenario, secure=bool(getattr(args, "secure", False)))
     except (OSError, ValueError) as exc:
         print(f"formation compose: {exc}", file=sys.stderr)
-        return 2
+        return ExitCode.INVALID
     output = getattr(args, "output", None)
     if output in (None, "-"):
         sys.stdout.write(text)
     else:
         Path(output).write_text(text, encoding="utf-8")
-    return 0
+    return ExitCode.OK
 
 
 def cli_pki(args: argparse.Namespace) -> int:
@@ -102,15 +103,15 @@ def cli_pki(args: argparse.Namespace) -> int:
         scenario = load_scenario(args.scenario)
     except ScenarioError as exc:
         print(exc, file=sys.stderr)
-        return 2
+        return ExitCode.INVALID
     try:
         made = pkimod.init_pki(args.dir, scenario.car_ids, sans=args.san or [],
                                days=int(args.days))
     except (ValueError, OSError) as exc:
         print(f"formation pki init: {exc}", file=sys.stderr)
-        return 2
+        return ExitCode.INVALID
     print(f"{args.dir}: CA and {len(made)} identities: {', '.join(i.name for i in made)}")
-    return 0
+    return ExitCode.OK
 
 
 @with_settings
@@ -124,7 +125,7 @@ def cli_echo(args: argparse.Namespace, env: Settings) -> int:
             settings = BusSettings.model_validate(settings.model_dump())
     except (ValueError, KeyError, OSError, zenoh.ZError) as exc:
         print(f"formation echo: {exc}", file=sys.stderr)
-        return 2
+        return ExitCode.INVALID
     n = 0
     limit = args.count
     out = sys.stdout
@@ -149,4 +150,4 @@ def cli_echo(args: argparse.Namespace, env: Settings) -> int:
             pass
         finally:
             undeclare_quietly(sub)
-    return 0
+    return ExitCode.OK

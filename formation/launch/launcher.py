@@ -350,7 +350,7 @@ class Launcher:
                 self._error(f"the run is overdue ({self._overdue_after_s():.0f} s since its "
                             f"processes started); stopping it (logs in {self.rundir.log_dir})")
                 self._stop_children(session)
-                return 1
+                return ExitCode.FAILED
             if stop.is_set():
                 signum = stop.signum if stop.signum is not None else signal.SIGINT
                 self._say(f"stopping on signal {signal.Signals(signum).name}; keeping the data")
@@ -374,7 +374,7 @@ class Launcher:
                 self._error(f"{c.name} exited with code {c.proc.returncode} "
                             f"(see {self.rundir.log_dir / (c.name + '.log')}); stopping the run")
                 self._stop_children(session)
-                return 1
+                return ExitCode.FAILED
             rc = recorder.proc.poll()
             if rc is not None:
                 cars = [c for c in self.children if c is not recorder]
@@ -386,8 +386,9 @@ class Launcher:
                     self._error(f"{why}; cars not ended cleanly: {[c.name for c in bad]} "
                                 f"(logs in {self.rundir.log_dir})")
                     self._stop_children(session)
-                    return 1
-                return 0
+                    return (ExitCode.INCOMPLETE if rc == ExitCode.INCOMPLETE and not bad
+                            else ExitCode.FAILED)
+                return ExitCode.OK
             now = time.monotonic()
             if now >= next_progress:
                 self._say(self._progress_line())
