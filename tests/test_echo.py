@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 import time
@@ -52,14 +53,23 @@ def test_decode_by_encoding_then_by_key() -> None:
 
 
 @pytest.mark.integration
-def test_echo_prints_live_samples_with_their_encoding() -> None:
+@pytest.mark.parametrize("how", ["connect", "run id"])
+def test_echo_prints_live_samples_with_their_encoding(how: str, tmp_path: Path) -> None:
     keys = RunKeys("echo-test")
     with EmbeddedRouter() as router:
         endpoint = router.endpoint
-        cmd = [sys.executable, "-m", "formation.cli.app", "echo", "--connect", endpoint,
-               "--run", "echo-test", "car/*/pose", "--json", "--count", "3", "--timeout", "30"]
-        proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                                start_new_session=True)
+        cmd = [sys.executable, "-m", "formation", "echo", "--run", "echo-test", "car/*/pose",
+               "--json", "--count", "3", "--timeout", "30"]
+        if how == "connect":
+            cmd += ["--connect", endpoint]
+        else:  # a run id alone: its directory is found under ./runs (the launcher's bus.json)
+            log = tmp_path / "runs" / "paper-20260101-000000" / "log"
+            log.mkdir(parents=True)
+            (log / "bus.json").write_text(json.dumps({"run_id": "echo-test",
+                                                      "connect": [endpoint]}))
+        proc = subprocess.Popen(cmd, cwd=tmp_path, stdout=subprocess.PIPE,
+                                stderr=subprocess.PIPE, start_new_session=True,
+                                env={**os.environ, "PYTHONPATH": str(ROOT)})
         seen: list[str] = []
         try:
             with open_session(router.peer_settings()) as s:
@@ -97,4 +107,22 @@ def test_echo_bad_input_exits_2(tmp_path: Path) -> None:
     (tmp_path / "notarun").mkdir()
     assert main(["echo", "--run", str(tmp_path / "notarun"), "car/*/pose"]) == 2
     assert main(["echo", "--connect", "nonsense", "formation/**"]) == 2
+
+
+def test_echo_says_what_to_pass_for_an_unknown_run_id_and_a_gone_router(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from formation.cli.app import main
+
+    monkeypatch.chdir(tmp_path)
+    assert main(["echo", "--run", "20260101-000000-deadbeef", "car/*/pose"]) == 2
+    assert "pass the run directory" in capsys.readouterr().err  # not a silent wait
+    log = tmp_path / "runs" / "ended" / "log"
+    log.mkdir(parents=True)
+    (log / "bus.json").write_text(json.dumps({"run_id": "ended",
+                                              "connect": ["tcp/127.0.0.1:9"]}))
+    t0 = time.monotonic()
+    assert main(["echo", "--run", "ended", "car/*/pose"]) == 1
+    assert "no router answers at tcp/127.0.0.1:9" in capsys.readouterr().err
+    assert time.monotonic() - t0 < 20
     assert zenoh  # the module is importable where the tests run

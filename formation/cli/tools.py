@@ -19,6 +19,7 @@ from formation.analysis.string_stability import analysis_dict, plot_magnitude
 from formation.cli.settings import with_settings
 from formation.deploy.compose import compose_for
 from formation.exit_codes import ExitCode
+from formation.process.echo import CONNECT_TIMEOUT_MS as ECHO_CONNECT_TIMEOUT_MS
 from formation.process.echo import decode_sample, plain_value, recv_within, resolve_target
 from formation.rundir.export import export_csv, export_parquet
 from formation.scenario.document import ScenarioError, load_scenario
@@ -121,7 +122,8 @@ def cli_echo(args: argparse.Namespace, env: Settings) -> int:
         key, connect = resolve_target(args)
         settings = env.bus_settings()
         if connect:
-            settings = settings.with_connect(connect).model_copy(update={"mode": "client"})
+            settings = settings.with_connect(connect).model_copy(
+                update={"mode": "client", "connect_timeout_ms": ECHO_CONNECT_TIMEOUT_MS})
             settings = BusSettings.model_validate(settings.model_dump())
     except (ValueError, KeyError, OSError, zenoh.ZError) as exc:
         print(f"formation echo: {exc}", file=sys.stderr)
@@ -129,25 +131,35 @@ def cli_echo(args: argparse.Namespace, env: Settings) -> int:
     n = 0
     limit = args.count
     out = sys.stdout
-    with open_session(settings) as session:
-        sub = session.declare_subscriber(key, zenoh.handlers.FifoChannel(4096))
-        try:
-            while limit is None or n < limit:
-                sample = sub.recv() if limit is None else recv_within(sub, args.timeout)
-                if sample is None:
-                    break
-                k = str(sample.key_expr)
-                e = str(sample.encoding)
-                schema, value = decode_sample(k, e, sample.payload.to_bytes())
-                if args.json:
-                    out.write(json.dumps({"key": k, "encoding": e, "schema": schema,
-                                          "value": plain_value(value)}) + "\n")
-                else:
-                    out.write(f"{k} {schema} {json.dumps(plain_value(value))}\n")
-                out.flush()
-                n += 1
-        except KeyboardInterrupt:
-            pass
-        finally:
-            undeclare_quietly(sub)
+    where = ", ".join(settings.connect) or "this host's peers"
+    try:
+        session_cm = open_session(settings)
+        session = session_cm.__enter__()
+    except zenoh.ZError as exc:
+        print(f"formation echo: no router answers at {where} within "
+              f"{ECHO_CONNECT_TIMEOUT_MS / 1000:g} s (has the run ended?): {exc}",
+              file=sys.stderr)
+        return ExitCode.FAILED
+    print(f"formation echo: {key} via {where} (Ctrl-C to stop)", file=sys.stderr, flush=True)
+    sub = session.declare_subscriber(key, zenoh.handlers.FifoChannel(4096))
+    try:
+        while limit is None or n < limit:
+            sample = sub.recv() if limit is None else recv_within(sub, args.timeout)
+            if sample is None:
+                break
+            k = str(sample.key_expr)
+            e = str(sample.encoding)
+            schema, value = decode_sample(k, e, sample.payload.to_bytes())
+            if args.json:
+                out.write(json.dumps({"key": k, "encoding": e, "schema": schema,
+                                      "value": plain_value(value)}) + "\n")
+            else:
+                out.write(f"{k} {schema} {json.dumps(plain_value(value))}\n")
+            out.flush()
+            n += 1
+    except KeyboardInterrupt:
+        pass
+    finally:
+        undeclare_quietly(sub)
+        session_cm.__exit__(None, None, None)
     return ExitCode.OK

@@ -122,6 +122,7 @@ class Launcher:
         self.run_id = new_run_id()
         self.keys = RunKeys(self.run_id)
         self.children: list[Child] = []
+        self._last_progress = ""
         self.reports: dict[str, CarReport] = {}
         self._faults: FaultRunner | None = None
         self._fault_clock: FaultClock | None = None
@@ -391,7 +392,10 @@ class Launcher:
                 return ExitCode.OK
             now = time.monotonic()
             if now >= next_progress:
-                self._say(self._progress_line())
+                line = self._progress_line()
+                if line != self._last_progress:  # the end of a run: once, not every second
+                    self._say(line)
+                    self._last_progress = line
                 next_progress = now + PROGRESS_S
             time.sleep(nap)
 

@@ -8,7 +8,9 @@ hex. A telemetry chunk is summarised (car, table, seq, rows, columns), not dumpe
 
 ``--run`` takes a run id (the key prefix ``formation/<run>/``; KEYEXPR is then relative to it)
 or a run directory written by ``formation run``, whose ``log/bus.json`` gives the run id and the
-endpoint of the run's embedded router. Without ``--run`` KEYEXPR is absolute (``formation/**``).
+endpoint of the run's embedded router; a run id alone is looked up under ``./runs/`` (or needs
+``--connect``). Without ``--run`` KEYEXPR is absolute (``formation/**``). A router that does not
+answer within ``CONNECT_TIMEOUT_MS`` is an error, and where it listens is said on stderr.
 Lines: ``KEY SCHEMA {fields}``; with ``--json`` one JSON object per line with ``key``,
 ``encoding``, ``schema`` and ``value``. Ends on Ctrl-C (exit 0) or after ``--count`` samples.
 """
@@ -32,6 +34,8 @@ from bus.messages import Control, PoseSample, decode
 from formation.process.telemetry import decode_chunk, decode_report
 
 BUS_FILE = "bus.json"  # in <run>/log/: {"run_id", "connect"} (written by the launcher)
+RUNS_DIR = "runs"  # where `formation run` puts run directories by default (relative to the cwd)
+CONNECT_TIMEOUT_MS = 3000  # echo gives up on a router that does not answer this soon, ms
 _BY_LEAF = {"pose": enc.POSE, "status": enc.CAR_REPORT, "telemetry": enc.TABLE_CHUNK,
             "control": enc.CONTROL, "horizon": enc.HORIZON}
 
@@ -88,6 +92,14 @@ def resolve_target(args: argparse.Namespace) -> tuple[str, list[str] | None]:
     if args.run:
         run_id = args.run
         bus_file = Path(args.run) / "log" / BUS_FILE
+        if not Path(args.run).is_dir() and connect is None:  # a run id: find its directory
+            found = find_run(args.run, Path(RUNS_DIR))
+            if found is None:
+                raise ValueError(
+                    f"--run {args.run}: no run directory under ./{RUNS_DIR} has that run id, and "
+                    f"no --connect was given: pass the run directory (--run {RUNS_DIR}/<name>) "
+                    f"or the endpoint of its router (--connect tcp/HOST:PORT)")
+            bus_file = found / "log" / BUS_FILE
         if bus_file.is_file():
             info = json.loads(bus_file.read_text(encoding="utf-8"))
             run_id = info["run_id"]
@@ -101,6 +113,17 @@ def resolve_target(args: argparse.Namespace) -> tuple[str, list[str] | None]:
     return key, connect
 
 
+
+
+def find_run(run_id: str, runs: Path) -> Path | None:
+    """The run directory under `runs` whose ``log/bus.json`` names `run_id` (newest first)."""
+    for bus in sorted(runs.glob(f"*/log/{BUS_FILE}"), reverse=True):
+        try:
+            if json.loads(bus.read_text(encoding="utf-8")).get("run_id") == run_id:
+                return bus.parent.parent
+        except (OSError, ValueError):
+            continue
+    return None
 
 
 def recv_within(sub: Any, timeout_s: float) -> Any:
