@@ -18,12 +18,13 @@ import time
 from pathlib import Path
 from typing import Any
 
-from formation.rundir.directory import read_json
+from formation.analysis.metrics_file import load_metrics
+from formation.analysis.metrics_model import Metrics
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def _run(scenario: Path, out: Path, inprocess: bool) -> tuple[dict[str, Any], float]:
+def _run(scenario: Path, out: Path, inprocess: bool) -> tuple[Metrics, float]:
     cmd = [sys.executable, "-m", "formation", "run", str(scenario), "--out", str(out), "--quiet"]
     if inprocess:
         cmd.append("--inprocess")
@@ -32,7 +33,7 @@ def _run(scenario: Path, out: Path, inprocess: bool) -> tuple[dict[str, Any], fl
     wall = time.monotonic() - t0
     if proc.returncode != 0:
         raise SystemExit(f"{' '.join(cmd)} exited {proc.returncode}:\n{proc.stdout}\n{proc.stderr}")
-    return read_json(out / "metrics.json"), wall
+    return load_metrics(out), wall
 
 
 def _mm(v: Any) -> str:
@@ -55,23 +56,24 @@ def main(argv: list[str] | None = None) -> int:
         ("global_rms_error_m", "global rms mm"),
     ]
     print(f"{'car':<6}{'metric':<20}{'distributed':>14}{'one process':>14}")
-    for cid in dist["chain"]:
+    for cid in dist.chain:
         for key, label in fields:
-            print(f"{cid:<6}{label:<20}{_mm(dist['cars'][cid][key]):>14}"
-                  f"{_mm(one['cars'][cid][key]):>14}")
+            print(f"{cid:<6}{label:<20}{_mm(getattr(dist.cars[cid], key)):>14}"
+                  f"{_mm(getattr(one.cars[cid], key)):>14}")
     print("loop timing (distributed):")
-    for cid in dist["chain"]:
-        lp = dist["cars"][cid]["loop"] or {}
-        rt = (dist.get("realtime") or {}).get("cars", {}).get(cid) or {}
-        print(f"  {cid}: lag p99 {_mm(rt.get('lag_p99_s'))} ms, late ticks "
-              f"{rt.get('late_ticks')}, compute p50 "
-              f"{1e6 * (lp.get('tick_compute_p50_s') or 0):.1f} us, sample-to-actuation p99 "
-              f"{1e6 * (lp.get('sample_to_actuation_p99_s') or 0):.1f} us")
+    rt_cars = dist.realtime.cars if dist.realtime is not None else {}
+    for cid in dist.chain:
+        lp, rt = dist.cars[cid].loop, rt_cars.get(cid)
+        print(f"  {cid}: lag p99 {_mm(rt.lag_p99_s if rt else None)} ms, late ticks "
+              f"{rt.late_ticks if rt else None}, compute p50 "
+              f"{1e6 * ((lp.tick_compute_p50_s if lp else None) or 0):.1f} us, "
+              f"sample-to-actuation p99 "
+              f"{1e6 * ((lp.sample_to_actuation_p99_s if lp else None) or 0):.1f} us")
     print("links (distributed):")
-    for name, lk in dist["links"].items():
-        print(f"  {name}: samples {lk['samples']}, lost {lk['lost']}, latency p50/p99/max "
-              f"{_mm(lk['latency_p50_s'])}/{_mm(lk['latency_p99_s'])}/{_mm(lk['latency_max_s'])}"
-              f" ms, bus p50 {_mm(lk['bus_latency_p50_s'])} ms, stale {lk['stale_s']} s")
+    for name, lk in dist.links.items():
+        print(f"  {name}: samples {lk.samples}, lost {lk.lost}, latency p50/p99/max "
+              f"{_mm(lk.latency_p50_s)}/{_mm(lk.latency_p99_s)}/{_mm(lk.latency_max_s)}"
+              f" ms, bus p50 {_mm(lk.bus_latency_p50_s)} ms, stale {lk.stale_s} s")
     return 0
 
 

@@ -18,6 +18,9 @@ import numpy as np
 
 from formation.analysis import metrics as fm
 from formation.analysis import plots
+from formation.analysis.metrics_file import load_metrics, write_metrics
+from formation.analysis.metrics_model import InprocessRun, Metrics
+from formation.analysis.recoveries import recovery_verdict
 from formation.rundir import directory as rd
 
 
@@ -81,8 +84,10 @@ def main() -> None:
             t1 = time.perf_counter()
             tel, links = run.read_telemetry(), run.read_links()
             t2 = time.perf_counter()
-            m = fm.compute_metrics(tel, links, chain, eps_s=2.5)
-            run.write_metrics(m)
+            tm = fm.compute_metrics(tel, links, chain, eps_s=2.5, blend_window_s=(15.0, 20.0))
+            m = Metrics.assemble(tm, run=InprocessRun(),
+                                 recovery=recovery_verdict(tm.cars, 40.0))
+            write_metrics(run, m)
             t3 = time.perf_counter()
             plots.plot_run(run.path)
             t4 = time.perf_counter()
@@ -109,7 +114,7 @@ def main() -> None:
 
         with tempfile.TemporaryDirectory() as tmp:
             out = run_inprocess(packaged_scenario("paper"), Path(tmp) / "run")
-            wall = rd.read_json(out / "metrics.json")["run"]
+            wall = load_metrics(out).run.model_dump()
         print("  run_inprocess paper 40 s: " + ", ".join(
             f"{k} {v:.2f} s" for k, v in wall.items() if isinstance(v, float)))
 

@@ -44,6 +44,8 @@ import time
 from pathlib import Path
 
 from agents.config import TimingConfig
+from formation.analysis.metrics_file import MetricsFileError, read_metrics
+from formation.analysis.metrics_model import DistributedRun
 
 ROOT = Path(__file__).resolve().parents[1]
 SCENARIOS = ROOT / "scenarios"
@@ -187,13 +189,17 @@ def bench_tick(duration_s: float, work: Path, spy: bool) -> None:
             print(f"{name}: {per_tick:.1f} us CPU per 1 kHz tick in real time "
                   f"({per_tick / tight_us:.1f} x the tight loop), over {w1 - w0:.1f} s")
     try:
-        rt = json.loads((out / "metrics.json").read_text())["realtime"]
-        for car, v in rt["cars"].items():
-            print(f"  {car}: late {100 * (v['late_fraction'] or 0):.2f} %, lag max "
-                  f"{1e3 * (v['lag_max_s'] or 0):.2f} ms, tick period max "
-                  f"{1e3 * (v['tick_period_max_s'] or 0):.2f} ms")
-    except (OSError, KeyError, ValueError):
-        print("  (no metrics.json)")
+        m = read_metrics(out)
+    except MetricsFileError as exc:
+        m = None
+        print(f"  ({exc})")
+    if m is None or m.realtime is None:
+        print("  (no metrics.json or no real-time verdict)")
+    else:
+        for car, v in m.realtime.cars.items():
+            print(f"  {car}: late {100 * (v.late_fraction or 0):.2f} %, lag max "
+                  f"{1e3 * (v.lag_max_s or 0):.2f} ms, tick period max "
+                  f"{1e3 * (v.tick_period_max_s or 0):.2f} ms")
     if spy_txt:
         print("what dominates car-F1 (py-spy, share of its samples, main thread):")
         print(spy_txt)
@@ -259,32 +265,34 @@ def late_row(n: int, rate: float, out: Path, code: int) -> tuple[str, tuple[floa
     printing its numbers as if they were.
     """
     try:
-        m = json.loads((out / "metrics.json").read_text())
-        rt = m["realtime"]
-    except (OSError, KeyError, ValueError):
+        m = read_metrics(out)
+    except MetricsFileError:
+        m = None
+    if m is None or m.realtime is None or not isinstance(m.run, DistributedRun):
         return f"{n:>9} {rate:>9g}  BROKE: no metrics.json (exit {code})", None
-    cars = rt["cars"]
-    fr = [v["late_fraction"] for v in cars.values() if v.get("late_fraction") is not None]
-    lag = [v["lag_max_s"] for v in cars.values() if v.get("lag_max_s") is not None]
-    broke = [f"diverged {', '.join(c for c, v in m['cars'].items() if v.get('diverged'))}"
-             ] if any(v.get("diverged") for v in m["cars"].values()) else []
-    missing = sorted(c for c, k in (m.get("missing_chunks") or {}).items() if k)
+    rt = m.realtime
+    cars = rt.cars
+    fr = [v.late_fraction for v in cars.values() if v.late_fraction is not None]
+    lag = [v.lag_max_s for v in cars.values() if v.lag_max_s is not None]
+    broke = [f"diverged {', '.join(c for c, v in m.cars.items() if v.diverged)}"
+             ] if any(v.diverged for v in m.cars.values()) else []
+    missing = sorted(c for c, k in m.run.missing_chunks.items() if k)
     if missing:
         broke.append(f"chunks missing from {', '.join(missing)}")
-    finals = m.get("final_reports") or {}
-    if len(finals) < len(m["cars"]):
-        broke.append(f"final reports {len(finals)} of {len(m['cars'])}")
-    if len(fr) < len(m["cars"]):
-        broke.append(f"timing of {len(fr)} of {len(m['cars'])} cars")
+    finals = m.run.final_reports
+    if len(finals) < len(m.cars):
+        broke.append(f"final reports {len(finals)} of {len(m.cars)}")
+    if len(fr) < len(m.cars):
+        broke.append(f"timing of {len(fr)} of {len(m.cars)} cars")
     if code not in (0, 3):
         broke.append(f"exit {code}")
-    sched = sorted({str((v.get("runtime") or {}).get("scheduling", "?")).split(" (")[0]
-                    for v in cars.values()})
+    sched = sorted({(r.runtime.scheduling if r.runtime else "?").split(" (")[0]
+                    for r in finals.values()})
     worst = max(fr) if fr else math.nan
     verdict = "BROKE" if broke else ("holds" if worst <= LATE_OK else "late")
     line = (f"{n:>9} {rate:>9g} {100 * worst:>12.2f} {100 * sum(fr) / max(len(fr), 1):>13.2f} "
             f"{1e3 * max(lag, default=math.nan):>12.1f} {verdict:>6}  "
-            f"realtime.ok {'yes' if rt.get('ok') else 'no'}; cars {'/'.join(sched)}")
+            f"realtime.ok {'yes' if rt.ok else 'no'}; cars {'/'.join(sched)}")
     if broke:
         line += "; " + "; ".join(broke)
     if not fr:

@@ -21,6 +21,9 @@ from pathlib import Path
 
 import numpy as np
 
+from formation.analysis.metrics_file import read_metrics
+from formation.analysis.metrics_model import DistributedRun
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -70,9 +73,9 @@ def main(argv: list[str] | None = None) -> int:
         rc = subprocess.run([*cmd, "--clock", "virtual", "--out", str(out), *dur],
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL).returncode
         wall = time.monotonic() - t0
-        m = json.loads((out / "metrics.json").read_text()) if (out / "metrics.json").exists() \
-            else {}
-        missing = m.get("missing_chunks", "no metrics.json")
+        m = read_metrics(out)
+        missing = (m.run.missing_chunks if m is not None and isinstance(m.run, DistributedRun)
+                   else "no metrics.json")
         diff = differences(out, ref)
         good = rc == 0 and missing == {} and not diff
         ok += good

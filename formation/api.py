@@ -6,7 +6,7 @@
     result = formation.run(scn, clock="inprocess")        # -> RunResult
     with formation.open_run(result.path) as run:          # lazy; tables read when asked for
         df = run.telemetry("F1").to_pandas()              # Arrow tables: pandas, polars, DuckDB
-        run.metrics["cars"]["F1"]["rms_error_m"]
+        run.metrics.cars["F1"].rms_error_m                # metrics.json, typed (Metrics)
     sweep = formation.open_sweep("sweeps/jl")             # results table + its runs
 
 The shape follows xarray's ``open_dataset``/``load_dataset``: the path comes first, options are
@@ -29,6 +29,8 @@ from typing import Any
 import pyarrow as pa
 
 from bus.closing import Closing
+from formation.analysis.metrics_file import read_metrics
+from formation.analysis.metrics_model import Metrics
 from formation.launch.inprocess import run_inprocess
 from formation.rundir.directory import RunDirectory, default_run_path, read_arrow
 from formation.scenario.document import Scenario, as_scenario
@@ -57,11 +59,12 @@ def load_scenario(path: str | Path, /, **overrides: Any) -> Scenario:
 
 @dataclass(frozen=True)
 class RunResult:
-    """What :func:`run` returns: the run directory, the exit code and the metrics."""
+    """What :func:`run` returns: the run directory, the exit code and the metrics (None when
+    the run wrote none)."""
 
     path: Path
     exit_code: int
-    metrics: dict[str, Any] | None
+    metrics: Metrics | None
 
     @property
     def ok(self) -> bool:
@@ -105,7 +108,7 @@ def run(
     if clock == "inprocess":
 
         path = run_inprocess(scn, target, duration_s=duration_s, plots=plots)
-        return RunResult(Path(path), 0, RunDirectory(path).read_metrics())
+        return RunResult(Path(path), 0, read_metrics(path))
     with tempfile.TemporaryDirectory(prefix="formation-run-") as tmp:
         if scn.source is not None:
             file = Path(scn.source)
@@ -118,7 +121,7 @@ def run(
         if duration_s is not None:
             cmd += ["--duration", repr(float(duration_s))]
         rc = subprocess.run(cmd, stdin=subprocess.DEVNULL, check=False).returncode
-    metrics = RunDirectory(target).read_metrics() if target.is_dir() else None
+    metrics = read_metrics(target) if target.is_dir() else None
     return RunResult(target, rc, metrics)
 
 
@@ -133,10 +136,19 @@ class Run(Closing):
     def __init__(self, path: str | Path) -> None:
         self._dir = RunDirectory.open(path)
         self.path = self._dir.path
-        self.metrics: dict[str, Any] = self._dir.read_metrics() or {}
         self.scenario: dict[str, Any] = self._dir.read_resolved() or {}
+        self._metrics: Metrics | None = None
         self._cache: dict[str, pa.Table] = {}
         self._closed = False
+
+    @property
+    def metrics(self) -> Metrics | None:
+        """``metrics.json`` (`formation.analysis.metrics_model.Metrics`), read when first asked
+        for; None if the run wrote none. A file of another schema version raises
+        ``formation.analysis.metrics_file.MetricsFileError`` (the tables stay readable)."""
+        if self._metrics is None:
+            self._metrics = read_metrics(self._dir)
+        return self._metrics
 
     # -- what is there ---------------------------------------------------------------------
     @property
@@ -186,11 +198,10 @@ class Run(Closing):
     def summary(self) -> pa.Table:
         """One row per car: role, follows, and the main errors of ``metrics.json`` (m)."""
         fields = ("rms_error_m", "max_error_m", "rms_error_last10s_m", "global_rms_error_m")
-        rows = []
-        for cid, m in (self.metrics.get("cars") or {}).items():
-            m = m or {}
-            rows.append({"car": cid, "role": m.get("role"), "follows": m.get("follows"),
-                         **{f: m.get(f) for f in fields}})
+        m = self.metrics
+        rows = [{"car": cid, "role": c.role, "follows": c.follows,
+                 **{f: getattr(c, f) for f in fields}}
+                for cid, c in (m.cars.items() if m is not None else ())]
         return pa.Table.from_pylist(rows)
 
     # -- lifecycle -------------------------------------------------------------------------
@@ -206,17 +217,22 @@ class Run(Closing):
 
     def __repr__(self) -> str:
         name = (self.scenario.get("scenario") or {}).get("name", "?")
-        mode = self.metrics.get("mode") or (self.metrics.get("run") or {}).get("mode") or "?"
-        end = self.metrics.get("end_s")
+        try:
+            m = self.metrics
+        except ValueError as exc:  # another schema version: say so, show the tables
+            m, note = None, f"  metrics.json unreadable: {exc}"
+        else:
+            note = None
+        mode = m.run.mode if m is not None else "?"
         lines = [f"<formation.Run {str(self.path)!r}: scenario {name}, {mode}"
-                 + (f", {end:.1f} s" if isinstance(end, int | float) else "") + ">"]
-        for cid, m in (self.metrics.get("cars") or {}).items():
-            rms = (m or {}).get("rms_error_m")
-            rms_s = f"{rms * 1e3:.3g} mm" if isinstance(rms, int | float) else "-"
-            lines.append(f"  car {cid:<6} {(m or {}).get('role', '?'):<8} rms error {rms_s}")
-        for lk, m in (self.metrics.get("links") or {}).items():
-            lines.append(f"  link {lk:<10} lost {(m or {}).get('lost')} of "
-                         f"{(m or {}).get('samples')}")
+                 + (f", {m.end_s:.1f} s" if m is not None else "") + ">"]
+        for cid, c in (m.cars.items() if m is not None else ()):
+            rms_s = f"{c.rms_error_m * 1e3:.3g} mm" if c.rms_error_m is not None else "-"
+            lines.append(f"  car {cid:<6} {c.role:<8} rms error {rms_s}")
+        for lk, k in (m.links.items() if m is not None else ()):
+            lines.append(f"  link {lk:<10} lost {k.lost} of {k.samples}")
+        if note is not None:
+            lines.append(note)
         lines.append(f"  tables: {', '.join(self._table_keys())}")
         return "\n".join(lines)
 

@@ -229,7 +229,8 @@ def harness_errors(
     eps = {c.car_id: c.clutch_eps_s for c in res.config.cars}
     end = duration_s - 1.0 / cfg.timing.control_rate_hz
     stats = error_stats(res.telemetry, res.config.cars, eps, end, late_s)
-    links = compute_metrics(res.telemetry, res.links, res.config.cars, eps)["links"]
+    links = compute_metrics(res.telemetry, res.links, res.config.cars, eps,
+                            kind="inprocess").links
     return stats, links
 
 

@@ -34,7 +34,7 @@ def test_run_and_open_run(tmp_path: Path) -> None:
                                   **{"links.0.impairment.loss.p": 0.2})
     result = formation.run(scn, out=tmp_path / "r", plots=False)
     assert result.ok and result.path == tmp_path / "r"
-    assert result.metrics is not None and result.metrics["links"]["L->F1"]["lost"] > 0
+    assert result.metrics is not None and result.metrics.links["L->F1"].lost > 0
     with result.open() as run:
         assert run.cars == ["F1", "L"] and run.links == [("L", "F1")]
         tel = run.telemetry("F1")
@@ -43,11 +43,11 @@ def test_run_and_open_run(tmp_path: Path) -> None:
         np.testing.assert_array_equal(tel["x_m"].to_numpy(),
                                       read_table(tmp_path / "r" / "cars" / "F1.parquet")["x_m"])
         dropped = run.link("L", "F1")["dropped"].to_numpy()
-        assert int(dropped.sum()) == result.metrics["links"]["L->F1"]["lost"]
+        assert int(dropped.sum()) == result.metrics.links["L->F1"].lost
         assert set(run.tables) == {"cars/F1", "cars/L", "links/L__F1"}
         summary = run.summary().to_pylist()
         assert [r["car"] for r in summary] == ["L", "F1"]
-        assert summary[1]["rms_error_m"] == result.metrics["cars"]["F1"]["rms_error_m"]
+        assert summary[1]["rms_error_m"] == result.metrics.cars["F1"].rms_error_m
         text = repr(run)
         assert "jitter_loss" in text and "F1" in text and "L->F1" in text and "lost" in text
     with pytest.raises(ValueError, match="closed"):
@@ -70,4 +70,4 @@ def test_open_sweep(tmp_path: Path) -> None:
     assert job["cars.F1.delay_s"] == 0.5
     run = sw.run(job["job"])
     assert json.loads((run.path / "scenario.resolved.json").read_text())["sweep"]["job"] == "001"
-    assert run.metrics["cars"]["F1"]["delay_s"] == 0.5
+    assert run.metrics.cars["F1"].delay_s == 0.5

@@ -3,7 +3,6 @@ and a publish path that never raises on the car's own state."""
 
 from __future__ import annotations
 
-import json
 import math
 from dataclasses import replace
 from pathlib import Path
@@ -16,6 +15,8 @@ from agents.control_output import MODE_DIVERGED
 from agents.harness import simulate
 from agents.string_stability import analyze
 from bus.messages import PoseSample
+from formation.analysis.metrics_file import load_metrics
+from formation.analysis.metrics_model import Metrics
 from formation.analysis.summary import summary_table
 from formation.launch.inprocess import run_inprocess
 from formation.scenario.chain import chain_text
@@ -83,14 +84,14 @@ def test_the_publish_path_never_raises_on_the_cars_own_state() -> None:
     assert [(s.seq, s.x_m, s.y_m) for s in cp.pose_pub.sent] == [(0, 1.0, 2.0)]
 
 
-def _all_errors(metrics: dict) -> list[float]:
+def _all_errors(metrics: Metrics) -> list[float]:
     keys = ("rms_error_m", "max_error_m", "rms_error_last10s_m", "max_error_last10s_m",
             "max_error_blend_m", "global_rms_error_m", "global_max_error_m",
             "global_rms_error_last10s_m")
-    return [c[k] for c in metrics["cars"].values() for k in keys if c.get(k) is not None]
+    return [v for c in metrics.cars.values() for k in keys if (v := getattr(c, k)) is not None]
 
 
-def run_paper_chain(n: int, duration_s: float, tmp_path: Path) -> tuple[dict, dict, str]:
+def run_paper_chain(n: int, duration_s: float, tmp_path: Path) -> tuple[Metrics, dict, str]:
     """The paper-literal predecessor chain (chain5's options) of n followers, in one process."""
     import tomllib
 
@@ -99,7 +100,7 @@ def run_paper_chain(n: int, duration_s: float, tmp_path: Path) -> tuple[dict, di
     path.write_text(chain_text(tomllib.loads(base.read_text()), n, str(base)))
     scn = load_scenario(path)
     run = run_inprocess(scn, tmp_path / "run", duration_s=duration_s, plots=False)
-    metrics = json.loads((Path(run) / "metrics.json").read_text())
+    metrics = load_metrics(run)
     from formation.rundir.directory import RunDirectory
 
     tel = RunDirectory.open(run).read_telemetry()
@@ -111,7 +112,7 @@ def test_paper_chain_of_12_diverges_is_flagged_and_reports_no_runaway(tmp_path: 
     car that leaves the envelope is flagged, braked to rest, and no reported error is a runaway
     number."""
     metrics, tel, summary = run_paper_chain(12, 10.0, tmp_path)
-    div = {c: m["diverged_at_s"] for c, m in metrics["cars"].items() if m["diverged"]}
+    div = {c: m.diverged_at_s for c, m in metrics.cars.items() if m.diverged}
     assert div, "the paper-literal chain of 12 was expected to diverge"
     env = DivergenceOptions()
     for cid, t_div in div.items():
@@ -125,7 +126,7 @@ def test_paper_chain_of_12_diverges_is_flagged_and_reports_no_runaway(tmp_path: 
     errs = _all_errors(metrics)
     assert all(math.isfinite(e) for e in errs)
     assert max(errs) < env.max_error_m + 1.0  # reported errors stopped at detection
-    first = min(metrics["cars"][c]["chain_position"] for c in div)
+    first = min(metrics.cars[c].chain_position for c in div)
     assert first >= 5  # chain5 itself converges
     a = analyze(load_scenario(tmp_path / "p12.toml").to_sim_config())
     assert a.followers[-1].amplification > 1e3 and not a.string_stable
@@ -138,15 +139,15 @@ def test_paper_chain_of_20_all_40s(tmp_path: Path) -> None:
     errs = _all_errors(metrics)
     assert max(errs) < 1000.0 and all(math.isfinite(e) for e in errs)
     env = DivergenceOptions()
-    for cid, m in metrics["cars"].items():
-        if m["role"] != "follower":
+    for cid, m in metrics.cars.items():
+        if m.role != "follower":
             continue
         # every car either stayed inside the envelope all run (flag false) or was flagged
         speed_ok = np.max(np.abs(tel[cid]["v_mps"])) <= env.max_speed_mps
-        assert m["diverged"] or speed_ok
-        if m["diverged"]:
+        assert m.diverged or speed_ok
+        if m.diverged:
             assert abs(tel[cid]["v_mps"][-1]) < 1e-9
-    assert any(m["diverged"] for m in metrics["cars"].values())
+    assert any(m.diverged for m in metrics.cars.values())
     a = analyze(replace(load_scenario(tmp_path / "p20.toml").to_sim_config()))
     print("\n".join(f"{f.car_id}: predicted amplification {f.amplification:.3g}"
                     for f in a.followers))

@@ -33,7 +33,6 @@ inside the test; same maths, simulated time, ideal 1 kHz loop):
 
 from __future__ import annotations
 
-import json
 import math
 import os
 import shutil
@@ -44,7 +43,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from formation.rundir.directory import read_json, read_table
+from formation.analysis.metrics_file import load_metrics
+from formation.analysis.metrics_model import Metrics
+from formation.rundir.directory import read_table
 from formation.scenario.document import load_scenario
 from tests.e2e_util import (
     SCENARIOS,
@@ -92,7 +93,7 @@ def _assert_all_gone(run: LaunchedRun) -> dict[str, int]:
     return pids
 
 
-def _assert_readable(out: Path, cars: list[str]) -> dict:
+def _assert_readable(out: Path, cars: list[str]) -> Metrics:
     for cid in cars:
         table = read_table(out / "cars" / f"{cid}.parquet")
         assert table["t_s"].size > 0, f"{cid}: no telemetry rows"
@@ -100,12 +101,12 @@ def _assert_readable(out: Path, cars: list[str]) -> dict:
         assert np.all(np.isfinite(table["x_m"])) and np.all(np.isfinite(table["y_m"]))
     metrics_path = out / "metrics.json"
     assert metrics_path.exists(), f"no metrics.json in {out}"
-    metrics = read_json(metrics_path)
-    assert set(metrics["cars"]) == set(cars)
+    metrics = load_metrics(metrics_path)
+    assert set(metrics.cars) == set(cars)
     for cid in cars:  # the data up to the interruption made it into the metrics
-        c = metrics["cars"][cid]
-        assert c["t_end_s"] >= INTERRUPT_AT_S, (cid, c["t_end_s"])
-        assert c["rms_error_m"] is not None and c["rms_error_m"] > 0, (cid, c)
+        c = metrics.cars[cid]
+        assert c.t_end_s >= INTERRUPT_AT_S, (cid, c.t_end_s)
+        assert c.rms_error_m is not None and c.rms_error_m > 0, (cid, c)
     return metrics
 
 
@@ -126,7 +127,7 @@ def _assert_complete(out: Path, cars: list[str], links: list[tuple[str, str]]) -
 
 
 def _print_comparison(
-    name: str, dist: dict[str, CarErrors], harness: dict[str, CarErrors], metrics: dict,
+    name: str, dist: dict[str, CarErrors], harness: dict[str, CarErrors], metrics: Metrics,
 ) -> None:
     print(f"\n[{name}] errors in mm: distributed vs harness")
     print(f"{'car':<5}{'rms[eps,end]':>22}{'max[eps,end]':>22}{'max post-clutch':>22}"
@@ -137,17 +138,18 @@ def _print_comparison(
               + "".join(f"{fmt_mm(a) + ' / ' + fmt_mm(b):>22}" for a, b in (
                   (d.rms_eps_m, h.rms_eps_m), (d.max_eps_m, h.max_eps_m),
                   (d.max_post_clutch_m, h.max_post_clutch_m), (d.max_late_m, h.max_late_m))))
-    for cid in metrics["chain"]:
-        rt = (metrics.get("realtime") or {}).get("cars", {}).get(cid) or {}
-        print(f"{cid}: lag p99 {1e3 * (rt.get('lag_p99_s') or math.nan):.3f} ms, "
-              f"late ticks {rt.get('late_ticks')}, skipped {rt.get('skipped_ticks')}, "
-              f"tick period max {1e3 * (rt.get('tick_period_max_s') or math.nan):.1f} ms")
-    for lname, lk in (metrics.get("links") or {}).items():
-        print(f"{lname}: samples {lk['samples']} lost {lk['lost']} "
-              f"latency p50 {1e3 * lk['latency_p50_s']:.2f} ms p99 "
-              f"{1e3 * lk['latency_p99_s']:.2f} ms max {1e3 * lk['latency_max_s']:.2f} ms, "
-              f"bus p50 {1e3 * lk['bus_latency_p50_s']:.2f} ms, "
-              f"injected p50 {1e3 * lk['injected_delay_p50_s']:.2f} ms")
+    assert metrics.realtime is not None
+    for cid in metrics.chain:
+        rt = metrics.realtime.cars[cid]
+        print(f"{cid}: lag p99 {1e3 * (rt.lag_p99_s or math.nan):.3f} ms, "
+              f"late ticks {rt.late_ticks}, skipped {rt.skipped_ticks}, "
+              f"tick period max {1e3 * (rt.tick_period_max_s or math.nan):.1f} ms")
+    for lname, lk in metrics.links.items():
+        print(f"{lname}: samples {lk.samples} lost {lk.lost} "
+              f"latency p50 {1e3 * lk.latency_p50_s:.2f} ms p99 "
+              f"{1e3 * lk.latency_p99_s:.2f} ms max {1e3 * lk.latency_max_s:.2f} ms, "
+              f"bus p50 {1e3 * lk.bus_latency_p50_s:.2f} ms, "
+              f"injected p50 {1e3 * lk.injected_delay_p50_s:.2f} ms")
 
 
 def _assert_converges(cid: str, depth: int, d: CarErrors, h: CarErrors) -> None:
@@ -172,7 +174,7 @@ def _assert_converges(cid: str, depth: int, d: CarErrors, h: CarErrors) -> None:
         f"{d.max_post_clutch_m:.4g} m")
 
 
-def _run_to_end(tmp_path: Path, scenario: str) -> tuple[LaunchedRun, dict, float]:
+def _run_to_end(tmp_path: Path, scenario: str) -> tuple[LaunchedRun, Metrics, float]:
     out = tmp_path / "run"
     run = launch(SCENARIOS / f"{scenario}.toml", out, "--duration", str(DURATION_S))
     t0 = time.monotonic()
@@ -181,47 +183,47 @@ def _run_to_end(tmp_path: Path, scenario: str) -> tuple[LaunchedRun, dict, float
         wall = time.monotonic() - t0
         assert rc == 0, f"exit code {rc}\n{run.stdout()[-4000:]}\n{run.stderr()[-4000:]}"
         _assert_all_gone(run)
-        metrics = read_json(out / "metrics.json")
+        metrics = load_metrics(out)
     finally:
         stop_all(run)
-    assert metrics["mode"] == "distributed"
+    assert metrics.run.mode == "distributed"
     # No data lost between the cars and the recorder: every announced chunk arrived, every
     # control tick has its telemetry row and its timing row.
-    assert metrics["missing_chunks"] == {}, metrics["missing_chunks"]
-    assert set(metrics["final_reports"]) == set(metrics["chain"])
-    for cid in metrics["chain"]:
+    assert metrics.run.missing_chunks == {}, metrics.run.missing_chunks
+    assert set(metrics.run.final_reports) == set(metrics.chain)
+    for cid in metrics.chain:
         tel = read_table(out / "cars" / f"{cid}.parquet")
         timing = read_table(out / "timing" / f"{cid}.parquet")
-        assert tel["t_s"].size == timing["tick"].size == metrics["cars"][cid]["rows"], cid
+        assert tel["t_s"].size == timing["tick"].size == metrics.cars[cid].rows, cid
         assert np.all(np.diff(timing["tick"]) >= 1), cid  # one row per tick, in order
-    for cid in metrics["chain"]:
-        c = metrics["cars"][cid]
+    for cid in metrics.chain:
+        c = metrics.cars[cid]
         # the run reached its (shortened) end and no further: the last tick's deadline is
         # duration - 1 ms, its sampling time that plus the tick's lateness
-        assert DURATION_S - 0.05 <= c["t_end_s"] < DURATION_S + 0.5, (cid, c["t_end_s"])
+        assert DURATION_S - 0.05 <= c.t_end_s < DURATION_S + 0.5, (cid, c.t_end_s)
     assert "run directory:" in run.stdout()
     return run, metrics, wall
 
 
-def _compare_with_harness(name: str, out: Path, metrics: dict) -> tuple[dict, dict]:
-    end = min(metrics["cars"][c]["t_end_s"] for c in metrics["chain"])
+def _compare_with_harness(name: str, out: Path, metrics: Metrics) -> tuple[dict, dict]:
+    end = min(metrics.cars[c].t_end_s for c in metrics.chain)
     harness, harness_links = harness_errors(SCENARIOS / f"{name}.toml", DURATION_S, LATE_S)
     dist = run_errors(out, end, LATE_S)
     _print_comparison(name, dist, harness, metrics)
-    assert set(dist) == set(harness) == set(metrics["chain"])
+    assert set(dist) == set(harness) == set(metrics.chain)
     scn = load_scenario(SCENARIOS / f"{name}.toml")
-    for cid in metrics["chain"]:
+    for cid in metrics.chain:
         _assert_converges(cid, scn.depth(cid), dist[cid], harness[cid])
     return dist, harness_links
 
 
-def _assert_links_sane(metrics: dict) -> None:
-    for lname, lk in metrics["links"].items():
-        assert lk["samples"] > 0.8 * DURATION_S * 100, (lname, lk["samples"])  # 100 Hz publish
+def _assert_links_sane(metrics: Metrics) -> None:
+    for lname, lk in metrics.links.items():
+        assert lk.samples > 0.8 * DURATION_S * 100, (lname, lk.samples)  # 100 Hz publish
         # The follower fits p(t - T) from samples around t - T = t - 0.5 s: they must arrive
         # well within T (latency includes any injected delay).
-        assert lk["latency_p50_s"] < 0.1, (lname, lk["latency_p50_s"])
-        assert lk["stale_s"] == 0.0, (lname, lk["stale_s"])
+        assert lk.latency_p50_s < 0.1, (lname, lk.latency_p50_s)
+        assert lk.stale_s == 0.0, (lname, lk.stale_s)
 
 
 # ---------------------------------------------------------------------------- normal runs
@@ -233,14 +235,14 @@ def test_paper_scenario_converges_like_the_harness(tmp_path: Path) -> None:
         assert needle in run.stdout()
     _compare_with_harness("paper", run.out, metrics)
     _assert_links_sane(metrics)
-    assert metrics["links"]["L->F1"]["lost"] == 0  # an ideal link
+    assert metrics.links["L->F1"].lost == 0  # an ideal link
 
 
 def test_chain3_every_follower_converges(tmp_path: Path) -> None:
     run, metrics, wall = _run_to_end(tmp_path, "chain3")
     print(f"\n[chain3] launcher wall time {wall:.1f} s")
     cars = ["L", "F1", "F2", "F3"]
-    assert metrics["chain"] == cars
+    assert metrics.chain == cars
     _assert_complete(run.out, cars, [("L", "F1"), ("F1", "F2"), ("F2", "F3")])
     _compare_with_harness("chain3", run.out, metrics)
     _assert_links_sane(metrics)
@@ -252,16 +254,16 @@ def test_jitter_loss_link_is_impaired_and_follower_converges(tmp_path: Path) -> 
     _assert_complete(run.out, ["L", "F1"], [("L", "F1")])
     _, harness_links = _compare_with_harness("jitter_loss", run.out, metrics)
     _assert_links_sane(metrics)
-    lk, hk = metrics["links"]["L->F1"], harness_links["L->F1"]
-    print(f"harness L->F1: samples {hk['samples']} lost {hk['lost']} "
-          f"injected p50 {1e3 * hk['injected_delay_p50_s']:.2f} ms")
-    assert lk["lost"] > 0
+    lk, hk = metrics.links["L->F1"], harness_links["L->F1"]
+    print(f"harness L->F1: samples {hk.samples} lost {hk.lost} "
+          f"injected p50 {1e3 * hk.injected_delay_p50_s:.2f} ms")
+    assert lk.lost > 0
     # Bernoulli p = 0.05 over n samples: within 4 binomial standard deviations.
-    n, p = lk["samples"], 0.05
-    assert abs(lk["lost"] / n - p) <= 4 * math.sqrt(p * (1 - p) / n), (lk["lost"], n)
+    n, p = lk.samples, 0.05
+    assert abs(lk.lost / n - p) <= 4 * math.sqrt(p * (1 - p) / n), (lk.lost, n)
     # Uniform jitter on [0, 40 ms]: median 20 ms; 1000 samples put it within a few ms.
-    assert 0.015 <= lk["injected_delay_p50_s"] <= 0.025, lk["injected_delay_p50_s"]
-    assert lk["latency_p50_s"] >= lk["injected_delay_p50_s"]
+    assert 0.015 <= lk.injected_delay_p50_s <= 0.025, lk.injected_delay_p50_s
+    assert lk.latency_p50_s >= lk.injected_delay_p50_s
 
 
 # ---------------------------------------------------------------------------- interruptions
@@ -290,7 +292,7 @@ def test_signal_to_the_launcher_stops_everything_and_keeps_the_data(
         assert rc == code, f"{rc}\n{run.stdout()[-3000:]}\n{run.stderr()[-3000:]}"
         _assert_all_gone(run)
         metrics = _assert_readable(run.out, ["L", "F1"])
-        assert metrics["cars"]["F1"]["t_end_s"] < LONG_S - 1.0  # really stopped early
+        assert metrics.cars["F1"].t_end_s < LONG_S - 1.0  # really stopped early
     finally:
         stop_all(run)
 
@@ -332,7 +334,7 @@ def test_crashed_car_ends_the_run_with_exit_1(tmp_path: Path) -> None:
         assert rc == 1, f"{rc}\n{run.stdout()[-3000:]}\n{run.stderr()[-3000:]}"
         _assert_all_gone(run)
         metrics = _assert_readable(run.out, ["L", "F1"])
-        assert metrics["cars"]["L"]["t_end_s"] < LONG_S - 1.0  # the leader was stopped too
+        assert metrics.cars["L"].t_end_s < LONG_S - 1.0  # the leader was stopped too
         # `--quiet` means "print only errors" (formation/cli/app.py): which car crashed is an
         # error.
         output = run.stdout() + run.stderr()
@@ -363,9 +365,10 @@ def test_killed_launcher_children_stop_on_their_own(tmp_path: Path) -> None:
         _assert_readable(run.out, ["L", "F1"])
         # The recorder kept recording the orphaned cars until they stopped: their final
         # reports (guards, chunk counts) reached it over the peers' direct links.
-        metrics = json.loads((run.out / "metrics.json").read_text())
-        assert set(metrics["final_reports"]) == {"L", "F1"}, metrics["final_reports"].keys()
-        assert metrics["missing_chunks"] == {}
+        info = load_metrics(run.out).run
+        assert info.mode == "distributed"
+        assert set(info.final_reports) == {"L", "F1"}, info.final_reports.keys()
+        assert info.missing_chunks == {}
     finally:
         stop_all(run)
 

@@ -232,7 +232,7 @@ def test_leader_paused_1s_then_10s_distributed(tmp_path):
     assert rc == 0, text[-3000:]
     _assert_no_self_stop(out)
     metrics = json.loads((out / "metrics.json").read_text())
-    assert metrics["recovery"]["ok"] and metrics["missing_chunks"] == {}
+    assert metrics["recovery"]["ok"] and metrics["run"]["missing_chunks"] == {}
     for a, b in windows:
         g = _ground_truth_recovery(out, a - 0.05)
         print(f"\nleader paused {b - a:.0f} s distributed: {g}")
@@ -251,7 +251,7 @@ def test_follower_paused_3s_then_10s_distributed(tmp_path):
     assert rc == 0, text[-3000:]
     _assert_no_self_stop(out)
     metrics = json.loads((out / "metrics.json").read_text())
-    assert metrics["recovery"]["ok"] and metrics["missing_chunks"] == {}
+    assert metrics["recovery"]["ok"] and metrics["run"]["missing_chunks"] == {}
     for car in ("L", "F1", "F2"):
         assert metrics["cars"][car]["t_end_s"] > 49.9, car
     for (a, b), until in zip(windows, [windows[1][0], 50.0], strict=True):
@@ -364,7 +364,7 @@ def test_router_restart_in_client_mode_cars_rest_and_resume(tmp_path, monkeypatc
         os.killpg(router.pid, signal.SIGKILL)
         router.wait(10)
     metrics = json.loads((out / "metrics.json").read_text())
-    epoch = float(metrics["epoch_unix_s"])
+    epoch = float(metrics["run"]["epoch_unix_s"])
     t_kill, t_back = t_kill - epoch, t_back - epoch
     F, L = read_table(out / "cars" / "F1.parquet"), read_table(out / "cars" / "L.parquet")
     t, mode, v = F["t_s"], F["mode"], F["v_mps"]
@@ -375,8 +375,8 @@ def test_router_restart_in_client_mode_cars_rest_and_resume(tmp_path, monkeypatc
     resumed = np.nonzero((t > t_back) & (mode == 0))[0]
     print(f"\nrouter killed at t = {t_kill:.2f} s, back at {t_back:.2f} s: exit {rc}, F1 rows "
           f"at rest {int(rested.sum())}, resumed at {t[resumed[0]] if resumed.size else None}"
-          f", final error {e[-1]:.2e} m, missing chunks {metrics.get('missing_chunks')}")
-    assert rc == 0 and metrics["missing_chunks"] == {}  # rows held while cut off, sent after
+          f", final error {e[-1]:.2e} m, missing chunks {metrics['run']['missing_chunks']}")
+    assert rc == 0 and metrics["run"]["missing_chunks"] == {}  # rows held, sent after
     assert "predecessor L lost (token gone)" in log_text  # it noticed
     i_det = int(np.nonzero((t > t_kill - 0.05) & (mode != 0))[0][0])
     assert t[i_det] - t_kill < 0.2 and mode[i_det] == 2  # ... at once, resting
@@ -411,11 +411,12 @@ def test_recorder_frozen_mid_run_loses_no_telemetry(tmp_path):
     finally:
         stop_all(run)
     metrics = json.loads((out / "metrics.json").read_text())
-    resent = {c: r["runtime"].get("delivery_resent") for c, r in metrics["final_reports"].items()}
+    info = metrics["run"]
+    resent = {c: r["runtime"]["delivery_resent"] for c, r in info["final_reports"].items()}
     print(f"\nrecorder frozen 3 s: exit {rc}, chunks resent {resent}, missing "
-          f"{metrics['missing_chunks']}")
+          f"{info['missing_chunks']}")
     assert rc == 0, run.stdout()[-2000:] + run.stderr()[-2000:]
-    assert metrics["missing_chunks"] == {}
+    assert info["missing_chunks"] == {}
     assert sum(resent.values()) > 0  # chunks were lost with the links and put again
     _assert_no_self_stop(out)
     for car in ("L", "F1"):

@@ -3,7 +3,6 @@
 
 from __future__ import annotations
 
-import json
 import math
 import tomllib
 from pathlib import Path
@@ -14,6 +13,8 @@ import pytest
 from agents.config import CarConfig, FollowerOptions, ReconstructionOptions
 from agents.delayed_reference import PositionSample, ReferenceHistory
 from agents.follower import FollowerController
+from formation.analysis.metrics_file import load_metrics
+from formation.analysis.metrics_model import Metrics
 from formation.launch.inprocess import run_inprocess
 from formation.scenario.chain import chain_text
 from formation.scenario.document import load_scenario
@@ -71,29 +72,29 @@ def test_the_paper_pair_keeps_the_papers_law() -> None:
     assert all(c.initial is not None for c in cars)  # offset rule resolved
 
 
-def chain_from_chain20(n: int, duration_s: float, tmp_path: Path) -> dict:
+def chain_from_chain20(n: int, duration_s: float, tmp_path: Path) -> Metrics:
     base = ROOT / "scenarios" / "chain20.toml"
     path = tmp_path / f"c{n}.toml"
     path.write_text(chain_text(tomllib.loads(base.read_text()), n, str(base)))
     run = run_inprocess(load_scenario(path), tmp_path / "run", duration_s=duration_s,
                         plots=False)
-    return json.loads((Path(run) / "metrics.json").read_text())
+    return load_metrics(run)
 
 
-def check_scaling(m: dict, n: int) -> None:
-    cars = m["cars"]
+def check_scaling(m: Metrics, n: int) -> None:
+    cars = m.cars
     fol = [f"F{k}" for k in range(1, n + 1)]
-    assert not any(cars[c]["diverged"] for c in cars)
-    peaks = [cars[c]["max_error_m"] for c in fol]
+    assert not any(cars[c].diverged for c in cars)
+    peaks = [cars[c].max_error_m for c in fol]
     assert max(peaks) < 1.0  # every follower's max error after the clutch
-    assert all(cars[c]["rms_error_last10s_m"] <= 1e-4 for c in fol)
+    assert all(cars[c].rms_error_last10s_m <= 1e-4 for c in fol)
     assert peaks[-1] <= 1.5 * max(peaks[:5])
 
 
 def test_chain_of_6_from_chain20_converges_without_growth(tmp_path: Path) -> None:
     m = chain_from_chain20(6, 17.0, tmp_path)
     check_scaling(m, 6)
-    ratios = [m["cars"][f"F{k}"]["peak_error_ratio"] for k in range(2, 7)]
+    ratios = [m.cars[f"F{k}"].peak_error_ratio for k in range(2, 7)]
     assert max(ratios) < 1.1
 
 

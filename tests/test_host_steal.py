@@ -67,12 +67,12 @@ def test_the_verdict_reports_the_largest_steal_and_the_warning_says_it() -> None
     runtime = {"L": {"scheduling": "x", "host_steal_s": 0.3, "host_steal_fraction": 0.004},
                "F1": {"scheduling": "x", "host_steal_s": 0.9, "host_steal_fraction": 0.012}}
     rt = realtime_metrics(timing, {"L": 1e3, "F1": 1e3}, runtime)
-    assert rt["host_steal_fraction_max"] == 0.012
+    assert rt.host_steal_fraction_max == 0.012
     said: list[str] = []
-    check_realtime({"realtime": rt}, False, said.append)
+    check_realtime(rt, False, said.append)
     assert "F1" in said[0] and "1.20 %" in said[0] and "steal" in said[0]
     bare = realtime_metrics(timing, {"L": 1e3, "F1": 1e3})  # no car could measure it
-    assert bare["host_steal_fraction_max"] is None
+    assert bare.host_steal_fraction_max is None
     quiet: list[str] = []
-    check_realtime({"realtime": bare}, False, quiet.append)
+    check_realtime(bare, False, quiet.append)
     assert "steal" not in quiet[0]

@@ -12,6 +12,9 @@ from matplotlib.figure import Figure
 
 from formation.analysis import metrics as fm
 from formation.analysis import plots
+from formation.analysis.metrics_file import load_metrics, write_metrics
+from formation.analysis.metrics_model import InprocessRun, Metrics
+from formation.analysis.recoveries import recovery_verdict
 from formation.cli.tools import cli_plot
 from formation.rundir import directory as rd
 
@@ -53,9 +56,10 @@ def _synthetic_run(path: Path, with_metrics: bool = True) -> rd.RunDirectory:
              dict(id="f2", role="follower", follows="f1", delay_s=0.5)]
     run.write_resolved({"cars": chain})
     if with_metrics:
-        m = fm.compute_metrics(run.read_telemetry(), run.read_links(), fm.chain_from_json(chain),
-                               eps_s=2.5)
-        run.write_metrics(m)
+        tables = fm.compute_metrics(run.read_telemetry(), run.read_links(),
+                                    fm.chain_from_json(chain), eps_s=2.5)
+        write_metrics(run, Metrics.assemble(tables, run=InprocessRun(),
+                                            recovery=recovery_verdict(tables.cars, 6.0)))
     return run
 
 
@@ -270,8 +274,8 @@ def test_run_inprocess_paper_8s(tmp_path: Path, monkeypatch: pytest.MonkeyPatch)
 
     # Metrics against numbers computed here from the tables on disk: all cars tick on one
     # grid, so p_{k-1}(t - T) is a row shift (no interpolation at all).
-    m = run.read_metrics()
-    assert m["run"]["mode"] == "inprocess"
+    m = load_metrics(run)
+    assert m.run.mode == "inprocess"
     for c in cfg.cars:
         tab = tel[c.car_id]
         t = tab["t_s"]
@@ -285,13 +289,14 @@ def test_run_inprocess_paper_8s(tmp_path: Path, monkeypatch: pytest.MonkeyPatch)
             e = np.full(t.size, np.nan)
             e[shift:] = np.linalg.norm(p[shift:] - q[:-shift], axis=1)
         sel = t >= c.clutch_eps_s
-        mc = m["cars"][c.car_id]
-        assert mc["rms_error_m"] == pytest.approx(math.sqrt(np.mean(e[sel] ** 2)), rel=1e-9)
-        assert mc["max_error_m"] == pytest.approx(np.max(e[sel]), rel=1e-9)
-        assert mc["guards"]["s_min"] == int(np.sum(tab["guard_s_min"] != 0))
-        assert mc["loop"] is None  # no real-time loop in one process
-        assert mc["rms_error_last10s_m"] is None and mc["max_error_blend_m"] is None  # 8 s run
-        assert math.isfinite(mc["interp_error_bound_m"])
+        mc = m.cars[c.car_id]
+        assert mc.rms_error_m == pytest.approx(math.sqrt(np.mean(e[sel] ** 2)), rel=1e-9)
+        assert mc.max_error_m == pytest.approx(np.max(e[sel]), rel=1e-9)
+        assert mc.guards.s_min == int(np.sum(tab["guard_s_min"] != 0))
+        assert mc.loop is None  # no real-time loop in one process
+        assert mc.rms_error_last10s_m is None and mc.max_error_blend_m is None  # 8 s run
+        if c.role == "follower":  # the leader's error interpolates nothing
+            assert math.isfinite(mc.interp_error_bound_m)
         # the error panel of time.png draws this error
         err = _lines(np.array(figs["time.png"].axes).reshape(4, 2)[1, 0])
         label = f"{c.car_id} |p - p*|" if c.role == "leader" else f"{c.car_id} local"
@@ -301,11 +306,11 @@ def test_run_inprocess_paper_8s(tmp_path: Path, monkeypatch: pytest.MonkeyPatch)
         assert np.count_nonzero(ok) > 1000
         np.testing.assert_allclose(ee[ok], mine[ok], rtol=1e-9, atol=1e-12)
     for (src_id, dst_id), table in run.read_links().items():
-        lk = m["links"][f"{src_id}->{dst_id}"]
+        lk = m.links[f"{src_id}->{dst_id}"]
         first = np.asarray(table["duplicate"]) == 0
-        assert lk["samples"] == int(np.sum(first)) > 700  # 100 Hz over 8 s (and the pre-roll)
-        assert lk["lost"] == int(np.sum(first & (np.asarray(table["dropped"]) != 0)))
-        assert math.isfinite(lk["latency_p50_s"]) and lk["stale_s"] is not None
+        assert lk.samples == int(np.sum(first)) > 700  # 100 Hz over 8 s (and the pre-roll)
+        assert lk.lost == int(np.sum(first & (np.asarray(table["dropped"]) != 0)))
+        assert math.isfinite(lk.latency_p50_s) and lk.stale_s is not None
         (ax,) = figs[f"latency_{src_id}__{dst_id}.png"].axes
-        assert sum(p.get_height() for p in ax.patches) == lk["delivered"] + lk["duplicates"]
-    assert m["chain"][0] == lead.car_id
+        assert sum(p.get_height() for p in ax.patches) == lk.delivered + lk.duplicates
+    assert m.chain[0] == lead.car_id

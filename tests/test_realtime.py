@@ -5,7 +5,6 @@ arrived by its tick's own time.
 
 from __future__ import annotations
 
-import json
 import os
 import subprocess
 import sys
@@ -18,6 +17,7 @@ import pytest
 from bus.messages import PoseSample
 from bus.session import EmbeddedRouter, open_session
 from bus.subscription import PosePublisher, PoseSubscriber
+from formation.analysis.metrics_file import load_metrics
 from formation.analysis.realtime import (
     LAG_BOUND_S,
     LATE_FRACTION_MAX,
@@ -56,9 +56,9 @@ def _timing(lateness: np.ndarray, rate_hz: float = 1000.0) -> dict[str, np.ndarr
 def test_a_car_on_time_holds_real_time() -> None:
     rng = np.random.default_rng(1)
     rt = realtime_metrics({"L": _timing(rng.uniform(0, 2e-4, 5000))}, {"L": 1000.0})
-    assert rt["ok"] is True and rt["cars"]["L"]["ok"] is True
-    assert rt["cars"]["L"]["late_ticks"] == 0
-    assert rt["cars"]["L"]["tick_period_max_s"] < 1.3e-3
+    assert rt.ok is True and rt.cars["L"].ok is True
+    assert rt.cars["L"].late_ticks == 0
+    assert rt.cars["L"].tick_period_max_s < 1.3e-3
 
 
 def test_too_many_late_ticks_or_one_long_lag_fail() -> None:
@@ -69,34 +69,34 @@ def test_too_many_late_ticks_or_one_long_lag_fail() -> None:
     one_lag[500] = LAG_BOUND_S * 1.2  # a single stall beyond the lag bound
     rt = realtime_metrics({"A": _timing(lat), "B": _timing(one_lag), "C": _timing(np.zeros(n))},
                           {"A": 1e3, "B": 1e3, "C": 1e3})
-    assert rt["ok"] is False
-    assert not rt["cars"]["A"]["ok"] and not rt["cars"]["B"]["ok"] and rt["cars"]["C"]["ok"]
-    assert rt["cars"]["A"]["late_fraction"] > LATE_FRACTION_MAX
+    assert rt.ok is False
+    assert not rt.cars["A"].ok and not rt.cars["B"].ok and rt.cars["C"].ok
+    assert rt.cars["A"].late_fraction > LATE_FRACTION_MAX
 
 
 def test_ticks_skipped_after_a_freeze_count_as_late() -> None:
     table = _timing(np.zeros(1000))
     table["skipped"][10] = 50.0  # the loop jumped over 50 ticks before tick 10 (frozen)
-    car = realtime_metrics({"L": table}, {"L": 1000.0})["cars"]["L"]
-    assert car["late_ticks"] == 50 and car["ticks"] == 1050 and not car["ok"]
+    car = realtime_metrics({"L": table}, {"L": 1000.0}).cars["L"]
+    assert car.late_ticks == 50 and car.ticks == 1050 and not car.ok
 
 
 def test_a_car_without_timing_fails() -> None:
     rt = realtime_metrics({}, {"L": 1000.0})
-    assert rt["ok"] is False and rt["cars"]["L"]["ticks"] == 0
+    assert rt.ok is False and rt.cars["L"].ticks == 0
 
 
 def test_the_warning_names_the_cars_and_strict_exits_3() -> None:
     rt = realtime_metrics({"L": _timing(np.zeros(100)), "F2": _timing(np.full(100, 0.2))},
                           {"L": 1e3, "F2": 1e3})
     said: list[str] = []
-    assert check_realtime({"realtime": rt}, False, said.append) == 0
-    assert check_realtime({"realtime": rt}, True, said.append) == ExitCode.NOT_REALTIME
+    assert check_realtime(rt, False, said.append) == 0
+    assert check_realtime(rt, True, said.append) == ExitCode.NOT_REALTIME
     assert "real time" in said[0] and "F2" in said[0] and "L (" not in said[0]
     quiet: list[str] = []
     ok = realtime_metrics({"L": _timing(np.zeros(100))}, {"L": 1e3})
-    assert check_realtime({"realtime": ok}, True, quiet.append) == 0 and not quiet
-    assert check_realtime({}, True, quiet.append) == ExitCode.NOT_REALTIME and quiet
+    assert check_realtime(ok, True, quiet.append) == 0 and not quiet
+    assert check_realtime(None, True, quiet.append) == ExitCode.NOT_REALTIME and quiet
 
 
 def test_rt_options_are_validated() -> None:
@@ -246,21 +246,23 @@ def test_an_overloaded_run_warns_and_strict_exits_3(tmp_path: Path) -> None:
     err = run.stderr()
     assert rc == ExitCode.NOT_REALTIME, f"{rc}\n{run.stdout()[-2000:]}\n{err[-2000:]}"
     assert "real time" in err and "L (" in err and "F1 (" in err
-    metrics = json.loads((tmp_path / "run" / "metrics.json").read_text())
-    rt = metrics["realtime"]
-    assert rt["ok"] is False
+    metrics = load_metrics(tmp_path / "run")
+    rt = metrics.realtime
+    assert rt is not None and rt.ok is False
     for car in ("L", "F1"):
-        c = rt["cars"][car]
+        c = rt.cars[car]
         # every tick of the 0.5 s either ran (caught up) or, behind by more than FROZEN_S (taken
         # for a freeze), was skipped and counted as such: none goes unaccounted
-        assert c["ticks"] == 10000 and 0 <= c["skipped_ticks"] < 10000
-        assert not c["ok"]
-        assert c["late_fraction"] > LATE_FRACTION_MAX or c["lag_max_s"] > LAG_BOUND_S
-        rt_info = c["runtime"]  # the car's own account: scheduling and telemetry sender
-        assert rt_info["scheduling"] and rt_info["telemetry_sent"] >= 3  # warm-up + data
+        assert c.ticks == 10000 and 0 <= c.skipped_ticks < 10000
+        assert not c.ok
+        assert c.late_fraction > LATE_FRACTION_MAX or c.lag_max_s > LAG_BOUND_S
+        rt_info = metrics.run.final_reports[car].runtime  # the car's own account
+        assert rt_info.scheduling and rt_info.telemetry_sent >= 3  # warm-up + data
         if read_steal_s() is not None:  # measured over the car's loop (process/host_steal.py)
-            assert 0.0 <= rt_info["host_steal_fraction"] <= 1.0
-        assert not any(k.startswith("telemetry_lost") for k in rt_info)
+            assert 0.0 <= rt_info.host_steal_fraction <= 1.0
+        lost = (rt_info.telemetry_lost_cars, rt_info.telemetry_lost_links,
+                rt_info.telemetry_lost_timing)
+        assert lost == (None, None, None)
 
 
 def test_warm_up_leaves_the_real_car_untouched() -> None:

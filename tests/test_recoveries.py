@@ -19,28 +19,28 @@ def test_recoveries_of_a_3s_outage(tmp_path):
     run = RunDirectory(tmp_path / "run")
     run.write_scenario(text="# test\n")
     metrics = write_result(run, res)
-    f1 = metrics["cars"]["F1"]
-    assert metrics["cars"]["L"]["recoveries"] == []  # its computer never stopped
-    rec = f1["recoveries"]
-    print(f"\nrecoveries {rec}, final speed {f1['final_speed_mps']}")
+    f1 = metrics.cars["F1"]
+    assert metrics.cars["L"].recoveries == []  # its computer never stopped
+    rec = f1.recoveries
+    print(f"\nrecoveries {rec}, final speed {f1.final_speed_mps}")
     assert len(rec) == 1
     r = rec[0]
     # Ground truth from the link table: the last sample before the outage, the first after.
-    assert math.isclose(r["lost_s"], T_LOST - 0.01, abs_tol=1e-9)
-    assert math.isclose(r["returned_s"], T_LOST + 3.0, abs_tol=1e-9)
+    assert math.isclose(r.lost_s, T_LOST - 0.01, abs_tol=1e-9)
+    assert math.isclose(r.returned_s, T_LOST + 3.0, abs_tol=1e-9)
     # The follower noticed when t - T passed the newest sample, and resumed when it reached the
     # first sample after the gap.
-    assert abs(r["detected_s"] - (T_LOST - 0.01 + T)) <= 2e-3
-    assert abs(r["resumed_s"] - (T_LOST + 3.0 + T)) <= 2e-3
+    assert abs(r.detected_s - (T_LOST - 0.01 + T)) <= 2e-3
+    assert abs(r.resumed_s - (T_LOST + 3.0 + T)) <= 2e-3
     # time_to_1mm_s against an independent computation (np.interp of the true positions).
     t, e = local_error(res)
-    above = np.nonzero((t >= r["returned_s"]) & (e >= 1e-3))[0]
-    assert abs(r["time_to_1mm_s"] - (t[above[-1]] + 1e-3 - r["returned_s"])) < 2e-3
-    assert 0.0 < r["time_to_1mm_s"] <= 10.0
-    assert abs(r["max_error_m"] - e[t >= r["lost_s"]].max()) < 1e-6
-    assert abs(f1["final_speed_mps"] - 2.0) < 1e-2
+    above = np.nonzero((t >= r.returned_s) & (e >= 1e-3))[0]
+    assert abs(r.time_to_1mm_s - (t[above[-1]] + 1e-3 - r.returned_s)) < 2e-3
+    assert 0.0 < r.time_to_1mm_s <= 10.0
+    assert abs(r.max_error_m - e[t >= r.lost_s].max()) < 1e-6
+    assert abs(f1.final_speed_mps - 2.0) < 1e-2
     # The time plot shades [lost_s, resumed_s].
-    assert loss_intervals(f1, metrics["end_s"]) == [(r["lost_s"], r["resumed_s"])]
+    assert loss_intervals(f1, metrics.end_s) == [(r.lost_s, r.resumed_s)]
     paths = plot_run(run.path)
     assert any(p.name == "time.png" and p.stat().st_size > 0 for p in paths)
 
@@ -53,38 +53,43 @@ def test_a_predecessor_that_never_returns():
     link = {"t_source_s": src, "dropped": np.zeros(src.size, dtype=np.int64)}
     err = np.where(t < 20.5, 1e-5, 1.0)
     (r,) = recovery_events(tel, err, link)
-    assert r["lost_s"] == 20.0 and r["returned_s"] is None and r["resumed_s"] is None
-    assert r["time_to_1mm_s"] is None and abs(r["detected_s"] - 20.5) < 1e-9
-    assert r["max_error_m"] == 1.0
+    assert r.lost_s == 20.0 and r.returned_s is None and r.resumed_s is None
+    assert r.time_to_1mm_s is None and abs(r.detected_s - 20.5) < 1e-9
+    assert r.max_error_m == 1.0
     # A dropped sample is not a delivered one: a window of drops is a loss too.
     dropped = ((src > 10.0) & (src < 11.0)).astype(np.int64)
     link2 = {"t_source_s": src, "dropped": dropped}
     events = recovery_events(tel, err, link2)
-    assert len(events) == 2 and events[0]["lost_s"] == 10.0
-    assert math.isclose(events[0]["returned_s"], 11.0)
-    assert events[0]["detected_s"] is None  # the follower never left track in [10, 20]
-    assert events[0]["time_to_1mm_s"] == 0.0  # never above 1 mm after the return
+    assert len(events) == 2 and events[0].lost_s == 10.0
+    assert math.isclose(events[0].returned_s, 11.0)
+    assert events[0].detected_s is None  # the follower never left track in [10, 20]
+    assert events[0].time_to_1mm_s == 0.0  # never above 1 mm after the return
 
 
 def test_recovery_verdict_names_each_car_that_did_not_recover():
+    from formation.analysis.metrics_model import CarMetrics, Recovery
     from formation.analysis.recoveries import recovery_verdict
 
     def car(t_end=40.0, rec=(), v=2.0, div=None):
-        return {"t_end_s": t_end, "recoveries": list(rec), "final_speed_mps": v,
-                "diverged": div is not None, "diverged_at_s": div}
+        # only what the verdict reads (model_construct: no other field is needed here)
+        return CarMetrics.model_construct(t_end_s=t_end, recoveries=list(rec),
+                                          final_speed_mps=v, diverged=div is not None,
+                                          diverged_at_s=div)
 
-    back = {"lost_s": 20.0, "returned_s": 23.0, "time_to_1mm_s": 6.3}
-    never = {"lost_s": 20.0, "returned_s": 23.0, "time_to_1mm_s": None}
-    gone = {"lost_s": 20.0, "returned_s": None, "time_to_1mm_s": None}
+    def loss(returned_s, time_to_1mm_s):
+        return Recovery(lost_s=20.0, returned_s=returned_s, detected_s=20.5, resumed_s=None,
+                        time_to_1mm_s=time_to_1mm_s, max_error_m=0.1)
+
+    back, never, gone = loss(23.0, 6.3), loss(23.0, None), loss(None, None)
     ok = recovery_verdict({"L": car(), "F1": car(rec=[back])}, 40.0)
-    assert ok == {"ok": True, "not_recovered": {}}
+    assert ok.ok and ok.not_recovered == {}
     bad = recovery_verdict({"L": car(t_end=23.004), "F1": car(rec=[never]),
                             "F2": car(rec=[gone], v=1.5), "F3": car(rec=[gone], v=0.0),
                             "F4": car(div=25.0), "F5": car(div=5.0)}, 40.0)
-    why = bad["not_recovered"]
-    assert not bad["ok"] and set(why) == {"L", "F1", "F2", "F4"}
+    why = bad.not_recovered
+    assert not bad.ok and set(why) == {"L", "F1", "F2", "F4"}
     assert "stopped at t = 23.004 s" in why["L"] and "not back within 1 mm" in why["F1"]
     assert "not at rest" in why["F2"] and "diverged" in why["F4"]
     # a declared kill ends its telemetry by design; F5 diverged before any loss (not a fault's)
     assert recovery_verdict({"L": car(t_end=20.0), "F1": car(rec=[gone], v=0.0)}, 40.0,
-                            killed=frozenset({"L"}))["ok"]
+                            killed=frozenset({"L"})).ok

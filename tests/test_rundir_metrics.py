@@ -5,7 +5,6 @@ from __future__ import annotations
 import json
 import math
 import os
-import re
 import signal
 import subprocess
 import sys
@@ -257,6 +256,12 @@ def test_write_json_atomic(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> N
 
 
 # ------------------------------------------------------------------------------ metrics
+GUARDS = {"s_min": 0, "reversal": 0, "saturation": 0, "stale_ticks": 0, "rest_entries": 0,
+          "resumes": 0}
+OUTCOMES = {"accepted": 0, "reordered": 0, "duplicate": 0, "too_old": 0, "invalid": 0,
+            "old_incarnation": 0, "full_evicted": 0, "superseded": 0}
+
+
 def _chain(*cars: tuple[str, str, str | None, float]) -> list[fm.ChainCar]:
     return [fm.ChainCar(c, r, f, d) for c, r, f, d in cars]  # type: ignore[arg-type]
 
@@ -268,17 +273,19 @@ def test_follower_on_delayed_circle_with_offset() -> None:
     lead = circle_car(t_l, circle(t_l), ref_x_m=circle(t_l)[:, 0], ref_y_m=circle(t_l)[:, 1])
     fol = circle_car(t_f, circle(t_f - T) + d)
     chain = _chain(("L", "leader", None, 0.0), ("F", "follower", "L", T))
-    m = fm.compute_metrics({"L": lead, "F": fol}, None, chain, eps_s=2.5)
+    m = fm.compute_metrics({"L": lead, "F": fol}, None, chain, eps_s=2.5,
+                           blend_window_s=(15.0, 20.0))
     bound = DT**2 / 8 * R * W**2  # h^2/8 max|p''| for the circle
-    car = m["cars"]["F"]
-    assert car["interp_error_bound_m"] == pytest.approx(bound, rel=1e-6)
+    car = m.cars["F"]
+    assert car.interp_error_bound_m == pytest.approx(bound, rel=1e-6)
     for key in ("rms_error_m", "max_error_m", "rms_error_last10s_m", "max_error_blend_m",
                 "global_rms_error_m", "global_max_error_m"):
-        assert abs(car[key] - 0.005) <= bound + 1e-12, key
-    assert car["blend_window_s"] == [15.5, 20.5]
-    assert m["cars"]["L"]["rms_error_m"] == pytest.approx(0.0, abs=1e-12)
-    assert m["cars"]["L"]["global_rms_error_m"] is None
-    assert m["chain"] == ["L", "F"]
+        assert abs(getattr(car, key) - 0.005) <= bound + 1e-12, key
+    assert car.blend_window_s == (15.5, 20.5)
+    assert m.cars["L"].rms_error_m == pytest.approx(0.0, abs=1e-12)
+    assert m.cars["L"].global_rms_error_m is None
+    assert m.cars["L"].interp_error_bound_m is None  # |p_L - p*| interpolates nothing
+    assert m.chain == ["L", "F"]
 
 
 def test_chain_local_and_global_errors() -> None:
@@ -294,14 +301,14 @@ def test_chain_local_and_global_errors() -> None:
     m = fm.compute_metrics({"L": lead, "F1": f1, "F2": f2}, None, chain, 1.0)
     series = fm.error_series({"L": lead, "F1": f1, "F2": f2}, chain)
     tol = DT**2 / 8 * R * W**2 + 1e-12
-    c2 = m["cars"]["F2"]
-    assert c2["cumulative_delay_s"] == pytest.approx(0.8)
-    assert abs(c2["max_error_m"] - 0.02) <= tol  # local: |d2|
-    assert abs(c2["global_max_error_m"] - math.hypot(0.01, 0.02)) <= tol  # global: |d1 + d2|
-    assert c2["peak_error_ratio"] == pytest.approx(2.0, rel=1e-4)  # 0.02 / 0.01
-    assert m["cars"]["F1"]["peak_error_ratio"] is None
-    assert c2["rms_error_last10s_m"] is not None  # 12 s run covers the last 10 s
-    assert c2["max_error_blend_m"] is None  # 12 s does not cover [15.8, 20.8]
+    c2 = m.cars["F2"]
+    assert c2.cumulative_delay_s == pytest.approx(0.8)
+    assert abs(c2.max_error_m - 0.02) <= tol  # local: |d2|
+    assert abs(c2.global_max_error_m - math.hypot(0.01, 0.02)) <= tol  # global: |d1 + d2|
+    assert c2.peak_error_ratio == pytest.approx(2.0, rel=1e-4)  # 0.02 / 0.01
+    assert m.cars["F1"].peak_error_ratio is None
+    assert c2.rms_error_last10s_m is not None  # 12 s run covers the last 10 s
+    assert c2.max_error_blend_m is None  # 12 s does not cover [15.8, 20.8]
     s2 = series["F2"]
     assert s2.t_s.shape == s2.error_m.shape == s2.global_error_m.shape == t.shape
     assert np.all(np.isfinite(s2.error_m))
@@ -322,8 +329,8 @@ def test_preroll_extrapolation_before_first_row() -> None:
     m = fm.compute_metrics({"L": lead, "F": fol}, None, chain, eps_s=0.0)
     series = fm.error_series({"L": lead, "F": fol}, chain)
     np.testing.assert_allclose(series["F"].error_m, 0.01, atol=1e-12)  # including t < T
-    assert m["cars"]["F"]["max_error_m"] == pytest.approx(0.01, abs=1e-12)
-    assert m["cars"]["F"]["rms_error_last10s_m"] is None  # 3 s run
+    assert m.cars["F"].max_error_m == pytest.approx(0.01, abs=1e-12)
+    assert m.cars["F"].rms_error_last10s_m is None  # 3 s run
 
 
 def test_predecessor_ends_early_gives_nan_not_error() -> None:
@@ -343,8 +350,8 @@ def test_leader_rms_of_sinusoidal_error() -> None:
     ref = p + np.column_stack([a * np.sin(t), np.zeros_like(t)])
     lead = circle_car(t, p, ref_x_m=ref[:, 0], ref_y_m=ref[:, 1])
     m = fm.compute_metrics({"L": lead}, None, _chain(("L", "leader", None, 0.0)), eps_s=0.0)
-    assert m["cars"]["L"]["rms_error_m"] == pytest.approx(a / math.sqrt(2), rel=1e-4)
-    assert m["cars"]["L"]["max_error_m"] == pytest.approx(a, rel=1e-6)
+    assert m.cars["L"].rms_error_m == pytest.approx(a / math.sqrt(2), rel=1e-4)
+    assert m.cars["L"].max_error_m == pytest.approx(a, rel=1e-6)
 
 
 def test_blend_window_max() -> None:
@@ -352,11 +359,25 @@ def test_blend_window_max() -> None:
     err = 0.001 + 0.05 * np.exp(-(((t - 17.0) / 0.1) ** 2)) + 0.2 * (np.abs(t - 30) < 0.01)
     p = circle(t)
     lead = circle_car(t, p, ref_x_m=p[:, 0] + err, ref_y_m=p[:, 1])
-    m = fm.compute_metrics({"L": lead}, None, _chain(("L", "leader", None, 0.0)), eps_s=2.5)
-    car = m["cars"]["L"]
-    assert car["max_error_blend_m"] == pytest.approx(0.051, rel=1e-6)
-    assert car["max_error_m"] == pytest.approx(0.201, rel=1e-6)
-    assert car["max_error_last10s_m"] == pytest.approx(0.201, rel=1e-6)
+    m = fm.compute_metrics({"L": lead}, None, _chain(("L", "leader", None, 0.0)), eps_s=2.5,
+                           blend_window_s=(15.0, 20.0))
+    car = m.cars["L"]
+    assert car.blend_window_s == (15.0, 20.0)
+    assert car.max_error_blend_m == pytest.approx(0.051, rel=1e-6)
+    assert car.max_error_m == pytest.approx(0.201, rel=1e-6)
+    assert car.max_error_last10s_m == pytest.approx(0.201, rel=1e-6)
+    # a reference without a blend has no blend window (no figure from a default one)
+    plain = fm.compute_metrics({"L": lead}, None, _chain(("L", "leader", None, 0.0)), 2.5)
+    assert plain.cars["L"].blend_window_s is None and plain.cars["L"].max_error_blend_m is None
+
+
+def test_blend_window_comes_from_the_reference() -> None:
+    from agents.config import ReferenceConfig
+
+    assert fm.blend_window(ReferenceConfig("paper_blend")) == (15.0, 20.0)
+    moved = ReferenceConfig("paper_blend", (("blend_start_s", 2.0), ("blend_end_s", 4.5)))
+    assert fm.blend_window(moved) == (2.0, 4.5)
+    assert fm.blend_window(ReferenceConfig("circle")) is None
 
 
 def test_link_loop_and_guard_metrics() -> None:
@@ -396,31 +417,51 @@ def test_link_loop_and_guard_metrics() -> None:
     chain = _chain(("L", "leader", None, 0.0), ("F", "follower", "L", 0.5))
     m = fm.compute_metrics(
         {"L": lead, "F": fol}, {("L", "F"): link}, chain, eps_s=0.0, timing=timing,
-        guards={"F": {"s_min": 3, "reversal": 0}}, rejected={("L", "F"): {"schema": 2}},
-        history_outcomes={"F": {"ACCEPTED": 101}},
+        guards={"F": GUARDS | {"s_min": 3}, "L": GUARDS | {"saturation": 4}},
+        rejected={("L", "F"): {"schema": 2}},
+        history_outcomes={"F": OUTCOMES | {"accepted": 101}, "L": {}},
     )
-    lk = m["links"]["L->F"]
-    assert (lk["samples"], lk["delivered"], lk["lost"], lk["duplicates"]) == (110, 101, 9, 0)
-    assert lk["loss_ratio"] == pytest.approx(9 / 110)
-    assert lk["latency_p50_s"] == pytest.approx(0.051)
-    assert lk["latency_p99_s"] == pytest.approx(0.100)
-    assert lk["latency_max_s"] == pytest.approx(0.101)
-    assert lk["bus_latency_p50_s"] == pytest.approx(0.0002)
-    assert lk["rejected"] == {"schema": 2} and lk["rejected_total"] == 2
-    assert lk["stale_s"] == pytest.approx(0.25, rel=1e-9)
-    car = m["cars"]["F"]
-    assert car["guards"] == {"s_min": 3, "reversal": 0}
-    assert car["guard_ticks"] == {"s_min": 3, "reversal": 0, "saturation": 0}
-    assert car["mode_ticks"] == {"track": t.size - 250, "stale": 250, "rest": 0,
-                                 "diverged": 0}
-    assert car["history_outcomes"] == {"ACCEPTED": 101}
-    loop = car["loop"]
-    assert loop["tick_compute_p50_s"] == pytest.approx(3e-5)
-    assert loop["sample_to_actuation_p99_s"] == pytest.approx(4e-5)
-    assert m["cars"]["L"]["loop"] is None  # no timing for L
+    lk = m.links["L->F"]
+    assert (lk.samples, lk.delivered, lk.lost, lk.duplicates) == (110, 101, 9, 0)
+    assert lk.loss_ratio == pytest.approx(9 / 110)
+    assert lk.latency_p50_s == pytest.approx(0.051)
+    assert lk.latency_p99_s == pytest.approx(0.100)
+    assert lk.latency_max_s == pytest.approx(0.101)
+    assert lk.bus_latency_p50_s == pytest.approx(0.0002)
+    assert lk.rejected == {"schema": 2} and lk.rejected_total == 2
+    assert lk.stale_s == pytest.approx(0.25, rel=1e-9)
+    car = m.cars["F"]
+    assert car.guards.model_dump() == GUARDS | {"s_min": 3}
+    assert car.guard_ticks.model_dump() == {"s_min": 3, "reversal": 0, "saturation": 0}
+    assert car.mode_ticks.model_dump() == {"track": t.size - 250, "stale": 250, "rest": 0,
+                                           "diverged": 0}
+    assert car.history_outcomes.accepted == 101
+    # the leader has no stale or rest mode and no reference history: null, not 0
+    lead_m = m.cars["L"]
+    assert lead_m.guards.model_dump() == {"s_min": 0, "reversal": 0, "saturation": 4,
+                                          "stale_ticks": None, "rest_entries": None,
+                                          "resumes": None}
+    assert lead_m.mode_ticks.stale is None and lead_m.mode_ticks.rest is None
+    assert lead_m.history_outcomes is None
+    loop = car.loop
+    assert loop.tick_compute_p50_s == pytest.approx(3e-5)
+    assert loop.sample_to_actuation_p99_s == pytest.approx(4e-5)
+    assert m.cars["L"].loop is None  # no timing for L
     # every number in the metrics is finite or null, and the whole thing is valid JSON
-    text = json.dumps(rd._jsonable(m), allow_nan=False)
+    text = json.dumps(m.model_dump(mode="json"), allow_nan=False)
     assert "NaN" not in text
+    # in one process there is no bus and no decoder: no bus latency, transport loss, rejections
+    rej = {("L", "F"): {"schema": 2}}
+    one = fm.compute_metrics({"L": lead, "F": fol}, {("L", "F"): link}, chain, eps_s=0.0,
+                             rejected=rej, kind="inprocess").links["L->F"]
+    assert (one.bus_latency_p50_s, one.bus_latency_p99_s, one.lost_in_transport,
+            one.rejected, one.rejected_total) == (None, None, None, None, None)
+    assert one.latency_p50_s == lk.latency_p50_s and one.samples == lk.samples
+    # the virtual clock replays the harness's links, through the cars' decoders
+    vir = fm.compute_metrics({"L": lead, "F": fol}, {("L", "F"): link}, chain, eps_s=0.0,
+                             rejected=rej, kind="virtual").links["L->F"]
+    assert (vir.bus_latency_p50_s, vir.lost_in_transport) == (None, None)
+    assert vir.rejected == {"schema": 2} and vir.rejected_total == 2
 
 
 def test_duplicates_counted_and_included_in_latency() -> None:
@@ -431,9 +472,9 @@ def test_duplicates_counted_and_included_in_latency() -> None:
         "duplicate": np.array([0.0, 0.0, 1.0]),
     }
     lk = fm._link_metrics(link, None, None)
-    assert (lk["samples"], lk["delivered"], lk["duplicates"]) == (2, 2, 1)
-    assert lk["latency_max_s"] == pytest.approx(0.05)
-    assert lk["stale_s"] is None
+    assert (lk.samples, lk.delivered, lk.duplicates) == (2, 2, 1)
+    assert lk.latency_max_s == pytest.approx(0.05)
+    assert lk.stale_s is None
 
 
 @pytest.mark.parametrize(
@@ -472,31 +513,13 @@ def test_car_without_telemetry_gives_nulls_not_an_error() -> None:
             "t_arrival_s": np.arange(3) * 0.01, "injected_delay_s": np.zeros(3),
             "t_receive_s": np.arange(3) * 0.01, "dropped": np.zeros(3), "duplicate": np.zeros(3)}
     m = fm.compute_metrics(tel, {("L", "F1"): link}, chain, eps_s=1.5)  # after D = 1 s
-    f1, f2 = m["cars"]["F1"], m["cars"]["F2"]
-    assert f1["rows"] == 0 and f1["rms_error_m"] is None and f1["follows"] == "L"
-    assert set(f1) == set(f2)  # same fields, null where unknown
-    assert f2["rms_error_m"] is None  # its predecessor F1 has no path
+    f1, f2 = m.cars["F1"], m.cars["F2"]
+    assert f1.rows == 0 and f1.rms_error_m is None and f1.follows == "L"
+    assert f1.t_end_s is None and f1.mode_ticks is None and f1.recoveries is None
+    assert f2.rms_error_m is None  # its predecessor F1 has no path
     tol = DT**2 / 8 * R * W**2 + 1e-12
-    assert f2["global_max_error_m"] == pytest.approx(0.0, abs=tol)  # leader is known
-    assert m["links"]["L->F1"]["stale_s"] is None and m["links"]["L->F1"]["samples"] == 3
-
-
-def _doc_fields() -> set[str]:
-    return set(re.findall(r"^\s{4,8}([a-z0-9_]+)", fm.__doc__ or "", flags=re.M))
-
-
-def test_every_metrics_field_is_documented() -> None:
-    t = np.arange(0.0, 3.0, DT)
-    tel = {"L": circle_car(t, circle(t)), "F": circle_car(t, circle(t - 0.5))}
-    link = {c: np.zeros(3) for c in rd.LINK_COLUMNS}
-    timing = {"F": {c: np.arange(3.0) for c in rd.TIMING_COLUMNS}}
-    m = fm.compute_metrics(tel, {("L", "F"): link}, _chain(("L", "leader", None, 0.0),
-                           ("F", "follower", "L", 0.5)), 0.0, timing=timing)
-    documented = _doc_fields()
-    keys = set(m) | set(m["cars"]["F"]) | set(m["cars"]["F"]["loop"]) | set(m["links"]["L->F"])
-    keys -= {"cars", "links"}
-    assert keys - documented == set()
-    assert set(m["cars"]["F"]) == set(fm._CAR_FIELDS)
+    assert f2.global_max_error_m == pytest.approx(0.0, abs=tol)  # leader is known
+    assert m.links["L->F1"].stale_s is None and m.links["L->F1"].samples == 3
 
 
 def test_tables_keep_round_off_level_differences(tmp_path: Path) -> None:
@@ -522,9 +545,9 @@ def test_samples_lost_in_transport_are_counted_from_sequence_gaps() -> None:
         "duplicate": np.zeros(5),
     }
     lk = fm._link_metrics(link, None, None)
-    assert lk["lost_in_transport"] == 2
-    assert (lk["samples"], lk["delivered"], lk["lost"]) == (7, 4, 3)
-    assert lk["loss_ratio"] == pytest.approx(3 / 7)
+    assert lk.lost_in_transport == 2
+    assert (lk.samples, lk.delivered, lk.lost) == (7, 4, 3)
+    assert lk.loss_ratio == pytest.approx(3 / 7)
 
 
 def test_rms_is_time_weighted_when_rows_are_not_uniform() -> None:

@@ -10,7 +10,6 @@ kill or freeze a car and require a clear error and no process left.
 
 from __future__ import annotations
 
-import json
 import math
 import os
 import signal
@@ -21,6 +20,7 @@ import numpy as np
 import pytest
 
 from agents.schedule import Schedule
+from formation.analysis.metrics_file import load_metrics
 from formation.launch.inprocess import run_inprocess
 from formation.process.virtual_clock import (
     ENV_WAIT,
@@ -106,19 +106,25 @@ def _assert_equal_runs(virtual: Path, inproc: Path, cars: list[str]) -> None:
         a, b = read_table(virtual / "links" / name), read_table(inproc / "links" / name)
         for col in a:
             assert np.array_equal(a[col], b[col], equal_nan=True), f"links/{name}.{col} differs"
-    mv = json.loads((virtual / "metrics.json").read_text())
-    mi = json.loads((inproc / "metrics.json").read_text())
-    assert mv["clock"] == "virtual" and "realtime" not in mv
+    mv, mi = load_metrics(virtual), load_metrics(inproc)
+    assert mv.run.mode == "distributed" and mv.run.clock == "virtual" and mv.realtime is None
     for cid in cars:
         for key in ERROR_FIGURES:
-            x, y = mv["cars"][cid][key], mi["cars"][cid][key]
+            x, y = getattr(mv.cars[cid], key), getattr(mi.cars[cid], key)
             if y is None:
                 assert x is None, (cid, key)
                 continue
             assert math.isfinite(y)
             assert abs(x - y) <= REL_TOL * abs(y), (cid, key, x, y)
-    # Parquet tables are exact float64: the whole per-car and per-link metrics are identical.
-    assert _same(mv["cars"], mi["cars"]) and _same(mv["links"], mi["links"])
+    # Parquet tables are exact float64: the whole per-car and per-link metrics are identical,
+    # but for what only the virtual run has: its cars' decoders (no rejection here)
+    decoder = {"rejected", "rejected_total"}
+    for name, lk in mv.links.items():
+        assert lk.rejected == {} and lk.rejected_total == 0, name
+        assert mi.links[name].rejected is None and mi.links[name].rejected_total is None
+    assert _same(mv.model_dump(mode="json")["cars"], mi.model_dump(mode="json")["cars"])
+    assert _same({n: lk.model_dump(mode="json", exclude=decoder) for n, lk in mv.links.items()},
+                 {n: lk.model_dump(mode="json", exclude=decoder) for n, lk in mi.links.items()})
 
 
 def _same(a: object, b: object) -> bool:
@@ -170,7 +176,7 @@ def test_virtual_chain20_equals_inprocess(tmp_path: Path) -> None:
     rc = wait_exit(run, 600)
     assert rc == 0, f"{run.stdout()[-2000:]}\n{run.stderr()[-2000:]}"
     inproc = run_inprocess(scenario, tmp_path / "inproc", plots=False)
-    cars = json.loads((tmp_path / "virtual" / "metrics.json").read_text())["chain"]
+    cars = load_metrics(tmp_path / "virtual").chain
     assert len(cars) == 21
     _assert_equal_runs(tmp_path / "virtual", inproc, cars)
 

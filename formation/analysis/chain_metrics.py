@@ -26,9 +26,7 @@ import numpy as np
 
 from agents.control_output import MODE_DIVERGED
 from formation.analysis.error_series import LAST_WINDOW_S
-
-#: The per-car fields this module adds to metrics.json (see :func:`car_fields`).
-CHAIN_CAR_FIELDS: tuple[str, ...] = ("diverged", "diverged_at_s", "chain_position")
+from formation.analysis.metrics_model import CarMetrics, TableMetrics
 
 
 def divergence(table: Mapping[str, np.ndarray]) -> tuple[bool, float | None]:
@@ -60,35 +58,33 @@ def cut_at_divergence(series: Mapping[str, Any], telemetry: Mapping[str, Mapping
 
 
 def car_fields(table: Mapping[str, np.ndarray] | None, depth: int) -> dict[str, Any]:
-    """``CHAIN_CAR_FIELDS`` of one car for metrics.json."""
+    """``diverged``, ``diverged_at_s`` and ``chain_position`` of one car (`CarMetrics`)."""
     div, t_div = divergence(table or {})
-    return dict(zip(CHAIN_CAR_FIELDS, (div, t_div, int(depth)), strict=True))
+    return {"diverged": div, "diverged_at_s": t_div, "chain_position": int(depth)}
 
 
-def diverged_cars(metrics: Mapping[str, Any]) -> list[tuple[str, float]]:
+def diverged_cars(metrics: TableMetrics) -> list[tuple[str, float]]:
     """(car, detection time) of every diverged car, in chain order."""
-    cars = metrics.get("cars") or {}
-    return [(cid, float(cars[cid]["diverged_at_s"])) for cid in metrics.get("chain", [])
-            if (cars.get(cid) or {}).get("diverged")]
+    return [(cid, c.diverged_at_s) for cid in metrics.chain
+            if (c := metrics.cars[cid]).diverged and c.diverged_at_s is not None]
 
 
-def _last_window_disturbed(car: Mapping[str, Any]) -> bool:
+def _last_window_disturbed(car: CarMetrics) -> bool:
     """A loss event (``recoveries``) overlaps the car's last LAST_WINDOW_S seconds: from its loss to
     the time it was back within 1 mm (to the end when it never was)."""
-    t_end = car.get("t_end_s")
+    t_end = car.t_end_s
     if t_end is None:
         return False
-    for r in car.get("recoveries") or []:
-        back, t1mm = r.get("returned_s"), r.get("time_to_1mm_s")
-        until = float(t_end) if back is None or t1mm is None else float(back) + float(t1mm)
-        if until > float(t_end) - LAST_WINDOW_S:
+    for r in car.recoveries or []:
+        back, t1mm = r.returned_s, r.time_to_1mm_s
+        until = t_end if back is None or t1mm is None else back + t1mm
+        if until > t_end - LAST_WINDOW_S:
             return True
     return False
 
 
-def summary_lines(metrics: Mapping[str, Any]) -> list[str]:
+def summary_lines(metrics: TableMetrics) -> list[str]:
     """The chain table (k, peak, ratio, steady local/global, divergence) and divergence lines."""
-    cars = metrics.get("cars") or {}
 
     def f(v: Any, scale: float = 1.0, fmt: str = "{:.3g}") -> str:
         return "-" if v is None else fmt.format(v * scale)
@@ -96,18 +92,18 @@ def summary_lines(metrics: Mapping[str, Any]) -> list[str]:
     lines = [f"{'car':<8}{'k':>4}{'peak [mm]':>11}{'ratio':>8}{'steady local [m]':>18}"
              f"{'steady global [m]':>19}  diverged"]
     unsteady = []
-    for cid in metrics.get("chain", []):
-        c = cars.get(cid) or {}
-        div = c.get("diverged")
+    for cid in metrics.chain:
+        c = metrics.cars[cid]
         mark = "*" if _last_window_disturbed(c) else " "
         if mark == "*":
             unsteady.append(cid)
         lines.append(
-            f"{cid:<8}{f(c.get('chain_position'), 1, '{:.0f}'):>4}"
-            f"{f(c.get('max_error_m'), 1e3):>11}{f(c.get('peak_error_ratio'), 1, '{:.3f}'):>8}"
-            f"{f(c.get('rms_error_last10s_m'), 1, '{:.3e}'):>17}{mark}"
-            f"{f(c.get('global_rms_error_last10s_m'), 1, '{:.3e}'):>19}  "
-            + (f"at {c['diverged_at_s']:.3f} s" if div else "no")
+            f"{cid:<8}{f(c.chain_position, 1, '{:.0f}'):>4}"
+            f"{f(c.max_error_m, 1e3):>11}{f(c.peak_error_ratio, 1, '{:.3f}'):>8}"
+            f"{f(c.rms_error_last10s_m, 1, '{:.3e}'):>17}{mark}"
+            f"{f(c.global_rms_error_last10s_m, 1, '{:.3e}'):>19}  "
+            + (f"at {c.diverged_at_s:.3f} s" if c.diverged and c.diverged_at_s is not None
+               else "no")
         )
     if unsteady:
         lines.append(f"(*) {', '.join(unsteady)}: the last {LAST_WINDOW_S:g} s include a loss "
@@ -118,11 +114,10 @@ def summary_lines(metrics: Mapping[str, Any]) -> list[str]:
     return lines
 
 
-def plot_chain_errors(metrics: Mapping[str, Any], path: Path) -> bool:
+def plot_chain_errors(metrics: TableMetrics, path: Path) -> bool:
     """Peak and steady errors against chain position (log scale); False if < 1 follower."""
-    cars = metrics.get("cars") or {}
-    rows = [(c.get("chain_position"), c) for cid in metrics.get("chain", [])
-            if (c := cars.get(cid) or {}).get("role") == "follower"]
+    rows = [(c.chain_position, c) for cid in metrics.chain
+            if (c := metrics.cars[cid]).role == "follower"]
     if not rows:
         return False
     # lazy: matplotlib only when a figure is drawn
@@ -132,7 +127,7 @@ def plot_chain_errors(metrics: Mapping[str, Any], path: Path) -> bool:
     k = np.array([r[0] for r in rows], dtype=float)
 
     def col(name: str) -> np.ndarray:
-        return np.array([np.nan if r[1].get(name) is None else r[1][name] for r in rows],
+        return np.array([np.nan if (v := getattr(r[1], name)) is None else v for r in rows],
                         dtype=float)
 
     fig = Figure(figsize=(7.5, 4.5))
@@ -147,7 +142,7 @@ def plot_chain_errors(metrics: Mapping[str, Any], path: Path) -> bool:
         ok = np.isfinite(v) & (v > 0)
         if np.any(ok):
             ax.semilogy(k[ok], v[ok], style, ms=3, label=label)
-    div = [r[0] for r in rows if r[1].get("diverged")]
+    div = [r[0] for r in rows if r[1].diverged]
     if div:
         ax.axvline(min(div), color="r", lw=0.8, label=f"first diverged car (k = {min(div)})")
     ax.set_xlabel("chain position k")

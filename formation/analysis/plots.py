@@ -12,13 +12,13 @@
 - ``chain_errors.png``: peak and steady errors against chain position, log scale
   (``formation/analysis/chain_metrics.py``; needs ``metrics.json``).
 
-Who follows whom (for the errors) is read from ``metrics.json`` if present, else from
+Who follows whom (for the errors) is read from ``metrics.json`` if present (a file of another
+schema version is an error, ``formation.analysis.metrics_file``), else from
 ``scenario.resolved.json`` (its ``cars`` list), else a single car is taken as the leader.
 """
 
 from __future__ import annotations
 
-import json
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 
@@ -28,8 +28,10 @@ from matplotlib.figure import Figure
 
 from formation.analysis import metrics as fm
 from formation.analysis.chain_metrics import cut_at_divergence, plot_chain_errors
+from formation.analysis.metrics_file import read_metrics
+from formation.analysis.metrics_model import Metrics
 from formation.analysis.recoveries import loss_intervals
-from formation.rundir.directory import RunDirectory, Table, read_json
+from formation.rundir.directory import RunDirectory, Table
 
 _DPI = 110
 _MAX_POINTS = 4000  # per plotted line: min/max decimation keeps every spike visible
@@ -71,11 +73,14 @@ def _same(a: np.ndarray, b: np.ndarray) -> bool:
     return bool(np.array_equal(a, b, equal_nan=True))
 
 
-def chain_of_run(run: RunDirectory, car_ids: Sequence[str]) -> dict[str, fm.ChainCar]:
-    """Chain information of a run: metrics.json, else scenario.resolved.json, else one leader."""
-    met = run.read_metrics()
-    if met and isinstance(met.get("cars"), Mapping):
-        return fm.chain_from_json(met["cars"])
+def chain_of_run(run: RunDirectory, car_ids: Sequence[str],
+                 metrics: Metrics | None = None) -> dict[str, fm.ChainCar]:
+    """Chain information of a run: its metrics (read from metrics.json unless given), else
+    scenario.resolved.json, else one leader."""
+    met = metrics if metrics is not None else read_metrics(run)
+    if met is not None:
+        return fm.chain_info([fm.ChainCar(cid, c.role, c.follows, c.delay_s)
+                              for cid, c in met.cars.items()])
     res = run.read_resolved()
     if res and isinstance(res.get("cars"), list):
         return fm.chain_from_json(res["cars"])
@@ -222,14 +227,11 @@ def plot_latency(src: str, dst: str, table: Table, path: Path) -> Path:
     return _save(fig, path)
 
 
-def _loss_intervals(run: RunDirectory) -> list[tuple[float, float]]:
-    """Every follower's loss intervals from metrics.json (none when it is absent)."""
-
-    if not run.metrics_path.exists():
+def _loss_intervals(metrics: Metrics | None) -> list[tuple[float, float]]:
+    """Every car's loss intervals from its metrics (none without them)."""
+    if metrics is None:
         return []
-    metrics = json.loads(run.metrics_path.read_text(encoding="utf-8"))
-    end = float(metrics.get("end_s") or 0.0)
-    return [iv for c in (metrics.get("cars") or {}).values() for iv in loss_intervals(c, end)]
+    return [iv for c in metrics.cars.values() for iv in loss_intervals(c, metrics.end_s)]
 
 
 def plot_run(run_dir: str | Path) -> list[Path]:
@@ -238,27 +240,29 @@ def plot_run(run_dir: str | Path) -> list[Path]:
     Raises
     ------
     ValueError
-        If ``run_dir`` is not a run directory (the message says what is missing).
+        If ``run_dir`` is not a run directory (the message says what is missing), or its
+        metrics.json is not one this version reads (``MetricsFileError``).
     """
     run = RunDirectory.open(run_dir)
     run.figures_dir.mkdir(exist_ok=True)
     telemetry = run.read_telemetry()
-    chain = chain_of_run(run, list(telemetry))
+    metrics = read_metrics(run)
+    chain = chain_of_run(run, list(telemetry), metrics)
     series = fm.error_series(telemetry, chain)  # cars without telemetry are left out
     series = cut_at_divergence(series, telemetry)
     lead = fm.leader_id(chain)
     order = _ordered(chain, telemetry)
     out = [
         plot_time(telemetry, series, order, lead, run.figures_dir / "time.png",
-                  _loss_intervals(run)),
+                  _loss_intervals(metrics)),
         plot_xy(telemetry, order, lead, run.figures_dir / "xy.png"),
         plot_errors_log(series, order, run.figures_dir / "errors_log.png"),
     ]
     for (src, dst), table in sorted(run.read_links().items()):
         out.append(plot_latency(src, dst, table, run.figures_dir / f"latency_{src}__{dst}.png"))
-    if run.metrics_path.exists():
+    if metrics is not None:
         chain_png = run.figures_dir / "chain_errors.png"
-        if plot_chain_errors(read_json(run.metrics_path), chain_png):
+        if plot_chain_errors(metrics, chain_png):
             out.append(chain_png)
     return out
 

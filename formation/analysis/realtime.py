@@ -11,11 +11,11 @@ time when
 - at most ``LATE_FRACTION_MAX`` of its ticks were late, and
 - its largest lag (max ``lateness_s``) stayed at or below ``LAG_BOUND_S``.
 
-``realtime_metrics(timing, rates)`` gives ``{"ok": bool, "late_fraction_max": ...,
-"lag_bound_s": ..., "host_steal_fraction_max": ..., "cars": {car: {...}}}`` for
-``metrics.json["realtime"]`` (the steal: formation/process/host_steal.py);
-``check_realtime`` prints the launcher's warning (naming the cars, with the words "real time")
-and turns the run's exit code into ``ExitCode.NOT_REALTIME`` under ``--strict-realtime``.
+``realtime_metrics(timing, rates)`` gives ``metrics.json``'s ``realtime``
+(`formation.analysis.metrics_model.RealtimeVerdict`: ``ok``, ``host_steal_fraction_max``, one
+`CarRealtime` per car; the steal: formation/process/host_steal.py); ``check_realtime`` prints
+the launcher's warning (naming the cars, with the words "real time") and turns the run's exit
+code into ``ExitCode.NOT_REALTIME`` under ``--strict-realtime``.
 """
 
 from __future__ import annotations
@@ -25,13 +25,14 @@ from typing import Any
 
 import numpy as np
 
+from formation.analysis.metrics_model import CarRealtime, RealtimeVerdict
 from formation.exit_codes import ExitCode
 
 LATE_FRACTION_MAX = 0.01  # of the ticks, per car
 LAG_BOUND_S = 0.05  # largest tolerated lag behind the nominal grid, s
 
 
-def car_realtime(timing: Mapping[str, np.ndarray], rate_hz: float) -> dict[str, Any]:
+def car_realtime(timing: Mapping[str, np.ndarray], rate_hz: float) -> CarRealtime:
     """Per-car figures from one timing table (``formation.rundir.directory.TIMING_COLUMNS``)."""
     lateness = np.asarray(timing.get("lateness_s", np.zeros(0)), dtype=np.float64)
     t = np.asarray(timing.get("t_s", np.zeros(0)), dtype=np.float64)
@@ -47,69 +48,61 @@ def car_realtime(timing: Mapping[str, np.ndarray], rate_hz: float) -> dict[str, 
     ok = frac is not None and lag_max is not None and frac <= LATE_FRACTION_MAX and (
         lag_max <= LAG_BOUND_S
     )
-    return {
-        "ok": bool(ok), "ticks": n, "late_ticks": late, "late_fraction": frac,
-        "skipped_ticks": skipped, "lag_max_s": lag_max,
-        "lag_p99_s": float(np.percentile(lateness, 99)) if lateness.size else None,
-        "tick_period_max_s": period_max,
-    }
+    return CarRealtime(
+        ok=bool(ok), ticks=n, late_ticks=late, late_fraction=frac, skipped_ticks=skipped,
+        lag_max_s=lag_max,
+        lag_p99_s=float(np.percentile(lateness, 99)) if lateness.size else None,
+        tick_period_max_s=period_max,
+    )
+
+
+_NO_TIMING = CarRealtime(ok=False, ticks=0, late_ticks=0, late_fraction=None, skipped_ticks=0,
+                         lag_max_s=None, lag_p99_s=None, tick_period_max_s=None)
 
 
 def realtime_metrics(
     timing: Mapping[str, Mapping[str, np.ndarray]], rates_hz: Mapping[str, float],
     runtime: Mapping[str, Mapping[str, Any]] | None = None,
-) -> dict[str, Any]:
-    """``metrics.json["realtime"]`` from every car's timing table (a car without one fails).
+) -> RealtimeVerdict:
+    """``metrics.json``'s ``realtime`` from every car's timing table (a car without one fails).
 
-    ``runtime``: per car, its final report's ``runtime`` (scheduling applied, telemetry sender
-    counts), copied into the car's entry as ``"runtime"``.
+    ``runtime``: per car, its final report's ``runtime``; its ``host_steal_fraction`` gives
+    ``host_steal_fraction_max`` (the runtime itself is in the run's final reports).
     """
-    cars = {
-        cid: (car_realtime(timing[cid], rate) if cid in timing
-              else {"ok": False, "ticks": 0, "late_ticks": 0, "late_fraction": None,
-                    "lag_max_s": None, "lag_p99_s": None, "tick_period_max_s": None})
-        for cid, rate in rates_hz.items()
-    }
-    for cid, info in (runtime or {}).items():
-        if cid in cars and info:
-            cars[cid]["runtime"] = dict(info)
-    steals = [c["runtime"]["host_steal_fraction"] for c in cars.values()
-              if "host_steal_fraction" in c.get("runtime", {})]
-    return {
-        "ok": all(c["ok"] for c in cars.values()),
-        "late_fraction_max": LATE_FRACTION_MAX,
-        "lag_bound_s": LAG_BOUND_S,
+    cars = {cid: car_realtime(timing[cid], rate) if cid in timing else _NO_TIMING
+            for cid, rate in rates_hz.items()}
+    steals = [float(info["host_steal_fraction"]) for cid, info in (runtime or {}).items()
+              if cid in cars and info and info.get("host_steal_fraction") is not None]
+    return RealtimeVerdict(
+        ok=all(c.ok for c in cars.values()),
         # the largest share of its machine that the hypervisor took during a car's loop
         # (formation/process/host_steal.py); None where no car could measure it
-        "host_steal_fraction_max": max(steals) if steals else None,
-        "cars": cars,
-    }
+        host_steal_fraction_max=max(steals) if steals else None,
+        cars=cars,
+    )
 
 
-def check_realtime(
-    metrics: Mapping[str, Any] | None, strict: bool, warn: Callable[[str], None]
-) -> int:
-    """Warn when a car did not hold real time; the exit code (0, or 3 when ``strict``)."""
-    rt = (metrics or {}).get("realtime")
+def check_realtime(rt: RealtimeVerdict | None, strict: bool, warn: Callable[[str], None]
+                   ) -> int:
+    """Warn when a car did not hold real time (``metrics.json``'s ``realtime``, None when it
+    has none); the exit code (0, or 3 when ``strict``)."""
     if rt is None:
         warn("WARNING: no real time verdict (metrics.json has no 'realtime'); "
              "the loop timing could not be checked")
         return ExitCode.NOT_REALTIME if strict else 0
-    if rt.get("ok", False):
+    if rt.ok:
         return 0
-    bad = [c for c, v in rt.get("cars", {}).items() if not v.get("ok", False)]
     details = []
-    for c in bad:
-        v = rt["cars"][c]
-        frac = v.get("late_fraction")
-        lag = v.get("lag_max_s")
-        skipped = v.get("skipped_ticks") or 0
+    for c, v in rt.cars.items():
+        if v.ok:
+            continue
+        frac, lag, skipped = v.late_fraction, v.lag_max_s, v.skipped_ticks
         details.append(
             f"{c} ({'-' if frac is None else f'{100 * frac:.2f} %'} late ticks"
             f"{f', {skipped} of them skipped while frozen' if skipped else ''}, max lag "
             f"{'-' if lag is None else f'{1e3 * lag:.1f} ms'})"
         )
-    steal = rt.get("host_steal_fraction_max")
+    steal = rt.host_steal_fraction_max
     host = ("" if steal is None else
             f"; meanwhile the hypervisor took {100 * steal:.2f} % of the machine's CPU time "
             "(steal)")

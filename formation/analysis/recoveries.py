@@ -34,9 +34,9 @@ computer outages are entries too, unless a loss of its predecessor's samples cov
 already (distributed, a frozen follower receives nothing; in one process its samples wait).
 
 ``final_speed_mps``: the speed of the car's last telemetry row (every car), m/s.
-``loss_intervals(metrics, car)`` gives the [lost_s, end] intervals the time plot shades.
+``loss_intervals(car, t_end_s)`` gives the [lost_s, end] intervals the time plot shades.
 
-Verdict (``recovery_verdict``, ``metrics.json["recovery"]``): a car *did not recover* when
+Verdict (``recovery_verdict``, ``metrics.json`` ``recovery``): a car *did not recover* when
 
 - it diverged (``formation/analysis/chain_metrics.py``) after the run's first loss event, or
 - its telemetry ends more than ``STOP_TOL_S`` before the run's end and no declared kill explains
@@ -54,13 +54,12 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Mapping
-from typing import Any
 
 import numpy as np
 
+from formation.analysis.metrics_model import CarMetrics, Recovery, RecoveryVerdict
 from formation.exit_codes import ExitCode
 
-RECOVERY_FIELDS: tuple[str, ...] = ("recoveries", "final_speed_mps")  # metrics.json per car
 LOSS_GAP_S = 0.5  # delivered samples further apart than this: a loss event, s (start-up
 # stalls of a loaded machine reach 0.2-0.4 s; a follower with T = 0.5 s rides those out)
 ERROR_BOUND_M = 1e-3  # the "1 mm" of time_to_1mm_s, m
@@ -75,7 +74,7 @@ def _first(t: np.ndarray, mask: np.ndarray) -> float | None:
     return float(t[idx[0]]) if idx.size else None
 
 
-def recovery_events(tel: Table, error_m: np.ndarray, link: Table | None) -> list[dict[str, Any]]:
+def recovery_events(tel: Table, error_m: np.ndarray, link: Table | None) -> list[Recovery]:
     """The loss events of one follower (module docstring).
 
     Parameters
@@ -101,7 +100,7 @@ def recovery_events(tel: Table, error_m: np.ndarray, link: Table | None) -> list
     if t_end - float(src[-1]) > LOSS_GAP_S + 1.0:  # never came back (allow the delay T < 1 s)
         gaps.append((float(src[-1]), None))
     e = np.asarray(error_m, dtype=np.float64)
-    out: list[dict[str, Any]] = []
+    out: list[Recovery] = []
     for k, (lost, back) in enumerate(gaps):
         win_end = gaps[k + 1][0] if k + 1 < len(gaps) else t_end
         detected = _first(t, (t >= lost) & (t <= win_end) & (mode != 0))
@@ -111,8 +110,8 @@ def recovery_events(tel: Table, error_m: np.ndarray, link: Table | None) -> list
         in_win = (t >= lost) & (t <= win_end) & np.isfinite(e)
         max_err = float(np.max(e[in_win])) if np.any(in_win) else None
         t_1mm = None if back is None else _time_to_bound(t, e, back, win_end)
-        out.append({"lost_s": lost, "returned_s": back, "detected_s": detected,
-                    "resumed_s": resumed, "time_to_1mm_s": t_1mm, "max_error_m": max_err})
+        out.append(Recovery(lost_s=lost, returned_s=back, detected_s=detected,
+                            resumed_s=resumed, time_to_1mm_s=t_1mm, max_error_m=max_err))
     return out
 
 
@@ -130,7 +129,7 @@ def _time_to_bound(t: np.ndarray, e: np.ndarray, back: float, win_end: float) ->
     return None
 
 
-def leader_outages(tel: Table, error_m: np.ndarray) -> list[dict[str, Any]]:
+def leader_outages(tel: Table, error_m: np.ndarray) -> list[Recovery]:
     """The outages of the leader's own computer (module docstring), from its telemetry
     (``t_s``) and its error series |p_L - p*| on it, m."""
     t = np.asarray(tel["t_s"], dtype=np.float64)
@@ -138,95 +137,97 @@ def leader_outages(tel: Table, error_m: np.ndarray) -> list[dict[str, Any]]:
     if t.size < 2:
         return []
     gaps = np.nonzero(np.diff(t) > LOSS_GAP_S)[0]
-    out: list[dict[str, Any]] = []
+    out: list[Recovery] = []
     for k, i in enumerate(gaps):
         lost, back = float(t[i]), float(t[i + 1])
         win_end = float(t[gaps[k + 1]]) if k + 1 < gaps.size else float(t[-1])
         in_win = (t >= lost) & (t <= win_end) & np.isfinite(e)
-        out.append({"lost_s": lost, "returned_s": back, "detected_s": back, "resumed_s": back,
-                    "time_to_1mm_s": _time_to_bound(t, e, back, win_end),
-                    "max_error_m": float(np.max(e[in_win])) if np.any(in_win) else None})
+        out.append(Recovery(lost_s=lost, returned_s=back, detected_s=back, resumed_s=back,
+                            time_to_1mm_s=_time_to_bound(t, e, back, win_end),
+                            max_error_m=float(np.max(e[in_win])) if np.any(in_win) else None))
     return out
 
 
 def recovery_metrics(tel: Table, error_m: np.ndarray | None, link: Table | None,
-                     follower: bool) -> dict[str, Any]:
-    """``{"recoveries": [...] (None without an error series), "final_speed_mps": float or
-    None}``; a follower's losses of its predecessor, the leader's outages of its computer."""
+                     follower: bool) -> tuple[list[Recovery] | None, float | None]:
+    """(recoveries, final speed in m/s) of one car: a follower's losses of its predecessor and
+    either role's outages of its computer; recoveries None without an error series, the speed
+    None without rows."""
     v = np.asarray(tel["v_mps"], dtype=np.float64) if "v_mps" in tel else np.zeros(0)
     final = float(v[-1]) if v.size else None
     if error_m is None:
-        return {"recoveries": None, "final_speed_mps": final}
+        return None, final
     own = leader_outages(tel, error_m)  # outages of the car's own computer
     if not follower:
-        return {"recoveries": own, "final_speed_mps": final}
+        return own, final
     events = recovery_events(tel, error_m, link)
     for o in own:  # a frozen follower: in one process its samples wait, so no link gap shows
-        end = o["returned_s"]
-        if not any(e["lost_s"] <= end and (e["returned_s"] or math.inf) >= o["lost_s"]
-                   for e in events):
+        end = o.returned_s
+        if not any(e.lost_s <= (end if end is not None else math.inf)
+                   and (e.returned_s or math.inf) >= o.lost_s for e in events):
             events.append(o)
-    events.sort(key=lambda e: e["lost_s"])
-    return {"recoveries": events, "final_speed_mps": final}
+    events.sort(key=lambda e: e.lost_s)
+    return events, final
 
 
-def loss_intervals(car_metrics: Mapping[str, Any], t_end_s: float) -> list[tuple[float, float]]:
+def loss_intervals(car: CarMetrics, t_end_s: float) -> list[tuple[float, float]]:
     """[lost_s, resumed_s (or returned_s, or the end)] of every recovery of one car, s."""
     out = []
-    for r in car_metrics.get("recoveries") or []:
-        end = r.get("resumed_s") or r.get("returned_s") or t_end_s
-        out.append((float(r["lost_s"]), float(end)))
+    for r in car.recoveries or []:
+        end = r.resumed_s or r.returned_s or t_end_s
+        out.append((float(r.lost_s), float(end)))
     return out
 
 
-def recovery_verdict(cars: Mapping[str, Mapping[str, Any]], duration_s: float,
-                     killed: set[str] | frozenset[str] = frozenset()) -> dict[str, Any]:
-    """``{"ok": bool, "not_recovered": {car: reason}}`` (module docstring).
+def recovery_verdict(cars: Mapping[str, CarMetrics], duration_s: float,
+                     killed: set[str] | frozenset[str] = frozenset()) -> RecoveryVerdict:
+    """Which cars did not recover, and why (module docstring).
 
     Parameters
     ----------
-    cars : ``metrics.json["cars"]`` (``t_end_s``, ``recoveries``, ``final_speed_mps``).
+    cars : the metrics of every car (``t_end_s``, ``recoveries``, ``final_speed_mps``,
+        ``diverged_at_s``).
     duration_s : the run's duration, s.
     killed : cars with a declared kill fault (their telemetry ends by design).
     """
     out: dict[str, str] = {}
-    losses = [float(r["lost_s"]) for c in cars.values() for r in c.get("recoveries") or []]
+    losses = [r.lost_s for c in cars.values() for r in c.recoveries or []]
     first_loss = min(losses, default=math.inf)
     for cid, c in cars.items():
         if cid in killed:
             continue
-        t_end = c.get("t_end_s")
+        t_end = c.t_end_s
         if t_end is None:
             out[cid] = "no telemetry at all"
             continue
-        if c.get("diverged") and float(c["diverged_at_s"]) >= first_loss:
-            out[cid] = f"diverged at t = {float(c['diverged_at_s']):.3f} s, after a loss"
+        if c.diverged_at_s is not None and c.diverged_at_s >= first_loss:
+            out[cid] = f"diverged at t = {c.diverged_at_s:.3f} s, after a loss"
             continue
-        if duration_s - float(t_end) > STOP_TOL_S:
-            out[cid] = (f"stopped at t = {float(t_end):.3f} s, before the end of the run "
+        if duration_s - t_end > STOP_TOL_S:
+            out[cid] = (f"stopped at t = {t_end:.3f} s, before the end of the run "
                         f"({duration_s:g} s)")
             continue
-        for r in c.get("recoveries") or []:
-            if r.get("returned_s") is None:
-                v = c.get("final_speed_mps")
-                if v is not None and abs(float(v)) > REST_SPEED_MPS:
-                    out[cid] = (f"its predecessor never came back after t = {r['lost_s']:.2f} s"
-                                f" and it is not at rest ({float(v):.3f} m/s at the end)")
-            elif r.get("time_to_1mm_s") is None:
+        for r in c.recoveries or []:
+            if r.returned_s is None:
+                v = c.final_speed_mps
+                if v is not None and abs(v) > REST_SPEED_MPS:
+                    out[cid] = (f"its predecessor never came back after t = {r.lost_s:.2f} s"
+                                f" and it is not at rest ({v:.3f} m/s at the end)")
+            elif r.time_to_1mm_s is None:
                 out[cid] = (f"not back within {1e3 * ERROR_BOUND_M:g} mm after the loss at "
-                            f"t = {r['lost_s']:.2f} s (its reference returned at "
-                            f"{r['returned_s']:.2f} s)")
+                            f"t = {r.lost_s:.2f} s (its reference returned at "
+                            f"{r.returned_s:.2f} s)")
             if cid in out:
                 break
-    return {"ok": not out, "not_recovered": out}
+    return RecoveryVerdict(ok=not out, not_recovered=out)
 
 
-def check_recovery(metrics: Mapping[str, Any] | None, warn: Callable[[str], None]) -> int:
-    """Warn, naming each car and why, when a car did not recover from a fault; the exit code
+def check_recovery(verdict: RecoveryVerdict | None, warn: Callable[[str], None]) -> int:
+    """Warn, naming each car and why, when a car did not recover from a fault (``metrics.json``'s
+    ``recovery``; None without metrics: nothing to judge); the exit code
     (``ExitCode.NOT_RECOVERED`` then, else 0)."""
-    verdict = (metrics or {}).get("recovery") or {}
-    bad = verdict.get("not_recovered") or {}
-    if verdict.get("ok", True) or not bad:
+    if verdict is None or verdict.ok:
         return ExitCode.OK
+    bad = verdict.not_recovered
     warn("WARNING: cars did not recover: " + "; ".join(f"{c}: {why}" for c, why in bad.items()))
     return ExitCode.NOT_RECOVERED

@@ -5,9 +5,10 @@ from __future__ import annotations
 from typing import Any
 
 from formation.analysis.chain_metrics import summary_lines
+from formation.analysis.metrics_model import Metrics
 
 
-def summary_table(metrics: dict[str, Any]) -> str:
+def summary_table(metrics: Metrics) -> str:
     """A plain-text table of the per-car, per-link and loop metrics."""
 
     def f(v: Any, scale: float = 1.0, fmt: str = "{:.3g}") -> str:
@@ -18,29 +19,28 @@ def summary_table(metrics: dict[str, Any]) -> str:
         f"{'last10 [mm]':>12}{'global [mm]':>12}{'blend max':>10}"
         f"{'lag p99 [ms]':>13}{'late [%]':>9}",
     ]
-    rt_cars = (metrics.get("realtime") or {}).get("cars") or {}
-    for cid in metrics.get("chain", []):
-        c = metrics["cars"][cid]
-        rt = rt_cars.get(cid) or {}
+    rt_cars = metrics.realtime.cars if metrics.realtime is not None else {}
+    for cid in metrics.chain:
+        c = metrics.cars[cid]
+        rt = rt_cars.get(cid)
         lines.append(
-            f"{cid:<8}{c['role']:<9}{(c['follows'] or '-'):<8}"
-            f"{f(c['rms_error_m'], 1e3):>10}{f(c['max_error_m'], 1e3):>10}"
-            f"{f(c['rms_error_last10s_m'], 1e3):>12}{f(c['global_rms_error_m'], 1e3):>12}"
-            f"{f(c['max_error_blend_m'], 1e3):>10}"
-            f"{f(rt.get('lag_p99_s'), 1e3):>13}"
-            f"{f(rt.get('late_fraction'), 100, '{:.2f}'):>9}"
+            f"{cid:<8}{c.role:<9}{(c.follows or '-'):<8}"
+            f"{f(c.rms_error_m, 1e3):>10}{f(c.max_error_m, 1e3):>10}"
+            f"{f(c.rms_error_last10s_m, 1e3):>12}{f(c.global_rms_error_m, 1e3):>12}"
+            f"{f(c.max_error_blend_m, 1e3):>10}"
+            f"{f(rt.lag_p99_s if rt else None, 1e3):>13}"
+            f"{f(rt.late_fraction if rt else None, 100, '{:.2f}'):>9}"
         )
-    links = metrics.get("links") or {}
-    if links:
+    if metrics.links:
         lines.append(
             f"{'link':<14}{'samples':>8}{'lost':>6}{'rejected':>9}{'lat p50 [ms]':>13}"
             f"{'p99 [ms]':>9}{'max [ms]':>9}{'stale [s]':>10}"
         )
-        for name, lk in links.items():
+        for name, lk in metrics.links.items():
             lines.append(
-                f"{name:<14}{lk['samples']:>8}{lk['lost']:>6}{lk.get('rejected_total', 0):>9}"
-                f"{f(lk['latency_p50_s'], 1e3):>13}{f(lk['latency_p99_s'], 1e3):>9}"
-                f"{f(lk['latency_max_s'], 1e3):>9}{f(lk['stale_s']):>10}"
+                f"{name:<14}{lk.samples:>8}{lk.lost:>6}{lk.rejected_total or 0:>9}"
+                f"{f(lk.latency_p50_s, 1e3):>13}{f(lk.latency_p99_s, 1e3):>9}"
+                f"{f(lk.latency_max_s, 1e3):>9}{f(lk.stale_s):>10}"
             )
 
     lines += summary_lines(metrics)

@@ -8,12 +8,13 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from formation.analysis.metrics_file import load_metrics
 from formation.analysis.recoveries import check_recovery
 from formation.analysis.summary import summary_table
 from formation.exit_codes import ExitCode
 from formation.launch.inprocess import run_inprocess
 from formation.launch.launcher import Launcher
-from formation.rundir.directory import default_run_path, read_json
+from formation.rundir.directory import default_run_path
 from formation.rundir.recording import ENV_LIVE_PORT
 from formation.scenario.document import ScenarioError, load_scenario, packaged_scenario
 
@@ -31,11 +32,11 @@ def cli_run(args: argparse.Namespace) -> int:
         return rc
     if args.inprocess:
         run_dir = run_inprocess(scenario, out, duration_s=args.duration)
-        metrics = read_json(Path(run_dir) / "metrics.json")
+        metrics = load_metrics(run_dir)
         print(summary_table(metrics))
         print(f"run directory: {run_dir}")
-        return check_recovery(metrics, lambda text: print(f"formation run: {text}",
-                                                          file=sys.stderr))
+        return check_recovery(metrics.recovery, lambda text: print(f"formation run: {text}",
+                                                                   file=sys.stderr))
     launcher = Launcher(
         scenario, path, out, args.duration, bool(args.quiet),
         clock_mode=getattr(args, "clock", None),

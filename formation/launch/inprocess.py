@@ -10,9 +10,8 @@ impairment configuration (``bus.impairment.LinkImpairment(config, seed)``, seeds
 ``timing/`` (no real-time loop) and no decoder, so no rejections. Reading the two directories
 side by side gives the cost of distribution.
 
-``metrics.json`` gets one extra top-level field here: ``run`` = {``mode``: "inprocess",
-``simulate_wall_s``, ``write_wall_s`` (tables, metrics, recording), ``plots_wall_s``} (wall-clock
-seconds).
+``metrics.json``'s ``run`` is an `formation.analysis.metrics_model.InprocessRun`: the wall-clock
+seconds of the simulation, of writing (tables, metrics, recording) and of the figures.
 """
 
 from __future__ import annotations
@@ -20,13 +19,19 @@ from __future__ import annotations
 import time
 from collections.abc import Mapping
 from pathlib import Path
-from typing import Any
 
 from agents.config import with_duration
 from agents.harness import SimResult, simulate
 from bus.impairment import LinkImpairment
 from formation.analysis.chain_metrics import cut_at_divergence
-from formation.analysis.metrics import compute_metrics, error_series, with_error_columns
+from formation.analysis.metrics import (
+    blend_window,
+    compute_metrics,
+    error_series,
+    with_error_columns,
+)
+from formation.analysis.metrics_file import write_metrics
+from formation.analysis.metrics_model import InprocessRun, Metrics
 from formation.analysis.recoveries import recovery_verdict
 from formation.rundir.directory import RunDirectory, default_run_path
 from formation.scenario.document import Scenario, as_scenario
@@ -53,30 +58,35 @@ def write_result(
     result: SimResult,
     rejected: Mapping[tuple[str, str], Mapping[str, int]] | None = None,
     killed: frozenset[str] = frozenset(),
-) -> dict[str, Any]:
+    wall: InprocessRun | None = None,
+) -> Metrics:
     """Write a SimResult's tables (with the error columns) and metrics.json; return the metrics.
 
     ``killed``: cars a declared fault kills for good
-    (``formation.scenario.faults.killed_for_good``)."""
-    series = cut_at_divergence(error_series(result.telemetry, result.config.cars),
-                               result.telemetry)
-    metrics = compute_metrics(
+    (``formation.scenario.faults.killed_for_good``); ``wall``: the run's wall-clock costs so
+    far (default: not measured)."""
+    cfg = result.config
+    series = cut_at_divergence(error_series(result.telemetry, cfg.cars), result.telemetry)
+    tables = compute_metrics(
         result.telemetry,
         result.links,
-        result.config.cars,
-        eps_s={c.car_id: c.clutch_eps_s for c in result.config.cars},
+        cfg.cars,
+        eps_s={c.car_id: c.clutch_eps_s for c in cfg.cars},
         guards=result.guards,
         rejected=rejected,
         history_outcomes=result.history_outcomes,
+        blend_window_s=blend_window(cfg.reference),
         series=series,
+        kind="inprocess",
     )
-    metrics["recovery"] = recovery_verdict(metrics["cars"], result.config.timing.duration_s,
-                                           killed)
+    metrics = Metrics.assemble(
+        tables, run=wall or InprocessRun(),
+        recovery=recovery_verdict(tables.cars, cfg.timing.duration_s, killed))
     for cid, table in result.telemetry.items():
         run.write_telemetry(cid, with_error_columns(table, series[cid]))
     for (src, dst), table in result.links.items():
         run.write_link(src, dst, table)
-    run.write_metrics(metrics)
+    write_metrics(run, metrics)
     return metrics
 
 
@@ -120,22 +130,23 @@ def run_inprocess(
     t0 = time.perf_counter()
     result = simulate(cfg, build_links(scn), computer_faults(scn.faults))
     t1 = time.perf_counter()
-    metrics = write_result(run, result, killed=killed_for_good(scn.faults))
+    wall = InprocessRun(simulate_wall_s=t1 - t0)
+    metrics = write_result(run, result, killed=killed_for_good(scn.faults), wall=wall)
     # lazy: foxglove-sdk only where recording.mcap is written
     from formation.rundir.recording import record_tables
 
     record_tables(scn, run.recording_path, result.telemetry, result.links, cfg.timing.duration_s)
     t2 = time.perf_counter()
-    wall = {"mode": "inprocess", "simulate_wall_s": t1 - t0, "write_wall_s": t2 - t1}
-    metrics["run"] = wall
-    run.write_metrics(metrics)
+    wall = wall.model_copy(update={"write_wall_s": t2 - t1})
+    metrics = metrics.model_copy(update={"run": wall})
+    write_metrics(run, metrics)
     if plots:
         from formation.analysis.plots import plot_run  # matplotlib only when figures are wanted
 
         plot_run(run.path)
-        wall["plots_wall_s"] = time.perf_counter() - t2
-        run.write_metrics(metrics)
+        wall = wall.model_copy(update={"plots_wall_s": time.perf_counter() - t2})
+        write_metrics(run, metrics.model_copy(update={"run": wall}))
     lines = [f"{scn.summary()}", f"run directory {run.path}"]
-    lines += [f"{k} = {v:.3f}" for k, v in wall.items() if isinstance(v, float)]
+    lines += [f"{k} = {v:.3f}" for k, v in wall.model_dump().items() if isinstance(v, float)]
     (run.log_dir / "inprocess.log").write_text("\n".join(lines) + "\n", encoding="utf-8")
     return run.path

@@ -46,6 +46,8 @@ from bus.session import (
     open_session,
     undeclare_quietly,
 )
+from formation.analysis.metrics_file import MetricsFileError, read_metrics
+from formation.analysis.metrics_model import Metrics
 from formation.analysis.realtime import check_realtime
 from formation.analysis.recoveries import check_recovery
 from formation.analysis.summary import summary_table
@@ -55,7 +57,7 @@ from formation.launch.faults import FaultClock, FaultRunner
 from formation.process.member import ENV_RUN_ID
 from formation.process.telemetry import CarReport, decode_report
 from formation.process.virtual_clock import VIRTUAL_SLOWDOWN_ALLOWANCE, virtual_progress
-from formation.rundir.directory import RunDirectory, read_json, write_json
+from formation.rundir.directory import RunDirectory, write_json
 from formation.scenario.document import Scenario
 
 log = logging.getLogger("formation.launch.launcher")
@@ -302,9 +304,10 @@ class Launcher:
                 router.close()
         metrics = self._summary()
         if code == 0:
-            code = check_recovery(metrics, self._error)
+            code = check_recovery(metrics.recovery if metrics else None, self._error)
         if code == 0 and self.clock_mode == "real":
-            code = check_realtime(metrics, self.strict_realtime, self._error)
+            code = check_realtime(metrics.realtime if metrics else None, self.strict_realtime,
+                                  self._error)
         return code
 
     def _overdue_after_s(self) -> float:
@@ -379,16 +382,18 @@ class Launcher:
     def _error(self, text: str) -> None:
         print(f"formation run: {text}", file=sys.stderr, flush=True)
 
-    def _summary(self) -> dict[str, Any] | None:
-        metrics = read_json(self.rundir.metrics_path) if self.rundir.metrics_path.exists() else None
+    def _summary(self) -> Metrics | None:
+        try:
+            metrics = read_metrics(self.rundir)
+        except MetricsFileError as exc:
+            self._error(f"{exc} (tables kept)")
+            return None
         if metrics is None:
             print(f"no metrics.json in {self.rundir.path} (tables kept)")
             return None
         print(summary_table(metrics))
         print(f"run directory: {self.rundir.path}")
         return metrics
-
-
 
 
 def _signal(child: Child, sig: int) -> None:

@@ -35,7 +35,14 @@ from bus.liveliness import BusLink, LivelinessWatcher, SupervisorWatch, declare_
 from bus.messages import Control, encode
 from bus.session import StopFlag, undeclare_quietly
 from formation.analysis.chain_metrics import cut_at_divergence
-from formation.analysis.metrics import compute_metrics, error_series, with_error_columns
+from formation.analysis.metrics import (
+    blend_window,
+    compute_metrics,
+    error_series,
+    with_error_columns,
+)
+from formation.analysis.metrics_file import write_metrics
+from formation.analysis.metrics_model import DistributedRun, FinalReport, Metrics
 from formation.analysis.realtime import realtime_metrics
 from formation.analysis.recoveries import recovery_verdict
 from formation.exit_codes import ExitCode
@@ -386,18 +393,19 @@ class Recorder(RunMember):
 
     # ------------------------------------------------------------------ results
     def _finalize(self) -> None:
-        incomplete = {c: self._chunk_gaps(c) for c in self.cars if self._chunk_gaps(c)}
-        extra = {
-            "run_id": self.run_id,
-            "epoch_unix_s": self.epoch_unix_s,
-            "mode": "distributed",
-            "clock": self.clock_mode,
-            "rejected_telemetry_chunks": self.rejected_chunks,
-            "missing_chunks": incomplete,
-            "final_reports": {c: r.model_dump() for c, r in self.final.items()},
-        }
+        if self.epoch_unix_s is None:  # never started: no car has ticked
+            log.error("recorder: the run never started; no metrics.json")
+            return
         try:
-            finalize_run(self.rundir, self.scenario, self.final, extra, self.duration_s)
+            info = DistributedRun(
+                run_id=self.run_id,
+                clock=self.clock_mode,
+                epoch_unix_s=self.epoch_unix_s,
+                rejected_telemetry_chunks=self.rejected_chunks,
+                missing_chunks={c: g for c in self.cars if (g := self._chunk_gaps(c))},
+                final_reports={c: final_report(r) for c, r in self.final.items()},
+            )
+            finalize_run(self.rundir, self.scenario, self.final, info, self.duration_s)
         except Exception:  # noqa: BLE001 - the tables on disk stay valid whatever happens here
             log.exception("recorder: metrics or figures failed; the tables are kept")
 
@@ -432,16 +440,30 @@ def _open_recording(scenario: Scenario, run: RunDirectory, duration_s: float) ->
     return rec
 
 
+def final_report(report: CarReport) -> FinalReport:
+    """What metrics.json keeps of a car's final report: what the tables cannot say. Its guards,
+    history outcomes and rejections go to the car's and the link's figures; the progress
+    figures of its last interval (error, samples, latency) are superseded by the tables'."""
+    return FinalReport(
+        state=report.state,  # type: ignore[arg-type]
+        t_s=report.t_s,
+        message=report.message,
+        chunks={t: n for t, n in report.chunks.items() if n > 0},  # the tables it writes
+        runtime=dict(report.runtime) if report.runtime else None,  # type: ignore[arg-type]
+    )
+
+
 def finalize_run(
     run: RunDirectory,
     scenario: Scenario,
     reports: dict[str, CarReport],
-    extra: dict[str, Any] | None = None,
+    info: DistributedRun,
     duration_s: float | None = None,
-) -> dict[str, Any] | None:
+) -> Metrics | None:
     """Compute ``metrics.json`` and the figures from the tables on disk; return the metrics.
 
-    ``duration_s``: the run's duration when it overrode the scenario's, s."""
+    ``info``: the run as the recorder saw it; ``duration_s``: the run's duration when it
+    overrode the scenario's, s."""
     # lazy: matplotlib only at the end of a run
     from formation.analysis.plots import plot_run
 
@@ -454,36 +476,32 @@ def finalize_run(
     cars = list(sim.cars)  # a car without telemetry (died early) gets null metrics
     eps = {c.car_id: c.clutch_eps_s for c in cars}
     links = run.read_links()
+    timing = run.read_timing()
     guards = {c: r.guards for c, r in reports.items() if r.guards}
-    history = {c: r.history_outcomes for c, r in reports.items() if r.history_outcomes
-               or scenario.car(c).follows is None}  # a leader's {} as in --inprocess
+    history = {c: r.history_outcomes for c, r in reports.items() if r.history_outcomes}
     rejected: dict[tuple[str, str], dict[str, int]] = {}
     for c, r in reports.items():
         pred = scenario.car(c).follows
         if pred is not None:
             rejected[(pred, c)] = dict(r.rejected)
     series = cut_at_divergence(error_series(telemetry, cars), telemetry)
-    metrics = compute_metrics(
-        telemetry, links, cars, eps, run.read_timing(), guards, rejected, history, series=series,
+    tables = compute_metrics(
+        telemetry, links, cars, eps, timing, guards, rejected, history,
+        blend_window_s=blend_window(sim.reference), series=series, kind=info.clock,
     )
-    if extra:
-        metrics.update(extra)
-
     end = sim.timing.duration_s if duration_s is None else float(duration_s)
-    metrics["recovery"] = recovery_verdict(metrics["cars"], end,
-                                           killed_for_good(scenario.faults))
-    if (extra or {}).get("clock", "real") == "real":
-
+    realtime = None
+    if info.clock == "real":
         rates = {c.car_id: sim.timing.control_rate_hz for c in cars}
-        metrics["realtime"] = realtime_metrics(run.read_timing(), rates,
-                                               {c: r.runtime for c, r in reports.items()})
-    run.write_metrics(metrics)
+        realtime = realtime_metrics(timing, rates, {c: r.runtime for c, r in reports.items()})
+    metrics = Metrics.assemble(
+        tables, run=info, realtime=realtime,
+        recovery=recovery_verdict(tables.cars, end, killed_for_good(scenario.faults)))
+    write_metrics(run, metrics)
     for car_id, table in telemetry.items():
         run.write_telemetry(car_id, with_error_columns(table, series[car_id]))
     plot_run(run.path)
     return metrics
 
 
-
-
-__all__ = ["Recorder", "finalize_run"]
+__all__ = ["Recorder", "final_report", "finalize_run"]

@@ -11,7 +11,7 @@ reads through it::
     <run>/cars/<car_id>.parquet      telemetry, one row per control tick (TELEMETRY_COLUMNS)
     <run>/links/<src>__<dst>.parquet per-link sample log (LINK_COLUMNS)
     <run>/timing/<car_id>.parquet    loop timing, distributed runs only (TIMING_COLUMNS)
-    <run>/metrics.json               see formation/analysis/metrics.py
+    <run>/metrics.json               see formation/analysis/metrics_model.py
     <run>/recording.mcap             see formation/rundir/recording.py
     <run>/figures/                   see formation/analysis/plots.py
     <run>/log/                       launcher and per-car logs
@@ -510,7 +510,8 @@ class RunDirectory:
         write_json(self.resolved_path, resolved)
 
     def write_metrics(self, metrics: Mapping[str, Any]) -> None:
-        """Write ``metrics.json`` (atomically)."""
+        """Write ``metrics.json`` (atomically) from its JSON form; the model and the reader are
+        ``formation.analysis.metrics_model`` and ``formation.analysis.metrics_file``."""
         write_json(self.metrics_path, metrics)
 
     def car_writer(self, car_id: str, flush_every: int = 1000,
@@ -568,9 +569,6 @@ class RunDirectory:
         """``scenario.resolved.json``, or None if absent."""
         return read_json(self.resolved_path) if self.resolved_path.exists() else None
 
-    def read_metrics(self) -> dict[str, Any] | None:
-        """``metrics.json``, or None if absent."""
-        return read_json(self.metrics_path) if self.metrics_path.exists() else None
 
 
 def _table_names(directory: Path) -> list[str]:

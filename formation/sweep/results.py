@@ -5,12 +5,14 @@ decoded from file names):
 
 - ``job`` (str), ``seed`` (int), then every swept path (its values as given), ``exit_code``
   (int; -1: never run or no ``job.json``), ``wall_s`` (s);
-- per car ``cars.<id>.<field>`` for ``RESULT_CAR_FIELDS`` and, in a real-time sweep only,
-  ``realtime.<id>.<field>`` for ``RESULT_REALTIME_FIELDS``;
+- per car ``cars.<id>.<field>`` for ``RESULT_CAR_FIELDS`` that the car's role has (a leader
+  has no global error: no column) and, in a real-time sweep only, ``realtime.<id>.<field>`` for
+  ``RESULT_REALTIME_FIELDS``;
 - per link ``links.<src>-><dst>.<field>`` for ``RESULT_LINK_FIELDS``.
 
 A job without ``metrics.json`` (failed early) has nulls in its metric columns; the names are
-``metrics.json``'s own paths (``formation/analysis/metrics.py`` documents each field).
+``metrics.json``'s own paths (``formation.analysis.metrics_model`` documents each field). A job
+whose ``metrics.json`` has another schema version is an error naming the file.
 """
 
 from __future__ import annotations
@@ -23,7 +25,9 @@ from typing import Any
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from formation.rundir.directory import METRICS_FILE, read_json
+from formation.analysis.metrics_file import read_metrics
+from formation.analysis.metrics_model import ROLES, CarMetrics, declared
+from formation.rundir.directory import read_json
 from formation.sweep.spec import Sweep
 
 RESULTS_PARQUET = "results.parquet"
@@ -35,6 +39,11 @@ RESULT_REALTIME_FIELDS = ("late_fraction", "lag_p99_s", "lag_max_s")  # real-tim
 RESULT_LINK_FIELDS = ("samples", "lost", "loss_ratio", "latency_p50_s", "latency_p99_s",
                       "stale_s")
 
+
+def _has(car: CarMetrics, name: str) -> bool:
+    """The field exists for the car's role (``x-roles`` in the model)."""
+    roles = declared(CarMetrics, name, ROLES)
+    return roles is None or car.role in roles
 
 
 def _num(v: Any) -> float | None:
@@ -52,16 +61,19 @@ def job_row(sweep: Sweep, out: Path, job: Any) -> dict[str, Any]:
     info = read_json(run / "job.json") if (run / "job.json").is_file() else {}
     row["exit_code"] = int(info.get("exit_code", -1))
     row["wall_s"] = _num(info.get("wall_s"))
-    metrics = read_json(run / METRICS_FILE) if (run / METRICS_FILE).is_file() else {}
-    for cid, car in (metrics.get("cars") or {}).items():
+    metrics = read_metrics(run)
+    if metrics is None:
+        return row
+    for cid, car in metrics.cars.items():
         for f in RESULT_CAR_FIELDS:
-            row[f"cars.{cid}.{f}"] = _num((car or {}).get(f))
-    for cid, rt in ((metrics.get("realtime") or {}).get("cars") or {}).items():
+            if _has(car, f):
+                row[f"cars.{cid}.{f}"] = _num(getattr(car, f))
+    for cid, rt in (metrics.realtime.cars.items() if metrics.realtime is not None else ()):
         for f in RESULT_REALTIME_FIELDS:  # present for --clock real only
-            row[f"realtime.{cid}.{f}"] = _num((rt or {}).get(f))
-    for name, link in (metrics.get("links") or {}).items():
+            row[f"realtime.{cid}.{f}"] = _num(getattr(rt, f))
+    for name, link in metrics.links.items():
         for f in RESULT_LINK_FIELDS:
-            row[f"links.{name}.{f}"] = _num((link or {}).get(f))
+            row[f"links.{name}.{f}"] = _num(getattr(link, f))
     return row
 
 
