@@ -16,6 +16,8 @@ Subcommands::
     formation scenario schema [-o FILE]
     formation scenario resolve FILE [-o FILE]
     formation scenario chain N --base FILE [-o FILE]
+    formation metrics schema [-o FILE]
+    formation metrics check RUN...
     formation analyze SCENARIO [--plot FILE] [--json FILE]
 
 Only this module parses the command line. ``scenario`` is implemented here; every other
@@ -56,6 +58,7 @@ DISPATCH: dict[str, str] = {
     "pki": "formation.cli.tools", "analyze": "formation.cli.tools",
     "scenario check": "formation.cli.scenario", "scenario schema": "formation.cli.scenario",
     "scenario resolve": "formation.cli.scenario", "scenario chain": "formation.cli.scenario",
+    "metrics schema": "formation.cli.metrics", "metrics check": "formation.cli.metrics",
     "sweep": "formation.cli.sweep",
 }
 
@@ -305,6 +308,23 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("-o", "--output", metavar="FILE", default=None,
                    help="output file (default: stdout)")
     q.set_defaults(handler=_dispatch("scenario chain"))
+
+    p = sub.add_parser("metrics", parents=[common], help="the model of metrics.json",
+                       description="metrics.json: export its JSON Schema, check run "
+                                   "directories against its model.")
+    msub = p.add_subparsers(dest="metrics_command", metavar="ACTION", required=True)
+    q = msub.add_parser("schema", parents=[common], help="JSON Schema of metrics.json",
+                        description="Write the JSON Schema of metrics.json (the committed "
+                                    "docs/metrics.schema.json is this output).")
+    q.add_argument("-o", "--output", metavar="FILE", default=None,
+                   help="output file (default: stdout)")
+    q.set_defaults(handler=_dispatch("metrics schema"))
+    q = msub.add_parser("check", parents=[common], help="check run directories' metrics.json",
+                        description="Read each run directory's metrics.json into its model: "
+                                    "OK, or the file and the field that do not fit (another "
+                                    "schema version included). Exit 0 if all fit, 2 otherwise.")
+    q.add_argument("runs", metavar="RUN", nargs="+", help="run directory (or metrics.json)")
+    q.set_defaults(handler=_dispatch("metrics check"))
 
     p = sub.add_parser("analyze", parents=[common], help="string stability of a scenario",
                        description="Linearised sampled-data string-stability analysis: per "
