@@ -310,6 +310,10 @@ def test_real_run_directories_validate_against_the_exported_schema(
         assert not validator.is_valid(broken), path
         with pytest.raises(MetricsFileError):
             parse_metrics(broken)
+    for key in ("schema_version", "realtime"):  # every field is written, null or not
+        broken = copy.deepcopy(data)
+        del broken[key]
+        assert not validator.is_valid(broken), key
 
 
 # ------------------------------------------------------------------------------ no constants

@@ -95,7 +95,9 @@ def field(
 
 
 class _Model(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
+    # the schema describes the file as written: every field present (defaults included)
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False,
+                              json_schema_serialization_defaults_required=True)
 
 
 def declared(model: type[BaseModel], name: str, key: str) -> Any:
