@@ -7,13 +7,14 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from formation.analysis.metrics_file import load_metrics
 from formation.analysis.recoveries import check_recovery
 from formation.analysis.summary import summary_table
 from formation.cli.settings import with_settings
 from formation.exit_codes import ExitCode
 from formation.launch.inprocess import run_inprocess
 from formation.launch.launcher import Launcher
-from formation.rundir.directory import default_run_path, read_json
+from formation.rundir.directory import default_run_path
 from formation.scenario.document import ScenarioError, load_scenario, packaged_scenario
 from formation.settings import Settings
 
@@ -36,11 +37,11 @@ def cli_run(args: argparse.Namespace, settings: Settings) -> int:
     if args.inprocess:
         run_dir = run_inprocess(scenario, out, duration_s=args.duration,
                                 plain_tables=settings.plain_tables)
-        metrics = read_json(Path(run_dir) / "metrics.json")
+        metrics = load_metrics(run_dir)
         print(summary_table(metrics))
         print(f"run directory: {run_dir}")
-        return check_recovery(metrics, lambda text: print(f"formation run: {text}",
-                                                          file=sys.stderr))
+        return check_recovery(metrics.recovery, lambda text: print(f"formation run: {text}",
+                                                                   file=sys.stderr))
     launcher = Launcher(
         scenario, path, out, settings, args.duration, bool(args.quiet),
         clock_mode=getattr(args, "clock", None),
