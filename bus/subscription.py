@@ -339,6 +339,7 @@ class PosePublisher(Closing):
     def has_subscribers(self) -> bool:
         """True when at least one matching subscriber is known."""
         # zenoh's stub types matching_status as bool; it returns a MatchingStatus
+        # zenoh's stub types it bool; it is a MatchingStatus:
         return bool(self._publisher.matching_status.matching)  # type: ignore[attr-defined]
 
     def wait_for_subscribers(self, timeout_s: float, poll_s: float = 0.005) -> bool:

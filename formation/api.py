@@ -228,7 +228,7 @@ class Run(Closing):
         except ValueError as exc:  # another schema version: say so, show the tables
             m, note = None, f"  metrics.json unreadable: {exc}"
         else:
-            note = None
+            note = ""
         mode = m.run.mode if m is not None else "?"
         lines = [f"<formation.Run {str(self.path)!r}: scenario {name}, {mode}"
                  + (f", {m.end_s:.1f} s" if m is not None else "") + ">"]

@@ -50,6 +50,7 @@ def cut_at_divergence(series: Mapping[str, Any], telemetry: Mapping[str, Mapping
         if not div:
             out[cid] = s
             continue
+        # t_div is set when diverged:
         keep = np.asarray(s.t_s) < float(t_div)  # type: ignore[arg-type]
         err = np.where(keep, s.error_m, np.nan)
         g = None if s.global_error_m is None else np.where(keep, s.global_error_m, np.nan)

@@ -245,11 +245,11 @@ def compute_metrics(
     for cid in chain_order(chain):
         info = chain[cid]
         follower = info.role == "follower"
+        blend = (None if blend_window_s is None else
+                 (blend_window_s[0] + dsum[cid], blend_window_s[1] + dsum[cid]))
         common = dict(
             role=info.role, follows=info.follows, delay_s=info.delay_s,
-            cumulative_delay_s=dsum[cid], eps_s=eps_of[cid],
-            blend_window_s=(None if blend_window_s is None else
-                            (blend_window_s[0] + dsum[cid], blend_window_s[1] + dsum[cid])),
+            cumulative_delay_s=dsum[cid], eps_s=eps_of[cid], blend_window_s=blend,
             guards=_guards((guards or {}).get(cid), follower),
             history_outcomes=(HistoryOutcomes(**history_outcomes[cid])
                               if follower and history_outcomes and cid in history_outcomes
@@ -275,7 +275,6 @@ def compute_metrics(
         rms10, mx10 = window_stats(t, s.error_m, t1 - LAST_WINDOW_S, t1) if has_last else (
             None, None)
         mx_blend = None
-        blend = common["blend_window_s"]
         if blend is not None and t0 <= blend[0] + half_tick and t1 >= blend[1] - half_tick:
             mx_blend = window_stats(t, s.error_m, blend[0], blend[1])[1]
         g_rms = g_max = g_rms10 = None

@@ -14,7 +14,7 @@ import functools
 import sys
 import typing
 from collections.abc import Callable
-from typing import Literal
+from typing import Any, Literal
 
 from pydantic.fields import FieldInfo
 
@@ -97,7 +97,8 @@ def type_text(name: str, field: FieldInfo) -> str:
     if typing.get_origin(base) is Literal:
         words = [str(a) for a in typing.get_args(base)]
         return ", ".join(words[:-1]) + " or " + words[-1]
-    kind = {int: "integer", float: "number"}.get(base, getattr(base, "__name__", str(base)))
+    kinds: dict[Any, str] = {int: "integer", float: "number"}
+    kind = kinds.get(base) or str(getattr(base, "__name__", base))
     return f"{kind}{_bounds(field)}{_unit(name)}"
 
 

@@ -81,8 +81,11 @@ class _CarLike(Protocol):
 
 
 class _ScenarioLike(Protocol):
-    name: str
-    cars: Sequence[Any]
+    @property
+    def name(self) -> str: ...
+
+    @property
+    def cars(self) -> Sequence[Any]: ...
 
 
 def zenoh_version() -> str:

@@ -54,7 +54,7 @@ class FaultRunner:
     """
 
     def __init__(self, faults: Sequence[FaultSection], pids: Mapping[str, int],
-                 out_dir: Path, respawn: Callable[[str, int], int] | None = None) -> None:
+                 out_dir: Path, respawn: Callable[[str, int], int | None] | None = None) -> None:
         self._path = Path(out_dir) / FAULTS_CSV
         self._pids = dict(pids)
         self._respawn = respawn  # (car, restart number) -> PID of the new process
@@ -66,10 +66,12 @@ class FaultRunner:
                 self._todo.append((f.at_s, f.car, "kill", signal.SIGKILL))
             elif f.kind == "pause":
                 self._todo.append((f.at_s, f.car, "stop", signal.SIGSTOP))
-                self._todo.append((float(f.until_s), f.car, "cont", signal.SIGCONT))  # type: ignore
+                # until_s is set for every kind but kill:
+                self._todo.append((float(f.until_s), f.car, "cont", signal.SIGCONT))  # type: ignore[arg-type]
             elif f.kind == "restart":
                 self._todo.append((f.at_s, f.car, "kill", signal.SIGKILL))
-                self._todo.append((float(f.until_s), f.car, "restart", 0))  # type: ignore
+                # until_s is set for every kind but kill:
+                self._todo.append((float(f.until_s), f.car, "restart", 0))  # type: ignore[arg-type]
         self._todo.sort()
         self._kind = {(f.car, a): f.kind for f in faults
                       for a in ("kill", "stop", "cont", "restart")}

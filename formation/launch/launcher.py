@@ -31,6 +31,7 @@ import signal
 import subprocess
 import sys
 import time
+from contextlib import AbstractContextManager
 from dataclasses import dataclass
 from pathlib import Path
 from typing import IO, Any
@@ -258,7 +259,7 @@ class Launcher:
         install_signal_handlers(stop)
         external = self.settings.bus_settings(self.scenario.bus).connect
         router: EmbeddedRouter | None = None
-        session_cm = None
+        session_cm: AbstractContextManager[zenoh.Session] | None = None
         session: zenoh.Session | None = None
         code = 1
         try:
@@ -266,10 +267,11 @@ class Launcher:
                 # lazy: cryptography only for --secure
                 from formation.launch.secure_bus import SecureBus
 
-                session_cm = SecureBus(self.scenario_path, self.scenario, self.secure_pki,
+                secure = SecureBus(self.scenario_path, self.scenario, self.secure_pki,
                                        self.rundir.log_dir, self.settings)
-                session = session_cm.__enter__()
-                connect, mode = [session_cm.endpoint], "client"
+                session_cm = secure
+                session = secure.__enter__()
+                connect, mode = [secure.endpoint], "client"
                 self.child_changes["pki"] = self.secure_pki  # identities: the children's names
             elif external:
                 settings = self.settings.bus_settings(self.scenario.bus)
@@ -362,6 +364,7 @@ class Launcher:
                 return interrupted_by(signum)
             nap = 0.05
             if self._faults is not None and self._faults.pending:
+                # set together with self._faults:
                 t_now = self._fault_clock.now()  # type: ignore[union-attr]
                 if math.isfinite(t_now):  # run clock from the start message's epoch
                     for line in self._faults.poll(t_now):

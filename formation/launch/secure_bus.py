@@ -11,7 +11,6 @@ from typing import IO, Any
 
 import zenoh
 
-from bus.closing import Closing
 from bus.config import BusSettings
 from bus.session import close_quietly
 from formation.process.router import READY_PREFIX
@@ -23,7 +22,7 @@ SECURE_LISTEN = "tls/127.0.0.1:0"
 ROUTER_READY_TIMEOUT_S = 20.0
 
 
-class SecureBus(Closing):
+class SecureBus:
     """The launcher's secure bus: a ``formation router --pki`` child and a ``launcher`` client.
 
     Parameters
@@ -46,6 +45,9 @@ class SecureBus(Closing):
         self.session: zenoh.Session | None = None
         self.endpoint = ""
         self._log: IO[bytes] | None = None
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
 
     def __enter__(self) -> zenoh.Session:
         try:

@@ -290,7 +290,7 @@ class CarProcess(RunMember):
             lat = self.inbox.take_latencies()
         report = CarReport(
             car=self.car_id,
-            state=state,  # type: ignore[arg-type]
+            state=state,
             t_s=self.t_last if math.isfinite(self.t_last) else math.nan,
             error_m=self._last_error,
             mode=self._mode,
@@ -413,6 +413,7 @@ class CarProcess(RunMember):
 
     def _put_chunk(self, table: str, cols: tuple[str, ...], rows: object) -> None:
         payload = encode_chunk(
+            # cols: the table's declared column names:
             self.car_id, table, self.tables.seq[table], list(cols),  # type: ignore[arg-type]
             np.asarray(rows, dtype=float),
         )
@@ -422,6 +423,7 @@ class CarProcess(RunMember):
     # ------------------------------------------------------------------ phases
     def _start_clock(self, c: Control) -> RunClock | None:
         """The run clock of a start message, or None (logged) if its epoch is implausible."""
+        # a start message has an epoch (Control validates):
         epoch = float(c.epoch_unix_s)  # type: ignore[arg-type]
         ahead = epoch - time.time()
         if ahead > self.preroll_s + MAX_START_LEAD_S:
@@ -521,7 +523,9 @@ class CarProcess(RunMember):
     def _run_restarted(self) -> int:
         """A restarted process: ``formation.process.restart.run_restarted``."""
 
-        run_restarted(self, RunClock(float(self.restart.epoch_unix_s), self.clock_offset_s,
+        epoch = self.restart.epoch_unix_s
+        assert epoch is not None  # RestartArgs.of requires --epoch with --restart
+        run_restarted(self, RunClock(float(epoch), self.clock_offset_s,
                                      self.clock_drift_ppm))
         return self._finish()
 

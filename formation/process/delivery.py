@@ -26,7 +26,9 @@ import bisect
 import collections
 import threading
 import time
-from collections.abc import Callable, Iterable, Iterator, Mapping
+from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
+
+from formation.process.telemetry import TableName
 
 RECEIPT_S = 0.5  # the recorder's receipts for a car at most this often while it runs, s
 RECEIPT_FINAL_S = 0.25  # ... and this often once its final report is in, s
@@ -159,10 +161,11 @@ class DeliveryLedger:
                 self._bytes -= len(p)
                 self.unconfirmed_dropped += 1
 
-    def receive(self, tables: Mapping[str, Iterable[Iterable[int]]], final: bool) -> None:
+    def receive(self, tables: Mapping[TableName, Sequence[tuple[int, int]]], final: bool
+                ) -> None:
         """Apply a receipt: per table the received ranges ``[[a, b), ...]``; `final`: the
         recorder has this car's final report."""
-        confirmed = {table: SeqRanges.from_ranges(r) for table, r in tables.items()}
+        confirmed = {str(table): SeqRanges.from_ranges(r) for table, r in tables.items()}
         with self._lock:
             self.receipts += 1
             self._receipt_at = self._mono()

@@ -56,7 +56,8 @@ def decode_sample(key: str, encoding: str, payload: bytes) -> tuple[str, Any]:
     """(schema, value) of one sample; never raises (an undecodable payload says why)."""
     schema = enc.schema_of(encoding) or _BY_LEAF.get(key.rsplit("/", 1)[-1])
     # status/telemetry: formation.process.telemetry
-    models = {enc.POSE: PoseSample, enc.CONTROL: Control}
+    models: dict[str, type[PoseSample] | type[Control]] = {enc.POSE: PoseSample,
+                                                          enc.CONTROL: Control}
     try:
         if schema in models:
             msg = decode(payload, models[schema])

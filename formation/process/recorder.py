@@ -253,7 +253,7 @@ class Recorder(RunMember):
             if not due or (not force and now - self._receipt_at.get(car, -wait) < wait):
                 continue
             tables = {t: r.ranges() for (c, t), r in self.chunks_seen.items() if c == car}
-            receipt = Receipt(car=car, tables=tables, final=final)  # type: ignore[arg-type]
+            receipt = Receipt(car=car, tables=tables, final=final)
             try:
                 self.receipt_pubs[car].put(encode_receipt(receipt))
             except Exception as exc:  # noqa: BLE001 - receipts are repeated; recording goes on
@@ -426,7 +426,7 @@ class Recorder(RunMember):
         gaps: dict[str, int] = {}
         report = self.final.get(car)
         for table in ("cars", "timing", "links"):
-            seen = self.chunks_seen.get((car, table), set())
+            seen = self.chunks_seen.get((car, table), SeqRanges())
             n = chunk_gaps(seen, report.chunks.get(table, 0) if report else None)
             if n > 0:
                 gaps[table] = n
@@ -457,11 +457,11 @@ def final_report(report: CarReport) -> FinalReport:
     history outcomes and rejections go to the car's and the link's figures; the progress
     figures of its last interval (error, samples, latency) are superseded by the tables'."""
     return FinalReport(
-        state=report.state,  # type: ignore[arg-type]
+        state=report.state,
         t_s=report.t_s,
         message=report.message,
         chunks={t: n for t, n in report.chunks.items() if n > 0},  # the tables it writes
-        runtime=dict(report.runtime) if report.runtime else None,  # type: ignore[arg-type]
+        runtime=dict(report.runtime) if report.runtime else None,
     )
 
 

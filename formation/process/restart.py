@@ -115,9 +115,10 @@ def chunk_gaps(seen: Iterable[int], announced: int | None) -> int:
     gaps = 0
     for n, seqs in by_proc.items():
         base = n * RESTART_SEQ_BASE
-        expected = (int(announced) if n == last else max(seqs) + 1) - base
+        expected = (int(announced) if announced is not None and n == last
+                    else max(seqs) + 1) - base
         gaps += max(0, expected - len(set(seqs)))
-    if last is not None and last not in by_proc:
+    if announced is not None and last is not None and last not in by_proc:
         gaps += int(announced) - last * RESTART_SEQ_BASE
     return gaps
 

@@ -192,6 +192,7 @@ def apply_rt_options(rt: Settings, n_cars: int, rate_hz: float,
             ENV_PRIORITY, prio, exc)
         done.append(f"time-shared (SCHED_FIFO refused: {exc.strerror or exc})")
     if pin:
+        # slot is an int where pinning is on:
         done.append(_pin_control_thread(int(slot)))  # type: ignore[arg-type]
     return done
 
@@ -304,6 +305,7 @@ def warm_up(cfg: CarConfig, sim: SimConfig, ticks: int = 20) -> None:
         f_pub = sim.timing.publish_rate_hz
         for j in range(-int(f_pub), 1):
             t = j / f_pub
+            # initial is resolved before a car runs:
             x, y = preroll_state(cfg.initial, t - cfg.delay_s)[:2]  # type: ignore[arg-type]
             car.receive(PositionSample(j + int(f_pub), t - cfg.delay_s, t, float(x), float(y)))
     car.start(0.0)

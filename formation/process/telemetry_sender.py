@@ -27,6 +27,7 @@ import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import cast
 
 from bus.session import wait_until
 
@@ -137,6 +138,7 @@ class TelemetrySender:
                     break
                 if item is not _STOP:
                     with self._lock:
+                        # a queued item is (table, seq, payload):
                         self._count_lost(item[0])  # type: ignore[index]
                     unsent += 1
                 self._q.task_done()
@@ -162,7 +164,7 @@ class TelemetrySender:
             try:
                 if item is _STOP:
                     return
-                table, seq, payload = item  # type: ignore[misc]
+                table, seq, payload = cast(tuple[str, int, bytes], item)
                 self._send(table, seq, payload)
             finally:
                 self._q.task_done()

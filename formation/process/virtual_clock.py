@@ -155,7 +155,7 @@ class VirtualPublisher:
     def close(self) -> None:
         """Undeclare both publishers. Idempotent."""
         undeclare_quietly(self._pose, self._horizon)
-        self._pose = self._horizon = None
+        self._pose = self._horizon = None  # type: ignore[assignment]  # closed
 
 
 class VirtualInbox:
@@ -274,7 +274,7 @@ class VirtualInbox:
 
     def close(self) -> None:
         """Undeclare the subscriber. Idempotent."""
-        sub, self._sub = self._sub, None
+        sub, self._sub = self._sub, None  # type: ignore[assignment]  # closed
         undeclare_quietly(sub)
 
 

@@ -86,8 +86,8 @@ class _CarChannels:
         self.errors = foxglove.Channel(f"/cars/{car}/errors", schema=ERROR_SCHEMA, context=ctx)
         self.inputs = foxglove.Channel(f"/cars/{car}/inputs", schema=INPUT_SCHEMA, context=ctx)
         self.events = fc.LogChannel(f"/cars/{car}/events", context=ctx)
-        self.last_record_k = -1  # index of the last 1/RECORD_RATE_HZ interval written
-        self.last_scene_k = -1
+        self.last_record_k: int = -1  # index of the last 1/RECORD_RATE_HZ interval written
+        self.last_scene_k: int = -1
         self.mode: int | None = None
 
 
@@ -163,9 +163,10 @@ class Recording(Closing):
             return
         t = arr[:, i["t_s"]]
         modes = arr[:, i["mode"]].astype(np.int64)
-        prev = np.concatenate([[modes[0] if ch.mode is None else ch.mode], modes[:-1]])
-        for j in np.flatnonzero(modes != prev):
-            self._log_mode(car, ch, int(prev[j]), int(modes[j]), float(t[j]))
+        first = int(modes[0]) if ch.mode is None else ch.mode
+        prev = np.concatenate([[first], modes[:-1]])
+        for m in np.flatnonzero(modes != prev).tolist():
+            self._log_mode(car, ch, int(prev[m]), int(modes[m]), float(t[m]))
         ch.mode = int(modes[-1])
         for j in _firsts(t, RECORD_RATE_HZ, ch, "last_record_k"):
             self._log_car(ch, arr[j], i, float(t[j]))
@@ -189,7 +190,7 @@ class Recording(Closing):
                        "mode": int(row[i["mode"]]), "stale": int(row[i["stale"]])}, log_time=ns)
         ch.inputs.log({k: _j(float(row[i[k]])) for k in ("a_mps2", "w_radps", "v_mps", "clutch")},
                       log_time=ns)
-        if self._ref_chan is not None and t >= self._next_ref_s:
+        if self._ref_chan is not None and self._ref_line is not None and t >= self._next_ref_s:
             self._next_ref_s = t + REFERENCE_EVERY_S
             self._ref_chan.log(fm.SceneUpdate(entities=[fm.SceneEntity(
                 timestamp=stamp, frame_id=FRAME, id="reference", lines=[self._ref_line])]),

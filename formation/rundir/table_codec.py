@@ -96,10 +96,10 @@ def encode(table: pa.Table, plain: bool = False) -> tuple[pa.Table, list[str], l
     the table itself (no metadata), integral columns dictionary-encoded, the others split.
     """
     if plain:
-        dictionary = [n for n in table.column_names
-                      if _integral(np.asarray(table[n].to_numpy(), dtype=np.float64))]
-        return (table.replace_schema_metadata(None), dictionary,
-                [n for n in table.column_names if n not in dictionary])
+        integral = [n for n in table.column_names
+                    if _integral(np.asarray(table[n].to_numpy(), dtype=np.float64))]
+        return (table.replace_schema_metadata(None), integral,
+                [n for n in table.column_names if n not in integral])
     names = list(table.column_names)
     seen: dict[bytes, str] = {}
     same_as: dict[str, str] = {}

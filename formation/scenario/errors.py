@@ -159,5 +159,4 @@ def problems(exc: ValidationError, raw: Any, root: type[BaseModel]) -> list[str]
             out.extend(f"{path}: {line}" for line in msg.split("\n") if line)
         else:
             out.append(f"{path}: {msg}")
-    seen: set[str] = set()
-    return [p for p in out if not (p in seen or seen.add(p))]
+    return list(dict.fromkeys(out))  # each problem once, in order

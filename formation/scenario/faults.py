@@ -100,6 +100,7 @@ def fault_problems(faults: Sequence[FaultSection], car_ids: Sequence[str]) -> It
             continue
         if f.kind == "partition":
             continue
+        # until_s is set for every kind but kill:
         end = math.inf if f.kind == "kill" else float(f.until_s)  # type: ignore[arg-type]
         for a, b, j in spans.get(f.car, []):
             if f.at_s < b and a < end:
@@ -113,8 +114,9 @@ def fault_problems_of_data(data: Any) -> list[str]:
     are skipped: pydantic reports those)."""
     if not isinstance(data, Mapping) or not isinstance(data.get("faults"), list):
         return []
-    cars = data.get("cars") if isinstance(data.get("cars"), list) else []
-    ids = [c.get("id") for c in cars if isinstance(c, Mapping) and isinstance(c.get("id"), str)]
+    cars = data.get("cars")
+    ids = [str(c["id"]) for c in (cars if isinstance(cars, list) else [])
+           if isinstance(c, Mapping) and isinstance(c.get("id"), str)]
     faults: list[FaultSection] = []
     index: list[int] = []
     for i, f in enumerate(data["faults"]):
@@ -135,7 +137,8 @@ def partition_windows(faults: Iterable[FaultSection]) -> dict[str, list[tuple[fl
     out: dict[str, list[tuple[float, float]]] = {}
     for f in faults:
         if f.kind == "partition":
-            out.setdefault(f.car, []).append((float(f.at_s), float(f.until_s)))  # type: ignore
+            # until_s is set for every kind but kill:
+            out.setdefault(f.car, []).append((float(f.at_s), float(f.until_s)))  # type: ignore[arg-type]
     return out
 
 
@@ -170,6 +173,7 @@ def computer_faults(faults: Iterable[FaultSection]) -> list[Any]:
     """The kill, pause and restart faults as ``agents.computer_faults.ComputerFault`` (the
     ``--inprocess`` equivalent, applied by ``agents.harness.simulate``)."""
 
+    # until_s is set for every kind but kill:
     return [ComputerFault(f.car, f.kind, float(f.at_s), f.until_s)  # type: ignore[arg-type]
             for f in faults if f.kind in COMPUTER_KINDS]
 
@@ -183,7 +187,9 @@ def inprocess_rows(faults: Iterable[FaultSection], control_rate_hz: float) -> li
     for f in faults:
         if f.kind in COMPUTER_KINDS:
             for action, t in zip(acts[f.kind], (f.at_s, f.until_s), strict=False):
-                t_tick = math.ceil(float(t) * control_rate_hz - 1e-9) / control_rate_hz
+                # until_s is set for computer faults but kill:
+                t_tick = math.ceil(float(t) * control_rate_hz  # type: ignore[arg-type]
+                                   - 1e-9) / control_rate_hz  # until_s is set: COMPUTER_KINDS
                 rows.append({"car": f.car, "kind": f.kind, "action": action,
                              "t_planned_s": t, "t_applied_s": t_tick, "pid": ""})
     return rows

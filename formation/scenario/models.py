@@ -10,7 +10,7 @@ follows, seed), the observer's ``poles`` and the cross-field checks are written 
 from __future__ import annotations
 
 import re
-from dataclasses import fields
+from dataclasses import MISSING, fields
 from typing import Annotated, Any, ClassVar, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, create_model, field_validator, model_validator
@@ -51,9 +51,9 @@ def option_annotation(spec: ac.OptionSpec) -> Any:
     base = spec.base
     inner: Any
     if base is float:
-        inner = Annotated[float, Field(allow_inf_nan=False, **spec.bounds)]
+        inner = Annotated[float, Field(allow_inf_nan=False, **spec.bounds)]  # type: ignore[call-overload]  # bounds: ge/gt/le/lt only
     elif base is int:
-        inner = Annotated[int, Field(**spec.bounds)]
+        inner = Annotated[int, Field(**spec.bounds)]  # type: ignore[call-overload]  # ge/gt/le/lt
     else:  # a Literal or bool: no bounds
         inner = base
     return inner | None if spec.optional else inner
@@ -64,7 +64,7 @@ def option_field(spec: ac.OptionSpec, *, optional: bool = False) -> tuple[Any, A
     ann = option_annotation(spec)
     if optional:
         return ann | None, Field(default=None, description=spec.description)
-    if spec.default is ac.MISSING:
+    if spec.default is MISSING:
         return ann, Field(description=spec.description)
     return ann, Field(default=spec.default, description=spec.description)
 
@@ -83,16 +83,17 @@ class _Section(_Model):
 def section_model(cls: type) -> type[_Section]:
     """A base model with one field per declared option of dataclass ``cls``, in order."""
     specs = ac.options_of(cls)
-    model = create_model(  # type: ignore[call-overload]
+    model = create_model(  # type: ignore[call-overload]  # field definitions built at run time
         f"_{cls.__name__}Fields",
         __base__=_Section,
         **{name: option_field(spec) for name, spec in specs.items()},
     )
     model.config_class = cls
-    return model  # type: ignore[no-any-return]
+    return model
 
 
 # --------------------------------------------------------------------------- [scenario]
+# a base made by create_model:
 class ScenarioSection(section_model(ac.TimingConfig)):  # type: ignore[misc]
     """Run-wide settings: duration, master seed, rates (Hz), plant integration."""
 
@@ -124,7 +125,8 @@ class _RefBase(_Model):
 class _CheckedRef(_RefBase):
     @model_validator(mode="after")
     def _check_buildable(self) -> _CheckedRef:
-        make_reference(ac.ReferenceConfig(kind=self.kind, params=self.params()))  # type: ignore
+        # params: the validated reference fields:
+        make_reference(ac.ReferenceConfig(kind=self.kind, params=self.params()))  # type: ignore[attr-defined]
         return self
 
 
@@ -134,23 +136,24 @@ def _ref_model(kind: str) -> type[_CheckedRef]:
     fields: dict[str, Any] = {"kind": (Literal[kind], ...)}
     for name, default in reference_parameters(kind).items():
         fields[name] = (PosFloat if name in POSITIVE_PARAMETERS else FiniteFloat, default)
-    return create_model(f"_{kind}Fields", __base__=_CheckedRef, **fields)  # type: ignore
+    return create_model(f"_{kind}Fields", __base__=_CheckedRef, **fields)
 
 
-class PaperBlendRef(_ref_model("paper_blend")):  # type: ignore[misc]
+class PaperBlendRef(_ref_model("paper_blend")):  # type: ignore[misc]  # a base made by create_model
     """The paper's section IV: x* = a(t) cos(w t), y* = b(t) sin(w t); a, b blend from
     (a_start_m, b_start_m) to (a_end_m, b_end_m) over [blend_start_s, blend_end_s]."""
 
 
-class CircleRef(_ref_model("circle")):  # type: ignore[misc]
+class CircleRef(_ref_model("circle")):  # type: ignore[misc]  # a base made by create_model
     """p*(t) = center + radius (cos(w t + phase), sin(w t + phase)); w > 0 counter-clockwise."""
 
 
+# a base made by create_model:
 class FigureEightRef(_ref_model("figure_eight")):  # type: ignore[misc]
     """Lemniscate of Gerono: p*(t) = center + (A sin q, (B / 2) sin 2q), q = w t + phase."""
 
 
-class LineRef(_ref_model("line")):  # type: ignore[misc]
+class LineRef(_ref_model("line")):  # type: ignore[misc]  # a base made by create_model
     """Straight line at constant velocity: p*(t) = (x0, y0) + (vx, vy) t."""
 
 
@@ -174,6 +177,7 @@ def _to_pole(q: Any, i: int) -> complex:
     raise ValueError(f"pole {i}: expected a number or [re, im], got {q!r}")
 
 
+# a base made by create_model:
 class ObserverSection(section_model(ac.ObserverDesign)):  # type: ignore[misc]
     """GPI observer design, eq. (7), (27): either ``poles`` or (zeta, wn_radps, p_radps).
 
@@ -211,26 +215,32 @@ class ObserverSection(section_model(ac.ObserverDesign)):  # type: ignore[misc]
         )
 
 
+# a base made by create_model:
 class ControllerSection(section_model(ac.ControllerDesign)):  # type: ignore[misc]
     """Feedback gains from s^2 + 2 zeta_c wn_c s + wn_c^2 (k1 = 2 zeta_c wn_c, k0 = wn_c^2)."""
 
 
+# a base made by create_model:
 class LeaderSection(section_model(ac.LeaderOptions)):  # type: ignore[misc]
     """Interpretation choices of the leader law, eq. (13)-(15)."""
 
 
+# a base made by create_model:
 class FollowerSection(section_model(ac.FollowerOptions)):  # type: ignore[misc]
     """Interpretation choices of the follower law, eq. (22)-(25), (28)-(29)."""
 
 
+# a base made by create_model:
 class ReconstructionSection(section_model(ac.ReconstructionOptions)):  # type: ignore[misc]
     """Delayed-reference reconstruction: local least-squares fit around t - T."""
 
 
+# a base made by create_model:
 class InitialSection(section_model(ac.InitialState)):  # type: ignore[misc]
     """State (x, y, theta, v) at t = 0, the end of the car's straight pre-roll."""
 
 
+# a base made by create_model:
 class LimitsSection(section_model(ac.ActuatorLimits)):  # type: ignore[misc]
     """Actuator and speed limits (absent = unlimited)."""
 
@@ -244,6 +254,7 @@ class LimitsSection(section_model(ac.ActuatorLimits)):  # type: ignore[misc]
         return self
 
 
+# a base made by create_model:
 class DivergenceSection(section_model(ac.DivergenceOptions)):  # type: ignore[misc]
     """The envelope of a plausible car; outside it the car is declared diverged and brought to
     rest (``agents.config.DivergenceOptions``)."""
@@ -293,7 +304,7 @@ def _shared_car_fields(optional: bool) -> dict[str, tuple[Any, Any]]:
     return out
 
 
-class CarSection(create_model(  # type: ignore[misc]
+class CarSection(create_model(  # type: ignore[misc]  # a base made by create_model
     "_CarFields",
     __base__=_Model,
     id=(str, Field(description="car id, [A-Za-z0-9_-]+, unique")),
@@ -330,7 +341,7 @@ class CarSection(create_model(  # type: ignore[misc]
         return self
 
 
-class CarDefaults(create_model(  # type: ignore[misc]
+class CarDefaults(create_model(  # type: ignore[misc]  # a base made by create_model
     "_CarDefaultFields", __base__=_Model, **_shared_car_fields(optional=True)
 )):
     """[defaults.car]: the car fields shared by every car (applied before each car's table).

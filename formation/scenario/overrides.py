@@ -48,7 +48,9 @@ def parse_value(text: str) -> Any:
 
 def split_values(text: str) -> list[str]:
     """Split ``V1,V2,...`` at commas outside brackets and quotes."""
-    out, depth, quote, cur = [], 0, "", []
+    out: list[str] = []
+    cur: list[str] = []
+    depth, quote = 0, ""
     for ch in text:
         if quote:
             quote = "" if ch == quote else quote
