@@ -17,7 +17,7 @@ from bus.liveliness import LivelinessWatcher
 from bus.messages import Control, encode
 from bus.session import EmbeddedRouter
 from formation.process.telemetry import CarReport, decode_report
-from tests.e2e_util import PYTHON, ROOT, SCENARIOS, wait_for
+from tests.helpers.e2e import PYTHON, ROOT, SCENARIOS, wait_for
 
 pytestmark = pytest.mark.integration
 

@@ -24,15 +24,8 @@ import pytest
 
 from formation.deploy.compose import SECURE_ENDPOINT, SECURE_LISTEN, compose_for
 from formation.secure.pki import init_pki
-from tests.test_compose import (
-    FORMATION,
-    ROOT,
-    SCENARIOS,
-    _interpolate,
-    _Proc,
-    _wait_line,
-    read_yaml,
-)
+from tests.helpers.compose import FORMATION, Proc, interpolate, read_yaml, wait_line
+from tests.helpers.e2e import ROOT, SCENARIOS
 
 SECURE_FILE = ROOT / "docker-compose.secure.yml"
 RUN_S = 6.0
@@ -90,7 +83,7 @@ def test_secure_compose_services_run_as_local_processes(tmp_path: Path) -> None:
         sec = secrets_for(name, svc)
 
         def m(arg: str) -> str:
-            arg = _interpolate(arg, variables).replace("/run/secrets", str(sec))
+            arg = interpolate(arg, variables).replace("/run/secrets", str(sec))
             arg = arg.replace("/app/scenarios", str(scen_dir)).replace("/app/runs", str(runs_dir))
             return arg.replace(SECURE_ENDPOINT, endpoint).replace(SECURE_LISTEN, endpoint)
 
@@ -100,12 +93,12 @@ def test_secure_compose_services_run_as_local_processes(tmp_path: Path) -> None:
         env.update({k: m(str(v)) for k, v in svc.get("environment", {}).items()})
         return [FORMATION, *argv[1:]], env
 
-    procs: list[_Proc] = []
+    procs: list[Proc] = []
     try:
         argv, env = argv_env("router", services["router"])
-        router = _Proc("router", argv, env, logdir, ROOT, stdout_pipe=True)
+        router = Proc("router", argv, env, logdir, ROOT, stdout_pipe=True)
         procs.append(router)
-        endpoint = _wait_line(router, "formation router listening on ", timeout_s=20.0)
+        endpoint = wait_line(router, "formation router listening on ", timeout_s=20.0)
         assert endpoint.startswith("tls/127.0.0.1:"), endpoint
         workers = []
         for name, svc in services.items():
@@ -113,7 +106,7 @@ def test_secure_compose_services_run_as_local_processes(tmp_path: Path) -> None:
                 continue
             argv, env = argv_env(name, svc)
             assert env["FORMATION_ZENOH_CONNECT"] == endpoint
-            workers.append(_Proc(name, argv, env, logdir, ROOT))
+            workers.append(Proc(name, argv, env, logdir, ROOT))
         procs.extend(workers)
         deadline = time.monotonic() + RUN_S + 60.0
         while time.monotonic() < deadline and any(p.popen.poll() is None for p in workers):

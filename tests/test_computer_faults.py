@@ -13,7 +13,7 @@ import numpy as np
 from formation.launch.inprocess import run_inprocess
 from formation.rundir.directory import read_table
 from formation.scenario.document import parse_scenario
-from tests.e2e_util import ROOT
+from tests.helpers.e2e import ROOT
 
 PAPER = (ROOT / "scenarios" / "paper.toml").read_text(encoding="utf-8")
 F2 = '\n[[cars]]\nid = "F2"\nrole = "follower"\nfollows = "F1"\ndelay_s = 0.5\n'

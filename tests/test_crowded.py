@@ -32,7 +32,7 @@ from formation.process.rt_loop import (
     AUTO_TICK_CPU_S,
 )
 from formation.settings import Settings, SettingsError, default_settings, load_settings
-from tests.test_bus_integration import SIGKILL_DETECT_BOUND_S, start_peer
+from tests.helpers.peers import SIGKILL_DETECT_BOUND_S, start_peer
 
 ENV_LEASE = "FORMATION_ZENOH_LEASE_MS"
 NONE = default_settings()

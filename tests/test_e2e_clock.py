@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 
 from formation.rundir.directory import read_json, read_table
-from tests.e2e_util import launch, stop_all, wait_exit
+from tests.helpers.e2e import launch, stop_all, wait_exit
 
 pytestmark = pytest.mark.integration
 

@@ -47,7 +47,7 @@ from formation.analysis.metrics_file import load_metrics
 from formation.analysis.metrics_model import Metrics
 from formation.rundir.directory import read_table
 from formation.scenario.document import load_scenario
-from tests.e2e_util import (
+from tests.helpers.e2e import (
     SCENARIOS,
     CarErrors,
     LaunchedRun,

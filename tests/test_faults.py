@@ -17,7 +17,7 @@ from formation.rundir.directory import read_table
 from formation.scenario.document import ScenarioError
 from formation.scenario.document import parse_scenario as _parse
 from formation.scenario.faults import with_partitions
-from tests.e2e_util import ROOT, launch, stop_all, wait_for
+from tests.helpers.e2e import ROOT, launch, stop_all, wait_for
 
 PAPER = (ROOT / "scenarios" / "paper.toml").read_text(encoding="utf-8")
 
@@ -320,7 +320,7 @@ def _free_port() -> int:
 def _start_router(port: int, log_path: Path):
     import subprocess
 
-    from tests.e2e_util import PYTHON
+    from tests.helpers.e2e import PYTHON
 
     proc = subprocess.Popen(
         [str(PYTHON), "-m", "formation", "router", "--listen", f"tcp/127.0.0.1:{port}"],

@@ -25,7 +25,7 @@ from agents.references import make_reference
 from formation.launch.inprocess import run_inprocess
 from formation.rundir.directory import read_table
 from formation.scenario.document import parse_scenario
-from tests.e2e_util import ROOT, launch, stop_all
+from tests.helpers.e2e import ROOT, launch, stop_all
 
 PAPER = (ROOT / "scenarios" / "paper.toml").read_text(encoding="utf-8")
 F2 = '\n[[cars]]\nid = "F2"\nrole = "follower"\nfollows = "F1"\ndelay_s = 0.5\n'

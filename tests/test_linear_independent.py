@@ -43,6 +43,7 @@ from agents.config import (
 from agents.harness import SimResult, simulate
 from agents.linear_model import loop_gains, predicted_circle_error
 from agents.references import make_reference
+from tests.helpers.linear import observer_matrices
 
 R, W, T = 4.0, 0.5, 0.5
 K0 = K1 = 4.0  # wn_c = 2, zeta_c = 1: s^2 + 4 s + 4
@@ -51,17 +52,6 @@ L5 = (100.0, 4000.0, 8e4, 8e5, 3.2e6)
 L2 = (40.0, 400.0)  # (s + 20)^2: (l1, l0) of the z = 0 observer
 
 
-def _observer(ls: tuple[float, ...], b_row: int = 1) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Continuous observer xi' = A xi + Bb b + By e, xi = (e1, e2, z1, ...), gains first-row
-    first (l_{N-1}, ..., l_0); b enters row ``b_row`` (1, e2', is right)."""
-    n = len(ls)
-    A = np.zeros((n, n))
-    A[:, 0] = [-x for x in ls]
-    for i in range(n - 1):
-        A[i, i + 1] = 1.0
-    Bb = np.zeros(n)
-    Bb[b_row] = 1.0
-    return A, Bb, np.array(ls)
 
 
 def _zoh(A: np.ndarray, B: np.ndarray, h: float) -> tuple[np.ndarray, np.ndarray]:
@@ -81,7 +71,7 @@ def _loop(ls: tuple[float, ...], law_xi: dict[int, float], ref_gain: complex, y_
     law_xi: coefficients of a on the observer states (index in xi); a also has -k0 x and
     ref_gain r. y_of_error: the observer's measurement is x - r (else x).
     """
-    Ao, Bb, By = _observer(ls, b_row)
+    Ao, Bb, By = observer_matrices(ls, b_row)
     n = 2 + len(ls)
     K = np.zeros(n)
     K[0] = -K0
@@ -168,7 +158,7 @@ def test_independent_values_and_the_structure_they_pin():
     # the construction gives, and the construction is independent of agents/.
     assert abs(follower_error(None) / 4.037858177627e-5 - 1.0) < 1e-8
     assert abs(follower_error(1e-3) / 1.922044328173e-5 - 1.0) < 1e-8
-    Ao, _, _ = _observer(L5)
+    Ao, _, _ = observer_matrices(L5)
     assert np.allclose(np.poly(Ao), np.poly(np.full(5, -20.0)), rtol=1e-9)  # (s + 20)^5
     # The 1e-8 tolerance above separates the right loop from structural errors by many
     # decades: b entering the z1 row instead of e2, or a prediction at a neighbouring rate.

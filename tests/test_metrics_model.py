@@ -47,7 +47,7 @@ from formation.analysis.metrics_model import (
 from formation.cli.app import main
 from formation.rundir.directory import read_json
 from formation.scenario.document import parse_scenario
-from tests.e2e_util import ROOT, SCENARIOS, launch, stop_all, wait_exit
+from tests.helpers.e2e import ROOT, SCENARIOS, launch, stop_all, wait_exit
 
 SCHEMA_FILE = ROOT / "docs" / "metrics.schema.json"
 PAPER = (SCENARIOS / "paper.toml").read_text(encoding="utf-8")

@@ -13,7 +13,7 @@ within 10 s with what to do, and ``FORMATION_ZENOH_MODE=client`` with ``--connec
 environment and the flags merge, flags win).
 
 Needs root and ``ip netns`` (skipped otherwise, with the reason); namespaces are named with this
-process's PID and always removed (`tests.netns_util`).
+process's PID and always removed (`tests.helpers.netns`).
 """
 
 from __future__ import annotations
@@ -30,7 +30,7 @@ from pathlib import Path
 import pytest
 
 from formation.rundir.directory import read_json
-from tests.netns_util import Hosts, unavailable_reason
+from tests.helpers.netns import Hosts, unavailable_reason
 
 pytestmark = [pytest.mark.integration, pytest.mark.slow]
 

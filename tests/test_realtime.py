@@ -38,7 +38,7 @@ from formation.process.rt_loop import (
     warm_up,
 )
 from formation.settings import SettingsError, load_settings
-from tests.e2e_util import SCENARIOS, launch, wait_exit
+from tests.helpers.e2e import SCENARIOS, launch, wait_exit
 
 ENV_CPUS, ENV_PIN = "FORMATION_RT_CPUS", "FORMATION_RT_PIN"
 ENV_GC_FREEZE, ENV_WAKE = "FORMATION_RT_GC_FREEZE", "FORMATION_RT_WAKE_ROTATE"

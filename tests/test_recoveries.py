@@ -11,7 +11,7 @@ from formation.analysis.plots import plot_run
 from formation.analysis.recoveries import loss_intervals, recovery_events
 from formation.launch.inprocess import write_result
 from formation.rundir.directory import RunDirectory
-from tests.test_outage import T_LOST, T, local_error, run_outage
+from tests.helpers.outage import T_LOST, T, local_error, run_outage
 
 
 def test_recoveries_of_a_3s_outage(tmp_path):

@@ -21,7 +21,7 @@ from bus.session import StopFlag
 from formation.process.restart import RestartArgs, StateFile, read_state, run_restarted
 from formation.scenario.document import parse_scenario
 from formation.settings import load_settings
-from tests.e2e_util import ROOT
+from tests.helpers.e2e import ROOT
 
 PAPER = (ROOT / "scenarios" / "paper.toml").read_text(encoding="utf-8")
 

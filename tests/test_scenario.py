@@ -404,7 +404,7 @@ def test_a_car_may_not_take_a_reserved_liveliness_id():
 
     from bus.keys import LAUNCHER_ID
     from formation.scenario.document import ScenarioError, parse_scenario
-    from tests.e2e_util import ROOT
+    from tests.helpers.e2e import ROOT
 
     text = (ROOT / "scenarios" / "paper.toml").read_text().replace('id = "F1"',
                                                                    f'id = "{LAUNCHER_ID}"')

@@ -31,7 +31,7 @@ from bus.session import close_quietly
 from formation.cli import app as cli
 from formation.secure.pki import CertificateAuthority, init_pki
 from formation.secure.profile import tls_files
-from tests.secure_util import (
+from tests.helpers.secure import (
     Spoofer,
     client_settings,
     start_router,

@@ -5,7 +5,8 @@ the launcher's output, as an attacker on the host could find them):
 
 - without a certificate: client sessions over plain ``tcp/`` and over ``tls/`` without a client
   certificate, tried again and again; every one must be refused;
-- with F1's certificate and key (an insider; taken from ``<run>/pki``): `tests.secure_util.Spoofer`
+- with F1's certificate and key (an insider; taken from ``<run>/pki``):
+  `tests.helpers.secure.Spoofer`
   publishes well-formed pose samples in L's name every 4 ms (next sequence numbers, plausible
   times, 1 m off) and a ``stop`` control message every 0.1 s.
 
@@ -36,7 +37,7 @@ from bus.keys import RunKeys
 from bus.session import close_quietly
 from formation.rundir.directory import read_json
 from formation.secure.profile import tls_files
-from tests.e2e_util import (
+from tests.helpers.e2e import (
     SCENARIOS,
     alive_children,
     harness_errors,
@@ -46,7 +47,7 @@ from tests.e2e_util import (
     wait_exit,
     wait_running,
 )
-from tests.secure_util import Spoofer, try_join
+from tests.helpers.secure import Spoofer, try_join
 
 pytestmark = pytest.mark.integration
 

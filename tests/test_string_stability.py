@@ -41,7 +41,7 @@ from agents.config import (
 from agents.delayed_reference import PositionSample, ReferenceHistory
 from agents.references import RefPoint
 from agents.string_stability import FollowerLoop, analyze, peak, predicted_ratios
-from tests.test_linear_independent import _observer
+from tests.helpers.linear import observer_matrices
 
 K0 = K1 = 4.0
 L5 = (100.0, 4000.0, 8e4, 8e5, 3.2e6)  # (s + 20)^5
@@ -76,7 +76,7 @@ def _zoh(A: np.ndarray, B: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 def _loop_matrices() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(A, Br, Bf): X+ = A X + Br r + Bf f of the hand-written loop, X = (x, x', xi)."""
     n_o = len(L5)
-    Ao, Bb, By = _observer(L5)  # the hand-written observer of the independent linear check
+    Ao, Bb, By = observer_matrices(L5)  # the hand-written observer of the independent linear check
     Adp, Bdp = _zoh(np.array([[0.0, 1.0], [0.0, 0.0]]), np.array([[0.0], [1.0]]))
     Ado, Bdo = _zoh(Ao, np.column_stack([Bb, By]))
     n = 2 + n_o

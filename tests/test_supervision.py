@@ -22,7 +22,7 @@ from bus.liveliness import (
     LivelinessEvent,
     SupervisorWatch,
 )
-from tests.e2e_util import ROOT
+from tests.helpers.e2e import ROOT
 
 
 class _Clock:

@@ -101,7 +101,7 @@ def test_close_waits_for_a_slow_put_that_ends_in_time() -> None:
 def test_a_car_warms_its_telemetry_path_with_an_empty_chunk_per_table() -> None:
     from formation.process.car import CarProcess
     from formation.scenario.document import load_scenario
-    from tests.e2e_util import SCENARIOS
+    from tests.helpers.e2e import SCENARIOS
 
     scn = load_scenario(SCENARIOS / "paper.toml")
     with EmbeddedRouter() as router, open_session(router.peer_settings()) as s:

@@ -30,7 +30,7 @@ from formation.process.virtual_clock import (
 )
 from formation.rundir.directory import ERROR_COLUMNS, read_table, table_exists
 from formation.settings import SettingsError, load_settings
-from tests.e2e_util import SCENARIOS, alive_children, launch, stop_all, wait_exit, wait_for
+from tests.helpers.e2e import SCENARIOS, alive_children, launch, stop_all, wait_exit, wait_for
 
 REL_TOL = 1e-9
 ENV_WAIT = "FORMATION_VIRTUAL_WAIT_S"
