@@ -13,7 +13,7 @@ from the same declaration (see :func:`options_of`), so ``formation scenario chec
 exactly what a car accepts.
 
 The first value of every ``Literal`` option is the default documented in
-``shared/design/equations.md`` ("Interpretation choices").
+``docs/equations.md`` ("Interpretation choices").
 """
 
 from __future__ import annotations
@@ -289,7 +289,7 @@ class CarConfig:
     leader: LeaderOptions = field(default_factory=LeaderOptions)
     follower: FollowerOptions = field(default_factory=FollowerOptions)
     reconstruction: ReconstructionOptions = field(default_factory=ReconstructionOptions)
-    initial: InitialState | None = None  # None: the design notes' offset rule
+    initial: InitialState | None = None  # None: docs/equations.md's offset rule
     sensor_noise_std_m: float = option(0.0, "Gaussian, per axis, on every measured position",
                                        unit="m", ge=0.0)
     limits: ActuatorLimits = field(default_factory=ActuatorLimits)

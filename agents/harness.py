@@ -11,7 +11,7 @@ position; before t = 0 that is its straight pre-roll. Each published sample goes
 link (src, dst) of every car that follows the source (``agents.schedule.LinkQueue``). So a
 zero-delay sample taken at t_k reaches a follower's history at its tick t_k.
 
-Initial states: ``CarConfig.initial`` when given, else the design notes' offset rule from the
+Initial states: ``CarConfig.initial`` when given, else docs/equations.md's offset rule from the
 predecessor's resolved initial state, with k the car's depth in the chain (leader 0); the graph
 (exactly one leader, order, depth, offset rule) is ``agents.formation_graph``. Several
 followers of the same car at the same depth get the same offset-rule start (give ``initial``
@@ -225,7 +225,7 @@ def simulate(cfg: SimConfig, links: Mapping[tuple[str, str], Link] | None = None
 
 
 def default_paper_config(**timing: Any) -> SimConfig:
-    """The paper's scenario (design notes): paper_blend, leader (2.3, -0.3, pi/2 - 0.3, 0.4),
+    """The paper's scenario (docs/equations.md): paper_blend, leader (2.3, -0.3, pi/2 - 0.3, 0.4),
     one follower by the offset rule, T = 0.5 s, 40 s, 1 kHz control, 100 Hz publish.
 
     Parameters

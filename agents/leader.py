@@ -15,7 +15,7 @@ v_M is the velocity M is built from (``m_from``):
   the literal reading of eq. (13), (14): only the k1 term uses the smoothed x_hat_{L,sm}; M, in
   the law and in the observer, uses x_hat_2L. The two differ only during the clutch (t < eps).
 
-Deviation: the default builds M from v_sm (the design notes' [v'; w] = M(v_sm)^-1 a), not from
+Deviation: the default builds M from v_sm (docs/equations.md's [v'; w] = M(v_sm)^-1 a), not from
 x_hat_2L as (13)/(14) read. Measured on the paper scenario (1 kHz, tracking-error observer):
 max error after the clutch 0.171 m ("v_sm") vs 0.152 m ("e2_hat"), RMS 1.63e-2 vs 1.36e-2 m;
 both reach round-off on the circle.

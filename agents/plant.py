@@ -15,9 +15,9 @@ import numpy as np
 
 from agents.config import ActuatorLimits, InitialState, SimConfig
 
-OFFSET_M = (0.3, -0.3)  # design notes: follower offset from p_{k-1}(-T), times s_k
-HEADING_OFFSET_RAD = 0.3  # design notes: heading theta_{k-1}(0) - 0.3 s_k
-FOLLOWER_SPEED_MPS = 0.32  # design notes: follower initial speed
+OFFSET_M = (0.3, -0.3)  # docs/equations.md: follower offset from p_{k-1}(-T), times s_k
+HEADING_OFFSET_RAD = 0.3  # docs/equations.md: heading theta_{k-1}(0) - 0.3 s_k
+FOLLOWER_SPEED_MPS = 0.32  # docs/equations.md: follower initial speed
 
 
 def unicycle_rhs(state: np.ndarray, u: np.ndarray) -> np.ndarray:

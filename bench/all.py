@@ -12,8 +12,8 @@ import subprocess
 import sys
 
 BENCHES = ["bench.bench_tick", "bench.bench_history", "bench.bench_bus", "bench.bench_rundir"]
-RUNTIME = ["bench.bench_runtime"]  # issue 9: tick CPU, late ticks and virtual speed vs chain
-SWEEP = ["bench.bench_sweep"]  # issue 12: wall time of a 3 x 3 x 3-seed sweep
+RUNTIME = ["bench.bench_runtime"]  # tick CPU, late ticks and virtual speed vs chain
+SWEEP = ["bench.bench_sweep"]  # wall time of a 3 x 3 x 3-seed sweep
 SLOW = ["bench.bench_paper_e2e", *RUNTIME, *SWEEP]
 
 

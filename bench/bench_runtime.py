@@ -1,4 +1,4 @@
-"""Runtime benchmarks of distributed runs (issue 9): real-time loop cost, late ticks, virtual clock.
+"""Runtime benchmarks of distributed runs: real-time loop cost, late ticks, virtual clock.
 
     .venv/bin/python -m bench.bench_runtime [--only floor|tick|late|virtual] [--duration S]
         [--chains 1,5,10,20] [--rates 1000,250] [--repeat N] [--out DIR] [--merge DIR,DIR]

@@ -4,7 +4,7 @@
 the bytes of each part (cars/, links/, timing/, recording.mcap, figures/, log/, the rest), the
 same tables written as CSV by ``formation export RUN --csv`` (into a temporary directory), and
 the ratio of the whole run directory to its CSV form (the tables as CSV, recording.mcap left
-out: the CSV run directories of issue 12 had no recording), also without the recording.
+out: earlier CSV run directories had no recording), also without the recording.
 ``--columns``: per table, per column the compressed bytes on disk (Parquet column-chunk
 metadata) and how the codec stored it (``formation/rundir/table_codec.py``).
 """

@@ -1,7 +1,7 @@
 """Zenoh session settings for car processes, the launcher and its embedded router.
 
 `BusSettings` is the only place that turns project settings into a `zenoh.Config`. Defaults are
-chosen for one host and a real-time control loop (see /work/shared/design/zenoh-notes.md):
+chosen for one host and a real-time control loop (measured with eclipse-zenoh 1.10):
 
 - loopback only: peers and routers listen on ``tcp/127.0.0.1:0`` (an ephemeral port) unless told
   otherwise; a wildcard address (0.0.0.0, [::]) is accepted only when given explicitly;

@@ -2,7 +2,7 @@
 
 Zenoh hands samples to a FIFO channel (`zenoh.handlers.FifoChannel(N)`); no Python callback runs
 on Zenoh's thread, so a slow control tick never stalls the session and a CPU-bound loop is not
-delayed by GIL hand-offs (zenoh-notes: callbacks cost 3-5 ms p50 under a busy main thread). The
+delayed by GIL hand-offs (measured: callbacks cost 3-5 ms p50 under a busy main thread). The
 control loop calls `PoseSubscriber.drain(now_s)` once per tick; it empties the channel with
 `try_recv()` (never blocks), decodes each payload (`decode_pose`, never raises: rejections are
 counted by reason), stamps ``t_arrival_s = now_s``, applies the link impairment
@@ -317,7 +317,7 @@ class PosePublisher(Closing):
     """Publishes one car's pose samples: express (no batching), congestion control DROP.
 
     A real-time stream prefers a lost sample to a `put()` that stalls behind a slow receiver
-    (zenoh-notes: BLOCK can stall); express sends each sample at once instead of batching.
+    (measured: BLOCK can stall); express sends each sample at once instead of batching.
     """
 
     def __init__(self, session: zenoh.Session, key: str, express: bool = True) -> None:

@@ -108,7 +108,7 @@ def run_paper_chain(n: int, duration_s: float, tmp_path: Path) -> tuple[Metrics,
 
 
 def test_paper_chain_of_12_diverges_is_flagged_and_reports_no_runaway(tmp_path: Path) -> None:
-    """Without detection F10 of this chain leaves the circle at 25 m/s (issue 8); now every
+    """Without detection F10 of this chain leaves the circle at 25 m/s; with it every
     car that leaves the envelope is flagged, braked to rest, and no reported error is a runaway
     number."""
     metrics, tel, summary = run_paper_chain(12, 10.0, tmp_path)

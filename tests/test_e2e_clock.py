@@ -1,6 +1,6 @@
 """Unsynchronised clocks, end to end: a follower whose clock runs d ahead of the run clock tracks
 the leader's path d ahead of where it should be, an along-track error of almost exactly v d
-(design notes, "Running it as a digital controller"), and the run directory measures it
+(docs/equations.md), and the run directory measures it
 because telemetry rows carry the true run-clock time.
 
 On a circle of radius r at angular rate w the error is the chord 2 r sin(w d / 2) = v d to

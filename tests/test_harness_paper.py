@@ -1,4 +1,4 @@
-"""The paper's scenario (section IV, design notes) in the one-process harness.
+"""The paper's scenario (section IV, docs/equations.md) in the one-process harness.
 
 paper_blend reference, leader (2.3, -0.3, pi/2 - 0.3, 0.4), follower by the offset rule,
 T = 0.5 s, 40 s, 1 kHz control, 100 Hz publish. Errors from the true positions:

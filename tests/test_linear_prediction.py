@@ -133,7 +133,7 @@ def test_halving_the_rk4_substep_changes_steady_error_at_round_off_only(runs):
 def test_continuous_prediction_and_loop_properties():
     g = loop_gains(circle_config(1000.0).cars[1])
     cont = predicted_circle_error(R, W, T, g)
-    assert 2e-5 < cont < 1e-4  # ~4.0e-5 m: the design notes' "same order" as the 1 kHz value
+    assert 2e-5 < cont < 1e-4  # ~4.0e-5 m: docs/equations.md's "same order" as the 1 kHz value
     # Continuous closed loop: controller poles at -2 (double), observer poles near -20.
     poles = closed_loop_poles(g)
     assert np.all(poles.real < 0.0)

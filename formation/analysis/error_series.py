@@ -1,6 +1,6 @@
 """Error time series of a run from its telemetry tables, and the chain they are measured along.
 
-Errors to report (``shared/design/equations.md``, "Errors to report"), from the TRUE positions
+Errors to report (``docs/equations.md``, "Errors to report"), from the TRUE positions
 (telemetry columns ``x_m, y_m``), never from estimates:
 
 - leader L:   e_L(t) = |p_L(t) - p*(t)|, with p*(t) the leader's ``ref_x_m, ref_y_m`` columns;
@@ -11,7 +11,7 @@ Errors to report (``shared/design/equations.md``, "Errors to report"), from the 
 Rows are one per control tick of each car and are not aligned across cars (in a distributed run
 every car ticks on the shared run clock at its own instants), so the predecessor's (leader's)
 position at t - T is linearly interpolated in its own rows. Before its first row (t - T < t_0)
-the position is extrapolated along the straight pre-roll (design notes, choice 4): p(t) =
+the position is extrapolated along the straight pre-roll (docs/equations.md, choice 4): p(t) =
 p(t_0) + v(t_0) (cos theta(t_0), sin theta(t_0)) (t - t_0), exact for a car that drove straight
 at its initial state before t = 0. Past its last row the error is NaN and left out.
 

@@ -10,7 +10,7 @@ Lifecycle
    and (followers) to the pose key of the car followed, and report ``waiting`` on the status key
    every 0.2 s until a ``start`` control message brings the run's epoch (UNIX s of run-clock 0).
 2. *preroll*, t in [-preroll_s, 0): the car drives straight at its initial speed and heading
-   (design notes, choice 4) and publishes its measured position at the publish rate, so that a
+   (docs/equations.md, choice 4) and publishes its measured position at the publish rate, so that a
    follower holds p_{k-1}(t - T) from its first control tick on.
 3. *running*, t in [0, duration_s): the loop of ``formation/process/rt_loop.py`` on the nominal grid
    t_k = k / rate: sleep until t_k, drain the pose subscription (arrivals stamped), the copies

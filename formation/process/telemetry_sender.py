@@ -2,7 +2,7 @@
 
 A car's telemetry chunks go out reliably with blocking congestion control (losing recorded data
 is worse than slowing a publisher), and such a put waits whenever the router or the recorder is
-slow: 6-30 ms were measured inside the real-time loop (issue 9), i.e. 6-30 late ticks each time.
+slow: 6-30 ms were measured inside the real-time loop, i.e. 6-30 late ticks each time.
 So the loop only encodes a chunk and hands it to `TelemetrySender.submit`; this module's thread
 does the puts. Zenoh's ``put`` releases the GIL while it waits, so a blocked put does not stall
 the control thread.

@@ -4,7 +4,7 @@ The output keeps every top-level table of the base (``[scenario]``, ``[bus]``, `
 ``[defaults]``, ...) except ``[[cars]]``, ``[[links]]`` and ``[[faults]]`` (links and faults
 name the base's cars), renames the scenario to ``chain<N>``, keeps the base's leader table as
 it is, and appends followers F1..FN, each following the one before (F1 follows the leader),
-with no ``[cars.initial]``: they start by the design notes' offset rule. Every option shared by
+with no ``[cars.initial]``: they start by docs/equations.md's offset rule. Every option shared by
 the followers therefore comes from the base's ``[defaults.car]``. The result is validated as a
 scenario before it is written.
 """

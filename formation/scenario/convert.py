@@ -2,7 +2,7 @@
 
 The car tables are converted generically (each derived section builds its own dataclass, see
 `formation.scenario.models`); what is resolved here is what a file may leave out: a follower's
-initial state (the design notes' offset rule, in chain order) and a car's noise seed.
+initial state (docs/equations.md's offset rule, in chain order) and a car's noise seed.
 """
 
 from __future__ import annotations

@@ -20,7 +20,7 @@ Every model forbids unknown fields, so a misspelt name is an error instead of a 
 
 Defaults and ranges of every car option come from their one declaration in `agents.config`,
 except a car's ``seed`` (default: its index in ``[[cars]]``, so cars draw independent noise)
-and ``initial`` (default for a follower: the design notes' offset rule, resolved by
+and ``initial`` (default for a follower: docs/equations.md's offset rule, resolved by
 `Scenario.to_sim_config`).
 
 This module is the entry point; the work is split by job: the table models

@@ -312,7 +312,7 @@ class CarSection(create_model(  # type: ignore[misc]  # a base made by create_mo
     follows=(str | None, Field(default=None, description="predecessor's id (followers only)")),
     **_shared_car_fields(optional=False),
     initial=(InitialSection | None, Field(
-        default=None, description="absent for a follower: the design notes' offset rule")),
+        default=None, description="absent for a follower: docs/equations.md's offset rule")),
     seed=(Annotated[int, Field(ge=0)] | None, Field(
         default=None, description="noise seed (default: the car's index in [[cars]])")),
 )):
