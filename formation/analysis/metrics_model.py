@@ -59,6 +59,7 @@ _LATE = "an overloaded or frozen car process"
 _STEAL = "a hypervisor taking CPU time (0 on bare metal)"
 _QUEUE = "a telemetry sender slower than the car"
 _GIVEN_UP = "a telemetry put that failed for good"
+_SLOW_BUS = "a clock offset between the cars' hosts or a bus slower than a control period"
 
 
 def _finite_or_none(v: Any) -> Any:
@@ -264,8 +265,10 @@ class LinkMetrics(_Model):
         "median of t_arrival_s - t_source_s (the bus alone, before the injected impairment; "
         "stamped at the tick that takes the sample, so one control period on a healthy bus "
         "between cars on one clock), s", kinds=REAL,
-        event="a clock offset between the cars' hosts or a bus slower than a control period")
-    bus_latency_p99_s: Opt = field("99th percentile of the same, s", kinds=REAL)
+        event=_SLOW_BUS)
+    bus_latency_p99_s: Opt = field(
+        "99th percentile of the same (the same one-period resolution), s", kinds=REAL,
+        event=_SLOW_BUS)
     injected_delay_p50_s: Opt = field("median injected delay over delivered copies, s")
     stale_s: Opt = field(
         "time dst's reference was stale (telemetry stale flag integrated over the tick gaps); "
