@@ -12,10 +12,12 @@ Tick (``agents/leader.py`` gives the ordering; the follower uses the same one):
    heading) through the catch-up, instead of from estimates that are stale by the gap
    (``LeaderController.resync``, ``FollowerController.resync``).
 2. Measure y_k = sensor(true position at t_k).
-3. Leader: u_k = LeaderController.step(t_k, dt, y_k). Follower: ref = history.evaluate(t_k - T),
-   u_k = FollowerController.step(t_k, dt, y_k, ref). The first tick after :meth:`Car.start` also
-   engages the controller with y_k (one measurement per tick). A follower that has no sample
-   of its predecessor yet keeps driving its pre-roll line (u = 0, mode stale, counted in
+3. Follower: ref = history.evaluate(t_k - T) (and, when its law asks for it, the fit's
+   p''_{k-1}); u_k = controller.step(t_k, dt, y_k, ref), the runtime of the car's role
+   (``agents/leader.py``, ``agents/follower.py``) around its law (``agents.laws.make_law``: the
+   one ``cfg.controller.law`` names). The first tick after :meth:`Car.start` also engages the
+   controller with y_k (one measurement per tick). A follower that has no sample of its
+   predecessor yet keeps driving its pre-roll line (u = 0, mode stale, counted in
    ``stale_ticks``) and engages at the first tick that has one.
 4. Apply u_k (the plant's limits act and are counted) and integrate the plant to t_k + dt.
 
@@ -29,8 +31,9 @@ behind). A law that fails on a runaway estimate (ValueError) counts as diverged 
 on (``diverged_at_s``, ``diverged_reason``) the controller is no longer called and the car
 brakes at ``stop_decel_mps2`` to v = 0 with w = 0 (mode 3, clutch 0), then stays at rest.
 
-The :class:`TickRecord` carries the telemetry columns (``TELEMETRY_COLUMNS``, the order of
-docs/architecture.md) for the state at the start of the tick.
+The :class:`TickRecord` carries the telemetry columns for the state at the start of the tick:
+the runtime's (``TELEMETRY_COLUMNS``, the order of docs/architecture.md), then the law's own
+(``Controller.columns``; :func:`telemetry_columns`).
 
 Pre-roll (choice 4, flying start): before t = 0 the car drives straight at its initial speed and
 heading (``agents.plant.preroll_state``) and ends exactly at ``cfg.initial`` at t = 0.
@@ -53,6 +56,7 @@ from agents.delayed_reference import (
     ReferenceHistory,
 )
 from agents.follower import FollowerController
+from agents.laws import law_columns, make_law
 from agents.leader import LeaderController
 from agents.plant import Plant, PositionSensor, preroll_state
 from agents.references import Reference
@@ -61,9 +65,17 @@ TELEMETRY_COLUMNS: tuple[str, ...] = (
     "t_s", "x_m", "y_m", "theta_rad", "v_mps", "x_meas_m", "y_meas_m",
     "e1x_hat", "e1y_hat", "e2x_hat", "e2y_hat", "z1x", "z1y", "a_mps2", "w_radps",
     "ref_x_m", "ref_y_m", "ref_dx_mps", "ref_dy_mps", "clutch", "mode", "stale",
-    "guard_s_min", "guard_reversal", "guard_saturation",
+    "guard_s_min", "guard_reversal", "guard_saturation", "catchup",
 )
+#: Integer-valued telemetry columns (0/1 flags and the mode), stored as float64 like the rest.
+FLAG_COLUMNS: tuple[str, ...] = ("mode", "stale", "guard_s_min", "guard_reversal",
+                                 "guard_saturation", "catchup")
 _TIME_TOL_S = 1e-9
+
+
+def telemetry_columns(cfg: CarConfig) -> tuple[str, ...]:
+    """A car's telemetry columns: ``TELEMETRY_COLUMNS``, then its law's own."""
+    return TELEMETRY_COLUMNS + law_columns(cfg)
 
 
 @dataclass(frozen=True, slots=True)
@@ -97,13 +109,14 @@ class TickRecord:
     saturated: bool
 
     def row(self) -> tuple[float, ...]:
-        """The telemetry row in ``TELEMETRY_COLUMNS`` order (a, w are the *commanded* input)."""
+        """The telemetry row in :func:`telemetry_columns` order (a, w are the *commanded*
+        input)."""
         o = self.out
         return (
             self.t_s, *self.state.tolist(), *self.y_meas.tolist(), *o.e_hat.tolist(),
             *o.e2_hat.tolist(), *o.z1.tolist(), *o.u.tolist(), *o.ref_p.tolist(),
             *o.ref_dp.tolist(), o.c, float(o.mode), float(self.stale), float(o.guard_s_min),
-            float(o.guard_reversal), float(self.saturated),
+            float(o.guard_reversal), float(self.saturated), float(o.shifted), *o.extra,
         )
 
 
@@ -124,8 +137,11 @@ class Car:
     plant : Plant
     sensor : PositionSensor
     controller : LeaderController | FollowerController
+        The runtime of the car's role around its law (``controller.law``).
     history : ReferenceHistory or None
         The predecessor's samples (followers only).
+    columns : tuple of str
+        The car's telemetry columns (:func:`telemetry_columns`).
     """
 
     def __init__(
@@ -143,15 +159,20 @@ class Car:
         if self.is_leader:
             if reference is None:
                 raise ValueError(f"Car {cfg.car_id!r}: a leader needs a reference")
-            self.controller = LeaderController(cfg, reference)
+            self.controller = LeaderController(cfg, reference, make_law(cfg))
             self.history = None
         elif cfg.role == "follower":
             if cfg.follows is None:
                 raise ValueError(f"Car {cfg.car_id!r}: a follower needs cfg.follows")
-            self.controller = FollowerController(cfg)
+            self.controller = FollowerController(cfg, make_law(cfg))
             self.history = ReferenceHistory(cfg.reconstruction)
         else:
             raise ValueError(f"Car {cfg.car_id!r}: unknown role {cfg.role!r}")
+        law = self.controller.law
+        self.columns = TELEMETRY_COLUMNS + tuple(law.columns)
+        self._nan_extra = (math.nan,) * len(law.columns)
+        # the follower's fit acceleration, when its law asks for it
+        self._wants_acc = self.history is not None and bool(law.needs_acceleration)
         self._delay = float(cfg.delay_s)
         self._last_record: TickRecord | None = None
         div = cfg.divergence
@@ -164,14 +185,12 @@ class Car:
         self._stop_decel = float(div.stop_decel_mps2)
         self.diverged_at_s: float | None = None
         self.diverged_reason = ""
-        self._ff = cfg.role == "follower" and cfg.follower.feedforward != "none"
         self._t: float | None = None  # time the plant state refers to (after start)
         self._t0: float | None = None
         self._engaged = False
         self._t_meas = math.nan
         self._y_meas = np.zeros(2)
         self._u_held = np.zeros(2)
-        self._rest_heading: float | None = None  # a restarted leader's heading (restart_at)
         self.resyncs = 0  # re-engagements after a frozen computer (_resync)
 
     # ------------------------------------------------------------------------- pre-roll
@@ -209,11 +228,9 @@ class Car:
                            self.cfg.limits)
         self._t0 = self._t = float(t0_s)
         self._t_meas = math.nan
-        if isinstance(self.controller, FollowerController):
-            self.controller.start_at_rest(float(t0_s), float(theta_rad))
-            self._engaged = True
-        else:  # the leader engages at its first tick (_control), on its measurement
-            self._rest_heading = float(theta_rad)
+        self.controller.restart_at(float(t0_s), float(theta_rad),
+                                   np.array((float(x_m), float(y_m))))
+        self._engaged = self.controller.started  # a leader engages at its first tick
 
     @property
     def started(self) -> bool:
@@ -234,9 +251,7 @@ class Car:
     def predecessor_alive(self, alive: bool) -> None:
         """The predecessor's process vanished (False: rest at once, ``agents/follower.py``
         ``predecessor_lost``) or is back (True). Followers only; ignored by a leader."""
-        ctl = self.controller
-        if isinstance(ctl, FollowerController):
-            ctl.predecessor_back() if alive else ctl.predecessor_lost()
+        self.controller.predecessor_alive(alive)
 
     # ----------------------------------------------------------------------------- tick
     def tick(self, t_s: float, dt_s: float, substeps: int = 1) -> TickRecord:
@@ -271,8 +286,8 @@ class Car:
         self._t_meas = float(t_s)
         self._y_meas = y
         stale = False
-        ref_now = None if self.is_leader else cast(ReferenceHistory, self.history).evaluate(
-            t_s - self._delay)
+        hist = self.history
+        ref_now = None if hist is None else hist.evaluate(t_s - self._delay)
         if frozen and self.diverged_at_s is None:
             self._resync(t_s, state, y, ref_now)
         if self.diverged_at_s is None:
@@ -288,9 +303,10 @@ class Car:
             return cast(TickRecord, self._last_record)  # _control set it
         if out.mode == MODE_TRACK:  # the error envelope, on the reference the law tracked
             rx, ry = float(out.ref_p[0]), float(out.ref_p[1])
-            if self.is_leader:  # p* in the telemetry; the law tracks p* + its restart catch-up
-                dx, dy = cast(LeaderController, self.controller).catchup_offset
-                rx, ry = rx + dx, ry + dy
+            # the leader's telemetry has p*; its law tracks p* + its restart catch-up (a
+            # follower's ref_p is the shifted reference: its offset is 0)
+            dx, dy = self.controller.catchup_offset
+            rx, ry = rx + dx, ry + dy
             e = math.hypot(float(y[0]) - rx, float(y[1]) - ry)
             if not (e <= self._max_err):
                 self._declare(t_s, f"tracking error {e:.3g} m > {self._max_err:g} m")
@@ -308,53 +324,36 @@ class Car:
         th, v = float(state[2]), float(state[3])
         vel = np.array((v * math.cos(th), v * math.sin(th)))
         self.resyncs += 1
-        if self.is_leader:
-            cast(LeaderController, self.controller).resync(t_s, y, vel, th)
-        else:
-            assert ref is not None  # a follower always evaluates its reference
-            cast(FollowerController, self.controller).resync(t_s, y, vel, ref)
+        self.controller.resync(t_s, y, vel, th, ref)
 
     def _control(
         self, t_s: float, dt_s: float, substeps: int, y: np.ndarray,
         ref: DelayedReference | None,
     ) -> tuple[ControlOutput | None, bool]:
         """Step 3 of the tick: (the controller's output, stale); (None, True) while coasting."""
-        stale = False
-        if self.is_leader:
-            lead = cast(LeaderController, self.controller)
-            if not self._engaged:
-                if self._rest_heading is None:
-                    lead.start(t_s, y)
-                else:  # restarted: the catch-up from rest onto p*
-                    lead.start_at_rest(t_s, y, self._rest_heading)
-                self._engaged = True
-            out = lead.step(t_s, dt_s, y)
-        else:
-            assert ref is not None  # a follower always evaluates its reference
-            ctl = cast(FollowerController, self.controller)
-            if not self._engaged and not ref.valid:
-                # No sample of the predecessor yet (a link slower than the pre-roll, a late
-                # predecessor): keep driving the pre-roll line, input held at zero, flagged
-                # stale and counted, and engage at the first tick that has a reference.
-                ctl.guards.stale_ticks += 1
-                out = self._coast_output(ref)
-                state = self.plant.state
-                saturated = self.plant.advance(out.u, dt_s, substeps)
-                self._u_held = self.plant.last_applied
-                self._t = float(t_s) + float(dt_s)
-                self._last_record = TickRecord(t_s, state, y, out, self._u_held, True, saturated)
-                return None, True
-            if not self._engaged:
-                ctl.start(t_s, y, ref)
-                self._engaged = True
-            acc = None
-            if self._ff and ref.valid and not ref.stale and ref.extrapolated_s == 0.0:
-                # the held input's mean over [t_k, t_k + dt] is p''(t_k + dt/2 - T) (ZOH-exact)
-                acc = cast(ReferenceHistory, self.history).acceleration_at(
-                    ref.t_query_s + 0.5 * dt_s)
-            out = ctl.step(t_s, dt_s, y, ref, acc)
-            stale = ref.stale
-        return out, stale
+        ctl = self.controller
+        if ref is not None and not self._engaged and not ref.valid:
+            # No sample of the predecessor yet (a link slower than the pre-roll, a late
+            # predecessor): keep driving the pre-roll line, input held at zero, flagged
+            # stale and counted, and engage at the first tick that has a reference.
+            ctl.guards.stale_ticks += 1
+            out = self._coast_output(ref)
+            state = self.plant.state
+            saturated = self.plant.advance(out.u, dt_s, substeps)
+            self._u_held = self.plant.last_applied
+            self._t = float(t_s) + float(dt_s)
+            self._last_record = TickRecord(t_s, state, y, out, self._u_held, True, saturated)
+            return None, True
+        if not self._engaged:  # the first tick (a restarted leader: its catch-up from rest)
+            ctl.engage(t_s, y, ref)
+            self._engaged = True
+        acc = None
+        hist = self.history
+        if self._wants_acc and hist is not None and ref is not None and ref.valid:
+            # the held input's mean over [t_k, t_k + dt] is p''(t_k + dt/2 - T) (ZOH-exact)
+            acc = hist.acceleration_at(ref.t_query_s + 0.5 * dt_s)
+        out = ctl.step(t_s, dt_s, y, ref, acc)
+        return out, ref is not None and ref.stale
 
     @property
     def diverged(self) -> bool:
@@ -398,16 +397,15 @@ class Car:
         rdp = ref.dp if ref is not None else z
         return ControlOutput(
             u=np.array([a, 0.0]), e_hat=z, e2_hat=z, z1=z, ref_p=rp, ref_dp=rdp, c=0.0,
-            mode=MODE_DIVERGED, guard_s_min=False, guard_reversal=False,
+            mode=MODE_DIVERGED, guard_s_min=False, guard_reversal=False, extra=self._nan_extra,
         )
 
-    @staticmethod
-    def _coast_output(ref: DelayedReference) -> ControlOutput:
+    def _coast_output(self, ref: DelayedReference) -> ControlOutput:
         """Zero input while no reference exists (mode stale; estimates and reference zero)."""
         z = np.zeros(2)
         return ControlOutput(
             u=z, e_hat=z, e2_hat=z, z1=z, ref_p=ref.p, ref_dp=ref.dp, c=0.0, mode=MODE_STALE,
-            guard_s_min=False, guard_reversal=False,
+            guard_s_min=False, guard_reversal=False, extra=self._nan_extra,
         )
 
     # ------------------------------------------------------------------------- publishing

@@ -162,14 +162,44 @@ class ObserverDesign:
                                     ge=0, le=10)
 
 
+@dataclass(frozen=True)
+class PluginLaw:
+    """A law outside this package, resolved by the scenario layer
+    (``formation/scenario/laws.py``): its class and its validated options.
+
+    Attributes
+    ----------
+    name : str
+        The ``law`` string it was found by (``package.module:Class`` or an entry point).
+    cls : type
+        Called as ``cls(cfg, options)``; returns an ``agents.controller.Controller``.
+    options : Any
+        The options as the law's own model validated them (None: the law takes none).
+    """
+
+    name: str
+    cls: type
+    options: Any = None
+
+
+#: The built-in laws (``agents/laws/``), by the name ``[cars.controller] law`` takes.
+BUILTIN_LAWS: tuple[str, ...] = ("gpi",)
+
+
 @dataclass(frozen=True, slots=True)
 @_checked
 class ControllerDesign:
-    """Feedback gains from s^2 + 2 zeta_c wn_c s + wn_c^2: k1 = 2 zeta_c wn_c, k0 = wn_c^2."""
+    """The car's control law and its options.
 
+    ``law`` picks the law; the gains are the GPI law's (the paper's, the default):
+    s^2 + 2 zeta_c wn_c s + wn_c^2, k1 = 2 zeta_c wn_c, k0 = wn_c^2.
+    """
+
+    law: str = option("gpi", "the control law (docs/controllers.md)")
     zeta_c: float = option(1.0, "damping of the tracking-error dynamics", gt=0.0)
     wn_c_radps: float = option(2.0, "natural frequency of the tracking-error dynamics",
                                unit="rad/s", gt=0.0)
+    plugin: PluginLaw | None = None
 
 
 @dataclass(frozen=True, slots=True)

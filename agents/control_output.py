@@ -1,8 +1,8 @@
 """What a controller returns each control tick, and the guard counters of a car.
 
-Only this module owns :class:`ControlOutput` and :class:`GuardCounters`; the leader
-(``agents/leader.py``) and the follower (``agents/follower.py``) both return a ``ControlOutput``
-and count their guards in a ``GuardCounters``.
+Only this module owns :class:`ControlOutput` and :class:`GuardCounters`; the leader's and the
+follower's runtime (``agents/leader.py``, ``agents/follower.py``) both return a ``ControlOutput``
+built from their law's output and count the guards it flags in a ``GuardCounters``.
 
 ``mode`` is an ``int`` so it goes straight into the telemetry column ``mode``:
 ``MODE_TRACK`` = 0, ``MODE_STALE`` = 1, ``MODE_REST`` = 2, ``MODE_DIVERGED`` = 3 (the car left
@@ -50,6 +50,10 @@ class ControlOutput:
         The speed used to build M was raised to s_min this tick.
     guard_reversal : bool
         The commanded motion would have reversed the car this tick.
+    shifted : bool
+        The runtime's catch-up shifted the reference the law tracked (``agents/outage.py``).
+    extra : tuple of float
+        The values of the law's own telemetry columns (``agents.controller.Controller.columns``).
 
     Whether a plant limit acted is the plant's to say (`agents.car.TickRecord.saturated`).
     """
@@ -64,6 +68,8 @@ class ControlOutput:
     mode: int = MODE_TRACK
     guard_s_min: bool = False
     guard_reversal: bool = False
+    shifted: bool = False
+    extra: tuple[float, ...] = ()
 
     @property
     def a(self) -> float:

@@ -33,7 +33,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from agents.car import TELEMETRY_COLUMNS, Car
+from agents.car import FLAG_COLUMNS, Car, telemetry_columns
 from agents.computer_faults import ComputerFault, Computers
 from agents.config import CarConfig, InitialState, SimConfig, TimingConfig, preroll_s
 from agents.formation_graph import FormationGraph
@@ -67,7 +67,7 @@ class SimResult:
     config : SimConfig
         The configuration with every car's initial state resolved.
     telemetry : dict[str, dict[str, np.ndarray]]
-        Per car, the telemetry columns (``agents.car.TELEMETRY_COLUMNS``), one row per tick.
+        Per car, its telemetry columns (``agents.car.telemetry_columns``), one row per tick.
     links : dict[tuple[str, str], dict[str, np.ndarray]]
         Per (src, dst), one row per published sample (plus one per duplicate copy).
     guards : dict[str, dict[str, int]]
@@ -186,8 +186,8 @@ def simulate(cfg: SimConfig, links: Mapping[tuple[str, str], Link] | None = None
     for car in cars:
         car.start(0.0)
 
-    ncol = len(TELEMETRY_COLUMNS)
-    rows = {car.car_id: np.empty((sched.n_ticks, ncol)) for car in cars}
+    columns = {c.car_id: telemetry_columns(c) for c in cfg.cars}
+    rows = {car.car_id: np.empty((sched.n_ticks, len(columns[car.car_id]))) for car in cars}
     dt, substeps = sched.dt, int(tm.rk4_substeps)
     kept = {car.car_id: np.ones(sched.n_ticks, dtype=bool) for car in cars}
     for k, t, next_pub in sched.ticks():
@@ -208,11 +208,11 @@ def simulate(cfg: SimConfig, links: Mapping[tuple[str, str], Link] | None = None
                 publish(car, t, rec.y_meas)
 
     telemetry = {
-        cid: {name: arr[kept[cid], i] for i, name in enumerate(TELEMETRY_COLUMNS)}
+        cid: {name: arr[kept[cid], i] for i, name in enumerate(columns[cid])}
         for cid, arr in rows.items()
     }
     for table in telemetry.values():
-        for name in ("mode", "stale", "guard_s_min", "guard_reversal", "guard_saturation"):
+        for name in FLAG_COLUMNS:
             table[name] = table[name].astype(np.int64)
     ordered = {c.car_id: telemetry[c.car_id] for c in cfg.cars}
     return SimResult(

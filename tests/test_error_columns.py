@@ -21,7 +21,8 @@ def chain_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
 def test_error_columns_follow_the_telemetry_columns(chain_run: Path) -> None:
     for car in ("L", "F1", "F2", "F3"):
         table = read_table(chain_run / "cars" / f"{car}.parquet")
-        assert tuple(table) == TELEMETRY_COLUMNS + ERROR_COLUMNS
+        # the runtime's columns, the GPI law's own (its observer input b), then the errors
+        assert tuple(table) == TELEMETRY_COLUMNS + ("bx_mps2", "by_mps2") + ERROR_COLUMNS
 
 
 def test_error_columns_agree_with_metrics_and_with_the_true_paths(chain_run: Path) -> None:

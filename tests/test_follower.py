@@ -47,7 +47,7 @@ def test_law_and_observer_input_are_consistent():
         y = np.array([t + 0.3, -0.2]) + 1e-3 * rng.standard_normal(2)
         out = f.step(t, DT, y, ref(p=(t, 0.0)))
         e = y - np.array([t, 0.0])
-        a_vec = -out.c * out.z1 - f.k1 * out.c * out.e2_hat - f.k0 * e
+        a_vec = -out.c * out.z1 - f.law.k1 * out.c * out.e2_hat - f.law.k0 * e
         v = out.e2_hat + np.array([1.0, 0.0])
         if np.hypot(*v) >= f.cfg.s_min_mps:
             assert np.allclose(M(v) @ out.u, a_vec, rtol=1e-12, atol=1e-12)
@@ -82,29 +82,29 @@ def test_tick_ordering_late_ticks_and_default_v_hat():
         dt = 1e-3 + float(rng.uniform(0.0, 3e-4))  # late ticks: the elapsed time is not DT
         y = plant.position
         r = delayed(t)
-        xi_before = f.observer.xi
+        xi_before = f.law.observer.xi
         out = f.step(t, DT, y, r)
         if prev is None:
-            np.testing.assert_array_equal(f.observer.xi, xi_before)  # nothing to advance yet
+            np.testing.assert_array_equal(f.law.observer.xi, xi_before)  # nothing to advance yet
         else:
             xi_prev, e_prev, b_prev, dt_prev = prev
-            Ad, Bd, Ld = f.observer.discrete_matrices(dt_prev)
+            Ad, Bd, Ld = f.law.observer.discrete_matrices(dt_prev)
             expected = Ad @ xi_prev + np.outer(Bd, b_prev) + np.outer(Ld, e_prev)
-            np.testing.assert_allclose(f.observer.xi, expected, rtol=1e-12, atol=1e-12)
-        np.testing.assert_array_equal(out.e_hat, f.observer.xi[0])  # u_k from xi_k
-        np.testing.assert_array_equal(out.e2_hat, f.observer.xi[1])
-        np.testing.assert_array_equal(out.z1, f.observer.xi[2])
+            np.testing.assert_allclose(f.law.observer.xi, expected, rtol=1e-12, atol=1e-12)
+        np.testing.assert_array_equal(out.e_hat, f.law.observer.xi[0])  # u_k from xi_k
+        np.testing.assert_array_equal(out.e2_hat, f.law.observer.xi[1])
+        np.testing.assert_array_equal(out.z1, f.law.observer.xi[2])
         # Eq. (22) written independently, with the current measurement e_k.
         e = y - r.p
         c = out.c
-        a_vec = -c * out.z1 - f.k1 * c * out.e2_hat - f.k0 * e
+        a_vec = -c * out.z1 - f.law.k1 * c * out.e2_hat - f.law.k0 * e
         v_hat = c * out.e2_hat + r.dp  # eq. (23)
         assert not out.guard_s_min
         np.testing.assert_allclose(M(v_hat) @ out.u, a_vec, rtol=1e-12, atol=1e-12)
         # The unclutched M (e2_hat + r') would be a different law while 0 < c < 1.
         v_alt_gap = max(v_alt_gap, float(np.max(np.abs(M(out.e2_hat + r.dp) @ out.u - a_vec))))
         cs.append(c)
-        prev = (f.observer.xi, e, a_vec, dt)
+        prev = (f.law.observer.xi, e, a_vec, dt)
         plant.advance(out.u, dt)
         t += dt
     cs = np.array(cs)
@@ -124,8 +124,8 @@ def test_clutch_zero_at_start_gives_pure_proportional_law():
 
 def test_use_disturbance_false_means_observer_order_two_and_z_zero():
     f = FollowerController(cfg(follower=FollowerOptions(use_disturbance=False)))
-    assert f.observer.N == 2 and f.observer.p == 0
-    assert np.allclose(f.observer.l, [400.0, 40.0])  # (s + 20)^2
+    assert f.law.observer.N == 2 and f.law.observer.p == 0
+    assert np.allclose(f.law.observer.l, [400.0, 40.0])  # (s + 20)^2
     f.start(0.0, np.array([0.1, 0.0]), ref())
     for k in range(100):
         out = f.step(k * DT, DT, np.array([0.1 + k * DT, 0.0]), ref(p=(k * DT, 0.0)))
@@ -146,7 +146,7 @@ def test_singularity_guard_keeps_last_direction():
 def test_reversal_flag_counts():
     f = FollowerController(cfg(follower=FollowerOptions(m_from="unclutched")))
     f.start(0.0, np.zeros(2), ref())
-    f.observer.reset(np.zeros(2), np.array([-3.0, 0.0]))  # e2_hat + r' = (-2, 0): backwards
+    f.law.observer.reset(np.zeros(2), np.array([-3.0, 0.0]))  # e2_hat + r' = (-2, 0): backwards
     out = f.step(0.0, DT, np.zeros(2), ref())
     assert out.guard_reversal and f.guards.reversal == 1
 
@@ -240,7 +240,8 @@ def test_car_wraps_follower(tmp_path):
     car.start(0.0)
     rec = car.tick(0.0, DT, 1)
     row = rec.row()
-    assert len(row) == len(TELEMETRY_COLUMNS)
+    # the runtime's columns, then the GPI law's (its observer input b)
+    assert car.columns == (*TELEMETRY_COLUMNS, "bx_mps2", "by_mps2") and len(row) == 28
     assert np.allclose(car.measured_position(0.0), rec.y_meas)
     assert car.time_s == pytest.approx(DT)
     assert car.guards()["saturation"] == 0 and car.history_outcomes()["accepted"] == 101

@@ -107,28 +107,28 @@ def test_tick_ordering_and_late_ticks(m_from: str) -> None:
     for _ in range(300):
         dt = 1e-3 + float(rng.uniform(0.0, 3e-4))  # late ticks
         y = plant.position
-        xi_before = ctl.observer.xi
+        xi_before = ctl.law.observer.xi
         out = ctl.step(t, 1e-3, y)
         if prev is not None:
             xi_prev, y_prev, b_prev, dt_prev = prev
-            Ad, Bd, Ld = ctl.observer.discrete_matrices(dt_prev)
+            Ad, Bd, Ld = ctl.law.observer.discrete_matrices(dt_prev)
             expected = Ad @ xi_prev + np.outer(Bd, b_prev) + np.outer(Ld, y_prev)
-            np.testing.assert_allclose(ctl.observer.xi, expected, rtol=1e-12, atol=1e-12)
+            np.testing.assert_allclose(ctl.law.observer.xi, expected, rtol=1e-12, atol=1e-12)
             np.testing.assert_allclose(out.e_hat, expected[0], rtol=1e-12, atol=1e-14)
         else:
-            np.testing.assert_array_equal(ctl.observer.xi, xi_before)
+            np.testing.assert_array_equal(ctl.law.observer.xi, xi_before)
         r = ref.evaluate(t)
         v_sm = out.c * out.e2_hat + r.dp  # velocity_error clutch, tracking-error observer
         v_hat = out.e2_hat + r.dp
         # Eq. (13) written out: a_vec = p*'' - k1 (v_sm - p*') - k0 (y - p*).
-        a_vec = r.ddp - ctl.k1 * (v_sm - r.dp) - ctl.k0 * (y - r.p)
+        a_vec = r.ddp - ctl.law.k1 * (v_sm - r.dp) - ctl.law.k0 * (y - r.p)
         v_m = v_sm if m_from == "v_sm" else v_hat
         np.testing.assert_allclose(M(v_m) @ out.u, a_vec, rtol=1e-12, atol=1e-12)
         if out.c < 0.5 and np.hypot(*out.e2_hat) > 1e-2:  # the other M: a different law
             v_other = v_hat if m_from == "v_sm" else v_sm
             assert np.max(np.abs(M(v_other) @ out.u - a_vec)) > 1e-6
             n_distinct += 1
-        prev = (ctl.observer.xi, y - r.p, a_vec - r.ddp, dt)
+        prev = (ctl.law.observer.xi, y - r.p, a_vec - r.ddp, dt)
         plant.advance(out.u, dt)
         t += dt
     assert n_distinct > 200
@@ -180,7 +180,7 @@ def test_current_measurement_enters_the_law_directly() -> None:
     np.testing.assert_array_equal(oa.e2_hat, ob.e2_hat)  # y_k has not entered the observer
     r = ref.evaluate(1e-3)
     v_sm = oa.c * oa.e2_hat + r.dp
-    np.testing.assert_allclose(M(v_sm) @ (ob.u - oa.u), -a.k0 * delta, atol=1e-12)
+    np.testing.assert_allclose(M(v_sm) @ (ob.u - oa.u), -a.law.k0 * delta, atol=1e-12)
 
 
 def test_invalid_use() -> None:

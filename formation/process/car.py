@@ -51,7 +51,7 @@ from dataclasses import dataclass
 import numpy as np
 import zenoh
 
-from agents.car import TELEMETRY_COLUMNS, Car, TickRecord
+from agents.car import Car, TickRecord
 from agents.delayed_reference import PositionSample
 from agents.plant import sensor_rng
 from agents.references import make_reference
@@ -328,7 +328,7 @@ class CarProcess(RunMember):
 
         Sent after the start message (the recorder is subscribed), as chunk 0 of each table.
         """
-        tables = [("cars", TELEMETRY_COLUMNS), ("timing", TIMING_COLUMNS)]
+        tables = [("cars", self.car.columns), ("timing", TIMING_COLUMNS)]
         if self.pose_sub is not None:
             tables.append(("links", LINK_COLUMNS))
         for table, cols in tables:
@@ -341,7 +341,7 @@ class CarProcess(RunMember):
             return
         self._resend()
         if t.cars:
-            self._put_chunk("cars", TELEMETRY_COLUMNS, t.cars)
+            self._put_chunk("cars", self.car.columns, t.cars)
             t.cars = []
         if t.timing:
             self._put_chunk("timing", TIMING_COLUMNS, t.timing)

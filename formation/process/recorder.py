@@ -28,6 +28,7 @@ from typing import Any
 
 import zenoh
 
+from agents.car import telemetry_columns
 from bus.encodings import CONTROL, RECEIPT, encoding
 from bus.keys import LAUNCHER_ID, RECORDER_ID, RunKeys
 from bus.liveliness import BusLink, LivelinessWatcher, SupervisorWatch, declare_car_token
@@ -106,6 +107,8 @@ class Recorder(RunMember):
         self.alive_timeout_s = alive_timeout_s
         self.keys = RunKeys(run_id)
         self.cars = list(scenario.car_ids)
+        # each car's telemetry columns: the runtime's, then its law's (agents.car)
+        self.car_columns = {c.car_id: telemetry_columns(c) for c in self.sim.cars}
         self.rundir = RunDirectory(out, plain=self.settings.plain_tables)
         self.writers: dict[tuple[str, str], TableWriter] = {}
         self.chunks_seen: dict[tuple[str, str], SeqRanges] = {}
@@ -184,7 +187,8 @@ class Recorder(RunMember):
         w = self.writers.get(key)
         if w is None:
             if chunk.table == "cars":
-                w = self.rundir.car_writer(chunk.car, FLUSH_ROWS, FLUSH_AFTER_S, True)
+                w = self.rundir.car_writer(chunk.car, FLUSH_ROWS, FLUSH_AFTER_S, True,
+                                           self.car_columns[chunk.car])
             elif chunk.table == "timing":
                 w = self.rundir.timing_writer(chunk.car, FLUSH_ROWS, FLUSH_AFTER_S, True)
             else:

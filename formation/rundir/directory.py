@@ -8,7 +8,8 @@ reads through it::
 
     <run>/scenario.toml              the scenario file as given
     <run>/scenario.resolved.json     every field resolved
-    <run>/cars/<car_id>.parquet      telemetry, one row per control tick (TELEMETRY_COLUMNS)
+    <run>/cars/<car_id>.parquet      telemetry, one row per control tick (TELEMETRY_COLUMNS,
+                                     then the car's law's own columns)
     <run>/links/<src>__<dst>.parquet per-link sample log (LINK_COLUMNS)
     <run>/timing/<car_id>.parquet    loop timing, distributed runs only (TIMING_COLUMNS)
     <run>/metrics.json               see formation/analysis/metrics_model.py
@@ -555,10 +556,11 @@ class RunDirectory:
         write_json(self.metrics_path, metrics)
 
     def car_writer(self, car_id: str, flush_every: int = 1000,
-                   flush_after_s: float | None = None, chunk_ordered: bool = False
-                   ) -> TableWriter:
-        """Incremental writer of ``cars/<car_id>.parquet`` (TELEMETRY_COLUMNS)."""
-        return TableWriter(self.car_path(car_id), TELEMETRY_COLUMNS, flush_every, flush_after_s,
+                   flush_after_s: float | None = None, chunk_ordered: bool = False,
+                   columns: Sequence[str] = TELEMETRY_COLUMNS) -> TableWriter:
+        """Incremental writer of ``cars/<car_id>.parquet``: ``columns``, the car's telemetry
+        columns (``agents.car.telemetry_columns``: TELEMETRY_COLUMNS, then its law's)."""
+        return TableWriter(self.car_path(car_id), columns, flush_every, flush_after_s,
                            compact=not self.plain, chunk_ordered=chunk_ordered)
 
     def link_writer(self, src: str, dst: str, flush_every: int = 1000,
@@ -576,9 +578,10 @@ class RunDirectory:
                            compact=not self.plain, chunk_ordered=chunk_ordered)
 
     def write_telemetry(self, car_id: str, table: Mapping[str, np.ndarray]) -> None:
-        """Write a whole telemetry table (TELEMETRY_COLUMNS, then ERROR_COLUMNS if present;
-        other columns ignored). Atomic: a reader sees the old table or the new one."""
-        cols = TELEMETRY_COLUMNS + tuple(c for c in ERROR_COLUMNS if c in table)
+        """Write a whole telemetry table: TELEMETRY_COLUMNS first, then every other column in
+        the table's order (the law's own, then those a finalised run adds: ERROR_COLUMNS and
+        the observer's truth). Atomic: a reader sees the old table or the new one."""
+        cols = TELEMETRY_COLUMNS + tuple(c for c in table if c not in TELEMETRY_COLUMNS)
         write_table(self.car_path(car_id), table, cols, compact=not self.plain)
 
     def write_link(self, src: str, dst: str, table: Mapping[str, np.ndarray]) -> None:

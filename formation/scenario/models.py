@@ -212,7 +212,15 @@ class ObserverSection(section_model(ac.ObserverDesign)):  # type: ignore[misc]
 
 
 class ControllerSection(section_model(ac.ControllerDesign)):  # type: ignore[misc]
-    """Feedback gains from s^2 + 2 zeta_c wn_c s + wn_c^2 (k1 = 2 zeta_c wn_c, k0 = wn_c^2)."""
+    """The car's control law (``law``) and the GPI law's feedback gains from
+    s^2 + 2 zeta_c wn_c s + wn_c^2 (k1 = 2 zeta_c wn_c, k0 = wn_c^2)."""
+
+    @field_validator("law")
+    @classmethod
+    def _check_law(cls, v: str) -> str:
+        if v not in ac.BUILTIN_LAWS:
+            raise ValueError(f"{v!r} is not a law of this version ({', '.join(ac.BUILTIN_LAWS)})")
+        return v
 
 
 class LeaderSection(section_model(ac.LeaderOptions)):  # type: ignore[misc]

@@ -1,0 +1,69 @@
+"""The control laws, by name, and the one function that builds a car's law.
+
+``[cars.controller] law`` (``agents.config.ControllerDesign.law``) names the law:
+
+- ``"gpi"`` (default): the paper's, ``agents/laws/gpi.py`` (leader eq. (13)-(15), follower
+  eq. (22)-(25));
+- anything else is a user law the scenario layer resolved (``formation/scenario/laws.py``:
+  ``"package.module:Class"`` or an entry point of group ``formation.controllers``) into
+  ``ControllerDesign.plugin``, built as ``cls(cfg, options)``.
+
+Every law is an ``agents.controller.Controller``; the runtime around it is the same for all.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+from agents.config import BUILTIN_LAWS, CarConfig
+from agents.controller import Controller
+from agents.laws.gpi import GPIFollowerLaw, GPILeaderLaw
+
+BOTH = ("leader", "follower")
+#: Built-in law name -> (the roles it serves, its class for each role).
+_BUILTIN: dict[str, dict[str, Callable[[CarConfig], Controller]]] = {
+    "gpi": {"leader": GPILeaderLaw, "follower": GPIFollowerLaw},
+}
+if tuple(_BUILTIN) != BUILTIN_LAWS:  # pragma: no cover - a coding error
+    raise RuntimeError("agents.laws must build every agents.config.BUILTIN_LAWS entry")
+
+
+def builtin_roles(name: str) -> tuple[str, ...]:
+    """The roles built-in law ``name`` serves (KeyError for a name that is not built in)."""
+    return tuple(_BUILTIN[name])
+
+
+def law_class(cfg: CarConfig) -> Callable[..., Controller]:
+    """The class :func:`make_law` builds for this car (its ``columns`` without building it)."""
+    spec = cfg.controller
+    if spec.law in _BUILTIN:
+        classes = _BUILTIN[spec.law]
+        if cfg.role not in classes:
+            raise ValueError(f"controller.law: {spec.law!r} is a {' and '.join(classes)} law, "
+                             f"{cfg.car_id!r} is a {cfg.role}")
+        return classes[cfg.role]
+    if spec.plugin is None or spec.plugin.name != spec.law:
+        raise ValueError(
+            f"controller.law: {spec.law!r} is not a built-in law ({', '.join(BUILTIN_LAWS)}); "
+            "a user law is resolved by the scenario layer (formation.scenario.laws)")
+    cls: Callable[..., Controller] = spec.plugin.cls
+    return cls
+
+
+def make_law(cfg: CarConfig) -> Controller:
+    """The control law of car ``cfg`` (``cfg.controller``), ready to :meth:`start`."""
+    cls = law_class(cfg)
+    if cfg.controller.law in _BUILTIN:
+        return cls(cfg)
+    plugin = cfg.controller.plugin
+    assert plugin is not None  # law_class checked it
+    return cls(cfg, plugin.options)
+
+
+def law_columns(cfg: CarConfig) -> tuple[str, ...]:
+    """The law's own telemetry columns for car ``cfg`` (``Controller.columns``)."""
+    cols = getattr(law_class(cfg), "columns", ())
+    return tuple(str(c) for c in cols)
+
+
+__all__ = ["BOTH", "builtin_roles", "law_class", "law_columns", "make_law"]
