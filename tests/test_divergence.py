@@ -107,6 +107,7 @@ def run_paper_chain(n: int, duration_s: float, tmp_path: Path) -> tuple[Metrics,
     return metrics, tel, summary_table(metrics)
 
 
+@pytest.mark.slow
 def test_paper_chain_of_12_diverges_is_flagged_and_reports_no_runaway(tmp_path: Path) -> None:
     """Without detection F10 of this chain leaves the circle at 25 m/s; with it every
     car that leaves the envelope is flagged, braked to rest, and no reported error is a runaway

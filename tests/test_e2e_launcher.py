@@ -238,6 +238,7 @@ def test_paper_scenario_converges_like_the_harness(tmp_path: Path) -> None:
     assert metrics.links["L->F1"].lost == 0  # an ideal link
 
 
+@pytest.mark.slow
 def test_chain3_every_follower_converges(tmp_path: Path) -> None:
     run, metrics, wall = _run_to_end(tmp_path, "chain3")
     print(f"\n[chain3] launcher wall time {wall:.1f} s")

@@ -91,6 +91,7 @@ def check_scaling(m: Metrics, n: int) -> None:
     assert peaks[-1] <= 1.5 * max(peaks[:5])
 
 
+@pytest.mark.slow
 def test_chain_of_6_from_chain20_converges_without_growth(tmp_path: Path) -> None:
     m = chain_from_chain20(6, 17.0, tmp_path)
     check_scaling(m, 6)

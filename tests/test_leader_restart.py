@@ -123,6 +123,7 @@ def test_catchup_from_rest_starts_forward_and_respects_the_bound():
     assert plain.accel(10.0) == (0.0, 0.0)
 
 
+@pytest.mark.slow
 def test_leader_restarted_in_one_process_rejoins(tmp_path):
     text = _scenario_text(40.0)
     out = run_inprocess(parse_scenario(tomllib.loads(text), "r.toml"), tmp_path / "run",
