@@ -118,6 +118,11 @@ class Car:
         p*(t) for a leader (required); ignored (may be None) for a follower.
     rng : np.random.Generator or None
         The sensor's noise source (required when ``cfg.sensor_noise_std_m > 0``).
+    body : Plant or None
+        The body hook: what the car measures and moves. None (the simulated path): its own
+        ``Plant`` at ``cfg.initial``. Another body (a robot's, ``formation/ros2/body.py``) keeps
+        the same interface: ``state`` is what the car measures at the tick, ``advance`` applies
+        the limits and takes the input; the car neither replaces it at a restart nor integrates.
 
     Attributes
     ----------
@@ -129,14 +134,16 @@ class Car:
     """
 
     def __init__(
-        self, cfg: CarConfig, reference: Reference | None, rng: np.random.Generator | None
+        self, cfg: CarConfig, reference: Reference | None, rng: np.random.Generator | None,
+        body: Plant | None = None,
     ) -> None:
         if cfg.initial is None:
             raise ValueError(f"Car {cfg.car_id!r}: cfg.initial must be resolved (offset rule)")
         self.cfg = cfg
         self.car_id = cfg.car_id
         self.is_leader = cfg.role == "leader"
-        self.plant = Plant(cfg.initial, cfg.limits)
+        self._own_plant = body is None
+        self.plant = Plant(cfg.initial, cfg.limits) if body is None else body
         self.sensor = PositionSensor(cfg.sensor_noise_std_m, rng)
         self.history: ReferenceHistory | None
         self.controller: LeaderController | FollowerController
@@ -205,8 +212,9 @@ class Car:
             raise ValueError("Car.restart_at after start")
         if not all(map(math.isfinite, (t0_s, x_m, y_m, theta_rad))):
             raise ValueError("Car.restart_at: t0_s and the pose must be finite")
-        self.plant = Plant(InitialState(float(x_m), float(y_m), float(theta_rad), 0.0),
-                           self.cfg.limits)
+        if self._own_plant:  # another body is where it is
+            self.plant = Plant(InitialState(float(x_m), float(y_m), float(theta_rad), 0.0),
+                               self.cfg.limits)
         self._t0 = self._t = float(t0_s)
         self._t_meas = math.nan
         if isinstance(self.controller, FollowerController):
@@ -360,6 +368,12 @@ class Car:
     def diverged(self) -> bool:
         """True once the car has left its envelope (latched)."""
         return self.diverged_at_s is not None
+
+    def halt(self, t_s: float, why: str) -> None:
+        """Bring the car to rest from outside, as a divergence does (latched, ``why`` in
+        ``diverged_reason``): its body lost what it measures (a stale odometry stream)."""
+        if self.diverged_at_s is None:
+            self._declare(t_s, why)
 
     def _declare(self, t_s: float, why: str) -> None:
         self.diverged_at_s = float(t_s)

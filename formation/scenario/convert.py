@@ -108,6 +108,7 @@ def resolved_dict(scn: Scenario) -> dict[str, Any]:
         "scenario": scn.scenario.model_dump(mode="json"),
         "bus": scn.bus.model_dump(mode="json"),
         "reference": scn.reference.model_dump(mode="json"),
+        "ros2": scn.ros2.model_dump(mode="json"),
         "cars": cars,
         "links": [
             {"from": src, "to": dst, "impairment": _dump(imp), "seed": seeds[(src, dst)]}

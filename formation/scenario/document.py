@@ -42,6 +42,7 @@ from agents import config as ac
 from agents.formation_graph import FormationGraph
 from bus.config import BusSettings
 from bus.impairment import ImpairmentConfig
+from bus.rmw_zenoh import validate_ros_name
 from formation.scenario import convert as _convert
 from formation.scenario.errors import ScenarioError
 from formation.scenario.errors import problems as _problems
@@ -71,6 +72,7 @@ from formation.scenario.models import (
     PaperBlendRef,
     ReconstructionSection,
     ReferenceSection,
+    Ros2Section,
     ScenarioSection,
     _Model,
 )
@@ -131,6 +133,7 @@ class Scenario(_Model):
     cars: list[CarSection] = Field(min_length=1)
     links: list[LinkSection] = Field(default_factory=list)
     faults: list[FaultSection] = Field(default_factory=list)  # formation/scenario/faults.py
+    ros2: Ros2Section = Field(default_factory=Ros2Section)  # docs/ros2.md
 
     _source: Path | None = PrivateAttr(default=None)
 
@@ -153,9 +156,33 @@ class Scenario(_Model):
     def _check_formation(self) -> Scenario:
         problems = list(_formation_problems(self))
         problems += fault_problems(self.faults, self.car_ids)
+        problems += self._ros2_problems()
         if problems:
             raise ValueError("\n".join(problems))
         return self
+
+    def _ros2_problems(self) -> list[str]:
+        """A ROS 2 body is restarted by nobody (the robot lives on), and its car id names ROS 2
+        topics and frames."""
+        out = []
+        for i, c in enumerate(self.cars):
+            if c.body.kind != "ros2":
+                continue
+            if any(f.car == c.id and f.kind == "restart" for f in self.faults):
+                out.append(f"cars[{i}].body: a car with a ROS 2 body cannot be restarted "
+                           f"([[faults]] kind = \"restart\")")
+            out += ros2_name_problems([c.id], f"cars[{i}].id")
+        return out
+
+    def ros2_problems(self) -> list[str]:
+        """Why this scenario cannot publish the ROS 2 view (its car ids are not ROS 2 names)."""
+        return [p for i, c in enumerate(self.cars)
+                for p in ros2_name_problems([c.id], f"cars[{i}].id")]
+
+    @property
+    def ros2_bodies(self) -> tuple[str, ...]:
+        """The ids of the cars whose body is a ROS 2 robot."""
+        return tuple(c.id for c in self.cars if c.body.kind == "ros2")
 
     # ---- queries
     @property
@@ -269,6 +296,18 @@ class Scenario(_Model):
             f"reference, {s.duration_s:g} s at {s.control_rate_hz:g} Hz control / "
             f"{s.publish_rate_hz:g} Hz publish, {impaired} impaired link(s)"
         )
+
+
+def ros2_name_problems(ids: list[str], where: str) -> list[str]:
+    """``where: ...`` for each id that is not one ROS 2 name token (a letter, then letters,
+    digits and ``_``): it names the car's topics and its ``<car>/base_link`` frame."""
+    out = []
+    for cid in ids:
+        try:
+            validate_ros_name(cid, "car id")
+        except ValueError as exc:
+            out.append(f"{where}: {exc} (the ROS 2 view and bodies name topics after cars)")
+    return out
 
 
 def parse_scenario(data: Mapping[str, Any], source: str | Path = "<scenario>") -> Scenario:

@@ -24,6 +24,7 @@ from agents.references import (
     reference_parameters,
 )
 from bus.impairment import ImpairmentConfig
+from bus.rmw_zenoh import fully_qualified, validate_ros_name
 
 _ID_RE = re.compile(r"^[A-Za-z0-9_-]+$")
 _NAME_RE = re.compile(r"^[A-Za-z0-9_.-]+$")
@@ -259,6 +260,27 @@ class ClockSection(_Model):
     drift_ppm: Annotated[float, Field(ge=-1e4, le=1e4)] = 0.0
 
 
+class BodySection(_Model):
+    """What moves the car: its own simulated plant (``kind = "sim"``, the default), or a ROS 2
+    robot (``kind = "ros2"``) driven through rmw_zenoh (docs/ros2.md). A ROS 2 body runs no
+    integrator: each tick the car sends ``cmd_vel`` (``geometry_msgs/msg/Twist``: v from the
+    commanded acceleration, w) and takes the robot's ``odom`` (``nav_msgs/msg/Odometry``, stamped
+    on arrival) as its measured position. It needs ``[cars.limits] v_max_mps``."""
+
+    kind: Literal["sim", "ros2"] = Field(default="sim", description="the car's body")
+    namespace: str = Field(default="", description="the robot's ROS 2 namespace (\"\": none)")
+    cmd_vel: str = Field(default="cmd_vel", description="the robot's Twist topic (relative to "
+                         "the namespace unless it starts with /)")
+    odom: str = Field(default="odom", description="the robot's Odometry topic (relative to the "
+                      "namespace unless it starts with /)")
+
+    @model_validator(mode="after")
+    def _check_names(self) -> BodySection:
+        fully_qualified(self.namespace, self.cmd_vel)
+        fully_qualified(self.namespace, self.odom)
+        return self
+
+
 #: The model of each car sub-table, by CarConfig field (plus the scenario-only [cars.clock]).
 CAR_SECTIONS: dict[str, type[_Model]] = {
     "observer": ObserverSection,
@@ -269,12 +291,13 @@ CAR_SECTIONS: dict[str, type[_Model]] = {
     "limits": LimitsSection,
     "divergence": DivergenceSection,
     "clock": ClockSection,
+    "body": BodySection,
 }
-if set(CAR_SECTIONS) - {"clock"} != set(ac.CAR_TABLES):  # pragma: no cover - a coding error
+if set(CAR_SECTIONS) - {"clock", "body"} != set(ac.CAR_TABLES):  # pragma: no cover - a coding error
     raise RuntimeError("CAR_SECTIONS must name every agents.config.CAR_TABLES entry")
 
 #: CarSection fields that [defaults.car] cannot set (they identify one car).
-CAR_FIELDS_NOT_IN_DEFAULTS = frozenset({"id", "role", "follows", "initial", "seed"})
+CAR_FIELDS_NOT_IN_DEFAULTS = frozenset({"id", "role", "follows", "initial", "seed", "body"})
 
 
 def _shared_car_fields(optional: bool) -> dict[str, tuple[Any, Any]]:
@@ -304,6 +327,7 @@ class CarSection(create_model(  # type: ignore[misc]
         default=None, description="absent for a follower: the design notes' offset rule")),
     seed=(Annotated[int, Field(ge=0)] | None, Field(
         default=None, description="noise seed (default: the car's index in [[cars]])")),
+    body=(BodySection, Field(default_factory=BodySection)),
 )):
     """One [[cars]] entry (after [defaults.car] has been merged in)."""
 
@@ -321,6 +345,9 @@ class CarSection(create_model(  # type: ignore[misc]
         elif self.follows is None:
             raise ValueError("follows: a follower needs the id of the car it follows")
         ac.check_role_options(self.role, self.observer.to_config(), self.follower.to_config())
+        if self.body.kind == "ros2" and self.limits.v_max_mps is None:
+            raise ValueError("limits: a ROS 2 body needs [cars.limits] v_max_mps (the speed "
+                             "command never exceeds it)")
         if self.initial is not None:
 
             try:
@@ -343,6 +370,25 @@ class DefaultsSection(_Model):
     """[defaults]: only ``car`` for now."""
 
     car: CarDefaults = Field(default_factory=CarDefaults)
+
+
+# --------------------------------------------------------------------------- [ros2]
+class Ros2Section(_Model):
+    """The ROS 2 view of a run (docs/ros2.md): while it lasts, every car publishes its pose
+    (``geometry_msgs/msg/PoseStamped``), odometry (``nav_msgs/msg/Odometry``) and transform
+    (``/tf``), the leader its planned path (``nav_msgs/msg/Path``), through rmw_zenoh's format.
+    ``domain_id`` is also the domain of every ROS 2 body. ``formation run --ros2`` turns it on."""
+
+    enabled: bool = Field(default=False, description="publish the ROS 2 view")
+    domain_id: Annotated[int, Field(ge=0, le=232)] = Field(
+        default=0, description="ROS_DOMAIN_ID of the view and of every ROS 2 body")
+    namespace: str = Field(default="formation", description="namespace of the cars' topics "
+                           "(/<namespace>/<car>/pose ...; \"\": none)")
+
+    @field_validator("namespace")
+    @classmethod
+    def _check_namespace(cls, v: str) -> str:
+        return validate_ros_name(v, "namespace") if v.strip("/") else ""
 
 
 # --------------------------------------------------------------------------- [[links]]
