@@ -46,7 +46,9 @@ from __future__ import annotations
 import logging
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import zenoh
@@ -97,10 +99,14 @@ from formation.process.virtual_clock import (
     VirtualPublisher,
     run_virtual,
 )
-from formation.rundir.directory import TIMING_COLUMNS
+from formation.rundir.directory import BODY_COLUMNS, TIMING_COLUMNS
 from formation.scenario.document import Scenario
+from formation.scenario.models import Ros2Section
 from formation.settings import Settings
 from linklog import LINK_COLUMNS
+
+if TYPE_CHECKING:
+    from formation.ros2.body import RobotPlant
 
 log = logging.getLogger("formation.car")
 
@@ -155,6 +161,7 @@ class CarProcess(RunMember):
         restart: RestartArgs | None = None,
         lease_s: float = 1.0,
         settings: Settings | None = None,
+        ros2: Ros2Section | None = None,
     ) -> None:
         super().__init__(scenario, run_id, session, stop, supervised, duration_s, clock_mode,
                          lease_s, settings)
@@ -162,12 +169,33 @@ class CarProcess(RunMember):
         self.epoch_wait_s = float(epoch_wait_s)
         self.cfg = next(c for c in self.sim.cars if c.car_id == car_id)
         reference = make_reference(self.sim.reference) if self.cfg.role == "leader" else None
-        self.car = Car(self.cfg, reference, sensor_rng(self.sim, car_id))  # as the harness does
+        self.ros2 = scenario.ros2 if ros2 is None else ros2  # the view's settings (docs/ros2.md)
+        self.body_cfg = scenario.car(car_id).body
+        if self.body_cfg.kind == "ros2" or self.ros2.enabled:
+            if clock_mode != "real":
+                raise ValueError(f"car {car_id}: ROS 2 (a view or a body) needs the real-time "
+                                 f"clock, not {clock_mode!r}")
+        self.robot_plant: RobotPlant | None = None
+        if self.body_cfg.kind == "ros2":
+            # lazy: rosbags (formation/ros2/) only for a car that speaks ROS 2
+            from formation.ros2.body import RobotPlant
+
+            self.robot_plant = RobotPlant(self.cfg.limits, self.cfg.initial)  # type: ignore
+        self.car = Car(self.cfg, reference, sensor_rng(self.sim, car_id),  # as the harness does
+                       body=self.robot_plant)
+        self.body: Any = None  # formation.ros2.body.Ros2Body of a ROS 2 body (_declare)
+        self.ros_view: Any = None  # formation.ros2.view.Ros2View with the view on (_declare)
+        self.ros_node: Any = None
+        self.actuate: Callable[[float, TickRecord], None] | None = None  # rt_loop's hooks
+        self.view: Callable[[float, TickRecord], None] | None = None
+        self._reference = reference
         clock_cfg = scenario.car(car_id).clock
         self.clock_offset_s = float(clock_cfg.offset_s)
         self.clock_drift_ppm = float(clock_cfg.drift_ppm)
         self.keys = RunKeys(run_id)
         self.tables = _Tables(cars=[], timing=[], seq={"cars": 0, "links": 0, "timing": 0})
+        if self.body_cfg.kind == "ros2":
+            self.tables.seq["body"] = 0
         self.state = "waiting"
         self.stale_ticks = 0
         self._latencies: list[float] = []
@@ -228,6 +256,7 @@ class CarProcess(RunMember):
         if self.clock_mode == "virtual":
             self._declare_virtual()
             return
+        self._declare_ros2()
         self.pose_pub = PosePublisher(s, k.pose(self.car_id))
         if self.cfg.role == "follower":
             pred = str(self.cfg.follows)
@@ -241,6 +270,69 @@ class CarProcess(RunMember):
                 s, k.pose(pred), pred, impairment=impairment,
                 fifo_capacity=fifo_capacity_for(self.sim.timing.publish_rate_hz, 2.0),
             )
+
+    def _declare_ros2(self) -> None:
+        """The car's ROS 2 node: its view (``ros2.enabled``) and its robot body, if any."""
+        if not (self.ros2.enabled or self.body is not None or self.body_cfg.kind == "ros2"):
+            return
+        # lazy: rosbags (formation/ros2/) only for a car that speaks ROS 2
+        from formation.ros2.body import Ros2Body
+        from formation.ros2.node import RosNode
+        from formation.ros2.view import Ros2View
+
+        self.ros_node = RosNode(self.session, self.ros2.domain_id, self.ros2.namespace,
+                                self.car_id)
+        if self.ros2.enabled:
+            self.ros_view = Ros2View(self.session, self.car_id, self.ros2.domain_id,
+                                     self.ros2.namespace, self._reference,
+                                     self.sim.timing.duration_s if self.duration_s is None
+                                     else self.duration_s, node=self.ros_node)
+            self.view = self._view_tick
+        if self.body_cfg.kind == "ros2":
+            b = self.body_cfg
+            assert self.robot_plant is not None  # built with the car (__init__)
+            self.body = Ros2Body(self.ros_node, b.namespace, b.cmd_vel, b.odom, self.robot_plant,
+                                 self.cfg.reconstruction.stale_timeout_s, self._true_time)
+            self.actuate = self._actuate
+
+    def _true_time(self, t_car_s: float) -> float:
+        """Run-clock seconds of the car's own clock's ``t_car_s`` (``[cars.clock]``)."""
+        return (t_car_s - self.clock_offset_s) / (1.0 + self.clock_drift_ppm * 1e-6)
+
+    def _view_tick(self, t_k: float, rec: TickRecord) -> None:
+        """rt_loop's view hook: the tick's state on the ROS 2 view (formation/ros2/view.py)."""
+        self.ros_view.publish(self._true_time(t_k), rec.state, float(rec.u_applied[1]))
+
+    def _actuate(self, t_k: float, rec: TickRecord) -> None:
+        """rt_loop's actuation hook: the tick's command to the robot (formation/ros2/body.py)."""
+        self.body.command(t_k, halted=self.car.diverged)
+
+    def preroll_position(self, t_s: float) -> np.ndarray | None:
+        """What the car publishes at pre-roll time ``t_s``: its straight pre-roll (a simulated
+        body), or where its robot is (a ROS 2 body; None without fresh odometry)."""
+        if self.body is None:
+            return self.car.measured_position(t_s)
+        pose = self.body.pose_at(t_s)
+        return None if pose is None else np.array(pose[:2])
+
+    def _engage_body(self) -> None:
+        """t = 0 with a ROS 2 body: the car starts at rest where its robot is (the catch-up of
+        `agents.car.Car.restart_at`), or, without fresh odometry, halts at its first tick."""
+        pose = self.body.pose_at(0.0)
+        if pose is None:
+            self.car.start(0.0)
+            return
+        self.robot_plant.set_pose(*pose)  # type: ignore[union-attr]  # a ROS 2 body has one
+        self.car.restart_at(0.0, *pose)
+        log.info("car %s: engaging its robot at rest at (%.3f, %.3f, %.3f)", self.car_id, *pose)
+
+    def _stop_body(self) -> None:
+        """Zero Twists to the robot (every way out of the process); never raises."""
+        if self.body is not None:
+            try:
+                self.body.stop(self.t_last)
+            except Exception:  # noqa: BLE001 - on the way out
+                log.exception("car %s: the zero Twist failed", self.car_id)
 
     def _declare_virtual(self) -> None:
         s, k = self.session, self.keys
@@ -268,8 +360,8 @@ class CarProcess(RunMember):
         """Undeclare whatever `_declare` got to (it may have failed half way)."""
         if getattr(self, "sender", None) is not None:
             self.sender.close()
-        for name in ("pose_sub", "inbox", "vpub", "control", "watcher", "pose_pub",
-                     "state_file", "bus_link"):
+        for name in ("ros_view", "ros_node", "pose_sub", "inbox", "vpub", "control", "watcher",
+                     "pose_pub", "state_file", "bus_link"):
             obj = getattr(self, name, None)
             if obj is not None:
                 obj.close()
@@ -320,6 +412,11 @@ class CarProcess(RunMember):
         ledger = getattr(self, "ledger", None)
         if ledger is not None:
             d.update(ledger.counters())
+        for part in (self.body, self.ros_view):
+            if part is not None:
+                d.update(part.counters())
+        if self.car.diverged_reason:
+            d["halted"] = self.car.diverged_reason
         return d
 
     def warm_up_telemetry(self) -> None:
@@ -331,6 +428,8 @@ class CarProcess(RunMember):
         tables = [("cars", TELEMETRY_COLUMNS), ("timing", TIMING_COLUMNS)]
         if self.pose_sub is not None:
             tables.append(("links", LINK_COLUMNS))
+        if self.body is not None:
+            tables.append(("body", BODY_COLUMNS))
         for table, cols in tables:
             self._put_chunk(table, cols, np.zeros((0, len(cols))))
         self.sender.drain(WARM_UP_WAIT_S)
@@ -346,6 +445,8 @@ class CarProcess(RunMember):
         if t.timing:
             self._put_chunk("timing", TIMING_COLUMNS, t.timing)
             t.timing = []
+        if self.body is not None and self.body.rows:
+            self._put_chunk("body", BODY_COLUMNS, self.body.take_rows())
         for source in (self.pose_sub, self.inbox):  # real time / virtual clock
             link = source.take_log(final=final) if source is not None else None
             if link is not None and len(link["seq"]):
@@ -449,8 +550,11 @@ class CarProcess(RunMember):
             if now >= deadline:
                 raise TimeoutError(
                     f"car {self.car_id}: no start message within {self.epoch_wait_s:g} s"
-                )
-            if now >= next_report:
+                    + ("" if self.body is None or self.body.newest is not None else
+                       f" (no odometry from its robot on {self.body.odom_sub.topic})"))
+            if self.body is not None:  # ready once the robot's odometry flows
+                self.body.take(-math.inf, record=False)
+            if now >= next_report and (self.body is None or self.body.newest is not None):
                 self._report("waiting")
                 next_report = now + WAITING_REPORT_S
             self._check_supervisor()
@@ -475,7 +579,16 @@ class CarProcess(RunMember):
                 self.stop.set()
 
     def receive(self, t_tick_s: float, t_arrival_s: float) -> None:
-        """Take the bus's samples (stamped t_arrival_s); insert the copies due at t_tick_s."""
+        """Take the bus's samples (stamped t_arrival_s); insert the copies due at t_tick_s. A
+        ROS 2 body: its odometry too, and the tick's measured pose (or the car halts)."""
+        body = self.body
+        if body is not None:
+            body.take(t_arrival_s)
+            if self.car.started:
+                why = body.measure(t_tick_s)
+                if why is not None and not self.car.diverged:
+                    log.error("car %s: halted at t = %.3f s: %s", self.car_id, t_tick_s, why)
+                    self.car.halt(t_tick_s, why)
         sub = self.pose_sub
         if sub is None:
             self._write_state(t_tick_s)
@@ -511,6 +624,7 @@ class CarProcess(RunMember):
         self._pose_seq += 1
 
     def _finish(self) -> int:
+        self._stop_body()  # the robot rests before anything else (its rows are flushed below)
         self.bus_link.wait_settled()  # not into a lost link (bus/liveliness.py)
         self._flush(final=True)
         self.sender.drain(FINAL_CONFIRM_S)  # every chunk put before the final report
@@ -542,6 +656,9 @@ class CarProcess(RunMember):
             clock = self._wait_for_start()
             if clock is not None:
                 self.epoch_unix_s = clock.epoch_unix_s
+                for part in (self.body, self.ros_view):
+                    if part is not None:
+                        part.start(clock.epoch_unix_s)
             if clock is None:
                 self._report("stopped", final=True, message="stopped before start")
                 return ExitCode.OK
@@ -561,10 +678,13 @@ class CarProcess(RunMember):
                 self.warm_up_telemetry()
                 apply_car_scheduling(self)
                 if preroll_realtime(self, clock) and not self.stop.is_set():
+                    if self.body is not None:
+                        self._engage_body()
                     run_realtime(self, clock)
             return self._finish()
         except Exception as exc:
             log.exception("car %s failed", self.car_id)
+            self._stop_body()
             try:
                 self._flush(final=True)
                 self._report("failed", final=True, message=f"{type(exc).__name__}: {exc}")
@@ -572,6 +692,7 @@ class CarProcess(RunMember):
                 pass
             raise
         finally:
+            self._stop_body()  # again: a stop on every way out (idempotent for the robot)
             self._undeclare()
 
 

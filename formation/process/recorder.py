@@ -8,8 +8,8 @@ the ``recorder`` service of a compose file):
    ``epoch = now + START_LEAD_S + preroll_s`` (UNIX s), repeated every 0.2 s until every car has
    left ``waiting`` (a sample published before a subscription has propagated is lost);
 3. writes every telemetry chunk (`formation.process.telemetry.TableChunk`) to the run directory
-   as it arrives (``cars/``, ``links/``, ``timing/``: complete Parquet part files at least every
-   ``FLUSH_AFTER_S``, merged into one table per car and kind at the end,
+   as it arrives (``cars/``, ``links/``, ``timing/``, ``body/``: complete Parquet part files at
+   least every ``FLUSH_AFTER_S``, merged into one table per car and kind at the end,
    ``formation/rundir/directory.py``);
 4. ends when every car has sent its final report and every chunk it announced has arrived
    (or a grace period after a car's liveliness token disappears: a crashed car), or on
@@ -187,6 +187,8 @@ class Recorder(RunMember):
                 w = self.rundir.car_writer(chunk.car, FLUSH_ROWS, FLUSH_AFTER_S, True)
             elif chunk.table == "timing":
                 w = self.rundir.timing_writer(chunk.car, FLUSH_ROWS, FLUSH_AFTER_S, True)
+            elif chunk.table == "body":
+                w = self.rundir.body_writer(chunk.car, FLUSH_ROWS, FLUSH_AFTER_S, True)
             else:
                 pred = self.scenario.car(chunk.car).follows
                 if pred is None:
@@ -425,7 +427,7 @@ class Recorder(RunMember):
     def _chunk_gaps(self, car: str) -> dict[str, int]:
         gaps: dict[str, int] = {}
         report = self.final.get(car)
-        for table in ("cars", "timing", "links"):
+        for table in ("cars", "timing", "links", "body"):
             seen = self.chunks_seen.get((car, table), set())
             n = chunk_gaps(seen, report.chunks.get(table, 0) if report else None)
             if n > 0:

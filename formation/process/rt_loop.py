@@ -60,6 +60,7 @@ import math
 import os
 import threading
 import time
+from collections.abc import Callable
 from typing import Any, Protocol
 
 import numpy as np
@@ -127,6 +128,14 @@ class RealtimeCarProcess(CarLoopHost, Protocol):
 
     def publish_pose(self, t_s: float, y: np.ndarray) -> None:
         """Publish a measured position with source time t_s."""
+
+    def preroll_position(self, t_s: float) -> np.ndarray | None:
+        """The measured position to publish at pre-roll time t_s (None: nothing to publish)."""
+
+    # Hooks of a car that speaks ROS 2 (formation/ros2/), None otherwise: ``actuate(t_k, rec)``
+    # after every tick (a robot body's command), ``view(t_k, rec)`` at the publish instants.
+    actuate: Callable[[float, TickRecord], None] | None
+    view: Callable[[float, TickRecord], None] | None
 
 
 def auto_fifo(n_cars: int, rate_hz: float, cpus: int | None = None) -> tuple[bool, str]:
@@ -405,7 +414,9 @@ def preroll_realtime(proc: RealtimeCarProcess, clock: RunClock) -> bool:
             break
         proc.receive(t_k, arrival_stamp(t_now, t_k, tol))
         if next_pub / f_pub <= t_k + PUB_TOL_S:
-            proc.publish_pose(t_k, proc.car.measured_position(t_k))
+            y = proc.preroll_position(t_k)
+            if y is not None:
+                proc.publish_pose(t_k, y)
             next_pub = next_publish_index(t_k, f_pub)
         proc.t_last = t_k
         if t_k >= next_report:
@@ -464,6 +475,7 @@ def _ticks(
     report_off = tick_offset(proc.flush_phase, ticks_per_report, pub_ticks)
     perf, now, stop = time.perf_counter, clock.now, proc.stop
     receive, publish, stamp = proc.receive, proc.publish_pose, arrival_stamp
+    actuate, view = proc.actuate, proc.view
     wake = wake_offsets(proc.settings.rt_wake_rotate, len(proc.sim.cars), proc.car_index)
     n_wake = len(wake)
     k = first_tick - 1
@@ -487,9 +499,13 @@ def _ticks(
         c0 = perf()
         receive(t_k, stamp(t_now, t_k, tol))
         rec = car.tick(t_k, dt, substeps)
+        if actuate is not None:
+            actuate(t_k, rec)
         t_applied = now()
         if next_pub / f_pub <= t_k + pub_tol:
             publish(t_k, rec.y_meas)
+            if view is not None:
+                view(t_k, rec)
             next_pub = next_publish_index(t_k, f_pub)
         compute = perf() - c0
         proc.stale_ticks += rec.stale

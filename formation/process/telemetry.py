@@ -8,7 +8,7 @@ another container or on another machine is recorded exactly like a local one.
 
 Wire format (msgpack map, short keys, schema version 1)::
 
-    TableChunk  {"v": 1, "car": str, "table": "cars" | "links" | "timing", "seq": int,
+    TableChunk  {"v": 1, "car": str, "table": "cars" | "links" | "timing" | "body", "seq": int,
                  "cols": [str, ...], "n": int, "data": bytes}   # float64, row-major, n x len(cols)
     CarReport   {"v": 1, "car": str, "state": str, "t_s": float, ...}   # see the model
     Receipt     {"v": 1, "car": str, "tables": {table: [[a, b], ...]}, "final": bool}
@@ -31,7 +31,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 
 from bus.messages import SCHEMA_VERSION  # one schema version for everything on the bus
 
-TableName = Literal["cars", "links", "timing"]
+TableName = Literal["cars", "links", "timing", "body"]
 MAX_CHUNK_BYTES = 8 * 1024 * 1024
 
 

@@ -11,6 +11,7 @@ reads through it::
     <run>/cars/<car_id>.parquet      telemetry, one row per control tick (TELEMETRY_COLUMNS)
     <run>/links/<src>__<dst>.parquet per-link sample log (LINK_COLUMNS)
     <run>/timing/<car_id>.parquet    loop timing, distributed runs only (TIMING_COLUMNS)
+    <run>/body/<car_id>.parquet      a ROS 2 body's commands and odometry (BODY_COLUMNS)
     <run>/metrics.json               see formation/analysis/metrics_model.py
     <run>/recording.mcap             see formation/rundir/recording.py
     <run>/figures/                   see formation/analysis/plots.py
@@ -71,6 +72,14 @@ leader: |p_L - p*| and NaN; follower: local |p_k(t) - p_{k-1}(t - T)| and global
 TIMING_COLUMNS: tuple[str, ...] = (
     "tick", "t_s", "lateness_s", "compute_s", "sample_to_actuation_s", "skipped",
 )  # fmt: skip
+
+BODY_COLUMNS: tuple[str, ...] = (
+    "t_s", "event", "v_mps", "w_radps", "x_m", "y_m", "yaw_rad", "stamp_s",
+)  # fmt: skip
+"""A ROS 2 body's table (``formation/ros2/body.py``), one row per command sent (``event`` 0: the
+Twist's v m/s and w rad/s, at the tick's run-clock time ``t_s``) and per odometry accepted
+(``event`` 1: at its arrival, its twist, pose ``x_m, y_m, yaw_rad`` and header stamp ``stamp_s``,
+both on the run clock, s)."""
 
 SCENARIO_FILE = "scenario.toml"
 RESOLVED_FILE = "scenario.resolved.json"
@@ -528,10 +537,14 @@ class RunDirectory:
     def timing_path(self, car_id: str) -> Path:
         return self.path / "timing" / f"{validate_id(car_id)}{TABLE_SUFFIX}"
 
+    def body_path(self, car_id: str) -> Path:
+        return self.path / "body" / f"{validate_id(car_id)}{TABLE_SUFFIX}"
+
     def table_paths(self) -> list[Path]:
         """Every table of the run (merged or still in parts), as ``<name>.parquet`` paths."""
         return [self.path / sub / f"{name}{TABLE_SUFFIX}"
-                for sub in ("cars", "links", "timing") for name in _table_names(self.path / sub)]
+                for sub in ("cars", "links", "timing", "body")
+                for name in _table_names(self.path / sub)]
 
     # -- writing -------------------------------------------------------------------------
     def write_scenario(self, source: str | Path | None = None, text: str | None = None) -> None:
@@ -575,6 +588,14 @@ class RunDirectory:
         return TableWriter(self.timing_path(car_id), TIMING_COLUMNS, flush_every, flush_after_s,
                            compact=not self.plain, chunk_ordered=chunk_ordered)
 
+    def body_writer(self, car_id: str, flush_every: int = 1000,
+                    flush_after_s: float | None = None, chunk_ordered: bool = False
+                    ) -> TableWriter:
+        """Incremental writer of ``body/<car_id>.parquet`` (BODY_COLUMNS); creates ``body/``."""
+        self.body_path(car_id).parent.mkdir(exist_ok=True)
+        return TableWriter(self.body_path(car_id), BODY_COLUMNS, flush_every, flush_after_s,
+                           compact=not self.plain, chunk_ordered=chunk_ordered)
+
     def write_telemetry(self, car_id: str, table: Mapping[str, np.ndarray]) -> None:
         """Write a whole telemetry table (TELEMETRY_COLUMNS, then ERROR_COLUMNS if present;
         other columns ignored). Atomic: a reader sees the old table or the new one."""
@@ -610,6 +631,10 @@ class RunDirectory:
     def read_timing(self) -> dict[str, Table]:
         """Every ``timing/<id>.parquet``, keyed by car id (empty for a one-process run)."""
         return {c: read_table(self.timing_path(c)) for c in _table_names(self.path / "timing")}
+
+    def read_body(self) -> dict[str, Table]:
+        """Every ``body/<id>.parquet`` (cars with a ROS 2 body), keyed by car id."""
+        return {c: read_table(self.body_path(c)) for c in _table_names(self.path / "body")}
 
     def read_resolved(self) -> dict[str, Any] | None:
         """``scenario.resolved.json``, or None if absent."""
