@@ -18,6 +18,7 @@ from collections.abc import Callable, Sequence
 from typing import Any
 
 from formation.cli.echo import add_parser as add_echo_parser
+from formation.cli.ros2 import add_parser as add_robot_parser
 from formation.cli.sweep import add_parser as add_sweep_parser
 from formation.exit_codes import ExitCode
 from formation.exit_codes import describe as describe_exit_codes
@@ -40,6 +41,7 @@ DISPATCH: dict[str, str] = {
     "scenario resolve": "formation.cli.scenario", "scenario chain": "formation.cli.scenario",
     "metrics schema": "formation.cli.metrics", "metrics check": "formation.cli.metrics",
     "sweep": "formation.cli.sweep", "settings": "formation.cli.settings",
+    "robot": "formation.cli.ros2",
 }
 
 
@@ -113,6 +115,18 @@ def _run_process_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--supervised", action="store_true",
                    help="stop when the launcher's liveliness token disappears")
     _clock_arg(p)
+
+
+def _ros2_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--ros2", action="store_true",
+                   help="publish the ROS 2 view: each car's pose, odometry and /tf, the "
+                        "leader's path, through rmw_zenoh (also [ros2] enabled; docs/ros2.md)")
+    p.add_argument("--ros-domain", metavar="N", type=int, default=None,
+                   help="ROS_DOMAIN_ID of the view and the ROS 2 bodies (default [ros2] "
+                        "domain_id, 0)")
+    p.add_argument("--ros-namespace", metavar="NS", default=None,
+                   help="namespace of the view's topics (default [ros2] namespace, "
+                        "'formation'; '' for none)")
 
 
 def _live_arg(p: argparse.ArgumentParser, help_: str, const: int | None) -> None:
@@ -191,6 +205,7 @@ def build_parser() -> argparse.ArgumentParser:
     _clock_arg(p)
     p.add_argument("--strict-realtime", action="store_true",
                    help="exit with 3 when a car did not hold real time (metrics.json: realtime)")
+    _ros2_args(p)
     p.set_defaults(handler=_dispatch("run"))
 
     p = _process_parser(sub, common, "car", "Run one car of a scenario as its own process.",
@@ -204,6 +219,7 @@ def build_parser() -> argparse.ArgumentParser:
                    "(formation/process/restart.py)")
     p.add_argument("--epoch", metavar="UNIX_S", type=float, default=None,
                    help="the run's epoch, for a restart (no start message is waited for)")
+    _ros2_args(p)
     p = _process_parser(sub, common, "record", "Record every car's telemetry of a run into a "
                         "run directory.", ("--out", "DIR", "run directory to write"),
                         run_id_required=True,
@@ -231,6 +247,8 @@ def build_parser() -> argparse.ArgumentParser:
     add_echo_parser(sub, common, _dispatch("echo"))
 
     add_sweep_parser(sub, common, _dispatch("sweep"))
+
+    add_robot_parser(sub, common, _dispatch("robot"))
 
     p = sub.add_parser("compose", parents=[common], help="docker-compose file for a scenario",
                        description="Write a docker-compose file that runs a scenario's cars "

@@ -12,6 +12,7 @@ from pathlib import Path
 from bus.config import BusSettings
 from bus.keys import RunKeys
 from bus.session import StopFlag, install_signal_handlers, open_session
+from formation.cli.ros2 import ros2_options, ros2_problems
 from formation.cli.settings import with_settings
 from formation.exit_codes import ExitCode
 from formation.process.car import EPOCH_WAIT_S, CarProcess
@@ -50,6 +51,11 @@ def cli_car(args: argparse.Namespace, settings: Settings) -> int:
         duration = duration_override(getattr(args, "duration", None), settings)
         restart = RestartArgs.of(args)
         RunKeys(run_id)
+        ros2 = ros2_options(scenario, args)
+        clock_mode = getattr(args, "clock", None) or scenario.scenario.clock
+        problems = ros2_problems(scenario, ros2, clock_mode, False, False)
+        if problems:
+            raise ValueError("; ".join(problems))
     except ValueError as exc:
         _error("car", exc)
         return ExitCode.INVALID
@@ -62,8 +68,8 @@ def cli_car(args: argparse.Namespace, settings: Settings) -> int:
             duration_s=duration,
             epoch_wait_s=(EPOCH_WAIT_S if getattr(args, "epoch_wait_s", None) is None
                           else float(args.epoch_wait_s)),
-            clock_mode=getattr(args, "clock", None) or scenario.scenario.clock,
-            restart=restart, lease_s=bus.lease_ms / 1000.0, settings=settings,
+            clock_mode=clock_mode, restart=restart, lease_s=bus.lease_ms / 1000.0,
+            settings=settings, ros2=ros2,
         )
         try:
             return proc.run()

@@ -10,6 +10,7 @@ from typing import Any
 from formation.analysis.metrics_file import load_metrics
 from formation.analysis.recoveries import check_recovery
 from formation.analysis.summary import summary_table
+from formation.cli.ros2 import ros2_options, ros2_problems
 from formation.cli.settings import with_settings
 from formation.exit_codes import ExitCode
 from formation.launch.inprocess import run_inprocess
@@ -31,6 +32,12 @@ def cli_run(args: argparse.Namespace, settings: Settings) -> int:
     out = Path(args.out) if args.out else default_run_path(scenario.name)
     try:
         live_port = live_option(args)
+        ros2 = ros2_options(scenario, args)
+        problems = ros2_problems(scenario, ros2, getattr(args, "clock", None)
+                                 or scenario.scenario.clock, bool(args.inprocess),
+                                 bool(getattr(args, "secure", False)))
+        if problems:
+            raise ValueError("\n".join(problems))
     except ValueError as exc:
         print(f"formation run: {exc}", file=sys.stderr)
         return ExitCode.INVALID
@@ -46,6 +53,7 @@ def cli_run(args: argparse.Namespace, settings: Settings) -> int:
         scenario, path, out, settings, args.duration, bool(args.quiet),
         clock_mode=getattr(args, "clock", None),
         strict_realtime=bool(getattr(args, "strict_realtime", False)), live_port=live_port,
+        ros2=ros2,
     )
     if getattr(args, "secure", False):
         launcher.secure_pki = Path(args.pki) if args.pki else out / "pki"

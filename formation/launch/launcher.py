@@ -61,6 +61,7 @@ from formation.process.telemetry import CarReport, decode_report
 from formation.process.virtual_clock import VIRTUAL_SLOWDOWN_ALLOWANCE, virtual_progress
 from formation.rundir.directory import RunDirectory, write_json
 from formation.scenario.document import Scenario
+from formation.scenario.models import Ros2Section
 from formation.settings import Settings
 
 log = logging.getLogger("formation.launch.launcher")
@@ -102,15 +103,18 @@ class Launcher:
     clock_mode : "real" or "virtual"; None: the scenario's.
     strict_realtime : exit with ``ExitCode.NOT_REALTIME`` when a car did not hold real time.
     live_port : serve the run live on this port (0: any free one); None: no live view.
+    ros2 : the ROS 2 view's settings given to every car (``--ros2``, docs/ros2.md); None: the
+        scenario's ``[ros2]``.
     """
 
     def __init__(
         self, scenario: Scenario, scenario_path: Path, out: Path, settings: Settings,
         duration_s: float | None = None, quiet: bool = False,
         clock_mode: str | None = None, strict_realtime: bool = False,
-        live_port: int | None = None,
+        live_port: int | None = None, ros2: Ros2Section | None = None,
     ) -> None:
         self.scenario = scenario
+        self.ros2 = scenario.ros2 if ros2 is None else ros2
         self.settings = settings
         self.live_port = live_port
         self.clock_mode = clock_mode or scenario.scenario.clock
@@ -162,8 +166,11 @@ class Launcher:
         live = [] if self.live_port is None else ["--live", str(int(self.live_port))]
         self._spawn("recorder", ["record", *common, "--out", str(self.rundir.path), *live], env)
         self._car_args = (common, env)  # for a restart (formation/process/restart.py)
+        ros2 = (["--ros-domain", str(self.ros2.domain_id), "--ros-namespace",
+                 self.ros2.namespace] + (["--ros2"] if self.ros2.enabled else []))
         for car in self.scenario.chain_order():
-            self._spawn(f"car-{car}", ["car", *common, "--car", car, *self._state_args(car)], env)
+            self._spawn(f"car-{car}", ["car", *common, "--car", car, *self._state_args(car),
+                                       *ros2], env)
 
     def _state_args(self, car: str) -> list[str]:
         """``--state-file`` for a car with a declared restart (formation/process/restart.py)."""
