@@ -11,7 +11,7 @@ its child frame (linear.x = v forward, angular.z = w).
 
 Times: ``builtin_interfaces/Time`` is the UNIX time of run-clock t, ``epoch + t``, computed in
 integer nanoseconds (:func:`stamp_ns`: the epoch rounded to 1 ns, plus t rounded to 1 ns), so a
-stamp maps back to the run clock exactly to 1 ns.
+stamp maps back to the run clock to 1 ns.
 
 Decoding never raises: :func:`decode_twist` and :func:`decode_odometry` return the values or the
 reason they were refused (``malformed_cdr``, ``non_finite``), for the caller to count.
@@ -54,8 +54,10 @@ def base_link(car_id: str) -> str:
 
 
 def stamp_ns(epoch_unix_s: float, t_s: float) -> int:
-    """UNIX time of run-clock ``t_s`` (s), in ns: ``round(epoch 1e9) + round(t 1e9)``."""
-    return round(epoch_unix_s * 1e9) + round(t_s * 1e9)
+    """UNIX time of run-clock ``t_s`` (s), in ns: the epoch to the nearest ns plus t to the
+    nearest ns (whole seconds apart from the fraction: 1e9 epoch is past float64's 2^53)."""
+    sec = math.floor(epoch_unix_s)
+    return sec * 1_000_000_000 + round((epoch_unix_s - sec) * 1e9) + round(t_s * 1e9)
 
 
 def yaw_quaternion(yaw_rad: float) -> tuple[float, float, float, float]:

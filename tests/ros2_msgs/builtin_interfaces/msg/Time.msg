@@ -1,0 +1,10 @@
+# builtin_interfaces/msg/Time.msg from github.com/ros2/rcl_interfaces (branch jazzy, commit 003987ecb81a),
+# unchanged below this header. Apache License 2.0: see tests/ros2_msgs/README.md.
+# This message communicates ROS Time defined here:
+# https://design.ros2.org/articles/clock_and_time.html
+
+# The seconds component, valid over all int32 values.
+int32 sec
+
+# The nanoseconds component, valid in the range [0, 1e9).
+uint32 nanosec
