@@ -7,7 +7,8 @@ The car process runs no integrator for such a car. Around each tick of its loop:
    car's clock, like a pose sample; refused ones are counted by reason, never raised;
 2. `Ros2Body.measure` gives the car its measured state at the tick: the newest odometry's pose,
    carried forward over its age (t_k - arrival) with the odometry's own twist (the robot reports
-   at tens of Hz, the law runs at 1 kHz). Odometry older than the car's stale policy
+   at tens of Hz, the law runs at 1 kHz), for at most ``max_extrapolation_s`` (then held, as a
+   follower's reference is). Odometry older than the car's stale policy
    (``[cars.reconstruction] stale_timeout_s``), or none yet, halts the car
    (`agents.car.Car.halt`: it comes to rest, latched, reason in ``metrics.json``);
 3. the car ticks on `RobotPlant`: the law's input u = (a, w) meets the car's limits as on a
@@ -108,14 +109,17 @@ class Ros2Body:
     namespace, cmd_vel, odom : the robot's namespace and topics (``[cars.body]``).
     plant : the car's `RobotPlant`.
     stale_s : odometry older than this halts the car, s.
+    max_extrapolation_s : the pose is carried forward at most this long, then held (the law
+        must not chase a pose that only the carrying-forward moves), s.
     true_time : car-clock seconds -> run-clock seconds (the tables' time).
     """
 
     def __init__(self, node: RosNode, namespace: str, cmd_vel: str, odom: str,
-                 plant: RobotPlant, stale_s: float,
+                 plant: RobotPlant, stale_s: float, max_extrapolation_s: float = 0.1,
                  true_time: Callable[[float], float] = lambda t: t) -> None:
         self.plant = plant
         self.stale_s = float(stale_s)
+        self.max_extrapolation_s = float(max_extrapolation_s)
         self.true_time = true_time
         ns = namespace.strip("/")
         self.cmd_pub = node.publisher(cmd_vel if cmd_vel.startswith("/") or not ns
@@ -170,7 +174,7 @@ class Ros2Body:
         od, age = newest.odom, float(t_s) - newest.t_arrival_s
         if age > self.stale_s:
             return None
-        age = max(age, 0.0)
+        age = min(max(age, 0.0), self.max_extrapolation_s)
         mid = od.yaw_rad + 0.5 * od.w_radps * age
         return (od.x_m + od.v_mps * math.cos(mid) * age, od.y_m + od.v_mps * math.sin(mid) * age,
                 od.yaw_rad + od.w_radps * age)
