@@ -104,7 +104,7 @@ def test_readme_command_options_exist() -> None:
     parsers = _leaf_parsers(build_parser())
     for command, synopsis in _readme_commands().items():
         known = {s for a in parsers[command]._actions for s in a.option_strings}
-        named = set(re.findall(r"(?<![\w-])(--?[a-z][a-z-]*)", synopsis))
+        named = set(re.findall(r"(?<![\w-])(--?[a-z][a-z0-9-]*)", synopsis))
         assert named <= known, f"formation {command}: no option {sorted(named - known)}"
 
 

@@ -59,7 +59,8 @@ _LATE = "an overloaded or frozen car process"
 _STEAL = "a hypervisor taking CPU time (0 on bare metal)"
 _QUEUE = "a telemetry sender slower than the car"
 _GIVEN_UP = "a telemetry put that failed for good"
-_ROBOT = "a faulty or hostile ROS 2 robot or publisher"
+_BODY = "a car whose body is a ROS 2 robot ([cars.body] kind = \"ros2\")"
+_VIEW = "a run with the ROS 2 view (--ros2)"
 
 
 def _finite_or_none(v: Any) -> Any:
@@ -340,27 +341,29 @@ class CarRuntime(_Model):
         event="a recorder out of reach for long")
     halted: str | None = field("why the car was brought to rest from outside its law (a ROS 2 "
                                "body without fresh odometry); null otherwise", default=None,
-                               event=_ROBOT)
+                               event=_BODY)
     ros2_view_published: int | None = field("states published on the ROS 2 view (--ros2)",
-                                            default=None)
+                                            default=None, event=_VIEW)
     ros2_view_put_failed: int | None = field("ROS 2 view puts that failed", default=None,
-                                             event="a lost session")
-    body_cmd_sent: int | None = field("Twists sent to the car's ROS 2 robot", default=None)
+                                             event=_VIEW)
+    body_cmd_sent: int | None = field("Twists sent to the car's ROS 2 robot", default=None,
+                                      event=_BODY)
     body_cmd_put_failed: int | None = field("Twist puts that failed", default=None,
-                                            event="a lost session")
-    body_odom_accepted: int | None = field("robot odometry messages taken", default=None)
+                                            event=_BODY)
+    body_odom_accepted: int | None = field("robot odometry messages taken", default=None,
+                                           event=_BODY)
     body_odom_reordered: int | None = field("robot odometry older than one already taken "
-                                            "(not used)", default=None, event=_ROBOT)
+                                            "(not used)", default=None, event=_BODY)
     body_odom_rejected_malformed_cdr: int | None = field(
-        "robot odometry refused: not one CDR Odometry", default=None, event=_ROBOT)
+        "robot odometry refused: not one CDR Odometry", default=None, event=_BODY)
     body_odom_rejected_non_finite: int | None = field(
-        "robot odometry refused: NaN or infinite pose or twist", default=None, event=_ROBOT)
+        "robot odometry refused: NaN or infinite pose or twist", default=None, event=_BODY)
     body_odom_rejected_type_hash: int | None = field(
         "robot odometry refused: another type hash (another definition)", default=None,
-        event=_ROBOT)
+        event=_BODY)
     body_odom_rejected_attachment: int | None = field(
         "robot odometry refused: no or a malformed rmw_zenoh attachment", default=None,
-        event=_ROBOT)
+        event=_BODY)
 
 
 class FinalReport(_Model):
