@@ -10,7 +10,7 @@ Lifecycle
    and (followers) to the pose key of the car followed, and report ``waiting`` on the status key
    every 0.2 s until a ``start`` control message brings the run's epoch (UNIX s of run-clock 0).
 2. *preroll*, t in [-preroll_s, 0): the car drives straight at its initial speed and heading
-   (design notes, choice 4) and publishes its measured position at the publish rate, so that a
+   (docs/equations.md, choice 4) and publishes its measured position at the publish rate, so that a
    follower holds p_{k-1}(t - T) from its first control tick on.
 3. *running*, t in [0, duration_s): the loop of ``formation/process/rt_loop.py`` on the nominal grid
    t_k = k / rate: sleep until t_k, drain the pose subscription (arrivals stamped), the copies
@@ -53,7 +53,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import zenoh
 
-from agents.car import TELEMETRY_COLUMNS, Car, TickRecord
+from agents.car import Car, TickRecord
 from agents.delayed_reference import PositionSample
 from agents.plant import sensor_rng
 from agents.references import make_reference
@@ -383,7 +383,7 @@ class CarProcess(RunMember):
             lat = self.inbox.take_latencies()
         report = CarReport(
             car=self.car_id,
-            state=state,  # type: ignore[arg-type]
+            state=state,
             t_s=self.t_last if math.isfinite(self.t_last) else math.nan,
             error_m=self._last_error,
             mode=self._mode,
@@ -426,7 +426,7 @@ class CarProcess(RunMember):
 
         Sent after the start message (the recorder is subscribed), as chunk 0 of each table.
         """
-        tables = [("cars", TELEMETRY_COLUMNS), ("timing", TIMING_COLUMNS)]
+        tables = [("cars", self.car.columns), ("timing", TIMING_COLUMNS)]
         if self.pose_sub is not None:
             tables.append(("links", LINK_COLUMNS))
         if self.body is not None:
@@ -441,7 +441,7 @@ class CarProcess(RunMember):
             return
         self._resend()
         if t.cars:
-            self._put_chunk("cars", TELEMETRY_COLUMNS, t.cars)
+            self._put_chunk("cars", self.car.columns, t.cars)
             t.cars = []
         if t.timing:
             self._put_chunk("timing", TIMING_COLUMNS, t.timing)
@@ -515,6 +515,7 @@ class CarProcess(RunMember):
 
     def _put_chunk(self, table: str, cols: tuple[str, ...], rows: object) -> None:
         payload = encode_chunk(
+            # cols: the table's declared column names:
             self.car_id, table, self.tables.seq[table], list(cols),  # type: ignore[arg-type]
             np.asarray(rows, dtype=float),
         )
@@ -524,6 +525,7 @@ class CarProcess(RunMember):
     # ------------------------------------------------------------------ phases
     def _start_clock(self, c: Control) -> RunClock | None:
         """The run clock of a start message, or None (logged) if its epoch is implausible."""
+        # a start message has an epoch (Control validates):
         epoch = float(c.epoch_unix_s)  # type: ignore[arg-type]
         ahead = epoch - time.time()
         if ahead > self.preroll_s + MAX_START_LEAD_S:
@@ -636,7 +638,9 @@ class CarProcess(RunMember):
     def _run_restarted(self) -> int:
         """A restarted process: ``formation.process.restart.run_restarted``."""
 
-        run_restarted(self, RunClock(float(self.restart.epoch_unix_s), self.clock_offset_s,
+        epoch = self.restart.epoch_unix_s
+        assert epoch is not None  # RestartArgs.of requires --epoch with --restart
+        run_restarted(self, RunClock(float(epoch), self.clock_offset_s,
                                      self.clock_drift_ppm))
         return self._finish()
 

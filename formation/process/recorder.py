@@ -28,6 +28,7 @@ from typing import Any
 
 import zenoh
 
+from agents.car import telemetry_columns
 from bus.encodings import CONTROL, RECEIPT, encoding
 from bus.keys import LAUNCHER_ID, RECORDER_ID, RunKeys
 from bus.liveliness import BusLink, LivelinessWatcher, SupervisorWatch, declare_car_token
@@ -52,6 +53,7 @@ from formation.process.member import (
 )
 from formation.process.restart import chunk_gaps
 from formation.process.telemetry import (
+    TABLE_NAMES,
     CarReport,
     Receipt,
     TableChunk,
@@ -106,6 +108,8 @@ class Recorder(RunMember):
         self.alive_timeout_s = alive_timeout_s
         self.keys = RunKeys(run_id)
         self.cars = list(scenario.car_ids)
+        # each car's telemetry columns: the runtime's, then its law's (agents.car)
+        self.car_columns = {c.car_id: telemetry_columns(c) for c in self.sim.cars}
         self.rundir = RunDirectory(out, plain=self.settings.plain_tables)
         self.writers: dict[tuple[str, str], TableWriter] = {}
         self.chunks_seen: dict[tuple[str, str], SeqRanges] = {}
@@ -184,7 +188,8 @@ class Recorder(RunMember):
         w = self.writers.get(key)
         if w is None:
             if chunk.table == "cars":
-                w = self.rundir.car_writer(chunk.car, FLUSH_ROWS, FLUSH_AFTER_S, True)
+                w = self.rundir.car_writer(chunk.car, FLUSH_ROWS, FLUSH_AFTER_S, True,
+                                           self.car_columns[chunk.car])
             elif chunk.table == "timing":
                 w = self.rundir.timing_writer(chunk.car, FLUSH_ROWS, FLUSH_AFTER_S, True)
             elif chunk.table == "body":
@@ -255,7 +260,7 @@ class Recorder(RunMember):
             if not due or (not force and now - self._receipt_at.get(car, -wait) < wait):
                 continue
             tables = {t: r.ranges() for (c, t), r in self.chunks_seen.items() if c == car}
-            receipt = Receipt(car=car, tables=tables, final=final)  # type: ignore[arg-type]
+            receipt = Receipt(car=car, tables=tables, final=final)
             try:
                 self.receipt_pubs[car].put(encode_receipt(receipt))
             except Exception as exc:  # noqa: BLE001 - receipts are repeated; recording goes on
@@ -427,8 +432,8 @@ class Recorder(RunMember):
     def _chunk_gaps(self, car: str) -> dict[str, int]:
         gaps: dict[str, int] = {}
         report = self.final.get(car)
-        for table in ("cars", "timing", "links", "body"):
-            seen = self.chunks_seen.get((car, table), set())
+        for table in TABLE_NAMES:
+            seen = self.chunks_seen.get((car, table), SeqRanges())
             n = chunk_gaps(seen, report.chunks.get(table, 0) if report else None)
             if n > 0:
                 gaps[table] = n
@@ -459,11 +464,11 @@ def final_report(report: CarReport) -> FinalReport:
     history outcomes and rejections go to the car's and the link's figures; the progress
     figures of its last interval (error, samples, latency) are superseded by the tables'."""
     return FinalReport(
-        state=report.state,  # type: ignore[arg-type]
+        state=report.state,
         t_s=report.t_s,
         message=report.message,
         chunks={t: n for t, n in report.chunks.items() if n > 0},  # the tables it writes
-        runtime=dict(report.runtime) if report.runtime else None,  # type: ignore[arg-type]
+        runtime=dict(report.runtime) if report.runtime else None,
     )
 
 

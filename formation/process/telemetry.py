@@ -23,7 +23,7 @@ receipts on the car's receipt key (`formation.process.delivery`: a car holds eac
 from __future__ import annotations
 
 import math
-from typing import Literal
+from typing import Literal, get_args
 
 import msgpack
 import numpy as np
@@ -32,6 +32,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 from bus.messages import SCHEMA_VERSION  # one schema version for everything on the bus
 
 TableName = Literal["cars", "links", "timing", "body"]
+TABLE_NAMES: tuple[TableName, ...] = get_args(TableName)
 MAX_CHUNK_BYTES = 8 * 1024 * 1024
 
 
