@@ -27,7 +27,7 @@ from formation.analysis.metrics_file import load_metrics
 from formation.ros2 import messages as m
 from formation.rundir.directory import RunDirectory
 from formation.scenario.document import load_scenario
-from tests.e2e_util import PYTHON, ROOT, SCENARIOS, launch, stop_all, wait_exit, wait_running
+from tests.helpers.e2e import PYTHON, ROOT, SCENARIOS, launch, stop_all, wait_exit, wait_running
 
 pytestmark = pytest.mark.integration
 
