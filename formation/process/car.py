@@ -292,8 +292,7 @@ class CarProcess(RunMember):
             b = self.body_cfg
             assert self.robot_plant is not None  # built with the car (__init__)
             self.body = Ros2Body(self.ros_node, b.namespace, b.cmd_vel, b.odom, self.robot_plant,
-                                 self.cfg.reconstruction.stale_timeout_s,
-                                 self.cfg.reconstruction.max_extrapolation_s, self._true_time)
+                                 self.cfg.reconstruction.stale_timeout_s, self._true_time)
             self.actuate = self._actuate
 
     def _true_time(self, t_car_s: float) -> float:

@@ -6,17 +6,19 @@ The car process runs no integrator for such a car. Around each tick of its loop:
    decoded, checked (type hash, attachment, CDR, finite values) and stamped on arrival, on the
    car's clock, like a pose sample; refused ones are counted by reason, never raised;
 2. `Ros2Body.measure` gives the car its measured state at the tick: the newest odometry's pose,
-   carried forward over its age (t_k - arrival) with the odometry's own twist (the robot reports
-   at tens of Hz, the law runs at 1 kHz), for at most ``max_extrapolation_s`` (then held, as a
-   follower's reference is). Odometry older than the car's stale policy
-   (``[cars.reconstruction] stale_timeout_s``), or none yet, halts the car
+   carried forward over its age (t_k - arrival) by the commands the car sent the robot since
+   it arrived (`CommandTrack`: the robot does what it is told, as the car's own plant would;
+   before the first command, by the odometry's own twist). The law thus sees a car that
+   answers its commands between odometry messages (tens of Hz against the law's 1 kHz) and
+   through a late one, never a car frozen at its last report. Odometry older than the car's
+   stale policy (``[cars.reconstruction] stale_timeout_s``), or none yet, halts the car
    (`agents.car.Car.halt`: it comes to rest, latched, reason in ``metrics.json``);
 3. the car ticks on `RobotPlant`: the law's input u = (a, w) meets the car's limits as on a
    simulated plant, and a drives the commanded speed v_c (the unicycle's speed state, the law's
-   dynamic extension) within [v_min, v_max];
+   dynamic extension) within [v_min, v_max] (v_min unset: -v_max);
 4. `Ros2Body.command` sends ``cmd_vel`` (``geometry_msgs/msg/Twist``): linear.x = the mean of v_c
    over the tick, angular.z = w; a zero Twist once the car is halted or diverged. The speed sent
-   never exceeds ``v_max_mps`` (required for a ROS 2 body).
+   never exceeds ``v_max_mps`` (required for a ROS 2 body) in either direction.
 
 `Ros2Body.stop` sends zero Twists (``STOP_REPEATS``): the car process calls it on every way out
 (the end, a stop request, SIGINT or SIGTERM, an exception). A SIGKILL leaves nothing to send: the
@@ -46,6 +48,7 @@ log = logging.getLogger("formation.car")
 
 STOP_REPEATS = 3  # zero Twists sent on the way out (a lost one is covered by the next)
 HISTORY = 64  # odometry messages kept: a late, catching-up tick uses those that had arrived
+COMMANDS_KEPT = 8192  # commands kept for the carrying-forward (8 s at 1 kHz: > any stale policy)
 EVENT_COMMAND, EVENT_ODOMETRY = 0.0, 1.0
 
 
@@ -53,6 +56,9 @@ class RobotPlant(Plant):
     """The car's body hook for a robot (`agents.car.Car`'s ``body``): ``state`` is the robot's
     measured pose with the commanded speed v_c; ``advance`` applies the car's limits and moves
     v_c by the commanded acceleration, and integrates nothing else.
+
+    v_c stays within [v_min, v_max]; without ``v_min_mps``, within [-v_max, v_max] (a robot is
+    never told a speed above ``v_max_mps``, forwards or backwards).
 
     Parameters
     ----------
@@ -64,6 +70,8 @@ class RobotPlant(Plant):
         if limits.v_max_mps is None:
             raise ValueError("a ROS 2 body needs limits.v_max_mps")
         super().__init__(InitialState(initial.x_m, initial.y_m, initial.theta_rad, 0.0), limits)
+        self.v_hi = float(limits.v_max_mps)
+        self.v_lo = -self.v_hi if limits.v_min_mps is None else float(limits.v_min_mps)
         self.v_before = 0.0  # v_c at the start of the last advance, m/s
 
     def set_pose(self, x_m: float, y_m: float, yaw_rad: float) -> None:
@@ -71,16 +79,12 @@ class RobotPlant(Plant):
         self._state[0], self._state[1], self._state[2] = x_m, y_m, yaw_rad
 
     def advance(self, u: np.ndarray, dt_s: float, substeps: int = 1) -> bool:
-        """Apply the limits to u = (a, w) and move v_c by a over ``dt_s`` (s); True when a limit
-        acted (counted in ``saturations``)."""
+        """Apply the limits to u = (a, w) and move v_c by a over ``dt_s`` (s), within
+        [v_lo, v_hi]; True when a limit acted (counted in ``saturations``)."""
         u_applied, acted = self.limit(u, dt_s)
-        lim = self.limits
         self.v_before = float(self._state[3])
         v = self.v_before + float(u_applied[0]) * dt_s
-        if lim.v_min_mps is not None:
-            v = max(v, lim.v_min_mps)
-        v = min(v, float(lim.v_max_mps))  # type: ignore[arg-type]  # required (__init__)
-        self._state[3] = v
+        self._state[3] = min(max(v, self.v_lo), self.v_hi)
         if acted:
             self.saturations += 1
         self.last_applied = u_applied
@@ -89,7 +93,70 @@ class RobotPlant(Plant):
     def command(self) -> tuple[float, float]:
         """(v m/s, w rad/s) for the robot over the last tick: v_c's mean over it, w applied."""
         v = 0.5 * (self.v_before + float(self._state[3]))
-        return min(v, float(self.limits.v_max_mps)), float(self.last_applied[1])  # type: ignore
+        return min(max(v, self.v_lo), self.v_hi), float(self.last_applied[1])
+
+
+class CommandTrack:
+    """A pose carried forward by the commands sent since (module docstring, step 2).
+
+    `sent` records each command (v m/s, w rad/s) at the car-clock time it was sent; it holds
+    until the next one, as on the robot. `pose_at` moves a unicycle (exact arcs) from a pose at
+    ``t_from_s`` to ``t_s``: by the command in effect at ``t_from_s`` (or, before any, by
+    ``twist``), then by each command sent in between. Evaluations of the same origin at
+    non-decreasing times continue from the last command reached (one or two steps per tick).
+    """
+
+    def __init__(self, kept: int = COMMANDS_KEPT) -> None:
+        self._t: collections.deque[float] = collections.deque(maxlen=kept)
+        self._vw: collections.deque[tuple[float, float]] = collections.deque(maxlen=kept)
+        self._n = 0  # commands recorded ever (absolute index of the next one)
+        # last evaluation: its origin, then (t, x, y, yaw, (v, w), absolute index of the next
+        # command) at the last command it reached
+        self._origin: tuple[float, float, float, float] | None = None
+        self._at: tuple[float, float, float, float, tuple[float, float], int] | None = None
+
+    def sent(self, t_s: float, v_mps: float, w_radps: float) -> None:
+        """A command sent at ``t_s`` (car clock, s)."""
+        self._t.append(float(t_s))
+        self._vw.append((float(v_mps), float(w_radps)))
+        self._n += 1
+
+    @staticmethod
+    def _step(x: float, y: float, yaw: float, v: float, w: float, dt: float
+              ) -> tuple[float, float, float]:
+        """The unicycle's exact motion over ``dt`` (s) at (v, w) held: a circular arc."""
+        if dt <= 0.0:
+            return x, y, yaw
+        th = yaw + w * dt
+        if abs(w * dt) > 1e-9:
+            return (x + v / w * (math.sin(th) - math.sin(yaw)),
+                    y - v / w * (math.cos(th) - math.cos(yaw)), th)
+        mid = yaw + 0.5 * w * dt
+        return x + v * math.cos(mid) * dt, y + v * math.sin(mid) * dt, th
+
+    def pose_at(self, t_from_s: float, pose: tuple[float, float, float],
+                twist: tuple[float, float], t_s: float) -> tuple[float, float, float]:
+        """The pose (m, m, rad) at ``t_s`` of one at ``t_from_s`` (car clock, s), carried by
+        the commands sent in [t_from_s, t_s) (before any: ``twist``, (v m/s, w rad/s))."""
+        origin = (float(t_from_s), *pose)
+        first = self._n - len(self._t)  # absolute index of the oldest command kept
+        at = self._at
+        if at is None or self._origin != origin or t_s < at[0] or at[5] < first:
+            # the command in effect at t_from_s: the last one sent at or before it
+            j = len(self._t)
+            while j > 0 and self._t[j - 1] > t_from_s:
+                j -= 1
+            vw = self._vw[j - 1] if j > 0 else (float(twist[0]), float(twist[1]))
+            at = (float(t_from_s), *pose, vw, first + j)
+            self._origin = origin
+        t, x, y, yaw, vw, nxt = at
+        while nxt < self._n and self._t[nxt - first] < t_s:
+            t_c = self._t[nxt - first]
+            x, y, yaw = self._step(x, y, yaw, vw[0], vw[1], t_c - t)
+            t, vw = t_c, self._vw[nxt - first]
+            nxt += 1
+        self._at = (t, x, y, yaw, vw, nxt)
+        return self._step(x, y, yaw, vw[0], vw[1], t_s - t)
 
 
 @dataclass
@@ -109,17 +176,15 @@ class Ros2Body:
     namespace, cmd_vel, odom : the robot's namespace and topics (``[cars.body]``).
     plant : the car's `RobotPlant`.
     stale_s : odometry older than this halts the car, s.
-    max_extrapolation_s : the pose is carried forward at most this long, then held (the law
-        must not chase a pose that only the carrying-forward moves), s.
     true_time : car-clock seconds -> run-clock seconds (the tables' time).
     """
 
     def __init__(self, node: RosNode, namespace: str, cmd_vel: str, odom: str,
-                 plant: RobotPlant, stale_s: float, max_extrapolation_s: float = 0.1,
+                 plant: RobotPlant, stale_s: float,
                  true_time: Callable[[float], float] = lambda t: t) -> None:
         self.plant = plant
         self.stale_s = float(stale_s)
-        self.max_extrapolation_s = float(max_extrapolation_s)
+        self.track = CommandTrack()
         self.true_time = true_time
         ns = namespace.strip("/")
         self.cmd_pub = node.publisher(cmd_vel if cmd_vel.startswith("/") or not ns
@@ -165,19 +230,18 @@ class Ros2Body:
 
     def pose_at(self, t_s: float) -> tuple[float, float, float] | None:
         """The robot's pose (m, m, rad) at car-clock ``t_s``: the newest odometry carried over
-        its age with its twist; None when there is none or it is older than ``stale_s``. Only
-        odometry that had arrived by ``t_s`` counts (a late tick that catches up sees what its
-        own time saw, as a follower's history does)."""
+        its age by the commands sent since it arrived (`CommandTrack`; before the first, by its
+        twist); None when there is none or it is older than ``stale_s``. Only odometry that
+        had arrived by ``t_s`` counts (a late tick that catches up sees what its own time saw,
+        as a follower's history does)."""
         newest = next((h for h in reversed(self._history) if h.t_arrival_s <= t_s), None)
         if newest is None:
             return None
-        od, age = newest.odom, float(t_s) - newest.t_arrival_s
-        if age > self.stale_s:
+        od = newest.odom
+        if float(t_s) - newest.t_arrival_s > self.stale_s:
             return None
-        age = min(max(age, 0.0), self.max_extrapolation_s)
-        mid = od.yaw_rad + 0.5 * od.w_radps * age
-        return (od.x_m + od.v_mps * math.cos(mid) * age, od.y_m + od.v_mps * math.sin(mid) * age,
-                od.yaw_rad + od.w_radps * age)
+        return self.track.pose_at(newest.t_arrival_s, (od.x_m, od.y_m, od.yaw_rad),
+                                  (od.v_mps, od.w_radps), float(t_s))
 
     def measure(self, t_s: float) -> str | None:
         """Set the plant's pose for the tick at car-clock ``t_s``; None when fresh, else why
@@ -196,6 +260,7 @@ class Ros2Body:
         """Send the tick's command (a zero Twist when ``halted``); ``t_s`` car clock, s."""
         v, w = (0.0, 0.0) if halted else self.plant.command()
         self.cmd_pub.put(msg.encode_twist(v, w))
+        self.track.sent(t_s, v, w)
         self.rows.append((self.true_time(t_s), EVENT_COMMAND, v, w, math.nan, math.nan,
                           math.nan, math.nan))
 
@@ -204,6 +269,8 @@ class Ros2Body:
         for _ in range(STOP_REPEATS):
             self.cmd_pub.put(msg.encode_twist(0.0, 0.0))
         self.stopped_twists += STOP_REPEATS
+        if not math.isnan(t_s):
+            self.track.sent(t_s, 0.0, 0.0)
         self.rows.append((t_s if math.isnan(t_s) else self.true_time(t_s), EVENT_COMMAND, 0.0,
                           0.0, math.nan, math.nan, math.nan, math.nan))
 
@@ -229,6 +296,6 @@ class Ros2Body:
         }
 
 
-__all__ = ["BODY_EVENTS", "EVENT_COMMAND", "EVENT_ODOMETRY", "RobotPlant", "Ros2Body",
-           "STOP_REPEATS"]
+__all__ = ["BODY_EVENTS", "EVENT_COMMAND", "EVENT_ODOMETRY", "CommandTrack", "RobotPlant",
+           "Ros2Body", "STOP_REPEATS"]
 BODY_EVENTS = {"command": EVENT_COMMAND, "odometry": EVENT_ODOMETRY}
