@@ -182,6 +182,7 @@ def _hostile(router: EmbeddedRouter, stop: threading.Event) -> None:
                 s.put(key, payload, attachment=att, encoding=zenoh.Encoding("application/cdr"))
 
 
+@pytest.mark.slow
 def test_an_independent_robot_is_f1s_body(tmp_path: Path, router: EmbeddedRouter) -> None:
     """The SDK's unicycle drives F1 as well as the project's own robot node does (both at
     50 Hz odometry), while hostile samples on its odom topic are refused and counted."""
@@ -233,7 +234,9 @@ def test_an_independent_robot_is_f1s_body(tmp_path: Path, router: EmbeddedRouter
         own.send_signal(signal.SIGTERM)
         own.wait(10)
     assert rc2 == 0
-    own_err = load_metrics(out2).cars["F1"].rms_error_last10s_m
+    own = load_metrics(out2).cars["F1"]
+    assert not own.diverged, own.diverged_at_s
+    own_err = own.rms_error_last10s_m
     assert own_err is not None
     assert sdk_err <= 3.0 * own_err, f"SDK robot {sdk_err:.3g} m vs own robot {own_err:.3g} m"
 
@@ -249,6 +252,7 @@ def _commands_after(out: Path, t_s: float) -> np.ndarray:
     return np.column_stack((body["v_mps"][after], body["w_radps"][after]))
 
 
+@pytest.mark.slow
 def test_killed_car_leaves_the_robot_to_its_command_timeout(tmp_path: Path,
                                                              router: EmbeddedRouter) -> None:
     scn = scenario(tmp_path, "kill", 8.0, body=True)
@@ -266,6 +270,7 @@ def test_killed_car_leaves_the_robot_to_its_command_timeout(tmp_path: Path,
     assert events[-1]["state"][3:] == [0.0, 0.0]
 
 
+@pytest.mark.slow
 def test_ctrl_c_sends_a_zero_twist(tmp_path: Path, router: EmbeddedRouter) -> None:
     scn = scenario(tmp_path, "ctrlc", 30.0, body=True)
     robot = Peer(router, tmp_path / "robot.jsonl", "robot", "--ns", "robot1", "--x",
@@ -284,6 +289,7 @@ def test_ctrl_c_sends_a_zero_twist(tmp_path: Path, router: EmbeddedRouter) -> No
     assert stops == ["zero_twist"]
 
 
+@pytest.mark.slow
 def test_stale_odometry_halts_the_car_with_zero_twists(tmp_path: Path,
                                                        router: EmbeddedRouter) -> None:
     scn = scenario(tmp_path, "stale", 8.0, body=True)
@@ -310,6 +316,7 @@ def test_stale_odometry_halts_the_car_with_zero_twists(tmp_path: Path,
     assert [e["stopped"] for e in robot.lines() if "stopped" in e] == ["zero_twist"]
 
 
+@pytest.mark.slow
 def test_divergence_sends_zero_twists(tmp_path: Path, router: EmbeddedRouter) -> None:
     scn = scenario(tmp_path, "diverge", 6.0, body=True,
                    extra="[cars.divergence]\nmax_error_m = 0.3\n")
