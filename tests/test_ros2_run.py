@@ -75,7 +75,10 @@ def scenario(tmp: Path, name: str, duration_s: float, body: bool, extra: str = "
     if body:
         text = text.replace("[cars.follower]                     # interpretation",
                             '[cars.body]\nkind = "ros2"\nnamespace = "robot1"\n\n'
-                            "[cars.limits]\nv_max_mps = 3.0\n\n"
+                            # a differential-drive robot's limits: no reversing, a
+                            # bounded turn rate
+                            "[cars.limits]\nv_max_mps = 3.0\nv_min_mps = 0.0\n"
+                            "w_max_radps = 4.0\n\n"
                             f"{extra}\n[cars.follower]                     # interpretation")
     path = tmp / f"{name}.toml"
     path.write_text(text)
