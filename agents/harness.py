@@ -22,11 +22,19 @@ seed, the car's seed and its index in ``SimConfig.cars``; the car process uses t
 carry their own seeds. The result is deterministic from the seeds.
 
 Pre-roll: ``TimingConfig.preroll_s`` or, when None, max T + max half_window_s + 0.25 s.
+
+Memory: each car's telemetry rows are written into fixed blocks of :data:`CHUNK_ROWS` rows as
+the run goes (nothing is allocated for ticks not yet run). With a ``sink``
+(:class:`TableSink`) every full block, and every link table's settled rows, go to the sink and
+are not kept: memory is then bounded by the chain's size, not by the run's length. Without one
+the whole run's tables are kept for the ``SimResult``; a run whose tables could not fit in this
+machine's memory is refused before it starts (:func:`check_memory`), with the size it would need.
 """
 
 from __future__ import annotations
 
 import math
+import os
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, replace
 from typing import Any, Protocol
@@ -48,6 +56,105 @@ class Link(Protocol):
     def decide(self, t_s: float) -> Sequence[float]:
         """Delays (s) of the delivered copies of a sample handed over at t_s; empty = dropped."""
         ...
+
+
+class TableSink(Protocol):
+    """Where a streaming run's tables go, block by block, in run order.
+
+    ``telemetry(car_id, block)`` gets the next rows of one car's telemetry (columns of
+    ``agents.car.telemetry_columns``, flag columns int64); ``link((src, dst), block)`` the next
+    rows of one link table (``linklog.LINK_COLUMNS``). A block may have zero rows.
+    """
+
+    def telemetry(self, car_id: str, block: dict[str, np.ndarray]) -> None:
+        """The next rows of car ``car_id``'s telemetry table."""
+
+    def link(self, key: tuple[str, str], block: dict[str, np.ndarray]) -> None:
+        """The next rows of link ``key``'s table."""
+
+
+CHUNK_ROWS = 4096  # telemetry rows per block (4 s at 1 kHz)
+_ROW_BYTES = 8  # float64
+
+
+class _Rows:
+    """One car's telemetry rows, written into blocks of ``CHUNK_ROWS`` as ticks run."""
+
+    __slots__ = ("columns", "_full", "_block", "_n")
+
+    def __init__(self, columns: tuple[str, ...]) -> None:
+        self.columns = columns
+        self._full: list[np.ndarray] = []
+        self._block = np.empty((CHUNK_ROWS, len(columns)))
+        self._n = 0
+
+    def append(self, row: tuple[float, ...]) -> np.ndarray | None:
+        """Write one row; the block it completed (then a new one is started), else None."""
+        self._block[self._n] = row
+        self._n += 1
+        if self._n < CHUNK_ROWS:
+            return None
+        full = self._block
+        self._block = np.empty((CHUNK_ROWS, len(self.columns)))
+        self._n = 0
+        return full
+
+    def keep(self, block: np.ndarray) -> None:
+        """Keep a completed block for :meth:`table`."""
+        self._full.append(block)
+
+    def tail(self) -> np.ndarray:
+        """The rows of the block in progress (a view)."""
+        return self._block[: self._n]
+
+    def table(self) -> dict[str, np.ndarray]:
+        """Every kept block and the block in progress, as one table of columns."""
+        blocks = [*self._full, self.tail()]
+        self._full = []
+        return as_table(self.columns, blocks)
+
+
+def as_table(columns: Sequence[str], blocks: Sequence[np.ndarray]) -> dict[str, np.ndarray]:
+    """Telemetry columns (contiguous, flag columns int64) from row blocks of shape (n, ncol)."""
+    table = {name: np.concatenate([b[:, i] for b in blocks]) for i, name in enumerate(columns)}
+    for name in FLAG_COLUMNS:
+        table[name] = table[name].astype(np.int64)
+    return table
+
+
+def table_bytes(cfg: SimConfig) -> int:
+    """Bytes of the telemetry tables a whole run of ``cfg`` keeps in memory (float64 rows)."""
+    n_ticks = round(cfg.timing.duration_s * cfg.timing.control_rate_hz)
+    ncols = sum(len(telemetry_columns(c)) for c in cfg.cars)
+    return int(n_ticks) * ncols * _ROW_BYTES
+
+
+def _physical_memory_bytes() -> int | None:
+    try:
+        return int(os.sysconf("SC_PAGE_SIZE")) * int(os.sysconf("SC_PHYS_PAGES"))
+    except (ValueError, OSError, AttributeError):  # not on this platform
+        return None
+
+
+def check_memory(cfg: SimConfig) -> None:
+    """ValueError, before anything runs, when the whole run's telemetry (kept for the
+    ``SimResult``: no sink) would exceed this machine's physical memory; it names the size."""
+    need = table_bytes(cfg)
+    have = _physical_memory_bytes()
+    if have is not None and need > have:
+        raise ValueError(
+            f"a {cfg.timing.duration_s:g} s run of {len(cfg.cars)} cars at "
+            f"{cfg.timing.control_rate_hz:g} Hz keeps {_size(need)} of telemetry in memory, "
+            f"more than this machine's {_size(have)}: shorten duration_s, or stream the tables "
+            "(agents.harness.simulate's sink)")
+
+
+def _size(n: float) -> str:
+    for unit in ("B", "kB", "MB", "GB", "TB", "PB"):
+        if n < 1000.0:
+            return f"{n:.3g} {unit}"
+        n /= 1000.0
+    return f"{n:.3g} EB"
 
 
 class IdealLink:
@@ -110,7 +217,7 @@ def default_preroll_s(cfg: SimConfig) -> float:
 
 
 def simulate(cfg: SimConfig, links: Mapping[tuple[str, str], Link] | None = None,
-             faults: Sequence[ComputerFault] = ()) -> SimResult:
+             faults: Sequence[ComputerFault] = (), sink: TableSink | None = None) -> SimResult:
     """Run a whole formation in simulated time.
 
     Parameters
@@ -121,10 +228,19 @@ def simulate(cfg: SimConfig, links: Mapping[tuple[str, str], Link] | None = None
         Link of each (predecessor, follower) pair; missing pairs get an :class:`IdealLink`.
     faults : computer faults (kill, pause, restart; ``agents/computer_faults.py``). A car
         whose computer is down has no telemetry rows for those ticks.
+    sink : TableSink, optional
+        Takes the tables block by block as the run goes (the module docstring, "Memory"); the
+        ``SimResult``'s ``telemetry`` and ``links`` are then empty dicts.
 
     Returns
     -------
     SimResult
+
+    Raises
+    ------
+    ValueError
+        Bad links or pre-roll; without a sink, a run whose tables exceed the machine's memory
+        (:func:`check_memory`).
     """
     tm = cfg.timing  # checked by its declaration (agents.config.TimingConfig)
     cfg = resolve_initial_states(cfg)
@@ -137,6 +253,8 @@ def simulate(cfg: SimConfig, links: Mapping[tuple[str, str], Link] | None = None
     preroll = preroll_s(cfg)
     if not (math.isfinite(preroll) and preroll >= 0.0):
         raise ValueError(f"TimingConfig.preroll_s must be finite and >= 0, got {preroll!r}")
+    if sink is None:
+        check_memory(cfg)
 
     reference = make_reference(cfg.reference)
     cars: list[Car] = []
@@ -186,41 +304,51 @@ def simulate(cfg: SimConfig, links: Mapping[tuple[str, str], Link] | None = None
     for car in cars:
         car.start(0.0)
 
-    columns = {c.car_id: telemetry_columns(c) for c in cfg.cars}
-    rows = {car.car_id: np.empty((sched.n_ticks, len(columns[car.car_id]))) for car in cars}
+    rows = {car.car_id: _Rows(telemetry_columns(car.cfg)) for car in cars}
     dt, substeps = sched.dt, int(tm.rk4_substeps)
-    kept = {car.car_id: np.ones(sched.n_ticks, dtype=bool) for car in cars}
-    for k, t, next_pub in sched.ticks():
+    for _, t, next_pub in sched.ticks():
         if computers is not None:
             for cid in computers.update(t, cars):  # a restart: new computer, new sequence
                 seqs[cid] = 0
                 if cid in incoming:
                     incoming[cid].clear()  # the new process subscribes anew
                 by_id[cid] = next(c for c in cars if c.car_id == cid)
+        streamed = False
         for car in cars:
             if computers is not None and not computers.running(car.car_id):
-                kept[car.car_id][k] = False
-                continue
+                continue  # no row while the computer is down
             deliver(car, t)
             rec = car.tick(t, dt, substeps)
-            rows[car.car_id][k] = rec.row()
+            r = rows[car.car_id]
+            full = r.append(rec.row())
+            if full is not None:
+                if sink is None:
+                    r.keep(full)
+                else:
+                    sink.telemetry(car.car_id, as_table(r.columns, [full]))
+                    streamed = True
             if next_pub is not None:
                 publish(car, t, rec.y_meas)
+        if streamed and sink is not None:
+            for key, q in queues.items():
+                sink.link(key, q.take_settled())
 
-    telemetry = {
-        cid: {name: arr[kept[cid], i] for i, name in enumerate(columns[cid])}
-        for cid, arr in rows.items()
-    }
-    for table in telemetry.values():
-        for name in FLAG_COLUMNS:
-            table[name] = table[name].astype(np.int64)
-    ordered = {c.car_id: telemetry[c.car_id] for c in cfg.cars}
+    guards = {c.car_id: by_id[c.car_id].guards() for c in cfg.cars}
+    history = {c.car_id: by_id[c.car_id].history_outcomes() for c in cfg.cars}
+    if sink is not None:
+        for c in cfg.cars:
+            r = rows[c.car_id]
+            sink.telemetry(c.car_id, as_table(r.columns, [r.tail()]))
+        for key, q in queues.items():
+            sink.link(key, q.take_settled(final=True))
+        return SimResult(config=cfg, telemetry={}, links={}, guards=guards,
+                         history_outcomes=history)
     return SimResult(
         config=cfg,
-        telemetry=ordered,
+        telemetry={c.car_id: rows[c.car_id].table() for c in cfg.cars},
         links={key: q.log.table() for key, q in queues.items()},
-        guards={c.car_id: by_id[c.car_id].guards() for c in cfg.cars},
-        history_outcomes={c.car_id: by_id[c.car_id].history_outcomes() for c in cfg.cars},
+        guards=guards,
+        history_outcomes=history,
     )
 
 
