@@ -1,6 +1,9 @@
 """The processes of a distributed run, each its own ``formation`` command: ``car``,
 ``record`` and ``router``. Each reads its settings once, when it starts (`with_settings`), and
-reports what stops it on stderr."""
+reports what stops it on stderr.
+
+Each handler imports its own process's module when it runs, so that a car process does not load
+the recorder's table library (pyarrow) nor the router's access-control log."""
 
 from __future__ import annotations
 
@@ -14,14 +17,9 @@ from bus.keys import RunKeys
 from bus.session import StopFlag, install_signal_handlers, open_session
 from formation.cli.settings import with_settings
 from formation.exit_codes import ExitCode
-from formation.process.car import EPOCH_WAIT_S, CarProcess
 from formation.process.member import bus_settings_for, duration_override
-from formation.process.recorder import ALIVE_TIMEOUT_S, Recorder
-from formation.process.restart import RestartArgs
-from formation.process.router import serve
 from formation.scenario.document import ScenarioError, load_scenario
-from formation.secure.acl_log import DenialCounter
-from formation.secure.pki import RECORDER as RECORDER_IDENTITY
+from formation.secure.layout import RECORDER as RECORDER_IDENTITY
 from formation.secure.profile import pki_dir_from, secure_router_settings
 from formation.settings import Settings
 
@@ -35,6 +33,9 @@ def _error(command: str, text: object) -> None:
 @with_settings
 def cli_car(args: argparse.Namespace, settings: Settings) -> int:
     """``formation car``: run one car process. Exit 0 on a normal end or a requested stop."""
+    from formation.process.car import EPOCH_WAIT_S, CarProcess
+    from formation.process.restart import RestartArgs
+
     try:
         scenario = load_scenario(args.scenario)
     except ScenarioError as exc:
@@ -77,6 +78,8 @@ def cli_car(args: argparse.Namespace, settings: Settings) -> int:
 @with_settings
 def cli_record(args: argparse.Namespace, settings: Settings) -> int:
     """``formation record``: conduct and record one run; exit 0 when every car finished."""
+    from formation.process.recorder import ALIVE_TIMEOUT_S, Recorder
+
     try:
         scenario = load_scenario(args.scenario)
     except ScenarioError as exc:
@@ -135,6 +138,9 @@ def cli_router(args: argparse.Namespace, settings: Settings) -> int:
     int
         0 after a SIGINT or SIGTERM closed the router; 2 on invalid endpoints.
     """
+    from formation.process.router import serve
+    from formation.secure.acl_log import DenialCounter
+
     level = str(getattr(args, "log_level", None) or "warning").upper()
     logging.basicConfig(level=getattr(logging, level, logging.WARNING),
                         format="%(asctime)s %(name)s %(levelname)s %(message)s")

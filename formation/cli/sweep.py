@@ -12,13 +12,15 @@ from typing import Any
 from formation.exit_codes import ExitCode
 from formation.scenario.document import ScenarioError
 from formation.scenario.overrides import OverrideError
-from formation.sweep.plots import plot_sweep
-from formation.sweep.runner import run_sweep
-from formation.sweep.spec import plan
 
 
 def cli_sweep(args: argparse.Namespace) -> int:
     """``formation sweep``: exit 0 if every job finished, 1 if some failed, 2 on bad input."""
+    # here, not at the top: every process's command line builds this parser (pyarrow,
+    # matplotlib)
+    from formation.sweep.plots import plot_sweep
+    from formation.sweep.runner import run_sweep
+    from formation.sweep.spec import plan
 
     if args.plot is not None:
 

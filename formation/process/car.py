@@ -97,7 +97,7 @@ from formation.process.virtual_clock import (
     VirtualPublisher,
     run_virtual,
 )
-from formation.rundir.directory import TIMING_COLUMNS
+from formation.rundir.schema import TIMING_COLUMNS
 from formation.scenario.document import Scenario
 from formation.settings import Settings
 from linklog import LINK_COLUMNS

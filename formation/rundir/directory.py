@@ -59,6 +59,7 @@ import pyarrow.parquet as pq
 from agents.car import TELEMETRY_COLUMNS
 from bus.closing import Closing
 from formation.rundir import table_codec as codec
+from formation.rundir.schema import TIMING_COLUMNS
 from linklog import LINK_COLUMNS
 
 Table = dict[str, np.ndarray]
@@ -69,9 +70,6 @@ ERROR_COLUMNS: tuple[str, ...] = ("err_local_m", "err_global_m")
 """Appended to ``cars/<id>.parquet`` when a run is finalised (errors need every car's true path):
 leader: |p_L - p*| and NaN; follower: local |p_k(t) - p_{k-1}(t - T)| and global
 |p_k(t) - p_L(t - D_k)| (``formation/analysis/metrics.py``), m."""
-TIMING_COLUMNS: tuple[str, ...] = (
-    "tick", "t_s", "lateness_s", "compute_s", "sample_to_actuation_s", "skipped",
-)  # fmt: skip
 
 SCENARIO_FILE = "scenario.toml"
 RESOLVED_FILE = "scenario.resolved.json"

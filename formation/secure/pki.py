@@ -14,6 +14,9 @@ given: the router host's IP addresses or DNS names), because the clients verify 
 name (Zenoh's ``verify_name_on_connect`` stays on). Client certificates are for client
 authentication only (extended key usage ``clientAuth``); the router's for both.
 
+The directory's layout and the identity names are ``formation/secure/layout.py`` (no
+cryptography: a process that only reads its files does not load it); they are re-exported here.
+
 Keys are ECDSA P-256 in PKCS#8 PEM (rustls, inside Zenoh, reads them). Certificates are valid
 from one minute before issue (clock skew between hosts) for ``days`` days.
 """
@@ -24,7 +27,6 @@ import datetime as dt
 import ipaddress
 import os
 from collections.abc import Iterable, Sequence
-from dataclasses import dataclass
 from pathlib import Path
 
 from cryptography import x509
@@ -33,52 +35,23 @@ from cryptography.hazmat.primitives.asymmetric import ec
 from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 
 from bus.keys import validate_id
+from formation.secure.layout import (
+    CA_NAME,
+    LAUNCHER,
+    RECORDER,
+    RESERVED_NAMES,
+    ROUTER,
+    Identity,
+    ca_certificate,
+    check_identity_names,
+    identity,
+    missing_files,
+)
 
-ROUTER = "router"
-RECORDER = "recorder"
-LAUNCHER = "launcher"
-RESERVED_NAMES = (ROUTER, RECORDER, LAUNCHER)
-"""Identities that are not cars; a car may not be named like one of them."""
-CA_NAME = "ca"
 DEFAULT_DAYS = 90
 DEFAULT_ROUTER_SANS = ("127.0.0.1", "localhost")
 SKEW = dt.timedelta(minutes=1)
 KEY_MODE = 0o600
-
-
-@dataclass(frozen=True)
-class Identity:
-    """Where one identity's files are: ``<dir>/<name>.crt`` and ``<dir>/<name>.key``."""
-
-    name: str
-    certificate: Path
-    private_key: Path
-
-
-def identity(pki_dir: Path | str, name: str) -> Identity:
-    """The files of `name` in `pki_dir` (not checked for existence)."""
-    d = Path(pki_dir)
-    return Identity(name, d / f"{name}.crt", d / f"{name}.key")
-
-
-def ca_certificate(pki_dir: Path | str) -> Path:
-    """``<pki_dir>/ca.crt``."""
-    return Path(pki_dir) / f"{CA_NAME}.crt"
-
-
-def check_identity_names(cars: Iterable[str]) -> list[str]:
-    """Every identity of a run: the cars, then recorder, launcher, router.
-
-    Raises ValueError if a car id is not a valid id or collides with a reserved name.
-    """
-    names = []
-    for car in cars:
-        validate_id(car, "car id")
-        if car in RESERVED_NAMES:
-            raise ValueError(f"car id {car!r} is reserved in the secure profile (the "
-                             f"identities {', '.join(RESERVED_NAMES)} are not cars); rename it")
-        names.append(car)
-    return [*names, RECORDER, LAUNCHER, ROUTER]
 
 
 def _new_key() -> ec.EllipticCurvePrivateKey:
@@ -252,10 +225,6 @@ def init_pki(
     return out
 
 
-def missing_files(pki_dir: Path | str, names: Iterable[str]) -> list[Path]:
-    """The files of ``ca.crt`` and of `names` that `pki_dir` lacks (empty: complete)."""
-    paths = [ca_certificate(pki_dir)]
-    for name in names:
-        ident = identity(pki_dir, name)
-        paths += [ident.certificate, ident.private_key]
-    return [p for p in paths if not p.is_file()]
+__all__ = ["CA_NAME", "LAUNCHER", "RECORDER", "RESERVED_NAMES", "ROUTER", "CertificateAuthority",
+           "Identity", "ca_certificate", "check_identity_names", "identity", "init_pki",
+           "missing_files", "validate_san"]

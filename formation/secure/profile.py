@@ -27,20 +27,20 @@ from typing import Any
 from bus.acl import access_control
 from bus.config import BusSettings, TlsFiles, split_endpoints
 from bus.keys import LAUNCHER_ID, RECORDER_ID
-from formation.secure import pki as pkimod
+from formation.secure import layout
 from formation.settings import Settings
 
 
 def tls_files(pki_dir: Path | str, name: str) -> TlsFiles:
     """The TLS files of identity `name` in `pki_dir`; ValueError naming what is missing."""
-    missing = pkimod.missing_files(pki_dir, [name])
+    missing = layout.missing_files(pki_dir, [name])
     if missing:
         raise ValueError(
             f"--pki {pki_dir}: no {', '.join(p.name for p in missing)} for identity {name!r} "
             f"(create them with: formation pki init {pki_dir} --scenario FILE)"
         )
-    ident = pkimod.identity(pki_dir, name)
-    return TlsFiles(root_ca_certificate=str(pkimod.ca_certificate(pki_dir).resolve()),
+    ident = layout.identity(pki_dir, name)
+    return TlsFiles(root_ca_certificate=str(layout.ca_certificate(pki_dir).resolve()),
                     certificate=str(ident.certificate.resolve()),
                     private_key=str(ident.private_key.resolve()))
 
@@ -75,15 +75,15 @@ def bus_settings(
 def router_access_control(scenario: Any) -> dict[str, Any]:
     """The run's access-control block from the scenario's follow graph (`bus.acl`)."""
     follows = {c: scenario.car(c).follows for c in scenario.car_ids}
-    pkimod.check_identity_names(follows)
-    return access_control(follows, recorder=pkimod.RECORDER, launcher=pkimod.LAUNCHER,
+    layout.check_identity_names(follows)
+    return access_control(follows, recorder=layout.RECORDER, launcher=layout.LAUNCHER,
                           recorder_token=RECORDER_ID, launcher_token=LAUNCHER_ID)
 
 
 def secure_router_settings(listen: list[str], pki_dir: str, scenario: Any) -> BusSettings:
     """The router's settings: mTLS on `listen`, the run's access control, admin space on."""
     return BusSettings(mode="router", listen=list(listen), adminspace=True, gossip=False,
-                       tls=tls_files(pki_dir, pkimod.ROUTER),
+                       tls=tls_files(pki_dir, layout.ROUTER),
                        access_control=router_access_control(scenario))
 
 
