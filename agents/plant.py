@@ -59,8 +59,9 @@ def rk4_step(state: np.ndarray, u: np.ndarray, dt_s: float, substeps: int = 1) -
         raise ValueError(f"rk4_step: dt_s must be finite and >= 0, got {dt_s!r}")
     if int(substeps) != substeps or substeps < 1:
         raise ValueError(f"rk4_step: substeps must be an integer >= 1, got {substeps!r}")
-    a, w = float(u[0]), float(u[1])
-    x, y, th, v = (float(q) for q in state)
+    # plain floats (tolist: the same values, without a numpy scalar per element)
+    a, w = u.tolist() if type(u) is np.ndarray else (float(u[0]), float(u[1]))
+    x, y, th, v = state.tolist() if type(state) is np.ndarray else (float(q) for q in state)
     h = dt_s / int(substeps)
     for _ in range(int(substeps)):
         # Scalar RK4 (faster than array arithmetic for a 4-state system).
@@ -141,7 +142,7 @@ class Plant:
         u_applied : np.ndarray, shape (2,)
         acted : bool
         """
-        a, w = float(u[0]), float(u[1])
+        a, w = u.tolist() if type(u) is np.ndarray else (float(u[0]), float(u[1]))
         if not (math.isfinite(a) and math.isfinite(w)):
             raise ValueError(f"Plant: input must be finite, got {[a, w]}")
         lim = self.limits
