@@ -21,7 +21,8 @@ from 50 Hz to 2 kHz although the gains span six decades. Matrices are cached per
 1 ns in a bounded LRU (64 entries): every caller in this tool steps by the constant nominal period
 (the harness, the virtual clock, and the real-time loop, which ticks on the nominal grid and
 catches up when late: formation/process/rt_loop.py), so Phi is computed once per run and every later
-step is a cache hit; a caller stepping by measured elapsed times would miss on nearly every step.
+step is a cache hit (a step by the same dt as the last one reuses its Phi without a look-up); a
+caller stepping by measured elapsed times would miss on nearly every step.
 """
 
 from __future__ import annotations
@@ -135,6 +136,7 @@ class GPIObserver:
         self._w = np.zeros((N + 2, self.axes))
         self._tmp = np.zeros((N, self.axes))
         self._est_rows = np.array([0, 1, self.n]) if self.n >= 2 and self.p >= 1 else None
+        self._last: tuple[float, np.ndarray] | None = None  # (dt_s, Phi) of the last step
 
     # --- matrices -------------------------------------------------------------------------
     A_cont = _copy_of("_A", "Continuous error-free model matrix A (upper shift), shape (N, N).")
@@ -223,7 +225,12 @@ class GPIObserver:
         b : np.ndarray, shape (axes,)
             Known input term held over the step (m/s^n).
         """
-        phi = self._phi(dt_s)
+        last = self._last
+        if last is not None and last[0] == dt_s:  # the nominal period again: no look-up
+            phi = last[1]
+        else:
+            phi = self._phi(dt_s)
+            self._last = (dt_s, phi)
         w = self._w
         N = self.N
         w[N] = b
