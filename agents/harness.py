@@ -78,13 +78,18 @@ _ROW_BYTES = 8  # float64
 
 
 class _Rows:
-    """One car's telemetry rows, written into blocks of ``CHUNK_ROWS`` as ticks run."""
+    """One car's telemetry rows, written into blocks of ``CHUNK_ROWS`` as ticks run.
 
-    __slots__ = ("columns", "_full", "_block", "_n")
+    A kept block is stored as its columns (``keep``), so that :meth:`table` joins each column
+    and frees its pieces before the next: assembling the table costs one column more than the
+    rows themselves, not a second copy of the whole table.
+    """
+
+    __slots__ = ("columns", "_pieces", "_block", "_n")
 
     def __init__(self, columns: tuple[str, ...]) -> None:
         self.columns = columns
-        self._full: list[np.ndarray] = []
+        self._pieces: list[list[np.ndarray]] = [[] for _ in columns]
         self._block = np.empty((CHUNK_ROWS, len(columns)))
         self._n = 0
 
@@ -100,8 +105,9 @@ class _Rows:
         return full
 
     def keep(self, block: np.ndarray) -> None:
-        """Keep a completed block for :meth:`table`."""
-        self._full.append(block)
+        """Keep a completed block for :meth:`table`, column by column."""
+        for i, pieces in enumerate(self._pieces):
+            pieces.append(block[:, i].copy())
 
     def tail(self) -> np.ndarray:
         """The rows of the block in progress (a view)."""
@@ -109,9 +115,16 @@ class _Rows:
 
     def table(self) -> dict[str, np.ndarray]:
         """Every kept block and the block in progress, as one table of columns."""
-        blocks = [*self._full, self.tail()]
-        self._full = []
-        return as_table(self.columns, blocks)
+        tail = self.tail()
+        table = {}
+        for i, name in enumerate(self.columns):
+            pieces = self._pieces[i]
+            pieces.append(tail[:, i])
+            table[name] = np.concatenate(pieces)
+            self._pieces[i] = []  # this column's pieces are freed before the next is joined
+        for name in FLAG_COLUMNS:
+            table[name] = table[name].astype(np.int64)
+        return table
 
 
 def as_table(columns: Sequence[str], blocks: Sequence[np.ndarray]) -> dict[str, np.ndarray]:
