@@ -99,7 +99,7 @@ from formation.process.virtual_clock import (
     VirtualPublisher,
     run_virtual,
 )
-from formation.rundir.directory import BODY_COLUMNS, TIMING_COLUMNS
+from formation.rundir.schema import BODY_COLUMNS, TIMING_COLUMNS
 from formation.scenario.document import Scenario
 from formation.scenario.models import Ros2Section
 from formation.settings import Settings

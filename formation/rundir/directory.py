@@ -60,6 +60,7 @@ import pyarrow.parquet as pq
 from agents.car import TELEMETRY_COLUMNS
 from bus.closing import Closing
 from formation.rundir import table_codec as codec
+from formation.rundir.schema import BODY_COLUMNS, TIMING_COLUMNS
 from linklog import LINK_COLUMNS
 
 Table = dict[str, np.ndarray]
@@ -70,17 +71,6 @@ ERROR_COLUMNS: tuple[str, ...] = ("err_local_m", "err_global_m")
 """Appended to ``cars/<id>.parquet`` when a run is finalised (errors need every car's true path):
 leader: |p_L - p*| and NaN; follower: local |p_k(t) - p_{k-1}(t - T)| and global
 |p_k(t) - p_L(t - D_k)| (``formation/analysis/metrics.py``), m."""
-TIMING_COLUMNS: tuple[str, ...] = (
-    "tick", "t_s", "lateness_s", "compute_s", "sample_to_actuation_s", "skipped",
-)  # fmt: skip
-
-BODY_COLUMNS: tuple[str, ...] = (
-    "t_s", "event", "v_mps", "w_radps", "x_m", "y_m", "yaw_rad", "stamp_s",
-)  # fmt: skip
-"""A ROS 2 body's table (``formation/ros2/body.py``), one row per command sent (``event`` 0: the
-Twist's v m/s and w rad/s, at the tick's run-clock time ``t_s``) and per odometry accepted
-(``event`` 1: at its arrival, its twist, pose ``x_m, y_m, yaw_rad`` and header stamp ``stamp_s``,
-both on the run clock, s)."""
 
 SCENARIO_FILE = "scenario.toml"
 RESOLVED_FILE = "scenario.resolved.json"
