@@ -121,7 +121,10 @@ def test_inprocess_recording_read_back(tmp_path: Path) -> None:
     assert len(msgs["/links/L__F1/events"]) == drops
 
 
-async def _watch_live(live_json: Path, topics: list[str], deadline: float) -> dict[str, int]:
+async def _watch_live(live_json: Path, topics: list[str], deadline: float,
+                      need: dict[str, int] | None = None) -> dict[str, int]:
+    """Messages received per topic, until each has ``need[topic]`` (default 3) or the deadline."""
+    need = {t: (need or {}).get(t, 3) for t in topics}
     import websockets
 
     while not live_json.exists():
@@ -135,7 +138,7 @@ async def _watch_live(live_json: Path, topics: list[str], deadline: float) -> di
                                   subprotocols=["foxglove.sdk.v1", "foxglove.websocket.v1"]) as ws:
         ids: dict[int, str] = {}
         sub_of: dict[int, str] = {}
-        while time.monotonic() < deadline and not all(got.get(t, 0) >= 3 for t in topics):
+        while time.monotonic() < deadline and not all(got.get(t, 0) >= need[t] for t in topics):
             msg = await asyncio.wait_for(ws.recv(), max(0.1, deadline - time.monotonic()))
             if isinstance(msg, str):
                 j = json.loads(msg)
@@ -161,10 +164,12 @@ def test_live_view_and_distributed_recording(tmp_path: Path) -> None:
     proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
                             start_new_session=True)
     try:
-        topics = ["/cars/L/pose", "/cars/F1/pose", "/cars/F1/errors", "/scene"]
+        topics = ["/cars/L/pose", "/cars/F1/pose", "/cars/F1/errors", "/scene", "/reference"]
+        # the reference path was logged once, before this client came: it gets it on subscribing
+        need = {"/reference": 1}
         got = asyncio.run(_watch_live(out / "log" / "live.json", topics,
-                                      time.monotonic() + 90.0))
-        assert all(got.get(t, 0) >= 3 for t in topics), got
+                                      time.monotonic() + 90.0, need))
+        assert all(got.get(t, 0) >= need.get(t, 3) for t in topics), got
         rc = proc.wait(timeout=120)
     finally:
         if proc.poll() is None:
@@ -178,3 +183,53 @@ def test_live_view_and_distributed_recording(tmp_path: Path) -> None:
     expected = len(np.unique(np.floor(t * RECORD_RATE_HZ + 1e-6)))
     assert len(msgs["/cars/F1/pose"]) == expected and expected >= 0.9 * 4 * RECORD_RATE_HZ
     assert schemas["/cars/L/pose_measured"] == "foxglove.PoseInFrame"
+
+
+def test_recording_grows_linearly_and_holds_the_reference_once(tmp_path: Path) -> None:
+    # Three lengths of the same run: equal increments of run time must add equal bytes (a
+    # reference path sent again every second, as long as the run, made the file quadratic).
+    paper = packaged_scenario("paper")
+    sizes, refs = {}, {}
+    for duration in (10.0, 20.0, 30.0):
+        out = run_inprocess(paper, tmp_path / f"r{duration:g}", duration_s=duration,
+                            plots=False)
+        path = out / "recording.mcap"
+        sizes[duration] = path.stat().st_size
+        with open(path, "rb") as fh:
+            per_topic: dict[str, list[tuple[int, int]]] = {}
+            for _, channel, message in make_reader(fh).iter_messages():
+                per_topic.setdefault(channel.topic, []).append(
+                    (message.log_time, len(message.data)))
+        refs[duration] = per_topic.pop("/reference")
+        # every other message is small and of a size independent of the run's length
+        assert max(n for msgs in per_topic.values() for _, n in msgs) < 1024
+    for duration, ref in refs.items():
+        assert len(ref) == 1 and ref[0][0] == 0, (duration, ref)  # once, at the start
+    first, second = sizes[20.0] - sizes[10.0], sizes[30.0] - sizes[20.0]
+    print(f"\nrecording.mcap: {sizes}; +10 s adds {first} then {second} bytes")
+    assert abs(second - first) <= 0.15 * first, sizes
+
+
+def test_reference_entity_persists() -> None:
+    # SceneUpdate {2: entities {3: id, 4: lifetime Duration {1: sec, 2: nsec}, 11: lines}}:
+    # lifetime 0 (absent or all-zero) keeps the entity until it is replaced
+    from agents.references import make_reference
+    from formation.rundir.recording import REFERENCE_MAX_POINTS, reference_update
+
+    sim = load_scenario_sim()
+    ref = make_reference(sim.reference)
+    for duration, points in ((10.0, 201), (1e6, REFERENCE_MAX_POINTS)):
+        update = reference_update(ref, duration)
+        (entity,) = _fields(update.encode())[2]
+        e = _fields(entity)
+        assert e[3] == [b"reference"]
+        lifetime = _fields(e[4][0]) if 4 in e else {}
+        assert all(v == 0 for vals in lifetime.values() for v in vals)
+        (line,) = [_fields(b) for b in e[11]]
+        assert len(line[5]) == points, duration  # LinePrimitive {5: points}: bounded
+
+
+def load_scenario_sim():
+    from formation.scenario.document import load_scenario
+
+    return load_scenario(packaged_scenario("paper")).to_sim_config()

@@ -15,13 +15,17 @@ never mix. Channels (topics short, lower case, leading slash):
     /scene                     foxglove.SceneUpdate   one entity per car (box, heading arrow,
                                label), at SCENE_RATE_HZ
     /reference                 foxglove.SceneUpdate   the leader's reference path p*(t) over the
-                               run (a line strip), every REFERENCE_EVERY_S
+                               run (a line strip), known in advance: written once, at log time
+                               0, as an entity that persists (lifetime 0); a live client gets it
+                               when it subscribes (a copy in the file per subscription)
     /links/<src>__<dst>/events foxglove.Log           every dropped sample (impairment or
                                transport), at its source time
     /cars/<id>/events          foxglove.Log           mode changes: track, stale, rest
 
 Poses, errors and inputs are written at RECORD_RATE_HZ (the first row of each 1/RECORD_RATE_HZ
-interval); the Parquet tables keep every tick. The scenario (resolved) is MCAP metadata.
+interval); the Parquet tables keep every tick. The scenario (resolved) is MCAP metadata. Every
+message but the reference has a size independent of the run's length, so the file grows
+linearly with it (its size per hour: docs/run-directory.md).
 """
 
 from __future__ import annotations
@@ -37,6 +41,7 @@ import numpy as np
 from foxglove import channels as fc
 from foxglove import messages as fm
 from foxglove.mcap import MCAPWriteOptions
+from foxglove.websocket import ChannelView, Client, ServerListener
 
 from agents.control_output import MODE_NAMES
 from agents.references import make_reference
@@ -44,8 +49,8 @@ from bus.closing import Closing
 
 RECORD_RATE_HZ = 50.0
 SCENE_RATE_HZ = 10.0
-REFERENCE_EVERY_S = 1.0
-REFERENCE_STEP_S = 0.05  # sampling of the drawn reference path, s
+REFERENCE_STEP_S = 0.05  # sampling of the drawn reference path, s (coarser for long runs)
+REFERENCE_MAX_POINTS = 100_000  # the path's points at most (83 min at REFERENCE_STEP_S)
 FRAME = "world"
 MCAP_ZSTD_LEVEL = 9  # chunks of 1 MiB: measured 12 % smaller than the default level, +0.3 s / 7 MB
 
@@ -121,7 +126,8 @@ class Recording(Closing):
             writer_options=MCAPWriteOptions(compression_level=MCAP_ZSTD_LEVEL))
             if path is not None else None)
         self.server = (foxglove.start_server(name="formation", host="127.0.0.1",
-                                             port=int(live_port), context=self.ctx)
+                                             port=int(live_port), context=self.ctx,
+                                             server_listener=_Resend(self))
                        if live_port is not None else None)
         if self.writer is not None and metadata:
             self.writer.write_metadata("scenario", {"resolved_json": json.dumps(metadata)})
@@ -130,18 +136,13 @@ class Recording(Closing):
         self.scene = fc.SceneUpdateChannel("/scene", context=self.ctx)
         self.links = {(s, d): fc.LogChannel(f"/links/{s}__{d}/events", context=self.ctx)
                       for s, d in links}
-        self._ref_line: fm.LinePrimitive | None = None
-        self._ref_chan = None
-        self._next_ref_s = 0.0
+        self._ref_update: fm.SceneUpdate | None = None
+        self._ref_chan: fc.SceneUpdateChannel | None = None
+        self._last_ns = 0  # the latest log time written, ns
         if reference is not None:
-            ref, duration_s = reference
-            ts = np.arange(0.0, duration_s + REFERENCE_STEP_S / 2, REFERENCE_STEP_S)
-            pts = [fm.Point3(x=float(p[0]), y=float(p[1]), z=0.0)
-                   for p in (ref.evaluate(float(t)).p for t in ts)]
-            self._ref_line = fm.LinePrimitive(
-                type=fm.LinePrimitiveLineType.LineStrip, pose=_pose(0, 0, 0), thickness=0.02,
-                scale_invariant=False, points=pts, color=fm.Color(r=0.3, g=0.3, b=0.3, a=0.8))
+            self._ref_update = reference_update(*reference)
             self._ref_chan = fc.SceneUpdateChannel("/reference", context=self.ctx)
+            self._ref_chan.log(self._ref_update, log_time=0)
         self.closed = False
 
     @property
@@ -190,11 +191,13 @@ class Recording(Closing):
                        "mode": int(row[i["mode"]]), "stale": int(row[i["stale"]])}, log_time=ns)
         ch.inputs.log({k: _j(float(row[i[k]])) for k in ("a_mps2", "w_radps", "v_mps", "clutch")},
                       log_time=ns)
-        if self._ref_chan is not None and self._ref_line is not None and t >= self._next_ref_s:
-            self._next_ref_s = t + REFERENCE_EVERY_S
-            self._ref_chan.log(fm.SceneUpdate(entities=[fm.SceneEntity(
-                timestamp=stamp, frame_id=FRAME, id="reference", lines=[self._ref_line])]),
-                log_time=ns)
+        self._last_ns = max(self._last_ns, ns)
+
+    def resend_reference(self) -> None:
+        """Log the reference path again (a live client subscribed to it), at the latest log
+        time written; it replaces the entity of the same id."""
+        if self._ref_chan is not None and self._ref_update is not None and not self.closed:
+            self._ref_chan.log(self._ref_update, log_time=self._last_ns)
 
     def _log_scene(self, car: str, row: np.ndarray, i: Mapping[str, int], t: float) -> None:
         x, y, th = float(row[i["x_m"]]), float(row[i["y_m"]]), float(row[i["theta_rad"]])
@@ -237,6 +240,34 @@ class Recording(Closing):
         finally:
             if self.server is not None:
                 self.server.stop()
+
+
+class _Resend(ServerListener):
+    """The live server's listener: a client that subscribes to ``/reference`` gets the path
+    (it was logged once, at the start, before the client connected)."""
+
+    def __init__(self, recording: Recording) -> None:
+        self._recording = recording
+
+    def on_subscribe(self, client: Client, channel: ChannelView) -> None:
+        if channel.topic == "/reference":
+            self._recording.resend_reference()
+
+
+def reference_update(ref: Any, duration_s: float) -> fm.SceneUpdate:
+    """The reference path p*(t), t in [0, duration_s], as one persisting entity (lifetime 0):
+    a line strip sampled every REFERENCE_STEP_S, or coarser so that it has at most
+    REFERENCE_MAX_POINTS points."""
+    step = max(REFERENCE_STEP_S, float(duration_s) / (REFERENCE_MAX_POINTS - 1))
+    n = int(math.floor(float(duration_s) / step + 0.5)) + 1
+    pts = [fm.Point3(x=float(p[0]), y=float(p[1]), z=0.0)
+           for p in (ref.evaluate(k * step).p for k in range(n))]
+    line = fm.LinePrimitive(
+        type=fm.LinePrimitiveLineType.LineStrip, pose=_pose(0, 0, 0), thickness=0.02,
+        scale_invariant=False, points=pts, color=fm.Color(r=0.3, g=0.3, b=0.3, a=0.8))
+    return fm.SceneUpdate(entities=[fm.SceneEntity(
+        timestamp=_stamp(0.0), frame_id=FRAME, id="reference",
+        lifetime=fm.Duration(sec=0, nsec=0), lines=[line])])
 
 
 def _firsts(t: np.ndarray, rate_hz: float, ch: _CarChannels, attr: str) -> list[int]:
