@@ -194,8 +194,9 @@ def test_killed_writer_leaves_a_readable_table(tmp_path: Path) -> None:
     try:
         deadline = time.monotonic() + 60.0
         while time.monotonic() < deadline:
-            d = rd.parts_dir(path)
-            if d.is_dir() and len(list(d.glob("*.parquet"))) > 100:
+            d = rd.parts_dir(path)  # more than 100 flushes, merged FAN_IN at a time
+            names = [f.name.removesuffix(".parquet") for f in d.glob("*.parquet")]
+            if max((int(n.split("-")[-1]) for n in names), default=0) > 100:
                 break
             if proc.poll() is not None:
                 pytest.fail(f"writer exited early with {proc.returncode}")

@@ -36,6 +36,18 @@ parts in order, so an interrupted or running recording is always readable, and
 written with one row group per chunk would be unreadable after a SIGKILL (no footer). Files are
 not fsync'ed (a killed process loses nothing the kernel has; a power cut may); JSON files are
 (:func:`write_json`).
+
+Bounded part files and memory. A long recording would leave one part file per flush (about one
+a second per table). So every ``FAN_IN`` parts of one level are merged into one part of the next
+level, ``<NNNNNN>-<MMMMMM>.parquet`` (the first and last flush it holds), written atomically
+before its sources are removed; a reader skips the parts a merged one covers, so a crash in
+between loses and doubles nothing. A table of n flushes so keeps at most
+(FAN_IN - 1) ceil(log_FAN_IN n) part files (45 for a day of 1 s flushes), and every row is
+rewritten about log_FAN_IN n times. Merging streams row groups (:func:`_merge_streaming`): its
+memory is one row group plus the rows that arrived out of chunk order, whatever the length of
+the recording. The merged table of more than ``COMPACT_MAX_ROWS`` rows is written the same
+way, as plain Parquet; a smaller one is stored compactly (``table_codec``, which needs the whole
+table in memory).
 """
 
 from __future__ import annotations
@@ -92,6 +104,10 @@ PARTS_SUFFIX = ".parts"  # directory of the part files of a table still being re
 ZSTD_LEVEL = 12  # measured: 0.1 s per 40 000 x 27 table, within 2 % of level 19's size
 
 _NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]*$")
+_PART_RE = re.compile(r"(\d+)(?:-(\d+))?\.parquet")
+FAN_IN = 16  # parts of one level merged into one of the next level (module docstring)
+ROW_GROUP_ROWS = 16_384  # rows per row group of a merged part or a streamed table
+COMPACT_MAX_ROWS = 262_144  # a merged table up to this many rows is stored compactly
 
 
 def validate_id(car_id: str) -> str:
@@ -177,8 +193,108 @@ def _merge_parts(parts: list[Path]) -> pa.Table:
 
 
 def _part_files(path: Path) -> list[Path]:
+    """The part files of the table ``path`` that hold its rows, in flush order: a merged part
+    ``<a>-<b>.parquet`` stands for the parts a..b it was made of (any left over after a crash
+    are skipped)."""
     d = parts_dir(path)
-    return sorted(d.glob(f"*{TABLE_SUFFIX}")) if d.is_dir() else []
+    if not d.is_dir():
+        return []
+    spans = []
+    for f in d.glob(f"*{TABLE_SUFFIX}"):
+        m = _PART_RE.fullmatch(f.name)
+        if m is not None:
+            first = int(m[1])
+            spans.append((first, -int(m[2] or first), f.name, f))
+    spans.sort()
+    out, covered = [], -1
+    for first, minus_last, _, f in spans:
+        if first > covered:
+            out.append(f)
+            covered = -minus_last
+    return out
+
+
+def _units(parts: Sequence[Path]) -> list[tuple[pq.ParquetFile, int, float]]:
+    """(file, row group, smallest ORDER_COLUMN value in it or -inf) of every row group of
+    ``parts``, in order (the minimum from the Parquet statistics when present)."""
+    out = []
+    for f in parts:
+        pf = pq.ParquetFile(f)
+        names = pf.schema_arrow.names
+        j = names.index(ORDER_COLUMN) if ORDER_COLUMN in names else None
+        for g in range(pf.metadata.num_row_groups):
+            lo = -math.inf
+            if j is not None:
+                stats = pf.metadata.row_group(g).column(j).statistics
+                if stats is not None and stats.has_min_max:
+                    lo = float(stats.min)
+                else:
+                    lo = float(pa.compute.min(pf.read_row_group(g, columns=[ORDER_COLUMN])
+                                              [ORDER_COLUMN]).as_py())
+            out.append((pf, g, lo))
+    return out
+
+
+def _merge_streaming(parts: Sequence[Path], dest: Path, keep_order: bool = False,
+                     level: int = 1) -> int:
+    """Write the rows of ``parts`` to ``dest`` (atomically, plain Parquet, zstd ``level``,
+    row groups of ROW_GROUP_ROWS), in chunk order where they carry ORDER_COLUMN: a row is
+    written once no row group still to come can hold a smaller chunk number, so memory holds
+    one row group plus the rows that came out of order. ``keep_order``: keep ORDER_COLUMN (a
+    merged part); else it is dropped (the merged table). Returns the number of rows."""
+    units = _units(parts)
+    later = [math.inf] * (len(units) + 1)  # smallest chunk of the row groups after each one
+    for i in range(len(units) - 1, -1, -1):
+        later[i] = min(units[i][2], later[i + 1])
+    tmp = dest.with_name(dest.name + ".tmp")
+    writer: pq.ParquetWriter | None = None
+    held: list[pa.Table] = []  # rows waiting for smaller chunk numbers
+    ready: list[pa.Table] = []  # rows in order, not yet written
+    n_ready = n_rows = 0
+
+    def write(tables: list[pa.Table]) -> None:
+        nonlocal writer
+        t = pa.concat_tables(tables).combine_chunks()
+        if ORDER_COLUMN in t.column_names and not keep_order:
+            t = t.drop_columns([ORDER_COLUMN])
+        if writer is None:  # the encodings of plain tables, chosen on the first row group
+            t, dictionary, split = codec.encode(t, plain=True)
+            writer = pq.ParquetWriter(tmp, t.schema, compression="zstd", compression_level=level,
+                                      use_dictionary=dictionary or False,
+                                      use_byte_stream_split=split or False)
+        writer.write_table(t, row_group_size=ROW_GROUP_ROWS)
+
+    try:
+        for i, (pf, g, _) in enumerate(units):
+            t = codec.decode(pf.read_row_group(g))
+            n_rows += t.num_rows
+            if ORDER_COLUMN in t.column_names:
+                held.append(t)
+                pool = pa.concat_tables(held)
+                pool = pool.take(pa.compute.sort_indices(pool, [(ORDER_COLUMN, "ascending")]))
+                now = pa.compute.less(pool[ORDER_COLUMN], later[i + 1])
+                n_now = int(pa.compute.sum(now).as_py() or 0)
+                held = [pool.slice(n_now)] if n_now < pool.num_rows else []
+                t = pool.slice(0, n_now)
+            ready.append(t)
+            n_ready += t.num_rows
+            if n_ready >= ROW_GROUP_ROWS:
+                write(ready)
+                ready, n_ready = [], 0
+        ready += held  # empty: the last row group releases every held row (later = inf)
+        if not ready and writer is None:  # no rows at all: an empty table of the parts' columns
+            ready = [pq.ParquetFile(parts[0]).schema_arrow.empty_table()]
+        if ready:
+            write(ready)
+        assert writer is not None  # write() made it
+        writer.close()
+        os.replace(tmp, dest)
+    except BaseException:
+        if writer is not None:
+            writer.close()
+        tmp.unlink(missing_ok=True)
+        raise
+    return n_rows
 
 
 def table_exists(path: str | Path) -> bool:
@@ -243,7 +359,10 @@ def consolidate(path: str | Path, columns: Sequence[str] | None = None,
     p = Path(path)
     parts = _part_files(p)
     if not p.is_file():
-        if parts:
+        rows = sum(pq.ParquetFile(f).metadata.num_rows for f in parts)
+        if parts and (rows > COMPACT_MAX_ROWS or not compact):
+            _merge_streaming(parts, p, level=ZSTD_LEVEL)  # bounded memory, plain
+        elif parts:
             _write_parquet(p, _merge_parts(parts), compact=compact)
         elif columns is not None:
             _write_parquet(p, to_arrow({c: np.empty(0) for c in columns}, columns),
@@ -299,6 +418,7 @@ class TableWriter(Closing):
         self._n_pending = 0
         self._t_first_pending = 0.0
         self._parts = 0
+        self._levels: list[list[tuple[int, int]]] = [[]]  # (first, last flush) per level
         self._closed = False
         self.rows_written = 0
         self.path.unlink(missing_ok=True)
@@ -356,8 +476,33 @@ class TableWriter(Closing):
         table = pa.table([pa.array(data[:, i]) for i in range(data.shape[1])], names=names)
         _write_parquet(parts_dir(self.path) / f"{self._parts:06d}{TABLE_SUFFIX}", table, 1,
                        compact=False)
+        self._levels[0].append((self._parts, self._parts))
         self._parts += 1
         self.rows_written += data.shape[0]
+        self._compact()
+
+    @property
+    def part_files(self) -> int:
+        """The part files the table has on disk now (bounded: the module docstring)."""
+        return sum(len(level) for level in self._levels)
+
+    def _compact(self) -> None:
+        """Merge every FAN_IN parts of one level into one of the next (module docstring)."""
+        d = parts_dir(self.path)
+        level = 0
+        while len(self._levels[level]) >= FAN_IN:
+            spans = self._levels[level]
+            first, last = spans[0][0], spans[-1][1]
+            names = [_part_name(a, b) for a, b in spans]
+            _merge_streaming([d / n for n in names], d / _part_name(first, last),
+                             keep_order=True)
+            for n in names:
+                (d / n).unlink(missing_ok=True)
+            self._levels[level] = []
+            if level + 1 == len(self._levels):
+                self._levels.append([])
+            self._levels[level + 1].append((first, last))
+            level += 1
 
     def flush_if_due(self) -> None:
         """Flush if rows have waited ``flush_after_s`` (call it when nothing is appended)."""
@@ -394,6 +539,11 @@ class TableWriter(Closing):
             self.flush()
         else:
             self.flush_if_due()
+
+
+def _part_name(first: int, last: int) -> str:
+    """File name of a part holding the flushes first..last."""
+    return (f"{first:06d}" if first == last else f"{first:06d}-{last:06d}") + TABLE_SUFFIX
 
 
 # ------------------------------------------------------------------------------ JSON
