@@ -273,12 +273,17 @@ def error_series(telemetry: Mapping[str, Table], cars: Cars) -> dict[str, ErrorS
     return out
 
 
+ERROR_COLUMNS: tuple[str, str] = ("err_local_m", "err_global_m")  # added to a car's telemetry
+
+
 def with_error_columns(table: Table, series: ErrorSeries) -> dict[str, np.ndarray]:
-    """``table`` plus ``err_local_m`` and ``err_global_m`` (NaN for the leader), same rows."""
+    """``table`` plus ERROR_COLUMNS, ``err_local_m`` and ``err_global_m`` (NaN for the
+    leader), same rows."""
+    local, global_ = ERROR_COLUMNS
     out = dict(table)
-    out["err_local_m"] = np.asarray(series.error_m, dtype=np.float64)
+    out[local] = np.asarray(series.error_m, dtype=np.float64)
     g = series.global_error_m
-    out["err_global_m"] = (
+    out[global_] = (
         np.full(series.t_s.shape, np.nan) if g is None else np.asarray(g, dtype=np.float64)
     )
     return out

@@ -19,6 +19,7 @@ from typing import Any
 
 from formation.cli.echo import add_parser as add_echo_parser
 from formation.cli.ros2 import add_parser as add_robot_parser
+from formation.cli.soak import add_parser as add_soak_parser
 from formation.cli.sweep import add_parser as add_sweep_parser
 from formation.exit_codes import ExitCode
 from formation.exit_codes import describe as describe_exit_codes
@@ -42,6 +43,7 @@ DISPATCH: dict[str, str] = {
     "metrics schema": "formation.cli.metrics", "metrics check": "formation.cli.metrics",
     "sweep": "formation.cli.sweep", "settings": "formation.cli.settings",
     "robot": "formation.cli.ros2",
+    "soak": "formation.cli.soak",
 }
 
 
@@ -351,6 +353,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="magnitude plot (default: <name>-string-stability.png)")
     p.add_argument("--json", metavar="FILE", default=None, help="also write the figures as JSON")
     p.set_defaults(handler=_dispatch("analyze"))
+
+    add_soak_parser(sub, common).set_defaults(handler=_dispatch("soak"))
     return parser
 
 

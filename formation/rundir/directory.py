@@ -192,7 +192,7 @@ def _merge_parts(parts: list[Path]) -> pa.Table:
     return t
 
 
-def _part_files(path: Path) -> list[Path]:
+def part_files(path: Path) -> list[Path]:
     """The part files of the table ``path`` that hold its rows, in flush order: a merged part
     ``<a>-<b>.parquet`` stands for the parts a..b it was made of (any left over after a crash
     are skipped)."""
@@ -299,7 +299,7 @@ def _merge_streaming(parts: Sequence[Path], dest: Path, keep_order: bool = False
 
 def table_exists(path: str | Path) -> bool:
     """True if the table ``path`` has rows on disk: the merged file, or at least one part."""
-    return Path(path).is_file() or bool(_part_files(Path(path)))
+    return Path(path).is_file() or bool(part_files(Path(path)))
 
 
 def write_table(
@@ -325,7 +325,7 @@ def read_arrow(path: str | Path) -> pa.Table:
     try:
         if p.is_file():
             return codec.decode(pq.read_table(p))
-        parts = _part_files(p)
+        parts = part_files(p)
         if not parts:
             if parts_dir(p).is_dir():
                 raise ValueError(f"{p}: recording started, no rows written yet")
@@ -357,7 +357,7 @@ def consolidate(path: str | Path, columns: Sequence[str] | None = None,
     merged table is compact (plain float64: ``compact`` False).
     """
     p = Path(path)
-    parts = _part_files(p)
+    parts = part_files(p)
     if not p.is_file():
         rows = sum(pq.ParquetFile(f).metadata.num_rows for f in parts)
         if parts and (rows > COMPACT_MAX_ROWS or not compact):
