@@ -66,15 +66,30 @@ def rd_size(out: Path) -> int:
                and "soak" not in f.relative_to(out).parts)
 
 
-def test_a_soak_refuses_without_the_disk_it_needs(tmp_path: Path) -> None:
-    # a year of the paper pair needs more than any test machine has free
+def test_a_soak_refuses_without_the_disk_it_needs(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    import shutil
+
+    from formation.cli.app import main
+    from formation.launch import soak
+
+    need = disk_needed(load_scenario(PAPER), 600.0)
+    monkeypatch.setattr(soak.shutil, "disk_usage",
+                        lambda p: shutil._ntuple_diskusage(10 * need, 9 * need, need - 1))
     out = tmp_path / "never"
-    proc = subprocess.run([str(PYTHON), "-m", "formation", "soak", str(PAPER), "--minutes",
-                           str(365 * 24 * 60), "--out", str(out)],
-                          cwd=ROOT, capture_output=True, text=True, timeout=60)
-    assert proc.returncode == 2, proc.stderr
-    assert "refused" in proc.stderr and "GB free" in proc.stderr
+    assert main(["soak", str(PAPER), "--minutes", "10", "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert "refused" in err and "GB free" in err, err
     assert not out.exists()  # nothing started
+
+
+def test_a_soak_longer_than_memory_allows_is_refused(capsys: pytest.CaptureFixture[str]
+                                                     ) -> None:
+    from formation.cli.app import main
+
+    assert main(["soak", str(PAPER), "--minutes", str(365 * 24 * 60)]) == 2
+    assert "--minutes" in capsys.readouterr().err
 
 
 def test_disk_needed_bounds_a_measured_run_directory() -> None:

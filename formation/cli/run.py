@@ -16,6 +16,7 @@ from formation.exit_codes import ExitCode
 from formation.launch.inprocess import run_inprocess
 from formation.launch.launcher import Launcher
 from formation.rundir.directory import default_run_path
+from formation.scenario.budget import duration_problem
 from formation.scenario.document import ScenarioError, load_scenario, packaged_scenario
 from formation.settings import Settings
 
@@ -28,6 +29,10 @@ def cli_run(args: argparse.Namespace, settings: Settings) -> int:
         scenario = load_scenario(path)
     except ScenarioError as exc:
         print(exc, file=sys.stderr)
+        return ExitCode.INVALID
+    if args.duration is not None and (why := duration_problem(
+            len(scenario.cars), args.duration, scenario.scenario.control_rate_hz, "--duration")):
+        print(f"formation run: {why}", file=sys.stderr)
         return ExitCode.INVALID
     out = Path(args.out) if args.out else default_run_path(scenario.name)
     try:

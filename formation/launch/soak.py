@@ -58,6 +58,7 @@ from formation.rundir.directory import (
     read_json,
 )
 from formation.rundir.recording import RECORD_RATE_HZ, REFERENCE_MAX_POINTS, SCENE_RATE_HZ
+from formation.scenario.budget import duration_problem
 from formation.scenario.document import Scenario
 from linklog import LINK_COLUMNS
 
@@ -302,6 +303,10 @@ class Soak:
             raise ValueError(f"--every must be a positive number of seconds, got {every_s}")
         self.scenario, self.scenario_path, self.out = scenario, scenario_path, out
         self.duration_s = 60.0 * minutes
+        why = duration_problem(len(scenario.cars), self.duration_s,
+                               scenario.scenario.control_rate_hz, "--minutes")
+        if why:
+            raise ValueError(why)
         self.every_s = every_s
         self.say = say
         self.need = disk_needed(scenario, self.duration_s)

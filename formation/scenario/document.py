@@ -44,6 +44,7 @@ from bus.config import BusSettings
 from bus.impairment import ImpairmentConfig
 from bus.rmw_zenoh import validate_ros_name
 from formation.scenario import convert as _convert
+from formation.scenario.budget import duration_problem
 from formation.scenario.errors import ScenarioError
 from formation.scenario.errors import problems as _problems
 from formation.scenario.faults import (
@@ -157,6 +158,9 @@ class Scenario(_Model):
         problems = list(_formation_problems(self))
         problems += fault_problems(self.faults, self.car_ids)
         problems += self._ros2_problems()
+        s = self.scenario
+        if (why := duration_problem(len(self.cars), s.duration_s, s.control_rate_hz)):
+            problems.append(why)
         if problems:
             raise ValueError("\n".join(problems))
         return self
@@ -324,12 +328,25 @@ def parse_scenario(data: Mapping[str, Any], source: str | Path = "<scenario>") -
         problems = _problems(exc, data, Scenario)
         problems += [p for p in _formation_problems(data) if p not in problems]
         problems += [p for p in fault_problems_of_data(data) if p not in problems]
+        problems += [p for p in _duration_problems_of_data(data) if p not in problems]
         raise ScenarioError(str(source), problems) from None
     except ValueError as exc:  # raised outside pydantic's wrapping (should not happen)
         raise ScenarioError(str(source), [str(exc)]) from None
     if isinstance(source, Path):
         scn._source = source
     return scn
+
+
+def _duration_problems_of_data(data: Any) -> list[str]:
+    """The memory bound of ``scenario.duration_s`` (`formation.scenario.budget`) from raw
+    data, when its fields are numbers."""
+    sec = data.get("scenario") if isinstance(data, Mapping) else None
+    cars = data.get("cars") if isinstance(data, Mapping) else None
+    if not isinstance(sec, Mapping) or not isinstance(cars, list):
+        return []
+    rate = sec.get("control_rate_hz", ac.TimingConfig().control_rate_hz)
+    why = duration_problem(len(cars), sec.get("duration_s", 0.0), rate)
+    return [why] if why else []
 
 
 def as_scenario(scenario: Scenario | str | Path) -> Scenario:
