@@ -17,6 +17,7 @@ import sys
 from collections.abc import Callable, Sequence
 from typing import Any
 
+from formation.cli.chaos import add_parser as add_chaos_parser
 from formation.cli.echo import add_parser as add_echo_parser
 from formation.cli.ros2 import add_parser as add_robot_parser
 from formation.cli.soak import add_parser as add_soak_parser
@@ -44,6 +45,7 @@ DISPATCH: dict[str, str] = {
     "sweep": "formation.cli.sweep", "settings": "formation.cli.settings",
     "robot": "formation.cli.ros2",
     "soak": "formation.cli.soak",
+    "chaos": "formation.cli.chaos",
 }
 
 
@@ -355,6 +357,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(handler=_dispatch("analyze"))
 
     add_soak_parser(sub, common).set_defaults(handler=_dispatch("soak"))
+    add_chaos_parser(sub, common).set_defaults(handler=_dispatch("chaos"))
     return parser
 
 

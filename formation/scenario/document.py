@@ -45,6 +45,7 @@ from bus.impairment import ImpairmentConfig
 from bus.rmw_zenoh import validate_ros_name
 from formation.scenario import convert as _convert
 from formation.scenario.budget import duration_problem
+from formation.scenario.chaos import ChaosSection
 from formation.scenario.errors import ScenarioError
 from formation.scenario.errors import problems as _problems
 from formation.scenario.faults import (
@@ -135,6 +136,7 @@ class Scenario(_Model):
     links: list[LinkSection] = Field(default_factory=list)
     faults: list[FaultSection] = Field(default_factory=list)  # formation/scenario/faults.py
     ros2: Ros2Section = Field(default_factory=Ros2Section)  # docs/ros2.md
+    chaos: ChaosSection | None = None  # formation/scenario/chaos.py (formation chaos only)
 
     _source: Path | None = PrivateAttr(default=None)
 
