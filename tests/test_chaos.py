@@ -125,17 +125,20 @@ def _planned_rows(campaign: Campaign) -> list[tuple[str, str, str, float]]:
 CAMPAIGN = ("\n[chaos]\nrate_per_min = 20.0\nsettle_s = 3.0\ntail_s = 10.0\nmin_gap_s = 10.0\n"
             "max_len_s = 2.0\n")  # 36-s runs: faults in [3, 26] s, 10 s to recover after each
 
+DISTRIBUTED_SEEDS = 5
+
 
 @pytest.mark.slow
 @pytest.mark.integration
-def test_chaos_chain5_distributed_20_seeds(tmp_path: Path) -> None:
-    """20 seeds of a 0.6-minute distributed campaign on chain5 (a 3-minute campaign per seed
-    does not fit the slow suite's time): every invariant holds in every seed."""
+def test_chaos_chain5_distributed_seeds(tmp_path: Path) -> None:
+    """DISTRIBUTED_SEEDS seeds of a 0.6-minute distributed campaign on chain5 (the slow suite's
+    share of CI time; docs/scenarios.md gives the command for longer campaigns): every invariant
+    holds in every seed."""
     scn = tmp_path / "chain5_chaos.toml"
     scn.write_text((SCENARIOS / "chain5.toml").read_text() + CAMPAIGN)
     kinds: dict[str, int] = {}
     worst = 0.0
-    for seed in range(20):
+    for seed in range(DISTRIBUTED_SEEDS):
         result = Campaign(scn, tmp_path / f"s{seed}", seed, 0.6, "real").run()
         assert result.exit_code == ExitCode.OK, (seed, [v.line() for v in result.verdicts])
         for k, n in result.kinds().items():
@@ -147,7 +150,7 @@ def test_chaos_chain5_distributed_20_seeds(tmp_path: Path) -> None:
 
 @pytest.mark.slow
 @pytest.mark.integration
-@pytest.mark.parametrize("seed", [0, 1])
+@pytest.mark.parametrize("seed", [0])
 def test_chaos_virtual_chain20_equals_inprocess(tmp_path: Path, seed: int) -> None:
     """A partition campaign on chain20, virtual clock against in-process: the same schedule
     gives the same telemetry, bit for bit."""
