@@ -162,6 +162,63 @@ class ObserverDesign:
                                     ge=0, le=10)
 
 
+@dataclass(frozen=True, slots=True)
+@_checked
+class KanayamaOptions:
+    """Kanayama et al. (1990), "A stable tracking control method for an autonomous mobile
+    robot": the gains of its law on the error posture (``agents/laws/kanayama.py``)."""
+
+    k_x_per_s: float = option(2.0, "K_x: v = v_r cos(theta_e) + K_x x_e", unit="1/s", gt=0.0)
+    k_y_per_m2: float = option(
+        4.0, "K_y: w = w_r + v_r (K_y y_e + K_theta sin(theta_e))", unit="1/m^2", gt=0.0)
+    k_theta_per_m: float = option(4.0, "K_theta (K_theta^2 = 4 K_y: critically damped at every "
+                                  "speed)", unit="1/m", gt=0.0)
+    speed_gain_per_s: float = option(
+        10.0, "k_v of the dynamic extension: a = v_r' + k_v (v - v_hat)", unit="1/s", gt=0.0)
+    observer_wn_radps: float = option(
+        20.0, "the position observer that estimates the car's velocity and heading, poles "
+        "(s + wn)^2 (agents/laws/base.py)", unit="rad/s", gt=0.0)
+
+
+@dataclass(frozen=True, slots=True)
+@_checked
+class DflPdOptions:
+    """Dynamic feedback linearisation with a PD law on the flat output and no disturbance
+    observer (De Luca, Oriolo, Vendittelli, "Control of wheeled mobile robots: an experimental
+    overview"; ``agents/laws/dfl_pd.py``): e'' + 2 zeta wn e' + wn^2 e = 0."""
+
+    zeta: float = option(1.0, "damping of the error dynamics", gt=0.0)
+    wn_radps: float = option(2.0, "natural frequency of the error dynamics", unit="rad/s",
+                             gt=0.0)
+    observer_wn_radps: float = option(
+        20.0, "the position observer that estimates the car's velocity, poles (s + wn)^2 "
+        "(agents/laws/base.py)", unit="rad/s", gt=0.0)
+
+
+@dataclass(frozen=True, slots=True)
+@_checked
+class DesaiOptions:
+    """Separation-bearing (l-psi) control of Desai, Ostrowski, Kumar (2001), "Modeling and
+    control of formations of nonholonomic mobile robots" (``agents/laws/desai.py``): the point
+    d ahead of the follower's axle is held at distance l_d and bearing psi_d from its leader,
+    here the virtual leader at the delayed reference p_{k-1}(t - T)."""
+
+    d_m: float = option(0.3, "d: distance of the controlled point ahead of the axle", unit="m",
+                        gt=0.0)
+    l_d_m: float | None = option(None, "l_d: the desired separation (default d_m: the axle on "
+                                 "the delayed reference)", unit="m", gt=0.0)
+    psi_d_rad: float = option(0.0, "psi_d: the desired bearing from the leader's heading",
+                              unit="rad", ge=-math.pi, le=math.pi)
+    alpha_l_per_s: float = option(2.0, "alpha_1: l' = alpha_1 (l_d - l)", unit="1/s", gt=0.0)
+    alpha_psi_per_s: float = option(2.0, "alpha_2: psi' = alpha_2 (psi_d - psi)", unit="1/s",
+                                    gt=0.0)
+    speed_gain_per_s: float = option(
+        10.0, "k_v of the dynamic extension: a = v_r' + k_v (v - v_hat)", unit="1/s", gt=0.0)
+    observer_wn_radps: float = option(
+        20.0, "the position observer that estimates the car's velocity and heading, poles "
+        "(s + wn)^2 (agents/laws/base.py)", unit="rad/s", gt=0.0)
+
+
 @dataclass(frozen=True)
 class PluginLaw:
     """A law outside this package, resolved by the scenario layer
@@ -183,7 +240,7 @@ class PluginLaw:
 
 
 #: The built-in laws (``agents/laws/``), by the name ``[cars.controller] law`` takes.
-BUILTIN_LAWS: tuple[str, ...] = ("gpi",)
+BUILTIN_LAWS: tuple[str, ...] = ("gpi", "kanayama", "dfl_pd", "desai")
 
 
 @dataclass(frozen=True, slots=True)
@@ -191,14 +248,20 @@ BUILTIN_LAWS: tuple[str, ...] = ("gpi",)
 class ControllerDesign:
     """The car's control law and its options.
 
-    ``law`` picks the law; the gains are the GPI law's (the paper's, the default):
-    s^2 + 2 zeta_c wn_c s + wn_c^2, k1 = 2 zeta_c wn_c, k0 = wn_c^2.
+    ``law`` picks the law; the top-level gains are the GPI law's (the paper's, the default):
+    s^2 + 2 zeta_c wn_c s + wn_c^2, k1 = 2 zeta_c wn_c, k0 = wn_c^2. Each baseline has its own
+    table, named after it; a user law's options are ``plugin.options``.
     """
 
-    law: str = option("gpi", "the control law (docs/controllers.md)")
+    law: str = option("gpi", "the control law: a built-in name (gpi, kanayama, dfl_pd, desai), "
+                      "\"package.module:Class\" or an entry point of group "
+                      "formation.controllers (docs/controllers.md)")
     zeta_c: float = option(1.0, "damping of the tracking-error dynamics", gt=0.0)
     wn_c_radps: float = option(2.0, "natural frequency of the tracking-error dynamics",
                                unit="rad/s", gt=0.0)
+    kanayama: KanayamaOptions = field(default_factory=KanayamaOptions)
+    dfl_pd: DflPdOptions = field(default_factory=DflPdOptions)
+    desai: DesaiOptions = field(default_factory=DesaiOptions)
     plugin: PluginLaw | None = None
 
 

@@ -4,6 +4,11 @@
 
 - ``"gpi"`` (default): the paper's, ``agents/laws/gpi.py`` (leader eq. (13)-(15), follower
   eq. (22)-(25));
+- ``"kanayama"``: Kanayama et al. (1990), ``agents/laws/kanayama.py``;
+- ``"dfl_pd"``: dynamic feedback linearisation with a PD law, De Luca, Oriolo, Vendittelli,
+  ``agents/laws/dfl_pd.py``;
+- ``"desai"``: the l-psi law of Desai, Ostrowski, Kumar (2001), followers only,
+  ``agents/laws/desai.py``;
 - anything else is a user law the scenario layer resolved (``formation/scenario/laws.py``:
   ``"package.module:Class"`` or an entry point of group ``formation.controllers``) into
   ``ControllerDesign.plugin``, built as ``cls(cfg, options)``.
@@ -17,12 +22,18 @@ from collections.abc import Callable
 
 from agents.config import BUILTIN_LAWS, CarConfig
 from agents.controller import Controller
+from agents.laws.desai import DesaiLaw
+from agents.laws.dfl_pd import DflPdLaw
 from agents.laws.gpi import GPIFollowerLaw, GPILeaderLaw
+from agents.laws.kanayama import KanayamaLaw
 
 BOTH = ("leader", "follower")
 #: Built-in law name -> (the roles it serves, its class for each role).
 _BUILTIN: dict[str, dict[str, Callable[[CarConfig], Controller]]] = {
     "gpi": {"leader": GPILeaderLaw, "follower": GPIFollowerLaw},
+    "kanayama": {"leader": KanayamaLaw, "follower": KanayamaLaw},
+    "dfl_pd": {"leader": DflPdLaw, "follower": DflPdLaw},
+    "desai": {"follower": DesaiLaw},
 }
 if tuple(_BUILTIN) != BUILTIN_LAWS:  # pragma: no cover - a coding error
     raise RuntimeError("agents.laws must build every agents.config.BUILTIN_LAWS entry")

@@ -151,12 +151,13 @@ def problems(exc: ValidationError, raw: Any, root: type[BaseModel]) -> list[str]
             err.get("input"), Mapping | list
         ):
             msg = f"{msg} (got {err.get('input')!r})"
-        m = _SUBPATH_RE.match(msg) if kind == "value_error" else None
-        if m:  # a model-level check naming its field: "publish_rate_hz: must be ..."
-            path = f"{path}.{m.group(1)}" if path != "(top level)" else m.group(1)
-            msg = m.group(2)
-        if "\n" in msg:
-            out.extend(f"{path}: {line}" for line in msg.split("\n") if line)
-        else:
-            out.append(f"{path}: {msg}")
+        for line in msg.split("\n"):
+            if not line:
+                continue
+            m = _SUBPATH_RE.match(line) if kind == "value_error" else None
+            if m:  # a check naming its field: "publish_rate_hz: must be ..."
+                sub = f"{path}.{m.group(1)}" if path != "(top level)" else m.group(1)
+                out.append(f"{sub}: {m.group(2)}")
+            else:
+                out.append(f"{path}: {line}")
     return list(dict.fromkeys(out))  # each problem once, in order

@@ -13,10 +13,20 @@ import re
 from dataclasses import MISSING, fields
 from typing import Annotated, Any, ClassVar, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, create_model, field_validator, model_validator
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    PrivateAttr,
+    ValidationInfo,
+    create_model,
+    field_validator,
+    model_validator,
+)
 
 from agents import config as ac
 from agents.gains import observer_poles  # the same check the controller applies
+from agents.laws import builtin_roles  # the roles each built-in law serves
 from agents.plant import check_initial_speed  # the check the car's plant applies
 from agents.references import (
     POSITIVE_PARAMETERS,
@@ -24,6 +34,7 @@ from agents.references import (
     reference_parameters,
 )
 from bus.impairment import ImpairmentConfig
+from formation.scenario.laws import LawError, law_roles, resolve_law, validate_options
 
 _ID_RE = re.compile(r"^[A-Za-z0-9_-]+$")
 _NAME_RE = re.compile(r"^[A-Za-z0-9_.-]+$")
@@ -216,16 +227,95 @@ class ObserverSection(section_model(ac.ObserverDesign)):  # type: ignore[misc]
 
 
 # a base made by create_model:
+class KanayamaSection(section_model(ac.KanayamaOptions)):  # type: ignore[misc]
+    """The options of ``law = "kanayama"`` (Kanayama et al. 1990, ``agents/laws/kanayama.py``)."""
+
+
+# a base made by create_model:
+class DflPdSection(section_model(ac.DflPdOptions)):  # type: ignore[misc]
+    """The options of ``law = "dfl_pd"`` (dynamic feedback linearisation + PD, De Luca, Oriolo,
+    Vendittelli; ``agents/laws/dfl_pd.py``)."""
+
+
+# a base made by create_model:
+class DesaiSection(section_model(ac.DesaiOptions)):  # type: ignore[misc]
+    """The options of ``law = "desai"`` (the l-psi law of Desai, Ostrowski, Kumar 2001, followers
+    only; ``agents/laws/desai.py``)."""
+
+
+#: The option table of each built-in baseline, by its law name (``[cars.controller.<name>]``).
+LAW_SECTIONS: dict[str, type[_Section]] = {
+    "kanayama": KanayamaSection,
+    "dfl_pd": DflPdSection,
+    "desai": DesaiSection,
+}
+
+
+# a base made by create_model:
 class ControllerSection(section_model(ac.ControllerDesign)):  # type: ignore[misc]
-    """The car's control law (``law``) and the GPI law's feedback gains from
-    s^2 + 2 zeta_c wn_c s + wn_c^2 (k1 = 2 zeta_c wn_c, k0 = wn_c^2)."""
+    """The car's control law (``law``, docs/controllers.md) and its options.
+
+    ``law``: a built-in law (``gpi``, the paper's and the default; ``kanayama``, ``dfl_pd``,
+    ``desai``), ``"package.module:Class"`` or the name of an entry point of group
+    ``formation.controllers`` (``formation/scenario/laws.py``). The gains at the top are the
+    GPI law's: s^2 + 2 zeta_c wn_c s + wn_c^2, k1 = 2 zeta_c wn_c, k0 = wn_c^2. Every other
+    built-in law has its own table, named after it (``[cars.controller.kanayama]``, ...); a user
+    law's options are ``[cars.controller.options]``, validated by the law's own ``Options``
+    model. A car reads only the table of the law it runs: the tables of the other built-in laws
+    are checked all the same and left unused, and ``options`` is left unused by a car running a
+    built-in law. So ``[defaults.car.controller]`` can hold the options of several laws and one
+    car changes law with one line, ``law = "kanayama"``.
+    """
+
+    kanayama: KanayamaSection = Field(default_factory=KanayamaSection)
+    dfl_pd: DflPdSection = Field(default_factory=DflPdSection)
+    desai: DesaiSection = Field(default_factory=DesaiSection)
+    options: dict[str, Any] | None = Field(
+        default=None, description="a user law's options, validated by its Options model")
+
+    _plugin: ac.PluginLaw | None = PrivateAttr(default=None)
 
     @field_validator("law")
     @classmethod
     def _check_law(cls, v: str) -> str:
         if v not in ac.BUILTIN_LAWS:
-            raise ValueError(f"{v!r} is not a law of this version ({', '.join(ac.BUILTIN_LAWS)})")
+            try:
+                resolve_law(v)
+            except LawError as exc:
+                raise ValueError(str(exc)) from None
         return v
+
+    @field_validator("options")
+    @classmethod
+    def _check_options(cls, v: dict[str, Any] | None, info: ValidationInfo
+                       ) -> dict[str, Any] | None:
+        law = info.data.get("law")
+        if law is None or law in ac.BUILTIN_LAWS:
+            return v  # a law that failed its check, or a built-in one: options unused
+        model = validate_options(resolve_law(law), v)
+        return None if model is None else model.model_dump(mode="json")
+
+    @model_validator(mode="after")
+    def _build_plugin(self) -> ControllerSection:
+        if self.law not in ac.BUILTIN_LAWS:
+            cls = resolve_law(self.law)
+            self._plugin = ac.PluginLaw(self.law, cls, validate_options(cls, self.options))
+        return self
+
+    def roles(self) -> tuple[str, ...]:
+        """The roles the law serves."""
+        if self.law in ac.BUILTIN_LAWS:
+            return builtin_roles(self.law)
+        return law_roles(resolve_law(self.law))
+
+    def to_config(self) -> ac.ControllerDesign:
+        """The `agents.config.ControllerDesign`: the law, the GPI gains, every built-in law's
+        table and a user law's class and options (``plugin``)."""
+        return ac.ControllerDesign(
+            **{name: getattr(self, name) for name in ac.options_of(ac.ControllerDesign)},
+            **{name: getattr(self, name).to_config() for name in LAW_SECTIONS},
+            plugin=self._plugin,
+        )
 
 
 # a base made by create_model:
@@ -340,6 +430,11 @@ class CarSection(create_model(  # type: ignore[misc]  # a base made by create_mo
         elif self.follows is None:
             raise ValueError("follows: a follower needs the id of the car it follows")
         ac.check_role_options(self.role, self.observer.to_config(), self.follower.to_config())
+        law, roles = self.controller.law, self.controller.roles()
+        if self.role not in roles:
+            fit = [n for n in ac.BUILTIN_LAWS if self.role in builtin_roles(n)]
+            raise ValueError(f"controller.law: {law!r} is a {' and '.join(roles)} law; a "
+                             f"{self.role} runs one of {', '.join(fit)} or a user law")
         if self.initial is not None:
 
             try:
