@@ -56,7 +56,8 @@ from agents.delayed_reference import (
     ReferenceHistory,
 )
 from agents.follower import FollowerController
-from agents.laws import law_columns, make_law
+from agents.laws import law_class, law_columns, make_law
+from agents.laws.gpi_truth import NAN_TRUTH, observer_truth, truth_columns
 from agents.leader import LeaderController
 from agents.plant import Plant, PositionSensor, preroll_state
 from agents.references import Reference
@@ -73,9 +74,11 @@ FLAG_COLUMNS: tuple[str, ...] = ("mode", "stale", "guard_s_min", "guard_reversal
 _TIME_TOL_S = 1e-9
 
 
-def telemetry_columns(cfg: CarConfig) -> tuple[str, ...]:
-    """A car's telemetry columns: ``TELEMETRY_COLUMNS``, then its law's own."""
-    return TELEMETRY_COLUMNS + law_columns(cfg)
+def telemetry_columns(cfg: CarConfig, truth: bool = False) -> tuple[str, ...]:
+    """A car's telemetry columns: ``TELEMETRY_COLUMNS``, then its law's own, then (``truth``,
+    a GPI law) its observer's truth (``agents.laws.gpi_truth.TRUTH_COLUMNS``)."""
+    extra = truth_columns(law_class(cfg)) if truth else ()
+    return TELEMETRY_COLUMNS + law_columns(cfg) + extra
 
 
 @dataclass(frozen=True, slots=True)
@@ -98,6 +101,8 @@ class TickRecord:
         The reference was stale this tick (followers; always False for the leader).
     saturated : bool
         A plant limit acted this tick.
+    truth : tuple of float
+        The observer's truth (``Car(truth=True)`` and a GPI law; else empty).
     """
 
     t_s: float
@@ -107,6 +112,7 @@ class TickRecord:
     u_applied: np.ndarray
     stale: bool
     saturated: bool
+    truth: tuple[float, ...] = ()
 
     def row(self) -> tuple[float, ...]:
         """The telemetry row in :func:`telemetry_columns` order (a, w are the *commanded*
@@ -117,6 +123,7 @@ class TickRecord:
             *o.e2_hat.tolist(), *o.z1.tolist(), *o.u.tolist(), *o.ref_p.tolist(),
             *o.ref_dp.tolist(), o.c, float(o.mode), float(self.stale), float(o.guard_s_min),
             float(o.guard_reversal), float(self.saturated), float(o.shifted), *o.extra,
+            *self.truth,
         )
 
 
@@ -131,6 +138,9 @@ class Car:
         p*(t) for a leader (required); ignored (may be None) for a follower.
     rng : np.random.Generator or None
         The sensor's noise source (required when ``cfg.sensor_noise_std_m > 0``).
+    truth : bool
+        Record the true value of what the law's observer estimates beside it (a GPI law:
+        ``agents/laws/gpi_truth.py``): in one process and on the virtual clock.
 
     Attributes
     ----------
@@ -145,7 +155,8 @@ class Car:
     """
 
     def __init__(
-        self, cfg: CarConfig, reference: Reference | None, rng: np.random.Generator | None
+        self, cfg: CarConfig, reference: Reference | None, rng: np.random.Generator | None,
+        truth: bool = False,
     ) -> None:
         if cfg.initial is None:
             raise ValueError(f"Car {cfg.car_id!r}: cfg.initial must be resolved (offset rule)")
@@ -169,7 +180,10 @@ class Car:
         else:
             raise ValueError(f"Car {cfg.car_id!r}: unknown role {cfg.role!r}")
         law = self.controller.law
-        self.columns = TELEMETRY_COLUMNS + tuple(law.columns)
+        self._truth = bool(truth) and bool(truth_columns(law))
+        self._nan_truth = NAN_TRUTH if self._truth else ()
+        self.columns = (TELEMETRY_COLUMNS + tuple(law.columns)
+                        + (truth_columns(law) if self._truth else ()))
         self._nan_extra = (math.nan,) * len(law.columns)
         # the follower's fit acceleration, when its law asks for it
         self._wants_acc = self.history is not None and bool(law.needs_acceleration)
@@ -314,7 +328,28 @@ class Car:
         saturated = self.plant.advance(out.u, dt_s, substeps)
         self._u_held = self.plant.last_applied
         self._t = float(t_s) + float(dt_s)
-        return TickRecord(t_s, state, y, out, self._u_held, stale, saturated)
+        truth = self._truth_of(t_s, dt_s, state, out, ref_now) if self._truth else ()
+        return TickRecord(t_s, state, y, out, self._u_held, stale, saturated, truth)
+
+    def _truth_of(self, t_s: float, dt_s: float, state: np.ndarray, out: ControlOutput,
+                  ref: DelayedReference | None) -> tuple[float, ...]:
+        """The observer's truth of this tick (``agents/laws/gpi_truth.py``; the plant has just
+        been advanced to t_s + dt_s)."""
+        held = False
+        acc = (0.0, 0.0)
+        ctl = self.controller
+        if isinstance(ctl, LeaderController):  # p*' over the hold: its mean acceleration
+            d0, d1 = ctl.target.dp.tolist(), ctl.reference.evaluate(t_s + dt_s).dp.tolist()
+            acc = ((d1[0] - d0[0]) / dt_s, (d1[1] - d0[1]) / dt_s)
+        elif self.history is not None and ref is not None and ref.valid:
+            # the cached fit of this tick's evaluate: its mean over the hold (ZOH-exact)
+            acc = self.history.acceleration_at(ref.t_query_s + 0.5 * dt_s)
+            held = ref.stale and ref.stale_for_s > ref.extrapolated_s
+        x, y, th, v = state.tolist()
+        _, _, th1, v1 = self.plant.state.tolist()
+        b = (float(out.extra[0]), float(out.extra[1]))
+        return observer_truth(ctl.law, (x, y, th, v), (v1 * math.cos(th1), v1 * math.sin(th1)),
+                              dt_s, ctl.target, b, acc, held)
 
     def _resync(self, t_s: float, state: np.ndarray, y: np.ndarray,
                 ref: DelayedReference | None) -> None:
@@ -342,7 +377,8 @@ class Car:
             saturated = self.plant.advance(out.u, dt_s, substeps)
             self._u_held = self.plant.last_applied
             self._t = float(t_s) + float(dt_s)
-            self._last_record = TickRecord(t_s, state, y, out, self._u_held, True, saturated)
+            self._last_record = TickRecord(t_s, state, y, out, self._u_held, True, saturated,
+                                           self._nan_truth)
             return None, True
         if not self._engaged:  # the first tick (a restarted leader: its catch-up from rest)
             ctl.engage(t_s, y, ref)
@@ -381,7 +417,7 @@ class Car:
         saturated = self.plant.advance(out.u, dt_s, substeps)
         self._u_held = self.plant.last_applied
         self._t = float(t_s) + float(dt_s)
-        return TickRecord(t_s, state, y, out, self._u_held, False, saturated)
+        return TickRecord(t_s, state, y, out, self._u_held, False, saturated, self._nan_truth)
 
     def _stop_output(
         self, state: np.ndarray, ref: DelayedReference | None, dt_s: float

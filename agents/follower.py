@@ -151,6 +151,11 @@ class FollowerController:
         return self._started
 
     @property
+    def target(self) -> Target:
+        """The ``Target`` of the last tick, as the law saw it (refilled every tick)."""
+        return self._target
+
+    @property
     def catchup(self) -> CatchUp | None:
         """The catch-up while it lasts (None otherwise)."""
         return self._catchup

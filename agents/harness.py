@@ -110,7 +110,7 @@ def default_preroll_s(cfg: SimConfig) -> float:
 
 
 def simulate(cfg: SimConfig, links: Mapping[tuple[str, str], Link] | None = None,
-             faults: Sequence[ComputerFault] = ()) -> SimResult:
+             faults: Sequence[ComputerFault] = (), truth: bool = True) -> SimResult:
     """Run a whole formation in simulated time.
 
     Parameters
@@ -121,6 +121,8 @@ def simulate(cfg: SimConfig, links: Mapping[tuple[str, str], Link] | None = None
         Link of each (predecessor, follower) pair; missing pairs get an :class:`IdealLink`.
     faults : computer faults (kill, pause, restart; ``agents/computer_faults.py``). A car
         whose computer is down has no telemetry rows for those ticks.
+    truth : record, beside a GPI observer's estimates, their true values (``*_true`` columns,
+        ``agents/laws/gpi_truth.py``); False: the columns a real-clock car process writes.
 
     Returns
     -------
@@ -142,7 +144,8 @@ def simulate(cfg: SimConfig, links: Mapping[tuple[str, str], Link] | None = None
     cars: list[Car] = []
     for i in order:
         c = cfg.cars[i]
-        cars.append(Car(c, reference if c.role == "leader" else None, sensor_rng(cfg, c.car_id)))
+        cars.append(Car(c, reference if c.role == "leader" else None, sensor_rng(cfg, c.car_id),
+                        truth))
     by_id = {car.car_id: car for car in cars}
     followers_of: dict[str, list[str]] = {car.car_id: [] for car in cars}
     for car in cars:
@@ -158,7 +161,7 @@ def simulate(cfg: SimConfig, links: Mapping[tuple[str, str], Link] | None = None
     seqs = {car.car_id: 0 for car in cars}
     computers = Computers(faults, followers_of, lambda cid: Car(
         (c := next(c for c in cfg.cars if c.car_id == cid)),
-        reference if c.role == "leader" else None, sensor_rng(cfg, cid))) if faults else None
+        reference if c.role == "leader" else None, sensor_rng(cfg, cid), truth)) if faults else None
     incarnation = computers.incarnation if computers is not None else {}
 
     def publish(src: Car, t_src: float, y: np.ndarray) -> None:
@@ -186,7 +189,7 @@ def simulate(cfg: SimConfig, links: Mapping[tuple[str, str], Link] | None = None
     for car in cars:
         car.start(0.0)
 
-    columns = {c.car_id: telemetry_columns(c) for c in cfg.cars}
+    columns = {c.car_id: telemetry_columns(c, truth) for c in cfg.cars}
     rows = {car.car_id: np.empty((sched.n_ticks, len(columns[car.car_id]))) for car in cars}
     dt, substeps = sched.dt, int(tm.rk4_substeps)
     kept = {car.car_id: np.ones(sched.n_ticks, dtype=bool) for car in cars}

@@ -7,6 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from agents.laws.gpi_truth import TRUTH_COLUMNS
 from formation.launch.inprocess import run_inprocess
 from formation.rundir.directory import ERROR_COLUMNS, TELEMETRY_COLUMNS, read_json, read_table
 from formation.scenario.document import packaged_scenario
@@ -21,8 +22,10 @@ def chain_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
 def test_error_columns_follow_the_telemetry_columns(chain_run: Path) -> None:
     for car in ("L", "F1", "F2", "F3"):
         table = read_table(chain_run / "cars" / f"{car}.parquet")
-        # the runtime's columns, the GPI law's own (its observer input b), then the errors
-        assert tuple(table) == TELEMETRY_COLUMNS + ("bx_mps2", "by_mps2") + ERROR_COLUMNS
+        # the runtime's columns, the GPI law's own (its observer input b), its observer's truth
+        # (one process), then the errors
+        assert tuple(table) == (TELEMETRY_COLUMNS + ("bx_mps2", "by_mps2") + TRUTH_COLUMNS
+                                + ERROR_COLUMNS)
 
 
 def test_error_columns_agree_with_metrics_and_with_the_true_paths(chain_run: Path) -> None:

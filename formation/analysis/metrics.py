@@ -48,6 +48,8 @@ from formation.analysis.metrics_model import (
     LinkMetrics,
     LoopCosts,
     ModeTicks,
+    ObserverErrors,
+    ObserverMetrics,
     RunKind,
     TableMetrics,
 )
@@ -57,7 +59,8 @@ __all__ = [
     "LAST_WINDOW_S", "Cars", "ChainCar", "ErrorSeries", "Table", "blend_window",
     "chain_from_json", "chain_info", "chain_order", "compute_metrics",
     "cumulative_delays", "error_series", "interpolation_bound",
-    "leader_id", "stale_time", "true_position_at", "window_stats", "with_error_columns",
+    "leader_id", "observer_errors", "stale_time", "true_position_at", "window_stats",
+    "with_error_columns",
 ]
 
 def blend_window(reference: ReferenceConfig) -> tuple[float, float] | None:
@@ -195,6 +198,35 @@ def _mode_ticks(tel: Table, follower: bool) -> ModeTicks:
                      rest=rows(MODE_REST) if follower else None, diverged=rows(MODE_DIVERGED))
 
 
+#: (estimate columns, truth columns) of each observer row (agents/laws/gpi_truth.py).
+OBSERVER_ROWS: dict[str, tuple[tuple[str, str], tuple[str, str]]] = {
+    "e1_m": (("e1x_hat", "e1y_hat"), ("e1x_true", "e1y_true")),
+    "e2_mps": (("e2x_hat", "e2y_hat"), ("e2x_true", "e2y_true")),
+    "z1_mps2": (("z1x", "z1y"), ("z1x_true", "z1y_true")),
+}
+
+
+def observer_errors(tel: Table) -> dict[str, np.ndarray] | None:
+    """|estimate - truth| per row of the observer (`OBSERVER_ROWS`), or None without the truth
+    columns (a law without a GPI observer, a run on the real clock)."""
+    if any(c not in tel for _, truth in OBSERVER_ROWS.values() for c in truth):
+        return None
+    def col(name: str) -> np.ndarray:
+        return _column(tel, name, "telemetry")
+
+    return {name: np.hypot(col(est[0]) - col(truth[0]), col(est[1]) - col(truth[1]))
+            for name, (est, truth) in OBSERVER_ROWS.items()}
+
+
+def _observer_metrics(tel: Table, eps_s: float, t_end_s: float) -> ObserverMetrics | None:
+    errors = observer_errors(tel)
+    if errors is None:
+        return None
+    t = _column(tel, "t_s", "telemetry")
+    rms = {name: window_stats(t, e, eps_s, t_end_s)[0] for name, e in errors.items()}
+    return ObserverMetrics(rms_error=ObserverErrors(**rms))
+
+
 def compute_metrics(
     telemetry: Mapping[str, Table],
     links: Mapping[tuple[str, str], Table] | None,
@@ -304,6 +336,7 @@ def compute_metrics(
             loop=_loop_metrics((timing or {}).get(cid)),
             recoveries=recoveries,
             final_speed_mps=final_speed,
+            observer=_observer_metrics(tel, eps, t1),
             **car_fields(tel, depth[cid]),
         )
     for cid, info in chain.items():

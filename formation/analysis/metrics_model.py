@@ -48,6 +48,8 @@ RunKind = Literal["real", "virtual", "inprocess"]
 FOLLOWER: Final = ("follower",)
 REAL: Final = ("real",)
 DISTRIBUTED: Final = ("real", "virtual")
+SIMULATED: Final = ("virtual", "inprocess")
+"""The kinds of run whose cars record their observer's truth (``agents/laws/gpi_truth.py``)."""
 
 # The events that make an x-event field non-zero (or non-null).
 _LOW_SPEED = "a speed below s_min_mps (a car braking to rest or starting again)"
@@ -187,6 +189,24 @@ class Recovery(_Model):
     max_error_m: Opt = field("largest error from lost_s to the end of the event's window, m")
 
 
+class ObserverErrors(_Model):
+    """Time-weighted RMS over [eps, end] of the 2-norm of estimate minus truth, per observer row
+    (the telemetry's ``e1x_hat .. z1y`` against ``e1x_true .. z1y_true``,
+    ``agents/laws/gpi_truth.py``)."""
+
+    e1_m: Opt = field("of e1, the estimated tracking error (the position, for a leader's "
+                      "observer on the position), m")
+    e2_mps: Opt = field("of e2, its rate, m/s")
+    z1_mps2: Opt = field("of z1, the lumped disturbance of docs/equations.md (the mean over the "
+                         "hold), m/s^2")
+
+
+class ObserverMetrics(_Model):
+    """The car's GPI observer against the truth its simulated plant gives."""
+
+    rms_error: ObserverErrors = field("the estimation errors after the clutch")
+
+
 class CarMetrics(_Model):
     """One car's figures (a car without telemetry rows: rows = 0, null where undefined).
 
@@ -238,6 +258,9 @@ class CarMetrics(_Model):
         "a follower's losses of its predecessor and either role's outages of its own computer "
         "(kill and restart, pause), in time order; null without an error series")
     final_speed_mps: Opt = field("speed in the last telemetry row, m/s")
+    observer: ObserverMetrics | None = field(
+        "the observer's estimates against their truth; null for a law without a GPI observer "
+        "and on the real clock (no truth columns)", default=None, kinds=SIMULATED)
 
 
 # ------------------------------------------------------------------------------ per link
@@ -440,7 +463,7 @@ def metrics_schema_text() -> str:
 
 __all__ = [
     "DISTRIBUTED", "ECHO", "EVENT", "FOLLOWER", "KINDS", "REAL", "ROLES", "SCHEMA_VERSION",
-    "CarMetrics", "RunKind",
+    "SIMULATED", "CarMetrics", "ObserverErrors", "ObserverMetrics", "RunKind",
     "CarRealtime", "CarRuntime", "DistributedRun", "FinalReport", "GuardCounts", "GuardTicks",
     "HistoryOutcomes", "InprocessRun", "LinkMetrics", "LoopCosts", "Metrics", "ModeTicks",
     "Opt", "RealtimeVerdict", "Recovery", "RecoveryVerdict", "RunInfo", "TableMetrics",

@@ -10,7 +10,11 @@
 - ``latency_<src>__<dst>.png``: per link, the histogram of t_receive - t_source (ms) over the
   delivered copies, with the loss count in the title;
 - ``chain_errors.png``: peak and steady errors against chain position, log scale
-  (``formation/analysis/chain_metrics.py``; needs ``metrics.json``).
+  (``formation/analysis/chain_metrics.py``; needs ``metrics.json``);
+- ``observer.png`` when cars recorded their observer's truth (``*_true`` columns: one process
+  and the virtual clock, GPI laws; ``agents/laws/gpi_truth.py``): per car (the first
+  ``OBSERVER_CARS`` in chain order), the disturbance estimate z1 beside its true value, and
+  |estimate - truth| of e2 and z1 on a log scale with the clutch's eps marked.
 
 Who follows whom (for the errors) is read from ``metrics.json`` if present (a file of another
 schema version is an error, ``formation.analysis.metrics_file``), else from
@@ -34,6 +38,7 @@ from formation.analysis.recoveries import loss_intervals
 from formation.rundir.directory import RunDirectory, Table
 
 _DPI = 110
+OBSERVER_CARS = 4  # cars in observer.png
 _MAX_POINTS = 4000  # per plotted line: min/max decimation keeps every spike visible
 
 
@@ -227,6 +232,42 @@ def plot_latency(src: str, dst: str, table: Table, path: Path) -> Path:
     return _save(fig, path)
 
 
+def plot_observer(telemetry: Mapping[str, Table], order: Sequence[str],
+                  eps_s: Mapping[str, float], path: Path) -> Path | None:
+    """observer.png (module docstring); None when no car has the truth columns."""
+    cars = [c for c in order if fm.observer_errors(telemetry[c]) is not None][:OBSERVER_CARS]
+    if not cars:
+        return None
+    height = 2.8 * len(cars) + 0.6  # inches: fixed margins of 0.5 (bottom) and 0.2 (top)
+    fig = Figure(figsize=(12, height))
+    fig.subplots_adjust(left=0.07, right=0.98, bottom=0.5 / height, top=1.0 - 0.2 / height,
+                        wspace=0.2, hspace=0.3)
+    axes = np.atleast_2d(fig.subplots(len(cars), 2, sharex=True))
+    for row, cid in zip(axes, cars, strict=True):
+        tab = telemetry[cid]
+        t = np.asarray(tab["t_s"], dtype=np.float64)
+        for axis, color in (("x", "C0"), ("y", "C1")):
+            row[0].plot(*decimate(t, tab[f"z1{axis}"]), color=color, lw=0.9,
+                        label=f"z1{axis} estimate")
+            row[0].plot(*decimate(t, tab[f"z1{axis}_true"]), color=color, ls="--", lw=0.9,
+                        label=f"z1{axis} true")
+        row[0].set_ylabel(f"{cid}: z1 (m/s^2)")
+        errors = fm.observer_errors(tab) or {}
+        for name, label in (("e2_mps", "|e2 - true| (m/s)"), ("z1_mps2", "|z1 - true| (m/s^2)")):
+            e = errors[name]
+            row[1].plot(*decimate(t, np.where(e > 0, e, np.nan)), lw=0.9, label=label)
+        row[1].set_yscale("log")
+        if cid in eps_s:
+            for ax in row:
+                ax.axvline(eps_s[cid], color="k", ls=":", lw=0.8)
+        for ax in row:
+            ax.grid(True, which="both", alpha=0.3)
+            ax.legend(fontsize=7, loc="best")
+    for ax in axes[-1]:
+        ax.set_xlabel("t (s)")
+    return _save(fig, path)
+
+
 def _loss_intervals(metrics: Metrics | None) -> list[tuple[float, float]]:
     """Every car's loss intervals from its metrics (none without them)."""
     if metrics is None:
@@ -264,6 +305,10 @@ def plot_run(run_dir: str | Path) -> list[Path]:
         chain_png = run.figures_dir / "chain_errors.png"
         if plot_chain_errors(metrics, chain_png):
             out.append(chain_png)
+    eps = {cid: c.eps_s for cid, c in metrics.cars.items()} if metrics is not None else {}
+    observer_png = plot_observer(telemetry, order, eps, run.figures_dir / "observer.png")
+    if observer_png is not None:
+        out.append(observer_png)
     return out
 
 

@@ -162,7 +162,9 @@ class CarProcess(RunMember):
         self.epoch_wait_s = float(epoch_wait_s)
         self.cfg = next(c for c in self.sim.cars if c.car_id == car_id)
         reference = make_reference(self.sim.reference) if self.cfg.role == "leader" else None
-        self.car = Car(self.cfg, reference, sensor_rng(self.sim, car_id))  # as the harness does
+        # as the harness does; the observer's truth on the virtual clock (agents/laws/gpi_truth.py)
+        self.car = Car(self.cfg, reference, sensor_rng(self.sim, car_id),
+                       truth=clock_mode == "virtual")
         clock_cfg = scenario.car(car_id).clock
         self.clock_offset_s = float(clock_cfg.offset_s)
         self.clock_drift_ppm = float(clock_cfg.drift_ppm)

@@ -107,8 +107,10 @@ class Recorder(RunMember):
         self.alive_timeout_s = alive_timeout_s
         self.keys = RunKeys(run_id)
         self.cars = list(scenario.car_ids)
-        # each car's telemetry columns: the runtime's, then its law's (agents.car)
-        self.car_columns = {c.car_id: telemetry_columns(c) for c in self.sim.cars}
+        # each car's telemetry columns: the runtime's, then its law's, then (virtual clock) its
+        # observer's truth (agents.car)
+        self.car_columns = {c.car_id: telemetry_columns(c, clock_mode == "virtual")
+                            for c in self.sim.cars}
         self.rundir = RunDirectory(out, plain=self.settings.plain_tables)
         self.writers: dict[tuple[str, str], TableWriter] = {}
         self.chunks_seen: dict[tuple[str, str], SeqRanges] = {}
