@@ -74,6 +74,7 @@ from formation.scenario.models import (
     ScenarioSection,
     _Model,
 )
+from formation.scenario.profiles import apply_profile
 
 __all__ = [
     "DEFAULT_SCENARIO",
@@ -142,11 +143,15 @@ class Scenario(_Model):
         defaults = data.get("defaults")
         car_defaults = defaults.get("car") if isinstance(defaults, Mapping) else None
         cars = data.get("cars")
-        if not isinstance(car_defaults, Mapping) or not isinstance(cars, list):
+        if not isinstance(cars, list):
             return data
+        if not isinstance(car_defaults, Mapping):  # a car's own profile still applies
+            return {**data, "cars": [apply_profile(c) if isinstance(c, Mapping) else c
+                                     for c in cars]}
         shared = {k: v for k, v in car_defaults.items() if k not in CAR_FIELDS_NOT_IN_DEFAULTS}
         out = dict(data)
-        out["cars"] = [_convert.merge(shared, c) if isinstance(c, Mapping) else c for c in cars]
+        out["cars"] = [apply_profile(_convert.merge(shared, c)) if isinstance(c, Mapping) else c
+                       for c in cars]
         return out
 
     @model_validator(mode="after")

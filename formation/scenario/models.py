@@ -35,6 +35,7 @@ from agents.references import (
 )
 from bus.impairment import ImpairmentConfig
 from formation.scenario.laws import LawError, law_roles, resolve_law, validate_options
+from formation.scenario.profiles import Profile
 
 _ID_RE = re.compile(r"^[A-Za-z0-9_-]+$")
 _NAME_RE = re.compile(r"^[A-Za-z0-9_.-]+$")
@@ -397,6 +398,9 @@ def _shared_car_fields(optional: bool) -> dict[str, tuple[Any, Any]]:
             section = CAR_SECTIONS[f.name]
             out[f.name] = ((section | None, None) if optional
                            else (section, Field(default_factory=section)))
+    out["profile"] = ((Profile | None, None) if optional else (Profile, Field(
+        default="paper", description="a set of options chosen with one line: \"paper\" (none) "
+        "or \"robust\" (bounded at 1 cm of position noise; formation/scenario/profiles.py)")))
     out["clock"] = ((ClockSection | None, None) if optional
                     else (ClockSection, Field(default_factory=ClockSection)))
     return out
