@@ -209,3 +209,27 @@ def test_set_sweeps_the_law_and_a_one_process_run_honours_it(tmp_path: Path) -> 
     F = read_table(out / "cars" / "F1.parquet")
     assert {"l_m", "psi_rad"} <= set(F) and "bx_mps2" not in F
     assert np.abs(F["l_m"][F["t_s"] >= 6.0] - 0.3).max() < 0.01  # l -> l_d = d
+
+
+@pytest.mark.integration
+def test_a_sweep_over_the_law_and_its_comparison(tmp_path: Path,
+                                                 capsys: pytest.CaptureFixture[str]) -> None:
+    from bench.compare_laws import main as compare
+    from formation.sweep.results import read_results
+
+    out = tmp_path / "sweep"
+    assert main(["sweep", str(SCENARIOS / "jitter_loss.toml"), "--inprocess", "--duration", "4",
+                 "--set", "cars.F1.controller.law=gpi,desai", "--set",
+                 "links.0.impairment.loss.p=0,0.3", "--out", str(out), "--quiet"]) == 0
+    results = read_results(out)
+    # the swept string keeps its type beside the metrics (cars.* columns are numbers)
+    assert results.column("cars.F1.controller.law").to_pylist() == ["gpi", "gpi", "desai",
+                                                                     "desai"]
+    capsys.readouterr()
+    assert compare([str(out)]) == 0
+    text = capsys.readouterr().out
+    assert text.startswith("car F1: ") and (out / "compare_laws.md").read_text() in text
+    rows = [line for line in text.splitlines() if line.startswith("| loss=")]
+    assert [r.split(" | ")[1] for r in rows] == ["gpi", "desai", "gpi", "desai"]
+    assert all(r.endswith("| 0/1 |") for r in rows)  # no divergence
+    assert (out / "figures" / "compare_laws.png").read_bytes()[:4] == b"\x89PNG"

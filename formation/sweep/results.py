@@ -84,10 +84,11 @@ def collect(sweep: Sweep, out: str | Path) -> pa.Table:
     for r in rows:
         cols += [c for c in r if c not in cols]
     data = {c: [r.get(c) for r in rows] for c in cols}
+    swept = {p for j in sweep.jobs for p in j.values}  # a swept path keeps its values' type
     arrays = []
     for c in cols:
         vals = data[c]
-        if c.startswith(("cars.", "links.", "realtime.")) or c == "wall_s":
+        if c not in swept and (c.startswith(("cars.", "links.", "realtime.")) or c == "wall_s"):
             arrays.append(pa.array(vals, type=pa.float64()))
         else:
             arrays.append(pa.array(vals))
