@@ -135,10 +135,11 @@ def as_table(columns: Sequence[str], blocks: Sequence[np.ndarray]) -> dict[str, 
     return table
 
 
-def table_bytes(cfg: SimConfig) -> int:
-    """Bytes of the telemetry tables a whole run of ``cfg`` keeps in memory (float64 rows)."""
+def table_bytes(cfg: SimConfig, truth: bool = True) -> int:
+    """Bytes of the telemetry tables a whole run of ``cfg`` keeps in memory (float64 rows;
+    ``truth``: with the observers' truth columns, as :func:`simulate`)."""
     n_ticks = round(cfg.timing.duration_s * cfg.timing.control_rate_hz)
-    ncols = sum(len(telemetry_columns(c)) for c in cfg.cars)
+    ncols = sum(len(telemetry_columns(c, truth)) for c in cfg.cars)
     return int(n_ticks) * ncols * _ROW_BYTES
 
 
@@ -149,10 +150,10 @@ def _physical_memory_bytes() -> int | None:
         return None
 
 
-def check_memory(cfg: SimConfig) -> None:
+def check_memory(cfg: SimConfig, truth: bool = True) -> None:
     """ValueError, before anything runs, when the whole run's telemetry (kept for the
     ``SimResult``: no sink) would exceed this machine's physical memory; it names the size."""
-    need = table_bytes(cfg)
+    need = table_bytes(cfg, truth)
     have = _physical_memory_bytes()
     if have is not None and need > have:
         raise ValueError(
@@ -230,7 +231,8 @@ def default_preroll_s(cfg: SimConfig) -> float:
 
 
 def simulate(cfg: SimConfig, links: Mapping[tuple[str, str], Link] | None = None,
-             faults: Sequence[ComputerFault] = (), sink: TableSink | None = None) -> SimResult:
+             faults: Sequence[ComputerFault] = (), sink: TableSink | None = None,
+             truth: bool = True) -> SimResult:
     """Run a whole formation in simulated time.
 
     Parameters
@@ -244,6 +246,8 @@ def simulate(cfg: SimConfig, links: Mapping[tuple[str, str], Link] | None = None
     sink : TableSink, optional
         Takes the tables block by block as the run goes (the module docstring, "Memory"); the
         ``SimResult``'s ``telemetry`` and ``links`` are then empty dicts.
+    truth : record, beside a GPI observer's estimates, their true values (``*_true`` columns,
+        ``agents/laws/gpi_truth.py``); False: the columns a real-clock car process writes.
 
     Returns
     -------
@@ -267,13 +271,14 @@ def simulate(cfg: SimConfig, links: Mapping[tuple[str, str], Link] | None = None
     if not (math.isfinite(preroll) and preroll >= 0.0):
         raise ValueError(f"TimingConfig.preroll_s must be finite and >= 0, got {preroll!r}")
     if sink is None:
-        check_memory(cfg)
+        check_memory(cfg, truth)
 
     reference = make_reference(cfg.reference)
     cars: list[Car] = []
     for i in order:
         c = cfg.cars[i]
-        cars.append(Car(c, reference if c.role == "leader" else None, sensor_rng(cfg, c.car_id)))
+        cars.append(Car(c, reference if c.role == "leader" else None, sensor_rng(cfg, c.car_id),
+                        truth=truth))
     by_id = {car.car_id: car for car in cars}
     followers_of: dict[str, list[str]] = {car.car_id: [] for car in cars}
     for car in cars:
@@ -289,7 +294,8 @@ def simulate(cfg: SimConfig, links: Mapping[tuple[str, str], Link] | None = None
     seqs = {car.car_id: 0 for car in cars}
     computers = Computers(faults, followers_of, lambda cid: Car(
         (c := next(c for c in cfg.cars if c.car_id == cid)),
-        reference if c.role == "leader" else None, sensor_rng(cfg, cid))) if faults else None
+        reference if c.role == "leader" else None, sensor_rng(cfg, cid),
+        truth=truth)) if faults else None
     incarnation = computers.incarnation if computers is not None else {}
 
     def publish(src: Car, t_src: float, y: np.ndarray) -> None:
@@ -317,7 +323,7 @@ def simulate(cfg: SimConfig, links: Mapping[tuple[str, str], Link] | None = None
     for car in cars:
         car.start(0.0)
 
-    rows = {car.car_id: _Rows(telemetry_columns(car.cfg)) for car in cars}
+    rows = {car.car_id: _Rows(telemetry_columns(car.cfg, truth)) for car in cars}
     dt, substeps = sched.dt, int(tm.rk4_substeps)
     for _, t, next_pub in sched.ticks():
         if computers is not None:

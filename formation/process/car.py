@@ -181,8 +181,9 @@ class CarProcess(RunMember):
             from formation.ros2.body import RobotPlant
 
             self.robot_plant = RobotPlant(self.cfg.limits, self.cfg.initial)  # type: ignore
-        self.car = Car(self.cfg, reference, sensor_rng(self.sim, car_id),  # as the harness does
-                       body=self.robot_plant)
+        # as the harness does; the observer's truth on the virtual clock (agents/laws/gpi_truth.py)
+        self.car = Car(self.cfg, reference, sensor_rng(self.sim, car_id),
+                       body=self.robot_plant, truth=clock_mode == "virtual")
         self.body: Any = None  # formation.ros2.body.Ros2Body of a ROS 2 body (_declare)
         self.ros_view: Any = None  # formation.ros2.view.Ros2View with the view on (_declare)
         self.ros_node: Any = None
