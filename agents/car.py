@@ -32,8 +32,9 @@ on (``diverged_at_s``, ``diverged_reason``) the controller is no longer called a
 brakes at ``stop_decel_mps2`` to v = 0 with w = 0 (mode 3, clutch 0), then stays at rest.
 
 The :class:`TickRecord` carries the telemetry columns for the state at the start of the tick:
-the runtime's (``TELEMETRY_COLUMNS``, the order of docs/architecture.md), then the law's own
-(``Controller.columns``; :func:`telemetry_columns`).
+the runtime's (``TELEMETRY_SCHEMA`` declares each one: name, unit, meaning, dtype), then the
+law's own (``Controller.columns``, declared by the law's ``schema`` where it has one;
+:func:`telemetry_columns`, :func:`telemetry_schema`).
 
 Pre-roll (choice 4, flying start): before t = 0 the car drives straight at its initial speed and
 heading (``agents.plant.preroll_state``) and ends exactly at ``cfg.initial`` at t = 0.
@@ -56,26 +57,63 @@ from agents.delayed_reference import (
     ReferenceHistory,
 )
 from agents.follower import FollowerController
-from agents.laws import law_columns, make_law
+from agents.laws import law_columns, law_schema, make_law
 from agents.leader import LeaderController
 from agents.plant import Plant, PositionSensor, preroll_state
 from agents.references import Reference
+from linklog.column import Column, column_names
 
-TELEMETRY_COLUMNS: tuple[str, ...] = (
-    "t_s", "x_m", "y_m", "theta_rad", "v_mps", "x_meas_m", "y_meas_m",
-    "e1x_hat", "e1y_hat", "e2x_hat", "e2y_hat", "z1x", "z1y", "a_mps2", "w_radps",
-    "ref_x_m", "ref_y_m", "ref_dx_mps", "ref_dy_mps", "clutch", "mode", "stale",
-    "guard_s_min", "guard_reversal", "guard_saturation", "catchup",
+#: The runtime's telemetry columns (one row per control tick, the state at its start), declared
+#: once: the order of `TickRecord.row`, before the law's own. ``formation/rundir`` stores them
+#: as ``cars/<id>.parquet``.
+TELEMETRY_SCHEMA: tuple[Column, ...] = (
+    Column("t_s", "s", "run-clock time of the tick (the true run clock, also for a car with a "
+           "clock offset)"),
+    Column("x_m", "m", "true position, x"),
+    Column("y_m", "m", "true position, y"),
+    Column("theta_rad", "rad", "true heading"),
+    Column("v_mps", "m/s", "true speed"),
+    Column("x_meas_m", "m", "measured position (with sensor noise), x"),
+    Column("y_meas_m", "m", "measured position (with sensor noise), y"),
+    Column("e1x_hat", "m", "observer estimate of the tracking error e1, x (the leader's "
+           "observer on position: of the position)"),
+    Column("e1y_hat", "m", "observer estimate of the tracking error e1, y"),
+    Column("e2x_hat", "m/s", "observer estimate of the error rate e2, x"),
+    Column("e2y_hat", "m/s", "observer estimate of the error rate e2, y"),
+    Column("z1x", "m/s^2", "observer estimate of the disturbance z1, x"),
+    Column("z1y", "m/s^2", "observer estimate of the disturbance z1, y"),
+    Column("a_mps2", "m/s^2", "commanded acceleration v'"),
+    Column("w_radps", "rad/s", "commanded turn rate w"),
+    Column("ref_x_m", "m", "reference used, x: p* for the leader, the reconstructed "
+           "p_{k-1}(t - T) for a follower"),
+    Column("ref_y_m", "m", "reference used, y"),
+    Column("ref_dx_mps", "m/s", "velocity of the reference used, x"),
+    Column("ref_dy_mps", "m/s", "velocity of the reference used, y"),
+    Column("clutch", "1", "the clutch c(t), 0 to 1"),
+    Column("mode", "", "0 track, 1 stale, 2 rest, 3 diverged", "int64"),
+    Column("stale", "", "1 when the reference was stale this tick", "int64"),
+    Column("guard_s_min", "", "1 when the speed used to build M was raised to s_min", "int64"),
+    Column("guard_reversal", "", "1 when the commanded motion would have reversed the car",
+           "int64"),
+    Column("guard_saturation", "", "1 when a plant limit acted this tick", "int64"),
+    Column("catchup", "", "1 while a catch-up (after an outage, a restart or a frozen computer) "
+           "shifts the reference the law tracks", "int64"),
 )
-#: Integer-valued telemetry columns (0/1 flags and the mode), stored as float64 like the rest.
-FLAG_COLUMNS: tuple[str, ...] = ("mode", "stale", "guard_s_min", "guard_reversal",
-                                 "guard_saturation", "catchup")
+TELEMETRY_COLUMNS: tuple[str, ...] = column_names(TELEMETRY_SCHEMA)
+#: Integer-valued telemetry columns (0/1 flags and the mode): the int64 ones of the schema.
+FLAG_COLUMNS: tuple[str, ...] = tuple(c.name for c in TELEMETRY_SCHEMA if c.dtype == "int64")
 _TIME_TOL_S = 1e-9
 
 
 def telemetry_columns(cfg: CarConfig) -> tuple[str, ...]:
     """A car's telemetry columns: ``TELEMETRY_COLUMNS``, then its law's own."""
     return TELEMETRY_COLUMNS + law_columns(cfg)
+
+
+def telemetry_schema(cfg: CarConfig) -> tuple[Column | str, ...]:
+    """A car's telemetry columns as declared (the writer's input): ``TELEMETRY_SCHEMA``, then its
+    law's own (``agents.laws.law_schema``: a bare name where the law declares none)."""
+    return TELEMETRY_SCHEMA + law_schema(cfg)
 
 
 @dataclass(frozen=True, slots=True)

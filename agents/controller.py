@@ -150,7 +150,10 @@ class Controller(Protocol):
     ----------
     columns : tuple of str
         The law's own telemetry columns (``LawOutput.extra``), after the runtime's
-        (``agents.car.TELEMETRY_COLUMNS``); names with their unit suffix.
+        (``agents.car.TELEMETRY_COLUMNS``); names with their unit suffix. A law may also
+        declare them as ``schema``, a tuple of ``linklog.column.Column`` (unit, meaning,
+        dtype), which the run directory's ``meta.json`` shows; undeclared, a column is float64
+        without a unit.
     needs_acceleration : bool
         The runtime fills ``Target.ddpx, ddpy`` (a follower: from the reconstruction fit).
     """

@@ -67,7 +67,7 @@ def main() -> None:
         from bench.rundir_sizes import report
 
         for run_dir in args.sizes:
-            print("\n".join(report(run_dir, args.columns)))
+            print("\n".join(report(run_dir, args.columns)[0]))
         return
     tables, link = _tables(), _link()
     chain = [fm.ChainCar("leader", "leader", None, 0.0),

@@ -112,8 +112,8 @@ def run(
     target = Path(out) if out is not None else default_run_path(scn.name)
     if clock == "inprocess":
 
-        path = run_inprocess(scn, target, duration_s=duration_s, plots=plots,
-                             plain_tables=load_settings().plain_tables)
+        load_settings()  # none applies in one process, but a bad one is refused as by the CLI
+        path = run_inprocess(scn, target, duration_s=duration_s, plots=plots)
         return RunResult(Path(path), 0, read_metrics(path))
     with tempfile.TemporaryDirectory(prefix="formation-run-") as tmp:
         if scn.source is not None:
@@ -223,12 +223,11 @@ class Run(Closing):
 
     def __repr__(self) -> str:
         name = (self.scenario.get("scenario") or {}).get("name", "?")
+        note: str | None = None
         try:
             m = self.metrics
         except ValueError as exc:  # another schema version: say so, show the tables
             m, note = None, f"  metrics.json unreadable: {exc}"
-        else:
-            note = ""
         mode = m.run.mode if m is not None else "?"
         lines = [f"<formation.Run {str(self.path)!r}: scenario {name}, {mode}"
                  + (f", {m.end_s:.1f} s" if m is not None else "") + ">"]

@@ -80,6 +80,8 @@ INSTEAD: dict[str, str] = {
     "FORMATION_RUN_ID": "the run id is the --run-id flag",
     "FORMATION_LIVE_PORT": "the live view's port is the --live flag",
     "FORMATION_FOLLOWS": "the car a car follows comes from the scenario file",
+    "FORMATION_PLAIN_TABLES": "run tables are always plain Parquet now; `formation convert RUN` "
+                              "rewrites the tables of an older run directory",
 }
 """What to use instead of a ``FORMATION_*`` name that is not a setting but looks like one."""
 
@@ -205,9 +207,6 @@ class Settings(BaseSettings):
     virtual_wait_s: float = Field(
         DEFAULT_VIRTUAL_WAIT_S, gt=0, allow_inf_nan=False, description="virtual clock: wall "
         "time a follower waits for progress from its predecessor before the run fails, s")
-    plain_tables: bool = Field(
-        False, description="write the run directory's tables as plain float64 Parquet instead "
-        "of the compact lossless form (`formation export --parquet` makes plain copies later)")
 
     @model_validator(mode="before")
     @classmethod

@@ -2,16 +2,9 @@
 
 A leaf package (standard library and numpy only) so that both the one-process harness
 (``agents/``) and the receiving side of the bus (``bus/``) write the same table, which the run
-directory stores as ``links/<src>__<dst>`` (``formation.rundir.directory``). One row per copy of a
-sample that reached the receiver's impairment stage:
-
-    seq               the sample's sequence number
-    t_source_s        when the source took the sample (its run clock), s
-    t_arrival_s       when the copy reached the receiver, before the injected impairment, s
-    injected_delay_s  the delay the impairment added (NaN if dropped), s
-    t_receive_s       when the copy was handed to the follower (NaN if dropped or not yet), s
-    dropped           1 if the impairment dropped it
-    duplicate         1 for the extra copies of a duplicated sample
+directory stores as ``links/<src>__<dst>`` (``formation.rundir.directory``); `LINK_SCHEMA`
+declares its columns (``linklog.column.Column``: name, unit, meaning, dtype). One row per copy
+of a sample that reached the receiver's impairment stage.
 """
 
 from __future__ import annotations
@@ -20,13 +13,25 @@ import math
 
 import numpy as np
 
-#: Columns of a link table, in order.
-LINK_COLUMNS: tuple[str, ...] = (
-    "seq", "t_source_s", "t_arrival_s", "injected_delay_s", "t_receive_s", "dropped", "duplicate",
-)
-_INT_COLUMNS = frozenset({"seq", "dropped", "duplicate"})
+from linklog.column import Column, column_names
 
-__all__ = ["LINK_COLUMNS", "LinkLog"]
+#: The link table, declared once (`Column`: name, unit, meaning, dtype), in column order.
+LINK_SCHEMA: tuple[Column, ...] = (
+    Column("seq", "", "the sample's sequence number", "int64"),
+    Column("t_source_s", "s", "when the source took the sample (its run clock)"),
+    Column("t_arrival_s", "s", "when the copy reached the receiver, before the injected "
+           "impairment (in the one-process harness: t_source_s)"),
+    Column("injected_delay_s", "s", "the delay the impairment added (NaN if dropped)"),
+    Column("t_receive_s", "s", "when the copy entered the follower's history (NaN if dropped "
+           "or never released)"),
+    Column("dropped", "", "1 if the impairment dropped the copy", "int64"),
+    Column("duplicate", "", "1 for the extra copy of a duplicated sample", "int64"),
+)
+#: Columns of a link table, in order.
+LINK_COLUMNS: tuple[str, ...] = column_names(LINK_SCHEMA)
+_INT_COLUMNS = frozenset(c.name for c in LINK_SCHEMA if c.dtype == "int64")
+
+__all__ = ["LINK_COLUMNS", "LINK_SCHEMA", "Column", "LinkLog", "column_names"]
 
 
 class LinkLog:

@@ -6,6 +6,8 @@
 - README.md lists every dependency of pyproject.toml's [project];
 - the option reference in docs/scenarios.md is what ``python -m formation.scenario.reference``
   prints;
+- the column reference in docs/run-directory.md is what ``python -m formation.rundir.meta``
+  prints, and its reading lines (pandas, polars, DuckDB) run on a real run directory;
 - every relative link of the documentation resolves inside the repository, and no document
   names a path outside it;
 - README.md's Python example runs.
@@ -144,6 +146,43 @@ def test_reference_names_every_car_option() -> None:
         section = text.split(f"### `[cars.{table}]`", 1)[1].split("\n### ", 1)[0]
         for name in ac.options_of(cls):
             assert f"| `{name}` |" in section, f"[cars.{table}] {name}"
+
+
+# --------------------------------------------------------------------------- run-directory.md
+RUN_DOC = ROOT / "docs" / "run-directory.md"
+
+
+def test_column_reference_is_current() -> None:
+    from formation.rundir import meta
+
+    current = reference.generated_part(RUN_DOC.read_text(encoding="utf-8"), meta.DOC_BEGIN,
+                                       meta.DOC_END)
+    assert current is not None, "docs/run-directory.md lost its column-reference markers"
+    assert current == meta.columns_markdown(), (
+        "docs/run-directory.md's column reference is out of date: run "
+        "`python -m formation.rundir.meta --update docs/run-directory.md`")
+
+
+def test_reading_lines_run_on_a_run_directory(tmp_path: Path) -> None:
+    import duckdb
+    import pandas
+    import polars
+
+    from formation.cli.app import main
+
+    block = re.search(r"<!-- reading:run -->\n```python\n(.*?)^```",
+                      RUN_DOC.read_text(encoding="utf-8"), re.S | re.M)
+    assert block is not None, "docs/run-directory.md has no reading block"
+    lines = block.group(1).splitlines()
+    assert [line.split(".")[0] for line in lines] == ["pandas", "polars", "duckdb"]
+    run = tmp_path / "run"
+    assert main(["run", str(ROOT / "scenarios" / "paper.toml"), "--inprocess", "--duration",
+                 "31", "--out", str(run), "--quiet"]) == 0
+    scope = {"pandas": pandas, "polars": polars, "duckdb": duckdb, "run": str(run)}
+    frame, both, result = (eval(line, scope) for line in lines)  # noqa: S307 - our own docs
+    assert len(frame) == 31000 and "x_m" in frame.columns
+    assert both.height == 62000 and both["file"].n_unique() == 2
+    assert result[0][0] > 0
 
 
 # --------------------------------------------------------------------------- links

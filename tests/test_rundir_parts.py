@@ -50,7 +50,7 @@ def test_chunks_out_of_order_are_in_order_through_every_merge(
     # groups so that a chunk's rows span two of them in a merged part.
     monkeypatch.setattr(rd, "ROW_GROUP_ROWS", 5)
     if stream:  # the merged table streamed as well
-        monkeypatch.setattr(rd, "COMPACT_MAX_ROWS", 10)
+        monkeypatch.setattr(rd, "IN_MEMORY_MAX_ROWS", 10)
     rng = np.random.default_rng(3)
     n_chunks = 400
     sizes = rng.integers(1, 4, n_chunks)

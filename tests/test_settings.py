@@ -82,7 +82,7 @@ def test_values_parse_in_one_grammar_and_blank_is_unset() -> None:
     ("FORMATION_RT_PRIORITY", "100", "1..99"),
     ("FORMATION_RT_CPUS", "0;1", "CPU numbers"),
     ("FORMATION_RT_WAKE_ROTATE", "2", "boolean"),
-    ("FORMATION_PLAIN_TABLES", "sometimes", "boolean"),
+    ("FORMATION_RT_GC_FREEZE", "sometimes", "boolean"),
     ("FORMATION_ZENOH_MODE", "server", "peer"),
     ("FORMATION_ZENOH_LISTEN", "tcp/0.0.0.0", "host>:<port"),
     ("FORMATION_ZENOH_LEASE_MS", "50", "greater than or equal to 100"),
@@ -106,6 +106,9 @@ def test_a_formation_variable_that_is_no_setting_is_refused() -> None:
     assert problems[0].startswith("FORMATION_RT_PRIORTY")
     assert "did you mean FORMATION_RT_PRIORITY?" in problems[0]
     assert problems[1].startswith("FORMATION_RUN_ID") and "--run-id" in problems[1]
+    with pytest.raises(SettingsError) as err:  # a setting that is gone says what replaced it
+        load_settings({"FORMATION_PLAIN_TABLES": "1"})
+    assert "formation convert" in err.value.problems[0]
 
 
 VALID = {

@@ -18,6 +18,7 @@ from collections.abc import Callable
 from agents.config import BUILTIN_LAWS, CarConfig
 from agents.controller import Controller
 from agents.laws.gpi import GPIFollowerLaw, GPILeaderLaw
+from linklog.column import Column
 
 BOTH = ("leader", "follower")
 #: Built-in law name -> (the roles it serves, its class for each role).
@@ -66,4 +67,14 @@ def law_columns(cfg: CarConfig) -> tuple[str, ...]:
     return tuple(str(c) for c in cols)
 
 
-__all__ = ["BOTH", "builtin_roles", "law_class", "law_columns", "make_law"]
+def law_schema(cfg: CarConfig) -> tuple[Column | str, ...]:
+    """The law's own telemetry columns for car ``cfg``, each as the law declares it (its
+    optional ``schema``: ``linklog.column.Column`` entries with unit, meaning and dtype) or, if
+    it does not, as its bare name (stored as float64, no unit)."""
+    declared = {c.name: c for c in getattr(law_class(cfg), "schema", ())
+                if isinstance(c, Column)}
+    return tuple(declared.get(name, name) for name in law_columns(cfg))
+
+
+__all__ = ["BOTH", "builtin_roles", "law_class", "law_columns", "law_schema",
+           "make_law"]

@@ -81,9 +81,15 @@ from agents.controller import LawOutput, Target
 from agents.flatness import guard_speed_xy, u_from_flat
 from agents.gains import controller_gains, observer_gains
 from agents.observer import GPIObserver
+from linklog.column import Column, column_names
 
 TINY_SPEED = 1e-12  # m/s: below this a velocity has no usable direction
-B_COLUMNS: tuple[str, ...] = ("bx_mps2", "by_mps2")
+#: The GPI laws' own telemetry columns: the observer's known input term b(t) of eq. (7).
+B_SCHEMA: tuple[Column, ...] = (
+    Column("bx_mps2", "m/s^2", "GPI laws: the observer's known input term b(t) of eq. (7), x"),
+    Column("by_mps2", "m/s^2", "GPI laws: the observer's known input term b(t) of eq. (7), y"),
+)
+B_COLUMNS: tuple[str, ...] = column_names(B_SCHEMA)
 
 
 class GPILeaderLaw:
@@ -103,6 +109,7 @@ class GPILeaderLaw:
     """
 
     columns: ClassVar[tuple[str, ...]] = B_COLUMNS
+    schema: ClassVar[tuple[Column, ...]] = B_SCHEMA
     needs_acceleration = True
 
     def __init__(self, cfg: CarConfig) -> None:
@@ -245,6 +252,7 @@ class GPIFollowerLaw:
     """
 
     columns: ClassVar[tuple[str, ...]] = B_COLUMNS
+    schema: ClassVar[tuple[Column, ...]] = B_SCHEMA
 
     def __init__(self, cfg: CarConfig) -> None:
         if cfg.role != "follower":

@@ -37,6 +37,7 @@ DISPATCH: dict[str, str] = {
     "run": "formation.cli.run", "car": "formation.cli.processes",
     "record": "formation.cli.processes", "router": "formation.cli.processes",
     "plot": "formation.cli.tools", "export": "formation.cli.tools",
+    "convert": "formation.cli.tools",
     "echo": "formation.cli.tools", "compose": "formation.cli.tools",
     "pki": "formation.cli.tools", "analyze": "formation.cli.tools",
     "scenario check": "formation.cli.scenario", "scenario schema": "formation.cli.scenario",
@@ -237,16 +238,23 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("run", metavar="RUN", help="run directory")
     p.set_defaults(handler=_dispatch("plot"))
 
-    p = sub.add_parser("export", parents=[common], help="export a run directory's tables",
-                       description="Write CSV or plain float64 Parquet copies of a run "
-                                   "directory's (compactly stored) Parquet tables.")
+    p = sub.add_parser("export", parents=[common], help="CSV copies of a run directory's tables",
+                       description="Write CSV copies of a run directory's Parquet tables.")
     p.add_argument("run", metavar="RUN", help="run directory")
-    p.add_argument("--csv", action="store_true", help="write CSV")
-    p.add_argument("--parquet", action="store_true",
-                   help="write plain float64 Parquet, readable by any Parquet tool")
+    p.add_argument("--csv", action="store_true", help="write CSV (the only format; the default)")
+    p.add_argument("--parquet", action="store_true", help=argparse.SUPPRESS)  # gone: a clear error
     p.add_argument("--out", metavar="DIR", default=None,
-                   help="output directory (default RUN/csv or RUN/parquet)")
+                   help="output directory (default RUN/csv)")
     p.set_defaults(handler=_dispatch("export"))
+
+    p = sub.add_parser("convert", parents=[common],
+                       help="rewrite an older run directory's tables as plain Parquet",
+                       description="Rewrite the tables of run directories written by an older "
+                                   "version (the compact codec) as plain Parquet with their "
+                                   "declared dtypes, in place, each checked bit for bit before "
+                                   "it replaces the old file; write meta.json.")
+    p.add_argument("runs", metavar="RUN", nargs="+", help="run directory")
+    p.set_defaults(handler=_dispatch("convert"))
 
     add_echo_parser(sub, common, _dispatch("echo"))
 

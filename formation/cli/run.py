@@ -47,8 +47,7 @@ def cli_run(args: argparse.Namespace, settings: Settings) -> int:
         print(f"formation run: {exc}", file=sys.stderr)
         return ExitCode.INVALID
     if args.inprocess:
-        run_dir = run_inprocess(scenario, out, duration_s=args.duration,
-                                plain_tables=settings.plain_tables)
+        run_dir = run_inprocess(scenario, out, duration_s=args.duration)
         metrics = load_metrics(run_dir)
         print(summary_table(metrics))
         print(f"run directory: {run_dir}")

@@ -1,5 +1,5 @@
-"""The tools around runs: ``plot``, ``export``, ``analyze``, ``compose``, ``pki`` and
-``echo``."""
+"""The tools around runs: ``plot``, ``export``, ``convert``, ``analyze``, ``compose``, ``pki``
+and ``echo``."""
 
 from __future__ import annotations
 
@@ -21,7 +21,10 @@ from formation.deploy.compose import compose_for
 from formation.exit_codes import ExitCode
 from formation.process.echo import CONNECT_TIMEOUT_MS as ECHO_CONNECT_TIMEOUT_MS
 from formation.process.echo import decode_sample, plain_value, recv_within, resolve_target
-from formation.rundir.export import export_csv, export_parquet
+from formation.rundir.convert import convert_run
+from formation.rundir.directory import RunDirectory
+from formation.rundir.export import export_csv
+from formation.rundir.meta import write_meta
 from formation.scenario.document import ScenarioError, load_scenario
 from formation.secure import pki as pkimod
 from formation.settings import Settings
@@ -40,18 +43,33 @@ def cli_plot(args: Any) -> int:
 
 
 def cli_export(args: argparse.Namespace) -> int:
-    """``formation export RUN --csv|--parquet [--out DIR]``; exit 2 on a bad RUN or format."""
-    fmt = [f for f in ("csv", "parquet") if getattr(args, f, False)]
-    if len(fmt) != 1:
-        print("formation export: choose one format (--csv or --parquet)", file=sys.stderr)
+    """``formation export RUN [--csv] [--out DIR]``; exit 2 on a bad RUN."""
+    if getattr(args, "parquet", False):
+        print("formation export: --parquet is gone: the run directory's tables are plain "
+              "Parquet already; `formation convert RUN` rewrites those of an older version",
+              file=sys.stderr)
         return ExitCode.INVALID
     try:
-        files = (export_csv if fmt[0] == "csv" else export_parquet)(args.run, args.out)
+        files = export_csv(args.run, args.out)
     except ValueError as exc:
         print(f"formation export: {exc}", file=sys.stderr)
         return ExitCode.INVALID
-    print(f"wrote {len(files)} {fmt[0].upper()} table(s) under "
-          f"{Path(args.out) if args.out else Path(args.run) / fmt[0]}")
+    print(f"wrote {len(files)} CSV table(s) under "
+          f"{Path(args.out) if args.out else Path(args.run) / 'csv'}")
+    return ExitCode.OK
+
+
+def cli_convert(args: argparse.Namespace) -> int:
+    """``formation convert RUN...``: today's table form and ``meta.json``; exit 2 on a bad RUN
+    (the runs before it are converted, the others untouched)."""
+    for run in args.runs:
+        try:
+            files = convert_run(run)
+            write_meta(RunDirectory.open(run))
+        except (ValueError, OSError) as exc:
+            print(f"formation convert: {exc}", file=sys.stderr)
+            return ExitCode.INVALID
+        print(f"{run}: {len(files)} table(s) rewritten, meta.json written")
     return ExitCode.OK
 
 

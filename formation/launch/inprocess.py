@@ -34,6 +34,7 @@ from formation.analysis.metrics_file import write_metrics
 from formation.analysis.metrics_model import InprocessRun, Metrics
 from formation.analysis.recoveries import recovery_verdict
 from formation.rundir.directory import RunDirectory, default_run_path
+from formation.rundir.meta import write_meta
 from formation.scenario.document import Scenario, as_scenario
 from formation.scenario.faults import (
     FAULTS_CSV,
@@ -87,6 +88,7 @@ def write_result(
     for (src, dst), table in result.links.items():
         run.write_link(src, dst, table)
     write_metrics(run, metrics)
+    write_meta(run)
     return metrics
 
 
@@ -95,7 +97,6 @@ def run_inprocess(
     out_dir: str | Path | None = None,
     duration_s: float | None = None,
     plots: bool = True,
-    plain_tables: bool = False,
 ) -> Path:
     """Simulate a scenario in this process and write its run directory.
 
@@ -105,7 +106,6 @@ def run_inprocess(
     out_dir : the run directory; None: ``runs/<name>-<YYYYmmdd-HHMMSS>`` (unique)
     duration_s : override of ``[scenario] duration_s``, s (also in scenario.resolved.json)
     plots : draw the figures (``formation/analysis/plots.py``)
-    plain_tables : write the tables as plain float64 Parquet (``FORMATION_PLAIN_TABLES``)
 
     Returns
     -------
@@ -115,7 +115,7 @@ def run_inprocess(
     scn = as_scenario(scenario)
     cfg = with_duration(scn.to_sim_config(), duration_s)
     out = Path(out_dir) if out_dir is not None else default_run_path(scn.name)
-    run = RunDirectory(out, plain=plain_tables)
+    run = RunDirectory(out)
     if scn.source is not None:
         run.write_scenario(scn.source)
     else:

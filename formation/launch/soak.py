@@ -49,7 +49,6 @@ from agents.car import TELEMETRY_COLUMNS
 from formation.analysis.error_series import ERROR_COLUMNS
 from formation.analysis.metrics_file import MetricsFileError, read_metrics
 from formation.analysis.metrics_model import DistributedRun
-from formation.rundir import table_codec as codec
 from formation.rundir.directory import (
     ORDER_COLUMN,
     TIMING_COLUMNS,
@@ -193,7 +192,7 @@ class TableTail:
         arrived: set[int] = set()  # a chunk may span two row groups: marked seen at the end
         for pf, g in self._row_groups():
             try:
-                t = codec.decode(pf.read_row_group(g))
+                t = pf.read_row_group(g)
             except OSError:
                 continue
             chunk = t[ORDER_COLUMN].to_numpy()

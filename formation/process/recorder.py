@@ -28,7 +28,7 @@ from typing import Any
 
 import zenoh
 
-from agents.car import telemetry_columns
+from agents.car import telemetry_schema
 from bus.encodings import CONTROL, RECEIPT, encoding
 from bus.keys import LAUNCHER_ID, RECORDER_ID, RunKeys
 from bus.liveliness import BusLink, LivelinessWatcher, SupervisorWatch, declare_car_token
@@ -63,6 +63,7 @@ from formation.process.telemetry import (
 )
 from formation.process.virtual_clock import ClockMode
 from formation.rundir.directory import RunDirectory, TableWriter, write_json
+from formation.rundir.meta import write_meta
 from formation.scenario.document import Scenario
 from formation.scenario.faults import killed_cars, killed_for_good
 from formation.settings import Settings
@@ -109,8 +110,8 @@ class Recorder(RunMember):
         self.keys = RunKeys(run_id)
         self.cars = list(scenario.car_ids)
         # each car's telemetry columns: the runtime's, then its law's (agents.car)
-        self.car_columns = {c.car_id: telemetry_columns(c) for c in self.sim.cars}
-        self.rundir = RunDirectory(out, plain=self.settings.plain_tables)
+        self.car_columns = {c.car_id: telemetry_schema(c) for c in self.sim.cars}
+        self.rundir = RunDirectory(out)
         self.writers: dict[tuple[str, str], TableWriter] = {}
         self.chunks_seen: dict[tuple[str, str], SeqRanges] = {}
         self._receipt_due: set[str] = set()  # cars with chunks or a report since their receipt
@@ -222,7 +223,13 @@ class Recorder(RunMember):
         if chunk.car in self.final_at:  # still arriving after the final report: wait on
             self.final_at[chunk.car] = time.monotonic()
         rows = chunk.to_array()
-        w.append_rows(rows, chunk.seq)  # merged in chunk order: a resent chunk comes late
+        try:
+            w.append_rows(rows, chunk.seq)  # merged in chunk order: a resent chunk comes late
+        except ValueError as exc:  # a value its column's dtype cannot hold: refused, counted
+            self.rejected_chunks += 1
+            log.error("rejected telemetry chunk %s of %s/%s: %s", chunk.seq, chunk.car,
+                      chunk.table, exc)
+            return
         self._record_mcap(chunk, rows)
 
     def _record_mcap(self, chunk: TableChunk, rows: Any) -> None:
@@ -519,6 +526,7 @@ def finalize_run(
     write_metrics(run, metrics)
     for car_id, table in telemetry.items():
         run.write_telemetry(car_id, with_error_columns(table, series[car_id]))
+    write_meta(run)
     plot_run(run.path)
     return metrics
 

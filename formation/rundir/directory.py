@@ -8,22 +8,26 @@ reads through it::
 
     <run>/scenario.toml              the scenario file as given
     <run>/scenario.resolved.json     every field resolved
-    <run>/cars/<car_id>.parquet      telemetry, one row per control tick (TELEMETRY_COLUMNS,
+    <run>/meta.json                  what every table holds (formation/rundir/meta.py)
+    <run>/cars/<car_id>.parquet      telemetry, one row per control tick (TELEMETRY_SCHEMA,
                                      then the car's law's own columns)
-    <run>/links/<src>__<dst>.parquet per-link sample log (LINK_COLUMNS)
-    <run>/timing/<car_id>.parquet    loop timing, distributed runs only (TIMING_COLUMNS)
-    <run>/body/<car_id>.parquet      a ROS 2 body's commands and odometry (BODY_COLUMNS)
+    <run>/links/<src>__<dst>.parquet per-link sample log (LINK_SCHEMA)
+    <run>/timing/<car_id>.parquet    loop timing, distributed runs only (TIMING_SCHEMA)
+    <run>/body/<car_id>.parquet      a ROS 2 body's commands and odometry (BODY_SCHEMA)
     <run>/metrics.json               see formation/analysis/metrics_model.py
     <run>/recording.mcap             see formation/rundir/recording.py
     <run>/figures/                   see formation/analysis/plots.py
     <run>/log/                       launcher and per-car logs
 
-Table format: Apache Parquet, zstd level ``ZSTD_LEVEL``; every column is float64 as read
-(integer-valued ones such as ``seq``, ``mode`` and flags hold integral values), stored in the
-lossless compact form of ``formation/rundir/table_codec.py`` (duplicate columns once, smooth columns
-as integer differences of their bit patterns; exact float64 restored by :func:`read_arrow`; part
-files plain). float64 kept: a leader tracks its reference to ~1e-13 m. ``formation export RUN
---csv|--parquet`` writes CSV or plain Parquet copies (``formation/rundir/export.py``).
+Table format: plain Apache Parquet that every Parquet reader decodes (pandas, polars, DuckDB,
+R's arrow): one column per signal under its own name, zstd level ``ZSTD_LEVEL``; each column has
+the dtype its declaration gives it (``formation/rundir/tables.py``): float64 kept exact (a
+leader tracks its reference to ~1e-13 m), stored BYTE_STREAM_SPLIT, and int64 (sequence numbers,
+modes, flags) dictionary-encoded. Each Arrow field carries the declaration's ``unit`` and
+``meaning`` as field metadata. :func:`read_table` gives every column as float64 numpy arrays, the
+form the project computes with; :func:`read_arrow` gives the stored types. A table of a run
+directory written before (the old compact codec) is decoded on reading
+(``formation/rundir/legacy.py``).
 
 Crash safety (choice: per-chunk part files merged at the end). A :class:`TableWriter` writes what
 it has buffered (at most ``flush_every`` rows or ``flush_after_s`` seconds of arrivals) as a
@@ -45,9 +49,8 @@ between loses and doubles nothing. A table of n flushes so keeps at most
 (FAN_IN - 1) ceil(log_FAN_IN n) part files (45 for a day of 1 s flushes), and every row is
 rewritten about log_FAN_IN n times. Merging streams row groups (:func:`_merge_streaming`): its
 memory is one row group plus the rows that arrived out of chunk order, whatever the length of
-the recording. The merged table of more than ``COMPACT_MAX_ROWS`` rows is written the same
-way, as plain Parquet; a smaller one is stored compactly (``table_codec``, which needs the whole
-table in memory).
+the recording. The merged table of more than ``IN_MEMORY_MAX_ROWS`` rows is written the same
+way (row groups of ``ROW_GROUP_ROWS``); a smaller one is merged in memory, one row group.
 """
 
 from __future__ import annotations
@@ -69,35 +72,45 @@ import pyarrow as pa
 import pyarrow.compute  # noqa: F401  (pa.compute: sorting the merged parts)
 import pyarrow.parquet as pq
 
-from agents.car import TELEMETRY_COLUMNS
+from agents.car import TELEMETRY_COLUMNS, TELEMETRY_SCHEMA
 from bus.closing import Closing
-from formation.rundir import table_codec as codec
-from formation.rundir.schema import BODY_COLUMNS, TIMING_COLUMNS
-from linklog import LINK_COLUMNS
+from formation.rundir import legacy
+from formation.rundir.tables import (
+    BODY_SCHEMA,
+    ERROR_COLUMNS,
+    ERROR_SCHEMA,
+    TIMING_COLUMNS,
+    TIMING_SCHEMA,
+    telemetry_column,
+)
+from linklog import LINK_COLUMNS, LINK_SCHEMA
+from linklog.column import Column
 
 Table = dict[str, np.ndarray]
-
-# The tables' columns are owned by their writers: the car (agents/car.py) and the harness's and
-# the bus's link logs (agents/harness.py, bus/subscription.py: equal, checked by a test).
-ERROR_COLUMNS: tuple[str, ...] = ("err_local_m", "err_global_m")
-"""Appended to ``cars/<id>.parquet`` when a run is finalised (errors need every car's true path):
-leader: |p_L - p*| and NaN; follower: local |p_k(t) - p_{k-1}(t - T)| and global
-|p_k(t) - p_L(t - D_k)| (``formation/analysis/metrics.py``), m."""
+ColumnSpec = str | Column
+"""A column given to a writer: its declaration, or a bare name (float64, no unit)."""
 
 SCENARIO_FILE = "scenario.toml"
 RESOLVED_FILE = "scenario.resolved.json"
 METRICS_FILE = "metrics.json"
+META_FILE = "meta.json"
 RECORDING_FILE = "recording.mcap"
 SUBDIRS: tuple[str, ...] = ("cars", "links", "timing", "figures", "log")
 TABLE_SUFFIX = ".parquet"
 PARTS_SUFFIX = ".parts"  # directory of the part files of a table still being recorded
 ZSTD_LEVEL = 12  # measured: 0.1 s per 40 000 x 27 table, within 2 % of level 19's size
+PART_ZSTD_LEVEL = 1  # part files: written while the run goes on, merged at the end
+TABLE_FORMAT = ("Apache Parquet, zstd; float64 columns BYTE_STREAM_SPLIT, int64 columns "
+                "dictionary-encoded; each column's unit and meaning also in its Arrow field "
+                "metadata")
+"""How :func:`write_table` stores a table (``meta.json`` quotes it)."""
 
 _NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]*$")
 _PART_RE = re.compile(r"(\d+)(?:-(\d+))?\.parquet")
 FAN_IN = 16  # parts of one level merged into one of the next level (module docstring)
 ROW_GROUP_ROWS = 16_384  # rows per row group of a merged part or a streamed table
-COMPACT_MAX_ROWS = 262_144  # a merged table up to this many rows is stored compactly
+IN_MEMORY_MAX_ROWS = 262_144  # a merged table up to this many rows is merged in memory
+_ARROW_TYPES = {"float64": pa.float64(), "int64": pa.int64()}
 
 
 def validate_id(car_id: str) -> str:
@@ -114,51 +127,97 @@ def validate_id(car_id: str) -> str:
 
 
 # ------------------------------------------------------------------------------ Parquet I/O
-def _check_columns(columns: Sequence[str]) -> tuple[str, ...]:
+def _columns(columns: Sequence[ColumnSpec]) -> tuple[Column | str, ...]:
     cols = tuple(columns)
     if not cols:
         raise ValueError("a table needs at least one column")
-    if len(set(cols)) != len(cols):
-        raise ValueError(f"duplicate column names in {cols}")
-    for c in cols:
-        if not isinstance(c, str) or not c or any(ch in c for ch in ",\n\r\""):
-            raise ValueError(f"invalid column name {c!r}")
+    names = [_name(c) for c in cols]
+    if len(set(names)) != len(names):
+        raise ValueError(f"duplicate column names in {names}")
+    for n in names:
+        if not isinstance(n, str) or not n or any(ch in n for ch in ",\n\r\""):
+            raise ValueError(f"invalid column name {n!r}")
     return cols
 
 
-def to_arrow(table: Mapping[str, np.ndarray], columns: Sequence[str] | None = None) -> pa.Table:
-    """An Arrow table of float64 columns (``columns`` order, default: the mapping's order)."""
-    cols = _check_columns(tuple(table.keys()) if columns is None else columns)
-    missing = [c for c in cols if c not in table]
+def _name(column: ColumnSpec) -> str:
+    return column.name if isinstance(column, Column) else column
+
+
+def _dtype(column: ColumnSpec) -> str:
+    return column.dtype if isinstance(column, Column) else "float64"
+
+
+def _field(column: ColumnSpec) -> pa.Field:
+    """The Arrow field of a column: its dtype, and its unit and meaning when declared."""
+    if isinstance(column, Column):
+        return pa.field(column.name, _ARROW_TYPES[column.dtype], metadata={
+            "unit": column.unit, "meaning": column.meaning})
+    return pa.field(column, pa.float64())
+
+
+def check_integral(name: str, values: np.ndarray) -> None:
+    """ValueError naming column `name` and the first row whose value is not an integer (NaN and
+    infinities included): what an ``int64`` column refuses."""
+    a = np.asarray(values, dtype=np.float64)
+    bad = ~np.isfinite(a) | (a != np.round(a)) | (np.abs(a) >= 2.0**63)
+    if bad.any():
+        i = int(np.argmax(bad))
+        raise ValueError(f"column {name!r} is declared int64 but row {i} holds {float(a[i])!r}")
+
+
+def _array(column: ColumnSpec, values: np.ndarray) -> pa.Array:
+    a = np.asarray(values)
+    if _dtype(column) == "int64":
+        if a.dtype.kind not in "iub":
+            check_integral(_name(column), a)
+        return pa.array(a.astype(np.int64, copy=False), type=pa.int64())
+    return pa.array(a.astype(np.float64, copy=False), type=pa.float64())
+
+
+def to_arrow(table: Mapping[str, np.ndarray],
+             columns: Sequence[ColumnSpec] | None = None) -> pa.Table:
+    """An Arrow table of `table`'s columns in ``columns`` order (default: the mapping's order,
+    every column float64), each with its declared dtype, unit and meaning.
+
+    ValueError for a missing column, columns of unequal lengths, or a value an ``int64``
+    column cannot hold (naming the column and the row).
+    """
+    cols = _columns(tuple(table.keys()) if columns is None else columns)
+    missing = [_name(c) for c in cols if _name(c) not in table]
     if missing:
         raise ValueError(f"table lacks columns {missing}")
-    arrays = [np.asarray(table[c], dtype=np.float64).reshape(-1) for c in cols]
-    if len({a.size for a in arrays}) > 1:
-        raise ValueError(f"columns of unequal lengths {sorted({a.size for a in arrays})}")
-    return pa.table([pa.array(a, type=pa.float64()) for a in arrays], names=list(cols))
+    values = [np.asarray(table[_name(c)]).reshape(-1) for c in cols]
+    if len({a.size for a in values}) > 1:
+        raise ValueError(f"columns of unequal lengths {sorted({a.size for a in values})}")
+    arrays = [_array(c, v) for c, v in zip(cols, values, strict=True)]
+    return pa.Table.from_arrays(arrays, schema=pa.schema([_field(c) for c in cols]))
+
+
+def _encodings(schema: pa.Schema) -> tuple[list[str] | bool, list[str] | bool]:
+    """``(use_dictionary, use_byte_stream_split)`` of a run table: float64 columns
+    BYTE_STREAM_SPLIT, the others (int64) dictionary-encoded."""
+    floats = [f.name for f in schema if pa.types.is_floating(f.type)]
+    others = [f.name for f in schema if not pa.types.is_floating(f.type)]
+    return others or False, floats or False
 
 
 def _write_parquet(path: Path, table: pa.Table, level: int = ZSTD_LEVEL,
-                   compact: bool = True) -> None:
-    """Write ``table`` to ``path`` atomically (a ``.tmp`` file in the same directory, renamed),
-    in the lossless compact form of ``formation/rundir/table_codec.py`` (plain: ``compact``
-    False)."""
-    table, dictionary, split = codec.encode(table, plain=not compact)
+                   encodings: bool = True) -> None:
+    """Write ``table`` to ``path`` atomically (a ``.tmp`` file in the same directory, renamed):
+    zstd, float64 columns BYTE_STREAM_SPLIT and the others dictionary-encoded (``encodings``;
+    False: Parquet's plain encoding, for the part files written while a run goes on)."""
+    dictionary, split = _encodings(table.schema) if encodings else (False, False)
     tmp = path.with_name(path.name + ".tmp")
     try:
         pq.write_table(
             table, tmp, compression="zstd", compression_level=level,
-            use_dictionary=dictionary or False, use_byte_stream_split=split or False,
+            use_dictionary=dictionary, use_byte_stream_split=split,
         )
         os.replace(tmp, path)
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise
-
-
-def write_plain_parquet(path: str | Path, table: pa.Table) -> None:
-    """Write an Arrow table as plain float64 Parquet (no codec), atomically."""
-    _write_parquet(Path(path), table, compact=False)
 
 
 def parts_dir(path: str | Path) -> Path:
@@ -171,11 +230,12 @@ ORDER_COLUMN = "_chunk"
 """Part files of a recorded table only: the sequence number of the telemetry chunk each row came
 in. Chunks can arrive out of order (a lost chunk is put again later, formation.process.delivery);
 merging sorts the rows by it (stable: a chunk's rows keep their order) and drops it."""
+_ORDER = Column(ORDER_COLUMN, "", "sequence number of the telemetry chunk of the row", "int64")
 
 
 def _merge_parts(parts: list[Path]) -> pa.Table:
     """The rows of a table's part files, in chunk order where they carry ORDER_COLUMN."""
-    t = pa.concat_tables([codec.decode(pq.read_table(f)) for f in parts])
+    t = pa.concat_tables([pq.read_table(f) for f in parts])
     if ORDER_COLUMN in t.column_names:
         order = pa.compute.sort_indices(t, sort_keys=[(ORDER_COLUMN, "ascending")])
         t = t.take(order).drop_columns([ORDER_COLUMN])
@@ -247,16 +307,15 @@ def _merge_streaming(parts: Sequence[Path], dest: Path, keep_order: bool = False
         t = pa.concat_tables(tables).combine_chunks()
         if ORDER_COLUMN in t.column_names and not keep_order:
             t = t.drop_columns([ORDER_COLUMN])
-        if writer is None:  # the encodings of plain tables, chosen on the first row group
-            t, dictionary, split = codec.encode(t, plain=True)
+        if writer is None:  # the encodings of write_table's (_encodings)
+            dictionary, split = _encodings(t.schema)
             writer = pq.ParquetWriter(tmp, t.schema, compression="zstd", compression_level=level,
-                                      use_dictionary=dictionary or False,
-                                      use_byte_stream_split=split or False)
+                                      use_dictionary=dictionary, use_byte_stream_split=split)
         writer.write_table(t, row_group_size=ROW_GROUP_ROWS)
 
     try:
         for i, (pf, g, _) in enumerate(units):
-            t = codec.decode(pf.read_row_group(g))
+            t = pf.read_row_group(g)
             n_rows += t.num_rows
             if ORDER_COLUMN in t.column_names:
                 held.append(t)
@@ -293,28 +352,34 @@ def table_exists(path: str | Path) -> bool:
 
 
 def write_table(
-    path: str | Path, table: Mapping[str, np.ndarray], columns: Sequence[str] | None = None,
-    compact: bool = True,
+    path: str | Path, table: Mapping[str, np.ndarray],
+    columns: Sequence[ColumnSpec] | None = None,
 ) -> None:
-    """Write a whole table (``columns`` order, default: the table's own order), atomically, in
-    the compact form (plain float64: ``compact`` False).
+    """Write a whole table (``columns`` order and declarations, default: the table's own order,
+    float64), atomically.
 
     A whole table supersedes any part files of the same table (they are removed).
     """
     p = Path(path)
-    _write_parquet(p, to_arrow(table, columns), compact=compact)
+    _write_parquet(p, to_arrow(table, columns))
     shutil.rmtree(parts_dir(p), ignore_errors=True)
 
 
+def write_arrow(path: str | Path, table: pa.Table) -> None:
+    """Write an Arrow table as a run table (the encodings of :func:`write_table`), atomically."""
+    _write_parquet(Path(path), table)
+
+
 def read_arrow(path: str | Path) -> pa.Table:
-    """A table as Arrow: the merged file if it exists, else its part files in order.
+    """A table as Arrow, with its stored types: the merged file if it exists, else its part
+    files in order. A table of the old compact form comes back as plain float64.
 
     Raises FileNotFoundError if neither exists, ValueError if a file is not a readable table.
     """
     p = Path(path)
     try:
         if p.is_file():
-            return codec.decode(pq.read_table(p))
+            return legacy.decode(pq.read_table(p))
         parts = part_files(p)
         if not parts:
             if parts_dir(p).is_dir():
@@ -338,25 +403,23 @@ def read_table(path: str | Path) -> Table:
     }
 
 
-def consolidate(path: str | Path, columns: Sequence[str] | None = None,
-                compact: bool = True) -> bool:
+def consolidate(path: str | Path, columns: Sequence[ColumnSpec] | None = None) -> bool:
     """Merge the part files of ``path`` into it and remove them; True if anything was merged.
 
     A merged file that already exists wins (the parts are leftovers of an interrupted merge);
-    with no parts and no file, an empty table of ``columns`` is written if they are given. The
-    merged table is compact (plain float64: ``compact`` False).
+    with no parts and no file, an empty table of ``columns`` is written if they are given. If
+    the merge fails, the parts stay.
     """
     p = Path(path)
     parts = part_files(p)
     if not p.is_file():
         rows = sum(pq.ParquetFile(f).metadata.num_rows for f in parts)
-        if parts and (rows > COMPACT_MAX_ROWS or not compact):
-            _merge_streaming(parts, p, level=ZSTD_LEVEL)  # bounded memory, plain
+        if parts and rows > IN_MEMORY_MAX_ROWS:
+            _merge_streaming(parts, p, level=ZSTD_LEVEL)  # bounded memory
         elif parts:
-            _write_parquet(p, _merge_parts(parts), compact=compact)
+            _write_parquet(p, _merge_parts(parts))
         elif columns is not None:
-            _write_parquet(p, to_arrow({c: np.empty(0) for c in columns}, columns),
-                           compact=compact)
+            _write_parquet(p, to_arrow({_name(c): np.empty(0) for c in columns}, columns))
     existed = parts_dir(p).is_dir()
     shutil.rmtree(parts_dir(p), ignore_errors=True)
     return existed
@@ -370,34 +433,35 @@ class TableWriter(Closing):
     path : str or Path
         The table (``<name>.parquet``); its parent directory must exist. An existing table and
         its parts are replaced.
-    columns : sequence of str
-        Column names, in file order.
+    columns : sequence of Column or str
+        The columns, in file order: declarations (their dtype, unit and meaning are stored) or
+        bare names (float64).
     flush_every : int
         Rows buffered in memory before a part file is written (>= 1).
     flush_after_s : float or None
         Also write a part when rows have been buffered this long (s, by ``time.monotonic``,
         checked on every append and by :meth:`flush_if_due`). A crash loses at most the rows
         buffered.
-    compact : bool
-        The merged table in the compact form (default); False: plain float64.
     chunk_ordered : bool
         Rows come in numbered chunks that may arrive out of order (``append_rows(rows, chunk)``);
         the merged table has them in chunk order (``ORDER_COLUMN``).
 
-    Use as a context manager, or call :meth:`close` (which merges the parts).
+    Rows are refused (ValueError, nothing appended) when an ``int64`` column would get a value
+    that is not an integer. Use as a context manager, or call :meth:`close` (which merges the
+    parts).
     """
 
     def __init__(
         self,
         path: str | Path,
-        columns: Sequence[str],
+        columns: Sequence[ColumnSpec],
         flush_every: int = 1000,
         flush_after_s: float | None = None,
-        compact: bool = True,
         chunk_ordered: bool = False,
     ) -> None:
-        self.columns = _check_columns(columns)
-        self.compact = compact
+        self._specs = _columns(columns)
+        self.columns: tuple[str, ...] = tuple(_name(c) for c in self._specs)
+        self._ints = [i for i, c in enumerate(self._specs) if _dtype(c) == "int64"]
         self.chunk_ordered = bool(chunk_ordered)
         if int(flush_every) < 1:
             raise ValueError(f"flush_every must be >= 1, got {flush_every}")
@@ -460,12 +524,12 @@ class TableWriter(Closing):
         if not self._pending:
             return
         data = self._pending[0] if len(self._pending) == 1 else np.vstack(self._pending)
+        specs = (*self._specs, _ORDER) if self.chunk_ordered else self._specs
+        table = to_arrow({_name(c): data[:, i] for i, c in enumerate(specs)}, specs)
         self._pending.clear()
         self._n_pending = 0
-        names = [*self.columns, ORDER_COLUMN] if self.chunk_ordered else list(self.columns)
-        table = pa.table([pa.array(data[:, i]) for i in range(data.shape[1])], names=names)
-        _write_parquet(parts_dir(self.path) / f"{self._parts:06d}{TABLE_SUFFIX}", table, 1,
-                       compact=False)
+        _write_parquet(parts_dir(self.path) / f"{self._parts:06d}{TABLE_SUFFIX}", table,
+                       PART_ZSTD_LEVEL, encodings=False)
         self._levels[0].append((self._parts, self._parts))
         self._parts += 1
         self.rows_written += data.shape[0]
@@ -508,7 +572,7 @@ class TableWriter(Closing):
             self.flush()
         finally:
             self._closed = True
-            consolidate(self.path, self.columns, self.compact)
+            consolidate(self.path, self._specs)
 
     @property
     def closed(self) -> bool:
@@ -521,6 +585,8 @@ class TableWriter(Closing):
             raise ValueError(f"{self.path}: writer is closed")
         if arr.shape[0] == 0:
             return
+        for i in self._ints:
+            check_integral(self.columns[i], arr[:, i])
         if not self._pending:
             self._t_first_pending = time.monotonic()
         self._pending.append(arr)
@@ -624,14 +690,10 @@ class RunDirectory:
         True (default): create it and its subdirectories (``cars``, ``links``, ``timing``,
         ``figures``, ``log``) if missing. False: open an existing run directory; raise
         ValueError (with what is missing) if ``path`` is not one.
-    plain : bool
-        Write its tables as plain float64 Parquet instead of the compact form
-        (``FORMATION_PLAIN_TABLES``).
     """
 
-    def __init__(self, path: str | Path, create: bool = True, plain: bool = False) -> None:
+    def __init__(self, path: str | Path, create: bool = True) -> None:
         self.path = Path(path)
-        self.plain = plain
         if create:
             self.path.mkdir(parents=True, exist_ok=True)
             for sub in SUBDIRS:
@@ -665,6 +727,7 @@ class RunDirectory:
     scenario_path = _entry(SCENARIO_FILE)
     resolved_path = _entry(RESOLVED_FILE)
     metrics_path = _entry(METRICS_FILE)
+    meta_path = _entry(META_FILE)
     recording_path = _entry(RECORDING_FILE)
     figures_dir = _entry("figures")
     log_dir = _entry("log")
@@ -710,48 +773,50 @@ class RunDirectory:
 
     def car_writer(self, car_id: str, flush_every: int = 1000,
                    flush_after_s: float | None = None, chunk_ordered: bool = False,
-                   columns: Sequence[str] = TELEMETRY_COLUMNS) -> TableWriter:
+                   columns: Sequence[ColumnSpec] = TELEMETRY_SCHEMA) -> TableWriter:
         """Incremental writer of ``cars/<car_id>.parquet``: ``columns``, the car's telemetry
-        columns (``agents.car.telemetry_columns``: TELEMETRY_COLUMNS, then its law's)."""
+        columns (``agents.car.telemetry_schema``: TELEMETRY_SCHEMA, then its law's)."""
         return TableWriter(self.car_path(car_id), columns, flush_every, flush_after_s,
-                           compact=not self.plain, chunk_ordered=chunk_ordered)
+                           chunk_ordered=chunk_ordered)
 
     def link_writer(self, src: str, dst: str, flush_every: int = 1000,
                     flush_after_s: float | None = None, chunk_ordered: bool = False
                     ) -> TableWriter:
-        """Incremental writer of ``links/<src>__<dst>.parquet`` (LINK_COLUMNS)."""
-        return TableWriter(self.link_path(src, dst), LINK_COLUMNS, flush_every, flush_after_s,
-                           compact=not self.plain, chunk_ordered=chunk_ordered)
+        """Incremental writer of ``links/<src>__<dst>.parquet`` (LINK_SCHEMA)."""
+        return TableWriter(self.link_path(src, dst), LINK_SCHEMA, flush_every, flush_after_s,
+                           chunk_ordered=chunk_ordered)
 
     def timing_writer(self, car_id: str, flush_every: int = 1000,
                       flush_after_s: float | None = None, chunk_ordered: bool = False
                       ) -> TableWriter:
-        """Incremental writer of ``timing/<car_id>.parquet`` (TIMING_COLUMNS)."""
-        return TableWriter(self.timing_path(car_id), TIMING_COLUMNS, flush_every, flush_after_s,
-                           compact=not self.plain, chunk_ordered=chunk_ordered)
+        """Incremental writer of ``timing/<car_id>.parquet`` (TIMING_SCHEMA)."""
+        return TableWriter(self.timing_path(car_id), TIMING_SCHEMA, flush_every, flush_after_s,
+                           chunk_ordered=chunk_ordered)
 
     def body_writer(self, car_id: str, flush_every: int = 1000,
                     flush_after_s: float | None = None, chunk_ordered: bool = False
                     ) -> TableWriter:
-        """Incremental writer of ``body/<car_id>.parquet`` (BODY_COLUMNS); creates ``body/``."""
+        """Incremental writer of ``body/<car_id>.parquet`` (BODY_SCHEMA); creates ``body/``."""
         self.body_path(car_id).parent.mkdir(exist_ok=True)
-        return TableWriter(self.body_path(car_id), BODY_COLUMNS, flush_every, flush_after_s,
-                           compact=not self.plain, chunk_ordered=chunk_ordered)
+        return TableWriter(self.body_path(car_id), BODY_SCHEMA, flush_every, flush_after_s,
+                           chunk_ordered=chunk_ordered)
 
     def write_telemetry(self, car_id: str, table: Mapping[str, np.ndarray]) -> None:
-        """Write a whole telemetry table: TELEMETRY_COLUMNS first, then every other column in
-        the table's order (the law's own, then those a finalised run adds: ERROR_COLUMNS and
-        the observer's truth). Atomic: a reader sees the old table or the new one."""
-        cols = TELEMETRY_COLUMNS + tuple(c for c in table if c not in TELEMETRY_COLUMNS)
-        write_table(self.car_path(car_id), table, cols, compact=not self.plain)
+        """Write a whole telemetry table: TELEMETRY_SCHEMA first, then every other column in
+        the table's order (the law's own, then those a finalised run adds: ERROR_SCHEMA),
+        each as declared (``formation/rundir/tables.py``: `telemetry_column`), an undeclared
+        one as float64. Atomic: a reader sees the old table or the new one."""
+        cols = TELEMETRY_SCHEMA + tuple(telemetry_column(c) for c in table
+                                        if c not in TELEMETRY_COLUMNS)
+        write_table(self.car_path(car_id), table, cols)
 
     def write_link(self, src: str, dst: str, table: Mapping[str, np.ndarray]) -> None:
-        """Write a whole per-link sample log (LINK_COLUMNS)."""
-        write_table(self.link_path(src, dst), table, LINK_COLUMNS, compact=not self.plain)
+        """Write a whole per-link sample log (LINK_SCHEMA)."""
+        write_table(self.link_path(src, dst), table, LINK_SCHEMA)
 
     def consolidate(self) -> int:
         """Merge the part files left by an interrupted recording; the number of tables merged."""
-        return sum(consolidate(p, compact=not self.plain) for p in self.table_paths())
+        return sum(consolidate(p) for p in self.table_paths())
 
     # -- reading -------------------------------------------------------------------------
     def car_ids(self) -> list[str]:
@@ -793,3 +858,13 @@ def _table_names(directory: Path) -> list[str]:
     names |= {p.name.removesuffix(PARTS_SUFFIX) for p in directory.glob(f"*{PARTS_SUFFIX}")
               if p.is_dir() and any(p.glob(f"*{TABLE_SUFFIX}"))}
     return sorted(names)
+
+
+__all__ = [
+    "ERROR_COLUMNS", "ERROR_SCHEMA", "LINK_COLUMNS", "LINK_SCHEMA", "META_FILE", "METRICS_FILE",
+    "ORDER_COLUMN", "RECORDING_FILE", "RESOLVED_FILE", "SCENARIO_FILE", "TABLE_FORMAT",
+    "TELEMETRY_COLUMNS", "TELEMETRY_SCHEMA", "TIMING_COLUMNS", "TIMING_SCHEMA", "ColumnSpec",
+    "RunDirectory", "Table", "TableWriter", "check_integral", "consolidate", "default_run_path",
+    "parts_dir", "read_arrow", "read_json", "read_table", "table_exists", "to_arrow",
+    "validate_id", "write_arrow", "write_json", "write_table",
+]

@@ -1,10 +1,8 @@
-"""``formation export RUN --csv|--parquet [--out DIR]``: plain copies of a run's tables.
+"""``formation export RUN --csv [--out DIR]``: CSV copies of a run's tables.
 
-The run directory keeps its tables as compact lossless Parquet (``formation/rundir/directory.py``,
-``formation/rundir/table_codec.py``: readable through the project's readers). This writes, for any
-other tool, ``DIR/cars/<id>.csv``, ``DIR/links/<src>__<dst>.csv`` and ``DIR/timing/<id>.csv``
-(default ``DIR``: ``RUN/csv``), or with ``--parquet`` the same names as plain float64 ``.parquet``
-files, bit-identical values (default ``DIR``: ``RUN/parquet``).
+The run directory's tables are plain Parquet that every tool reads (``docs/run-directory.md``);
+this writes, for the tools that want text, ``DIR/cars/<id>.csv``, ``DIR/links/<src>__<dst>.csv``
+and ``DIR/timing/<id>.csv`` (default ``DIR``: ``RUN/csv``).
 
 CSV format: one header line of column names, then one line per row, comma separated, numbers as
 ``%.15g`` (``%.17g`` for time stamps, whose names start with ``t_``, so run-clock stamps far from
@@ -19,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from formation.rundir.directory import RunDirectory, read_arrow, read_table, write_plain_parquet
+from formation.rundir.directory import RunDirectory, read_table
 
 _DEFAULT_FMT = "%.15g"
 _TIME_FMT = "%.17g"
@@ -71,19 +69,3 @@ def export_csv(run_dir: str | Path, out: str | Path | None = None) -> list[Path]
         write_csv(target, read_table(table))
         written.append(target)
     return written
-
-
-def export_parquet(run_dir: str | Path, out: str | Path | None = None) -> list[Path]:
-    """Write every table of ``run_dir`` as plain float64 Parquet under ``out`` (default
-    ``run_dir/parquet``). Returns the files written. ValueError if not a run directory."""
-    run = RunDirectory.open(run_dir)
-    dest = Path(out) if out is not None else run.path / "parquet"
-    written: list[Path] = []
-    for table in run.table_paths():
-        target = dest / table.parent.name / table.name
-        target.parent.mkdir(parents=True, exist_ok=True)
-        write_plain_parquet(target, read_arrow(table))
-        written.append(target)
-    return written
-
-

@@ -338,20 +338,22 @@ def render() -> str:
     return "\n".join(out).rstrip("\n") + "\n"
 
 
-def generated_part(text: str) -> str | None:
-    """What ``text`` holds between :data:`BEGIN` and :data:`END` (None without the markers)."""
-    start, end = text.find(BEGIN), text.find(END)
-    if start < 0 or end < start:
+def generated_part(text: str, begin: str = BEGIN, end: str = END) -> str | None:
+    """What ``text`` holds between the markers ``begin`` and ``end`` (default :data:`BEGIN`
+    and :data:`END`; None without them)."""
+    start, stop = text.find(begin), text.find(end)
+    if start < 0 or stop < start:
         return None
-    return text[start + len(BEGIN):end].strip("\n") + "\n"
+    return text[start + len(begin):stop].strip("\n") + "\n"
 
 
-def spliced(text: str, generated: str) -> str:
-    """``text`` with its generated part replaced by ``generated`` (ValueError without markers)."""
-    start, end = text.find(BEGIN), text.find(END)
-    if start < 0 or end < start:
-        raise ValueError(f"no {BEGIN!r} ... {END!r} markers")
-    return text[:start + len(BEGIN)] + "\n\n" + generated + "\n" + text[end:]
+def spliced(text: str, generated: str, begin: str = BEGIN, end: str = END) -> str:
+    """``text`` with its generated part (between ``begin`` and ``end``) replaced by
+    ``generated`` (ValueError without the markers)."""
+    start, stop = text.find(begin), text.find(end)
+    if start < 0 or stop < start:
+        raise ValueError(f"no {begin!r} ... {end!r} markers")
+    return text[:start + len(begin)] + "\n\n" + generated + "\n" + text[stop:]
 
 
 def main(argv: list[str] | None = None) -> int:
