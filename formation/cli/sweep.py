@@ -9,13 +9,18 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from formation.cli.settings import with_settings
 from formation.exit_codes import ExitCode
 from formation.scenario.document import ScenarioError
 from formation.scenario.overrides import OverrideError
+from formation.settings import Settings
+from formation.sweep import SCHEDULER_TIMEOUT_S
 
 
-def cli_sweep(args: argparse.Namespace) -> int:
-    """``formation sweep``: exit 0 if every job finished, 1 if some failed, 2 on bad input."""
+@with_settings
+def cli_sweep(args: argparse.Namespace, settings: Settings) -> int:
+    """``formation sweep``: exit 0 if every job finished, 1 if some failed, 2 on bad input
+    (an unreachable ``--scheduler`` included: nothing is written then)."""
     # here, not at the top: every process's command line builds this parser (pyarrow,
     # matplotlib)
     from formation.sweep.plots import plot_sweep
@@ -41,14 +46,21 @@ def cli_sweep(args: argparse.Namespace) -> int:
         return ExitCode.INVALID
     try:
         sweep = plan(args.scenario, args.set or [], args.seeds, clock, args.duration)
-        if args.jobs < 1:
+        if args.jobs is not None and args.jobs < 1:
             raise ValueError(f"--jobs must be >= 1, got {args.jobs}")
+        if args.scheduler is not None and args.jobs is not None:
+            raise ValueError("--jobs sets how many jobs run at a time on this machine; with "
+                             "--scheduler the workers' threads decide: give one of them")
+        if not args.scheduler_timeout > 0:
+            raise ValueError(f"--scheduler-timeout must be > 0 s, got {args.scheduler_timeout}")
     except (ScenarioError, OverrideError, ValueError) as exc:
         print(f"formation sweep: {exc}" if not isinstance(exc, ScenarioError) else str(exc),
               file=sys.stderr)
         return ExitCode.INVALID
     try:
-        summary = run_sweep(sweep, args.out, args.jobs, bool(args.quiet))
+        summary = run_sweep(sweep, args.out, args.jobs or 1, bool(args.quiet),
+                            scheduler=args.scheduler,
+                            scheduler_timeout_s=args.scheduler_timeout, settings=settings)
     except ValueError as exc:
         print(f"formation sweep: {exc}", file=sys.stderr)
         return ExitCode.INVALID
@@ -77,8 +89,15 @@ def add_parser(sub: Any, common: argparse.ArgumentParser, handler: Any) -> None:
                         "e.g. links.0.impairment.loss.p=0,0.05 or cars.F1.delay_s=0.3,0.5")
     p.add_argument("--seeds", metavar="N", type=int, default=1,
                    help="repetitions per point: scenario.seed = file's seed + 0..N-1")
-    p.add_argument("--jobs", metavar="J", type=int, default=1,
-                   help="jobs at a time (one-process and virtual-clock runs only)")
+    p.add_argument("--jobs", metavar="J", type=int, default=None,
+                   help="jobs at a time on this machine (one-process and virtual-clock runs "
+                        "only; default 1)")
+    p.add_argument("--scheduler", metavar="ADDRESS", default=None,
+                   help="run the jobs on the dask.distributed cluster of this scheduler, e.g. "
+                        "tcp://10.0.0.1:8786 (one-process and virtual-clock runs; the run "
+                        "directories come back here; needs the `cluster` extra)")
+    p.add_argument("--scheduler-timeout", metavar="S", type=float, default=SCHEDULER_TIMEOUT_S,
+                   help=f"seconds to reach the scheduler (default {SCHEDULER_TIMEOUT_S:g})")
     p.add_argument("--inprocess", action="store_true", help="one-process runs (simulated time)")
     p.add_argument("--clock", choices=("virtual", "real"), default=None,
                    help="distributed runs on the virtual or the real clock (default real)")

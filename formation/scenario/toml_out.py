@@ -44,6 +44,11 @@ def _value(v: Any) -> str:
     raise ValueError(f"cannot write {type(v).__name__} to TOML: {v!r}")
 
 
+def dumps_value(v: Any) -> str:
+    """One value as TOML text (``0.05``, ``"normal"``, ``[1, 2]``)."""
+    return _value(v)
+
+
 def _is_table_list(v: Any) -> bool:
     return isinstance(v, list) and bool(v) and all(isinstance(x, Mapping) for x in v)
 

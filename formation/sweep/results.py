@@ -1,10 +1,12 @@
 """The results table of a sweep: one row per job (``DIR/results.parquet`` and ``results.csv``).
 
-Columns, in order (one tidy table, OMNeT++/Hydra practice: parameters recorded per run, never
-decoded from file names):
+Plain Parquet (zstd), one row per job, the parameters as columns, so pandas, polars and DuckDB
+query it as it is (docs/scenarios.md). Columns, in order (one tidy table, OMNeT++/Hydra practice:
+parameters recorded per run, never decoded from file names):
 
-- ``job`` (str), ``seed`` (int), then every swept path (its values as given), ``exit_code``
-  (int; -1: never run or no ``job.json``), ``wall_s`` (s);
+- ``job`` (str), ``seed`` (int), then every swept path (its values as given; a path whose
+  values mix types, numbers and words say, as their TOML text), ``exit_code`` (int; -1: never
+  run, or failed without a run directory);
 - per car ``cars.<id>.<field>`` for ``RESULT_CAR_FIELDS`` that the car's role has (a leader
   has no global error: no column) and, in a real-time sweep only, ``realtime.<id>.<field>`` for
   ``RESULT_REALTIME_FIELDS``;
@@ -13,6 +15,10 @@ decoded from file names):
 A job without ``metrics.json`` (failed early) has nulls in its metric columns; the names are
 ``metrics.json``'s own paths (``formation.analysis.metrics_model`` documents each field). A job
 whose ``metrics.json`` has another schema version is an error naming the file.
+
+The table is a function of the sweep and the jobs' run directories alone (no wall times, no
+host names: those are in each ``job.json``), so every executor and every rerun of the same
+sweep writes it bit for bit the same.
 """
 
 from __future__ import annotations
@@ -28,6 +34,7 @@ import pyarrow.parquet as pq
 from formation.analysis.metrics_file import read_metrics
 from formation.analysis.metrics_model import ROLES, CarMetrics, declared
 from formation.rundir.directory import read_json
+from formation.scenario.toml_out import dumps_value
 from formation.sweep.spec import Sweep
 
 RESULTS_PARQUET = "results.parquet"
@@ -60,7 +67,6 @@ def job_row(sweep: Sweep, out: Path, job: Any) -> dict[str, Any]:
     row.update(job.values)
     info = read_json(run / "job.json") if (run / "job.json").is_file() else {}
     row["exit_code"] = int(info.get("exit_code", -1))
-    row["wall_s"] = _num(info.get("wall_s"))
     metrics = read_metrics(run)
     if metrics is None:
         return row
@@ -77,6 +83,14 @@ def job_row(sweep: Sweep, out: Path, job: Any) -> dict[str, Any]:
     return row
 
 
+def _column(values: list[Any]) -> pa.Array:
+    """A parameter column: Arrow's own type for values of one kind, else their TOML text."""
+    try:
+        return pa.array(values)
+    except (pa.ArrowInvalid, pa.ArrowTypeError):
+        return pa.array([None if v is None else dumps_value(v) for v in values], pa.string())
+
+
 def collect(sweep: Sweep, out: str | Path) -> pa.Table:
     """Every job's row (jobs in order; columns the union, in first-seen order)."""
     rows = [job_row(sweep, Path(out), j) for j in sweep.jobs]
@@ -87,10 +101,10 @@ def collect(sweep: Sweep, out: str | Path) -> pa.Table:
     arrays = []
     for c in cols:
         vals = data[c]
-        if c.startswith(("cars.", "links.", "realtime.")) or c == "wall_s":
+        if c.startswith(("cars.", "links.", "realtime.")):
             arrays.append(pa.array(vals, type=pa.float64()))
         else:
-            arrays.append(pa.array(vals))
+            arrays.append(_column(vals))
     return pa.table(arrays, names=cols)
 
 

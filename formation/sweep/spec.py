@@ -22,7 +22,7 @@ from formation.scenario.overrides import OverrideError, parse_set, read_toml, sc
 
 SWEEP_VERSION = 1
 CLOCKS = ("inprocess", "virtual", "real")
-PARALLEL_CLOCKS = ("inprocess", "virtual")
+PARALLEL_CLOCKS = ("inprocess", "virtual")  # also the clocks a Dask cluster runs
 
 
 @dataclass(frozen=True)
@@ -51,7 +51,8 @@ class Sweep:
     jobs: list[Job]
 
     def spec(self) -> dict[str, Any]:
-        """What identifies the sweep (``sweep.json``); ``--jobs`` is not part of it."""
+        """What identifies the sweep (``sweep.json``); ``--jobs`` and the executor are not part
+        of it."""
         return {
             "version": SWEEP_VERSION,
             "scenario": str(self.scenario),
