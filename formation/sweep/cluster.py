@@ -26,6 +26,7 @@ of another version fails the job, naming both), and nothing else in common with 
 from __future__ import annotations
 
 import asyncio
+import os
 import shutil
 import socket
 import subprocess
@@ -85,6 +86,8 @@ class JobOutcome:
     wall_s: float  # the formation run process's wall time, s
     command: list[str]
     worker: str  # the worker's address
+    host: str  # the worker's host name
+    pid: int  # the worker's process id
     files: dict[str, bytes]
     log: bytes  # the formation run process's output
 
@@ -136,8 +139,8 @@ def run_job(spec: JobSpec) -> JobOutcome:
                     _RUNNING.get(spec.token, set()).discard(proc)
         wall = time.monotonic() - t0
         files = read_files(run_dir) if run_dir.is_dir() else {}
-        return JobOutcome(spec.name, rc, started, wall, cmd, worker, files,
-                          (root / "job.log").read_bytes())
+        return JobOutcome(spec.name, rc, started, wall, cmd, worker, socket.gethostname(),
+                          os.getpid(), files, (root / "job.log").read_bytes())
 
 
 def stop_jobs(token: str) -> int:
@@ -291,7 +294,8 @@ def _store(out: Path, job: Job, outcome: JobOutcome) -> int:
     else:  # as a local job that wrote no run directory: none, and no job.json
         shutil.rmtree(out / "runs" / job.name, ignore_errors=True)
     record_job(out, job, outcome.exit_code, outcome.started_unix_s, outcome.wall_s,
-               outcome.command, executor="dask", worker=outcome.worker)
+               outcome.command, executor="dask", worker=outcome.worker,
+               worker_host=outcome.host, worker_pid=outcome.pid)
     return outcome.exit_code
 
 

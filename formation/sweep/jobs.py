@@ -9,7 +9,8 @@ here, so ``DIR/runs/<job>/`` and its ``job.json`` are the same whichever ran it.
 
 ``job.json``: ``job``, ``values``, ``seed``, ``exit_code``, ``started_unix_s``, ``wall_s`` (the
 ``formation run`` process's wall time, s), ``command`` (its argv), ``executor`` (``local`` or
-``dask``) and, for Dask, ``worker`` (the worker's address).
+``dask``) and, for Dask, ``worker``, ``worker_host`` and ``worker_pid`` (the worker's address,
+host name and process id).
 
 A job's process is started under a guard (:func:`guarded`) that ends it with SIGTERM when the
 process that started it dies (Linux ``PR_SET_PDEATHSIG``), so a sweep or a Dask worker killed
