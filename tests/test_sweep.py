@@ -5,9 +5,13 @@ from __future__ import annotations
 
 import json
 import math
+import re
 import tomllib
 from pathlib import Path
 
+import duckdb
+import pandas as pd
+import polars as pl
 import pyarrow.parquet as pq
 import pytest
 
@@ -15,6 +19,7 @@ from formation.cli.app import main
 from formation.scenario import overrides as ov
 from formation.scenario.document import ScenarioError, packaged_scenario
 from formation.scenario.toml_out import dumps_toml
+from tests.helpers.e2e import ROOT
 
 JL = packaged_scenario("jitter_loss")
 JIT = "links.0.impairment.jitter.high_s"
@@ -98,6 +103,17 @@ def test_two_by_two_jitter_loss_sweep(tmp_path: Path, capsys: pytest.CaptureFixt
         assert (r["links.L->F1.loss_ratio"] > 0.01) == (r[LOSS] > 0), r
         assert (r["links.L->F1.latency_p99_s"] > 0.02) == (r[JIT] > 0), r
         assert r["links.L->F1.latency_p99_s"] <= 0.04 + 1e-9
+    # plain Parquet, the parameters as columns: every tool reads it; the documented query runs
+    assert list(pd.read_parquet(out / "results.parquet")[LOSS]) == [0, 0.05, 0, 0.05]
+    assert pl.read_parquet(out / "results.parquet")["job"].to_list() == [
+        "000", "001", "002", "003"]
+    block = re.search(r"<!-- reading:sweep -->\n```python\n(.*?)^```",
+                      (ROOT / "docs" / "scenarios.md").read_text(), re.S | re.M)
+    assert block is not None
+    by_point = eval(block.group(1), {"duckdb": duckdb, "sweep": str(out)})  # noqa: S307
+    assert [(loss, jit, n) for loss, jit, _, n in by_point] == [
+        (0, 0, 1), (0, 0.04, 1), (0.05, 0, 1), (0.05, 0.04, 1)]
+    assert {f1 for *_, f1, _ in by_point} == {r["cars.F1.rms_error_m"] for r in rows}
     csv_lines = (out / "results.csv").read_text().splitlines()
     assert len(csv_lines) == 5 and csv_lines[0].split(",") == table.column_names
     # each job: an ordinary run directory with its overrides recorded

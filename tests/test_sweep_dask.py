@@ -12,6 +12,8 @@ from __future__ import annotations
 
 import json
 import os
+import re
+import shlex
 import shutil
 import signal
 import socket
@@ -239,35 +241,72 @@ def test_scheduler_refusals_exit_2_before_anything(tmp_path: Path,
 
 
 # ------------------------------------------------------------------------------ namespaces
+DOC = ROOT / "docs" / "deployment.md"
+DOC_HOSTS = {"10.0.0.1": "scheduler", "10.0.0.2": "w0", "10.0.0.3": "w1", "10.0.0.4": "client"}
+
+
+def documented_commands() -> dict[str, list[str]]:
+    """docs/deployment.md's ``dask:cluster`` block: per host letter, its command."""
+    body = DOC.read_text().split("<!-- dask:cluster -->", 1)[1].split("```sh", 1)[1]
+    out: dict[str, list[str]] = {}
+    host = None
+    for line in body.split("```", 1)[0].splitlines():
+        m = re.match(r"#\s*host ([A-Z])\b", line.strip())
+        if m:
+            host = m.group(1)
+        elif line.strip() and not line.strip().startswith("#"):
+            assert host is not None and host not in out, line
+            out[host] = shlex.split(line)
+    assert sorted(out) == ["A", "B", "C", "D"], out
+    return out
+
+
 @pytest.mark.slow
 @pytest.mark.integration
-def test_cluster_across_network_namespaces(local_2x2: Path, tmp_path: Path) -> None:
-    """Scheduler, two workers and the client each in a network namespace of its own (four
-    hosts on a bridge): the same results table as the local executor's."""
+@pytest.mark.timeout(900)
+def test_documented_cluster_across_network_namespaces(local_2x2: Path, tmp_path: Path) -> None:
+    """docs/deployment.md's commands, the scheduler, two workers and the sweep each in a network
+    namespace of its own (four hosts on a bridge): the same results table as ``--jobs 2`` here.
+    Changed from the document: its addresses (to the namespaces'), ``--duration 8`` to 3 and
+    ``--out``; the workers also get ``--local-directory`` (where their scratch files go)."""
     reason = unavailable_reason()
     if reason is not None:
         pytest.skip(reason)
-    with Hosts(["scheduler", "w0", "w1", "client"]) as hosts:
-        wrap = hosts.cmd
-        with DaskCluster(tmp_path / "dask", wrap=wrap,
-                         hosts={r: hosts.addr[r] for r in ("scheduler", "w0", "w1")}) as c:
-            assert c.address.startswith(f"tcp://{hosts.addr['scheduler']}:")
+    doc = documented_commands()
+    assert doc["D"][:2] == ["formation", "sweep"] and "--scheduler" in doc["D"]
+    with Hosts(list(DOC_HOSTS.values())) as hosts:
+        def here(argv: list[str]) -> list[str]:
+            exe = {"dask": [sys.executable, "-m", "dask"],
+                   "formation": [sys.executable, "-m", "formation"]}[argv[0]]
+            args = list(argv[1:])
+            for example, name in DOC_HOSTS.items():
+                args = [a.replace(example, hosts.addr[name]) for a in args]
+            return exe + args
+
+        work = tmp_path / "dask"
+        commands = {"scheduler": here(doc["A"])}
+        for role, letter in (("w0", "B"), ("w1", "C")):
+            commands[role] = here(doc[letter]) + ["--local-directory", str(work / role)]
+        address = next(a for a in here(doc["B"]) if a.startswith("tcp://"))
+        with DaskCluster(work, commands=commands, address=address,
+                         wrap=lambda role, argv: hosts.cmd(role, argv)) as c:
             out = tmp_path / "sw"
-            cmd = hosts.cmd("client", [sys.executable, "-m", "formation",
-                                       *sweep_args(out, "--scheduler", c.address)])
-            r = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=400)
+            sweep = here(doc["D"])
+            sweep[sweep.index("--duration") + 1] = "3"
+            sweep[sweep.index("--out") + 1] = str(out)
+            r = subprocess.run(hosts.cmd("client", sweep), cwd=ROOT, capture_output=True,
+                               text=True, timeout=600)
             assert r.returncode == 0, r.stdout + r.stderr
-            assert "2 worker(s)" in r.stdout
+            assert "2 worker(s), 4 thread(s)" in r.stdout
             assert {job_info(out, j)["worker"].rsplit(":", 1)[0] for j in JOBS} == {
                 f"tcp://{hosts.addr['w0']}", f"tcp://{hosts.addr['w1']}"}
             assert (out / "results.parquet").read_bytes() == (
                 local_2x2 / "results.parquet").read_bytes()
-        # the scheduler gone: the client's namespace reaches nothing there, exit 2 at once
-        r = subprocess.run(hosts.cmd("client", [
-            sys.executable, "-m", "formation", *sweep_args(tmp_path / "none", "--scheduler",
-                                                           c.address, "--scheduler-timeout",
-                                                           "3")]),
-            cwd=ROOT, capture_output=True, text=True, timeout=120)
+        # the cluster gone: from the client's namespace nothing answers there, exit 2 at once
+        none = tmp_path / "none"
+        r = subprocess.run(hosts.cmd("client", [*sweep[:sweep.index("--out")], "--out",
+                                                str(none), "--scheduler-timeout", "3"]),
+                           cwd=ROOT, capture_output=True, text=True, timeout=120)
         assert r.returncode == 2, r.stdout + r.stderr
-        assert "cannot reach the Dask scheduler" in r.stderr
-        assert not (tmp_path / "none").exists()
+        assert f"cannot reach the Dask scheduler at {c.address}" in r.stderr, r.stderr
+        assert not none.exists()

@@ -44,6 +44,9 @@ class DaskCluster:
     hosts: dict[str, str] = field(default_factory=dict)
     address: str = ""
     procs: dict[str, subprocess.Popen[bytes]] = field(default_factory=dict)
+    #: Given commands instead (docs/deployment.md's): the scheduler's, then per worker role its
+    #: own; ``address`` must then be the scheduler's (readiness: its log says so).
+    commands: dict[str, list[str]] = field(default_factory=dict)
 
     def __enter__(self) -> DaskCluster:
         try:
@@ -70,6 +73,9 @@ class DaskCluster:
 
     def start(self) -> None:
         self.root.mkdir(parents=True, exist_ok=True)
+        if self.commands:
+            self._start_given()
+            return
         sched_file = self.root / "scheduler.json"
         self._start("scheduler", [sys.executable, "-m", "dask", "scheduler",
                                   "--host", self._host("scheduler"), "--port", "0",
@@ -83,6 +89,18 @@ class DaskCluster:
                 time.sleep(0.1)
         for i in range(self.n_workers):
             self.start_worker(f"w{i}")
+        self.wait_workers(list(self.workers), deadline)
+
+    def _start_given(self) -> None:
+        deadline = time.monotonic() + START_TIMEOUT_S
+        assert self.address, "give the scheduler's address with its command"
+        self._start("scheduler", self.commands["scheduler"])
+        while b"Scheduler at:" not in self.log("scheduler").read_bytes():
+            self._check_alive(deadline, "the scheduler to listen")
+            time.sleep(0.1)
+        for role, argv in self.commands.items():
+            if role != "scheduler":
+                self._start(role, argv)
         self.wait_workers(list(self.workers), deadline)
 
     @property
