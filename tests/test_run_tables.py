@@ -4,9 +4,11 @@ declared names and dtypes, and a ``meta.json`` that describes them.
 - chain5 in one process and a faults run (a partition and a pause) in one process: what each
   tool reads equals ``agents.harness.simulate``'s own arrays for the same configuration, bit
   for bit (the error columns: the project's error series of those arrays);
-- the paper pair distributed (real clock, one process per car, recorder part files merged in
-  chunk order): what each tool reads equals the project's own reader, bit for bit, for the
-  telemetry, link and loop-timing tables.
+- the paper pair distributed on the virtual clock (one process per car and the recorder, on
+  Zenoh): what each tool reads equals the harness's arrays, bit for bit;
+- the paper pair distributed on the real clock (recorder part files merged in chunk order):
+  what each tool reads equals the project's own reader, bit for bit, for the telemetry, link
+  and loop-timing tables.
 """
 
 from __future__ import annotations
@@ -175,6 +177,24 @@ def test_the_paper_pair_distributed_every_tool_reads_what_the_project_reads(
     tel = rd.read_table(out / "cars" / "F1.parquet")
     assert np.all(np.diff(tel["t_s"]) > 0)  # chunks merged in order
     assert_meta_describes(out)
+
+
+@pytest.mark.integration
+def test_the_paper_pair_distributed_on_the_virtual_clock_every_tool_reads_the_harness_arrays(
+        tmp_path: Path) -> None:
+    """One process per car and the recorder on Zenoh, on the virtual clock (deterministic: the
+    same run as the harness's): what each tool reads is the harness's arrays, bit for bit."""
+    out = tmp_path / "run"
+    run = launch(SCENARIOS / "paper.toml", out, "--clock", "virtual", "--duration", "3",
+                 "--quiet")
+    try:
+        assert wait_exit(run, 180) == 0, run.stderr()
+    finally:
+        stop_all(run)
+    assert json.loads((out / "metrics.json").read_text())["run"]["mode"] == "distributed"
+    scn = load_scenario(SCENARIOS / "paper.toml")
+    result = simulate(with_duration(scn.to_sim_config(), 3.0), build_links(scn))
+    _assert_equals_harness(out, result)
 
 
 def test_tables_are_at_most_035_of_their_csv_size(tmp_path: Path) -> None:
