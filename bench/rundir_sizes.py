@@ -10,8 +10,9 @@ loop-timing tables) and the 21-car chain in one process (``formation run scenari
 (``--duration S`` shortens both: a quick check, not the figure). For each run directory it
 prints the bytes of each part (cars/, links/, timing/, recording.mcap, figures/, log/, the
 rest), the same tables as CSV (``formation export RUN --csv``, into a temporary directory), and
-two ratios: the tables against their CSV (like for like; the format's goal: at most 0.35), and
-the whole run directory against the same directory with CSV tables and no recording.mcap.
+three ratios: the tables against their CSV (like for like; the format's goal: at most 0.35),
+the whole run directory against the same directory with CSV tables and no recording.mcap, and
+the whole run directory against its tables as CSV.
 ``--columns``: per table, per column the compressed bytes on disk (Parquet column-chunk
 metadata), bytes per row and the encodings. Sizes only: nothing here is timed.
 """
@@ -97,6 +98,8 @@ def report(run_dir: str | Path, columns: bool = False) -> tuple[list[str], float
     lines.append(f"  {'total':15s} {parts['total']:>12,d}   CSV run directory {csv_total:>12,d}"
                  f"   ratio {parts['total'] / csv_total:.3f}"
                  f"   (without recording.mcap {no_rec:.3f})")
+    lines.append(f"  {'run directory':15s} {parts['total']:>12,d}   against its tables as CSV "
+                 f"{csv_tables:>12,d}   ratio {parts['total'] / csv_tables:.3f}")
     if columns:
         for table in run.table_paths():
             if table.is_file():

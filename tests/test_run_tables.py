@@ -197,14 +197,39 @@ def test_the_paper_pair_distributed_on_the_virtual_clock_every_tool_reads_the_ha
     _assert_equals_harness(out, result)
 
 
-def test_tables_are_at_most_035_of_their_csv_size(tmp_path: Path) -> None:
-    out = tmp_path / "run"
-    assert main(["run", str(SCENARIOS / "chain5.toml"), "--inprocess", "--duration", "10",
-                 "--out", str(out), "--quiet"]) == 0
+def _size_ratio(out: Path) -> float:
+    """The run's tables against the same tables as CSV (``formation export --csv``)."""
     parquet = sum(p.stat().st_size for p in rd.RunDirectory.open(out).table_paths())
     with tempfile.TemporaryDirectory() as tmp:
         csv = sum(p.stat().st_size for p in export_csv(out, tmp))
-    assert parquet <= 0.35 * csv, (parquet, csv, parquet / csv)
+    return parquet / csv
+
+
+def test_chain20_in_one_process_tables_are_at_most_035_of_their_csv(tmp_path: Path) -> None:
+    """The 21-car chain in one process (a short run; the full 40 s figure, 0.274, is in
+    docs/benchmarks.md: ``python -m bench.rundir_sizes``)."""
+    out = tmp_path / "run"
+    assert main(["run", str(SCENARIOS / "chain20.toml"), "--inprocess", "--duration", "6",
+                 "--out", str(out), "--quiet"]) == 0
+    ratio = _size_ratio(out)
+    print(f"chain20 in one process, 6 s: tables / CSV = {ratio:.3f}")
+    assert ratio <= 0.35, ratio
+
+
+@pytest.mark.integration
+def test_the_paper_pair_distributed_tables_are_at_most_035_of_their_csv(tmp_path: Path) -> None:
+    """The paper pair, one process per car in real time, with its loop-timing tables (a short
+    run; the full 40 s figure, 0.247, is in docs/benchmarks.md)."""
+    out = tmp_path / "run"
+    run = launch(SCENARIOS / "paper.toml", out, "--duration", "6", "--quiet")
+    try:
+        assert wait_exit(run, 120) == 0, run.stderr()
+    finally:
+        stop_all(run)
+    assert (out / "timing" / "F1.parquet").is_file()
+    ratio = _size_ratio(out)
+    print(f"paper pair distributed, 6 s: tables / CSV = {ratio:.3f}")
+    assert ratio <= 0.35, ratio
 
 
 def test_meta_schema_file_is_current() -> None:
