@@ -155,6 +155,35 @@ def test_worker_killed_mid_job_reruns_it_once(cluster: DaskCluster, tmp_path: Pa
     assert not list((out / "runs").glob(".*"))
 
 
+@pytest.mark.integration
+def test_scheduler_lost_mid_sweep_exits_1_and_keeps_what_came_back(tmp_path: Path) -> None:
+    with DaskCluster(tmp_path / "dask") as c:
+        out = tmp_path / "sw"
+        cmd = [sys.executable, "-m", "formation", *sweep_args(out, "--scheduler", c.address)]
+        with open(tmp_path / "sweep.log", "wb") as log:
+            sweep = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, cwd=ROOT,
+                                     stdin=subprocess.DEVNULL)
+        try:
+            deadline = time.monotonic() + 120
+            while not job_processes(str(c.root)):
+                assert sweep.poll() is None, (tmp_path / "sweep.log").read_text()
+                assert time.monotonic() < deadline, "no job started on a worker"
+                time.sleep(0.05)
+            os.killpg(c.procs["scheduler"].pid, signal.SIGKILL)
+            rc = sweep.wait(timeout=120)
+        finally:
+            if sweep.poll() is None:
+                sweep.kill()
+                sweep.wait()
+    text = (tmp_path / "sweep.log").read_text()
+    assert rc == ExitCode.FAILED, text
+    assert f"lost the connection to the Dask scheduler at {c.address}" in text
+    assert "run the same command again to resume" in text and "Traceback" not in text, text
+    assert not (out / "results.parquet").exists()  # written when the sweep completes
+    assert not list((out / "runs").glob(".*"))  # nothing half-stored
+    assert (out / "sweep.json").is_file()  # resumable
+
+
 # ------------------------------------------------------------------------------ refusals
 def _listener(answer: bytes | None) -> tuple[socket.socket, int, threading.Event]:
     """A TCP server on 127.0.0.1 that accepts and then sends `answer` (None: nothing) and holds

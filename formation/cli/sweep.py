@@ -19,10 +19,12 @@ from formation.sweep import SCHEDULER_TIMEOUT_S
 
 @with_settings
 def cli_sweep(args: argparse.Namespace, settings: Settings) -> int:
-    """``formation sweep``: exit 0 if every job finished, 1 if some failed, 2 on bad input
-    (an unreachable ``--scheduler`` included: nothing is written then)."""
+    """``formation sweep``: exit 0 if every job finished, 1 if some failed or the ``--scheduler``
+    was lost part way (the finished jobs are kept), 2 on bad input (an unreachable
+    ``--scheduler`` included: nothing is written then)."""
     # here, not at the top: every process's command line builds this parser (pyarrow,
     # matplotlib)
+    from formation.sweep.jobs import ClusterLost
     from formation.sweep.plots import plot_sweep
     from formation.sweep.runner import run_sweep
     from formation.sweep.spec import plan
@@ -64,6 +66,9 @@ def cli_sweep(args: argparse.Namespace, settings: Settings) -> int:
     except ValueError as exc:
         print(f"formation sweep: {exc}", file=sys.stderr)
         return ExitCode.INVALID
+    except ClusterLost as exc:
+        print(f"formation sweep: {exc}", file=sys.stderr)
+        return ExitCode.FAILED
     except KeyboardInterrupt:
         print("formation sweep: interrupted (finished jobs are kept; run again to resume)",
               file=sys.stderr)

@@ -19,6 +19,8 @@ of another version fails the job, naming both), and nothing else in common with 
   (``jobs.guarded``). Only the result of the run that finished reaches the client, once.
 - A scheduler that cannot be reached: `SchedulerError` within the connect timeout, before the
   sweep directory is touched.
+- The scheduler lost part way: `ClusterLost` (``formation sweep`` exits 1); the jobs that came
+  back are kept, and the same command resumes.
 - An interrupt: the jobs are cancelled, their processes on the workers ended (:func:`stop_jobs`
   through ``Client.run``), and the client closed; finished jobs are kept (resumable).
 """
@@ -26,6 +28,7 @@ of another version fails the job, naming both), and nothing else in common with 
 from __future__ import annotations
 
 import asyncio
+import logging
 import os
 import shutil
 import socket
@@ -40,12 +43,14 @@ from pathlib import Path
 from typing import Any
 
 from distributed import Client, as_completed, get_worker
+from distributed.client import FutureCancelledError
 from distributed.comm import connect as comm_connect
 from distributed.comm import parse_address, parse_host_port
 from distributed.security import Security
 
 from formation.settings import load_settings
 from formation.sweep.jobs import (
+    ClusterLost,
     guarded,
     job_command,
     read_files,
@@ -214,6 +219,14 @@ def _check_scheduler(address: str, timeout_s: float) -> None:
                              f"(type {answer.get('type')!r})")
 
 
+def quiet_dask_logs() -> None:
+    """Let only CRITICAL records of dask.distributed's own loggers through in this process: the
+    sweep reports what happens to its jobs itself (``--log-level debug`` keeps them)."""
+    for name in ["distributed", *logging.root.manager.loggerDict]:
+        if name == "distributed" or name.startswith("distributed."):
+            logging.getLogger(name).setLevel(logging.CRITICAL)
+
+
 def connect(address: str, timeout_s: float) -> Client:
     """A client of the scheduler at `address`; `SchedulerError` within about `timeout_s` s
     if there is none there."""
@@ -263,6 +276,13 @@ def run_on_cluster(client: Client, sweep: Sweep, out: Path, todo: list[Job],
             job = futures[fut]
             try:
                 outcome: JobOutcome = fut.result()
+            except FutureCancelledError as exc:
+                if exc.reason != "scheduler-connection-lost":
+                    raise
+                raise ClusterLost(
+                    f"lost the connection to the Dask scheduler at {client.scheduler.address}; "
+                    f"{len(codes)} of {len(todo)} job(s) came back before that and are kept: "
+                    f"run the same command again to resume") from None
             except Exception as exc:  # noqa: BLE001 - the job failed on the cluster: say why
                 codes[job.name] = -1
                 text = f"job {job.name} failed on the cluster: {type(exc).__name__}: {exc}\n"
@@ -299,5 +319,5 @@ def _store(out: Path, job: Job, outcome: JobOutcome) -> int:
     return outcome.exit_code
 
 
-__all__ = ["JobOutcome", "JobSpec", "SchedulerError", "connect", "run_job", "run_on_cluster",
-           "stop_jobs"]
+__all__ = ["JobOutcome", "JobSpec", "SchedulerError", "connect", "quiet_dask_logs", "run_job",
+           "run_on_cluster", "stop_jobs"]

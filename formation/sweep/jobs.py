@@ -31,6 +31,10 @@ from formation.sweep.spec import Job, Sweep
 
 JOB_FILE = "job.json"
 
+
+class ClusterLost(RuntimeError):
+    """The sweep lost its Dask scheduler part way (the message says how many jobs were kept)."""
+
 # Run in the child before it becomes `formation run`: PR_SET_PDEATHSIG (1) = SIGTERM, then exit
 # at once if the parent died before that (its pid is argv[1]), else exec the command.
 _GUARD = ("import ctypes, os, signal, sys\n"
@@ -129,5 +133,5 @@ def local_command(sweep: Sweep, job: Job, out: Path) -> list[str]:
                        sweep.duration_s)
 
 
-__all__ = ["JOB_FILE", "guarded", "job_command", "job_done", "local_command", "read_files",
-           "record_job", "safe_relative", "store_run", "sweep_job_file"]
+__all__ = ["JOB_FILE", "ClusterLost", "guarded", "job_command", "job_done", "local_command",
+           "read_files", "record_job", "safe_relative", "store_run", "sweep_job_file"]

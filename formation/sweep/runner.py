@@ -38,6 +38,7 @@ executor; a call that differs in anything but ``--jobs`` and the executor is ref
 from __future__ import annotations
 
 import json
+import logging
 import shutil
 import subprocess
 import threading
@@ -147,10 +148,12 @@ def _connect(sweep: Sweep, scheduler: str, timeout_s: float) -> Any:
                          "timing is the point); use --inprocess or --clock virtual on a cluster")
     try:
         # lazy: dask.distributed (the `cluster` extra) only for a sweep on a cluster
-        from formation.sweep.cluster import connect
+        from formation.sweep.cluster import connect, quiet_dask_logs
     except ImportError as exc:
         raise ValueError(f"--scheduler needs dask.distributed ({exc}): install it with "
                          f"pip install 'formation[cluster]'") from None
+    if logging.getLogger().getEffectiveLevel() > logging.DEBUG:
+        quiet_dask_logs()
     return connect(scheduler, timeout_s)
 
 
