@@ -38,9 +38,17 @@ import math
 
 from agents.controller import Controller, Target
 from agents.laws.gpi import GPIFollowerLaw, GPILeaderLaw
+from linklog.column import Column, column_names
 
-TRUTH_COLUMNS: tuple[str, ...] = ("e1x_true", "e1y_true", "e2x_true", "e2y_true",
-                                  "z1x_true", "z1y_true")
+TRUTH_SCHEMA: tuple[Column, ...] = (
+    Column("e1x_true", "m", "true value of the observer's e1 estimate (e1x_hat), x"),
+    Column("e1y_true", "m", "true value of the observer's e1 estimate (e1y_hat), y"),
+    Column("e2x_true", "m/s", "true value of the observer's e2 estimate (e2x_hat), x"),
+    Column("e2y_true", "m/s", "true value of the observer's e2 estimate (e2y_hat), y"),
+    Column("z1x_true", "m/s^2", "true value of the lumped term z1 estimates (z1x), x"),
+    Column("z1y_true", "m/s^2", "true value of the lumped term z1 estimates (z1y), y"),
+)
+TRUTH_COLUMNS: tuple[str, ...] = column_names(TRUTH_SCHEMA)
 NAN_TRUTH: tuple[float, ...] = (math.nan,) * len(TRUTH_COLUMNS)
 
 
@@ -54,6 +62,11 @@ def has_truth(law: object) -> bool:
 def truth_columns(law: object) -> tuple[str, ...]:
     """:data:`TRUTH_COLUMNS` for a GPI law, else none."""
     return TRUTH_COLUMNS if has_truth(law) else ()
+
+
+def truth_schema(law: object) -> tuple[Column, ...]:
+    """:data:`TRUTH_SCHEMA` for a GPI law, else none."""
+    return TRUTH_SCHEMA if has_truth(law) else ()
 
 
 def observer_truth(law: Controller, state: tuple[float, float, float, float],
@@ -91,4 +104,5 @@ def observer_truth(law: Controller, state: tuple[float, float, float, float],
     return (x - rx, y - ry, vx - rdx, vy - rdy, mean_ax - rddx - b[0], mean_ay - rddy - b[1])
 
 
-__all__ = ["NAN_TRUTH", "TRUTH_COLUMNS", "has_truth", "observer_truth", "truth_columns"]
+__all__ = ["NAN_TRUTH", "TRUTH_COLUMNS", "TRUTH_SCHEMA", "has_truth", "observer_truth",
+           "truth_columns", "truth_schema"]
