@@ -63,10 +63,15 @@ def mutated(draw: st.DrawFn) -> dict[str, Any]:
             continue
         key = path[-1]
         how = draw(st.sampled_from(["value", "drop", "unknown key"]))
+        if isinstance(parent, list) and not (isinstance(key, int) and key < len(parent)):
+            continue  # an earlier mutation shortened this list
         if how == "value":
             parent[key] = draw(VALUES)
         elif how == "drop":
-            del parent[key]
+            if isinstance(parent, dict):
+                parent.pop(key, None)  # an earlier mutation may have dropped it already
+            else:
+                del parent[key]
         elif isinstance(parent, dict):
             parent[draw(st.sampled_from(["extra", "durations", "Id"]))] = draw(VALUES)
     return doc
