@@ -130,6 +130,7 @@ DISTRIBUTED_SEEDS = 5
 
 @pytest.mark.slow
 @pytest.mark.integration
+@pytest.mark.timeout(1200)
 def test_chaos_chain5_distributed_seeds(tmp_path: Path) -> None:
     """DISTRIBUTED_SEEDS seeds of a 0.6-minute distributed campaign on chain5 (the slow suite's
     share of CI time; docs/scenarios.md gives the command for longer campaigns): every invariant
@@ -150,6 +151,7 @@ def test_chaos_chain5_distributed_seeds(tmp_path: Path) -> None:
 
 @pytest.mark.slow
 @pytest.mark.integration
+@pytest.mark.timeout(900)
 @pytest.mark.parametrize("seed", [0])
 def test_chaos_virtual_chain20_equals_inprocess(tmp_path: Path, seed: int) -> None:
     """A partition campaign on chain20, virtual clock against in-process: the same schedule
