@@ -100,6 +100,7 @@ def test_chain_of_6_from_chain20_converges_without_growth(tmp_path: Path) -> Non
 
 
 @pytest.mark.slow
+@pytest.mark.timeout(900)
 def test_chain_of_50_from_chain20(tmp_path: Path) -> None:
     import time
 

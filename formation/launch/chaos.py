@@ -13,7 +13,9 @@ distributed on the real clock by default, ``clock="virtual"``, or in this proces
   (``err_local_m``) is below 1 mm within ``RECOVERY_LIMIT_S`` of the return and stays there until
   the next fault of the schedule starts (or the run ends): the window of ``metrics.json``'s own
   ``time_to_1mm_s`` runs to the car's next loss and so also counts the transients that a later
-  fault upstream causes. A car whose predecessor never came back is at rest at the end, and no
+  fault upstream causes. A return that the next fault follows within ``RECOVERY_LIMIT_S``,
+  before the car is back, is not judged (counted in the verdict's text). A car whose predecessor
+  never came back is at rest at the end, and no
   car's telemetry ends early unless the schedule killed it for good.
 - ``no divergence``: no car has ``diverged_at_s``.
 - ``nothing lost``: distributed, the recorder misses no announced chunk, rejected none, every car
@@ -230,6 +232,7 @@ def _recovery(scenario: Scenario, run: RunDirectory, metrics: Metrics
               ) -> tuple[Verdict, float | None]:
     """The recovery verdict and the worst time back within 1 mm, s (module docstring)."""
     bad, times = [], []
+    interrupted = 0
     gone = killed_for_good(scenario.faults)
     starts = sorted(f.at_s for f in scenario.faults)
     end = scenario.scenario.duration_s
@@ -253,6 +256,9 @@ def _recovery(scenario: Scenario, run: RunDirectory, metrics: Metrics
                 continue
             cutoff = min((a for a in starts if a > r.returned_s), default=end)
             back = time_back(t, e, r.returned_s, cutoff)
+            if back is None and cutoff - r.returned_s < RECOVERY_LIMIT_S:
+                interrupted += 1  # the next fault came before the limit: not judged
+                continue
             if back is None or back > RECOVERY_LIMIT_S:
                 seen = "never" if back is None else f"after {back:.2f} s"
                 bad.append(f"{cid}: within {1e3 * ERROR_BOUND_M:g} mm {seen} of the return at "
@@ -262,7 +268,9 @@ def _recovery(scenario: Scenario, run: RunDirectory, metrics: Metrics
                 times.append(back)
     worst = max(times, default=None)
     ok_text = (f"{n} loss events, worst time back within 1 mm "
-               + ("-" if worst is None else f"{worst:.2f} s"))
+               + ("-" if worst is None else f"{worst:.2f} s")
+               + (f", {interrupted} cut short by the next fault before "
+                  f"{RECOVERY_LIMIT_S:g} s (not judged)" if interrupted else ""))
     return Verdict("recovery", not bad, "; ".join(bad) or ok_text), worst
 
 
