@@ -70,11 +70,11 @@ def test_recovery_verdict_names_each_car_that_did_not_recover():
     from formation.analysis.metrics_model import CarMetrics, Recovery
     from formation.analysis.recoveries import recovery_verdict
 
-    def car(t_end=40.0, rec=(), v=2.0, div=None):
+    def car(t_end=40.0, rec=(), v=2.0, div=None, follows=None):
         # only what the verdict reads (model_construct: no other field is needed here)
         return CarMetrics.model_construct(t_end_s=t_end, recoveries=list(rec),
                                           final_speed_mps=v, diverged=div is not None,
-                                          diverged_at_s=div)
+                                          diverged_at_s=div, follows=follows)
 
     def loss(returned_s, time_to_1mm_s):
         return Recovery(lost_s=20.0, returned_s=returned_s, detected_s=20.5, resumed_s=None,
@@ -93,3 +93,28 @@ def test_recovery_verdict_names_each_car_that_did_not_recover():
     # a declared kill ends its telemetry by design; F5 diverged before any loss (not a fault's)
     assert recovery_verdict({"L": car(t_end=20.0), "F1": car(rec=[gone], v=0.0)}, 40.0,
                             killed=frozenset({"L"})).ok
+    # F1 killed for good: F2's predecessor is gone, F3's (F2) came back but rests: both must
+    # rest, neither can track a car at rest within 1 mm
+    chain = {"L": car(), "F1": car(t_end=20.0, follows="L"),
+             "F2": car(rec=[gone], v=0.0, follows="F1"),
+             "F3": car(rec=[never], v=0.02, follows="F2")}
+    assert recovery_verdict(chain, 40.0, killed=frozenset({"F1"})).ok
+    chain["F3"] = car(rec=[never], v=1.0, follows="F2")
+    creeping = recovery_verdict(chain, 40.0, killed=frozenset({"F1"}))
+    assert set(creeping.not_recovered) == {"F3"}
+    assert "killed for good" in creeping.not_recovered["F3"]
+
+
+def test_a_car_behind_one_killed_for_good_is_stranded_not_its_leader() -> None:
+    """F2 killed for good in L <- F1 <- F2 <- F3 <- F4: F3 and F4 are stranded (they must rest),
+    F1 and L are not; a cycle in ``follows`` does not loop."""
+    from types import SimpleNamespace
+
+    from formation.analysis.recoveries import stranded_cars
+
+    chain = {"L": None, "F1": "L", "F2": "F1", "F3": "F2", "F4": "F3"}
+    cars = {c: SimpleNamespace(follows=f) for c, f in chain.items()}
+    assert stranded_cars(cars, frozenset({"F2"})) == {"F3", "F4"}  # type: ignore[arg-type]
+    assert stranded_cars(cars, frozenset()) == frozenset()  # type: ignore[arg-type]
+    loop = {"A": SimpleNamespace(follows="B"), "B": SimpleNamespace(follows="A")}
+    assert stranded_cars(loop, frozenset({"C"})) == frozenset()  # type: ignore[arg-type]

@@ -43,8 +43,10 @@ Verdict (``recovery_verdict``, ``metrics.json`` ``recovery``): a car *did not re
   it (it stopped itself or crashed), or
 - after a loss whose predecessor came back, it never got back below 1 mm before the next loss or
   the end of the run (``time_to_1mm_s`` null), or
-- its predecessor never came back and it is not at rest at the end (final speed over
-  ``REST_SPEED_MPS``).
+- its predecessor never came back, or a car ahead of it in the chain was killed for good
+  (:func:`stranded_cars`: its predecessor then rests, and a car at rest is no trajectory a
+  non-holonomic car converges onto within 1 mm), and it is not at rest at the end (final speed
+  over ``REST_SPEED_MPS``).
 
 A run whose verdict is not ok says so (the launcher's warning) and ends with
 ``ExitCode.NOT_RECOVERED``.
@@ -193,6 +195,7 @@ def recovery_verdict(cars: Mapping[str, CarMetrics], duration_s: float,
     out: dict[str, str] = {}
     losses = [r.lost_s for c in cars.values() for r in c.recoveries or []]
     first_loss = min(losses, default=math.inf)
+    stranded = stranded_cars(cars, killed)
     for cid, c in cars.items():
         if cid in killed:
             continue
@@ -208,11 +211,12 @@ def recovery_verdict(cars: Mapping[str, CarMetrics], duration_s: float,
                         f"({duration_s:g} s)")
             continue
         for r in c.recoveries or []:
-            if r.returned_s is None:
+            if r.returned_s is None or cid in stranded:
                 v = c.final_speed_mps
                 if v is not None and abs(v) > REST_SPEED_MPS:
-                    out[cid] = (f"its predecessor never came back after t = {r.lost_s:.2f} s"
-                                f" and it is not at rest ({v:.3f} m/s at the end)")
+                    gone = ("a car ahead of it was killed for good" if cid in stranded
+                            else f"its predecessor never came back after t = {r.lost_s:.2f} s")
+                    out[cid] = f"{gone} and it is not at rest ({v:.3f} m/s at the end)"
             elif r.time_to_1mm_s is None:
                 out[cid] = (f"not back within {1e3 * ERROR_BOUND_M:g} mm after the loss at "
                             f"t = {r.lost_s:.2f} s (its reference returned at "
@@ -220,6 +224,23 @@ def recovery_verdict(cars: Mapping[str, CarMetrics], duration_s: float,
             if cid in out:
                 break
     return RecoveryVerdict(ok=not out, not_recovered=out)
+
+
+def stranded_cars(cars: Mapping[str, CarMetrics], killed: set[str] | frozenset[str]
+              ) -> frozenset[str]:
+    """Cars with a car killed for good ahead of them in the chain (not the predecessor itself
+    necessarily): their predecessor rests, so they rest too and cannot track it within 1 mm
+    (a car at rest is no trajectory a non-holonomic car converges onto)."""
+    out = set()
+    for cid in cars:
+        seen, up = {cid}, cars[cid].follows
+        while up is not None and up not in seen:
+            if up in killed:
+                out.add(cid)
+                break
+            seen.add(up)
+            up = cars[up].follows if up in cars else None
+    return frozenset(out)
 
 
 def check_recovery(verdict: RecoveryVerdict | None, warn: Callable[[str], None]) -> int:

@@ -45,7 +45,12 @@ import numpy as np
 
 from formation.analysis.metrics_file import MetricsFileError, read_metrics
 from formation.analysis.metrics_model import DistributedRun, Metrics
-from formation.analysis.recoveries import ERROR_BOUND_M, REST_SPEED_MPS, STOP_TOL_S
+from formation.analysis.recoveries import (
+    ERROR_BOUND_M,
+    REST_SPEED_MPS,
+    STOP_TOL_S,
+    stranded_cars,
+)
 from formation.exit_codes import ExitCode
 from formation.launch.inprocess import run_inprocess
 from formation.rundir.directory import RunDirectory, read_table
@@ -234,6 +239,7 @@ def _recovery(scenario: Scenario, run: RunDirectory, metrics: Metrics
     bad, times = [], []
     interrupted = 0
     gone = killed_for_good(scenario.faults)
+    stranded = stranded_cars(metrics.cars, gone)  # a car killed for good ahead: they rest
     starts = sorted(f.at_s for f in scenario.faults)
     end = scenario.scenario.duration_s
     n = 0
@@ -248,7 +254,7 @@ def _recovery(scenario: Scenario, run: RunDirectory, metrics: Metrics
         e = np.asarray(tel["err_local_m"], dtype=np.float64)
         for r in c.recoveries or []:
             n += 1
-            if r.returned_s is None:
+            if r.returned_s is None or cid in stranded:
                 v = c.final_speed_mps
                 if v is None or abs(v) > REST_SPEED_MPS:
                     bad.append(f"{cid}: its predecessor is gone since t = {r.lost_s:.2f} s and "
