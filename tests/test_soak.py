@@ -55,8 +55,10 @@ def test_a_short_soak_samples_every_process(tmp_path: Path) -> None:
         assert last[car].missing_chunks == 0, last[car]
     assert last["car-F1"].lost_samples == 0 and math.isnan(last["car-L"].lost_samples)
     sizes = [r.run_dir_bytes for r in data["launcher"]]
-    assert max(sizes) <= need and sizes[-1] == pytest.approx(
-        rd_size(out), rel=0.01)  # the last sample is the finished directory
+    assert max(sizes) <= need
+    # the final rows (taken after the launcher exited) hold the finished directory's size; the
+    # launcher's last periodic sample may come before the run's end wrote its figures
+    assert last["car-L"].run_dir_bytes == pytest.approx(rd_size(out), rel=0.01)
     assert (out / "soak" / "soak.png").stat().st_size > 10_000
     assert "missing chunks {}" in proc.stdout
 
