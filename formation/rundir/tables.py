@@ -2,7 +2,8 @@
 
 The columns are declared once, each a ``linklog.column.Column`` (name, unit, meaning, dtype): the
 car's telemetry by the car (``agents.car.TELEMETRY_SCHEMA``) and its law (the GPI laws'
-``agents.laws.gpi.B_SCHEMA``; a user law's own columns may be undeclared), the link log by the
+``agents.laws.gpi.B_SCHEMA``, its observer's truth ``agents.laws.gpi_truth.TRUTH_SCHEMA``; a
+user law's own columns may be undeclared), the link log by the
 package both its writers share (``linklog.LINK_SCHEMA``), and here the three the product adds:
 the error columns (`ERROR_SCHEMA`), loop timing (`TIMING_SCHEMA`) and a ROS 2 body's table
 (`BODY_SCHEMA`; the names of the last two also in ``formation/rundir/schema.py``, for the car
@@ -17,6 +18,7 @@ from dataclasses import dataclass
 
 from agents.car import TELEMETRY_SCHEMA
 from agents.laws.gpi import B_SCHEMA
+from agents.laws.gpi_truth import TRUTH_SCHEMA
 from formation.rundir import schema
 from linklog import LINK_SCHEMA
 from linklog.column import Column, column_names
@@ -93,8 +95,9 @@ class TableKind:
 TABLE_KINDS: tuple[TableKind, ...] = (
     TableKind("cars", "{car_id}.parquet", "telemetry of one car: one row per control tick, for "
               "t >= 0, the state at the start of the tick: the runtime's columns, the law's "
-              "own, then the error columns added when the run is finalised",
-              TELEMETRY_SCHEMA + B_SCHEMA + ERROR_SCHEMA),
+              "own, its observer's truth (one process and the virtual clock), then the error "
+              "columns added when the run is finalised",
+              TELEMETRY_SCHEMA + B_SCHEMA + TRUTH_SCHEMA + ERROR_SCHEMA),
     TableKind("links", "{src}__{dst}.parquet", "ground truth of one link: one row per copy of "
               "a sample the source published that reached the receiver", LINK_SCHEMA),
     TableKind("timing", "{car_id}.parquet", "loop timing of one real-time car process: one row "
