@@ -10,17 +10,26 @@ means the default).
 
 from __future__ import annotations
 
-import json
 import math
 import re
 from collections.abc import Iterable, Mapping
 from typing import Any
 
 _BARE_KEY = re.compile(r"^[A-Za-z0-9_-]+$")
+# TOML basic strings forbid U+0000-U+001F and U+007F unescaped, and `"` and `\` unescaped
+_MUST_ESCAPE = re.compile(r'[\x00-\x1f\x7f"\\]')
+_SHORT_ESCAPES = {"\b": "\\b", "\t": "\\t", "\n": "\\n", "\f": "\\f", "\r": "\\r",
+                  '"': '\\"', "\\": "\\\\"}
+
+
+def _string(s: str) -> str:
+    """A TOML basic string: ``"..."`` with the characters TOML forbids escaped."""
+    return '"' + _MUST_ESCAPE.sub(
+        lambda m: _SHORT_ESCAPES.get(m.group(), f"\\u{ord(m.group()):04X}"), s) + '"'
 
 
 def _key(k: str) -> str:
-    return k if _BARE_KEY.match(k) else json.dumps(k, ensure_ascii=False)
+    return k if _BARE_KEY.match(k) else _string(k)
 
 
 def _value(v: Any) -> str:
@@ -35,7 +44,7 @@ def _value(v: Any) -> str:
             return "inf" if v > 0 else "-inf"
         return repr(v)
     if isinstance(v, str):
-        return json.dumps(v, ensure_ascii=False)  # a JSON string is a valid TOML basic string
+        return _string(v)
     if isinstance(v, list):
         return "[" + ", ".join(_value(x) for x in v) + "]"
     if isinstance(v, Mapping):
