@@ -1,5 +1,7 @@
 """A real distributed recording, watched while it runs: recording.mcap grows linearly with the
-run's length, the recorder's part files stay bounded in number and its memory stays flat."""
+run's length, the recorder's part files stay bounded in number and its memory stays flat once
+it has merged its first part files (the first merges load Arrow's compute and Parquet code and
+set up their buffers, once)."""
 
 from __future__ import annotations
 
@@ -30,9 +32,9 @@ def _status_kb(pid: int, field: str) -> float:
 
 def _watch(out: Path, duration_s: float) -> dict[str, float]:
     """Run the paper pair for ``duration_s`` s in real time; while it runs, the most part
-    files any table had at once, and the recorder's resident memory early in the recording,
-    late in it (3 s before the run's end) and at its peak (the merge and
-    the metrics and figures after it)."""
+    files any table had at once, and the recorder's resident memory early in the recording
+    (4 s after its second merge of FAN_IN part files), late in it (3 s before the run's end) and
+    at its peak (the final merge and the metrics and figures after it)."""
     run = launch(PAPER, out, "--duration", str(duration_s), "--quiet")
     most_parts, rss_early, rss_late, hwm = 0, math.nan, math.nan, math.nan
     t_early = t_late = math.nan
@@ -45,8 +47,9 @@ def _watch(out: Path, duration_s: float) -> dict[str, float]:
             if rec is not None and not pid_gone(rec):
                 cars = out / "cars" / f"L{rd.PARTS_SUFFIX}"
                 if math.isnan(t_early) and cars.is_dir():  # the first flush: t ~ 1 s
-                    t_early = time.monotonic() + 3.0  # recording, past the start-up
-                    t_late = t_early - 3.0 + duration_s - 3.0  # before the run ends
+                    first_flush = time.monotonic()
+                    t_early = first_flush + 2 * rd.FAN_IN + 4.0  # past two merges (1 s flushes)
+                    t_late = first_flush + duration_s - 4.0  # before the run ends
                 now = time.monotonic()
                 if not math.isnan(t_early) and math.isnan(rss_early) and now > t_early:
                     rss_early = _status_kb(rec, "VmRSS")
@@ -65,7 +68,7 @@ def _watch(out: Path, duration_s: float) -> dict[str, float]:
 
 
 def test_a_real_recording_grows_linearly_with_bounded_parts_and_memory(tmp_path: Path) -> None:
-    short, long_ = 10.0, 20.0
+    short, long_ = 10.0, 60.0
     a = _watch(tmp_path / "short", short)
     b = _watch(tmp_path / "long", long_)
     rate_first = a["mcap"] / short
@@ -74,10 +77,14 @@ def test_a_real_recording_grows_linearly_with_bounded_parts_and_memory(tmp_path:
           f" {rate_first:.0f} B/s, then {rate_added:.0f} B/s; most part files of a table "
           f"{a['parts']}, {b['parts']}; recorder {b['rss_early_kb'] / 1024:.1f} MB early, "
           f"{b['rss_late_kb'] / 1024:.1f} MB late, peak at the end {b['hwm_kb'] / 1024:.1f} MB")
-    # a file quadratic in the run's length adds twice as many bytes per second the second time
-    assert abs(rate_added - rate_first) <= 0.15 * rate_first, (a, b)
-    # 20 s of 1 s flushes is more than FAN_IN part files of each table without merging
-    assert b["parts"] <= rd.FAN_IN, b
+    # a file quadratic in the run's length (c t^2) adds (long + short) / short = 7 times as many
+    # bytes per second after the first 10 s; a linear one about as many (the paper's phases,
+    # blend and steady state, write somewhat different numbers of events)
+    assert abs(rate_added - rate_first) <= 0.25 * rate_first, (a, b)
+    # 60 s of 1 s flushes, unmerged, are 60 part files of each table; merged, at most FAN_IN
+    # of level 0 and the merged ones of level 1 (while a merge ends, its output and inputs)
+    assert b["parts"] <= rd.FAN_IN + math.ceil(long_ / rd.FAN_IN), b
     # while recording, the recorder holds a flush interval of rows and one row group of a merge
+    assert not math.isnan(b["rss_early_kb"]) and not math.isnan(b["rss_late_kb"]), b
     assert b["rss_late_kb"] - b["rss_early_kb"] < 10 * 1024, b
     assert b["hwm_kb"] >= b["rss_late_kb"], b

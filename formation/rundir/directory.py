@@ -315,7 +315,7 @@ def _merge_streaming(parts: Sequence[Path], dest: Path, keep_order: bool = False
 
     try:
         for i, (pf, g, _) in enumerate(units):
-            t = pf.read_row_group(g)
+            t = pf.read_row_group(g, use_threads=False)
             n_rows += t.num_rows
             if ORDER_COLUMN in t.column_names:
                 held.append(t)
@@ -534,6 +534,9 @@ class TableWriter(Closing):
         self._parts += 1
         self.rows_written += data.shape[0]
         self._compact()
+        # Arrow's allocator keeps the pages a part or a merge freed; handing them back is what
+        # keeps a long recording's memory flat (a no-op costs well under a microsecond)
+        pa.default_memory_pool().release_unused()
 
     @property
     def part_files(self) -> int:
