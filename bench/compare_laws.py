@@ -123,8 +123,8 @@ def table(laws: list[str], levels: list[str], rows: dict[Any, Any], car: str) ->
 
 def figure(laws: list[str], levels: list[str], rows: dict[Any, Any], car: str,
            path: Path) -> Path:
-    fig = Figure(figsize=(max(8.0, 1.1 * len(levels) + 4), 8))
-    fig.subplots_adjust(left=0.08, right=0.98, bottom=0.2, top=0.94, hspace=0.35, wspace=0.25)
+    fig = Figure(figsize=(max(9.0, 1.1 * len(levels) + 4), 8))
+    fig.subplots_adjust(left=0.1, right=0.98, bottom=0.16, top=0.94, hspace=0.3, wspace=0.3)
     axes = fig.subplots(2, 2, sharex=True).ravel()
     x = np.arange(len(levels))
     for i, law in enumerate(laws):
@@ -145,7 +145,8 @@ def figure(laws: list[str], levels: list[str], rows: dict[Any, Any], car: str,
                 lo.append(min(ok) if ok else math.nan)
                 hi.append(max(ok) if ok else math.nan)
             m, lo_a, hi_a = np.array(mean), np.array(lo), np.array(hi)
-            ax.errorbar(x + dx, m, yerr=[m - lo_a, hi_a - m], marker="o", ms=4, capsize=2,
+            ax.errorbar(x + dx, m, yerr=[np.fmax(m - lo_a, 0.0), np.fmax(hi_a - m, 0.0)],
+                        marker="o", ms=4, capsize=2,
                         lw=1.0, label=law)
     for ax, (key, label) in zip(axes, METRICS, strict=True):
         ax.set_ylabel(label)
@@ -154,8 +155,11 @@ def figure(laws: list[str], levels: list[str], rows: dict[Any, Any], car: str,
             ax.set_yscale("log")
         else:
             ax.set_ylim(-0.05, 1.05)
+    for ax in axes:
+        ax.set_xlim(-0.5, len(levels) - 0.5)
     for ax in axes[2:]:
-        ax.set_xticks(x, levels, rotation=30, ha="right", fontsize=8)
+        ax.set_xticks(x, levels if len(levels) > 1 else ["(one level)"], rotation=30,
+                      ha="right", fontsize=8)
     axes[0].legend(fontsize=8)
     fig.suptitle(f"control laws side by side: car {car}; markers: mean over seeds, bars: "
                  "their range", fontsize=10)

@@ -122,8 +122,9 @@ def plot_vs(rows: list[dict[str, Any]], sets: list[tuple[str, list[Any]]], index
                 row_y += [y for y in np.concatenate([lo, hi]) if math.isfinite(y)]
                 lab = ", ".join(f"{p.split('.')[-1]}={_label(v)}" for (p, _), v in
                                 zip(others, combo, strict=True)) or None
-                ax.errorbar(xs, m, yerr=[m - lo, hi - m], marker="o", ms=4, capsize=3,
-                            lw=1.0, label=lab)
+                # seeds that agree: their mean can exceed their max by a rounding
+                ax.errorbar(xs, m, yerr=[np.fmax(m - lo, 0.0), np.fmax(hi - m, 0.0)],
+                            marker="o", ms=4, capsize=3, lw=1.0, label=lab)
             ax.set_title(f"{car}: {metric}", fontsize=9)
             ax.set_xlabel(name, fontsize=8)
             ax.set_ylabel("m", fontsize=8)
