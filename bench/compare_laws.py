@@ -18,7 +18,9 @@ for one car (``--car``; default the last car of the chain):
   its telemetry (a the commanded v', w the turn rate, v the speed), m/s^2: the start-up and the
   corrections after a loss are where laws differ (on a steady path every law needs the path's
   own acceleration);
-- diverged: the seeds in which any car diverged or the job failed, of the seeds run.
+- diverged: the seeds in which any car diverged or the job failed, of the seeds run;
+- unrecovered: the seeds whose run ended with exit code 5 (a car not back within 1 mm after a
+  loss, ``formation/analysis/recoveries.py``), counted in the other figures.
 
 A diverged run's errors are those up to its divergence (``metrics.json``); it is counted, and
 left out of the means.
@@ -90,7 +92,8 @@ def collect(sweep_dir: Path, car: str | None) -> tuple[list[str], list[str], dic
             "steady": math.nan if c.rms_error_last10s_m is None else c.rms_error_last10s_m,
             "peak": math.nan if c.max_error_m is None else c.max_error_m,
             "effort": _effort(run.telemetry(who)),
-            "diverged": float(diverged)})
+            "diverged": float(diverged),
+            "unrecovered": float(r["exit_code"] == 5)})
     return laws, levels, rows, who or "-"
 
 
@@ -104,8 +107,8 @@ def summarise(seeds: list[dict[str, float]], key: str) -> tuple[float, float]:
 
 def table(laws: list[str], levels: list[str], rows: dict[Any, Any], car: str) -> str:
     out = [f"car {car}: mean over the seeds that did not diverge (their worst)", "",
-           "| level | law | steady (mm) | peak (mm) | effort (m/s^2) | diverged |",
-           "|---|---|---|---|---|---|"]
+           "| level | law | steady (mm) | peak (mm) | effort (m/s^2) | diverged | unrecovered |",
+           "|---|---|---|---|---|---|---|"]
     for level in levels:
         for law in laws:
             seeds = rows.get((law, level), [])
@@ -117,7 +120,9 @@ def table(laws: list[str], levels: list[str], rows: dict[Any, Any], car: str) ->
                 cells.append("-" if math.isnan(mean) else f"{mean * scale:.3g} "
                              f"({worst * scale:.3g})")
             n_div, n = summarise(seeds, "diverged")
-            out.append(f"| {level} | {law} | {' | '.join(cells)} | {int(n_div)}/{int(n)} |")
+            n_unrec = sum(s.get("unrecovered", 0.0) for s in seeds)
+            out.append(f"| {level} | {law} | {' | '.join(cells)} | {int(n_div)}/{int(n)} | "
+                       f"{int(n_unrec)}/{int(n)} |")
     return "\n".join(out) + "\n"
 
 
@@ -151,10 +156,12 @@ def figure(laws: list[str], levels: list[str], rows: dict[Any, Any], car: str,
     for ax, (key, label) in zip(axes, METRICS, strict=True):
         ax.set_ylabel(label)
         ax.grid(True, which="both", alpha=0.3)
-        if key != "diverged":
-            ax.set_yscale("log")
-        else:
+        if key == "diverged":
             ax.set_ylim(-0.05, 1.05)
+            continue
+        lo, hi = ax.dataLim.intervaly
+        if lo > 0 and hi / lo > 10.0:  # log where the laws differ by a decade or more
+            ax.set_yscale("log")
     for ax in axes:
         ax.set_xlim(-0.5, len(levels) - 0.5)
     for ax in axes[2:]:

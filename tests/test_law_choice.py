@@ -231,5 +231,5 @@ def test_a_sweep_over_the_law_and_its_comparison(tmp_path: Path,
     assert text.startswith("car F1: ") and (out / "compare_laws.md").read_text() in text
     rows = [line for line in text.splitlines() if line.startswith("| loss=")]
     assert [r.split(" | ")[1] for r in rows] == ["gpi", "desai", "gpi", "desai"]
-    assert all(r.endswith("| 0/1 |") for r in rows)  # no divergence
+    assert all(r.endswith("| 0/1 | 0/1 |") for r in rows)  # no divergence, all recovered
     assert (out / "figures" / "compare_laws.png").read_bytes()[:4] == b"\x89PNG"
