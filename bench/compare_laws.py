@@ -160,7 +160,7 @@ def figure(laws: list[str], levels: list[str], rows: dict[Any, Any], car: str,
             ax.set_ylim(-0.05, 1.05)
             continue
         lo, hi = ax.dataLim.intervaly
-        if lo > 0 and hi / lo > 10.0:  # log where the laws differ by a decade or more
+        if np.isfinite(lo) and np.isfinite(hi) and lo > 0 and hi > 10.0 * lo:  # a decade apart
             ax.set_yscale("log")
     for ax in axes:
         ax.set_xlim(-0.5, len(levels) - 0.5)
