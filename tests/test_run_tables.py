@@ -26,6 +26,7 @@ import pytest
 
 from agents.config import with_duration
 from agents.harness import SimResult, simulate
+from agents.laws import law_schema
 from formation.analysis.chain_metrics import cut_at_divergence
 from formation.analysis.error_series import with_error_columns
 from formation.analysis.metrics import error_series
@@ -39,6 +40,7 @@ from formation.rundir.tables import TABLE_KINDS, table_kind
 from formation.scenario.document import load_scenario
 from formation.scenario.faults import computer_faults
 from formation.version import VERSION
+from linklog.column import Column
 from tests.helpers.e2e import ROOT, SCENARIOS, launch, stop_all, wait_exit
 
 TOOLS = ("pandas", "polars", "duckdb")
@@ -195,6 +197,35 @@ def test_the_paper_pair_distributed_on_the_virtual_clock_every_tool_reads_the_ha
     scn = load_scenario(SCENARIOS / "paper.toml")
     result = simulate(with_duration(scn.to_sim_config(), 3.0), build_links(scn))
     _assert_equals_harness(out, result)
+
+
+@pytest.mark.parametrize("law", ["kanayama", "desai"])
+def test_another_laws_columns_are_described_in_meta(tmp_path: Path, law: str) -> None:
+    """A built-in law other than GPI: its own columns in the files carry its declared unit and
+    meaning, and meta.json lists them so; the GPI laws' columns are what those files lack."""
+    from formation.scenario.overrides import apply_overrides, read_toml
+    from formation.scenario.toml_out import dumps_toml
+
+    scenario = tmp_path / "law.toml"
+    doc = apply_overrides(read_toml(SCENARIOS / "paper.toml"),
+                          {"cars.F1.controller.law": law})
+    scenario.write_text(dumps_toml(doc, [f"paper.toml, F1 on the {law} law"]))
+    out = tmp_path / "run"
+    assert main(["run", str(scenario), "--inprocess", "--duration", "2", "--out", str(out),
+                 "--quiet"]) == 0
+    own = {c.name: c for c in law_schema(load_scenario(scenario).to_sim_config().cars[1])}
+    assert own and all(isinstance(c, Column) for c in own.values())
+    meta = read_meta(rd.RunDirectory.open(out))
+    assert meta is not None
+    cars = next(t for t in meta.tables if t.directory == "cars")
+    listed = {c.name: c for c in cars.columns}
+    for name, c in own.items():
+        assert (listed[name].unit, listed[name].meaning) == (c.unit, c.meaning)
+        field = rd.read_arrow(out / "cars" / "F1.parquet").schema.field(name)
+        assert field.metadata == {b"unit": c.unit.encode(), b"meaning": c.meaning.encode()}
+    f1 = next(f for f in cars.files if f.path == "cars/F1.parquet")
+    assert {"bx_mps2", "by_mps2"} <= set(f1.lacks)
+    assert not set(own) & set(f1.lacks)
 
 
 def _size_ratio(out: Path) -> float:

@@ -78,6 +78,18 @@ def law_columns(cfg: CarConfig) -> tuple[str, ...]:
     return tuple(str(c) for c in cols)
 
 
+def builtin_law_schema() -> tuple[Column, ...]:
+    """Every built-in law's declared own columns (their ``schema``), each name once, in the
+    order of ``BUILTIN_LAWS``."""
+    out: dict[str, Column] = {}
+    for classes in _BUILTIN.values():
+        for cls in classes.values():
+            for c in getattr(cls, "schema", ()):
+                if isinstance(c, Column):
+                    out.setdefault(c.name, c)
+    return tuple(out.values())
+
+
 def law_schema(cfg: CarConfig) -> tuple[Column | str, ...]:
     """The law's own telemetry columns for car ``cfg``, each as the law declares it (its
     optional ``schema``: ``linklog.column.Column`` entries with unit, meaning and dtype) or, if
@@ -87,5 +99,5 @@ def law_schema(cfg: CarConfig) -> tuple[Column | str, ...]:
     return tuple(declared.get(name, name) for name in law_columns(cfg))
 
 
-__all__ = ["BOTH", "builtin_roles", "law_class", "law_columns", "law_schema",
+__all__ = ["BOTH", "builtin_law_schema", "builtin_roles", "law_class", "law_columns", "law_schema",
            "make_law"]

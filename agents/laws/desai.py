@@ -40,6 +40,7 @@ import numpy as np
 from agents.config import CarConfig
 from agents.controller import LawOutput, Target
 from agents.laws.base import EstimatingLaw, reference_motion, speed_input, wrap_angle
+from linklog.column import Column
 
 COS_GAMMA_MIN = 0.1  # the guard on the law's singularity cos(gamma) = 0
 L_MIN_M = 1e-3  # below this separation the bearing has no meaning, m
@@ -77,6 +78,11 @@ class DesaiLaw(EstimatingLaw):
     """
 
     columns: ClassVar[tuple[str, ...]] = ("l_m", "psi_rad")
+    schema: ClassVar[tuple[Column, ...]] = (
+        Column("l_m", "m", "Desai law: the separation l of the follower's point from the "
+               "virtual leader"),
+        Column("psi_rad", "rad", "Desai law: the bearing psi of that separation"),
+    )
     roles = ("follower",)
 
     def __init__(self, cfg: CarConfig) -> None:

@@ -33,6 +33,7 @@ import numpy as np
 from agents.config import CarConfig
 from agents.controller import Target
 from agents.laws.base import EstimatingLaw, reference_motion, speed_input, wrap_angle
+from linklog.column import Column
 
 
 def error_posture(x: float, y: float, th: float, xr: float, yr: float, thr: float
@@ -64,6 +65,12 @@ class KanayamaLaw(EstimatingLaw):
     """
 
     columns: ClassVar[tuple[str, ...]] = ("xe_m", "ye_m", "thetae_rad", "lyapunov_m2")
+    schema: ClassVar[tuple[Column, ...]] = (
+        Column("xe_m", "m", "Kanayama law: the error posture, along the car's heading"),
+        Column("ye_m", "m", "Kanayama law: the error posture, across the car's heading"),
+        Column("thetae_rad", "rad", "Kanayama law: the error posture, heading"),
+        Column("lyapunov_m2", "m^2", "Kanayama law: the Lyapunov function V of the error"),
+    )
 
     def __init__(self, cfg: CarConfig) -> None:
         o = cfg.controller.kanayama

@@ -9,8 +9,10 @@ and the schema version of its ``metrics.json``. `RunMeta` is the model;
 ``docs/run-directory.md`` is generated here too (``python -m formation.rundir.meta --schema
 docs/meta.schema.json --update docs/run-directory.md``; a test fails when either is stale).
 
-A column a file has but this version does not declare (a run of an older version) is listed
-with its stored dtype, no unit and the meaning `UNDECLARED`; a declared column a file lacks
+A column a file has but its kind does not declare (another law's own columns) is listed with its
+stored dtype and the unit and meaning of its Arrow field metadata (a built-in law's, or a user
+law's that declares a ``schema``), else no unit and the meaning `UNDECLARED` (a run of an older
+version); a declared column a file lacks
 (a car whose telemetry stayed empty gets no error columns) is named in that file's ``lacks``.
 """
 
@@ -113,7 +115,10 @@ def _table(run: RunDirectory, kind: TableKind) -> TableMeta:
                                  f"{declared[name].dtype}: run `formation convert "
                                  f"{run.path}`")
             if name not in declared and all(c.name != name for c in columns):
-                columns.append(ColumnMeta(name=name, dtype=stored, unit="", meaning=UNDECLARED))
+                raw = schema.field(name).metadata or {}
+                md = {k.decode(): v.decode() for k, v in raw.items()}
+                columns.append(ColumnMeta(name=name, dtype=stored, unit=md.get("unit", ""),
+                                          meaning=md.get("meaning") or UNDECLARED))
         lacks = [c.name for c in columns if c.name not in schema.names]
         files.append(FileMeta(path=rel, rows=pq.read_metadata(path).num_rows, lacks=lacks))
     return TableMeta(directory=kind.directory, file=kind.file, meaning=kind.meaning,

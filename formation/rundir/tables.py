@@ -16,7 +16,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from agents.car import TELEMETRY_SCHEMA
+from agents.laws import builtin_law_schema
 from agents.laws.gpi import B_SCHEMA
+from agents.laws.gpi_truth import TRUTH_SCHEMA
 from formation.rundir import schema
 from linklog import LINK_SCHEMA
 from linklog.column import Column, column_names
@@ -93,8 +95,9 @@ class TableKind:
 TABLE_KINDS: tuple[TableKind, ...] = (
     TableKind("cars", "{car_id}.parquet", "telemetry of one car: one row per control tick, for "
               "t >= 0, the state at the start of the tick: the runtime's columns, the law's "
-              "own, then the error columns added when the run is finalised",
-              TELEMETRY_SCHEMA + B_SCHEMA + ERROR_SCHEMA),
+              "own (here the GPI laws'), the observer's truth where it is known, then the "
+              "error columns added when the run is finalised",
+              TELEMETRY_SCHEMA + B_SCHEMA + TRUTH_SCHEMA + ERROR_SCHEMA),
     TableKind("links", "{src}__{dst}.parquet", "ground truth of one link: one row per copy of "
               "a sample the source published that reached the receiver", LINK_SCHEMA),
     TableKind("timing", "{car_id}.parquet", "loop timing of one real-time car process: one row "
@@ -107,9 +110,13 @@ TABLE_KINDS: tuple[TableKind, ...] = (
 
 
 def telemetry_column(name: str) -> Column | str:
-    """The declaration of telemetry column `name` (the runtime's, the GPI laws', the error
-    columns), or the bare name for a column none declares (a user law's own: float64)."""
-    return TABLE_KINDS[0].column(name) or name
+    """The declaration of telemetry column `name` (the runtime's, a built-in law's, the
+    observer's truth, the error columns), or the bare name for a column none declares (a user
+    law's own: float64)."""
+    return TABLE_KINDS[0].column(name) or _LAW_COLUMNS.get(name) or name
+
+
+_LAW_COLUMNS: dict[str, Column] = {c.name: c for c in builtin_law_schema()}
 
 
 def table_kind(directory: str) -> TableKind:
