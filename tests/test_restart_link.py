@@ -114,7 +114,8 @@ def _host(tmp_path, t_epoch_ago_s: float, duration_s: float):
         restart=RestartArgs(str(state), 1, epoch), epoch_unix_s=math.nan,
         sender=SimpleNamespace(native_id=0), warm_up_telemetry=lambda: None,
         receive=lambda t, ta: None, publish_pose=lambda t, y: None,
-        periodic=lambda st, rec: None, flush_tables=lambda: None)
+        periodic=lambda st, rec: None, flush_tables=lambda: None,
+        actuate=None, view=None)  # no ROS 2 body, no ROS 2 view
     return proc, epoch
 
 
