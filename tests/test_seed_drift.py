@@ -59,8 +59,8 @@ def test_harness_and_car_process_seed_each_car_alike(tmp_path: Path, monkeypatch
     in_harness: dict[str, dict[str, Any]] = {}
 
     class Recording(Car):
-        def __init__(self, cfg, reference, rng) -> None:
-            super().__init__(cfg, reference, rng)
+        def __init__(self, cfg, reference, rng, **kwargs) -> None:
+            super().__init__(cfg, reference, rng, **kwargs)
             in_harness[cfg.car_id] = _state(self)
 
     monkeypatch.setattr(harness, "Car", Recording)
