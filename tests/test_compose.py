@@ -233,6 +233,7 @@ CONVERGED_RMS_M = 0.02
 
 @pytest.mark.integration
 @pytest.mark.timeout(120)
+@pytest.mark.slow
 def test_compose_services_run_as_local_processes(tmp_path: Path) -> None:
     doc = read_yaml(COMPOSE_FILE.read_text(encoding="utf-8"))
     services: dict[str, Any] = doc["services"]

@@ -53,6 +53,7 @@ def test_each_service_gets_only_its_own_key() -> None:
 
 @pytest.mark.integration
 @pytest.mark.timeout(120)
+@pytest.mark.slow
 def test_secure_compose_services_run_as_local_processes(tmp_path: Path) -> None:
     doc = read_yaml(SECURE_FILE.read_text(encoding="utf-8"))
     services: dict[str, Any] = doc["services"]

@@ -9,6 +9,7 @@ import json
 import tomllib
 
 import numpy as np
+import pytest
 
 from formation.launch.inprocess import run_inprocess
 from formation.rundir.directory import read_table
@@ -59,6 +60,7 @@ def test_leader_killed_in_one_process_follower_rests_at_once(tmp_path):
     assert float(v[-1]) <= 0.05
 
 
+@pytest.mark.slow
 def test_leader_paused_in_one_process_plant_moves_on(tmp_path):
     out, rows, tel = _run(
         tmp_path, '[[faults]]\ncar = "L"\nkind = "pause"\nat_s = 20.0\nuntil_s = 23.0\n', 36.0)
@@ -82,6 +84,7 @@ def test_leader_paused_in_one_process_plant_moves_on(tmp_path):
     assert t_1mm is not None and 0.0 < t_1mm <= 10.0
 
 
+@pytest.mark.slow
 def test_follower_restarted_in_one_process_rejoins(tmp_path):
     out, rows, tel = _run(
         tmp_path, '[[faults]]\ncar = "F1"\nkind = "restart"\nat_s = 20.0\nuntil_s = 23.0\n',
@@ -138,6 +141,7 @@ def test_leader_paused_10s_in_one_process_resyncs_and_every_car_recovers(tmp_pat
     assert m["recovery"] == {"ok": True, "not_recovered": {}}
 
 
+@pytest.mark.slow
 def test_follower_paused_10s_in_one_process_is_judged_and_recovers(tmp_path):
     out, rows, tel = _run(tmp_path, '[[faults]]\ncar = "F1"\nkind = "pause"\nat_s = 24.0\n'
                           'until_s = 34.0\n', 50.0, chain=True)

@@ -62,6 +62,7 @@ offset_s = {OFFSET_S}
 """
 
 
+@pytest.mark.slow
 def test_a_clock_offset_shows_up_as_an_along_track_error_of_v_d(tmp_path: Path) -> None:
     path = tmp_path / "clock_offset.toml"
     path.write_text(SCENARIO, encoding="utf-8")

@@ -249,6 +249,7 @@ def test_chain3_every_follower_converges(tmp_path: Path) -> None:
     _assert_links_sane(metrics)
 
 
+@pytest.mark.slow
 def test_jitter_loss_link_is_impaired_and_follower_converges(tmp_path: Path) -> None:
     run, metrics, wall = _run_to_end(tmp_path, "jitter_loss")
     print(f"\n[jitter_loss] launcher wall time {wall:.1f} s")
@@ -279,7 +280,8 @@ def _start_long(tmp_path: Path, scenario: str = "paper") -> LaunchedRun:
     return run
 
 
-@pytest.mark.parametrize(("sig", "code"), [(signal.SIGINT, 130), (signal.SIGTERM, 143)],
+@pytest.mark.parametrize(("sig", "code"), [
+    (signal.SIGINT, 130), pytest.param(signal.SIGTERM, 143, marks=pytest.mark.slow)],
                          ids=["sigint", "sigterm"])
 def test_signal_to_the_launcher_stops_everything_and_keeps_the_data(
     tmp_path: Path, sig: signal.Signals, code: int,
@@ -323,6 +325,7 @@ def test_second_ctrl_c_still_leaves_nothing_running(tmp_path: Path) -> None:
         stop_all(run)
 
 
+@pytest.mark.slow
 def test_crashed_car_ends_the_run_with_exit_1(tmp_path: Path) -> None:
     run = _start_long(tmp_path)
     try:
@@ -346,6 +349,7 @@ def test_crashed_car_ends_the_run_with_exit_1(tmp_path: Path) -> None:
         stop_all(run)
 
 
+@pytest.mark.slow
 def test_killed_launcher_children_stop_on_their_own(tmp_path: Path) -> None:
     run = _start_long(tmp_path)
     try:

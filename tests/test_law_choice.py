@@ -212,6 +212,7 @@ def test_set_sweeps_the_law_and_a_one_process_run_honours_it(tmp_path: Path) -> 
 
 
 @pytest.mark.integration
+@pytest.mark.slow
 def test_a_sweep_over_the_law_and_its_comparison(tmp_path: Path,
                                                  capsys: pytest.CaptureFixture[str]) -> None:
     from bench.compare_laws import main as compare

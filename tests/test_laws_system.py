@@ -53,6 +53,7 @@ def _virtual_equals_inprocess(tmp_path: Path, scenario: Path, duration_s: float)
 
 
 @pytest.mark.integration
+@pytest.mark.slow
 def test_kanayama_on_the_virtual_clock_equals_one_process(tmp_path: Path) -> None:
     scenario = _scenario(tmp_path, "kanayama")
     _virtual_equals_inprocess(tmp_path, scenario, 4.0)
@@ -70,6 +71,7 @@ def user_law_source() -> str:
 
 
 @pytest.mark.integration
+@pytest.mark.slow
 def test_a_user_law_from_outside_the_repository_runs_distributed(tmp_path: Path) -> None:
     source = user_law_source()
     assert len(source.splitlines()) < 40  # "a complete user law in under 40 lines"

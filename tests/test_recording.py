@@ -185,6 +185,7 @@ def test_live_view_and_distributed_recording(tmp_path: Path) -> None:
     assert schemas["/cars/L/pose_measured"] == "foxglove.PoseInFrame"
 
 
+@pytest.mark.slow
 def test_recording_grows_linearly_and_holds_the_reference_once(tmp_path: Path) -> None:
     # Three lengths of the same run: equal increments of run time must add equal bytes (a
     # reference path sent again every second, as long as the run, made the file quadratic).

@@ -140,12 +140,14 @@ def _assert_equals_harness(out: Path, result: SimResult) -> None:
     assert_meta_describes(out)
 
 
+@pytest.mark.slow
 def test_chain5_in_one_process_every_tool_reads_the_harness_arrays(tmp_path: Path) -> None:
     out, result = _inprocess(tmp_path, SCENARIOS / "chain5.toml", 4.0)
     assert len(result.telemetry) == 6
     _assert_equals_harness(out, result)
 
 
+@pytest.mark.slow
 def test_a_faults_run_every_tool_reads_the_harness_arrays(tmp_path: Path) -> None:
     scenario = tmp_path / "faults.toml"
     scenario.write_text((SCENARIOS / "paper.toml").read_text() + FAULTS)
@@ -182,6 +184,7 @@ def test_the_paper_pair_distributed_every_tool_reads_what_the_project_reads(
 
 
 @pytest.mark.integration
+@pytest.mark.slow
 def test_the_paper_pair_distributed_on_the_virtual_clock_every_tool_reads_the_harness_arrays(
         tmp_path: Path) -> None:
     """One process per car and the recorder on Zenoh, on the virtual clock (deterministic: the
@@ -236,6 +239,7 @@ def _size_ratio(out: Path) -> float:
     return parquet / csv
 
 
+@pytest.mark.slow
 def test_chain20_in_one_process_tables_are_at_most_035_of_their_csv(tmp_path: Path) -> None:
     """The 21-car chain in one process (a short run; the full 40 s figure, 0.274, is in
     docs/benchmarks.md: ``python -m bench.rundir_sizes``)."""
@@ -248,6 +252,7 @@ def test_chain20_in_one_process_tables_are_at_most_035_of_their_csv(tmp_path: Pa
 
 
 @pytest.mark.integration
+@pytest.mark.slow
 def test_the_paper_pair_distributed_tables_are_at_most_035_of_their_csv(tmp_path: Path) -> None:
     """The paper pair, one process per car in real time, with its loop-timing tables (a short
     run; the full 40 s figure, 0.247, is in docs/benchmarks.md)."""

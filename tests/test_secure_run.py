@@ -130,6 +130,7 @@ def _assert_nothing_got_through(out: Path, duration_s: float) -> dict:
     return metrics
 
 
+@pytest.mark.slow
 def test_a_short_secure_run_under_attack_is_unmoved(tmp_path: Path) -> None:
     duration = 10.0
     out, spoofer, gate = _attacked_run(tmp_path, duration)

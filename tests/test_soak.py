@@ -17,6 +17,7 @@ PAPER = SCENARIOS / "paper.toml"
 
 
 @pytest.mark.integration
+@pytest.mark.slow
 def test_a_short_soak_samples_every_process(tmp_path: Path) -> None:
     out = tmp_path / "soak"
     seconds, every = 12.0, 3.0

@@ -69,6 +69,7 @@ def cluster(tmp_path_factory: pytest.TempPathFactory) -> Iterator[DaskCluster]:
 # ------------------------------------------------------------------------------ the cluster
 @pytest.mark.integration
 @pytest.mark.timeout(600)
+@pytest.mark.slow
 def test_cluster_sweep_equals_local_and_resumes(cluster: DaskCluster, local_2x2: Path,
                                                 tmp_path: Path,
                                                 capsys: pytest.CaptureFixture) -> None:
@@ -116,6 +117,7 @@ def test_cluster_sweep_equals_local_and_resumes(cluster: DaskCluster, local_2x2:
 
 
 @pytest.mark.integration
+@pytest.mark.slow
 def test_worker_killed_mid_job_reruns_it_once(cluster: DaskCluster, tmp_path: Path) -> None:
     out = tmp_path / "sw"
     cmd = [sys.executable, "-m", "formation", "sweep", str(JL), "--set", f"{LOSS}=0,0.05",
@@ -156,6 +158,7 @@ def test_worker_killed_mid_job_reruns_it_once(cluster: DaskCluster, tmp_path: Pa
 
 
 @pytest.mark.integration
+@pytest.mark.slow
 def test_scheduler_lost_mid_sweep_exits_1_and_keeps_what_came_back(tmp_path: Path) -> None:
     with DaskCluster(tmp_path / "dask") as c:
         out = tmp_path / "sw"

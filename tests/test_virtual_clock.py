@@ -204,6 +204,7 @@ def test_virtual_run_stops_when_a_car_dies(tmp_path: Path) -> None:
 
 
 @pytest.mark.integration
+@pytest.mark.slow
 def test_virtual_run_stops_when_a_car_hangs(tmp_path: Path) -> None:
     run = launch(SCENARIOS / "paper.toml", tmp_path / "run", "--clock", "virtual",
                  "--duration", "3000", env={ENV_WAIT: "2"})  # the launcher's, so its cars'
