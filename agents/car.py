@@ -374,6 +374,9 @@ class Car:
                 return self._stop_tick(t_s, dt_s, substeps, state, y, ref_now)
         saturated = self.plant.advance(out.u, dt_s, substeps)
         self._u_held = self.plant.last_applied
+        if saturated:  # anti-windup: the law's observer takes the input the plant applied
+            ua = self._u_held.tolist()
+            self.controller.law.limited((ua[0], ua[1]))
         self._t = float(t_s) + float(dt_s)
         truth = self._truth_of(t_s, dt_s, state, out, ref_now) if self._truth else ()
         return TickRecord(t_s, state, y, out, self._u_held, stale, saturated, truth)

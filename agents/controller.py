@@ -20,6 +20,9 @@ records the telemetry. What the law is told, and when:
 ``control``        the runtime tracks: compute u_k
 ``hold``           the runtime drives the car instead (the safe stop): observe the input it
                    applied, as (a, w) at speed s along the direction d
+``limited``        the plant's limits changed this tick's input: the observer takes the input
+                   applied, not the one computed (anti-windup: a disturbance estimate must not
+                   absorb a saturation)
 ``resync``         the computer was frozen: do not integrate over the gap; the car's odometry
                    (velocity, heading) replaces the law's own estimate
 ``restart``        the runtime has put the reference onto the car (a catch-up): re-engage at
@@ -176,6 +179,11 @@ class Controller(Protocol):
         """The runtime applies u = (a, w) at speed_mps along the unit vector direction this
         tick (the safe stop); the estimates for the telemetry (``LawOutput.u`` is ignored)."""
         ...
+
+    def limited(self, u_applied: tuple[float, float]) -> None:
+        """The plant applied u_applied = (a m/s^2, w rad/s), not this tick's ``control`` or
+        ``hold`` input (a limit acted): the observer's input b for the interval is that of
+        u_applied, through the same M as the tick's."""
 
     def resync(self, t_s: float, y: np.ndarray, velocity: tuple[float, float],
                heading_rad: float) -> None:

@@ -97,6 +97,11 @@ def u_from_flat(vx: float, vy: float, s: float, ax: float, ay: float) -> np.ndar
     return np.array([(vx * ax + vy * ay) / s, (vx * ay - vy * ax) / (s * s)])
 
 
+def flat_from_u(a: float, w: float, s: float, dx: float, dy: float) -> tuple[float, float]:
+    """Eq. (18) the other way: M(v) u = a d + s w d_perp for v = s d (d a unit vector), m/s^2."""
+    return a * dx - s * w * dy, a * dy + s * w * dx
+
+
 def flat_to_state(
     p: np.ndarray, dp: np.ndarray, ddp: np.ndarray
 ) -> tuple[float, float, float, float]:

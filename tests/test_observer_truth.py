@@ -19,7 +19,7 @@ import numpy as np
 import pytest
 
 from agents.car import TELEMETRY_COLUMNS, telemetry_columns
-from agents.config import ControllerDesign
+from agents.config import ActuatorLimits, ControllerDesign
 from agents.control_output import MODE_TRACK
 from agents.harness import SimResult, default_paper_config, simulate
 from agents.laws.gpi_truth import TRUTH_COLUMNS
@@ -131,3 +131,20 @@ def test_metrics_report_the_observer_error_per_car(tmp_path) -> None:
                                              rel=1e-12)
         assert rms["z1_mps2"] > rms["e2_mps"] > rms["e1_m"] > 0.0
     assert (out / "figures" / "observer.png").is_file()
+
+
+def test_a_saturated_follower_observes_the_input_applied_and_converges() -> None:
+    """F1 limited to |a| <= 1 m/s^2 saturates for most of its start. Its observer must take the
+    acceleration the plant applied, not the one the law asked for: else z1 absorbs the
+    difference, the law cancels it, and the follower winds up and diverges (it did: z1 grew
+    to 1.6e5 m/s^2 and the error to metres)."""
+    cfg = default_paper_config(duration_s=20.0)
+    cars = list(cfg.cars)
+    cars[1] = replace(cars[1], limits=ActuatorLimits(a_max_mps2=1.0))
+    F = simulate(replace(cfg, cars=tuple(cars))).telemetry["f1"]
+    t = F["t_s"]
+    assert (F["guard_saturation"][t < 10] > 0).sum() > 500  # the limit acts, for long
+    # against the truth (z1 = e'' - b with the b applied), as well as unsaturated (< 0.1)
+    assert _errors(F)["z1"][t > 3].max() < 0.1
+    e = np.hypot(F["x_m"] - F["ref_x_m"], F["y_m"] - F["ref_y_m"])
+    assert np.sqrt(np.mean(e[t > 15] ** 2)) < 0.005  # converged: within 5 mm, not metres

@@ -40,6 +40,7 @@ import numpy as np
 from agents.config import CarConfig, ObserverDesign
 from agents.control_output import elapsed_s
 from agents.controller import LawOutput, Target
+from agents.flatness import flat_from_u
 from agents.gains import observer_gains
 from agents.observer import GPIObserver
 
@@ -129,6 +130,7 @@ class EstimatingLaw:
         self._t_prev: float | None = None
         self._y_prev = np.zeros(2)
         self._b_prev = np.zeros(2)
+        self._m = (1.0, 1.0, 0.0, 0.0, 0.0)  # the tick's (s, d, r'') for `limited`
         self._dir = (1.0, 0.0)
         self._pending: tuple[float, float] | None = None  # odometry velocity after a resync
         self._out = LawOutput()
@@ -185,6 +187,22 @@ class EstimatingLaw:
                             np.array((vx, vy)))
         self._pending = None
 
+    def _observe(self, y: np.ndarray, target: Target, a: float, w: float, s: float,
+                 dx: float, dy: float) -> None:
+        """(y, b) for the interval that starts: e = y - r and b = M(v_g) u - r'' for the input
+        u = (a, w) at speed s (m/s) along (dx, dy)."""
+        rax, ray = reference_acceleration(target)
+        self._y_prev[0], self._y_prev[1] = float(y[0]) - target.px, float(y[1]) - target.py
+        bx, by = flat_from_u(a, w, s, dx, dy)
+        self._b_prev[0], self._b_prev[1] = bx - rax, by - ray
+        self._m = (s, dx, dy, rax, ray)
+
+    def limited(self, u_applied: tuple[float, float]) -> None:
+        """b = M(v_g) u_applied - r'' through the tick's M: the observer sees what the car did."""
+        s, dx, dy, rax, ray = self._m
+        bx, by = flat_from_u(u_applied[0], u_applied[1], s, dx, dy)
+        self._b_prev[0], self._b_prev[1] = bx - rax, by - ray
+
     def advance(self, t_s: float) -> None:
         """The observer over the interval that just ended, (y, b) held."""
         if self._t_prev is not None:
@@ -212,10 +230,7 @@ class EstimatingLaw:
         a, w = float(a), float(w)
         if target.no_speed_up and a > 0.0:
             a = 0.0
-        rax, ray = reference_acceleration(target)
-        self._y_prev[0], self._y_prev[1] = float(y[0]) - target.px, float(y[1]) - target.py
-        self._b_prev[0] = a * dx - s * w * dy - rax
-        self._b_prev[1] = a * dy + s * w * dx - ray
+        self._observe(y, target, a, w, s, dx, dy)
         out = self._out
         out.u = np.array([a, w])
         out.e_hat, out.e2_hat, out.z1, out.c = xi[0], xi[1], self._nan2, 1.0
@@ -231,10 +246,7 @@ class EstimatingLaw:
         a, w = u
         dx, dy = direction
         s = speed_mps
-        rax, ray = reference_acceleration(target)
-        self._y_prev[0], self._y_prev[1] = float(y[0]) - target.px, float(y[1]) - target.py
-        self._b_prev[0] = a * dx - s * w * dy - rax
-        self._b_prev[1] = a * dy + s * w * dx - ray
+        self._observe(y, target, a, w, s, dx, dy)
         if s > TINY_SPEED:
             self._dir = (dx, dy)
         xi = self.observer.xi

@@ -78,7 +78,7 @@ from agents.clutch import clutch
 from agents.config import CarConfig
 from agents.control_output import elapsed_s
 from agents.controller import LawOutput, Target
-from agents.flatness import guard_speed_xy, u_from_flat
+from agents.flatness import flat_from_u, guard_speed_xy, u_from_flat
 from agents.gains import controller_gains, observer_gains
 from agents.observer import GPIObserver
 from linklog.column import Column, column_names
@@ -129,6 +129,7 @@ class GPILeaderLaw:
         self._t_prev: float | None = None
         self._y_prev = np.zeros(2)
         self._b_prev = np.zeros(2)
+        self._m = (1.0, 1.0, 0.0, 0.0, 0.0)  # the tick's M(v_g) for `limited` (_limited_b)
         self._fallback = (1.0, 0.0)  # direction of a v_M of exactly zero (guard_speed_xy)
         self._out = LawOutput()
 
@@ -208,9 +209,11 @@ class GPILeaderLaw:
         if self._on_error:
             bx, by = ax - ddpx, ay - ddpy
             yp[0], yp[1] = yx - px, yy - py
+            self._m = (s, vgx / s, vgy / s, ddpx, ddpy)
         else:
             bx, by = ax, ay
             yp[0], yp[1] = yx, yy
+            self._m = (s, vgx / s, vgy / s, 0.0, 0.0)
         bp[0], bp[1] = bx, by
         out = self._out
         out.u, out.e_hat, out.e2_hat, out.z1, out.c = u, e1, e2, z1, c
@@ -222,6 +225,11 @@ class GPILeaderLaw:
              speed_mps: float, direction: tuple[float, float]) -> LawOutput:
         """Not used: the leader's runtime never stops the car (the leader has no outage)."""
         raise NotImplementedError("the leader's runtime has no safe stop")
+
+    def limited(self, u_applied: tuple[float, float]) -> None:
+        """b = M(v_g) u_applied (less p*'' on the tracking error), also in the telemetry."""
+        _limited_b(self._b_prev, self._m, u_applied)
+        self._out.extra = (float(self._b_prev[0]), float(self._b_prev[1]))
 
     def velocity(self, ref_dp: np.ndarray | None) -> tuple[float, float]:
         """v_hat: e2_hat (+ p*' on the tracking error), m/s."""
@@ -278,6 +286,7 @@ class GPIFollowerLaw:
         self._t_prev: float | None = None
         self._y_prev = np.zeros(2)
         self._b_prev = np.zeros(2)
+        self._m = (1.0, 1.0, 0.0, 0.0, 0.0)  # the tick's M(v_g) for `limited` (_limited_b)
         self._dir = (1.0, 0.0)  # unit direction of the last M (heading estimate)
         self._zero2 = np.zeros(2)
         self._out = LawOutput()
@@ -354,6 +363,7 @@ class GPIFollowerLaw:
         # a_vec only (its disturbance is then the residual a_ff - r'', not -r'').
         tx = ax + fx
         ty = ay + fy
+        self._m = (s, vx / s, vy / s, fx, fy)  # M(v_g) and the part of M u not in b
         u = u_from_flat(vx, vy, s, tx, ty)
         w = float(u[1])
         if target.no_speed_up and u[0] > 0.0:
@@ -386,6 +396,7 @@ class GPIFollowerLaw:
         bx, by = a * dx - s * w * dy, a * dy + s * w * dx
         self._b_prev[0] = bx
         self._b_prev[1] = by
+        self._m = (s, dx, dy, 0.0, 0.0)
         if s > TINY_SPEED:
             self._dir = (dx, dy)
         out = self._out
@@ -394,6 +405,12 @@ class GPIFollowerLaw:
         out.c, out.guard_s_min, out.guard_reversal = 0.0, False, False
         out.extra = (bx, by)
         return out
+
+    def limited(self, u_applied: tuple[float, float]) -> None:
+        """b = M(v_g) u_applied less the feedforward: the observer sees what the car did (and
+        the telemetry's b, ``bx_mps2, by_mps2``, is that b)."""
+        _limited_b(self._b_prev, self._m, u_applied)
+        self._out.extra = (float(self._b_prev[0]), float(self._b_prev[1]))
 
     def velocity(self, ref_dp: np.ndarray | None) -> tuple[float, float]:
         """e2_hat + r' (e2_hat alone when the reference stands still), m/s."""
@@ -405,3 +422,13 @@ class GPIFollowerLaw:
     def heading(self) -> tuple[float, float]:
         """The direction of the last M (its start: the reference's; a restart: the heading)."""
         return self._dir
+
+
+
+def _limited_b(b: np.ndarray, m: tuple[float, float, float, float, float],
+               u_applied: tuple[float, float]) -> None:
+    """b <- M(v_g) u - off for m = (s, dx, dy, off_x, off_y), v_g = s d: the flat acceleration
+    of u = (a, w), less the part of the tick's M u that b leaves out."""
+    s, dx, dy, ox, oy = m
+    bx, by = flat_from_u(u_applied[0], u_applied[1], s, dx, dy)
+    b[0], b[1] = bx - ox, by - oy
