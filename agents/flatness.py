@@ -97,6 +97,17 @@ def u_from_flat(vx: float, vy: float, s: float, ax: float, ay: float) -> np.ndar
     return np.array([(vx * ax + vy * ay) / s, (vx * ay - vy * ax) / (s * s)])
 
 
+TINY_SPEED = 1e-12  # m/s: below this a velocity has no usable direction
+
+
+def direction_or(vx: float, vy: float, current: tuple[float, float]) -> tuple[float, float]:
+    """The unit vector of (vx, vy) m/s, or ``current`` when it has no usable direction."""
+    s = math.hypot(vx, vy)
+    if s > TINY_SPEED and math.isfinite(s):
+        return vx / s, vy / s
+    return current
+
+
 def flat_from_u(a: float, w: float, s: float, dx: float, dy: float) -> tuple[float, float]:
     """Eq. (18) the other way: M(v) u = a d + s w d_perp for v = s d (d a unit vector), m/s^2."""
     return a * dx - s * w * dy, a * dy + s * w * dx
@@ -155,3 +166,13 @@ def state_to_flat(
         np.array([v * c, v * s]),
         np.array([a * c - v * w * s, a * s + v * w * c]),
     )
+
+
+def observed_b(b: np.ndarray, m: tuple[float, float, float, float, float],
+               u: tuple[float, float]) -> None:
+    """b <- M(v) u - off in place, for m = (s, dx, dy, off_x, off_y) with v = s d: the observer's
+    input of a tick whose input u = (a, w) the plant limited, through the tick's M (``off`` the
+    part of M u that the law's b leaves out: a feedforward, the reference's acceleration)."""
+    s, dx, dy, ox, oy = m
+    bx, by = flat_from_u(u[0], u[1], s, dx, dy)
+    b[0], b[1] = bx - ox, by - oy

@@ -40,11 +40,9 @@ import numpy as np
 from agents.config import CarConfig, ObserverDesign
 from agents.control_output import elapsed_s
 from agents.controller import LawOutput, Target
-from agents.flatness import flat_from_u
+from agents.flatness import TINY_SPEED, direction_or, flat_from_u, observed_b
 from agents.gains import observer_gains
 from agents.observer import GPIObserver
-
-TINY_SPEED = 1e-12  # m/s: below this a velocity has no usable direction
 
 
 def wrap_angle(a: float) -> float:
@@ -149,9 +147,7 @@ class EstimatingLaw:
         raise NotImplementedError
 
     def _set_dir(self, vx: float, vy: float) -> None:
-        s = math.hypot(vx, vy)
-        if s > TINY_SPEED and math.isfinite(s):
-            self._dir = (vx / s, vy / s)
+        self._dir = direction_or(vx, vy, self._dir)
 
     # -------------------------------------------------------------- the protocol
     def start(self, t_s: float, y: np.ndarray, target: Target) -> None:
@@ -199,9 +195,7 @@ class EstimatingLaw:
 
     def limited(self, u_applied: tuple[float, float]) -> None:
         """b = M(v_g) u_applied - r'' through the tick's M: the observer sees what the car did."""
-        s, dx, dy, rax, ray = self._m
-        bx, by = flat_from_u(u_applied[0], u_applied[1], s, dx, dy)
-        self._b_prev[0], self._b_prev[1] = bx - rax, by - ray
+        observed_b(self._b_prev, self._m, u_applied)
 
     def advance(self, t_s: float) -> None:
         """The observer over the interval that just ended, (y, b) held."""

@@ -78,12 +78,11 @@ from agents.clutch import clutch
 from agents.config import CarConfig
 from agents.control_output import elapsed_s
 from agents.controller import LawOutput, Target
-from agents.flatness import flat_from_u, guard_speed_xy, u_from_flat
+from agents.flatness import TINY_SPEED, direction_or, guard_speed_xy, observed_b, u_from_flat
 from agents.gains import controller_gains, observer_gains
 from agents.observer import GPIObserver
 from linklog.column import Column, column_names
 
-TINY_SPEED = 1e-12  # m/s: below this a velocity has no usable direction
 #: The GPI laws' own telemetry columns: the observer's known input term b(t) of eq. (7).
 B_SCHEMA: tuple[Column, ...] = (
     Column("bx_mps2", "m/s^2", "GPI laws: the observer's known input term b(t) of eq. (7), x"),
@@ -129,7 +128,7 @@ class GPILeaderLaw:
         self._t_prev: float | None = None
         self._y_prev = np.zeros(2)
         self._b_prev = np.zeros(2)
-        self._m = (1.0, 1.0, 0.0, 0.0, 0.0)  # the tick's M(v_g) for `limited` (_limited_b)
+        self._m = (1.0, 1.0, 0.0, 0.0, 0.0)  # the tick's M(v_g) for `limited` (observed_b)
         self._fallback = (1.0, 0.0)  # direction of a v_M of exactly zero (guard_speed_xy)
         self._out = LawOutput()
 
@@ -228,7 +227,7 @@ class GPILeaderLaw:
 
     def limited(self, u_applied: tuple[float, float]) -> None:
         """b = M(v_g) u_applied (less p*'' on the tracking error), also in the telemetry."""
-        _limited_b(self._b_prev, self._m, u_applied)
+        observed_b(self._b_prev, self._m, u_applied)
         self._out.extra = (float(self._b_prev[0]), float(self._b_prev[1]))
 
     def velocity(self, ref_dp: np.ndarray | None) -> tuple[float, float]:
@@ -286,15 +285,13 @@ class GPIFollowerLaw:
         self._t_prev: float | None = None
         self._y_prev = np.zeros(2)
         self._b_prev = np.zeros(2)
-        self._m = (1.0, 1.0, 0.0, 0.0, 0.0)  # the tick's M(v_g) for `limited` (_limited_b)
+        self._m = (1.0, 1.0, 0.0, 0.0, 0.0)  # the tick's M(v_g) for `limited` (observed_b)
         self._dir = (1.0, 0.0)  # unit direction of the last M (heading estimate)
         self._zero2 = np.zeros(2)
         self._out = LawOutput()
 
     def _set_dir(self, vx: float, vy: float) -> None:
-        s = math.hypot(vx, vy)
-        if s > TINY_SPEED and math.isfinite(s):
-            self._dir = (vx / s, vy / s)
+        self._dir = direction_or(vx, vy, self._dir)
 
     def start(self, t_s: float, y: np.ndarray, target: Target) -> None:
         """Choice 3: the observer at the measured error, zero velocity error, z = 0."""
@@ -409,7 +406,7 @@ class GPIFollowerLaw:
     def limited(self, u_applied: tuple[float, float]) -> None:
         """b = M(v_g) u_applied less the feedforward: the observer sees what the car did (and
         the telemetry's b, ``bx_mps2, by_mps2``, is that b)."""
-        _limited_b(self._b_prev, self._m, u_applied)
+        observed_b(self._b_prev, self._m, u_applied)
         self._out.extra = (float(self._b_prev[0]), float(self._b_prev[1]))
 
     def velocity(self, ref_dp: np.ndarray | None) -> tuple[float, float]:
@@ -422,13 +419,3 @@ class GPIFollowerLaw:
     def heading(self) -> tuple[float, float]:
         """The direction of the last M (its start: the reference's; a restart: the heading)."""
         return self._dir
-
-
-
-def _limited_b(b: np.ndarray, m: tuple[float, float, float, float, float],
-               u_applied: tuple[float, float]) -> None:
-    """b <- M(v_g) u - off for m = (s, dx, dy, off_x, off_y), v_g = s d: the flat acceleration
-    of u = (a, w), less the part of the tick's M u that b leaves out."""
-    s, dx, dy, ox, oy = m
-    bx, by = flat_from_u(u_applied[0], u_applied[1], s, dx, dy)
-    b[0], b[1] = bx - ox, by - oy
