@@ -37,3 +37,8 @@ def test_characters_toml_forbids_in_strings_are_escaped() -> None:
 def test_infinities_and_nan_are_toml_words() -> None:
     back = tomllib.loads(dumps_toml({"a": math.inf, "b": -math.inf, "c": math.nan}))
     assert back["a"] == math.inf and back["b"] == -math.inf and math.isnan(back["c"])
+
+
+def test_a_key_that_ends_in_a_newline_is_quoted() -> None:
+    data = {"0\n": [], "a\n": {"b\n": 1}}
+    assert tomllib.loads(dumps_toml(data)) == data
